@@ -1,0 +1,1 @@
+"""Benchmarks that print ratios against the anchors in one run: ``python -m benches [--json]``."""

@@ -1,0 +1,56 @@
+"""Joint DMP vs movement_primitives 0.9.1: fit (7 DoF, 1000 samples, 50 bases) and a 1000-step rollout."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from benches.common import best_of, row
+from daemon.learning import Demo, PlanRequest
+from plugins.learners.dmp import DmpLearner, fit_weights
+
+
+def demo_arrays(T=1000, n=7, duration=1.0):
+    t = np.linspace(0, duration, T)
+    x = t / duration
+    mj = 10 * x**3 - 15 * x**4 + 6 * x**5
+    y = np.stack([(0.3 + 0.1 * j) * mj + 0.2 * np.sin(np.pi * x) ** 2 * (-1) ** j
+                  + 0.05 * np.sin(3 * np.pi * x) * np.sin(np.pi * x) for j in range(n)], axis=1)
+    return t, y
+
+
+def rows() -> list[dict]:
+    from movement_primitives.dmp import DMP
+
+    t, y = demo_arrays()
+    n_bases = 50
+    demo = Demo(t=t, positions=y, joint_names=[f"j{i}" for i in range(7)], id="d-bench")
+    learner = DmpLearner()
+    params = {"n_bases": n_bases}
+    model, _ = learner.fit([demo], params)
+    ours_fit = best_of(lambda: fit_weights(t, y, model.params))
+
+    def mp_fit():
+        dmp = DMP(n_dims=7, execution_time=1.0, dt=0.001, n_weights_per_dim=n_bases, int_dt=0.001)
+        dmp.imitate(t, y)
+        return dmp
+    mp = mp_fit()
+    anchor_fit = best_of(mp_fit)
+    out = [row("dmp_fit_7dof_1000x50", ours_fit, "movement_primitives DMP.imitate", anchor_fit)]
+
+    req = PlanRequest(dt=0.001)
+    plan = model.plan(req)
+    ours_err = float(np.sqrt(((plan.positions[: len(t)] - y) ** 2).mean()))
+    ours_roll = best_of(lambda: model.plan(req))
+    best_anchor, best_name, best_err = float("inf"), "", float("nan")
+    for step in ("euler-cython", "rk4-cython"):
+        try:
+            T_, Y_ = mp.open_loop(step_function=step)
+        except Exception:  # noqa: BLE001 - cython step functions missing in this build
+            continue
+        tm = best_of(lambda: mp.open_loop(step_function=step), repeat=5)
+        err = float(np.sqrt(((np.stack([np.interp(t, T_, Y_[:, j]) for j in range(7)], 1) - y) ** 2).mean()))
+        if tm < best_anchor:
+            best_anchor, best_name, best_err = tm, step, err
+    out.append(row("dmp_rollout_1000_steps", ours_roll, f"movement_primitives open_loop {best_name}", best_anchor,
+                   motiond_rmse=ours_err, anchor_rmse=best_err))
+    return out

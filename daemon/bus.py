@@ -1,0 +1,153 @@
+"""The bus: the only module that imports zenoh.
+
+Services are queryables whose handlers run on a worker pool and reply from there
+(deferred replies: the Query is kept and finalised with ``with query:``). Every
+handler error becomes a ``reply_err`` with ``{code, message}``: an exception that
+escaped a zenoh callback would make the client's ``get`` return nothing at all.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import traceback
+from concurrent.futures import ThreadPoolExecutor
+from typing import Callable
+
+import zenoh
+
+from . import codec
+from .errors import Internal, MotiondError
+
+log = logging.getLogger("motiond.bus")
+MSGPACK = zenoh.Encoding("application/msgpack")
+
+Handler = Callable[[bytes, str], bytes]
+
+
+def client_config(connect: list[str], mode: str = "client") -> "zenoh.Config":
+    """A Zenoh config for a client of the daemon: explicit endpoints, no scouting."""
+    return zenoh.Config.from_json5(json.dumps({
+        "mode": mode,
+        "connect": {"endpoints": list(connect)},
+        "listen": {"endpoints": []},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+    }))
+
+
+def daemon_config(cfg) -> "zenoh.Config":
+    if cfg.zenoh_config is not None:
+        conf = zenoh.Config.from_file(str(cfg.zenoh_config))
+        if cfg.listen is not None:
+            conf.insert_json5("listen/endpoints", json.dumps(cfg.listen))
+        if cfg.connect:
+            conf.insert_json5("connect/endpoints", json.dumps(cfg.connect))
+        return conf
+    return zenoh.Config.from_json5(cfg.zenoh_json())
+
+
+class Bus:
+    def __init__(self, conf: "zenoh.Config", workers: int = 4):
+        self.session = zenoh.open(conf)
+        self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="motiond-svc")
+        self._entities: list = []
+        self._publishers: dict[str, object] = {}
+        self._lock = threading.Lock()
+        self._closed = False
+
+    @classmethod
+    def for_daemon(cls, cfg) -> "Bus":
+        return cls(daemon_config(cfg), workers=cfg.workers)
+
+    @classmethod
+    def for_client(cls, connect: list[str]) -> "Bus":
+        return cls(client_config(connect), workers=1)
+
+    # ---- serving ----
+    def serve(self, key: str, handler: Handler) -> None:
+        """Declare a queryable on ``key``; ``handler(payload, key) -> reply bytes``."""
+        def on_query(query):
+            try:
+                self._pool.submit(self._answer, query, handler)
+            except RuntimeError:  # pool shut down: we are stopping
+                with query:
+                    query.reply_err(codec.pack({"code": "internal", "message": "daemon is stopping"}),
+                                    encoding=MSGPACK)
+        self._entities.append(self.session.declare_queryable(key, on_query))
+
+    @staticmethod
+    def _answer(query, handler: Handler) -> None:
+        with query:
+            key = str(query.key_expr)
+            try:
+                payload = query.payload.to_bytes() if query.payload is not None else b""
+                out = handler(payload, key)
+            except MotiondError as e:
+                query.reply_err(codec.pack(e.to_wire()), encoding=MSGPACK)
+                return
+            except Exception as e:  # noqa: BLE001 - the daemon must keep serving
+                log.error("internal error serving %s:\n%s", key, traceback.format_exc())
+                err = Internal(f"{type(e).__name__}: {e} (see the daemon log)")
+                query.reply_err(codec.pack(err.to_wire()), encoding=MSGPACK)
+                return
+            query.reply(query.key_expr, out, encoding=MSGPACK)
+
+    # ---- pub/sub and liveliness ----
+    def publish(self, key: str, payload: bytes) -> None:
+        with self._lock:
+            pub = self._publishers.get(key)
+            if pub is None:
+                pub = self._publishers[key] = self.session.declare_publisher(key, encoding=MSGPACK)
+        pub.put(payload)
+
+    def subscribe(self, key: str, callback: Callable[[bytes, str], None]):
+        def on_sample(sample):
+            try:
+                callback(sample.payload.to_bytes(), str(sample.key_expr))
+            except Exception:  # noqa: BLE001
+                log.error("error in subscriber %s:\n%s", key, traceback.format_exc())
+        sub = self.session.declare_subscriber(key, on_sample)
+        self._entities.append(sub)
+        return sub
+
+    def unsubscribe(self, sub) -> None:
+        if sub in self._entities:
+            self._entities.remove(sub)
+        sub.undeclare()
+
+    def token(self, key: str) -> None:
+        self._entities.append(self.session.liveliness().declare_token(key))
+
+    def alive(self, key: str, timeout: float = 2.0) -> list[str]:
+        return [str(r.ok.key_expr) for r in self.session.liveliness().get(key, timeout=timeout) if r.ok is not None]
+
+    # ---- querying ----
+    def get(self, key: str, payload: bytes = b"", timeout: float = 10.0) -> list[tuple[bool, bytes]]:
+        """Query ``key``; a list of ``(ok, payload)`` (empty when nobody serves the key)."""
+        out = []
+        for r in self.session.get(key, payload=payload, encoding=MSGPACK, timeout=timeout):
+            if r.ok is not None:
+                out.append((True, r.ok.payload.to_bytes()))
+            else:
+                out.append((False, r.err.payload.to_bytes()))
+        return out
+
+    # ---- shutdown ----
+    def close(self) -> None:
+        """Undeclare everything and close the session (else the interpreter hangs at exit)."""
+        if self._closed:
+            return
+        self._closed = True
+        for ent in reversed(self._entities):
+            try:
+                ent.undeclare()
+            except Exception:  # noqa: BLE001 - already gone
+                pass
+        self._pool.shutdown(wait=True, cancel_futures=False)  # answers in flight still go out
+        for pub in self._publishers.values():
+            try:
+                pub.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+        self.session.close()

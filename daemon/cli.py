@@ -1,0 +1,295 @@
+"""``motiond``: run the daemon, list plugins, and thin client commands over Zenoh.
+
+    motiond run [--listen tcp/127.0.0.1:7447] [--data-dir DIR] [--config motiond.toml]
+    motiond plugins
+    motiond info
+    motiond demos add wave.csv --label wave
+    motiond learn d-xxxxxxxx
+    motiond plan --goal 0.1,0.2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .config import DEFAULT_ENDPOINT, Config
+from .errors import ConfigError, PluginError
+
+
+def _floats(text: str) -> list[float]:
+    try:
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+
+
+def _param(text: str):
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}")
+    k, v = text.split("=", 1)
+    try:
+        return k, json.loads(v)
+    except json.JSONDecodeError:
+        return k, v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="motiond", description="Demonstrations in, safe robot motion out, over Zenoh.")
+    p.add_argument("--version", action="version", version=f"motiond {__version__}")
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    run = sub.add_parser("run", help="run the daemon")
+    run.add_argument("--config", help="motiond TOML file (may point at a Zenoh json5 config)")
+    run.add_argument("--listen", action="append", metavar="ENDPOINT", help=f"Zenoh listen endpoint (default {DEFAULT_ENDPOINT})")
+    run.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh endpoint to connect to")
+    run.add_argument("--data-dir", help="directory of the SQLite store (default ~/.local/share/motiond)")
+    run.add_argument("--namespace", help="key-expression prefix (default motiond)")
+    run.add_argument("--name", help="daemon name (liveliness token <ns>/alive/<name>)")
+    run.add_argument("--simulate", action="append", metavar="ROBOT", help="start a simulated ROBOT (repeatable)")
+    run.add_argument("-v", "--verbose", action="store_true")
+
+    pl = sub.add_parser("plugins", help="list the plugins that load and what they register")
+    pl.add_argument("--json", action="store_true")
+
+    sub.add_parser("demo", help="the main job: run the whole loop in-process on the embedded default")
+
+    def client(name, **kw):
+        c = sub.add_parser(name, **kw)
+        c.add_argument("--connect", default=DEFAULT_ENDPOINT, metavar="ENDPOINT", help="the daemon's endpoint")
+        c.add_argument("--namespace", default="motiond")
+        c.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for the reply")
+        c.add_argument("--json", action="store_true", help="print the reply as JSON")
+        return c
+
+    client("info", help="the daemon's version and registered plugins")
+    demos = client("demos", help="add, list, get or delete demos")
+    demos.add_argument("action", choices=["add", "list", "get", "delete"])
+    demos.add_argument("target", nargs="?", help="FILE (add: .csv with a time column, or .npz) or demo id")
+    demos.add_argument("--robot")
+    demos.add_argument("--label")
+    demos.add_argument("--time-column", default=None, help="CSV column holding time (default: t, time or the first)")
+    learn = client("learn", help="learn a model from demos")
+    learn.add_argument("demos", nargs="+")
+    learn.add_argument("--learner", default="dmp")
+    learn.add_argument("--param", action="append", type=_param, default=[], metavar="NAME=VALUE")
+    models = client("models", help="list, get, delete or activate models")
+    models.add_argument("action", choices=["list", "get", "delete", "activate"])
+    models.add_argument("id", nargs="?")
+    plan = client("plan", help="plan the active (or given) model to a goal")
+    plan.add_argument("--model")
+    plan.add_argument("--start", type=_floats)
+    plan.add_argument("--goal", type=_floats)
+    plan.add_argument("--duration", type=float)
+    plan.add_argument("--dt", type=float)
+    plan.add_argument("--goal-tolerance", type=float)
+    plan.add_argument("--no-check", action="store_true")
+    plan.add_argument("--out", help="write the plan to FILE (.npz or .csv)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.cmd == "run":
+            return cmd_run(args)
+        if args.cmd == "plugins":
+            return cmd_plugins(args)
+        if args.cmd == "demo":
+            from .demo import main as demo_main
+            return demo_main()
+        return cmd_client(args)
+    except (ConfigError, PluginError) as e:
+        print(f"motiond: {e}", file=sys.stderr)
+        return 2
+
+
+def cmd_run(args) -> int:
+    from .server import Daemon
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    overrides = {"listen": args.listen, "connect": args.connect, "data_dir": args.data_dir,
+                 "namespace": args.namespace, "name": args.name, "simulate": args.simulate}
+    cfg = Config.load(args.config, **overrides)
+    daemon = Daemon(cfg)
+    stopping = {"n": 0}
+
+    def on_signal(signum, frame):
+        stopping["n"] += 1
+        if stopping["n"] > 1:
+            os._exit(130)  # a second Ctrl-C forces exit
+        daemon.request_stop()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    daemon.start()
+    print(f"motiond {cfg.name} serving on {', '.join(cfg.listen or ['(zenoh config)'])}, "
+          f"namespace {cfg.namespace!r}, data {cfg.data_dir}", flush=True)
+    try:
+        daemon.serve_forever()
+    finally:
+        daemon.stop()
+    return 0
+
+
+def cmd_plugins(args) -> int:
+    from .plugins import PluginHost
+    host = PluginHost()
+    host.load_entry_points()
+    rows = [{"name": i.name, "module": i.module, "distribution": i.distribution, "registered": i.registered}
+            for i in host.plugins.values()]
+    if args.json:
+        print(json.dumps(rows, indent=2))
+        return 0
+    for r in rows:
+        reg = "; ".join(f"{k}: {', '.join(v)}" for k, v in r["registered"].items()) or "(registers nothing)"
+        print(f"{r['name']:<16} {r['module']:<32} [{r['distribution']}]  {reg}")
+    return 0
+
+
+# ---- client commands ----
+
+def read_demo_file(path: str, time_column: str | None = None) -> dict:
+    """A demo from ``.npz`` (t, positions, joint_names?, label?) or ``.csv`` (header row, a time column)."""
+    p = Path(path)
+    if p.suffix == ".npz":
+        with np.load(p, allow_pickle=False) as z:
+            if "t" not in z or "positions" not in z:
+                raise SystemExit(f"{p}: an .npz demo needs arrays 't' and 'positions'")
+            pos = np.atleast_2d(z["positions"].T).T
+            names = [str(x) for x in z["joint_names"]] if "joint_names" in z else [f"q{i}" for i in range(pos.shape[1])]
+            out = {"t": z["t"].astype(float), "positions": pos.astype(float), "joint_names": names}
+            if "label" in z:
+                out["label"] = str(z["label"])
+            return out
+    with open(p, newline="") as f:
+        header = [h.strip() for h in f.readline().strip().split(",")]
+    data = np.loadtxt(p, delimiter=",", skiprows=1, ndmin=2)
+    if time_column is None:
+        time_column = next((c for c in ("t", "time") if c in header), header[0])
+    if time_column not in header:
+        raise SystemExit(f"{p}: no column {time_column!r} (columns: {header})")
+    ti = header.index(time_column)
+    cols = [i for i in range(len(header)) if i != ti]
+    return {"t": data[:, ti], "positions": data[:, cols], "joint_names": [header[i] for i in cols]}
+
+
+def cmd_client(args) -> int:
+    from .client import Client, NoReply, RemoteError
+    try:
+        with Client([args.connect], namespace=args.namespace, timeout=args.timeout) as c:
+            service, request = _request(args)
+            reply = c.call(service, request)
+    except RemoteError as e:
+        print(f"motiond: {e.code}: {e.message}", file=sys.stderr)
+        return 1
+    except NoReply as e:
+        print(f"motiond: {e}", file=sys.stderr)
+        return 3
+    if getattr(args, "out", None):
+        _write_plan(reply, args.out)
+    if args.json:
+        print(json.dumps(_jsonable(reply), indent=2))
+    else:
+        print(_summarise(service, reply))
+    return 0
+
+
+def _request(args) -> tuple[str, dict]:
+    if args.cmd == "info":
+        return "info", {}
+    if args.cmd == "demos":
+        if args.action == "add":
+            if not args.target:
+                raise SystemExit("motiond demos add FILE")
+            req = read_demo_file(args.target, args.time_column)
+            for k in ("robot", "label"):
+                if getattr(args, k):
+                    req[k] = getattr(args, k)
+            return "demos/add", req
+        if args.action == "list":
+            return "demos/list", {k: getattr(args, k) for k in ("robot", "label") if getattr(args, k)}
+        if not args.target:
+            raise SystemExit(f"motiond demos {args.action} ID")
+        return f"demos/{args.action}", {"id": args.target}
+    if args.cmd == "learn":
+        return "learn", {"learner": args.learner, "demos": args.demos, "params": dict(args.param)}
+    if args.cmd == "models":
+        if args.action == "list":
+            return "models/list", {}
+        if not args.id:
+            raise SystemExit(f"motiond models {args.action} ID")
+        return f"models/{args.action}", {"id": args.id}
+    if args.cmd == "plan":
+        req = {k: v for k, v in (("model", args.model), ("start", args.start), ("goal", args.goal),
+                                 ("duration", args.duration), ("dt", args.dt),
+                                 ("goal_tolerance", args.goal_tolerance)) if v is not None}
+        if args.no_check:
+            req["check"] = False
+        return "plan", req
+    raise SystemExit(f"unknown command {args.cmd}")
+
+
+def decode(v):
+    from .codec import decode_arrays
+    return decode_arrays(v)
+
+
+def _jsonable(v):
+    v = decode(v)
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, dict):
+        return {k: _jsonable(x) for k, x in v.items()}
+    if isinstance(v, list):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, bytes):
+        return v.hex()
+    return v
+
+
+def _summarise(service: str, r: dict) -> str:
+    r = decode(r)
+    if service == "info":
+        return (f"{r['name']} {r['version']} (protocol {r['protocol']}, namespace {r.get('namespace')})\n"
+                + "\n".join(f"  {k}: {', '.join(r[k]) or '-'}" for k in ("robots", "inputs", "learners", "simulators")))
+    if service == "demos/list":
+        lines = [f"{d['id']}  {d.get('label') or '-':<12} {d.get('robot') or '-':<8} {d['space']:<5} "
+                 f"{d['samples']:>6} samples {d['duration']:.2f} s" for d in r["demos"]]
+        return "\n".join(lines) or "(no demos)"
+    if service == "models/list":
+        lines = [f"{'*' if m['active'] else ' '} {m['id']}  {m['learner']:<14} demos {','.join(m['demos'])}"
+                 for m in r["models"]]
+        return "\n".join(lines) or "(no models)"
+    if service == "learn":
+        m, fit = r["model"], r["fit"]
+        rmse = fit.get("rmse")
+        return f"learned {m['id']} ({m['learner']}, active={m['active']})" + (
+            f"; reproduction RMSE per joint: {', '.join(f'{x:.4g}' for x in rmse)}" if rmse else "")
+    if service == "plan":
+        t, q = r["t"], r["positions"]
+        check = r.get("check")
+        verdict = "not checked" if check is None else ("safe" if check["ok"] else "UNSAFE")
+        return (f"plan {r['id']}: {len(t)} points over {t[-1] - t[0]:.2f} s, {q.shape[1]} joints; "
+                f"stop: {r['stop_reason']}, reached goal: {r['reached_goal']} (error {r['goal_error']:.3g}); {verdict}")
+    if "id" in r and len(r) == 1:
+        return r["id"]
+    return json.dumps(_jsonable(r), indent=2)
+
+
+def _write_plan(reply: dict, out: str) -> None:
+    r = decode(reply)
+    if out.endswith(".csv"):
+        header = ",".join(["t", *r["joint_names"]])
+        np.savetxt(out, np.column_stack([r["t"], r["positions"]]), delimiter=",", header=header, comments="")
+    else:
+        np.savez(out, t=r["t"], positions=r["positions"], velocities=r["velocities"],
+                 accelerations=r["accelerations"], joint_names=np.array(r["joint_names"]))

@@ -1,0 +1,129 @@
+"""msgpack codec and typed arrays (DESIGN.md, "Wire protocol v1" → "Arrays").
+
+A typed array on the wire is ``{"dtype": "float64", "shape": [T, n], "data": <bin>}``,
+little-endian, C order. It packs a 1000×7 float64 array in ~5 µs, against ~250 µs
+as nested lists. Replies always use typed arrays; requests may use either form.
+"""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import numpy as np
+
+from .errors import BadRequest, TooLarge
+
+DTYPES = {
+    "float64": np.dtype("<f8"),
+    "float32": np.dtype("<f4"),
+    "int64": np.dtype("<i8"),
+    "uint8": np.dtype("u1"),
+}
+_WIRE_NAME = {v: k for k, v in DTYPES.items()}
+
+
+def _default(obj):
+    if isinstance(obj, np.ndarray):
+        return typed_array(obj)
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise TypeError(f"cannot encode {type(obj).__name__}")
+
+
+def typed_array(a: np.ndarray) -> dict:
+    """Encode a numpy array as a typed-array map (floats as float64 unless float32/int)."""
+    a = np.asarray(a)
+    if a.dtype.kind == "b" or a.dtype == np.uint8:
+        target = "u1"
+    elif a.dtype.kind in "iu":
+        target = "<i8"
+    elif a.dtype.kind == "f" and a.dtype.itemsize == 4:
+        target = "<f4"
+    else:
+        target = "<f8"
+    a = np.ascontiguousarray(a, dtype=target)
+    return {"dtype": _WIRE_NAME[np.dtype(a.dtype.str)], "shape": list(a.shape), "data": a.tobytes()}
+
+
+def pack(obj) -> bytes:
+    """Serialise a reply: maps with string keys, numpy arrays as typed arrays."""
+    return msgpack.packb(obj, default=_default, use_bin_type=True)
+
+
+def unpack(data: bytes, max_size: int) -> dict:
+    """Parse a request payload (an empty payload is ``{}``); raise BadRequest/TooLarge."""
+    if len(data) > max_size:
+        raise TooLarge(f"payload is {len(data)} bytes, the limit is {max_size} (config max_payload)")
+    if not data:
+        return {}
+    try:
+        obj = msgpack.unpackb(
+            data,
+            raw=False,
+            strict_map_key=True,
+            max_bin_len=max_size,
+            max_str_len=max_size,
+            max_array_len=max_size,
+            max_map_len=max_size,
+        )
+    except Exception as e:  # msgpack raises several unrelated types
+        raise BadRequest(f"payload: not decodable as msgpack ({type(e).__name__}: {e})") from None
+    if not isinstance(obj, dict):
+        raise BadRequest(f"payload: expected a msgpack map, got {type(obj).__name__}")
+    return obj
+
+
+def is_typed_array(v) -> bool:
+    return isinstance(v, dict) and "dtype" in v and "shape" in v and "data" in v
+
+
+def as_array(value, field: str, *, ndim: int | None = None, cols: int | None = None,
+             rows: int | None = None, finite: bool = True, dtype=np.float64) -> np.ndarray:
+    """Turn a request field (nested lists or a typed array) into a numpy array.
+
+    Raises BadRequest naming ``field`` when the value is not an array of numbers,
+    has the wrong number of dimensions or columns, or holds NaN/inf.
+    """
+    if is_typed_array(value):
+        name, shape, data = value["dtype"], value["shape"], value["data"]
+        if name not in DTYPES:
+            raise BadRequest(f"{field}: unknown dtype {name!r} (one of {', '.join(DTYPES)})")
+        if not isinstance(shape, list) or not all(isinstance(s, int) and s >= 0 for s in shape):
+            raise BadRequest(f"{field}: shape must be a list of non-negative integers")
+        if not isinstance(data, (bytes, bytearray)):
+            raise BadRequest(f"{field}: data must be msgpack bin, got {type(data).__name__}")
+        need = math.prod(shape) * DTYPES[name].itemsize
+        if len(data) != need:
+            raise BadRequest(f"{field}: data has {len(data)} bytes, shape {shape} of {name} needs {need}")
+        arr = np.frombuffer(data, dtype=DTYPES[name]).reshape(shape).astype(dtype)
+    else:
+        if isinstance(value, (dict, str, bytes)) or value is None:
+            raise BadRequest(f"{field}: expected an array of numbers, got {type(value).__name__}")
+        try:
+            arr = np.array(value, dtype=dtype)
+        except (ValueError, TypeError):
+            raise BadRequest(f"{field}: expected a rectangular array of numbers") from None
+    if ndim is not None and arr.ndim != ndim:
+        raise BadRequest(f"{field}: expected {ndim} dimension(s), got shape {list(arr.shape)}")
+    if cols is not None and arr.ndim >= 2 and arr.shape[-1] != cols:
+        raise BadRequest(f"{field}: has {arr.shape[-1]} columns, expected {cols}")
+    if cols is not None and arr.ndim == 1 and ndim == 1 and arr.shape[0] != cols:
+        raise BadRequest(f"{field}: has {arr.shape[0]} values, expected {cols}")
+    if rows is not None and arr.shape[0] != rows:
+        raise BadRequest(f"{field}: has {arr.shape[0]} rows, expected {rows} (one per time step)")
+    if finite and arr.dtype.kind == "f" and not np.isfinite(arr).all():
+        bad = np.argwhere(~np.isfinite(arr))[0].tolist()
+        raise BadRequest(f"{field}: holds NaN or inf (first at index {bad})")
+    return arr
+
+
+def decode_arrays(v):
+    """Typed-array maps anywhere in a decoded message → numpy arrays (recursively)."""
+    if is_typed_array(v):
+        return as_array(v, "array", finite=False, dtype=DTYPES.get(v["dtype"], np.float64))
+    if isinstance(v, dict):
+        return {k: decode_arrays(x) for k, x in v.items()}
+    if isinstance(v, list):
+        return [decode_arrays(x) for x in v]
+    return v

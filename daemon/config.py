@@ -1,0 +1,116 @@
+"""Configuration: a motiond TOML file plus CLI flags (flags win).
+
+    # motiond.toml
+    name = "motiond"              # daemon name (liveliness token motiond/alive/<name>)
+    namespace = "motiond"         # key-expression prefix
+    data_dir = "~/.local/share/motiond"
+    mode = "peer"                 # zenoh mode: peer | client | router
+    listen = ["tcp/127.0.0.1:7447"]
+    connect = []
+    zenoh_config = "zenoh.json5"  # optional: a full Zenoh config (routers, TLS, ACL…)
+    max_payload = 67108864        # bytes; bigger requests get `too_large`
+    workers = 4                   # threads serving requests
+    simulate = ["panda"]          # simulated robots to start
+
+    [robots.myarm]                # a URDF robot (see plugins/robots)
+    urdf = "/path/to/arm.urdf"
+
+    [[obstacles]]                 # persistent obstacles, in the robot's base frame
+    name = "table"
+    shape = "box"
+    size = [1.0, 1.0, 0.05]
+    pose = {position = [0.5, 0, -0.03], orientation = [0, 0, 0, 1]}
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+from .errors import ConfigError
+from .keys import valid_name, valid_namespace
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def default_data_dir() -> Path:
+    base = os.environ.get("XDG_DATA_HOME") or os.path.join(os.path.expanduser("~"), ".local", "share")
+    return Path(base) / "motiond"
+
+
+@dataclass
+class Config:
+    name: str = "motiond"
+    namespace: str = "motiond"
+    data_dir: Path = field(default_factory=default_data_dir)
+    mode: str = "peer"
+    listen: list[str] | None = None  # None: DEFAULT_ENDPOINT, or what zenoh_config says
+    connect: list[str] = field(default_factory=list)
+    zenoh_config: Path | None = None
+    max_payload: int = 64 * 1024 * 1024
+    workers: int = 4
+    simulate: list[str] = field(default_factory=list)
+    sim_rate: float = 50.0
+    robots: dict = field(default_factory=dict)
+    obstacles: list = field(default_factory=list)
+    rerun: dict = field(default_factory=dict)
+    check_replies: bool = False  # validate every reply against schemas/ (tests turn it on)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike | None = None, **overrides) -> "Config":
+        data: dict = {}
+        base = Path.cwd()
+        if path is not None:
+            p = Path(path)
+            try:
+                data = tomllib.loads(p.read_text())
+            except FileNotFoundError:
+                raise ConfigError(f"config file {p} does not exist") from None
+            except tomllib.TOMLDecodeError as e:
+                raise ConfigError(f"config file {p}: {e}") from None
+            base = p.resolve().parent
+        data.update({k: v for k, v in overrides.items() if v is not None})
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ConfigError(f"unknown config key(s) {unknown}; known: {sorted(known)}")
+        cfg = cls(**data)
+        cfg.data_dir = (base / Path(os.path.expanduser(str(cfg.data_dir)))).resolve()
+        if cfg.zenoh_config is not None:
+            cfg.zenoh_config = (base / Path(os.path.expanduser(str(cfg.zenoh_config)))).resolve()
+        cfg.validate()
+        return cfg
+
+    def validate(self) -> None:
+        if not valid_namespace(self.namespace):
+            raise ConfigError(f"namespace {self.namespace!r}: use chunks of [A-Za-z0-9_-] separated by '/'")
+        if not valid_name(self.name):
+            raise ConfigError(f"name {self.name!r}: use letters, digits, '_', '-' or '.'")
+        if self.mode not in ("peer", "client", "router"):
+            raise ConfigError(f"mode {self.mode!r}: one of peer, client, router")
+        for key in ("listen", "connect", "simulate"):
+            v = getattr(self, key)
+            if v is None:
+                continue
+            if isinstance(v, str):
+                setattr(self, key, [v])
+            elif not isinstance(v, list) or not all(isinstance(x, str) for x in v):
+                raise ConfigError(f"{key}: expected a list of strings")
+        if not isinstance(self.max_payload, int) or self.max_payload < 1024:
+            raise ConfigError("max_payload: expected an integer number of bytes ≥ 1024")
+        if not isinstance(self.workers, int) or not 1 <= self.workers <= 64:
+            raise ConfigError("workers: expected an integer in 1..64")
+        if not (isinstance(self.sim_rate, (int, float)) and 1 <= self.sim_rate <= 1000):
+            raise ConfigError("sim_rate: expected a rate in Hz between 1 and 1000")
+
+    def zenoh_json(self) -> str:
+        """The default Zenoh config as json5 text: loopback, explicit endpoints, no scouting."""
+        return json.dumps({
+            "mode": self.mode,
+            "listen": {"endpoints": list(self.listen if self.listen is not None else [DEFAULT_ENDPOINT])},
+            "connect": {"endpoints": list(self.connect)},
+            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        })

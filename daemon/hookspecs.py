@@ -1,0 +1,60 @@
+"""The motiond plugin contract — read it like a table of contents.
+
+A plugin is a module (or object) with functions marked ``@hookimpl``; it is found
+through the entry-point group ``motiond`` (built-ins use the same door, see
+pyproject.toml). Each ``register_*`` hook receives a ``register`` callback:
+
+    from daemon import hookimpl
+
+    @hookimpl
+    def register_learners(register):
+        register(MyLearner, name="mine")
+
+The host owns the registry and rejects a name registered twice, naming both plugins.
+"""
+
+import pluggy
+
+hookspec = pluggy.HookspecMarker("motiond")
+hookimpl = pluggy.HookimplMarker("motiond")
+
+
+# ---- registration: called once while plugins load ----
+
+@hookspec
+def register_robots(register):
+    """Register robot factories: ``register(factory, name="panda")``.
+
+    ``factory(config: dict) -> Robot`` is called lazily, the first time the robot
+    is used; ``config`` is the robot's table from the motiond TOML (may be empty).
+    """
+
+
+@hookspec
+def register_inputs(register):
+    """Register demonstration sources: ``register(JointInput, name="joint")``."""
+
+
+@hookspec
+def register_learners(register):
+    """Register learner classes: ``register(DmpLearner, name="dmp")``.
+
+    A learner has ``fit(demos, params) -> Model``; see ``daemon.learning``.
+    """
+
+
+@hookspec
+def register_simulators(register):
+    """Register simulator classes: ``register(KinematicSimulator, name="kinematic")``."""
+
+
+# ---- lifecycle: called by the running daemon ----
+
+@hookspec
+def daemon_started(daemon):
+    """The daemon is serving (bus open, store open, services declared)."""
+
+
+@hookspec
+def daemon_stopping(daemon):
+    """The daemon is about to stop; the bus is still open."""

@@ -1,0 +1,69 @@
+"""Every Zenoh key expression motiond uses, built in one place (no leading slash).
+
+The namespace (default ``motiond``) is a prefix from config, e.g. ``lab/cell1/motiond``.
+"""
+
+from __future__ import annotations
+
+import re
+
+_NS = re.compile(r"^[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*$")
+_NAME = re.compile(r"^[A-Za-z0-9_\-.]+$")
+
+#: request/reply services of protocol v1, relative to the namespace
+SERVICES = (
+    "info",
+    "demos/add", "demos/list", "demos/get", "demos/delete",
+    "learn",
+    "models/list", "models/get", "models/delete", "models/activate", "models/update",
+    "plan", "check", "ik", "execute", "recognize",
+    "record/start", "record/stop", "record/cancel",
+)
+
+
+def valid_namespace(ns: str) -> bool:
+    return bool(_NS.match(ns))
+
+
+def valid_name(name: str) -> bool:
+    """A robot, input or daemon name usable as one key-expression chunk."""
+    return bool(_NAME.match(name))
+
+
+class Keys:
+    def __init__(self, namespace: str = "motiond"):
+        if not valid_namespace(namespace):
+            raise ValueError(f"namespace {namespace!r}: use chunks of letters, digits, '_' or '-' separated by '/'")
+        self.ns = namespace
+
+    def service(self, name: str) -> str:
+        return f"{self.ns}/{name}"
+
+    def describe(self, robot: str = "*") -> str:
+        return f"{self.ns}/robots/{robot}/describe"
+
+    def joint_states(self, robot: str) -> str:
+        return f"{self.ns}/robots/{robot}/joint_states"
+
+    def command(self, robot: str) -> str:
+        return f"{self.ns}/robots/{robot}/command"
+
+    def pose(self, source: str) -> str:
+        return f"{self.ns}/inputs/{source}/pose"
+
+    def events(self) -> str:
+        return f"{self.ns}/events"
+
+    def alive(self, name: str = "*") -> str:
+        return f"{self.ns}/alive/{name}"
+
+    def execution(self, eid: str) -> str:
+        return f"{self.ns}/executions/{eid}"
+
+    def cancel(self, eid: str = "*") -> str:
+        return f"{self.ns}/executions/{eid}/cancel"
+
+    def chunk(self, key: str, index: int) -> str:
+        """The ``index``-th chunk after the namespace of a concrete key."""
+        rest = key[len(self.ns) + 1:] if key.startswith(self.ns + "/") else key
+        return rest.split("/")[index]

@@ -1,0 +1,114 @@
+"""The plugin manager: one door (entry-point group ``motiond``) for built-ins and third parties.
+
+``MOTIOND_PLUGINS=dmp,panda`` restricts loading to the named entry points
+(unset or empty: load all). ``motiond plugins`` lists what loaded and from where.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import os
+from dataclasses import dataclass, field
+
+import pluggy
+
+from . import hookspecs
+from .errors import PluginError
+
+GROUP = "motiond"
+ENV_FILTER = "MOTIOND_PLUGINS"
+KINDS = ("robots", "inputs", "learners", "simulators")
+
+
+@dataclass
+class PluginInfo:
+    name: str
+    module: str
+    distribution: str | None
+    registered: dict[str, list[str]] = field(default_factory=dict)
+
+
+@dataclass
+class Entry:
+    obj: object
+    plugin: str
+
+
+class PluginHost:
+    """Loads plugins and holds the registry ``kind -> name -> Entry``."""
+
+    def __init__(self):
+        self.pm = pluggy.PluginManager(GROUP)
+        self.pm.add_hookspecs(hookspecs)
+        self.registry: dict[str, dict[str, Entry]] = {k: {} for k in KINDS}
+        self.plugins: dict[str, PluginInfo] = {}
+
+    # ---- loading ----
+    def load_entry_points(self, only: list[str] | None = None) -> None:
+        if only is None:
+            env = os.environ.get(ENV_FILTER, "").strip()
+            only = [s.strip() for s in env.split(",") if s.strip()] or None
+        eps = importlib.metadata.entry_points(group=GROUP)
+        known = {ep.name for ep in eps}
+        if only:
+            missing = sorted(set(only) - known)
+            if missing:
+                raise PluginError(f"{ENV_FILTER} names unknown plugin(s) {missing}; installed: {sorted(known)}")
+        for ep in sorted(eps, key=lambda e: e.name):
+            if only and ep.name not in only:
+                continue
+            try:
+                mod = ep.load()
+            except Exception as e:
+                raise PluginError(f"plugin {ep.name!r} ({ep.value}) failed to import: {e}") from e
+            dist = ep.dist.name if ep.dist is not None else None
+            self.register_plugin(mod, ep.name, distribution=dist)
+
+    def register_plugin(self, plugin: object, name: str, distribution: str | None = None) -> PluginInfo:
+        """Register one plugin object and run its ``register_*`` hooks."""
+        if name in self.plugins:
+            raise PluginError(f"plugin name {name!r} is already loaded (from {self.plugins[name].module})")
+        module = getattr(plugin, "__name__", type(plugin).__name__)
+        info = PluginInfo(name, module, distribution)
+        self.pm.register(plugin, name=name)
+        self.plugins[name] = info
+        try:
+            for kind in KINDS:
+                for impl in getattr(self.pm.hook, f"register_{kind}").get_hookimpls():
+                    if impl.plugin is plugin:
+                        impl.function(register=self._registrar(kind, info))
+        except Exception:
+            self.unregister_plugin(name)
+            raise
+        return info
+
+    def unregister_plugin(self, name: str) -> None:
+        self.pm.unregister(name=name)
+        self.plugins.pop(name, None)
+        for entries in self.registry.values():
+            for key in [k for k, e in entries.items() if e.plugin == name]:
+                del entries[key]
+
+    def _registrar(self, kind: str, info: PluginInfo):
+        def register(obj, name: str | None = None):
+            name = name or getattr(obj, "name", None)
+            if not name or not isinstance(name, str):
+                raise PluginError(f"plugin {info.name!r}: {kind} entry {obj!r} needs a name")
+            if name in self.registry[kind]:
+                other = self.registry[kind][name].plugin
+                raise PluginError(f"duplicate {kind[:-1]} name {name!r}: registered by plugin {other!r} "
+                                  f"and again by plugin {info.name!r}")
+            self.registry[kind][name] = Entry(obj, info.name)
+            info.registered.setdefault(kind, []).append(name)
+        return register
+
+    # ---- lookup ----
+    def names(self, kind: str) -> list[str]:
+        return sorted(self.registry[kind])
+
+    def get(self, kind: str, name: str):
+        entry = self.registry[kind].get(name)
+        return None if entry is None else entry.obj
+
+    def call(self, hook: str, **kwargs) -> None:
+        getattr(self.pm.hook, hook)(**kwargs)

@@ -1,0 +1,65 @@
+"""Load ``schemas/`` (the language-neutral contract) and validate messages at the edge."""
+
+from __future__ import annotations
+
+import json
+from functools import lru_cache
+from pathlib import Path
+
+import jsonschema
+from referencing import Registry, Resource
+
+from .errors import BadRequest
+
+SCHEMA_DIR = Path(__file__).resolve().parent.parent / "schemas"
+
+
+def _bytes_ok(checker, instance):
+    return isinstance(instance, (bytes, bytearray))
+
+
+@lru_cache(maxsize=1)
+def _load():
+    docs = {p.stem: json.loads(p.read_text()) for p in sorted(SCHEMA_DIR.glob("*.json"))}
+    if not docs:
+        raise RuntimeError(f"no schemas found in {SCHEMA_DIR}")
+    registry = Registry().with_resources((d["$id"], Resource.from_contents(d)) for d in docs.values())
+    return docs, registry
+
+
+def names() -> list[str]:
+    return sorted(_load()[0])
+
+
+@lru_cache(maxsize=None)
+def validator(name: str):
+    docs, registry = _load()
+    cls = jsonschema.validators.validator_for(docs[name])
+    return cls(docs[name], registry=registry)
+
+
+def _where(err) -> str:
+    path = "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in err.absolute_path).lstrip(".")
+    return path or "payload"
+
+
+def check(name: str, msg: dict) -> None:
+    """Raise BadRequest naming the first bad field of ``msg`` against schema ``name``."""
+    err = jsonschema.exceptions.best_match(validator(name).iter_errors(msg))
+    if err is not None:
+        if err.validator == "required":
+            missing = err.message.split("'")[1] if "'" in err.message else err.message
+            raise BadRequest(f"{_where(err)}: missing required field {missing!r}"
+                             if _where(err) != "payload" else f"{missing}: missing required field")
+        if err.validator == "additionalProperties":
+            raise BadRequest(f"{_where(err)}: {err.message}")
+        raise BadRequest(f"{_where(err)}: {_short(err.message)}")
+
+
+def errors(name: str, msg) -> list[str]:
+    """Every violation of ``msg`` against schema ``name`` (for tests and reply checks)."""
+    return [f"{_where(e)}: {_short(e.message)}" for e in validator(name).iter_errors(msg)]
+
+
+def _short(text: str) -> str:
+    return text if len(text) < 200 else text[:200] + "…"

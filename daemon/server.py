@@ -1,0 +1,122 @@
+"""The daemon's lifecycle, top to bottom: startup → serve → shutdown.
+
+Signal handlers only set a flag; every wait has a timeout; shutdown runs in the
+reverse order of startup and closes the Zenoh session last so final messages
+(the ``stopped`` event) get out.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+from . import codec, schemas
+from .bus import Bus
+from .config import Config
+from .errors import BadRequest, Internal
+from .keys import Keys
+from .plugins import PluginHost
+from .services import Services
+from .store import Store
+
+log = logging.getLogger("motiond")
+
+
+def pin_blas_threads() -> None:
+    """One BLAS thread: on 2-core machines BLAS threading made timings swing 10×."""
+    try:
+        from threadpoolctl import threadpool_limits
+        threadpool_limits(1)
+    except Exception:  # noqa: BLE001 - threadpoolctl missing or no BLAS found
+        pass
+
+
+class Daemon:
+    def __init__(self, cfg: Config, host: PluginHost | None = None):
+        self.cfg = cfg
+        self.keys = Keys(cfg.namespace)
+        self.host = host
+        self.store: Store | None = None
+        self.bus: Bus | None = None
+        self.services: Services | None = None
+        self._stop = threading.Event()
+        self.started = False
+
+    # ---- startup ----
+    def start(self) -> "Daemon":
+        pin_blas_threads()
+        if self.host is None:
+            self.host = PluginHost()
+            self.host.load_entry_points()
+        self.store = Store(self.cfg.data_dir)
+        self.services = Services(self)
+        self.bus = Bus.for_daemon(self.cfg)
+        for name, (req_schema, reply_schema, method) in self.services.TABLE.items():
+            self.bus.serve(self.keys.service(name), self._handler(name, req_schema, reply_schema,
+                                                                  getattr(self.services, method)))
+        self.bus.token(self.keys.alive(self.cfg.name))
+        self.started = True
+        self.host.call("daemon_started", daemon=self)
+        self.emit("started", name=self.cfg.name)
+        log.info("motiond %r serving on %s (namespace %r, data %s)", self.cfg.name,
+                 self.cfg.listen or "zenoh config", self.cfg.namespace, self.cfg.data_dir)
+        return self
+
+    def _handler(self, name, req_schema, reply_schema, method):
+        max_size = self.cfg.max_payload
+        check_replies = self.cfg.check_replies
+
+        def handle(payload: bytes, key: str) -> bytes:
+            msg = codec.unpack(payload, max_size)
+            schemas.check(req_schema, msg)
+            reply = method(msg)
+            out = codec.pack(reply)
+            if check_replies:
+                problems = schemas.errors(reply_schema, codec.unpack(out, 1 << 40))
+                if problems:
+                    raise Internal(f"reply of {name} does not conform to {reply_schema}: {problems[:3]}")
+            return out
+        return handle
+
+    # ---- serve ----
+    def serve_forever(self, poll: float = 0.2) -> None:
+        while not self._stop.wait(poll):
+            pass
+
+    def request_stop(self) -> None:
+        self._stop.set()
+
+    # ---- shutdown ----
+    def stop(self) -> None:
+        if not self.started:
+            return
+        self.started = False
+        try:
+            self.host.call("daemon_stopping", daemon=self)
+        except Exception:  # noqa: BLE001
+            log.exception("a daemon_stopping hook failed")
+        self.emit("stopped", name=self.cfg.name)
+        self.bus.close()
+        self.store.close()
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.stop()
+
+    # ---- used by services and plugins ----
+    def emit(self, event: str, **fields) -> None:
+        """Publish ``{event, time, ...}`` on ``<ns>/events``."""
+        if self.bus is not None:
+            self.bus.publish(self.keys.events(), codec.pack({"event": event, "time": time.time(), **fields}))
+
+    def validate_demo(self, demo) -> None:
+        """Checks that need the daemon's robots (joint names of a known robot)."""
+        if demo.robot is not None and not isinstance(demo.robot, str):
+            raise BadRequest("robot: expected a string")
+
+    def gate(self, plan: dict, request: dict):
+        """The safety gate for a plan; None when there is no robot to check against."""
+        return None

@@ -1,0 +1,164 @@
+"""The protocol-v1 services: one method per key, each ``request dict -> reply dict``.
+
+The table ``SERVICES`` names each service's request and reply schema; the server
+validates requests against the first before calling and (with ``check_replies``)
+replies against the second before sending.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+
+
+from . import PROTOCOL, __version__
+from .errors import BadRequest, NotFound
+from .learning import Demo, PlanRequest
+
+ACTIVE = "active_model"
+
+
+class Services:
+    #: service key (relative to the namespace) -> (request schema, reply schema, method name)
+    TABLE = {
+        "info": ("Empty", "Info", "info"),
+        "demos/add": ("Demo", "IdReply", "demos_add"),
+        "demos/list": ("DemoListRequest", "DemoList", "demos_list"),
+        "demos/get": ("IdRequest", "Demo", "demos_get"),
+        "demos/delete": ("IdRequest", "IdReply", "demos_delete"),
+        "learn": ("LearnRequest", "LearnReply", "learn"),
+        "models/list": ("Empty", "ModelList", "models_list"),
+        "models/get": ("IdRequest", "ModelGet", "models_get"),
+        "models/delete": ("IdRequest", "IdReply", "models_delete"),
+        "models/activate": ("IdRequest", "ModelReply", "models_activate"),
+        "plan": ("PlanRequest", "Plan", "plan"),
+    }
+
+    def __init__(self, daemon):
+        self.d = daemon
+        self.store = daemon.store
+        self.host = daemon.host
+        self._learners: dict[str, object] = {}
+        self._models: OrderedDict[str, object] = OrderedDict()
+        self._lock = threading.Lock()
+
+    # ---- helpers ----
+    def learner(self, name: str):
+        with self._lock:
+            if name not in self._learners:
+                cls = self.host.get("learners", name)
+                if cls is None:
+                    raise BadRequest(f"learner: unknown learner {name!r}; registered: {self.host.names('learners')}")
+                self._learners[name] = cls()
+            return self._learners[name]
+
+    def demo(self, demo_id: str) -> Demo:
+        return Demo.from_wire(self.store.get_demo(demo_id), demo_id=demo_id)
+
+    def model(self, model_id: str | None):
+        """The loaded model ``model_id`` (or the active one), cached; with its summary."""
+        if model_id is None:
+            model_id = self.store.get_setting(ACTIVE)
+            if model_id is None:
+                raise BadRequest("model: no model given and no model is active (learn one, or models/activate)")
+        summary, data = self.store.get_model(model_id)
+        with self._lock:
+            model = self._models.get(model_id)
+            if model is not None:
+                self._models.move_to_end(model_id)
+        if model is None:
+            model = self.learner(summary["learner"]).load(data)
+            with self._lock:
+                self._models[model_id] = model
+                while len(self._models) > 32:
+                    self._models.popitem(last=False)
+        return model, summary
+
+    def _summary(self, summary: dict) -> dict:
+        return {**summary, "active": summary["id"] == self.store.get_setting(ACTIVE)}
+
+    # ---- services ----
+    def info(self, msg):
+        return {"name": self.d.cfg.name, "version": __version__, "protocol": PROTOCOL,
+                "namespace": self.d.cfg.namespace,
+                **{k: self.host.names(k) for k in ("robots", "inputs", "learners", "simulators")}}
+
+    def demos_add(self, msg):
+        demo = Demo.from_wire(msg)
+        self.d.validate_demo(demo)
+        demo_id = self.store.add_demo(demo.summary(), demo.to_wire())
+        self.d.emit("demo_added", id=demo_id, label=demo.label, robot=demo.robot)
+        return {"id": demo_id}
+
+    def demos_list(self, msg):
+        return {"demos": self.store.list_demos(robot=msg.get("robot"), label=msg.get("label"))}
+
+    def demos_get(self, msg):
+        return {**self.store.get_demo(msg["id"]), "id": msg["id"]}
+
+    def demos_delete(self, msg):
+        if not msg["id"].startswith("d-"):
+            raise NotFound(f"{msg['id']!r} is not a demo id")
+        self.store.delete(msg["id"])
+        self.d.emit("demo_deleted", id=msg["id"])
+        return {"id": msg["id"]}
+
+    def learn(self, msg):
+        learner = self.learner(msg["learner"])
+        ids = msg["demos"]
+        if len(ids) < learner.min_demos or (learner.max_demos is not None and len(ids) > learner.max_demos):
+            want = (f"exactly {learner.min_demos}" if learner.min_demos == learner.max_demos
+                    else f"at least {learner.min_demos}")
+            raise BadRequest(f"demos: learner {msg['learner']!r} needs {want} demo(s), got {len(ids)}")
+        demos = [self.demo(i) for i in ids]
+        model, fit = learner.fit(demos, dict(msg.get("params") or {}))
+        summary = {"learner": msg["learner"], "version": model.version, "robot": model.robot,
+                   "space": model.space, "joint_names": list(model.joint_names), "demos": list(ids),
+                   "params": getattr(model, "params", {}), "duration": float(model.duration), "fit": fit}
+        if msg.get("label") is not None:
+            summary["label"] = msg["label"]
+        model_id = self.store.add_model(msg["learner"], model.robot, summary, model.to_data())
+        if msg.get("activate", True):
+            self.store.set_setting(ACTIVE, model_id)
+        self.d.emit("model_learned", id=model_id, learner=msg["learner"])
+        full, _ = self.store.get_model(model_id)
+        return {"model": self._summary(full), "fit": fit}
+
+    def models_list(self, msg):
+        return {"models": [self._summary(s) for s in self.store.list_models()],
+                "active": self.store.get_setting(ACTIVE)}
+
+    def models_get(self, msg):
+        summary, data = self.store.get_model(msg["id"])
+        return {"model": self._summary(summary), "data": data}
+
+    def models_delete(self, msg):
+        if not msg["id"].startswith("m-"):
+            raise NotFound(f"{msg['id']!r} is not a model id")
+        self.store.delete(msg["id"])
+        with self._lock:
+            self._models.pop(msg["id"], None)
+        if self.store.get_setting(ACTIVE) == msg["id"]:
+            self.store.set_setting(ACTIVE, None)
+        return {"id": msg["id"]}
+
+    def models_activate(self, msg):
+        summary, _ = self.store.get_model(msg["id"])
+        self.store.set_setting(ACTIVE, msg["id"])
+        self.d.emit("model_activated", id=msg["id"])
+        return {"model": self._summary(summary)}
+
+    def plan(self, msg):
+        model, summary = self.model(msg.get("model"))
+        req = PlanRequest.from_wire(msg)
+        result = model.plan(req)
+        plan = {"model": summary["id"], "robot": model.robot, "joint_names": list(model.joint_names),
+                "t": result.t, "positions": result.positions, "velocities": result.velocities,
+                "accelerations": result.accelerations, "reached_goal": result.reached_goal,
+                "stop_reason": result.stop_reason, "goal_error": result.goal_error, **result.extra}
+        report = self.d.gate(plan, msg) if msg.get("check", True) else None
+        if report is not None:
+            plan["check"] = report
+        plan_id = self.store.add_plan(summary["id"], lambda pid: {**plan, "id": pid})
+        self.d.emit("planned", id=plan_id, model=summary["id"], ok=None if report is None else report["ok"])
+        return {**plan, "id": plan_id}

@@ -1,0 +1,194 @@
+"""The store: the only module that imports sqlite3.
+
+One SQLite file (``motiond.db``) in WAL mode in the data directory holds demos,
+models, plans and the samples of recordings in progress. Records are msgpack
+blobs (never pickle) with a few indexed columns for listing. Ids are short unique
+strings with a kind prefix: ``d-3fk2m9qa`` (demo), ``m-…`` (model), ``p-…`` (plan).
+"""
+
+from __future__ import annotations
+
+import secrets
+import sqlite3
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+
+from .errors import NotFound
+
+_ALPHABET = "0123456789abcdefghjkmnpqrstvwxyz"  # Crockford base32, lower case
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS demos (
+    id TEXT PRIMARY KEY, created REAL NOT NULL, robot TEXT, label TEXT, space TEXT NOT NULL,
+    summary BLOB NOT NULL, data BLOB NOT NULL);
+CREATE INDEX IF NOT EXISTS demos_robot ON demos(robot);
+CREATE INDEX IF NOT EXISTS demos_label ON demos(label);
+CREATE TABLE IF NOT EXISTS models (
+    id TEXT PRIMARY KEY, created REAL NOT NULL, learner TEXT NOT NULL, robot TEXT,
+    summary BLOB NOT NULL, data BLOB NOT NULL);
+CREATE TABLE IF NOT EXISTS plans (
+    id TEXT PRIMARY KEY, created REAL NOT NULL, model TEXT, data BLOB NOT NULL);
+CREATE TABLE IF NOT EXISTS settings (key TEXT PRIMARY KEY, value BLOB);
+CREATE TABLE IF NOT EXISTS recordings (
+    session TEXT PRIMARY KEY, created REAL NOT NULL, meta BLOB NOT NULL, state TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS samples (
+    session TEXT NOT NULL, seq INTEGER NOT NULL, data BLOB NOT NULL, PRIMARY KEY (session, seq));
+CREATE TABLE IF NOT EXISTS cache (key TEXT PRIMARY KEY, value BLOB);
+"""
+
+TABLES = {"d": "demos", "m": "models", "p": "plans"}
+
+
+def new_id(prefix: str) -> str:
+    return prefix + "-" + "".join(secrets.choice(_ALPHABET) for _ in range(8))
+
+
+def _pack(obj) -> bytes:
+    from .codec import pack
+    return pack(obj)
+
+
+def _unpack(b: bytes):
+    from .codec import decode_arrays
+    return decode_arrays(msgpack.unpackb(b, raw=False))
+
+
+class Store:
+    def __init__(self, data_dir: Path):
+        data_dir = Path(data_dir)
+        data_dir.mkdir(parents=True, exist_ok=True)
+        self.path = data_dir / "motiond.db"
+        self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None, timeout=10)
+        self._lock = threading.RLock()
+        with self._lock:
+            self._db.execute("PRAGMA journal_mode=WAL")
+            self._db.execute("PRAGMA synchronous=NORMAL")
+            self._db.executescript(SCHEMA)
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()
+
+    def _exec(self, sql: str, args=()):
+        with self._lock:
+            return self._db.execute(sql, args).fetchall()
+
+    def _insert_new(self, prefix: str, sql: str, args: tuple) -> str:
+        for _ in range(8):
+            rid = new_id(prefix)
+            try:
+                self._exec(sql, (rid, time.time(), *args))
+                return rid
+            except sqlite3.IntegrityError:
+                continue
+        raise RuntimeError("could not allocate a unique id")
+
+    # ---- demos ----
+    def add_demo(self, summary: dict, data: dict) -> str:
+        return self._insert_new("d", "INSERT INTO demos VALUES (?,?,?,?,?,?,?)",
+                                (summary.get("robot"), summary.get("label"), summary["space"],
+                                 _pack(summary), _pack(data)))
+
+    def list_demos(self, robot: str | None = None, label: str | None = None) -> list[dict]:
+        sql, args = "SELECT id, created, summary FROM demos WHERE 1=1", []
+        if robot is not None:
+            sql += " AND robot = ?"
+            args.append(robot)
+        if label is not None:
+            sql += " AND label = ?"
+            args.append(label)
+        rows = self._exec(sql + " ORDER BY created, id", args)
+        return [{"id": r[0], "created": r[1], **_unpack(r[2])} for r in rows]
+
+    def get_demo(self, demo_id: str) -> dict:
+        rows = self._exec("SELECT data FROM demos WHERE id = ?", (demo_id,))
+        if not rows:
+            raise NotFound(f"demo {demo_id!r} does not exist")
+        return _unpack(rows[0][0])
+
+    # ---- models ----
+    def add_model(self, learner: str, robot: str | None, summary: dict, data: dict) -> str:
+        return self._insert_new("m", "INSERT INTO models VALUES (?,?,?,?,?,?)",
+                                (learner, robot, _pack(summary), _pack(data)))
+
+    def replace_model(self, model_id: str, summary: dict, data: dict) -> None:
+        with self._lock:
+            cur = self._db.execute("UPDATE models SET summary = ?, data = ? WHERE id = ?",
+                                   (_pack(summary), _pack(data), model_id))
+            if cur.rowcount == 0:
+                raise NotFound(f"model {model_id!r} does not exist")
+
+    def list_models(self) -> list[dict]:
+        rows = self._exec("SELECT id, created, summary FROM models ORDER BY created, id")
+        return [{"id": r[0], "created": r[1], **_unpack(r[2])} for r in rows]
+
+    def get_model(self, model_id: str) -> tuple[dict, dict]:
+        rows = self._exec("SELECT created, summary, data FROM models WHERE id = ?", (model_id,))
+        if not rows:
+            raise NotFound(f"model {model_id!r} does not exist")
+        return {"id": model_id, "created": rows[0][0], **_unpack(rows[0][1])}, _unpack(rows[0][2])
+
+    # ---- plans ----
+    def add_plan(self, model: str | None, data_fn) -> str:
+        """Store a plan; ``data_fn(id)`` builds the record once the id is known."""
+        with self._lock:
+            rid = new_id("p")
+            while self._db.execute("SELECT 1 FROM plans WHERE id = ?", (rid,)).fetchall():
+                rid = new_id("p")
+            self._db.execute("INSERT INTO plans VALUES (?,?,?,?)", (rid, time.time(), model, _pack(data_fn(rid))))
+            return rid
+
+    def get_plan(self, plan_id: str) -> dict:
+        rows = self._exec("SELECT data FROM plans WHERE id = ?", (plan_id,))
+        if not rows:
+            raise NotFound(f"plan {plan_id!r} does not exist")
+        return _unpack(rows[0][0])
+
+    # ---- common ----
+    def delete(self, rid: str) -> None:
+        table = TABLES.get(rid.split("-", 1)[0]) if isinstance(rid, str) and "-" in rid else None
+        if table is None:
+            raise NotFound(f"{rid!r} is not a demo, model or plan id")
+        with self._lock:
+            if self._db.execute(f"DELETE FROM {table} WHERE id = ?", (rid,)).rowcount == 0:
+                raise NotFound(f"{table[:-1]} {rid!r} does not exist")
+
+    def get_setting(self, key: str, default=None):
+        rows = self._exec("SELECT value FROM settings WHERE key = ?", (key,))
+        return _unpack(rows[0][0]) if rows else default
+
+    def set_setting(self, key: str, value) -> None:
+        self._exec("INSERT OR REPLACE INTO settings VALUES (?, ?)", (key, _pack(value)))
+
+    def cache_get(self, key: str):
+        rows = self._exec("SELECT value FROM cache WHERE key = ?", (key,))
+        return _unpack(rows[0][0]) if rows else None
+
+    def cache_put(self, key: str, value) -> None:
+        self._exec("INSERT OR REPLACE INTO cache VALUES (?, ?)", (key, _pack(value)))
+
+    # ---- recordings (samples written as they arrive) ----
+    def start_recording(self, session: str, meta: dict) -> None:
+        self._exec("INSERT INTO recordings VALUES (?,?,?,?)", (session, time.time(), _pack(meta), "recording"))
+
+    def append_samples(self, session: str, first_seq: int, samples: list) -> None:
+        with self._lock:
+            self._db.execute("BEGIN")
+            self._db.executemany("INSERT INTO samples VALUES (?,?,?)",
+                                 [(session, first_seq + i, _pack(s)) for i, s in enumerate(samples)])
+            self._db.execute("COMMIT")
+
+    def recording_samples(self, session: str) -> list:
+        rows = self._exec("SELECT data FROM samples WHERE session = ? ORDER BY seq", (session,))
+        return [_unpack(r[0]) for r in rows]
+
+    def open_recordings(self) -> list[tuple[str, dict]]:
+        rows = self._exec("SELECT session, meta FROM recordings WHERE state = 'recording'")
+        return [(r[0], _unpack(r[1])) for r in rows]
+
+    def end_recording(self, session: str) -> None:
+        with self._lock:
+            self._db.execute("DELETE FROM samples WHERE session = ?", (session,))
+            self._db.execute("DELETE FROM recordings WHERE session = ?", (session,))

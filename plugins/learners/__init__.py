@@ -1,0 +1,1 @@
+"""motiond built-in plugins."""

@@ -1,0 +1,322 @@
+"""The ``dmp`` learner: a discrete joint-space dynamic movement primitive.
+
+One shared phase ``s`` drives all joints: ``τ ṡ = −α s`` with ``s(0) = 1`` and
+``s(τ) = e^{−α}`` (default α = ln 100, so ``s(τ) = 0.01``). Each joint follows a
+critically damped spring in ``e = y − g`` with ``D = 2√K``:
+
+    τ² ë + D τ ė + K e = G(s)
+
+Formulations (``params.formulation``), differing only in ``G``:
+
+* ``pastor2009`` (default): ``G = K f(s) − K (g − y0) s`` (Pastor et al. 2009).
+  The forcing term is not multiplied by ``(g − y0)``, so it never collapses:
+  a wave whose goal equals its start reproduces exactly, and a new goal adds
+  the learned shape on top of a smooth transition.
+* ``ijspeert2013``: ``G = f(s) · (g − y0)/(g_demo − y0_demo)`` per joint
+  (Ijspeert et al. 2013, goal scaling). A joint whose demo amplitude is below
+  ``scale_eps`` is not scaled (scaling by ~1/0 is the classic collapse).
+* ``ijspeert2013_noscale``: ``G = f(s)``.
+
+The forcing term is ``f(s) = s · Σ ψᵢ(s) wᵢ / Σ ψᵢ(s)`` on Gaussian bases whose
+centres are spaced evenly in time. The weights are fitted by regularised least
+squares on the normalised features (``regression="ridge"``, the default) or by
+locally weighted regression, one basis at a time (``"lwr"``, seed 002 eq. 8–9).
+LWR ignores that neighbouring normalised bases overlap; on a 7-joint, 2 s test
+gesture with 40 bases it reproduced with 1.8 % RMSE of the joint range against
+0.06 % for ridge, which is why ridge is the default.
+
+Planning has no per-step Python loop: the spring is linear time-invariant, so
+the solution is the closed-form homogeneous response plus the exact response to
+the piecewise-linear input on the time grid, computed by ``scipy.signal.lfilter``
+(the recurrence ``x_{k+1} = Φ x_k + P u_k + Q u_{k+1}`` of the first-order-hold
+discretisation). Velocities and accelerations come from the same state, so they
+are consistent with the positions (acceleration from the ODE itself).
+
+Duration: ``duration`` is the time in [s] the movement takes (τ = duration);
+twice the duration is the same path, twice as slow.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.linalg import expm
+from scipy.signal import lfilter
+
+from daemon import hookimpl
+from daemon.errors import BadRequest
+from daemon.learning import MAX_PLAN_POINTS, Learner, Model, PlanRequest, PlanResult, check_params
+
+FORMULATIONS = ("pastor2009", "ijspeert2013", "ijspeert2013_noscale")
+
+PARAMS = {
+    "n_bases": (int, None, lambda v: 2 <= v <= 2000, "number of basis functions per joint; default 20 per second of demo"),
+    "bases_per_second": (float, 20.0, lambda v: 0 < v <= 1000, "used when n_bases is not given (seed 002 §4.2.2)"),
+    "formulation": (str, "pastor2009", lambda v: v in FORMULATIONS, f"one of {FORMULATIONS}"),
+    "K": (float, 156.25, lambda v: v > 0, "spring stiffness in scaled time (Ijspeert: α_z β_z = 25·25/4)"),
+    "alpha_s": (float, math.log(100.0), lambda v: v > 0, "phase decay: s(τ) = exp(−alpha_s)"),
+    "regression": (str, "ridge", lambda v: v in ("lwr", "ridge"), "'ridge' (least squares) or 'lwr' (locally weighted)"),
+    "ridge": (float, 1e-6, lambda v: v >= 0, "ridge regularisation, relative to the mean feature energy"),
+    "width": (float, 1.0, lambda v: v > 0, "basis width factor: 1 = neighbours cross at half height"),
+    "scale_eps": (float, 1e-3, lambda v: v >= 0, "ijspeert2013: demo amplitude below which a joint is not scaled"),
+}
+
+
+def basis_centres(n_bases: int, alpha_s: float, width: float) -> tuple[np.ndarray, np.ndarray]:
+    """Centres in phase, evenly spaced in time over [0, τ], and widths ``h`` (ψ = exp(−h (s−c)²))."""
+    c = np.exp(-alpha_s * np.linspace(0.0, 1.0, n_bases))
+    dc = np.abs(np.diff(c))
+    dc = np.append(dc, dc[-1])
+    h = 4.0 * math.log(2.0) / (width * dc) ** 2
+    return c, h
+
+
+BAND = 4  # bases either side of the nearest one that are evaluated (the rest are < 1e-20 of it)
+
+
+def features(s: np.ndarray, c: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """Normalised basis activations times the phase, shape (len(s), n_bases).
+
+    Only the 2·BAND+1 bases nearest each sample are evaluated (centres are evenly
+    spaced in time, so the nearest index follows from the phase directly); the
+    others are below 1e-20 of the nearest and are left at zero.
+    """
+    B = len(c)
+    width = 2 * BAND + 1
+    if B <= width:
+        psi = np.exp(-h * (s[:, None] - c) ** 2)
+        total = psi.sum(axis=1, keepdims=True)
+        return psi * (s[:, None] / np.maximum(total, 1e-300))
+    alpha = -math.log(c[-1])
+    nearest = np.rint(-np.log(np.maximum(s, 1e-300)) * ((B - 1) / alpha)).astype(np.intp)
+    start = np.clip(nearest - BAND, 0, B - width)
+    idx = start[:, None] + np.arange(width)
+    psi = np.exp(-h[idx] * (s[:, None] - c[idx]) ** 2)
+    psi *= (s / np.maximum(psi.sum(axis=1), 1e-300))[:, None]
+    X = np.zeros((len(s), B))
+    np.put_along_axis(X, idx, psi, axis=1)
+    return X
+
+
+def spring_discretisation(omega: float, h: float):
+    """Exact first-order-hold discretisation of ``ë + 2ω ė + ω² e = u`` with step ``h``.
+
+    Returns ``Φ`` (2×2), ``P``, ``Q`` (2,) with ``x_{k+1} = Φ x_k + P u_k + Q u_{k+1}``, x = (e, ė).
+    """
+    M = np.zeros((4, 4))
+    M[0, 1] = 1.0
+    M[1, 0] = -omega * omega
+    M[1, 1] = -2.0 * omega
+    M[1, 2] = 1.0
+    M[2, 3] = 1.0 / h
+    E = expm(M * h)
+    phi, g0, g1 = E[:2, :2], E[:2, 2], E[:2, 3]
+    return phi, g0 - g1, g1
+
+
+def spring_response(e0: np.ndarray, v0: np.ndarray, u: np.ndarray, omega: float, h: float, tt: np.ndarray):
+    """Solve ``ë + 2ω ė + ω² e = u`` on a uniform grid ``tt`` (relative times from 0, step h).
+
+    e0, v0: initial error and velocity, shape (n,); u: input samples, shape (N, n).
+    Returns e, ė, ë, each (N, n). Exact for piecewise-linear u.
+    """
+    phi, P, Q = spring_discretisation(omega, h)
+    n = u.shape[1]
+    uT = u.T                                                          # (n, N): filter along the last axis
+    c0 = P[0] * uT[:, :-1] + Q[0] * uT[:, 1:]                         # x_{k+1} = Φ x_k + c_k
+    c1 = P[1] * uT[:, :-1] + Q[1] * uT[:, 1:]
+    # x = z⁻¹ adj(I − Φ z⁻¹) c / det(I − Φ z⁻¹): the numerators first, then one all-pole filter for both
+    num = np.empty((2 * n, c0.shape[1]))
+    num[:n] = c0
+    num[:n, 1:] += phi[0, 1] * c1[:, :-1] - phi[1, 1] * c0[:, :-1]
+    num[n:] = c1
+    num[n:, 1:] += phi[1, 0] * c0[:, :-1] - phi[0, 0] * c1[:, :-1]
+    a = [1.0, -(phi[0, 0] + phi[1, 1]), phi[0, 0] * phi[1, 1] - phi[0, 1] * phi[1, 0]]
+    x = lfilter([1.0], a, num, axis=-1)
+    e = np.zeros_like(u)
+    v = np.zeros_like(u)
+    e[1:] = x[:n].T
+    v[1:] = x[n:].T
+    decay = np.exp(-omega * tt)[:, None]
+    b = v0 + omega * e0
+    e += (e0 + b * tt[:, None]) * decay
+    v += (v0 - omega * b * tt[:, None]) * decay
+    acc = u - 2.0 * omega * v - omega * omega * e
+    return e, v, acc
+
+
+def derivatives(t: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Velocity and acceleration by second-order finite differences (non-uniform t allowed)."""
+    yd = np.gradient(y, t, axis=0, edge_order=2)
+    ydd = np.gradient(yd, t, axis=0, edge_order=2)
+    return yd, ydd
+
+
+class DmpModel(Model):
+    learner = "dmp"
+    version = 1
+
+    def __init__(self, *, joint_names, robot, tau, y0, goal, weights, centres, widths, K, alpha_s,
+                 formulation, scale_eps, params):
+        self.joint_names = list(joint_names)
+        self.robot = robot
+        self.tau = float(tau)
+        self.duration = self.tau
+        self.y0 = np.asarray(y0, dtype=float)
+        self.goal = np.asarray(goal, dtype=float)
+        self.weights = np.asarray(weights, dtype=float)     # (B, n)
+        self.centres = np.asarray(centres, dtype=float)
+        self.widths = np.asarray(widths, dtype=float)
+        self.K = float(K)
+        self.alpha_s = float(alpha_s)
+        self.formulation = formulation
+        self.scale_eps = float(scale_eps)
+        self.params = params
+
+    # ---- serialisation ----
+    def to_data(self) -> dict:
+        return {"version": self.version, "joint_names": self.joint_names, "robot": self.robot, "tau": self.tau,
+                "y0": self.y0, "goal": self.goal, "weights": self.weights, "centres": self.centres,
+                "widths": self.widths, "K": self.K, "alpha_s": self.alpha_s, "formulation": self.formulation,
+                "scale_eps": self.scale_eps, "params": self.params}
+
+    # ---- the primitive ----
+    def forcing(self, s: np.ndarray) -> np.ndarray:
+        """The learned forcing term f(s), shape (len(s), n)."""
+        return features(s, self.centres, self.widths) @ self.weights
+
+    def drive(self, s: np.ndarray, y0: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """G(s) of the formulation for a movement from y0 to goal, shape (len(s), n)."""
+        f = self.forcing(s)
+        if self.formulation == "pastor2009":
+            return self.K * (f - (goal - y0) * s[:, None])
+        if self.formulation == "ijspeert2013":
+            amp = self.goal - self.y0
+            scale = np.where(np.abs(amp) > self.scale_eps, (goal - y0) / np.where(amp == 0, 1, amp), 1.0)
+            return f * scale
+        return f
+
+    def rollout(self, y0, goal, tau, dt, t_end, v0=None, t0=0.0):
+        """Integrate from time ``t0`` to ``t_end`` (s) in steps ``dt``; returns t, y, ẏ, ÿ."""
+        n_steps = int(round((t_end - t0) / dt))
+        if n_steps < 1:
+            raise BadRequest(f"duration: {t_end - t0:.6g} s is shorter than one step dt = {dt:.6g} s")
+        if (n_steps + 1) * len(self.joint_names) > MAX_PLAN_POINTS:
+            raise BadRequest(f"dt: {n_steps + 1} points × {len(self.joint_names)} joints exceeds the plan cap "
+                             f"{MAX_PLAN_POINTS}; use a larger dt or a shorter duration")
+        tt = np.arange(n_steps + 1) * dt
+        t = t0 + tt
+        s = np.exp(-self.alpha_s * t / tau)
+        omega = math.sqrt(self.K) / tau
+        u = self.drive(s, y0, goal) / (tau * tau)
+        v0 = np.zeros_like(y0) if v0 is None else v0
+        e, v, a = spring_response(y0 - goal, v0, u, omega, dt, tt)
+        return t, e + goal, v, a
+
+    def plan(self, req: PlanRequest) -> PlanResult:
+        n = len(self.joint_names)
+        y0 = req.vector("start", n, self.y0)
+        goal = req.vector("goal", n, self.goal)
+        v0 = req.vector("start_velocity", n, np.zeros(n))
+        duration = float(req.duration) if req.duration is not None else self.tau
+        tol = req.goal_tolerance
+        if req.t0 >= duration:
+            raise BadRequest(f"t0: {req.t0} s is not before the end of the movement ({duration} s)")
+        t_end = duration
+        if tol is not None:
+            max_duration = float(req.max_duration) if req.max_duration is not None else 2.0 * duration + 1.0
+            if max_duration < duration:
+                raise BadRequest(f"max_duration: {max_duration} s is shorter than duration {duration} s")
+            t_end = max_duration
+        t, y, v, a = self.rollout(y0, goal, duration, req.dt, t_end, v0=v0, t0=req.t0)
+        err = np.abs(y - goal).max(axis=1)
+        n_dur = int(round((duration - req.t0) / req.dt))
+        stop = "duration"
+        if tol is not None:
+            within = np.nonzero(err[n_dur:] <= tol)[0]
+            if within.size:
+                end = n_dur + int(within[0])
+                stop = "duration" if within[0] == 0 else "goal_reached"
+            else:
+                end = len(t) - 1
+                stop = "max_duration"
+            t, y, v, a = t[:end + 1], y[:end + 1], v[:end + 1], a[:end + 1]
+        goal_error = float(np.abs(y[-1] - goal).max())
+        reached = goal_error <= (tol if tol is not None else 1e-2)
+        return PlanResult(t=t, positions=y, velocities=v, accelerations=a, reached_goal=bool(reached),
+                          stop_reason=stop, goal_error=goal_error)
+
+
+class DmpLearner(Learner):
+    name = "dmp"
+    space = "joint"
+
+    def fit(self, demos, params):
+        p = check_params(params, PARAMS, self.name)
+        if len(demos) != 1:
+            raise BadRequest(f"demos: the dmp learner learns from exactly one demo, got {len(demos)}")
+        demo = demos[0]
+        if demo.space != "joint":
+            raise BadRequest(f"demos: demo {demo.id} is in {demo.space!r} space; dmp needs a joint-space demo "
+                             "(use cartesian_dmp for poses)")
+        t = demo.t - demo.t[0]
+        if not p["n_bases"]:
+            p["n_bases"] = max(5, int(round(p["bases_per_second"] * float(t[-1]))))
+        w, c, h = fit_weights(t, demo.positions, p)
+        y0, goal = demo.positions[0].copy(), demo.positions[-1].copy()
+        tau, K = float(t[-1]), p["K"]
+        model = DmpModel(joint_names=demo.joint_names, robot=demo.robot, tau=tau, y0=y0, goal=goal,
+                         weights=w, centres=c, widths=h, K=K, alpha_s=p["alpha_s"],
+                         formulation=p["formulation"], scale_eps=p["scale_eps"], params=p)
+        return model, fit_report(model, demo)
+
+    def load(self, data):
+        data = dict(data)
+        if data.pop("version", 1) != DmpModel.version:
+            raise BadRequest("model: unsupported dmp model version")
+        return DmpModel(**data)
+
+
+def fit_weights(t: np.ndarray, y: np.ndarray, p: dict):
+    """Forcing-term weights (n_bases, n) for a demo y (T, n) at times t (T,) starting at 0.
+
+    Returns weights, basis centres and widths. ``p`` holds the checked learner params.
+    """
+    tau = float(t[-1])
+    n_bases, K, alpha_s = p["n_bases"], p["K"], p["alpha_s"]
+    c, h = basis_centres(n_bases, alpha_s, p["width"])
+    y0, goal = y[0], y[-1]
+    yd, ydd = derivatives(t, y)
+    s = np.exp(-alpha_s * t / tau)
+    spring = tau * tau * ydd - K * (goal - y) + 2.0 * math.sqrt(K) * tau * yd   # what the forcing must supply
+    target = spring / K + (goal - y0) * s[:, None] if p["formulation"] == "pastor2009" else spring
+    if p["regression"] == "lwr":
+        # per basis i: w_i = Σ ψ_i s f / Σ ψ_i s² (Schaal & Atkeson; seed 002 eq. 8–9)
+        psi = np.exp(-h * (s[:, None] - c) ** 2)
+        w = (psi * s[:, None]).T @ target / ((psi * (s * s)[:, None]).sum(axis=0)[:, None] + 1e-300)
+    else:
+        X = features(s, c, h)                                          # (T, B) = s ψ/Σψ
+        A = X.T @ X
+        A[np.diag_indices_from(A)] += p["ridge"] * np.trace(A) / n_bases
+        w = np.linalg.solve(A, X.T @ target)
+    return w, c, h
+
+
+def fit_report(model: DmpModel, demo) -> dict:
+    """Reproduction error of the model on its own demo: per-joint RMSE and max error."""
+    t = demo.t - demo.t[0]
+    T = len(t)
+    dt = model.tau / (T - 1)
+    v0 = derivatives(t[:3], demo.positions[:3])[0][0]   # reproduce from the demo's own start state
+    tt, y, _, _ = model.rollout(model.y0, model.goal, model.tau, dt, model.tau, v0=v0)
+    ref = np.stack([np.interp(tt, t, demo.positions[:, j]) for j in range(demo.n)], axis=1)
+    err = y - ref
+    rng = np.ptp(demo.positions, axis=0)
+    return {"rmse": np.sqrt((err ** 2).mean(axis=0)).tolist(), "max_error": np.abs(err).max(axis=0).tolist(),
+            "range": rng.tolist(), "n_bases": model.weights.shape[0], "samples": T}
+
+
+@hookimpl
+def register_learners(register):
+    register(DmpLearner, name="dmp")

@@ -1,0 +1,81 @@
+"""The CLI client and `motiond run` as real processes."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from daemon.client import Client
+from tests.conftest import endpoint, reach_demo
+
+
+def run(*args, timeout=60):
+    return subprocess.run([sys.executable, "-m", "daemon", *args], capture_output=True, text=True, timeout=timeout)
+
+
+def test_run_serves_and_stops_on_sigterm(tmp_path):
+    ep = endpoint()
+    proc = subprocess.Popen([sys.executable, "-m", "daemon", "run", "--listen", ep, "--data-dir", str(tmp_path),
+                             "--namespace", "lab/cell1/motiond"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        deadline = time.time() + 30
+        while time.time() < deadline:
+            try:
+                with Client([ep], namespace="lab/cell1/motiond", timeout=2) as c:
+                    if c.call("info")["protocol"] == 1:
+                        break
+            except Exception:  # noqa: BLE001 - not up yet
+                time.sleep(0.2)
+        else:
+            raise AssertionError("daemon did not come up")
+
+        csv = tmp_path / "reach.csv"
+        d = reach_demo(T=100, n=2)
+        np.savetxt(csv, np.column_stack([d["t"], d["positions"]]), delimiter=",", header="t,shoulder,elbow",
+                   comments="")
+        common = ["--connect", ep, "--namespace", "lab/cell1/motiond"]
+        out = run("demos", "add", str(csv), "--label", "reach", *common)
+        assert out.returncode == 0, out.stderr
+        demo_id = out.stdout.strip()
+        assert demo_id.startswith("d-")
+        out = run("demos", "list", *common)
+        assert demo_id in out.stdout and "reach" in out.stdout
+        out = run("learn", demo_id, "--param", "n_bases=30", *common)
+        assert out.returncode == 0 and "learned m-" in out.stdout, out.stderr
+        plan_file = tmp_path / "plan.npz"
+        out = run("plan", "--goal", "0.5,0.5", "--goal-tolerance", "0.001", "--out", str(plan_file), *common)
+        assert out.returncode == 0 and "reached goal: True" in out.stdout, out.stdout + out.stderr
+        assert np.abs(np.load(plan_file)["positions"][-1] - 0.5).max() <= 1e-3
+        out = run("plan", "--goal", "1,2,3", *common)
+        assert out.returncode == 1 and "bad_request: goal: has 3 values, expected 2" in out.stderr
+        out = run("info", "--json", *common)
+        assert '"protocol": 1' in out.stdout
+
+        t0 = time.time()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0
+        assert time.time() - t0 < 5
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_client_without_daemon_says_so():
+    out = run("info", "--connect", endpoint(), "--timeout", "2")
+    assert out.returncode == 3 and "cannot reach a daemon" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_bad_config_is_a_clear_error(tmp_path):
+    f = tmp_path / "bad.toml"
+    f.write_text("colour = 'red'\n")
+    out = run("run", "--config", str(f))
+    assert out.returncode == 2 and "unknown config key(s) ['colour']" in out.stderr
+
+
+def test_env_is_clean():
+    assert "MOTIOND_PLUGINS" not in os.environ

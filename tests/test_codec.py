@@ -1,0 +1,48 @@
+import msgpack
+import numpy as np
+import pytest
+
+from daemon import codec
+from daemon.errors import BadRequest, TooLarge
+
+
+def test_typed_array_round_trip():
+    a = np.random.default_rng(0).normal(size=(1000, 7))
+    msg = codec.unpack(codec.pack({"x": a}), 1 << 30)
+    assert msg["x"]["dtype"] == "float64" and msg["x"]["shape"] == [1000, 7]
+    assert np.array_equal(codec.as_array(msg["x"], "x"), a)
+
+
+@pytest.mark.parametrize("arr", [np.arange(5, dtype=np.int32), np.ones(3, dtype=np.float32),
+                                 np.array([True, False]), np.zeros((2, 0))])
+def test_dtypes(arr):
+    out = codec.as_array(codec.unpack(codec.pack({"a": arr}), 1 << 20)["a"], "a", finite=False, dtype=None)
+    assert np.array_equal(out, arr.astype(out.dtype))
+
+
+def test_nested_lists_accepted():
+    assert codec.as_array([[1, 2], [3, 4]], "p", ndim=2, cols=2).shape == (2, 2)
+
+
+@pytest.mark.parametrize("value, words", [
+    ([[1, 2], [3]], "rectangular"),
+    ([1, float("nan")], "NaN"),
+    ([1, float("inf")], "NaN or inf"),
+    ({"dtype": "complex", "shape": [1], "data": b"12345678"}, "unknown dtype"),
+    ({"dtype": "float64", "shape": [2], "data": b"1234"}, "needs 16"),
+    ("abc", "expected an array"),
+])
+def test_bad_arrays_name_the_field(value, words):
+    with pytest.raises(BadRequest) as e:
+        codec.as_array(value, "positions")
+    assert "positions" in e.value.message and words in e.value.message
+
+
+def test_unpack_errors():
+    with pytest.raises(BadRequest, match="not decodable"):
+        codec.unpack(b"\xc1\xc1", 100)
+    with pytest.raises(BadRequest, match="expected a msgpack map"):
+        codec.unpack(msgpack.packb([1, 2]), 100)
+    with pytest.raises(TooLarge):
+        codec.unpack(b"x" * 2000, 1024)
+    assert codec.unpack(b"", 10) == {}
