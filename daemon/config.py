@@ -11,6 +11,7 @@
     max_payload = 67108864        # bytes; bigger requests get `too_large`
     workers = 4                   # threads serving requests
     simulate = ["panda"]          # simulated robots to start
+    margin = 0.01                 # safety gate security margin [m]
 
     [robots.myarm]                # a URDF robot (see plugins/robots)
     urdf = "/path/to/arm.urdf"
@@ -57,6 +58,7 @@ class Config:
     robots: dict = field(default_factory=dict)
     obstacles: list = field(default_factory=list)
     rerun: dict = field(default_factory=dict)
+    margin: float = 0.01          # safety gate security margin [m]
     check_replies: bool = False  # validate every reply against schemas/ (tests turn it on)
 
     @classmethod
@@ -103,6 +105,12 @@ class Config:
             raise ConfigError("max_payload: expected an integer number of bytes ≥ 1024")
         if not isinstance(self.workers, int) or not 1 <= self.workers <= 64:
             raise ConfigError("workers: expected an integer in 1..64")
+        if not (isinstance(self.margin, (int, float)) and 0 < self.margin <= 0.5):
+            raise ConfigError("margin: expected a security margin in metres, 0 < margin ≤ 0.5")
+        if not isinstance(self.robots, dict) or not all(isinstance(v, dict) for v in self.robots.values()):
+            raise ConfigError("robots: expected tables [robots.<name>] with urdf = ... or preset = ...")
+        if not isinstance(self.obstacles, list) or not all(isinstance(v, dict) for v in self.obstacles):
+            raise ConfigError("obstacles: expected an array of tables [[obstacles]]")
         if not (isinstance(self.sim_rate, (int, float)) and 1 <= self.sim_rate <= 1000):
             raise ConfigError("sim_rate: expected a rate in Hz between 1 and 1000")
 

@@ -17,6 +17,7 @@ from .config import Config
 from .errors import BadRequest, Internal
 from .keys import Keys
 from .plugins import PluginHost
+from .robots import RobotManager
 from .services import Services
 from .store import Store
 
@@ -50,11 +51,15 @@ class Daemon:
             self.host = PluginHost()
             self.host.load_entry_points()
         self.store = Store(self.cfg.data_dir)
+        self.robots = RobotManager(self.host, self.cfg, self.store)
         self.services = Services(self)
         self.bus = Bus.for_daemon(self.cfg)
         for name, (req_schema, reply_schema, method) in self.services.TABLE.items():
             self.bus.serve(self.keys.service(name), self._handler(name, req_schema, reply_schema,
                                                                   getattr(self.services, method)))
+        for pattern, (req_schema, reply_schema, method) in self.services.PATTERNS.items():
+            self.bus.serve(self.keys.service(pattern), self._handler(pattern, req_schema, reply_schema,
+                                                                     getattr(self.services, method), with_key=True))
         self.bus.token(self.keys.alive(self.cfg.name))
         self.started = True
         self.host.call("daemon_started", daemon=self)
@@ -63,14 +68,14 @@ class Daemon:
                  self.cfg.listen or "zenoh config", self.cfg.namespace, self.cfg.data_dir)
         return self
 
-    def _handler(self, name, req_schema, reply_schema, method):
+    def _handler(self, name, req_schema, reply_schema, method, with_key=False):
         max_size = self.cfg.max_payload
         check_replies = self.cfg.check_replies
 
         def handle(payload: bytes, key: str) -> bytes:
             msg = codec.unpack(payload, max_size)
             schemas.check(req_schema, msg)
-            reply = method(msg)
+            reply = method(msg, key) if with_key else method(msg)
             out = codec.pack(reply)
             if check_replies:
                 problems = schemas.errors(reply_schema, codec.unpack(out, 1 << 40))
@@ -114,9 +119,20 @@ class Daemon:
 
     def validate_demo(self, demo) -> None:
         """Checks that need the daemon's robots (joint names of a known robot)."""
-        if demo.robot is not None and not isinstance(demo.robot, str):
-            raise BadRequest("robot: expected a string")
+        if demo.robot is None:
+            return
+        if demo.robot not in self.robots.names():
+            raise BadRequest(f"robot: unknown robot {demo.robot!r}; known: {self.robots.names()} "
+                             "(omit robot for abstract degrees of freedom)")
+        if demo.space == "joint":
+            self.robots.get(demo.robot).columns(demo.joint_names)
 
     def gate(self, plan: dict, request: dict):
-        """The safety gate for a plan; None when there is no robot to check against."""
-        return None
+        """The safety gate's report for a plan; None when there is no robot to check against."""
+        robot = request.get("robot") or plan.get("robot")
+        if robot is None:
+            return None
+        gate = self.robots.gate(robot)
+        gate.robot.columns(plan["joint_names"], "joint_names")
+        return gate.check(plan["joint_names"], plan["t"], plan["positions"], plan["velocities"],
+                          plan["accelerations"], obstacles=request.get("obstacles"))

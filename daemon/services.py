@@ -12,6 +12,9 @@ from collections import OrderedDict
 
 
 from . import PROTOCOL, __version__
+import numpy as np
+
+from .codec import as_array
 from .errors import BadRequest, NotFound
 from .learning import Demo, PlanRequest
 
@@ -32,6 +35,12 @@ class Services:
         "models/delete": ("IdRequest", "IdReply", "models_delete"),
         "models/activate": ("IdRequest", "ModelReply", "models_activate"),
         "plan": ("PlanRequest", "Plan", "plan"),
+        "check": ("CheckRequest", "CheckReport", "check"),
+        "ik": ("IkRequest", "IkReply", "ik"),
+    }
+    #: wildcard services: key pattern (relative) -> (request schema, reply schema, method); the method gets the key
+    PATTERNS = {
+        "robots/*/describe": ("Empty", "RobotDescription", "describe"),
     }
 
     def __init__(self, daemon):
@@ -81,7 +90,8 @@ class Services:
     def info(self, msg):
         return {"name": self.d.cfg.name, "version": __version__, "protocol": PROTOCOL,
                 "namespace": self.d.cfg.namespace,
-                **{k: self.host.names(k) for k in ("robots", "inputs", "learners", "simulators")}}
+                "robots": self.d.robots.names(),
+                **{k: self.host.names(k) for k in ("inputs", "learners", "simulators")}}
 
     def demos_add(self, msg):
         demo = Demo.from_wire(msg)
@@ -162,3 +172,52 @@ class Services:
         plan_id = self.store.add_plan(summary["id"], lambda pid: {**plan, "id": pid})
         self.d.emit("planned", id=plan_id, model=summary["id"], ok=None if report is None else report["ok"])
         return {**plan, "id": plan_id}
+
+    def describe(self, msg, key):
+        return self.d.robots.get(self.d.keys.chunk(key, 1)).describe()
+
+    def check(self, msg):
+        traj = msg["trajectory"]
+        names = list(traj["joint_names"])
+        t = as_array(traj["t"], "trajectory.t", ndim=1)
+        if t.shape[0] < 1:
+            raise BadRequest("trajectory.t: the trajectory is empty")
+        if (np.diff(t) <= 0).any():
+            i = int(np.argmax(np.diff(t) <= 0)) + 1
+            raise BadRequest(f"trajectory.t: time must be strictly increasing (t[{i}] = {t[i]!r})")
+        X = as_array(traj["positions"], "trajectory.positions", ndim=2, rows=t.shape[0], cols=len(names))
+        V = A = None
+        if traj.get("velocities") is not None:
+            V = as_array(traj["velocities"], "trajectory.velocities", ndim=2, rows=t.shape[0], cols=len(names))
+        if traj.get("accelerations") is not None:
+            A = as_array(traj["accelerations"], "trajectory.accelerations", ndim=2, rows=t.shape[0], cols=len(names))
+        gate = self.d.robots.gate(msg["robot"])
+        gate.robot.columns(names, "trajectory.joint_names")
+        return gate.check(names, t, X, V, A, obstacles=msg.get("obstacles"))
+
+    def ik(self, msg):
+        poses = msg["poses"]
+        if isinstance(poses, list):
+            if not poses:
+                raise BadRequest("poses: no poses given")
+            for i, p in enumerate(poses):
+                if not isinstance(p, dict) or "position" not in p or "orientation" not in p:
+                    raise BadRequest(f"poses[{i}]: expected {{position: [x,y,z], orientation: [x,y,z,w]}}")
+            P = as_array([p["position"] for p in poses], "poses[].position", ndim=2, cols=3)
+            O = as_array([p["orientation"] for p in poses], "poses[].orientation", ndim=2, cols=4)
+        else:
+            P = as_array(poses.get("positions"), "poses.positions", ndim=2, cols=3)
+            O = as_array(poses.get("orientations"), "poses.orientations", ndim=2, rows=P.shape[0], cols=4)
+        n = np.linalg.norm(O, axis=1)
+        if (np.abs(n - 1) > 1e-3).any():
+            i = int(np.argmax(np.abs(n - 1) > 1e-3))
+            raise BadRequest(f"poses: orientation {i} has norm {n[i]:.6g}; expected unit quaternions [x, y, z, w]")
+        solver = self.d.robots.ik(msg["robot"], msg.get("frame"))
+        seed = None
+        if msg.get("seed") is not None:
+            seed_x = as_array(msg["seed"], "seed", ndim=1, cols=len(solver.joint_names))
+            seed = solver.robot.to_q(solver.joint_names, seed_x[None, :])[0]
+        X, ok, pos_err, rot_err = solver.solve(P, O, seed)
+        return {"robot": msg["robot"], "frame": solver.frame, "joint_names": solver.joint_names, "positions": X,
+                "success": ok.tolist(), "position_error": pos_err, "orientation_error": rot_err,
+                "solved": int(ok.sum())}

@@ -1,1 +1,65 @@
-"""motiond built-in plugins."""
+"""Built-in robots: a generic URDF robot (declared in config) and example-robot-data presets.
+
+    [robots.myarm]                       # in motiond.toml
+    urdf = "/path/to/arm.urdf"
+    srdf = "/path/to/arm.srdf"           # optional: disabled pairs, "default" state
+    package_dirs = ["/path/to/share"]    # folders containing the package:// packages
+    end_effector = "tool0"
+
+    [robots.left_panda]                  # a preset under another name, with overrides
+    preset = "panda"
+"""
+
+from daemon import hookimpl
+
+from .urdf import UrdfRobot, erd_share
+
+ROBOTS = "example-robot-data/robots"
+
+#: preset name -> UrdfRobot keyword arguments (paths relative to example-robot-data's share)
+PRESETS = {
+    "panda": dict(urdf="panda_description/urdf/panda.urdf", srdf="panda_description/srdf/panda.srdf",
+                  end_effector="panda_hand_tcp",
+                  # Franka's published joint acceleration limits [rad/s²]
+                  acceleration_limits={f"panda_joint{i + 1}": a for i, a in enumerate((15, 7.5, 10, 12.5, 15, 20, 20))},
+                  description="Franka Emika Panda (7 DoF + gripper)"),
+    "ur5": dict(urdf="ur_description/urdf/ur5_robot.urdf", srdf="ur_description/srdf/ur5.srdf",
+                end_effector="tool0", description="Universal Robots UR5 (6 DoF)"),
+    "tiago": dict(urdf="tiago_description/robots/tiago.urdf", srdf=None, end_effector="arm_tool_link",
+                  description="PAL Robotics TIAGo (REEM's successor); no SRDF shipped: the self-collision "
+                              "matrix is computed once and cached"),
+    "talos": dict(urdf="talos_data/robots/talos_reduced.urdf", srdf="talos_data/srdf/talos.srdf",
+                  default_state="half_sitting", end_effector="gripper_right_base_link",
+                  description="PAL Robotics TALOS humanoid, fixed base"),
+}
+
+
+def preset_factory(preset: str):
+    def factory(name: str, config: dict) -> UrdfRobot:
+        kw = dict(PRESETS[preset])
+        share = erd_share()
+        kw["urdf"] = share / ROBOTS / kw["urdf"]
+        kw["srdf"] = share / ROBOTS / kw["srdf"] if kw.get("srdf") else None
+        kw.update({k: v for k, v in config.items() if k != "preset"})
+        return UrdfRobot(name, **kw)
+    factory.preset = preset
+    return factory
+
+
+def urdf_factory(name: str, config: dict) -> UrdfRobot:
+    from daemon.errors import BadRequest
+    if "urdf" not in config:
+        raise BadRequest(f"robots.{name}: a URDF robot needs 'urdf' (or 'preset': one of {sorted(PRESETS)})")
+    allowed = {"urdf", "srdf", "package_dirs", "default_state", "default", "end_effector",
+               "acceleration_limits", "description", "convex"}
+    unknown = sorted(set(config) - allowed)
+    if unknown:
+        raise BadRequest(f"robots.{name}: unknown key(s) {unknown}; known: {sorted(allowed)}")
+    return UrdfRobot(name, **config)
+
+
+@hookimpl
+def register_robots(register):
+    for preset in PRESETS:
+        register(preset_factory(preset), name=preset)
+    register(urdf_factory, name="urdf")

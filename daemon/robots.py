@@ -1,0 +1,69 @@
+"""Robots the daemon knows: built lazily from the registry and config, with their safety gates."""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+from .errors import BadRequest
+from .safety import Gate, disable_pairs, self_collision_matrix
+
+log = logging.getLogger("motiond.robots")
+
+
+class RobotManager:
+    def __init__(self, host, cfg, store):
+        self.host, self.cfg, self.store = host, cfg, store
+        self._robots: dict = {}
+        self._gates: dict = {}
+        self._ik: dict = {}
+        self._lock = threading.Lock()
+
+    def names(self) -> list[str]:
+        presets = [n for n in self.host.names("robots") if n != "urdf"]
+        return sorted(set(presets) | set(self.cfg.robots))
+
+    def get(self, name: str, field: str = "robot"):
+        if not isinstance(name, str):
+            raise BadRequest(f"{field}: expected a robot name")
+        with self._lock:
+            if name in self._robots:
+                return self._robots[name]
+            entry = dict(self.cfg.robots.get(name, {}))
+            kind = entry.pop("preset", None) or ("urdf" if "urdf" in entry else name)
+            factory = self.host.get("robots", kind)
+            if factory is None or (kind == "urdf" and name not in self.cfg.robots):
+                raise BadRequest(f"{field}: unknown robot {name!r}; known: {self.names()}")
+            robot = factory(name, entry)
+            if not robot.has_srdf:
+                self._self_collision(robot)
+            self._robots[name] = robot
+            return robot
+
+    def _self_collision(self, robot) -> None:
+        """A robot without an SRDF: compute its self-collision matrix once, cache it in the store."""
+        key = f"selfcollision:{robot.fingerprint()}:{self.cfg.margin}"
+        disabled = self.store.cache_get(key)
+        if disabled is None:
+            log.info("computing the self-collision matrix of %s (no SRDF; cached afterwards)", robot.name)
+            disabled = self_collision_matrix(robot, margin=self.cfg.margin)
+            self.store.cache_put(key, disabled)
+        disable_pairs(robot, disabled)
+
+    def gate(self, name: str) -> Gate:
+        robot = self.get(name)
+        with self._lock:
+            if name not in self._gates:
+                obstacles = [o for o in self.cfg.obstacles if o.get("robot") in (None, name)]
+                obstacles = [{k: v for k, v in o.items() if k != "robot"} for o in obstacles]
+                self._gates[name] = Gate(robot, obstacles=obstacles, margin=self.cfg.margin)
+            return self._gates[name]
+
+    def ik(self, name: str, frame: str | None):
+        from plugins.robots.ik import IkSolver
+        robot = self.get(name)
+        key = (name, frame or robot.end_effector)
+        with self._lock:
+            if key not in self._ik:
+                self._ik[key] = IkSolver(robot, frame)
+            return self._ik[key]

@@ -1,0 +1,83 @@
+"""describe, check, ik and the gate inside plan, over Zenoh."""
+
+import numpy as np
+import pytest
+
+from daemon import schemas
+from daemon.client import RemoteError
+from daemon.codec import as_array
+
+PANDA = [f"panda_joint{i}" for i in range(1, 8)]
+DEFAULT = np.array([0, -0.785398, 0, -2.35619, 0, 1.5707, 0.785398])
+
+
+def panda_demo(T=150, duration=3.0):
+    t = np.linspace(0, duration, T)
+    x = t / duration
+    mj = 10 * x**3 - 15 * x**4 + 6 * x**5
+    q = DEFAULT + np.outer(mj, [1.2, 0.2, 0, 0.2, 0, 0, 0])
+    return {"robot": "panda", "label": "sweep", "joint_names": PANDA, "t": t, "positions": q}
+
+
+def test_describe(client):
+    d = client.call("robots/panda/describe")
+    assert schemas.errors("RobotDescription", d) == []
+    assert d["joint_names"][:7] == PANDA and d["end_effector"] == "panda_hand_tcp"
+    with pytest.raises(RemoteError) as e:
+        client.call("robots/nosuchbot/describe")
+    assert e.value.code == "bad_request" and "unknown robot 'nosuchbot'" in e.value.message
+
+
+def test_check_service(client):
+    t = np.linspace(0, 1, 10)
+    X = DEFAULT + np.outer(t, [0.1] * 7)
+    rep = client.call("check", {"robot": "panda", "trajectory": {"joint_names": PANDA, "t": t, "positions": X}})
+    assert schemas.errors("CheckReport", rep) == [] and rep["ok"]
+    bad = X.copy()
+    bad[5, 0] = 4.0
+    rep = client.call("check", {"robot": "panda", "trajectory": {"joint_names": PANDA, "t": t, "positions": bad}})
+    assert not rep["ok"] and rep["first_failure"]["index"] == 5
+    assert any(v["joint"] == "panda_joint1" and v["kind"] == "position" for v in rep["limit_violations"])
+    with pytest.raises(RemoteError) as e:
+        client.call("check", {"robot": "panda", "trajectory": {"joint_names": ["elbow"], "t": [0], "positions": [[0]]}})
+    assert e.value.code == "bad_request" and "trajectory.joint_names" in e.value.message and "elbow" in e.value.message
+    with pytest.raises(RemoteError) as e:
+        client.call("check", {"robot": "panda", "obstacles": [{"shape": "cone", "size": [1]}],
+                              "trajectory": {"joint_names": PANDA, "t": t, "positions": X}})
+    assert e.value.code == "bad_request" and "obstacles[0].shape" in e.value.message
+
+
+def test_ik_service(client):
+    poses = [{"position": [0.4, 0.1, 0.4], "orientation": [1, 0, 0, 0]},
+             {"position": [0.41, 0.1, 0.4], "orientation": [1, 0, 0, 0]},
+             {"position": [5.0, 0, 0], "orientation": [1, 0, 0, 0]}]   # out of reach
+    r = client.call("ik", {"robot": "panda", "poses": poses})
+    assert schemas.errors("IkReply", r) == []
+    assert r["success"] == [True, True, False] and r["frame"] == "panda_hand_tcp"
+    assert as_array(r["position_error"], "e")[2] > 1.0
+    with pytest.raises(RemoteError) as e:
+        client.call("ik", {"robot": "panda", "poses": [{"position": [0, 0, 0], "orientation": [0, 0, 0, 2]}]})
+    assert "unit quaternions" in e.value.message
+
+
+def test_demo_for_a_robot_checks_joint_names(client):
+    with pytest.raises(RemoteError) as e:
+        client.call("demos/add", {**panda_demo(), "joint_names": ["a"] * 1 + PANDA[1:]})
+    assert e.value.code == "bad_request" and "joint_names" in e.value.message
+    with pytest.raises(RemoteError) as e:
+        client.call("demos/add", {**panda_demo(), "robot": "r2d2"})
+    assert "unknown robot 'r2d2'" in e.value.message
+
+
+def test_plan_is_gated_and_a_plan_into_an_obstacle_carries_a_failing_report(client):
+    demo = client.call("demos/add", panda_demo())["id"]
+    client.call("learn", {"learner": "dmp", "demos": [demo]})
+    plan = client.call("plan", {})
+    assert plan["robot"] == "panda" and plan["check"]["ok"], plan["check"]
+    box = {"name": "crate", "shape": "box", "size": [0.2, 0.2, 0.5],
+           "pose": {"position": [0.3, 0.3, 0.4], "orientation": [0, 0, 0, 1]}}
+    plan = client.call("plan", {"obstacles": [box]})
+    assert schemas.errors("Plan", plan) == []
+    rep = plan["check"]
+    assert not rep["ok"] and any("crate" in (c["a"], c["b"]) for c in rep["collisions"])
+    assert "check" not in client.call("plan", {"check": False})

@@ -1,0 +1,202 @@
+"""Robots from example-robot-data and the safety gate, on real URDFs."""
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from daemon.config import Config
+from daemon.plugins import PluginHost
+from daemon.robots import RobotManager
+from daemon.store import Store
+
+PANDA = [f"panda_joint{i}" for i in range(1, 8)]
+
+
+@pytest.fixture(scope="module")
+def robots(tmp_path_factory):
+    host = PluginHost()
+    host.load_entry_points()
+    d = tmp_path_factory.mktemp("robots")
+    return RobotManager(host, Config.load(None, data_dir=str(d)), Store(d))
+
+
+@pytest.fixture(scope="module")
+def panda(robots):
+    return robots.gate("panda")
+
+
+def seg(q0, q1, n=2, duration=2.0):
+    lam = np.linspace(0, 1, n)[:, None]
+    return np.linspace(0, duration, n), q0 + lam * (np.asarray(q1) - q0)
+
+
+def test_presets_describe(robots):
+    for name in ("panda", "ur5", "tiago", "talos"):
+        d = robots.get(name).describe()
+        assert d["joint_names"] and len(d["velocity_limits"]) == len(d["joint_names"]) and d["frames"]
+    panda = robots.get("panda").describe()
+    assert panda["end_effector"] == "panda_hand_tcp"
+    assert panda["default"][:7] == pytest.approx([0, -0.785398, 0, -2.35619, 0, 1.5707, 0.785398])
+    assert panda["acceleration_limits"][1] == 7.5
+    tiago = robots.get("tiago")
+    kinds = dict(zip(tiago.joint_names, tiago.describe()["joint_kinds"]))
+    assert kinds["wheel_left_joint"] == "continuous"
+
+
+def test_continuous_joints_wrap_like_pin_difference(robots):
+    tiago = robots.get("tiago")
+    names = ["wheel_left_joint", "arm_1_joint"]
+    a, b = np.array([[3.1, 0.2]]), np.array([[-3.1, 0.5]])
+    d = tiago.difference(names, a, b)
+    qa, qb = tiago.to_q(names, a)[0], tiago.to_q(names, b)[0]
+    dv = pin.difference(tiago.model, qa, qb)
+    wheel = tiago.by_name["wheel_left_joint"]
+    assert d[0, 0] == pytest.approx(dv[wheel.idx_v]) and d[0, 0] == pytest.approx(2 * np.pi - 6.2)
+    assert tiago.from_q(tiago.to_q(names, a), names) == pytest.approx(a)
+
+
+def test_tiago_self_collision_matrix_is_computed_once_and_cached(robots):
+    tiago = robots.get("tiago")
+    key = f"selfcollision:{tiago.fingerprint()}:{robots.cfg.margin}"
+    disabled = robots.store.cache_get(key)
+    assert disabled, "the matrix is cached in the store"
+    pairs = {frozenset(p[:2]) for p in disabled}
+    torso_arm = {frozenset((a, b)) for a, b, _ in disabled if "torso_lift_link" in a + b and "arm_2_link" in a + b}
+    assert torso_arm and torso_arm <= pairs  # always within 2 cm: disabled
+    assert len(tiago.geom.collisionPairs) < 1958
+    # the gate passes the default configuration
+    names = ["arm_1_joint"]
+    q = tiago.default_values(names)
+    assert robots.gate("tiago").check(names, np.array([0.0]), q[None, :])["ok"]
+
+
+def test_free_motion_passes(panda):
+    q0 = panda.robot.default_values(PANDA)
+    t, X = seg(q0, q0 + 0.2, n=50)
+    rep = panda.check(PANDA, t, X)
+    assert rep["ok"], rep
+    assert rep["checked"] >= 50 and rep["margin"] == 0.01
+
+
+def test_sweeping_joint1_through_a_box_is_refused_naming_the_box(panda):
+    q0 = panda.robot.default_values(PANDA)
+    q1 = q0.copy()
+    q1[0] = 1.5
+    box = {"name": "crate", "shape": "box", "size": [0.2, 0.2, 0.4],
+           "pose": {"position": [0.25, 0.35, 0.4], "orientation": [0, 0, 0, 1]}}
+    t, X = seg(q0, q1, n=30)
+    assert panda.check(PANDA, t, X)["ok"]
+    rep = panda.check(PANDA, t, X, obstacles=[box])
+    assert not rep["ok"] and rep["collisions"] and all("crate" in (c["a"], c["b"]) for c in rep["collisions"])
+    assert rep["first_failure"]["kind"] == "collision"
+
+
+def test_thin_rod_between_two_free_samples_is_caught(panda):
+    r = panda.robot
+    q0 = r.default_values(PANDA)
+    qa, qb, qm = q0.copy(), q0.copy(), q0.copy()
+    qa[0], qb[0] = -0.8, 0.8
+    p_mid = r.fk(r.to_q(PANDA, qm[None, :]), "panda_hand")[0][0]
+    rod = {"name": "rod", "shape": "cylinder", "size": [0.0025, 0.3],
+           "pose": {"position": p_mid.tolist(), "orientation": [0, 0, 0, 1]}}
+    for q in (qa, qb):  # each sample alone is free
+        assert panda.check(PANDA, np.array([0.0]), q[None, :], obstacles=[rod])["ok"]
+    rep = panda.check(PANDA, np.array([0.0, 1.0]), np.stack([qa, qb]), obstacles=[rod])
+    assert not rep["ok"]
+    hit = rep["collisions"][0]
+    assert hit["between"] and hit["index"] == 0 and "rod" in (hit["a"], hit["b"]) and 0 < hit["time"] < 1
+    assert rep["checked"] > 2
+
+
+def test_too_fast_and_beyond_limit_are_named(panda):
+    q0 = panda.robot.default_values(PANDA)
+    q1 = q0.copy()
+    q1[3] = 0.5             # panda_joint4 upper limit is about -0.07
+    t, X = seg(q0, q1, n=5, duration=0.1)
+    rep = panda.check(PANDA, t, X)
+    kinds = {(v["joint"], v["kind"]) for v in rep["limit_violations"]}
+    assert ("panda_joint4", "position") in kinds and ("panda_joint4", "velocity") in kinds
+    v = next(v for v in rep["limit_violations"] if v["kind"] == "velocity")
+    assert v["value"] > v["limit"] == pytest.approx(2.175)
+    assert not rep["ok"]
+
+
+def test_a_self_colliding_configuration_is_found(panda):
+    r = panda.robot
+    q = r.default_values(PANDA)
+    q[1], q[3], q[5] = 1.5, -3.0, 3.7     # fold the forearm into the upper arm
+    rep = panda.check(PANDA, np.array([0.0]), q[None, :])
+    assert not rep["ok"] and rep["collisions"]
+    a, b = rep["collisions"][0]["a"], rep["collisions"][0]["b"]
+    assert a.startswith("panda_") and b.startswith("panda_")
+
+
+def test_halfspace_floor(panda):
+    q0 = panda.robot.default_values(PANDA)
+    q1 = q0.copy()
+    q1[1] = 1.7    # lean forward, hand towards the floor
+    floor = {"name": "floor", "shape": "halfspace", "size": [],
+             "pose": {"position": [0, 0, 0.1], "orientation": [0, 0, 0, 1]}}
+    t, X = seg(q0, q1, n=20)
+    rep = panda.check(PANDA, t, X, obstacles=[floor])
+    assert not rep["ok"] and any("floor" in (c["a"], c["b"]) for c in rep["collisions"])
+
+
+def test_property_gate_never_passes_what_dense_sampling_shows_colliding(panda):
+    """Random spheres and boxes around the arm, random motions: a pass is always truly free."""
+    rng = np.random.default_rng(1)
+    r = panda.robot
+    q0 = r.default_values(PANDA)
+    passes = 0
+    for trial in range(40):
+        obs = []
+        for k in range(3):
+            p = [rng.uniform(-0.6, 0.6), rng.uniform(-0.6, 0.6), rng.uniform(0.1, 1.0)]
+            if rng.random() < 0.5:
+                obs.append({"name": f"s{k}", "shape": "sphere", "size": [rng.uniform(0.01, 0.1)],
+                            "pose": {"position": p}})
+            else:
+                obs.append({"name": f"b{k}", "shape": "box", "size": rng.uniform(0.005, 0.15, 3).tolist(),
+                            "pose": {"position": p}})
+        qa = q0 + rng.uniform(-0.5, 0.5, 7)
+        qb = qa + rng.uniform(-0.8, 0.8, 7)
+        t, X = seg(qa, qb, n=3, duration=10.0)
+        rep = panda.check(PANDA, t, X, obstacles=obs)
+        if not rep["ok"]:
+            continue
+        passes += 1
+        s = panda.setup(obs)
+        gd = pin.GeometryData(s.geom)  # margin 0: the ground truth
+        dense = seg(qa, qb, n=400)[1]
+        for q in r.to_q(PANDA, dense):
+            assert not pin.computeCollisions(r.model, r.data, s.geom, gd, q, True), f"trial {trial}"
+    assert passes >= 5  # the property was exercised
+
+
+def test_ik_along_a_path_is_continuous_and_accurate(robots):
+    from plugins.robots.ik import matrix_to_quat_xyzw
+    r = robots.get("panda")
+    solver = robots.ik("panda", None)
+    q0 = r.default_values(solver.joint_names)
+    lam = np.linspace(0, 1, 200)[:, None]
+    X = q0 + 0.4 * np.sin(np.pi * lam) * np.array([1, 0.5, -0.5, 0.3, 0.5, -0.3, 0.2])
+    P, R = r.fk(r.to_q(solver.joint_names, X))
+    Xs, ok, perr, rerr = solver.solve(P, matrix_to_quat_xyzw(R), seed=r.to_q(solver.joint_names, X[:1])[0])
+    assert ok.all() and perr.max() < 1e-3 and np.degrees(rerr.max()) < 0.5
+    P2, R2 = r.fk(r.to_q(solver.joint_names, Xs))
+    assert np.abs(P2 - P).max() < 1e-3
+    assert np.abs(np.diff(Xs, axis=0)).max() < 0.1   # continuous joint motion
+
+
+def test_ik_cold_start_with_restarts(robots):
+    from plugins.robots.ik import matrix_to_quat_xyzw
+    r = robots.get("panda")
+    solver = robots.ik("panda", None)
+    rng = np.random.default_rng(3)
+    names = solver.joint_names
+    lo = np.array([r.by_name[n].lower for n in names])
+    hi = np.array([r.by_name[n].upper for n in names])
+    X = lo + (hi - lo) * rng.uniform(0.15, 0.85, (20, len(names)))
+    P, R = r.fk(r.to_q(names, X))
+    _, ok, perr, _ = solver.solve(P, matrix_to_quat_xyzw(R))
+    assert ok.mean() >= 0.9, perr
