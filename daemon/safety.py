@@ -12,12 +12,24 @@ motion over a segment is
 where j runs over the joints that move a but not b or b but not a (common
 ancestors move both rigidly), and L_j,ab is a lever arm: the sum of joint
 offsets along the chain from j plus the geometry's offset and bounding radius
-(1 for a prismatic j). Obstacles do not move. Each segment is sampled with
-``n = ceil(max δ / margin)`` sub-steps, so adjacent samples differ by at most
-``margin`` of relative motion, and every sample is tested with coal's security
-margin (it counts as colliding when closer than ``margin``). A passing report
-therefore guarantees: clearance ≥ ``margin`` at every checked configuration and
-≥ ``margin / 2`` everywhere along the interpolated motion.
+(1 for a prismatic j). Obstacles do not move. The bound over part of a segment is
+proportional to its length, so a configuration inside a segment is within δ_ab/2
+of relative motion of the nearer end point.
+
+Two levels, both with coal's security margin (a pair counts as colliding when
+closer than its margin):
+
+1. every point is tested with each pair's margin inflated to
+   ``μ_ab = max(margin, (margin + D_ab)/2)``, D_ab the pair's largest δ over any
+   segment. A segment whose two end points pass is certified: clearance ≥ μ_ab ≥
+   margin at the points and ≥ μ_ab − D_ab/2 ≥ margin/2 in between.
+2. only the segments next to a point that failed level 1 are sub-sampled, with
+   ``n = ceil(max δ / margin)`` sub-steps (adjacent samples ≤ margin of relative
+   motion apart) and tested at ``margin``: again clearance ≥ margin/2 in between.
+
+A passing report therefore guarantees clearance ≥ ``margin`` at every point and
+≥ ``margin / 2`` everywhere along the interpolated motion. In free space the
+whole trajectory is certified by level 1 alone (one test per point).
 
 Collision tests run on pinocchio's broad-phase manager pool over the whole batch
 of configurations on all cores (``computeCollisionsInParallel``); only
@@ -82,7 +94,9 @@ class Setup:
     gdata: object         # pin.GeometryData (pair-by-pair diagnosis)
     pool: object          # broad-phase manager pool
     groups: np.ndarray    # (n_joints, n_groups) relative-motion lever arms
+    pair_group: np.ndarray  # group index of each collision pair
     names: list
+    margins: np.ndarray | None = None  # security margins currently set in the pool
 
 
 class Gate:
@@ -119,8 +133,8 @@ class Gate:
         for gd in pool.getGeometryDatas():
             for req in gd.collisionRequests:
                 req.security_margin = self.margin
-        groups = self._groups(gm, n_robot)
-        s = Setup(gm, gdata, pool, groups, [g.name for g in gm.geometryObjects])
+        groups, pair_group = self._groups(gm, n_robot)
+        s = Setup(gm, gdata, pool, groups, pair_group, [g.name for g in gm.geometryObjects])
         self._setups[key] = s
         while len(self._setups) > 8:
             self._setups.popitem(last=False)
@@ -131,13 +145,32 @@ class Gate:
         L = np.zeros((self.robot.lever.shape[0], len(gm.geometryObjects)))
         L[:, :n_robot] = self.robot.lever
         anc = L > 0
-        cols = {}
+        cols, index, pair_group = {}, {}, []
         for cp in gm.collisionPairs:
             a, b = cp.first, cp.second
             key = (gm.geometryObjects[a].parentJoint, gm.geometryObjects[b].parentJoint, a >= n_robot or b >= n_robot)
             lev = L[:, a] * ~anc[:, b] + L[:, b] * ~anc[:, a]
             cols[key] = np.maximum(cols[key], lev) if key in cols else lev
-        return np.stack(list(cols.values()), axis=1) if cols else np.zeros((L.shape[0], 1))
+            pair_group.append(index.setdefault(key, len(index)))
+        groups = np.stack(list(cols.values()), axis=1) if cols else np.zeros((L.shape[0], 1))
+        return groups, np.array(pair_group, dtype=np.intp)
+
+    def _set_margins(self, s: Setup, margins: np.ndarray) -> None:
+        """Per-pair security margins in every pool geometry data (skipped when unchanged)."""
+        if s.margins is not None and np.array_equal(s.margins, margins):
+            return
+        values = margins.tolist()
+        for gd in s.pool.getGeometryDatas():
+            for req, mu in zip(gd.collisionRequests, values):
+                req.security_margin = mu
+        s.margins = margins.copy()
+
+    def _collide(self, s: Setup, Q: np.ndarray) -> np.ndarray:
+        """Indices of the columns of Q (nq, M) in collision under the pool's margins."""
+        if Q.shape[1] == 0:
+            return np.zeros(0, dtype=np.intp)
+        res = pin.computeCollisionsInParallel(self.threads, s.pool, Q, True, False)
+        return np.nonzero(np.array(res, dtype=bool))[0]   # copied while `res` is alive
 
     # ---- the check ----
     def check(self, names: list[str], t: np.ndarray, X: np.ndarray, velocities=None, accelerations=None,
@@ -148,17 +181,32 @@ class Gate:
         joints = r.columns(names)
         violations, n_viol = self.limits(joints, names, t, X, velocities, accelerations)
         s = self.setup(list(obstacles or []))
-        samples_X, samples_seg, samples_lam = self.samples(names, X, s)
-        Q = np.ascontiguousarray(r.to_q(names, samples_X).T)
-        res = pin.computeCollisionsInParallel(self.threads, s.pool, Q, True, False)
-        hits = np.nonzero(np.array(res, dtype=bool))[0]   # keep `res` alive until copied
+        T, m = X.shape[0], self.margin
+        cols = [r.joints.index(j) for j in joints]
+        d = r.difference(names, X[:-1], X[1:])                               # (T-1, k)
+        bound = np.abs(d) @ s.groups[cols]                                    # (T-1, groups): relative motion
+        # level 1: every point, each pair inflated by half its largest motion over any segment
+        worst = bound.max(axis=0) if T > 1 else np.zeros(s.groups.shape[1])
+        self._set_margins(s, np.maximum(m, 0.5 * (m + worst))[s.pair_group])
+        Q = np.ascontiguousarray(r.to_q(names, X).T)
+        coarse = self._collide(s, Q)
+        self._set_margins(s, np.full(len(s.pair_group), m))
+        hits_pt = coarse[self._collide(s, Q[:, coarse])] if coarse.size else coarse
+        # level 2: the segments next to a point that failed level 1 are sub-sampled at the margin
+        segs = np.unique(np.concatenate([coarse - 1, coarse]))
+        segs = segs[(segs >= 0) & (segs < T - 1)]
+        Xs, seg_of, lam = self.substeps(X, d, bound, segs)
+        Qs = np.ascontiguousarray(r.to_q(names, Xs).T) if len(Xs) else np.zeros((r.model.nq, 0))
+        hits_sub = self._collide(s, Qs)
+        found = sorted([(float(t[i]), int(i), Q[:, i], False) for i in hits_pt] +
+                       [(float(t[seg_of[h]] + lam[h] * (t[seg_of[h] + 1] - t[seg_of[h]])), int(seg_of[h]), Qs[:, h], True)
+                        for h in hits_sub], key=lambda x: x[0])
         collisions = []
-        for h in hits[:MAX_DIAGNOSED]:
-            seg, lam = int(samples_seg[h]), float(samples_lam[h])
-            between = lam > 0
-            tt = float(t[seg] + lam * (t[seg + 1] - t[seg])) if between else float(t[seg])
-            for a, b in self.pairs_in_collision(Q[:, h], s):
-                collisions.append({"index": seg, "time": tt, "a": a, "b": b, "between": bool(between)})
+        for tt, index, q, between in found[:MAX_DIAGNOSED]:
+            for a, b in self.pairs_in_collision(q, s):
+                collisions.append({"index": index, "time": tt, "a": a, "b": b, "between": between})
+        n_hits = len(found)
+        n_checked = int(Q.shape[1] + coarse.size + Qs.shape[1])
         failures = [(c["time"], c["index"], "collision") for c in collisions]
         failures += [(v["time"], v["index"], v["kind"]) for v in violations]
         first = min(failures) if failures else None
@@ -166,40 +214,29 @@ class Gate:
             "ok": not failures,
             "first_failure": None if first is None else {"index": first[1], "time": first[0], "kind": first[2]},
             "collisions": collisions,
-            "collision_count": int(len(hits)),
+            "collision_count": n_hits,
             "limit_violations": violations,
             "violation_count": n_viol,
             "unreachable": [],
-            "checked": int(Q.shape[1]),
+            "checked": n_checked,
             "margin": self.margin,
             "guarantee": "clearance >= margin at checked configurations, >= margin/2 between them",
             "seconds": time.perf_counter() - t0,
         }
 
-    def samples(self, names, X, s: Setup):
-        """The configurations to test: every point plus sub-steps where the motion bound needs them."""
-        T = X.shape[0]
-        d = self.robot.difference(names, X[:-1], X[1:])                         # (T-1, k)
-        cols = [self.robot.joints.index(j) for j in self.robot.columns(names)]
-        bound = (np.abs(d) @ s.groups[cols]).max(axis=1) if T > 1 else np.zeros(0)
-        extra = np.maximum(np.ceil(bound / self.margin).astype(np.int64) - 1, 0)  # sub-steps per segment
-        total = T + int(extra.sum())
-        if total > MAX_CONFIGS:
-            raise BadRequest(f"trajectory: checking it needs {total} configurations (limit {MAX_CONFIGS}); "
+    def substeps(self, X, d, bound, segs):
+        """Sub-steps of segments ``segs`` so adjacent samples differ by ≤ margin of relative motion."""
+        if segs.size == 0:
+            return np.zeros((0, X.shape[1])), np.zeros(0, dtype=np.intp), np.zeros(0)
+        extra = np.maximum(np.ceil(bound[segs].max(axis=1) / self.margin).astype(np.int64) - 1, 0)
+        if extra.sum() > MAX_CONFIGS:
+            raise BadRequest(f"trajectory: checking it needs {int(extra.sum())} configurations (limit {MAX_CONFIGS}); "
                              "the motion between points is too large — use a finer time step")
-        seg = np.concatenate([np.arange(T), np.repeat(np.arange(T - 1), extra)])
-        if extra.sum():
-            starts = np.cumsum(extra) - extra
-            k = np.arange(int(extra.sum())) - np.repeat(starts, extra) + 1
-            lam_extra = k / np.repeat(extra + 1, extra)
-        else:
-            lam_extra = np.zeros(0)
-        lam = np.concatenate([np.zeros(T), lam_extra])
-        Xs = X[seg].copy()
-        if T > 1:
-            Xs[T:] = X[seg[T:]] + lam[T:, None] * d[seg[T:]]
-        order = np.lexsort((lam, seg))
-        return Xs[order], seg[order], lam[order]
+        seg_of = np.repeat(segs, extra)
+        starts = np.cumsum(extra) - extra
+        k = np.arange(int(extra.sum())) - np.repeat(starts, extra) + 1
+        lam = k / np.repeat(extra + 1, extra)
+        return X[seg_of] + lam[:, None] * d[seg_of], seg_of, lam
 
     def pairs_in_collision(self, q: np.ndarray, s: Setup) -> list[tuple[str, str]]:
         r = self.robot

@@ -1,0 +1,90 @@
+"""Safety gate vs a naive per-point loop, and IK throughput (seed 002 §4.4: REEM took ~4,200 ms
+to check a 600-point gesture point by point)."""
+
+from __future__ import annotations
+
+import tempfile
+
+import numpy as np
+import pinocchio as pin
+
+from benches.common import best_of, row
+from daemon.config import Config
+from daemon.plugins import PluginHost
+from daemon.robots import RobotManager
+from daemon.store import Store
+from plugins.robots.urdf import erd_share
+
+ARMS = {
+    "panda": [f"panda_joint{i}" for i in range(1, 8)],
+    "tiago": [f"arm_{i}_joint" for i in range(1, 8)],
+}
+#: where each arm waves from, relative to its default configuration (tiago's default is folded)
+HOME = {"panda": np.zeros(7), "tiago": np.array([1.2, -0.3, -1.5, 1.8, 0, 0, 0])}
+
+
+def gesture(robot, names, T=600, duration=12.0):
+    """A waving gesture around the default configuration: 600 points at 0.02 s."""
+    t = np.linspace(0, duration, T)
+    x = t / duration
+    env = np.sin(np.pi * x) ** 2
+    amp = np.array([0.4, 0.3, 0.3, 0.4, 0.3, 0.3, 0.3])[: len(names)]
+    wave = np.sin(2 * np.pi * 3 * x)[:, None] * amp * env[:, None]
+    return t, robot.default_values(names) + wave
+
+
+def rows() -> list[dict]:
+    host = PluginHost()
+    host.load_entry_points()
+    d = tempfile.mkdtemp(prefix="motiond-bench-")
+    robots = RobotManager(host, Config.load(None, data_dir=d), Store(d))
+    out = []
+    for name, names in ARMS.items():
+        gate = robots.gate(name)
+        r = gate.robot
+        t, X = gesture(r, names)
+        X = X + HOME[name]
+        rep = gate.check(names, t, X)
+        ours = best_of(lambda: gate.check(names, t, X), repeat=5)
+        # the naive anchor: the URDF's meshes, the same enabled pairs, one computeCollisions per point
+        model, geom, _ = pin.buildModelsFromUrdf(str(r.urdf), package_dirs=[str(erd_share())])
+        geom.addAllCollisionPairs()
+        keep = {(r.geom.geometryObjects[cp.first].name, r.geom.geometryObjects[cp.second].name)
+                for cp in r.geom.collisionPairs}
+        for cp in list(geom.collisionPairs):
+            if (geom.geometryObjects[cp.first].name, geom.geometryObjects[cp.second].name) not in keep:
+                geom.removeCollisionPair(cp)
+        data, gdata = model.createData(), pin.GeometryData(geom)
+        Q = r.to_q(names, X)
+
+        def naive():
+            for q in Q:
+                pin.computeCollisions(model, data, geom, gdata, q, False)
+        anchor = best_of(naive, repeat=3)
+        out.append(row(f"gate_600pt_{name}", ours, "naive per-point pin.computeCollisions (meshes)", anchor,
+                       checked=rep["checked"], ok=rep["ok"], pairs=len(r.geom.collisionPairs),
+                       between_points="guaranteed (margin 1 cm)", reem_s=4.2))
+
+    # IK: warm-started along a 600-pose path, and cold starts on 200 random reachable poses
+    from plugins.robots.ik import matrix_to_quat_xyzw
+    r = robots.get("panda")
+    solver = robots.ik("panda", None)
+    t, X = gesture(r, solver.joint_names)
+    P, R = r.fk(r.to_q(solver.joint_names, X))
+    O = matrix_to_quat_xyzw(R)
+    seed = r.to_q(solver.joint_names, X[:1])[0]
+    per_pose = best_of(lambda: solver.solve(P, O, seed), repeat=3) / len(P)
+    out.append(row("ik_warm_600_poses_panda", per_pose, "target 20,000 poses/s", 1 / 20000,
+                   poses_per_s=1 / per_pose))
+    rng = np.random.default_rng(0)
+    lo = np.array([r.by_name[n].lower for n in solver.joint_names])
+    hi = np.array([r.by_name[n].upper for n in solver.joint_names])
+    Xr = lo + (hi - lo) * rng.uniform(0.05, 0.95, (200, len(lo)))
+    Pr, Rr = r.fk(r.to_q(solver.joint_names, Xr))
+    import time
+    t0 = time.perf_counter()
+    _, ok, _, _ = solver.solve(Pr, matrix_to_quat_xyzw(Rr), None)
+    cold = (time.perf_counter() - t0) / 200
+    out.append(row("ik_cold_200_random_panda", cold, "no anchor (per pose, restarts)", cold,
+                   success_rate=float(ok.mean())))
+    return out
