@@ -1,22 +1,30 @@
-"""The main job (``make demo``): the daemon in-process on the embedded default, driven over Zenoh.
+"""The main job (``make demo``): the whole teach-and-repeat loop over Zenoh, in one process.
 
-It adds a synthetic waving gesture (goal == start, the case where the classic
-``(g − y0)`` DMP collapses), learns a DMP, plans it to a new goal and at twice the
-duration, and prints a short summary.
+A daemon with a simulated panda; a scripted 6-D "teleop" stream draws a figure
+eight in the air; it is recorded through the ``pose`` input (IK), smoothed,
+learned as a DMP, planned from where the robot stands to a new goal, checked by
+the safety gate (and refused when a box is put in its way), and executed in the
+simulator.
 """
 
 from __future__ import annotations
 
 import socket
 import tempfile
+import threading
+import time
 from pathlib import Path
 
+import msgpack
 import numpy as np
 
-from .client import Client
+from . import codec
+from .client import Client, RemoteError
 from .codec import as_array
 from .config import DEFAULT_ENDPOINT, Config
 from .server import Daemon
+
+ROBOT = "panda"
 
 
 def _endpoint() -> str:
@@ -30,41 +38,99 @@ def _endpoint() -> str:
             return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
-def gesture(T: int = 200, duration: float = 2.0) -> dict:
-    """A wave of a 3-joint arm: shoulder lifts and lowers, elbow and wrist wave twice."""
-    t = np.linspace(0.0, duration, T)
-    x = t / duration
-    envelope = np.sin(np.pi * x) ** 2
-    q = np.stack([0.6 * envelope, 0.4 * np.sin(4 * np.pi * x) * envelope,
-                  0.3 * np.sin(4 * np.pi * x + 0.5) * envelope], axis=1) + np.array([0.0, 0.5, -0.2])
-    return {"label": "wave", "joint_names": ["shoulder", "elbow", "wrist"], "t": t, "positions": q}
+def teleop_gesture(rate: float = 50.0, duration: float = 4.0, still: float = 0.5):
+    """A figure eight in front of the robot, hand pointing down: (t, positions (T,3), quaternions (T,4))."""
+    t = np.arange(int((duration + 2 * still) * rate)) / rate
+    x = np.clip((t - still) / duration, 0.0, 1.0)
+    s = 0.5 - 0.5 * np.cos(np.pi * x)            # eases in and out
+    a = 2 * np.pi * s
+    pos = np.stack([0.45 + 0.0 * a, 0.15 * np.sin(a), 0.45 + 0.08 * np.sin(2 * a)], axis=1)
+    quat = np.tile([1.0, 0.0, 0.0, 0.0], (len(t), 1))   # [x, y, z, w]: 180° about x
+    return t, pos, quat
+
+
+def arr(v):
+    return as_array(v, "reply", finite=False)
+
+
+def step(n: int, text: str) -> None:
+    print(f"[{n}] {text}", flush=True)
 
 
 def main() -> int:
-    data_dir = Path(".demo")
-    data_dir.mkdir(exist_ok=True)
-    data_dir = Path(tempfile.mkdtemp(prefix="run-", dir=data_dir))
+    t_start = time.time()
+    root = Path(".demo")
+    root.mkdir(exist_ok=True)
+    data_dir = Path(tempfile.mkdtemp(prefix="run-", dir=root))
     endpoint = _endpoint()
-    cfg = Config.load(None, listen=[endpoint], data_dir=str(data_dir), name="demo")
-    with Daemon(cfg), Client([endpoint]) as c:
+    cfg = Config.load(None, listen=[endpoint], data_dir=str(data_dir), name="demo", simulate=[ROBOT])
+    with Daemon(cfg) as daemon, Client([endpoint], timeout=60) as c:
         info = c.call("info")
-        print(f"motiond {info['version']} on {endpoint}: learners {', '.join(info['learners'])}")
-        g = gesture()
-        demo = c.call("demos/add", g)["id"]
-        print(f"demo {demo}: {len(g['t'])} samples of a {g['label']!r} gesture, goal == start")
-        learned = c.call("learn", {"learner": "dmp", "demos": [demo]})
-        m = learned["model"]
-        rmse = np.array(learned["fit"]["rmse"]) / np.maximum(np.array(learned["fit"]["range"]), 1e-9)
-        print(f"model {m['id']}: {learned['fit']['n_bases']} bases per joint, "
-              f"reproduction RMSE {100 * rmse.max():.3f} % of the joint range")
-        goal = (g["positions"][-1] + np.array([0.3, -0.2, 0.1])).tolist()
-        for label, req in (("same movement", {}),
-                           ("new goal", {"goal": goal, "goal_tolerance": 1e-3}),
-                           ("twice as slow", {"duration": 4.0})):
-            p = c.call("plan", req)
-            t = as_array(p["t"], "t")
-            q = as_array(p["positions"], "positions")
-            print(f"plan {p['id']} ({label}): {len(t)} points, {t[-1]:.2f} s, stop {p['stop_reason']}, "
-                  f"reached goal {p['reached_goal']}, end {np.round(q[-1], 3).tolist()}")
-    print(f"data directory: {data_dir}")
+        step(1, f"motiond {info['version']} on {endpoint}; simulating {ROBOT}; learners {', '.join(info['learners'])}")
+
+        states = {}
+        c.bus.subscribe(f"motiond/robots/{ROBOT}/joint_states", lambda p, k: states.update(last=msgpack.unpackb(p)))
+        session = c.call("record/start", {"robot": ROBOT, "input": "pose", "source": "teleop", "label": "eight"})
+        t, pos, quat = teleop_gesture()
+        t0 = time.time()
+        for i in range(len(t)):
+            c.bus.publish("motiond/inputs/teleop/pose", codec.pack(
+                {"t": t0 + t[i], "position": pos[i].tolist(), "orientation": quat[i].tolist()}))
+            time.sleep(max(0.0, t0 + t[i] + 0.02 - time.time()))
+        time.sleep(0.1)
+        demo = c.call("record/stop", {"session": session["session"]})["demo"]
+        sm = c.call("demos/get", {"id": demo["id"]})["meta"]["smoothing"]
+        step(2, f"recorded {demo['received']} teleop poses through IK as demo {demo['id']}: "
+                f"{demo['unreachable']} unreachable; smoothed ({sm['method']}, every {sm.get('keep_every')}th sample, "
+                f"still ends trimmed {sm.get('trimmed')}) to {demo['samples']} samples over {demo['duration']:.2f} s")
+
+        learned = c.call("learn", {"learner": "dmp", "demos": [demo["id"]]})
+        fit = learned["fit"]
+        rel = np.array(fit["rmse"]) / np.maximum(np.array(fit["range"]), 1e-9)
+        step(3, f"learned DMP {learned['model']['id']}: {fit['n_bases']} bases per joint, "
+                f"reproduction RMSE ≤ {100 * rel.max():.2f} % of each joint's range")
+
+        while "last" not in states:
+            time.sleep(0.02)
+        js = states["last"]
+        names = learned["model"]["joint_names"]
+        here = np.array([js["positions"][js["names"].index(n)] for n in names])
+        demo_end = arr(c.call("demos/get", {"id": demo["id"]})["positions"])[-1]
+        goal = demo_end + np.r_[-0.25, 0.1, np.zeros(len(names) - 2)]
+        plan = c.call("plan", {"start": here.tolist(), "goal": goal.tolist(), "goal_tolerance": 1e-3})
+        rep = plan["check"]
+        step(4, f"planned {plan['id']} from where the robot stands to a new goal: {len(arr(plan['t']))} points, "
+                f"{arr(plan['t'])[-1]:.2f} s, stop {plan['stop_reason']}; gate: {'safe' if rep['ok'] else 'UNSAFE'} "
+                f"({rep['checked']} configurations, between points guaranteed, {1e3 * rep['seconds']:.1f} ms)")
+
+        box = {"name": "box", "shape": "box", "size": [0.12, 0.12, 0.12],
+               "pose": {"position": pos[len(pos) // 3].tolist(), "orientation": [0, 0, 0, 1]}}
+        blocked = c.call("plan", {"start": here.tolist(), "goal": goal.tolist(), "obstacles": [box]})
+        try:
+            c.call("execute", {"plan": blocked["id"], "target": ROBOT, "obstacles": [box]})
+            step(5, "a box in the way was not noticed (unexpected)")
+        except RemoteError as e:
+            first = e.payload["report"]["collisions"][0]
+            step(5, f"with a box in the gesture's way the plan is refused: {e.code} — {first['a']} hits "
+                    f"{first['b']} at t = {first['time']:.2f} s")
+
+        done = threading.Event()
+        progress = []
+
+        def on_progress(p, k):
+            m = msgpack.unpackb(p)
+            progress.append(m)
+            if m["state"] in ("done", "aborted"):
+                done.set()
+        c.bus.subscribe("motiond/executions/*", on_progress)
+        time.sleep(0.1)
+        ex = c.call("execute", {"plan": plan["id"], "target": ROBOT})
+        done.wait(ex["duration"] + 10)
+        time.sleep(0.3)
+        sim = daemon.simulators[ROBOT].state()
+        reached = np.array([sim["positions"][sim["names"].index(n)] for n in names])
+        err = np.abs(reached - arr(plan["positions"])[-1]).max()
+        step(6, f"executed {ex['execution']} on the simulated {ROBOT}: {progress[-1]['state']} after "
+                f"{len(progress)} progress messages; final joint error {err:.4f} rad")
+    print(f"data directory: {data_dir} (SQLite store motiond.db); done in {time.time() - t_start:.1f} s")
     return 0

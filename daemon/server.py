@@ -17,6 +17,8 @@ from .config import Config
 from .errors import BadRequest, Internal
 from .keys import Keys
 from .plugins import PluginHost
+from .executor import Executor
+from .recorder import Recorder
 from .robots import RobotManager
 from .services import Services
 from .store import Store
@@ -54,12 +56,18 @@ class Daemon:
         self.robots = RobotManager(self.host, self.cfg, self.store)
         self.services = Services(self)
         self.bus = Bus.for_daemon(self.cfg)
+        self.recorder = Recorder(self)
+        self.recorder.start()          # recovers recordings a crash left open
+        self.executor = Executor(self)
         for name, (req_schema, reply_schema, method) in self.services.TABLE.items():
             self.bus.serve(self.keys.service(name), self._handler(name, req_schema, reply_schema,
                                                                   getattr(self.services, method)))
         for pattern, (req_schema, reply_schema, method) in self.services.PATTERNS.items():
             self.bus.serve(self.keys.service(pattern), self._handler(pattern, req_schema, reply_schema,
                                                                      getattr(self.services, method), with_key=True))
+        self.simulators = {}
+        for robot in self.cfg.simulate:
+            self.start_simulator(robot)
         self.bus.token(self.keys.alive(self.cfg.name))
         self.started = True
         self.host.call("daemon_started", daemon=self)
@@ -101,6 +109,10 @@ class Daemon:
             self.host.call("daemon_stopping", daemon=self)
         except Exception:  # noqa: BLE001
             log.exception("a daemon_stopping hook failed")
+        self.executor.stop_all()       # the robots stop first
+        self.recorder.close()
+        for sim in self.simulators.values():
+            sim.stop()
         self.emit("stopped", name=self.cfg.name)
         self.bus.close()
         self.store.close()
@@ -110,6 +122,15 @@ class Daemon:
 
     def __exit__(self, *exc):
         self.stop()
+
+    def start_simulator(self, robot: str, kind: str = "kinematic"):
+        cls = self.host.get("simulators", kind)
+        if cls is None:
+            raise BadRequest(f"simulate: unknown simulator {kind!r}; registered: {self.host.names('simulators')}")
+        sim = cls(self, robot, rate=self.cfg.sim_rate)
+        sim.start()
+        self.simulators[robot] = sim
+        return sim
 
     # ---- used by services and plugins ----
     def emit(self, event: str, **fields) -> None:

@@ -37,10 +37,15 @@ class Services:
         "plan": ("PlanRequest", "Plan", "plan"),
         "check": ("CheckRequest", "CheckReport", "check"),
         "ik": ("IkRequest", "IkReply", "ik"),
+        "record/start": ("RecordStart", "RecordStartReply", "record_start"),
+        "record/stop": ("RecordStop", "RecordStopReply", "record_stop"),
+        "record/cancel": ("RecordCancel", "RecordCancelReply", "record_cancel"),
+        "execute": ("ExecuteRequest", "ExecuteReply", "execute"),
     }
     #: wildcard services: key pattern (relative) -> (request schema, reply schema, method); the method gets the key
     PATTERNS = {
         "robots/*/describe": ("Empty", "RobotDescription", "describe"),
+        "executions/*/cancel": ("Empty", "CancelReply", "cancel_execution"),
     }
 
     def __init__(self, daemon):
@@ -221,3 +226,18 @@ class Services:
         return {"robot": msg["robot"], "frame": solver.frame, "joint_names": solver.joint_names, "positions": X,
                 "success": ok.tolist(), "position_error": pos_err, "orientation_error": rot_err,
                 "solved": int(ok.sum())}
+
+    def record_start(self, msg):
+        return self.d.recorder.record_start(msg)
+
+    def record_stop(self, msg):
+        return self.d.recorder.record_stop(msg)
+
+    def record_cancel(self, msg):
+        return self.d.recorder.record_cancel(msg)
+
+    def execute(self, msg):
+        return self.d.executor.execute(msg)
+
+    def cancel_execution(self, msg, key):
+        return self.d.executor.cancel(msg, key)

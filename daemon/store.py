@@ -102,6 +102,12 @@ class Store:
         rows = self._exec(sql + " ORDER BY created, id", args)
         return [{"id": r[0], "created": r[1], **_unpack(r[2])} for r in rows]
 
+    def demo_summary(self, demo_id: str) -> dict:
+        rows = self._exec("SELECT id, created, summary FROM demos WHERE id = ?", (demo_id,))
+        if not rows:
+            raise NotFound(f"demo {demo_id!r} does not exist")
+        return {"id": rows[0][0], "created": rows[0][1], **_unpack(rows[0][2])}
+
     def get_demo(self, demo_id: str) -> dict:
         rows = self._exec("SELECT data FROM demos WHERE id = ?", (demo_id,))
         if not rows:

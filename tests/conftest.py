@@ -69,3 +69,25 @@ def reach_demo(T=500, duration=2.5, n=7):
     mj = 10 * x**3 - 15 * x**4 + 6 * x**5
     q = np.stack([(0.3 + 0.1 * j) * mj + 0.2 * np.sin(np.pi * x) ** 2 * (-1) ** j for j in range(n)], axis=1)
     return {"label": "reach", "joint_names": [f"j{j}" for j in range(n)], "t": t, "positions": q}
+
+
+def client_when_up(ep, namespace="motiond", timeout=30.0):
+    """A Client of a daemon started in another process, once it answers."""
+    import time
+    deadline = time.time() + timeout
+    while True:
+        try:
+            c = Client([ep], namespace=namespace, timeout=10)
+        except Exception:  # noqa: BLE001 - not listening yet
+            if time.time() > deadline:
+                raise
+            time.sleep(0.2)
+            continue
+        try:
+            if c.call("info", timeout=2)["protocol"] == 1:
+                return c
+        except Exception:  # noqa: BLE001
+            c.close()
+            if time.time() > deadline:
+                raise
+            time.sleep(0.2)

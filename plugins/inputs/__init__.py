@@ -1,1 +1,101 @@
-"""motiond built-in plugins."""
+"""Built-in demonstration sources.
+
+An input turns messages of one topic into samples for the recorder and, at
+``record/stop``, the stored samples into a demo:
+
+* ``joint`` reads ``<ns>/robots/<robot>/joint_states`` ``{t, names, positions, velocities?}``.
+* ``pose`` reads ``<ns>/inputs/<source>/pose`` ``{t, position, orientation [x,y,z,w], frame?}``
+  from any 6-D device and turns each pose into joints of the robot with warm-started
+  IK on ``frame`` (default: the robot's end effector). The pose path is kept with the
+  demo; poses IK cannot reach are reported in ``meta.unreachable``, never dropped silently.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from daemon import hookimpl
+from daemon.codec import as_array
+from daemon.errors import BadRequest
+
+
+class JointInput:
+    name = "joint"
+
+    def __init__(self, daemon, robot: str, request: dict):
+        self.daemon, self.robot = daemon, robot
+        self.known = set(daemon.robots.get(robot).joint_names)
+
+    def topic(self) -> str:
+        return self.daemon.keys.joint_states(self.robot)
+
+    def parse(self, msg: dict) -> dict:
+        names = msg.get("names")
+        if not isinstance(names, list) or not names:
+            raise BadRequest("names: required")
+        p = as_array(msg.get("positions"), "positions", ndim=1, cols=len(names))
+        t = msg.get("t")
+        if not isinstance(t, (int, float)):
+            raise BadRequest("t: expected a time stamp in seconds")
+        return {"t": float(t), "names": names, "p": p.tolist()}
+
+    def build(self, samples: list, meta: dict) -> dict:
+        names = [n for n in samples[0]["names"] if n in self.known]
+        if not names:
+            raise BadRequest(f"joint_states: no joint of robot {self.robot!r} in the recorded names")
+        cols = {}
+        t, rows = [], []
+        for s in samples:
+            if s["names"] is not cols.get("_names"):
+                idx = {n: i for i, n in enumerate(s["names"])}
+                if not all(n in idx for n in names):
+                    continue
+                cols = {"_names": s["names"], "ix": [idx[n] for n in names]}
+            t.append(s["t"])
+            rows.append([s["p"][i] for i in cols["ix"]])
+        return {"t": np.array(t), "joint_names": names, "positions": np.array(rows)}
+
+
+class PoseInput:
+    name = "pose"
+
+    def __init__(self, daemon, robot: str, request: dict):
+        self.daemon, self.robot = daemon, robot
+        self.source = request.get("source") or "teleop"
+        self.frame = request.get("frame")
+        self.solver = daemon.robots.ik(robot, self.frame)   # raises BadRequest for an unknown frame
+
+    def topic(self) -> str:
+        return self.daemon.keys.pose(self.source)
+
+    def parse(self, msg: dict) -> dict:
+        p = as_array(msg.get("position"), "position", ndim=1, cols=3)
+        q = as_array(msg.get("orientation"), "orientation", ndim=1, cols=4)
+        n = float(np.linalg.norm(q))
+        if abs(n - 1) > 1e-3:
+            raise BadRequest(f"orientation: norm {n:.6g}, expected a unit quaternion [x, y, z, w]")
+        t = msg.get("t")
+        if not isinstance(t, (int, float)):
+            raise BadRequest("t: expected a time stamp in seconds")
+        return {"t": float(t), "pos": p.tolist(), "quat": (q / n).tolist()}
+
+    def build(self, samples: list, meta: dict) -> dict:
+        t = np.array([s["t"] for s in samples])
+        P = np.array([s["pos"] for s in samples])
+        O = np.array([s["quat"] for s in samples])
+        flip = np.sign(np.sum(O[1:] * O[:-1], axis=1))          # quaternion sign continuity
+        O[1:] *= np.cumprod(np.where(flip == 0, 1, flip))[:, None]
+        robot = self.daemon.robots.get(self.robot)
+        seed = robot.q_default
+        X, ok, pos_err, rot_err = self.solver.solve(P, O, seed)
+        unreachable = [{"index": int(i), "t": float(t[i]), "position_error": float(pos_err[i]),
+                        "orientation_error": float(rot_err[i])} for i in np.nonzero(~ok)[0]]
+        return {"t": t[ok], "joint_names": self.solver.joint_names, "positions": X[ok],
+                "pose_path": {"frame": self.solver.frame, "t": t, "positions": P, "orientations": O},
+                "unreachable": unreachable}
+
+
+@hookimpl
+def register_inputs(register):
+    register(JointInput, name="joint")
+    register(PoseInput, name="pose")

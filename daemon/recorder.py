@@ -1,0 +1,175 @@
+"""Recording: samples are written to the store as they arrive (every 50 ms), so a
+``kill -9`` loses at most the last ~50 ms; a restarted daemon turns a recording it
+finds open into a demo marked ``incomplete``."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import numpy as np
+
+from . import codec, smoothing
+from .errors import BadRequest, Conflict, NotFound
+from .learning import Demo
+from .store import new_id
+
+log = logging.getLogger("motiond.recorder")
+FLUSH_S = 0.05
+
+
+class Session:
+    def __init__(self, sid: str, robot: str, input_name: str, inp, meta: dict):
+        self.id, self.robot, self.input_name, self.input, self.meta = sid, robot, input_name, inp, meta
+        self.buffer: list = []
+        self.seq = 0
+        self.received = 0
+        self.rejected = 0
+        self.last_error = None
+        self.lock = threading.Lock()
+        self.sub = None
+
+
+class Recorder:
+    def __init__(self, daemon):
+        self.d = daemon
+        self.sessions: dict[str, Session] = {}
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._flush_loop, name="motiond-recorder", daemon=True)
+
+    def start(self) -> None:
+        self.recover()
+        self._thread.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2)
+        for s in list(self.sessions.values()):
+            self._flush(s)
+
+    # ---- persistence ----
+    def _flush_loop(self) -> None:
+        while not self._stop.wait(FLUSH_S):
+            for s in list(self.sessions.values()):
+                try:
+                    self._flush(s)
+                except Exception:  # noqa: BLE001 - keep recording the others
+                    log.exception("flushing recording %s", s.id)
+
+    def _flush(self, s: Session) -> None:
+        with s.lock:
+            batch, s.buffer = s.buffer, []
+            first = s.seq
+            s.seq += len(batch)
+        if batch:
+            self.d.store.append_samples(s.id, first, batch)
+
+    def recover(self) -> None:
+        """Open recordings left by a crash become demos marked incomplete."""
+        for sid, meta in self.d.store.open_recordings():
+            try:
+                samples = self.d.store.recording_samples(sid)
+                if len(samples) >= 2:
+                    inp = self._input(meta["input"], meta["robot"], meta.get("request", {}))
+                    demo_id = self._save(inp, samples, meta, smoothing.options("none"), incomplete=True)
+                    log.warning("recovered interrupted recording %s as incomplete demo %s (%d samples)",
+                                sid, demo_id, len(samples))
+            except Exception:  # noqa: BLE001 - a broken recording must not stop the daemon
+                log.exception("could not recover recording %s", sid)
+            self.d.store.end_recording(sid)
+
+    # ---- services ----
+    def _input(self, name: str, robot: str, request: dict):
+        cls = self.d.host.get("inputs", name)
+        if cls is None:
+            raise BadRequest(f"input: unknown input {name!r}; registered: {self.d.host.names('inputs')}")
+        return cls(self.d, robot, request)
+
+    def record_start(self, msg: dict) -> dict:
+        robot = msg["robot"]
+        self.d.robots.get(robot)
+        inp = self._input(msg["input"], robot, msg)
+        topic = inp.topic()
+        with self._lock:
+            for s in self.sessions.values():
+                if s.robot == robot and s.input.topic() == topic:
+                    raise Conflict(f"robot: {robot!r} is already being recorded from {topic} (session {s.id})")
+            sid = new_id("r")
+            meta = {"robot": robot, "input": msg["input"], "label": msg.get("label"), "topic": topic,
+                    "request": {k: msg[k] for k in ("source", "frame") if msg.get(k) is not None},
+                    "started": time.time()}
+            s = Session(sid, robot, msg["input"], inp, meta)
+            self.d.store.start_recording(sid, meta)
+            self.sessions[sid] = s
+
+        def on_sample(payload: bytes, key: str) -> None:
+            try:
+                sample = inp.parse(codec.unpack(payload, self.d.cfg.max_payload))
+            except Exception as e:  # noqa: BLE001 - a bad sample is counted, never fatal
+                s.rejected += 1
+                s.last_error = str(e)
+                return
+            with s.lock:
+                s.buffer.append(sample)
+                s.received += 1
+        s.sub = self.d.bus.subscribe(topic, on_sample)
+        self.d.emit("recording_started", session=sid, robot=robot, input=msg["input"], topic=topic)
+        return {"session": sid, "topic": topic}
+
+    def _take(self, sid: str) -> Session:
+        with self._lock:
+            s = self.sessions.pop(sid, None)
+        if s is None:
+            raise NotFound(f"session: no recording {sid!r} in progress")
+        self.d.bus.unsubscribe(s.sub)
+        self._flush(s)
+        return s
+
+    def record_stop(self, msg: dict) -> dict:
+        opts = smoothing.options(msg.get("smoothing"))
+        s = self._take(msg["session"])
+        try:
+            samples = self.d.store.recording_samples(s.id)
+            if len(samples) < 2:
+                raise BadRequest(f"session: recording {s.id} holds {len(samples)} sample(s); a demo needs at least 2 "
+                                 f"(is anything publishing on {s.meta['topic']}?)")
+            demo_id = self._save(s.input, samples, s.meta, opts)
+        finally:
+            self.d.store.end_recording(s.id)
+        summary = {**self.d.store.demo_summary(demo_id), "received": s.received, "rejected": s.rejected}
+        if s.last_error:
+            summary["last_rejection"] = s.last_error
+        self.d.emit("recording_stopped", session=s.id, demo=demo_id)
+        return {"demo": summary}
+
+    def record_cancel(self, msg: dict) -> dict:
+        s = self._take(msg["session"])
+        self.d.store.end_recording(s.id)
+        self.d.emit("recording_cancelled", session=s.id)
+        return {"session": s.id, "cancelled": True, "samples": s.received}
+
+    def _save(self, inp, samples: list, meta: dict, opts: dict, incomplete: bool = False) -> str:
+        samples.sort(key=lambda x: x["t"])
+        built = inp.build(samples, meta)
+        t, y = built["t"], built["positions"]
+        keep = np.r_[True, np.diff(t) > 0]          # duplicate stamps: keep the first
+        t, y = t[keep], y[keep]
+        if len(t) < 2:
+            raise BadRequest(f"session: fewer than 2 usable samples ({len(built.get('unreachable', []))} unreachable)")
+        raw = {"t": t, "positions": y}
+        t, y, report = smoothing.smooth(t, y, opts)
+        wire = {"robot": meta["robot"], "label": meta.get("label"), "space": "joint",
+                "joint_names": built["joint_names"], "t": t - t[0], "positions": y, "incomplete": incomplete,
+                "meta": {"input": meta["input"], "session_topic": meta["topic"], "raw": raw,
+                         "t0": float(t[0])}}
+        wire["meta"]["smoothing"] = report
+        if "pose_path" in built:
+            wire["meta"]["pose_path"] = built["pose_path"]
+        if built.get("unreachable") is not None:
+            wire["meta"]["unreachable"] = built["unreachable"]
+        demo = Demo.from_wire(wire)
+        summary = demo.summary()
+        summary["unreachable"] = len(built.get("unreachable") or [])
+        return self.d.store.add_demo(summary, demo.to_wire())

@@ -1,0 +1,223 @@
+"""Record → learn → plan → execute over Zenoh, with the kinematic simulator."""
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from daemon import codec, schemas
+from daemon.client import Client, RemoteError
+from daemon.codec import as_array
+from tests.conftest import client_when_up, endpoint, start_daemon
+
+PANDA = [f"panda_joint{i}" for i in range(1, 8)]
+DEFAULT = np.array([0, -0.785398, 0, -2.35619, 0, 1.5707, 0.785398])
+
+
+@pytest.fixture
+def sim(tmp_path):
+    d, ep = start_daemon(tmp_path / "data", simulate=["panda"], sim_rate=100.0)
+    try:
+        with Client([ep], timeout=30) as c:
+            yield d, c
+    finally:
+        d.stop()
+
+
+def arr(v):
+    return as_array(v, "x", finite=False)
+
+
+def wait_for(pred, timeout=10.0):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def test_record_from_the_simulators_joint_states(sim):
+    d, c = sim
+    s = c.call("record/start", {"robot": "panda", "input": "joint", "label": "nudge"})
+    assert schemas.errors("RecordStartReply", s) == []
+    time.sleep(0.2)
+    target = (DEFAULT + 0.3).tolist()
+    c.bus.publish("motiond/robots/panda/command", codec.pack({"names": PANDA, "positions": target}))
+    time.sleep(1.0)
+    r = c.call("record/stop", {"session": s["session"], "smoothing": "none"})
+    assert schemas.errors("RecordStopReply", r) == []
+    assert r["demo"]["samples"] >= 80 and r["demo"]["rejected"] == 0
+    demo = c.call("demos/get", {"id": r["demo"]["id"]})
+    q = arr(demo["positions"])
+    i = demo["joint_names"].index("panda_joint1")
+    assert q[0, i] == pytest.approx(0, abs=1e-6) and q[-1, i] == pytest.approx(0.3, abs=1e-6)
+    with pytest.raises(RemoteError) as e:
+        c.call("record/stop", {"session": s["session"]})
+    assert e.value.code == "not_found"
+
+
+def test_record_from_a_pose_stream_through_ik(sim):
+    d, c = sim
+    robot = d.robots.get("panda")
+    lam = np.linspace(0, 1, 100)[:, None]
+    X = DEFAULT + 0.3 * np.sin(np.pi * lam) * np.array([1, 0.5, 0, 0.4, 0, -0.3, 0])
+    P, R = robot.fk(robot.to_q(PANDA, X), "panda_hand_tcp")
+    from plugins.robots.ik import matrix_to_quat_xyzw
+    O = matrix_to_quat_xyzw(R)
+    s = c.call("record/start", {"robot": "panda", "input": "pose", "source": "vr"})
+    time.sleep(0.2)
+    t0 = time.time()
+    for i in range(len(P)):
+        c.bus.publish("motiond/inputs/vr/pose", codec.pack({"t": t0 + 0.02 * i, "position": P[i].tolist(),
+                                                            "orientation": O[i].tolist()}))
+        if i == 50:  # one pose far out of reach
+            c.bus.publish("motiond/inputs/vr/pose", codec.pack({"t": t0 + 0.02 * i + 0.01, "position": [3.0, 0, 0],
+                                                                "orientation": [1, 0, 0, 0]}))
+        time.sleep(0.004)
+    time.sleep(0.2)
+    r = c.call("record/stop", {"session": s["session"], "smoothing": "none"})
+    assert r["demo"]["unreachable"] == 1 and r["demo"]["samples"] == len(P)
+    demo = c.call("demos/get", {"id": r["demo"]["id"]})
+    unreachable = demo["meta"]["unreachable"]
+    assert len(unreachable) == 1 and unreachable[0]["position_error"] > 1.0
+    names, q = demo["joint_names"], arr(demo["positions"])
+    P2, R2 = robot.fk(robot.to_q(names, q), "panda_hand_tcp")
+    assert np.abs(P2 - P).max() < 1e-3
+    ang = np.arccos(np.clip((np.trace(np.einsum("tij,tkj->tik", R2, R), axis1=1, axis2=2) - 1) / 2, -1, 1))
+    assert np.degrees(ang).max() < 0.5
+    assert arr(demo["meta"]["pose_path"]["positions"]).shape == (len(P) + 1, 3)
+
+
+def test_two_recordings_on_different_robots_and_cancel(sim):
+    d, c = sim
+    a = c.call("record/start", {"robot": "panda", "input": "joint"})
+    b = c.call("record/start", {"robot": "ur5", "input": "joint"})
+    with pytest.raises(RemoteError) as e:
+        c.call("record/start", {"robot": "panda", "input": "joint"})
+    assert e.value.code == "conflict"
+    assert c.call("record/cancel", {"session": b["session"]})["cancelled"]
+    time.sleep(0.3)
+    assert c.call("record/stop", {"session": a["session"]})["demo"]["samples"] >= 2
+    with pytest.raises(RemoteError) as e:
+        c.call("record/start", {"robot": "panda", "input": "telepathy"})
+    assert e.value.code == "bad_request" and "unknown input" in e.value.message
+
+
+def test_smoothing_methods(sim):
+    from daemon.smoothing import options, smooth
+    t = np.linspace(0, 2, 101)
+    y = np.stack([np.sin(t), np.cos(t)], 1)
+    noisy = y + np.random.default_rng(0).normal(0, 0.01, y.shape)
+    for method in ("resample", "spline", "lowpass"):
+        tt, yy, rep = smooth(t, noisy, options({"method": method, "trim": False}))
+        ref = np.stack([np.sin(tt), np.cos(tt)], 1)
+        assert np.sqrt(((yy - ref) ** 2).mean()) < (0.012 if method == "resample" else 0.0095), method  # noise 0.01
+    still = np.r_[np.zeros((20, 2)), y, np.tile(y[-1], (20, 1))]
+    ts = np.linspace(0, 2.8, len(still))
+    tt, _, rep = smooth(ts, still, options({"method": "none", "trim": True}))
+    assert rep["trimmed"][0] >= 18 and rep["trimmed"][1] >= 18
+    with pytest.raises(Exception, match="smoothing.method"):
+        options({"method": "magic"})
+
+
+def test_execute_follows_the_plan_and_unsafe_is_refused(sim):
+    d, c = sim
+    t = np.linspace(0, 1.0, 51)
+    x = t / t[-1]
+    q = DEFAULT + np.outer(10 * x**3 - 15 * x**4 + 6 * x**5, [0.4, 0.2, 0, 0.2, 0, 0, 0])
+    demo = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": q})["id"]
+    c.call("learn", {"learner": "dmp", "demos": [demo]})
+    start = (DEFAULT + 0.05).tolist()
+    plan = c.call("plan", {"start": start, "goal": (q[-1] - 0.1).tolist(), "goal_tolerance": 1e-3})
+    assert plan["check"]["ok"]
+    events = []
+    done = threading.Event()
+
+    def on(payload, key):
+        m = msgpack.unpackb(payload)
+        events.append(m)
+        if m["state"] in ("done", "aborted"):
+            done.set()
+    c.bus.subscribe("motiond/executions/*", on)
+    time.sleep(0.2)
+    # the simulator starts at its default configuration; put it where the plan starts
+    d.simulators["panda"].set_state(PANDA, start)
+    ex = c.call("execute", {"plan": plan["id"], "target": "panda"})
+    assert schemas.errors("ExecuteReply", ex) == []
+    assert done.wait(15) and events[-1]["state"] == "done"
+    assert all(schemas.errors("ExecutionProgress", e) == [] for e in events)
+    end = arr(plan["positions"])[-1]
+    assert wait_for(lambda: np.abs(d.simulators["panda"].state()["positions"][:7] - end).max() < 0.01)
+
+    bad = {"joint_names": PANDA, "t": [0.0, 0.5], "positions": [DEFAULT.tolist(), (DEFAULT + [4, 0, 0, 0, 0, 0, 0]).tolist()]}
+    with pytest.raises(RemoteError) as e:
+        c.call("execute", {"plan": bad, "target": "panda"})
+    assert e.value.code == "unsafe" and not e.value.payload["report"]["ok"]
+    assert schemas.errors("Error", e.value.payload) == []
+
+
+def test_cancel_and_stop_during_execution_stop_the_robot(tmp_path):
+    d, ep = start_daemon(tmp_path / "data", simulate=["panda"], sim_rate=100.0)
+    commands = []
+    with Client([ep], timeout=30) as c:
+        c.bus.subscribe("motiond/robots/panda/command", lambda p, k: commands.append(msgpack.unpackb(p)))
+        time.sleep(0.2)
+        t = np.linspace(0, 5, 251)
+        slow = {"joint_names": PANDA, "t": t, "positions": DEFAULT + np.outer(t / 5, [0.5, 0, 0, 0, 0, 0, 0])}
+        ex = c.call("execute", {"plan": slow, "target": "panda"})["execution"]
+        time.sleep(0.3)
+        r = c.call(f"executions/{ex}/cancel")
+        assert r["state"] == "aborted" and 0 < r["index"] < 250
+        assert wait_for(lambda: any(m.get("stop") for m in commands))
+        commands.clear()
+        c.call("execute", {"plan": slow, "target": "panda"})
+        time.sleep(0.3)
+        d.stop()   # what SIGTERM does
+        assert any(m.get("stop") for m in commands)
+
+
+def test_kill_9_mid_recording_loses_at_most_100_ms(tmp_path):
+    ep = endpoint()
+    data = tmp_path / "data"
+    cmd = [sys.executable, "-m", "daemon", "run", "--listen", ep, "--data-dir", str(data)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        with client_when_up(ep) as c:
+            c.call("record/start", {"robot": "ur5", "input": "joint"})
+            names = ["shoulder_pan_joint"]
+            stop = threading.Event()
+
+            def publish():
+                while not stop.is_set():
+                    c.bus.publish("motiond/robots/ur5/joint_states",
+                                  codec.pack({"t": time.time(), "names": names, "positions": [time.time() % 1]}))
+                    time.sleep(0.005)
+            th = threading.Thread(target=publish)
+            th.start()
+            time.sleep(1.0)
+            killed_at = time.time()
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(5)
+            stop.set()
+            th.join()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    d, ep2 = start_daemon(data)
+    try:
+        with Client([ep2]) as c:
+            demos = c.call("demos/list")["demos"]
+            assert len(demos) == 1 and demos[0]["incomplete"]
+            demo = c.call("demos/get", {"id": demos[0]["id"]})
+            last = arr(demo["meta"]["raw"]["t"])[-1]
+            assert killed_at - last <= 0.1, killed_at - last
+    finally:
+        d.stop()
+
