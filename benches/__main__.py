@@ -14,7 +14,7 @@ import importlib  # noqa: E402
 import json  # noqa: E402
 import sys  # noqa: E402
 
-MODULES = ["benches.bench_dmp", "benches.bench_gate"]
+MODULES = ["benches.bench_dmp", "benches.bench_gate", "benches.bench_recorder"]
 
 
 def main() -> int:

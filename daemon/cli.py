@@ -61,6 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--json", action="store_true")
 
     sub.add_parser("demo", help="the main job: run the whole loop in-process on the embedded default")
+    view = sub.add_parser("view", help="open the rerun viewer on the daemon's recording")
+    view.add_argument("--data-dir", help="the daemon's data directory (default ~/.local/share/motiond)")
+    view.add_argument("--config")
 
     def client(name, **kw):
         c = sub.add_parser(name, **kw)
@@ -103,6 +106,8 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_run(args)
         if args.cmd == "plugins":
             return cmd_plugins(args)
+        if args.cmd == "view":
+            return cmd_view(args)
         if args.cmd == "demo":
             from .demo import main as demo_main
             return demo_main()
@@ -138,6 +143,22 @@ def cmd_run(args) -> int:
     finally:
         daemon.stop()
     return 0
+
+
+def cmd_view(args) -> int:
+    import shutil
+    import subprocess
+    cfg = Config.load(args.config, data_dir=args.data_dir)
+    rrd = cfg.data_dir / "motiond.rrd"
+    rerun = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
+    if not rrd.exists():
+        print(f"motiond: no recording at {rrd} (is [rerun] mode = 'save'?)", file=sys.stderr)
+        return 1
+    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        print(f"no display here; copy {rrd} to a machine with one and run: rerun {rrd.name}\n"
+              f"or serve it: {rerun} --serve-web {rrd}")
+        return 0
+    return subprocess.call([rerun, str(rrd)])
 
 
 def cmd_plugins(args) -> int:

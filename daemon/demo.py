@@ -132,5 +132,9 @@ def main() -> int:
         err = np.abs(reached - arr(plan["positions"])[-1]).max()
         step(6, f"executed {ex['execution']} on the simulated {ROBOT}: {progress[-1]['state']} after "
                 f"{len(progress)} progress messages; final joint error {err:.4f} rad")
+        daemon.viz.flush()
+    rrd = data_dir / "motiond.rrd"
     print(f"data directory: {data_dir} (SQLite store motiond.db); done in {time.time() - t_start:.1f} s")
+    print(f"rerun recording: {rrd}\n  view it with: .venv/bin/rerun {rrd}   "
+          "(look at demos/…, plans/…, checks/… and robots/panda)")
     return 0

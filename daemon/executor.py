@@ -69,9 +69,10 @@ class Executor:
                 "check": report}
 
     def _progress(self, ex: Execution) -> None:
-        self.d.bus.publish(self.d.keys.execution(ex.id), codec.pack(
-            {"execution": ex.id, "robot": ex.robot, "state": ex.state, "index": ex.index,
-             "points": int(len(ex.t)), "time": time.time()}))
+        msg = {"execution": ex.id, "robot": ex.robot, "state": ex.state, "index": ex.index,
+               "points": int(len(ex.t)), "time": time.time()}
+        self.d.bus.publish(self.d.keys.execution(ex.id), codec.pack(msg))
+        self.d.viz.execution(msg)
 
     def _run(self, ex: Execution) -> None:
         key = self.d.keys.command(ex.robot)

@@ -172,4 +172,6 @@ class Recorder:
         demo = Demo.from_wire(wire)
         summary = demo.summary()
         summary["unreachable"] = len(built.get("unreachable") or [])
-        return self.d.store.add_demo(summary, demo.to_wire())
+        demo_id = self.d.store.add_demo(summary, demo.to_wire())
+        self.d.viz.demo(demo_id, demo.to_wire())
+        return demo_id

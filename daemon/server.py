@@ -22,6 +22,7 @@ from .recorder import Recorder
 from .robots import RobotManager
 from .services import Services
 from .store import Store
+from .viz import Viewer
 
 log = logging.getLogger("motiond")
 
@@ -55,6 +56,7 @@ class Daemon:
         self.store = Store(self.cfg.data_dir)
         self.robots = RobotManager(self.host, self.cfg, self.store)
         self.services = Services(self)
+        self.viz = Viewer(self.cfg, self.robots)
         self.bus = Bus.for_daemon(self.cfg)
         self.recorder = Recorder(self)
         self.recorder.start()          # recovers recordings a crash left open
@@ -115,6 +117,7 @@ class Daemon:
             sim.stop()
         self.emit("stopped", name=self.cfg.name)
         self.bus.close()
+        self.viz.close()
         self.store.close()
 
     def __enter__(self):

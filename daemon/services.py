@@ -102,6 +102,7 @@ class Services:
         demo = Demo.from_wire(msg)
         self.d.validate_demo(demo)
         demo_id = self.store.add_demo(demo.summary(), demo.to_wire())
+        self.d.viz.demo(demo_id, demo.to_wire())
         self.d.emit("demo_added", id=demo_id, label=demo.label, robot=demo.robot)
         return {"id": demo_id}
 
@@ -175,6 +176,7 @@ class Services:
         if report is not None:
             plan["check"] = report
         plan_id = self.store.add_plan(summary["id"], lambda pid: {**plan, "id": pid})
+        self.d.viz.plan(plan_id, plan)
         self.d.emit("planned", id=plan_id, model=summary["id"], ok=None if report is None else report["ok"])
         return {**plan, "id": plan_id}
 
