@@ -79,12 +79,14 @@ def rows() -> list[dict]:
     rng = np.random.default_rng(0)
     lo = np.array([r.by_name[n].lower for n in solver.joint_names])
     hi = np.array([r.by_name[n].upper for n in solver.joint_names])
-    Xr = lo + (hi - lo) * rng.uniform(0.05, 0.95, (200, len(lo)))
+    Xr = lo + (hi - lo) * rng.uniform(0.05, 0.95, (400, len(lo)))
+    # reachable = the pose of a configuration free of self-collision (IK rejects the others)
+    Xr = Xr[[solver._free(q) for q in r.to_q(solver.joint_names, Xr)]][:200]
     Pr, Rr = r.fk(r.to_q(solver.joint_names, Xr))
     import time
     t0 = time.perf_counter()
     _, ok, _, _ = solver.solve(Pr, matrix_to_quat_xyzw(Rr), None)
     cold = (time.perf_counter() - t0) / 200
-    out.append(row("ik_cold_200_random_panda", cold, "no anchor (per pose, restarts)", cold,
+    out.append(row("ik_cold_200_random_panda", cold, "no anchor (per pose, 30 restarts)", cold,
                    success_rate=float(ok.mean())))
     return out

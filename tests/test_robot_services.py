@@ -81,3 +81,21 @@ def test_plan_is_gated_and_a_plan_into_an_obstacle_carries_a_failing_report(clie
     rep = plan["check"]
     assert not rep["ok"] and any("crate" in (c["a"], c["b"]) for c in rep["collisions"])
     assert "check" not in client.call("plan", {"check": False})
+
+
+def test_persistent_obstacles_from_config(tmp_path):
+    from daemon.client import Client
+    from tests.conftest import start_daemon
+    wall = {"name": "wall", "shape": "box", "size": [0.1, 2.0, 2.0], "robot": "panda",
+            "pose": {"position": [0.35, 0.0, 0.5], "orientation": [0, 0, 0, 1]}}
+    d, ep = start_daemon(tmp_path, obstacles=[wall])
+    try:
+        with Client([ep]) as c:
+            rep = c.call("check", {"robot": "panda", "trajectory": {"joint_names": PANDA, "t": [0.0],
+                                                                    "positions": [DEFAULT.tolist()]}})
+            assert not rep["ok"] and any("wall" in (x["a"], x["b"]) for x in rep["collisions"])
+            rep = c.call("check", {"robot": "ur5", "trajectory": {"joint_names": ["shoulder_pan_joint"], "t": [0.0],
+                                                                  "positions": [[0.0]]}})
+            assert rep["ok"]  # the wall belongs to the panda's cell only
+    finally:
+        d.stop()

@@ -196,7 +196,8 @@ def test_ik_cold_start_with_restarts(robots):
     names = solver.joint_names
     lo = np.array([r.by_name[n].lower for n in names])
     hi = np.array([r.by_name[n].upper for n in names])
-    X = lo + (hi - lo) * rng.uniform(0.15, 0.85, (20, len(names)))
+    X = lo + (hi - lo) * rng.uniform(0.05, 0.95, (40, len(names)))
+    X = X[[solver._free(q) for q in r.to_q(names, X)]][:20]   # reachable without self-collision
     P, R = r.fk(r.to_q(names, X))
     _, ok, perr, _ = solver.solve(P, matrix_to_quat_xyzw(R))
-    assert ok.mean() >= 0.9, perr
+    assert ok.all(), perr
