@@ -27,6 +27,9 @@ closer than its margin):
    ``n = ceil(max δ / margin)`` sub-steps (adjacent samples ≤ margin of relative
    motion apart) and tested at ``margin``: again clearance ≥ margin/2 in between.
 
+Pairs that no joint of the trajectory moves relative to each other (δ = 0 on every
+segment) are tested once, at the first point, and left out of both levels.
+
 A passing report therefore guarantees clearance ≥ ``margin`` at every point and
 ≥ ``margin / 2`` everywhere along the interpolated motion. In free space the
 whole trajectory is certified by level 1 alone (one test per point).
@@ -97,6 +100,7 @@ class Setup:
     pair_group: np.ndarray  # group index of each collision pair
     names: list
     margins: np.ndarray | None = None  # security margins currently set in the pool
+    active: np.ndarray | None = None   # pairs currently active in the pool
 
 
 class Gate:
@@ -165,6 +169,19 @@ class Gate:
                 req.security_margin = mu
         s.margins = margins.copy()
 
+    def _set_active(self, s: Setup, active: np.ndarray) -> None:
+        """Activate exactly the pairs in ``active`` in every pool geometry data."""
+        prev = s.active if s.active is not None else np.ones_like(active)
+        changed = np.nonzero(prev != active)[0].tolist()
+        if not changed:
+            s.active = active.copy()
+            return
+        on = active.tolist()
+        for gd in s.pool.getGeometryDatas():
+            for k in changed:
+                (gd.activateCollisionPair if on[k] else gd.deactivateCollisionPair)(k)
+        s.active = active.copy()
+
     def _collide(self, s: Setup, Q: np.ndarray) -> np.ndarray:
         """Indices of the columns of Q (nq, M) in collision under the pool's margins."""
         if Q.shape[1] == 0:
@@ -185,13 +202,25 @@ class Gate:
         cols = [r.joints.index(j) for j in joints]
         d = r.difference(names, X[:-1], X[1:])                               # (T-1, k)
         bound = np.abs(d) @ s.groups[cols]                                    # (T-1, groups): relative motion
-        # level 1: every point, each pair inflated by half its largest motion over any segment
-        worst = bound.max(axis=0) if T > 1 else np.zeros(s.groups.shape[1])
-        self._set_margins(s, np.maximum(m, 0.5 * (m + worst))[s.pair_group])
+        worst = bound.max(axis=0) if T > 1 else np.ones(s.groups.shape[1])
         Q = np.ascontiguousarray(r.to_q(names, X).T)
+        # pairs the trajectory never moves relative to each other: one test, at the first point
+        static = worst[s.pair_group] == 0
+        n_static = 0
+        if static.any():
+            self._set_active(s, np.ones(len(static), dtype=bool))
+            self._set_margins(s, np.full(len(static), m))
+            hits0 = self._collide(s, Q[:, :1])
+            n_static = 1
+        else:
+            hits0 = np.zeros(0, dtype=np.intp)
+        self._set_active(s, ~static)
+        # level 1: every point, each pair inflated by half its largest motion over any segment
+        self._set_margins(s, np.maximum(m, 0.5 * (m + worst))[s.pair_group])
         coarse = self._collide(s, Q)
         self._set_margins(s, np.full(len(s.pair_group), m))
         hits_pt = coarse[self._collide(s, Q[:, coarse])] if coarse.size else coarse
+        hits_pt = np.union1d(hits_pt, hits0)
         # level 2: the segments next to a point that failed level 1 are sub-sampled at the margin
         segs = np.unique(np.concatenate([coarse - 1, coarse]))
         segs = segs[(segs >= 0) & (segs < T - 1)]
@@ -206,7 +235,7 @@ class Gate:
             for a, b in self.pairs_in_collision(q, s):
                 collisions.append({"index": index, "time": tt, "a": a, "b": b, "between": between})
         n_hits = len(found)
-        n_checked = int(Q.shape[1] + coarse.size + Qs.shape[1])
+        n_checked = int(Q.shape[1] + coarse.size + Qs.shape[1] + n_static)
         failures = [(c["time"], c["index"], "collision") for c in collisions]
         failures += [(v["time"], v["index"], v["kind"]) for v in violations]
         first = min(failures) if failures else None
