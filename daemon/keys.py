@@ -10,17 +10,6 @@ import re
 _NS = re.compile(r"^[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*$")
 _NAME = re.compile(r"^[A-Za-z0-9_\-.]+$")
 
-#: request/reply services of protocol v1, relative to the namespace
-SERVICES = (
-    "info",
-    "demos/add", "demos/list", "demos/get", "demos/delete",
-    "learn",
-    "models/list", "models/get", "models/delete", "models/activate", "models/update",
-    "plan", "check", "ik", "execute", "recognize",
-    "record/start", "record/stop", "record/cancel",
-)
-
-
 def valid_namespace(ns: str) -> bool:
     return bool(_NS.match(ns))
 
