@@ -1,6 +1,6 @@
 """The protocol-v1 services: one method per key, each ``request dict -> reply dict``.
 
-The table ``SERVICES`` names each service's request and reply schema; the server
+The table ``Services.TABLE`` (and ``PATTERNS`` for wildcard keys) names each service's request and reply schema; the server
 validates requests against the first before calling and (with ``check_replies``)
 replies against the second before sending.
 """
