@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import os
-import socket
 import tempfile
 import threading
 import time
 
-from benches.common import row
+from benches.common import loopback_endpoint, row
 from daemon import codec
 from daemon.client import Client
 from daemon.config import Config
@@ -18,9 +17,7 @@ ROBOTS = {"panda": "panda_joint1", "ur5": "shoulder_pan_joint", "tiago": "arm_1_
 
 
 def rows(seconds: float = float(os.environ.get("MOTIOND_BENCH_RECORD_S", "10")), rate: float = 1000.0) -> list[dict]:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    ep = loopback_endpoint()
     cfg = Config.load(None, listen=[ep], data_dir=tempfile.mkdtemp(prefix="motiond-bench-"))
     out = []
     with Daemon(cfg) as d, Client([ep], timeout=120) as c:

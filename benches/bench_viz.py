@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import socket
 import tempfile
 
 import numpy as np
 
-from benches.common import best_of, row
+from benches.common import loopback_endpoint, best_of, row
 from daemon.client import Client
 from daemon.config import Config
 from daemon.server import Daemon
@@ -17,9 +16,7 @@ DEFAULT = np.array([0, -0.785398, 0, -2.35619, 0, 1.5707, 0.785398])
 
 
 def plan_latency(mode: str) -> float:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    ep = loopback_endpoint()
     cfg = Config.load(None, listen=[ep], data_dir=tempfile.mkdtemp(prefix="motiond-bench-"), rerun={"mode": mode})
     with Daemon(cfg) as d, Client([ep]) as c:
         t = np.linspace(0, 2, 200)

@@ -24,3 +24,11 @@ def best_of(fn, repeat: int = 7, number: int | None = None, budget: float = 0.3)
 def row(name: str, motiond_s: float, anchor: str, anchor_s: float, **extra) -> dict:
     return {"name": name, "motiond_s": motiond_s, "anchor": anchor, "anchor_s": anchor_s,
             "ratio": anchor_s / motiond_s if motiond_s > 0 else float("inf"), **extra}
+
+
+def loopback_endpoint() -> str:
+    """A free loopback Zenoh endpoint."""
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"

@@ -28,9 +28,6 @@ class Keys:
     def service(self, name: str) -> str:
         return f"{self.ns}/{name}"
 
-    def describe(self, robot: str = "*") -> str:
-        return f"{self.ns}/robots/{robot}/describe"
-
     def joint_states(self, robot: str) -> str:
         return f"{self.ns}/robots/{robot}/joint_states"
 
@@ -48,9 +45,6 @@ class Keys:
 
     def execution(self, eid: str) -> str:
         return f"{self.ns}/executions/{eid}"
-
-    def cancel(self, eid: str = "*") -> str:
-        return f"{self.ns}/executions/{eid}/cancel"
 
     def chunk(self, key: str, index: int) -> str:
         """The ``index``-th chunk after the namespace of a concrete key."""

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import msgpack
 
+from .codec import decode_arrays, pack
 from .errors import NotFound
 
 _ALPHABET = "0123456789abcdefghjkmnpqrstvwxyz"  # Crockford base32, lower case
@@ -45,13 +46,10 @@ def new_id(prefix: str) -> str:
     return prefix + "-" + "".join(secrets.choice(_ALPHABET) for _ in range(8))
 
 
-def _pack(obj) -> bytes:
-    from .codec import pack
-    return pack(obj)
+_pack = pack
 
 
 def _unpack(b: bytes):
-    from .codec import decode_arrays
     return decode_arrays(msgpack.unpackb(b, raw=False))
 
 
@@ -118,13 +116,6 @@ class Store:
     def add_model(self, learner: str, robot: str | None, summary: dict, data: dict) -> str:
         return self._insert_new("m", "INSERT INTO models VALUES (?,?,?,?,?,?)",
                                 (learner, robot, _pack(summary), _pack(data)))
-
-    def replace_model(self, model_id: str, summary: dict, data: dict) -> None:
-        with self._lock:
-            cur = self._db.execute("UPDATE models SET summary = ?, data = ? WHERE id = ?",
-                                   (_pack(summary), _pack(data), model_id))
-            if cur.rowcount == 0:
-                raise NotFound(f"model {model_id!r} does not exist")
 
     def list_models(self) -> list[dict]:
         rows = self._exec("SELECT id, created, summary FROM models ORDER BY created, id")
