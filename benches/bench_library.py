@@ -1,0 +1,110 @@
+"""Motion library on the UCI character trajectories: recognition against d and observed fraction.
+
+5-fold cross-validation on the 1000 development characters (20 letters); the
+baseline is nearest neighbour on positions resampled to the same length and
+shifted to start at 0. Also: build time for all 1000 demos, update time per demo.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benches.common import row
+from daemon.learning import Demo
+from plugins.learners.motion_library import MotionLibraryLearner, add_forces, resample
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "uci_character_trajectories" / "characters_dev.npz"
+DT = 0.005
+FOLDS = 5
+
+
+def load_characters(path: Path = DATA) -> list[Demo]:
+    d = np.load(path)
+    starts = np.concatenate([[0], np.cumsum(d["lengths"])[:-1]])
+    out = []
+    for s, n, lab in zip(starts, d["lengths"], d["labels"]):
+        xy = np.cumsum(d["samples"][s:s + n, :2], axis=0)
+        out.append(Demo(t=np.arange(n) * DT, positions=xy, joint_names=["x", "y"], label=str(lab), id=f"uci-{s}"))
+    return out
+
+
+def head(demo: Demo, fraction: float) -> Demo:
+    """The first ``fraction`` of a demo (by time)."""
+    m = max(6, int(round((len(demo.t) - 1) * fraction)) + 1)
+    return Demo(t=demo.t[:m], positions=demo.positions[:m], joint_names=demo.joint_names, label=demo.label)
+
+
+def folds(n: int, k: int = FOLDS, seed: int = 0):
+    perm = np.random.default_rng(seed).permutation(n)
+    return np.array_split(perm, k)
+
+
+def nn_baseline(demos, parts, fraction=1.0, T=100) -> float:
+    """Nearest neighbour on positions (shifted to start at 0) over the observed rows of the grid."""
+    rows = int(round(fraction * (T - 1))) + 1
+    P = np.stack([(lambda Y: (Y - Y[0])[:rows].T.ravel())(resample(d.t, d.positions, 1.0, T)[0]) for d in demos])
+    Q = P if fraction >= 1 else np.stack([
+        (lambda Y: (Y - Y[0]).T.ravel())(resample(h.t, h.positions, fraction, rows)[0])
+        for h in (head(d, fraction) for d in demos)])
+    y = np.array([d.label for d in demos])
+    acc = []
+    for k, te in enumerate(parts):
+        tr = np.concatenate([p for j, p in enumerate(parts) if j != k])
+        dist = ((Q[te][:, None] - P[tr][None]) ** 2).sum(-1)
+        acc.append((y[tr][dist.argmin(1)] == y[te]).mean())
+    return float(np.mean(acc))
+
+
+def rows() -> list[dict]:
+    if not DATA.exists():
+        print(f"  library: skipped, {DATA} is absent", file=sys.stderr)
+        return []
+    demos = load_characters()
+    learner = MotionLibraryLearner()
+    t0 = time.perf_counter()
+    model, _ = learner.fit(demos, {})
+    build = time.perf_counter() - t0
+    # update cost per demo: fit on 999, add the last one
+    base, _ = learner.fit(demos[:-1], {})
+    t0 = time.perf_counter()
+    for _ in range(5):
+        learner.update(base, [demos[-1]])
+    per_update = (time.perf_counter() - t0) / 5
+    parts = folds(len(demos))
+    ds = (5, 10, 20, 30, 40)
+    fractions = (0.25, 0.5, 0.75, 1.0)
+    acc = {(d, f): [] for d in ds for f in fractions}
+    for k, te in enumerate(parts):
+        tr = np.concatenate([p for j, p in enumerate(parts) if j != k])
+        lib, _ = learner.fit([demos[i] for i in tr], {})
+        for f in fractions:
+            obs = [demos[i] if f >= 1 else head(demos[i], f) for i in te]
+            for d in ds:
+                hit = [lib.recognize(o, f, d)["label"] == demos[i].label for o, i in zip(obs, te)]
+                acc[(d, f)].append(np.mean(hit))
+    nn = {f: nn_baseline(demos, parts, f) for f in fractions}
+    say(f"  motion library, UCI characters ({len(demos)} demos, 20 letters, {FOLDS}-fold CV):")
+    say("    d \\ observed   " + "  ".join(f"{int(f * 100):>5d}%" for f in fractions))
+    for d in ds:
+        say(f"    d = {d:<10d} " + "  ".join(f"{100 * np.mean(acc[(d, f)]):5.1f}%" for f in fractions))
+    say("    baseline (NN)  " + "  ".join(f"{100 * nn[f]:5.1f}%" for f in fractions)
+        + "   nearest neighbour on resampled positions (keeps all demos)")
+    say(f"    build (1000 demos): {build * 1e3:.0f} ms (target < 1000); update: {per_update * 1e3:.1f} ms per demo")
+    d0 = model.d
+    return [row("library_build_1000_demos", build, "target 1 s", 1.0,
+                accuracy_full=float(np.mean(acc[(d0, 1.0)])), accuracy_half=float(np.mean(acc[(d0, 0.5)])),
+                nn_baseline_full=nn[1.0], d=d0),
+            row("library_update_one_demo", per_update, "rebuild from 1000 demos", build)]
+
+
+def say(text: str) -> None:
+    sys.stdout.flush()
+    print(text, file=sys.stderr)
+
+
+if __name__ == "__main__":
+    rows()

@@ -1,0 +1,547 @@
+"""The ``motion_library`` learner: eigenforces of many demonstrations (seed 000, chapter 3).
+
+Construction (eq. 3.7, 3.10). Every demo is resampled to ``samples`` = T points
+over normalised time u = t/τ ∈ [0, 1] (a quintic spline through the samples, so
+velocities and accelerations are the spline's own derivatives, not noisy
+differences), and its forcing term is computed with one shared gain K:
+
+    f(u) = ÿ(u) + D ẏ(u) − K (g − y(u)),  D = 2√K,  g = y(1)        (eq. 3.7, τ = 1)
+
+The n DoFs of a demo are stacked DoF-major into one vector of length T·n and
+normalised to unit norm. What is kept is not the demos but their statistics:
+the count N, the mean μ, the scatter ``C = Σ (f − μ)(f − μ)ᵀ`` (the covariance
+of eq. 3.10 up to the factor N), and per label the count, mean force, mean
+norm, mean goal offset and duration, plus the pooled within-label scatter used
+to recognise. The eigenvectors of C, by decreasing eigenvalue, are the
+eigenforces; any force is ``f = μ + V w`` (eq. 3.11, centred).
+
+Recursive update (eq. 3.14, 3.15): ``C ← C + N/(N+1) (f − μ)(f − μ)ᵀ`` and
+``μ ← (N μ + f)/(N + 1)`` for each new demo — O(T²) memory, no old demos. A
+batch of demos is merged with the pairwise form of the same update (Chan et
+al.), which equals applying eq. 3.14 once per demo.
+
+Architectures (§3.4.2, ``params.architecture``): ``joint`` (default) — one
+library over all DoFs, capturing their correlations; ``independent`` — one
+library per DoF; or ``groups`` — libraries over named groups of DoFs. Only the
+joint scatter is stored: a library over any group is the eigendecomposition of
+the group's diagonal block of C, so sub-libraries are recovered without a
+rebuild and equal a library built from those DoFs' (jointly normalised) forces.
+
+Recognition (eq. 3.12) uses the first d eigenforces of each library: the
+weights are ``w = Vᵀ(f − μ)``; each label is a Gaussian in the library space,
+mean ``μ + P(μ_label − μ)`` (P projects on the eigenforces) and the pooled
+within-label covariance there, plus an isotropic residual for the rest. The
+distance reported is the Mahalanobis distance under that Gaussian; the label is
+the nearest. From the first part of a movement (``fraction`` < 1, seed 000
+§3.4.1) only the library rows of the observed samples are used; the goal is
+then unknown, so the observed force is taken relative to its first row,
+``f(u) − f(0) = ÿ(u) + Dẏ(u) + K(y(u) − y0) − ÿ0 − Dẏ0`` (goal-free, exact),
+the library rows are transformed the same way, and the force's unknown norm is
+set from the energy the library expects in those rows.
+
+Completion: the conditional mean of the whole normalised force given the
+observed rows, under the recognised label's Gaussian. Its first row gives the
+goal through eq. 3.8, ``g = y0 + (ÿ0 + Dẏ0 − f0)/K``, and a new goal rescales
+the force per DoF by ``(g − y0)/(g_est − y0)`` (eq. 3.13).
+
+Generation from weights: ``f̂ = μ + V w`` per library; the goal offset the
+force implies (eq. 3.9, start at rest) is ``−f̂0/K``, and a requested goal
+rescales the force by eq. 3.13. A DoF whose implied offset is near zero (a
+closed shape such as an "o") cannot be rescaled by its own offset; it takes the
+scale of the whole offset vector instead, and where that too is near zero the
+library's mean demo norm is used.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+from scipy.interpolate import make_interp_spline
+from scipy.linalg import cho_factor, cho_solve, eigh
+
+from daemon import hookimpl
+from daemon.codec import as_array
+from daemon.errors import BadRequest
+from daemon.learning import Demo, Learner, Model, PlanRequest, PlanResult, check_params
+
+from .dmp import spring_response
+
+ARCHITECTURES = ("joint", "independent", "groups")
+
+PARAMS = {
+    "samples": (int, 100, lambda v: 8 <= v <= 1000, "T: every demo is resampled to this many points"),
+    "K": (float, 400.0, lambda v: v > 0, "shared spring gain in normalised time (D = 2√K)"),
+    "d": (int, 30, lambda v: v >= 1, "eigenforces per library used to recognise and generate"),
+    "architecture": (str, "joint", lambda v: v in ARCHITECTURES, f"one of {ARCHITECTURES}"),
+    "groups": (dict, None, lambda v: len(v) > 0, "architecture 'groups': {name: [DoF names]}"),
+}
+
+MIN_SAMPLES = 4
+REL_EPS = 1e-3  # an implied goal offset below this share of the largest is treated as zero
+
+
+# ---------------------------------------------------------------- forcing terms
+
+def resample(t: np.ndarray, y: np.ndarray, u_end: float, rows: int):
+    """y, ẏ, ÿ on ``rows`` points of normalised time [0, u_end] (the samples span [0, u_end]).
+
+    Quintic spline through the samples (cubic/linear when there are few); derivatives are
+    with respect to normalised time u.
+    """
+    m = len(t)
+    u = (t - t[0]) / (t[-1] - t[0]) * u_end
+    k = 5 if m >= 6 else (3 if m >= 4 else 1)
+    sp = make_interp_spline(u, y, k=k)
+    uu = np.linspace(0.0, u_end, rows)
+    return sp(uu), sp.derivative(1)(uu), sp.derivative(2)(uu) if k > 1 else np.zeros((rows, y.shape[1]))
+
+
+def forcing_term(t: np.ndarray, y: np.ndarray, T: int, K: float) -> tuple[np.ndarray, np.ndarray]:
+    """Forcing term of a whole demo (eq. 3.7 in normalised time), shape (T, n); and y on the grid."""
+    Y, Yd, Ydd = resample(t, y, 1.0, T)
+    return Ydd + 2.0 * math.sqrt(K) * Yd - K * (Y[-1] - Y), Y
+
+
+def flat(f: np.ndarray) -> np.ndarray:
+    """(T, n) -> DoF-major vector (T·n,)."""
+    return f.T.reshape(-1)
+
+
+def unflat(v: np.ndarray, n: int) -> np.ndarray:
+    return v.reshape(n, -1).T
+
+
+# ---------------------------------------------------------------- the statistics
+
+def merge(n_a, mean_a, scatter_a, n_b, mean_b, scatter_b):
+    """Pairwise update of count, mean and scatter (eq. 3.14/3.15 generalised to a batch)."""
+    n = n_a + n_b
+    if n_a == 0:
+        return n_b, mean_b.copy(), scatter_b.copy()
+    delta = mean_b - mean_a
+    mean = mean_a + delta * (n_b / n)
+    scatter = scatter_a + scatter_b + np.outer(delta, delta) * (n_a * n_b / n)
+    return n, mean, scatter
+
+
+def update_one(N, mean, scatter, f):
+    """Eq. 3.14 and 3.15 literally: one new normalised force f."""
+    d = f - mean
+    scatter = scatter + (N / (N + 1.0)) * np.outer(d, d)
+    mean = (N * mean + f) / (N + 1.0)
+    return N + 1, mean, scatter
+
+
+def batch_stats(F: np.ndarray):
+    mean = F.mean(axis=0)
+    R = F - mean
+    return len(F), mean, R.T @ R
+
+
+class MotionLibrary(Model):
+    learner = "motion_library"
+    version = 1
+
+    def __init__(self, *, joint_names, robot=None, T, K, d, architecture, groups, N, mean, scatter, within,
+                 labels, label_count, label_mean, label_norm, label_offset, label_duration, norm_mean,
+                 duration_mean, params):
+        self.joint_names = list(joint_names)
+        self.robot = robot
+        self.T, self.K, self.d = int(T), float(K), int(d)
+        self.architecture = architecture
+        self.groups = {k: list(v) for k, v in groups.items()}
+        self.N = int(N)
+        self.mean = np.asarray(mean, float)
+        self.scatter = np.asarray(scatter, float)
+        self.within = np.asarray(within, float)
+        self.labels = list(labels)
+        self.label_count = np.asarray(label_count, float).reshape(-1)
+        n = len(self.joint_names)
+        self.label_mean = np.asarray(label_mean, float).reshape(len(self.labels), self.T * n)
+        self.label_norm = np.asarray(label_norm, float).reshape(-1)
+        self.label_offset = np.asarray(label_offset, float).reshape(len(self.labels), n)
+        self.label_duration = np.asarray(label_duration, float).reshape(-1)
+        self.norm_mean = float(norm_mean)
+        self.duration_mean = float(duration_mean)
+        self.duration = self.duration_mean
+        self.params = params
+        self._eig: dict[tuple, tuple] = {}
+        self._sig: dict[int, tuple] = {}
+
+    @property
+    def space(self):
+        return "joint"
+
+    @property
+    def n(self):
+        return len(self.joint_names)
+
+    # ---- plain data ----
+    def to_data(self) -> dict:
+        return {"version": self.version, "joint_names": self.joint_names, "robot": self.robot, "T": self.T,
+                "K": self.K, "d": self.d, "architecture": self.architecture, "groups": self.groups, "N": self.N,
+                "mean": self.mean, "scatter": self.scatter, "within": self.within, "labels": self.labels,
+                "label_count": self.label_count, "label_mean": self.label_mean, "label_norm": self.label_norm,
+                "label_offset": self.label_offset, "label_duration": self.label_duration,
+                "norm_mean": self.norm_mean, "duration_mean": self.duration_mean, "params": self.params}
+
+    # ---- libraries ----
+    def rows(self, dofs: list[int], rows: np.ndarray | None = None) -> np.ndarray:
+        """Indices into the DoF-major vector of ``dofs`` (and only ``rows`` of each)."""
+        r = np.arange(self.T) if rows is None else rows
+        return np.concatenate([j * self.T + r for j in dofs])
+
+    def library(self, dofs: tuple[int, ...]):
+        """Eigenvalues (descending, per demo: C/N) and eigenforces (columns) over ``dofs``.
+
+        The block of the joint scatter for those DoFs: a sub-library without a rebuild.
+        """
+        key = tuple(dofs)
+        if key not in self._eig:
+            idx = self.rows(list(dofs))
+            lam, V = eigh(self.scatter[np.ix_(idx, idx)])
+            self._eig[key] = (np.maximum(lam[::-1], 0.0) / max(self.N, 1), V[:, ::-1].copy())
+        return self._eig[key]
+
+    def group_dofs(self) -> list[tuple[str, tuple[int, ...]]]:
+        if self.architecture == "joint":
+            return [("all", tuple(range(self.n)))]
+        if self.architecture == "independent":
+            return [(name, (j,)) for j, name in enumerate(self.joint_names)]
+        return [(g, tuple(self.joint_names.index(x) for x in names)) for g, names in self.groups.items()]
+
+    def basis(self, d: int | None = None) -> np.ndarray:
+        """Block-diagonal matrix (T·n, Σ d_g) of the first d eigenforces of each library."""
+        d = self.d if d is None else d
+        blocks = []
+        for _, dofs in self.group_dofs():
+            _, V = self.library(dofs)
+            k = min(d, V.shape[1])
+            B = np.zeros((self.T * self.n, k))
+            B[self.rows(list(dofs))] = V[:, :k]
+            blocks.append(B)
+        return np.hstack(blocks)
+
+    def weights_of(self, fhat: np.ndarray, d: int | None = None) -> np.ndarray:
+        """Eq. 3.12 with orthonormal eigenforces: w = Vᵀ (f − μ)."""
+        return self.basis(d).T @ (fhat - self.mean)
+
+    def force_of(self, w: np.ndarray, d: int | None = None) -> np.ndarray:
+        """Eq. 3.11: f = μ + V w (normalised force, DoF-major)."""
+        B = self.basis(d)
+        w = as_array(w, "weights", ndim=1, cols=B.shape[1])
+        return self.mean + B @ w
+
+    def label_model(self, d: int):
+        """Label means projected on the libraries and the shared covariance there (+ isotropic rest)."""
+        if d not in self._sig:
+            B = self.basis(d)
+            P = B @ B.T
+            dof_n = max(self.N - len(self.labels), 1)
+            Sw = self.within / dof_n
+            inner = B.T @ Sw @ B
+            rest = max(float(np.trace(Sw) - np.trace(inner)), 0.0) / max(B.shape[0] - B.shape[1], 1)
+            rest = max(rest, 1e-12 * max(float(np.trace(Sw)), 1e-300))
+            Sig = B @ inner @ B.T + rest * (np.eye(B.shape[0]) - P)
+            means = self.mean + (self.label_mean - self.mean) @ P
+            self._sig[d] = (Sig, means)
+        return self._sig[d]
+
+    # ---- recognition ----
+    def observe(self, demo: Demo, fraction: float):
+        """The observed force rows: (b, selection operator rows, y0, ẏ0, ÿ0, duration of the whole)."""
+        if demo.positions.shape[1] != self.n:
+            raise BadRequest(f"demo: {demo.positions.shape[1]} columns, the library has {self.n} DoFs "
+                             f"{self.joint_names}")
+        if demo.joint_names and demo.joint_names != self.joint_names:
+            raise BadRequest(f"demo.joint_names: {demo.joint_names} differ from the library's {self.joint_names}")
+        if len(demo.t) < MIN_SAMPLES:
+            raise BadRequest(f"demo: needs at least {MIN_SAMPLES} samples, got {len(demo.t)}")
+        rows = int(round(fraction * (self.T - 1))) + 1
+        if rows < 3:
+            raise BadRequest(f"fraction: {fraction} covers fewer than 3 of the library's {self.T} samples")
+        Y, Yd, Ydd = resample(demo.t, demo.positions, fraction, rows)
+        Dg = 2.0 * math.sqrt(self.K)
+        idx = self.rows(list(range(self.n)), np.arange(rows))
+        b = Ydd + Dg * Yd + self.K * Y
+        tau = demo.duration / fraction
+        if fraction >= 1.0:
+            f = b - self.K * Y[-1]
+            return flat(f), None, Y[0], Yd[0] / tau, Ydd[0] / tau ** 2, tau, np.linalg.norm(f)
+        # goal unknown: relative to the first row (exact, goal-free); operator M maps a full force to it
+        rel = flat(b - b[0])
+        keep = np.nonzero(np.tile(np.arange(rows) != 0, self.n))[0]
+        M = np.zeros((len(idx), self.T * self.n))
+        M[np.arange(len(idx)), idx] = 1.0
+        for j in range(self.n):
+            M[j * rows:(j + 1) * rows, j * self.T] -= 1.0
+        return rel[keep], M[keep], Y[0], Yd[0] / tau, Ydd[0] / tau ** 2, tau, None
+
+    def recognize(self, demo: Demo, fraction: float = 1.0, d: int | None = None) -> dict:
+        """Label scores, the weights and the completed normalised force of a (partial) demo."""
+        d = self.d if d is None else d
+        b, M, y0, v0, a0, tau, norm = self.observe(demo, fraction)
+        Sig, means = self.label_model(d)
+        if M is None:
+            c = 1.0 / max(norm, 1e-300)
+            obs, S, Mmeans = c * b, Sig, means
+        else:
+            # the expected energy of the library in these rows sets the unknown norm
+            second = self.scatter / max(self.N, 1) + np.outer(self.mean, self.mean)
+            share = math.sqrt(max(float(np.trace(M @ second @ M.T)), 1e-300))
+            c = share / max(float(np.linalg.norm(b)), 1e-300)
+            obs, S, Mmeans = c * b, M @ Sig @ M.T, means @ M.T
+        cf = cho_factor(S + 1e-12 * np.trace(S) / len(S) * np.eye(len(S)), lower=True)
+        scores = []
+        if self.labels:
+            Z = obs[None, :] - Mmeans                                     # (L, m)
+            dist = np.sqrt(np.maximum(np.einsum("lm,ml->l", Z, cho_solve(cf, Z.T)), 0.0))
+            order = np.argsort(dist)
+            scores = [{"label": self.labels[i], "distance": float(dist[i])} for i in order]
+            best = int(order[0])
+            prior = means[best]
+        else:
+            prior = self.mean
+        if M is None:
+            fhat = obs
+        else:
+            gain = (Sig @ M.T) if M is not None else Sig
+            fhat = prior + gain @ cho_solve(cf, obs - M @ prior)
+        return {"label": scores[0]["label"] if scores else None, "scores": scores,
+                "weights": self.weights_of(fhat, d), "force": fhat, "scale": c,
+                "y0": y0, "v0": v0, "a0": a0, "tau": tau}
+
+    # ---- generation ----
+    def rescale(self, fhat: np.ndarray, y0: np.ndarray, implied: np.ndarray, goal: np.ndarray | None,
+                fallback_norm: float) -> tuple[np.ndarray, np.ndarray]:
+        """Un-normalise a force (T, n): eq. 3.13 per DoF towards ``goal``. Returns (force, goal)."""
+        if goal is None:
+            f = fhat * fallback_norm
+            return f, y0 + implied * fallback_norm
+        want = goal - y0
+        big = np.abs(implied) > REL_EPS * max(float(np.abs(implied).max()), 1e-300)
+        whole = float(np.linalg.norm(implied))
+        uniform = (float(np.linalg.norm(want)) / whole if whole > 1e-12 * max(1.0, float(np.abs(fhat).max()))
+                   else fallback_norm)
+        scale = np.where(big, want / np.where(big, implied, 1.0), uniform)
+        return fhat * scale, goal
+
+    def integrate(self, f: np.ndarray, y0, goal, v0, tau: float, dt: float, t_end: float):
+        """Integrate τ²ÿ = K(g − y) − τDẏ + f(t/τ) from rest state (y0, v0) to t_end."""
+        n_steps = max(1, int(round(t_end / dt)))
+        tt = np.arange(n_steps + 1) * dt
+        uu = np.linspace(0.0, 1.0, self.T)
+        u = np.stack([np.interp(tt / tau, uu, f[:, j], right=0.0) for j in range(self.n)], axis=1) / tau ** 2
+        e, v, a = spring_response(y0 - goal, v0, u, math.sqrt(self.K) / tau, dt, tt)
+        return tt, e + goal, v, a
+
+    def plan(self, req: PlanRequest) -> PlanResult:
+        raw = req.raw
+        n = self.n
+        label = raw.get("label")
+        observed = raw.get("observed")
+        extra: dict = {}
+        if observed is not None and raw.get("weights") is not None:
+            raise BadRequest("weights: give either observed samples (completion) or weights, not both")
+        if observed is not None:
+            if not isinstance(observed, dict):
+                raise BadRequest("observed: expected {t: [T], positions: [T, n]}")
+            fraction = float(raw.get("fraction", 0.5))
+            demo = observed_demo(observed, self.joint_names)
+            rec = self.recognize(demo, fraction)
+            fhat, c = unflat(rec["force"], n), rec["scale"]
+            f_est = fhat / c
+            y0, v0n, a0n, tau = rec["y0"], rec["v0"], rec["a0"], rec["tau"]
+            g_est = y0 + (a0n * tau ** 2 + 2 * math.sqrt(self.K) * v0n * tau - f_est[0]) / self.K   # eq. 3.8
+            goal = req.vector("goal", n, g_est) if req.goal is not None else None
+            if goal is None:
+                f, goal = f_est, g_est
+            else:
+                f, goal = self.rescale(f_est, y0, g_est - y0, goal, 1.0)
+            v0 = v0n
+            extra["recognized"] = {"label": rec["label"], "scores": rec["scores"][:5], "weights": rec["weights"]}
+            duration = float(req.duration) if req.duration is not None else tau
+            if req.start is not None:
+                y0 = req.vector("start", n, y0)
+        else:
+            if raw.get("weights") is not None:
+                fhat = unflat(self.force_of(raw["weights"]), n)
+                norm = self.norm_mean
+                duration_default = self.duration_mean
+            elif label is not None:
+                if label not in self.labels:
+                    raise BadRequest(f"label: {label!r} is not in the library; labels: {self.labels}")
+                i = self.labels.index(label)
+                fhat = unflat(self.label_mean[i], n)
+                norm, duration_default = self.label_norm[i], self.label_duration[i]
+                if req.goal is None:   # the label's mean goal offset from wherever it starts
+                    req.goal = (req.vector("start", n, np.zeros(n)) + self.label_offset[i]).tolist()
+            else:
+                fhat, norm, duration_default = unflat(self.mean, n), self.norm_mean, self.duration_mean
+            y0 = req.vector("start", n, np.zeros(n))
+            v0 = req.vector("start_velocity", n, np.zeros(n))
+            implied = -fhat[0] / self.K                                                     # eq. 3.9
+            goal_in = req.vector("goal", n, np.zeros(n)) if req.goal is not None else None
+            f, goal = self.rescale(fhat, y0, implied, goal_in, norm)
+            duration = float(req.duration) if req.duration is not None else duration_default
+        if req.start_velocity is not None:
+            v0 = req.vector("start_velocity", n, v0)
+        t_end = duration
+        if req.goal_tolerance is not None:
+            t_end = float(req.max_duration) if req.max_duration is not None else 2.0 * duration + 1.0
+        if (t_end / req.dt + 1) * n > 2_000_000:
+            raise BadRequest("dt: the plan would exceed the plan cap; use a larger dt")
+        t, y, v, a = self.integrate(f, y0, goal, v0, duration, req.dt, t_end)
+        stop = "duration"
+        if req.goal_tolerance is not None:
+            err = np.abs(y - goal).max(axis=1)
+            n_dur = int(round(duration / req.dt))
+            within = np.nonzero(err[n_dur:] <= req.goal_tolerance)[0]
+            end = n_dur + int(within[0]) if within.size else len(t) - 1
+            stop = ("duration" if within.size and within[0] == 0 else "goal_reached") if within.size else "max_duration"
+            t, y, v, a = t[:end + 1], y[:end + 1], v[:end + 1], a[:end + 1]
+        goal_error = float(np.abs(y[-1] - goal).max())
+        tol = req.goal_tolerance if req.goal_tolerance is not None else 1e-2 * max(1.0, float(np.abs(goal - y0).max()))
+        extra["goal"] = goal
+        return PlanResult(t=t, positions=y, velocities=v, accelerations=a, reached_goal=goal_error <= tol,
+                          stop_reason=stop, goal_error=goal_error, extra=extra)
+
+    # ---- reports ----
+    def spectrum(self) -> list[dict]:
+        out = []
+        for name, dofs in self.group_dofs():
+            lam, _ = self.library(dofs)
+            total = float(lam.sum()) or 1.0
+            k = min(self.d, len(lam))
+            out.append({"group": name, "dofs": [self.joint_names[j] for j in dofs],
+                        "eigenvalues": lam[:k].tolist(), "explained": float(lam[:k].sum() / total)})
+        return out
+
+
+def observed_demo(observed: dict, joint_names: list[str]) -> Demo:
+    t = as_array(observed.get("t"), "observed.t", ndim=1)
+    if len(t) < MIN_SAMPLES:
+        raise BadRequest(f"observed.t: needs at least {MIN_SAMPLES} samples, got {len(t)}")
+    if (np.diff(t) <= 0).any():
+        raise BadRequest("observed.t: time must be strictly increasing")
+    y = as_array(observed.get("positions"), "observed.positions", ndim=2, rows=len(t), cols=len(joint_names))
+    return Demo(t=t, positions=y, joint_names=list(joint_names))
+
+
+class MotionLibraryLearner(Learner):
+    name = "motion_library"
+    space = "joint"
+    min_demos = 1
+    max_demos = None
+
+    def forces(self, demos: list[Demo], joint_names: list[str], T: int, K: float):
+        """Normalised forces (N, T·n), norms, goal offsets (N, n) and durations; validates each demo."""
+        F = np.empty((len(demos), T * len(joint_names)))
+        norms = np.empty(len(demos))
+        offsets = np.empty((len(demos), len(joint_names)))
+        for i, demo in enumerate(demos):
+            if demo.space != "joint":
+                raise BadRequest(f"demos[{i}]: demo {demo.id} is in {demo.space!r} space; the motion library "
+                                 "learns joint-space (or abstract DoF) demos")
+            if demo.joint_names != joint_names:
+                raise BadRequest(f"demos[{i}]: demo {demo.id} has joint_names {demo.joint_names}, "
+                                 f"the library has {joint_names}")
+            if len(demo.t) < MIN_SAMPLES:
+                raise BadRequest(f"demos[{i}]: demo {demo.id} has {len(demo.t)} samples; at least {MIN_SAMPLES}")
+            f, Y = forcing_term(demo.t, demo.positions, T, K)
+            v = flat(f)
+            norms[i] = np.linalg.norm(v)
+            if norms[i] < 1e-12:
+                raise BadRequest(f"demos[{i}]: demo {demo.id} does not move (its forcing term is zero)")
+            F[i] = v / norms[i]
+            offsets[i] = Y[-1] - Y[0]
+        return F, norms, offsets, np.array([d.duration for d in demos])
+
+    def fit(self, demos, params):
+        p = check_params(params, PARAMS, self.name)
+        joint_names = list(demos[0].joint_names)
+        n = len(joint_names)
+        if p["architecture"] == "groups":
+            if not p["groups"]:
+                raise BadRequest("params.groups: required with architecture 'groups', e.g. {\"arm\": [\"j1\", \"j2\"]}")
+            for g, names in p["groups"].items():
+                if not isinstance(names, list) or not names or any(x not in joint_names for x in names):
+                    raise BadRequest(f"params.groups.{g}: expected a list of DoF names out of {joint_names}")
+        elif p["groups"] is not None:
+            raise BadRequest("params.groups: only used with architecture 'groups'")
+        t0 = time.perf_counter()
+        F, norms, offsets, durations = self.forces(demos, joint_names, p["samples"], p["K"])
+        T = p["samples"]
+        empty = dict(N=0, mean=np.zeros(T * n), scatter=np.zeros((T * n, T * n)), within=np.zeros((T * n, T * n)),
+                     labels=[], label_count=np.zeros(0), label_mean=np.zeros((0, T * n)), label_norm=np.zeros(0),
+                     label_offset=np.zeros((0, n)), label_duration=np.zeros(0), norm_mean=0.0, duration_mean=0.0)
+        model = MotionLibrary(joint_names=joint_names, robot=demos[0].robot, T=T, K=p["K"], d=p["d"],
+                              architecture=p["architecture"], groups=p["groups"] or {}, params=p, **empty)
+        add_forces(model, F, norms, offsets, durations, [d.label for d in demos])
+        return model, self.report(model, F, time.perf_counter() - t0)
+
+    def update(self, model: MotionLibrary, demos: list[Demo]) -> dict:
+        """Add demos to a library in place (eq. 3.14/3.15); returns the fit report."""
+        t0 = time.perf_counter()
+        F, norms, offsets, durations = self.forces(demos, model.joint_names, model.T, model.K)
+        add_forces(model, F, norms, offsets, durations, [d.label for d in demos])
+        return self.report(model, F, time.perf_counter() - t0)
+
+    def report(self, model: MotionLibrary, F: np.ndarray, seconds: float) -> dict:
+        """Size, spectrum, and the relative reconstruction error of the new demos against d."""
+        errs = {}
+        for d in sorted({1, 2, 5, 10, model.d, 20, 50} & set(range(1, model.T * model.n + 1))):
+            B = model.basis(d)
+            R = F - model.mean
+            E = R - (R @ B) @ B.T
+            errs[str(d)] = float(np.sqrt((E ** 2).sum(axis=1)).mean())
+        return {"demos": model.N, "labels": model.labels, "samples": model.T, "d": model.d,
+                "architecture": model.architecture, "libraries": model.spectrum(), "reconstruction": errs,
+                "seconds": seconds}
+
+    def load(self, data):
+        data = dict(data)
+        if data.pop("version", 1) != MotionLibrary.version:
+            raise BadRequest("model: unsupported motion_library model version")
+        return MotionLibrary(**data)
+
+
+def add_forces(model: MotionLibrary, F, norms, offsets, durations, labels) -> None:
+    """Merge normalised forces into the model's statistics (all of them, per label, within-label)."""
+    N0 = model.N
+    model.N, model.mean, model.scatter = merge(model.N, model.mean, model.scatter, *batch_stats(F))
+    total = N0 + len(F)
+    model.norm_mean = (model.norm_mean * N0 + norms.sum()) / total
+    model.duration_mean = (model.duration_mean * N0 + durations.sum()) / total
+    model.duration = model.duration_mean
+    for lab in sorted({x for x in labels if x is not None}):
+        sel = np.array([x == lab for x in labels])
+        if lab not in model.labels:
+            model.labels.append(lab)
+            n = model.n
+            model.label_count = np.append(model.label_count, 0.0)
+            model.label_mean = np.vstack([model.label_mean, np.zeros((1, model.T * n))])
+            model.label_norm = np.append(model.label_norm, 0.0)
+            model.label_offset = np.vstack([model.label_offset, np.zeros((1, n))])
+            model.label_duration = np.append(model.label_duration, 0.0)
+        i = model.labels.index(lab)
+        na, nb = model.label_count[i], float(sel.sum())
+        # within-label scatter: merge this label's batch into its part (the other labels are unchanged)
+        nb_, mb, Sb = batch_stats(F[sel])
+        delta = mb - model.label_mean[i]
+        model.within += Sb + (np.outer(delta, delta) * (na * nb / (na + nb)) if na else 0.0)
+        model.label_mean[i] += delta * (nb / (na + nb))
+        w = lambda old, new: (old * na + new.sum(axis=0)) / (na + nb)   # noqa: E731
+        model.label_norm[i] = w(model.label_norm[i], norms[sel])
+        model.label_offset[i] = w(model.label_offset[i], offsets[sel])
+        model.label_duration[i] = w(model.label_duration[i], durations[sel])
+        model.label_count[i] = na + nb
+    model._eig.clear()
+    model._sig.clear()
+
+
+@hookimpl
+def register_learners(register):
+    register(MotionLibraryLearner, name="motion_library")
