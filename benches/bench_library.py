@@ -23,11 +23,12 @@ FOLDS = 5
 
 
 def load_characters(path: Path = DATA) -> list[Demo]:
-    d = np.load(path)
-    starts = np.concatenate([[0], np.cumsum(d["lengths"])[:-1]])
+    with np.load(path) as d:        # each d[key] decompresses again: read every array once
+        samples, lengths, labels = d["samples"], d["lengths"], d["labels"]
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
     out = []
-    for s, n, lab in zip(starts, d["lengths"], d["labels"]):
-        xy = np.cumsum(d["samples"][s:s + n, :2], axis=0)
+    for s, n, lab in zip(starts, lengths, labels):
+        xy = np.cumsum(samples[s:s + n, :2], axis=0)
         out.append(Demo(t=np.arange(n) * DT, positions=xy, joint_names=["x", "y"], label=str(lab), id=f"uci-{s}"))
     return out
 

@@ -34,6 +34,8 @@ class Services:
         "models/get": ("IdRequest", "ModelGet", "models_get"),
         "models/delete": ("IdRequest", "IdReply", "models_delete"),
         "models/activate": ("IdRequest", "ModelReply", "models_activate"),
+        "models/update": ("ModelUpdate", "ModelReply", "models_update"),
+        "recognize": ("RecognizeRequest", "RecognizeReply", "recognize"),
         "plan": ("PlanRequest", "Plan", "plan"),
         "check": ("CheckRequest", "CheckReport", "check"),
         "ik": ("IkRequest", "IkReply", "ik"),
@@ -163,6 +165,38 @@ class Services:
         self.store.set_setting(ACTIVE, msg["id"])
         self.d.emit("model_activated", id=msg["id"])
         return {"model": self._summary(summary)}
+
+    def models_update(self, msg):
+        summary, data = self.store.get_model(msg["id"])
+        learner = self.learner(summary["learner"])
+        if not hasattr(learner, "update"):
+            raise BadRequest(f"id: model {msg['id']} ({summary['learner']}) cannot be updated recursively; "
+                             "learn a new model from the demos (motion_library models can be updated)")
+        demos = [self.demo(i) for i in msg["demos"]]
+        model = learner.load(data)          # a fresh copy: plans running on the cached one are not disturbed
+        fit = learner.update(model, demos)
+        summary = {k: v for k, v in summary.items() if k not in ("id", "created")}
+        summary.update(demos=list(summary.get("demos", [])) + list(msg["demos"]), fit=fit,
+                       duration=float(model.duration))
+        self.store.update_model(msg["id"], summary, model.to_data())
+        with self._lock:
+            self._models[msg["id"]] = model
+        self.d.emit("model_updated", id=msg["id"], demos=len(msg["demos"]))
+        full, _ = self.store.get_model(msg["id"])
+        return {"model": self._summary(full)}
+
+    def recognize(self, msg):
+        model, summary = self.model(msg.get("model"))
+        if not hasattr(model, "recognize"):
+            raise BadRequest(f"model: {summary['id']} is a {summary['learner']} model; recognition needs a "
+                             "motion_library model")
+        demo = msg["demo"]
+        demo = self.demo(demo) if isinstance(demo, str) else Demo.from_wire(demo)
+        fraction = float(msg.get("fraction", 1.0))
+        d = msg.get("d")
+        result = model.recognize(demo, fraction, d)
+        return {"model": summary["id"], "label": result["label"], "scores": result["scores"],
+                "weights": result["weights"], "fraction": fraction}
 
     def plan(self, msg):
         model, summary = self.model(msg.get("model"))

@@ -117,6 +117,11 @@ class Store:
         return self._insert_new("m", "INSERT INTO models VALUES (?,?,?,?,?,?)",
                                 (learner, robot, _pack(summary), _pack(data)))
 
+    def update_model(self, model_id: str, summary: dict, data: dict) -> None:
+        """Replace a model's summary and data in one transaction (recursive updates)."""
+        self.get_model(model_id)
+        self._exec("UPDATE models SET summary = ?, data = ? WHERE id = ?", (_pack(summary), _pack(data), model_id))
+
     def list_models(self) -> list[dict]:
         rows = self._exec("SELECT id, created, summary FROM models ORDER BY created, id")
         return [{"id": r[0], "created": r[1], **_unpack(r[2])} for r in rows]

@@ -79,7 +79,7 @@ PARAMS = {
 }
 
 MIN_SAMPLES = 4
-REL_EPS = 1e-3  # an implied goal offset below this share of the largest is treated as zero
+SCALE_SHARE = 0.2  # a DoF is rescaled by its own goal offset (eq. 3.13) only when that offset is this share of its extent
 
 
 # ---------------------------------------------------------------- forcing terms
@@ -270,14 +270,12 @@ class MotionLibrary(Model):
         if fraction >= 1.0:
             f = b - self.K * Y[-1]
             return flat(f), None, Y[0], Yd[0] / tau, Ydd[0] / tau ** 2, tau, np.linalg.norm(f)
-        # goal unknown: relative to the first row (exact, goal-free); operator M maps a full force to it
+        # goal unknown: relative to the first row (exact, goal-free). The operator M taking a whole force to
+        # these rows is "row s minus row f" (f: the first row of the same DoF); kept as the two index lists.
         rel = flat(b - b[0])
-        keep = np.nonzero(np.tile(np.arange(rows) != 0, self.n))[0]
-        M = np.zeros((len(idx), self.T * self.n))
-        M[np.arange(len(idx)), idx] = 1.0
-        for j in range(self.n):
-            M[j * rows:(j + 1) * rows, j * self.T] -= 1.0
-        return rel[keep], M[keep], Y[0], Yd[0] / tau, Ydd[0] / tau ** 2, tau, None
+        keep = np.tile(np.arange(rows) != 0, self.n)
+        first = np.repeat(np.arange(self.n) * self.T, rows)
+        return rel[keep], (idx[keep], first[keep]), Y[0], Yd[0] / tau, Ydd[0] / tau ** 2, tau, None
 
     def recognize(self, demo: Demo, fraction: float = 1.0, d: int | None = None) -> dict:
         """Label scores, the weights and the completed normalised force of a (partial) demo."""
@@ -288,11 +286,16 @@ class MotionLibrary(Model):
             c = 1.0 / max(norm, 1e-300)
             obs, S, Mmeans = c * b, Sig, means
         else:
+            sel, first = M
+            ix = np.ix_
             # the expected energy of the library in these rows sets the unknown norm
             second = self.scatter / max(self.N, 1) + np.outer(self.mean, self.mean)
-            share = math.sqrt(max(float(np.trace(M @ second @ M.T)), 1e-300))
+            share = math.sqrt(max(float(np.sum(second[sel, sel] - 2 * second[sel, first] + second[first, first])),
+                                  1e-300))
             c = share / max(float(np.linalg.norm(b)), 1e-300)
-            obs, S, Mmeans = c * b, M @ Sig @ M.T, means @ M.T
+            obs = c * b
+            S = Sig[ix(sel, sel)] - Sig[ix(sel, first)] - Sig[ix(first, sel)] + Sig[ix(first, first)]
+            Mmeans = means[:, sel] - means[:, first]
         cf = cho_factor(S + 1e-12 * np.trace(S) / len(S) * np.eye(len(S)), lower=True)
         scores = []
         if self.labels:
@@ -300,15 +303,14 @@ class MotionLibrary(Model):
             dist = np.sqrt(np.maximum(np.einsum("lm,ml->l", Z, cho_solve(cf, Z.T)), 0.0))
             order = np.argsort(dist)
             scores = [{"label": self.labels[i], "distance": float(dist[i])} for i in order]
-            best = int(order[0])
-            prior = means[best]
+            prior = means[int(order[0])]
         else:
             prior = self.mean
         if M is None:
             fhat = obs
         else:
-            gain = (Sig @ M.T) if M is not None else Sig
-            fhat = prior + gain @ cho_solve(cf, obs - M @ prior)
+            # the most plausible whole force: the conditional mean given the observed rows
+            fhat = prior + (Sig[:, sel] - Sig[:, first]) @ cho_solve(cf, obs - (prior[sel] - prior[first]))
         return {"label": scores[0]["label"] if scores else None, "scores": scores,
                 "weights": self.weights_of(fhat, d), "force": fhat, "scale": c,
                 "y0": y0, "v0": v0, "a0": a0, "tau": tau}
@@ -316,14 +318,20 @@ class MotionLibrary(Model):
     # ---- generation ----
     def rescale(self, fhat: np.ndarray, y0: np.ndarray, implied: np.ndarray, goal: np.ndarray | None,
                 fallback_norm: float) -> tuple[np.ndarray, np.ndarray]:
-        """Un-normalise a force (T, n): eq. 3.13 per DoF towards ``goal``. Returns (force, goal)."""
+        """Un-normalise a force (T, n): eq. 3.13 per DoF towards ``goal``. Returns (force, goal).
+
+        ``implied`` is the goal offset the force ``fhat`` produces. A DoF whose implied offset is
+        small against the extent of its own motion (a closed shape) is not rescaled by it — that
+        is the (g − y0) collapse — but by the whole offset vector, or by ``fallback_norm``.
+        """
         if goal is None:
-            f = fhat * fallback_norm
-            return f, y0 + implied * fallback_norm
+            return fhat * fallback_norm, y0 + implied * fallback_norm
         want = goal - y0
-        big = np.abs(implied) > REL_EPS * max(float(np.abs(implied).max()), 1e-300)
+        _, y, _, _ = self.integrate(fhat, np.zeros(self.n), implied, np.zeros(self.n), 1.0, 1.0 / self.T, 1.0)
+        extent = np.ptp(y, axis=0)
+        big = np.abs(implied) > SCALE_SHARE * np.maximum(extent, 1e-300)
         whole = float(np.linalg.norm(implied))
-        uniform = (float(np.linalg.norm(want)) / whole if whole > 1e-12 * max(1.0, float(np.abs(fhat).max()))
+        uniform = (float(np.linalg.norm(want)) / whole if whole > SCALE_SHARE * float(np.linalg.norm(extent))
                    else fallback_norm)
         scale = np.where(big, want / np.where(big, implied, 1.0), uniform)
         return fhat * scale, goal
@@ -376,8 +384,11 @@ class MotionLibrary(Model):
                 i = self.labels.index(label)
                 fhat = unflat(self.label_mean[i], n)
                 norm, duration_default = self.label_norm[i], self.label_duration[i]
-                if req.goal is None:   # the label's mean goal offset from wherever it starts
-                    req.goal = (req.vector("start", n, np.zeros(n)) + self.label_offset[i]).tolist()
+                if req.goal is None:   # the label's mean size and goal offset, from wherever it starts
+                    y0 = req.vector("start", n, np.zeros(n))
+                    v0 = req.vector("start_velocity", n, np.zeros(n))
+                    return self.finish(req, fhat * norm, y0, y0 + self.label_offset[i], v0,
+                                       float(req.duration) if req.duration is not None else duration_default, extra)
             else:
                 fhat, norm, duration_default = unflat(self.mean, n), self.norm_mean, self.duration_mean
             y0 = req.vector("start", n, np.zeros(n))
@@ -388,6 +399,10 @@ class MotionLibrary(Model):
             duration = float(req.duration) if req.duration is not None else duration_default
         if req.start_velocity is not None:
             v0 = req.vector("start_velocity", n, v0)
+        return self.finish(req, f, y0, goal, v0, duration, extra)
+
+    def finish(self, req: PlanRequest, f, y0, goal, v0, duration: float, extra: dict) -> PlanResult:
+        n = self.n
         t_end = duration
         if req.goal_tolerance is not None:
             t_end = float(req.max_duration) if req.max_duration is not None else 2.0 * duration + 1.0

@@ -1,0 +1,189 @@
+"""The motion library (seed 000 ch. 3): construction, recursive update, sub-libraries, recognition, completion."""
+
+import numpy as np
+import pytest
+
+from daemon.client import RemoteError
+from daemon.codec import as_array
+from daemon.learning import Demo, PlanRequest
+from plugins.learners.motion_library import (MotionLibraryLearner, batch_stats, flat, forcing_term, merge,
+                                             update_one)
+from tests.conftest import need_shared, wave_demo
+
+SHAPES = ("line", "o", "s")
+
+
+def shape(kind: str, rng, T=None):
+    """A noisy 2-D pen stroke of one of three kinds, random size, speed and sample count."""
+    T = T or int(rng.integers(80, 150))
+    u = np.linspace(0, 1, T)
+    s = 0.5 - 0.5 * np.cos(np.pi * u)                      # smooth start and stop
+    size = rng.uniform(0.5, 2.0)
+    if kind == "line":
+        xy = np.stack([s, 0.3 * np.sin(np.pi * s)], axis=1)
+    elif kind == "o":                                     # start ≈ goal
+        xy = np.stack([np.sin(2 * np.pi * s), 1 - np.cos(2 * np.pi * s)], axis=1) * 0.5
+    else:
+        xy = np.stack([np.sin(2 * np.pi * s) * 0.4, s], axis=1)
+    xy = xy * size + rng.normal(0, 0.002, xy.shape).cumsum(axis=0) * 0.1 + rng.normal(0, 1, 2)
+    duration = rng.uniform(0.6, 1.2)
+    return Demo(t=np.linspace(0, duration, T), positions=xy, joint_names=["x", "y"], label=kind)
+
+
+def demos_of(n_each, seed=0):
+    rng = np.random.default_rng(seed)
+    return [shape(k, rng) for _ in range(n_each) for k in SHAPES]
+
+
+def wire(demo: Demo) -> dict:
+    return {"t": demo.t, "joint_names": demo.joint_names, "positions": demo.positions, "label": demo.label}
+
+
+def test_recursive_update_equals_batch():
+    demos = demos_of(10)
+    learner = MotionLibraryLearner()
+    full, _ = learner.fit(demos, {"samples": 50})
+    part, _ = learner.fit(demos[:12], {"samples": 50})
+    learner.update(part, demos[12:20])
+    learner.update(part, demos[20:])
+    for name in ("mean", "scatter", "within", "label_mean", "label_norm", "label_offset"):
+        np.testing.assert_allclose(getattr(part, name), getattr(full, name), atol=1e-11, err_msg=name)
+    assert part.N == full.N == 30 and part.labels == full.labels
+    # eq. 3.14/3.15 applied one demo at a time gives the same as the pairwise merge
+    F, _, _, _ = learner.forces(demos, ["x", "y"], 50, 400.0)
+    N, mu, C = 0, np.zeros(F.shape[1]), np.zeros((F.shape[1],) * 2)
+    for f in F:
+        N, mu, C = update_one(N, mu, C, f) if N else (1, f.copy(), np.zeros_like(C))
+    np.testing.assert_allclose(C, full.scatter, atol=1e-11)
+    np.testing.assert_allclose(mu, full.mean, atol=1e-13)
+    n, m, S = merge(*batch_stats(F[:7]), *batch_stats(F[7:]))
+    np.testing.assert_allclose(S, full.scatter, atol=1e-11)
+
+
+def test_eigenforces_orthonormal_ordered_and_reconstruction_falls():
+    learner = MotionLibraryLearner()
+    model, fit = learner.fit(demos_of(20), {"samples": 40, "d": 10})
+    lam, V = model.library((0, 1))
+    np.testing.assert_allclose(V.T @ V, np.eye(V.shape[1]), atol=1e-10)
+    assert (np.diff(lam) <= 1e-15).all() and lam[0] > 0
+    errs = [fit["reconstruction"][k] for k in sorted(fit["reconstruction"], key=int)]
+    assert all(b < a for a, b in zip(errs, errs[1:])), errs
+    assert fit["libraries"][0]["explained"] > 0.9
+    # a force is its weights: f = μ + V w (eq. 3.11) with all eigenforces
+    F, _, _, _ = learner.forces(demos_of(1, seed=5), ["x", "y"], 40, 400.0)
+    w = model.weights_of(F[0], d=80)
+    np.testing.assert_allclose(model.force_of(w, d=80), F[0], atol=1e-10)
+
+
+def test_sub_library_from_the_joint_one_equals_a_direct_build():
+    demos = demos_of(8)
+    learner = MotionLibraryLearner()
+    joint, _ = learner.fit(demos, {"samples": 30})
+    F, _, _, _ = learner.forces(demos, ["x", "y"], 30, 400.0)
+    _, _, Cy = batch_stats(F[:, 30:])                        # y's block, built directly
+    lam_direct = np.sort(np.linalg.eigvalsh(Cy))[::-1] / len(F)
+    lam, V = joint.library((1,))
+    np.testing.assert_allclose(lam, np.maximum(lam_direct, 0), atol=1e-12)
+    indep, _ = learner.fit(demos, {"samples": 30, "d": 5, "architecture": "independent"})
+    groups, _ = learner.fit(demos, {"samples": 30, "d": 5, "architecture": "groups", "groups": {"pen": ["y"]}})
+    assert indep.basis().shape == (60, 10) and groups.basis().shape == (60, 5)
+    np.testing.assert_allclose(np.abs(groups.basis()[30:, :5]), np.abs(V[:, :5]), atol=1e-10)
+
+
+def test_forcing_term_reproduces_the_demo_through_the_spring():
+    """Integrating the stored (un-normalised) force from the demo's start state gives the demo back."""
+    rng = np.random.default_rng(3)
+    demo = shape("s", rng, T=120)
+    learner = MotionLibraryLearner()
+    model, _ = learner.fit([demo], {"samples": 200})
+    f, Y = forcing_term(demo.t, demo.positions, 200, 400.0)
+    t, y, _, _ = model.integrate(f, Y[0], Y[-1], np.zeros(2), demo.duration, demo.duration / 400, demo.duration)
+    ref = np.stack([np.interp(t, demo.t, demo.positions[:, j]) for j in range(2)], axis=1)
+    assert np.abs(y - ref).max() < 0.01 * np.ptp(demo.positions)
+
+
+def test_recognition_completion_generation_in_process():
+    learner = MotionLibraryLearner()
+    model, _ = learner.fit(demos_of(15), {"d": 8})
+    test = demos_of(5, seed=99)
+    assert np.mean([model.recognize(d)["label"] == d.label for d in test]) >= 0.95
+    half = [Demo(t=d.t[:len(d.t) // 2], positions=d.positions[:len(d.t) // 2], joint_names=d.joint_names)
+            for d in test]
+    assert np.mean([model.recognize(h, 0.5)["label"] == d.label for h, d in zip(half, test)]) >= 0.8
+    # completion: the whole movement from its first half, to the demo's own goal
+    d = test[2]
+    m = len(d.t) // 2
+    plan = model.plan(PlanRequest.from_wire({"observed": {"t": d.t[:m], "positions": d.positions[:m]},
+                                             "fraction": (d.t[m - 1] - d.t[0]) / d.duration,
+                                             "goal": d.positions[-1].tolist(), "dt": 0.005}))
+    ref = np.stack([np.interp(plan.t, d.t, d.positions[:, j]) for j in range(2)], axis=1)
+    assert np.abs(plan.positions[-1] - d.positions[-1]).max() < 0.02
+    assert np.sqrt(((plan.positions - ref) ** 2).mean()) < 0.1 * np.ptp(d.positions)
+    # generation: a label's mean from a new start, and a plan from weights
+    gen = model.plan(PlanRequest.from_wire({"label": "o", "start": [1.0, 1.0]}))
+    assert np.abs(gen.positions[0] - 1.0).max() < 1e-12 and np.ptp(gen.positions[:, 1]) > 0.3
+    w = np.zeros(model.basis().shape[1])
+    mean_plan = model.plan(PlanRequest.from_wire({"weights": w.tolist(), "goal": [1.0, 0.0]}))
+    assert mean_plan.reached_goal
+
+
+def test_params_and_demos_are_checked():
+    learner = MotionLibraryLearner()
+    with pytest.raises(Exception, match="params.architecture"):
+        learner.fit(demos_of(2), {"architecture": "tree"})
+    with pytest.raises(Exception, match="params.groups"):
+        learner.fit(demos_of(2), {"architecture": "groups", "groups": {"pen": ["z"]}})
+    other = demos_of(1)
+    other[1].joint_names = ["a", "b"]
+    with pytest.raises(Exception, match=r"demos\[1\].*joint_names"):
+        learner.fit(other, {})
+
+
+def test_over_zenoh_learn_update_recognize_complete(client):
+    ids = [client.call("demos/add", wire(d))["id"] for d in demos_of(8)]
+    learned = client.call("learn", {"learner": "motion_library", "demos": ids[:12], "params": {"d": 6}})
+    mid = learned["model"]["id"]
+    assert learned["fit"]["demos"] == 12 and sorted(learned["fit"]["labels"]) == sorted(SHAPES)
+    updated = client.call("models/update", {"id": mid, "demos": ids[12:]})["model"]
+    assert updated["fit"]["demos"] == 24 and updated["demos"] == ids
+    probe = demos_of(1, seed=42)
+    by_id = client.call("recognize", {"model": mid, "demo": client.call("demos/add", wire(probe[1]))["id"]})
+    assert by_id["label"] == "o" and [s["label"] for s in by_id["scores"]][0] == "o"
+    assert as_array(by_id["weights"], "w").shape == (6,)
+    m = len(probe[2].t) // 2
+    inline = {"t": probe[2].t[:m], "joint_names": ["x", "y"], "positions": probe[2].positions[:m]}
+    half = client.call("recognize", {"model": mid, "demo": inline, "fraction": 0.5})
+    assert half["label"] == "s" and half["fraction"] == 0.5
+    plan = client.call("plan", {"model": mid, "observed": {"t": inline["t"], "positions": inline["positions"]},
+                                "fraction": 0.5})
+    assert plan["recognized"]["label"] == "s" and as_array(plan["positions"], "p").shape[1] == 2
+    gen = client.call("plan", {"model": mid, "weights": [0.0] * 6, "start": [0, 0], "goal": [1, 1]})
+    assert gen["reached_goal"]
+    # errors name the field and the daemon keeps serving
+    dmp = client.call("learn", {"learner": "dmp", "demos": [client.call("demos/add", wave_demo())["id"]]})
+    for service, req, words in [
+            ("recognize", {"model": dmp["model"]["id"], "demo": ids[0]}, "motion_library"),
+            ("models/update", {"id": dmp["model"]["id"], "demos": ids[:1]}, "cannot be updated"),
+            ("plan", {"model": mid, "weights": [0.0] * 5}, "weights"),
+            ("recognize", {"model": mid, "demo": ids[0], "fraction": 0.01}, "fraction")]:
+        with pytest.raises(RemoteError) as e:
+            client.call(service, req)
+        assert e.value.code == "bad_request" and words in str(e.value), (service, e.value)
+    assert client.call("info", {})["protocol"] == 1
+
+
+def test_uci_characters_recognised():
+    """Real handwriting: a library of 400 characters recognises 200 others (whole and first half)."""
+    need_shared("uci_character_trajectories/characters_dev.npz")
+    from benches.bench_library import head, load_characters
+    demos = load_characters()
+    model, _ = MotionLibraryLearner().fit(demos[:400], {})
+    test = demos[400:600]
+    full = np.mean([model.recognize(d)["label"] == d.label for d in test])
+    half = np.mean([model.recognize(head(d, 0.5), 0.5)["label"] == d.label for d in test])
+    assert full >= 0.9 and half >= 0.7, (full, half)
+
+
+def test_flat_is_dof_major():
+    f = np.arange(6.0).reshape(3, 2)
+    assert flat(f).tolist() == [0, 2, 4, 1, 3, 5]
