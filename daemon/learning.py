@@ -128,6 +128,7 @@ class PlanRequest:
     goal_tolerance: float | None = None
     max_duration: float | None = None
     t0: float = 0.0
+    origin: object = None
     obstacles: list = field(default_factory=list)
     raw: dict = field(default_factory=dict)
 
@@ -136,7 +137,7 @@ class PlanRequest:
         return cls(start=msg.get("start"), goal=msg.get("goal"), start_velocity=msg.get("start_velocity"),
                    duration=msg.get("duration"), dt=float(msg.get("dt", 0.02)),
                    goal_tolerance=msg.get("goal_tolerance"), max_duration=msg.get("max_duration"),
-                   t0=float(msg.get("t0", 0.0)), obstacles=list(msg.get("obstacles") or []), raw=msg)
+                   t0=float(msg.get("t0", 0.0)), origin=msg.get("origin"), obstacles=list(msg.get("obstacles") or []), raw=msg)
 
     def vector(self, name: str, n: int, default: np.ndarray) -> np.ndarray:
         """``start``/``goal``/``start_velocity`` as a length-``n`` vector, or ``default``."""

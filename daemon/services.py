@@ -206,13 +206,40 @@ class Services:
                 "t": result.t, "positions": result.positions, "velocities": result.velocities,
                 "accelerations": result.accelerations, "reached_goal": result.reached_goal,
                 "stop_reason": result.stop_reason, "goal_error": result.goal_error, **result.extra}
+        unreachable = self._pose_plan(model, plan, result, msg) if "poses" in result.extra else []
         report = self.d.gate(plan, msg) if msg.get("check", True) else None
+        if report is not None and unreachable:
+            report["unreachable"] = unreachable
+            report["ok"] = False
         if report is not None:
             plan["check"] = report
         plan_id = self.store.add_plan(summary["id"], lambda pid: {**plan, "id": pid})
         self.d.viz.plan(plan_id, plan)
         self.d.emit("planned", id=plan_id, model=summary["id"], ok=None if report is None else report["ok"])
         return {**plan, "id": plan_id}
+
+    def _pose_plan(self, model, plan: dict, result, msg) -> list[int]:
+        """A pose-space plan: joint path through warm-started IK when the model has a robot.
+
+        Without a robot the top-level trajectory is the end-effector position (x, y, z).
+        Returns the indices of poses IK could not reach.
+        """
+        poses = result.extra["poses"]
+        robot = msg.get("robot") or model.robot
+        if robot is None:
+            plan["joint_names"] = ["x", "y", "z"]
+            return []
+        solver = self.d.robots.ik(robot, poses["frame"])
+        seed = None
+        if msg.get("seed") is not None:
+            seed_x = as_array(msg["seed"], "seed", ndim=1, cols=len(solver.joint_names))
+            seed = solver.robot.to_q(solver.joint_names, seed_x[None, :])[0]
+        X, ok, _, _ = solver.solve(poses["positions"], poses["orientations"], seed)
+        t = result.t
+        V = np.gradient(X, t, axis=0) if len(t) > 2 else np.zeros_like(X)
+        plan.update(robot=robot, joint_names=list(solver.joint_names), positions=X, velocities=V,
+                    accelerations=np.gradient(V, t, axis=0) if len(t) > 2 else np.zeros_like(X))
+        return np.nonzero(~ok)[0].tolist()
 
     def describe(self, msg, key):
         return self.d.robots.get(self.d.keys.chunk(key, 1)).describe()

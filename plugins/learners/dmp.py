@@ -49,6 +49,7 @@ from daemon.errors import BadRequest
 from daemon.learning import MAX_PLAN_POINTS, Learner, Model, PlanRequest, PlanResult, check_params
 
 FORMULATIONS = ("pastor2009", "ijspeert2013", "ijspeert2013_noscale")
+REGRESSIONS = ("ridge", "trajectory", "lwr")
 
 PARAMS = {
     "n_bases": (int, None, lambda v: 2 <= v <= 2000, "number of basis functions per joint; default 20 per second of demo"),
@@ -56,7 +57,8 @@ PARAMS = {
     "formulation": (str, "pastor2009", lambda v: v in FORMULATIONS, f"one of {FORMULATIONS}"),
     "K": (float, 156.25, lambda v: v > 0, "spring stiffness in scaled time (Ijspeert: α_z β_z = 25·25/4)"),
     "alpha_s": (float, math.log(100.0), lambda v: v > 0, "phase decay: s(τ) = exp(−alpha_s)"),
-    "regression": (str, "ridge", lambda v: v in ("lwr", "ridge"), "'ridge' (least squares) or 'lwr' (locally weighted)"),
+    "regression": (str, "ridge", lambda v: v in REGRESSIONS,
+                   "'ridge' (forcing term least squares), 'trajectory' (position least squares) or 'lwr'"),
     "ridge": (float, 1e-6, lambda v: v >= 0, "ridge regularisation, relative to the mean feature energy"),
     "width": (float, 1.0, lambda v: v > 0, "basis width factor: 1 = neighbours cross at half height"),
     "scale_eps": (float, 1e-3, lambda v: v >= 0, "ijspeert2013: demo amplitude below which a joint is not scaled"),
@@ -187,7 +189,7 @@ class DmpModel(Model):
         return features(s, self.centres, self.widths) @ self.weights
 
     def drive(self, s: np.ndarray, y0: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        """G(s) of the formulation for a movement from y0 to goal, shape (len(s), n)."""
+        """G(s) of the formulation for a movement from y0 (its origin) to goal, shape (len(s), n)."""
         f = self.forcing(s)
         if self.formulation == "pastor2009":
             return self.K * (f - (goal - y0) * s[:, None])
@@ -197,8 +199,12 @@ class DmpModel(Model):
             return f * scale
         return f
 
-    def rollout(self, y0, goal, tau, dt, t_end, v0=None, t0=0.0):
-        """Integrate from time ``t0`` to ``t_end`` (s) in steps ``dt``; returns t, y, ẏ, ÿ."""
+    def rollout(self, y0, goal, tau, dt, t_end, v0=None, t0=0.0, origin=None):
+        """Integrate from state (y0, v0) at time ``t0`` to ``t_end`` (s) in steps ``dt``; returns t, y, ẏ, ÿ.
+
+        ``origin`` is where the movement started (default y0): replanning at t0 > 0 from the current
+        state keeps the drive of the original movement, so the remainder is the same path.
+        """
         n_steps = int(round((t_end - t0) / dt))
         if n_steps < 1:
             raise BadRequest(f"duration: {t_end - t0:.6g} s is shorter than one step dt = {dt:.6g} s")
@@ -209,7 +215,7 @@ class DmpModel(Model):
         t = t0 + tt
         s = np.exp(-self.alpha_s * t / tau)
         omega = math.sqrt(self.K) / tau
-        u = self.drive(s, y0, goal) / (tau * tau)
+        u = self.drive(s, y0 if origin is None else origin, goal) / (tau * tau)
         v0 = np.zeros_like(y0) if v0 is None else v0
         e, v, a = spring_response(y0 - goal, v0, u, omega, dt, tt)
         return t, e + goal, v, a
@@ -219,6 +225,7 @@ class DmpModel(Model):
         y0 = req.vector("start", n, self.y0)
         goal = req.vector("goal", n, self.goal)
         v0 = req.vector("start_velocity", n, np.zeros(n))
+        origin = req.vector("origin", n, self.y0 if req.t0 > 0 else y0)
         duration = float(req.duration) if req.duration is not None else self.tau
         tol = req.goal_tolerance
         if req.t0 >= duration:
@@ -229,7 +236,7 @@ class DmpModel(Model):
             if max_duration < duration:
                 raise BadRequest(f"max_duration: {max_duration} s is shorter than duration {duration} s")
             t_end = max_duration
-        t, y, v, a = self.rollout(y0, goal, duration, req.dt, t_end, v0=v0, t0=req.t0)
+        t, y, v, a = self.rollout(y0, goal, duration, req.dt, t_end, v0=v0, t0=req.t0, origin=origin)
         err = np.abs(y - goal).max(axis=1)
         n_dur = int(round((duration - req.t0) / req.dt))
         stop = "duration"
@@ -291,6 +298,8 @@ def fit_weights(t: np.ndarray, y: np.ndarray, p: dict):
     s = np.exp(-alpha_s * t / tau)
     spring = tau * tau * ydd - K * (goal - y) + 2.0 * math.sqrt(K) * tau * yd   # what the forcing must supply
     target = spring / K + (goal - y0) * s[:, None] if p["formulation"] == "pastor2009" else spring
+    if p["regression"] == "trajectory":
+        return fit_trajectory(t, y, yd[0], p, c, h), c, h
     if p["regression"] == "lwr":
         # per basis i: w_i = Σ ψ_i s f / Σ ψ_i s² (Schaal & Atkeson; seed 002 eq. 8–9)
         psi = np.exp(-h * (s[:, None] - c) ** 2)
@@ -301,6 +310,36 @@ def fit_weights(t: np.ndarray, y: np.ndarray, p: dict):
         A[np.diag_indices_from(A)] += p["ridge"] * np.trace(A) / n_bases
         w = np.linalg.solve(A, X.T @ target)
     return w, c, h
+
+
+def fit_trajectory(t: np.ndarray, y: np.ndarray, v0: np.ndarray, p: dict, c: np.ndarray, h: np.ndarray):
+    """Weights that minimise the *position* error of the reproduction (not the forcing-term error).
+
+    The rollout is affine in the weights (a linear spring driven by X w), so the reproduction
+    from the demo's own start state is ``y = y_free + R w`` with R the spring's response to
+    each basis: one ``lfilter`` over the B basis channels, then one B×B solve shared by all
+    joints. No second derivatives of the demo are taken, so noise and gaps in the recording
+    are not amplified into the forcing term.
+    """
+    tau = float(t[-1])
+    T = len(t)
+    K, alpha_s = p["K"], p["alpha_s"]
+    dt = tau / (T - 1)
+    tt = np.arange(T) * dt
+    s = np.exp(-alpha_s * tt / tau)
+    omega = math.sqrt(K) / tau
+    gain = K if p["formulation"] == "pastor2009" else 1.0
+    y0, goal = y[0], y[-1]
+    X = features(s, c, h)
+    R, _, _ = spring_response(np.zeros(X.shape[1]), np.zeros(X.shape[1]), X * (gain / tau ** 2), omega, dt, tt)
+    u_free = (-K * (goal - y0) * s[:, None] if p["formulation"] == "pastor2009" else np.zeros_like(y)) / tau ** 2
+    free, _, _ = spring_response(y0 - goal, v0, u_free, omega, dt, tt)
+    uniform = np.abs(np.diff(t) - dt).max() < 1e-9 * max(tau, 1.0)
+    ref = y if uniform else np.stack([np.interp(tt, t, y[:, j]) for j in range(y.shape[1])], axis=1)
+    target = ref - goal - free
+    A = R.T @ R
+    A[np.diag_indices_from(A)] += p["ridge"] * np.trace(A) / len(c)
+    return np.linalg.solve(A, R.T @ target)
 
 
 def fit_report(model: DmpModel, demo) -> dict:
