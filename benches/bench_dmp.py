@@ -53,4 +53,45 @@ def rows() -> list[dict]:
             best_anchor, best_name, best_err = tm, step, err
     out.append(row("dmp_rollout_1000_steps", ours_roll, f"movement_primitives open_loop {best_name}", best_anchor,
                    motiond_rmse=ours_err, anchor_rmse=best_err))
+    return out + cartesian_rows()
+
+
+def cartesian_rows() -> list[dict]:
+    """Cartesian DMP (3 positions + quaternion), 1000 samples, 50 bases per dimension, vs CartesianDMP."""
+    from movement_primitives.dmp import CartesianDMP
+
+    from plugins.learners import quaternion as quat
+    from plugins.learners.cartesian_dmp import CHANNELS, CartesianDmpLearner, orientation_path
+
+    T = 1000
+    t = np.linspace(0, 1, T)
+    P = np.stack([0.3 * t, 0.2 * np.sin(np.pi * t), 0.1 * t ** 2], axis=1)
+    Q = quat.exp(np.stack([0.6 * np.sin(np.pi * t), 0.4 * (1 - np.cos(np.pi * t)), 0.8 * t], axis=1))
+    demo = Demo(t=t, positions=P, space="pose", frame="tool", orientations=Q)
+    learner = CartesianDmpLearner()
+    model, fit = learner.fit([demo], {"n_bases": 50})
+
+    def ours_fit():
+        _, E = orientation_path(demo)
+        return fit_weights(t, np.hstack([P, E]), model.params)
+
+    Y = np.hstack([P, Q[:, [3, 0, 1, 2]]])                        # movement_primitives is [w, x, y, z]
+
+    def mp_fit():
+        dmp = CartesianDMP(execution_time=1.0, dt=0.001, n_weights_per_dim=50, int_dt=0.001)
+        dmp.imitate(t, Y)
+        return dmp
+    mp = mp_fit()
+    out = [row("cartesian_dmp_fit_1000x50", best_of(ours_fit), "movement_primitives CartesianDMP.imitate",
+               best_of(mp_fit, repeat=3), channels=len(CHANNELS))]
+    req = PlanRequest(dt=0.001)
+    plan = model.plan(req)
+    _, Ymp = mp.open_loop()
+    n = min(len(Ymp), T)
+    ours_err = float(np.degrees(quat.angle_between(plan.extra["poses"]["orientations"][:n], Q[:n])).max())
+    mp_err = float(np.degrees(quat.angle_between(Ymp[:n, [4, 5, 6, 3]], Q[:n])).max())
+    out.append(row("cartesian_dmp_rollout_1000_steps", best_of(lambda: model.plan(req)),
+                   "movement_primitives CartesianDMP.open_loop", best_of(lambda: mp.open_loop(), repeat=3),
+                   motiond_max_deg=ours_err, anchor_max_deg=mp_err,
+                   motiond_rmse_m=fit["position_rmse"]))
     return out

@@ -38,9 +38,11 @@ twice the duration is the same path, twice as slow.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
+from scipy import sparse
 from scipy.linalg import expm
 from scipy.signal import lfilter
 
@@ -77,8 +79,8 @@ def basis_centres(n_bases: int, alpha_s: float, width: float) -> tuple[np.ndarra
 BAND = 4  # bases either side of the nearest one that are evaluated (the rest are < 1e-20 of it)
 
 
-def features(s: np.ndarray, c: np.ndarray, h: np.ndarray) -> np.ndarray:
-    """Normalised basis activations times the phase, shape (len(s), n_bases).
+def banded(s: np.ndarray, c: np.ndarray, h: np.ndarray):
+    """The nonzero part of the features: column indices (len(s), W) and values s·ψ/Σψ (len(s), W).
 
     Only the 2·BAND+1 bases nearest each sample are evaluated (centres are evenly
     spaced in time, so the nearest index follows from the phase directly); the
@@ -87,20 +89,35 @@ def features(s: np.ndarray, c: np.ndarray, h: np.ndarray) -> np.ndarray:
     B = len(c)
     width = 2 * BAND + 1
     if B <= width:
-        psi = np.exp(-h * (s[:, None] - c) ** 2)
-        total = psi.sum(axis=1, keepdims=True)
-        return psi * (s[:, None] / np.maximum(total, 1e-300))
-    alpha = -math.log(c[-1])
-    nearest = np.rint(-np.log(np.maximum(s, 1e-300)) * ((B - 1) / alpha)).astype(np.intp)
-    start = np.clip(nearest - BAND, 0, B - width)
-    idx = start[:, None] + np.arange(width)
-    psi = np.exp(-h[idx] * (s[:, None] - c[idx]) ** 2)
+        idx = np.broadcast_to(np.arange(B), (len(s), B))
+    else:
+        alpha = -math.log(c[-1])
+        nearest = np.rint(-np.log(np.maximum(s, 1e-300)) * ((B - 1) / alpha)).astype(np.intp)
+        start = np.clip(nearest - BAND, 0, B - width)
+        idx = start[:, None] + np.arange(width)
+    d = s[:, None] - np.take(c, idx)
+    psi = np.exp(-np.take(h, idx) * (d * d))
     psi *= (s / np.maximum(psi.sum(axis=1), 1e-300))[:, None]
-    X = np.zeros((len(s), B))
-    np.put_along_axis(X, idx, psi, axis=1)
+    return idx, psi
+
+
+def design(s: np.ndarray, c: np.ndarray, h: np.ndarray):
+    """The features as a sparse CSR matrix (len(s), n_bases): 2·BAND+1 nonzeros per row."""
+    idx, psi = banded(s, c, h)
+    T, W = idx.shape
+    return sparse.csr_matrix((psi.ravel(), np.ascontiguousarray(idx).ravel(), np.arange(0, T * W + 1, W)),
+                             shape=(T, len(c)))
+
+
+def features(s: np.ndarray, c: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """Normalised basis activations times the phase, shape (len(s), n_bases)."""
+    idx, psi = banded(s, c, h)
+    X = np.zeros((len(s), len(c)))
+    np.put_along_axis(X, np.ascontiguousarray(idx), psi, axis=1)
     return X
 
 
+@functools.lru_cache(maxsize=256)
 def spring_discretisation(omega: float, h: float):
     """Exact first-order-hold discretisation of ``ë + 2ω ė + ω² e = u`` with step ``h``.
 
@@ -128,30 +145,31 @@ def spring_response(e0: np.ndarray, v0: np.ndarray, u: np.ndarray, omega: float,
     uT = u.T                                                          # (n, N): filter along the last axis
     c0 = P[0] * uT[:, :-1] + Q[0] * uT[:, 1:]                         # x_{k+1} = Φ x_k + c_k
     c1 = P[1] * uT[:, :-1] + Q[1] * uT[:, 1:]
+    c0[:, 0] += phi[0, 0] * e0 + phi[0, 1] * v0                       # the initial state enters as Φ x_0
+    c1[:, 0] += phi[1, 0] * e0 + phi[1, 1] * v0
     # x = z⁻¹ adj(I − Φ z⁻¹) c / det(I − Φ z⁻¹): the numerators first, then one all-pole filter for both
-    num = np.empty((2 * n, c0.shape[1]))
+    N = u.shape[0]
+    num = np.empty((2 * n, N - 1))
     num[:n] = c0
     num[:n, 1:] += phi[0, 1] * c1[:, :-1] - phi[1, 1] * c0[:, :-1]
     num[n:] = c1
     num[n:, 1:] += phi[1, 0] * c0[:, :-1] - phi[0, 0] * c1[:, :-1]
     a = [1.0, -(phi[0, 0] + phi[1, 1]), phi[0, 0] * phi[1, 1] - phi[0, 1] * phi[1, 0]]
     x = lfilter([1.0], a, num, axis=-1)
-    e = np.zeros_like(u)
-    v = np.zeros_like(u)
-    e[1:] = x[:n].T
-    v[1:] = x[n:].T
-    decay = np.exp(-omega * tt)[:, None]
-    b = v0 + omega * e0
-    e += (e0 + b * tt[:, None]) * decay
-    v += (v0 - omega * b * tt[:, None]) * decay
+    ev = np.empty((N, 2 * n))
+    ev[0, :n], ev[0, n:] = e0, v0
+    ev[1:] = x.T
+    e, v = ev[:, :n], ev[:, n:]
     acc = u - 2.0 * omega * v - omega * omega * e
     return e, v, acc
 
 
 def derivatives(t: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Velocity and acceleration by second-order finite differences (non-uniform t allowed)."""
-    yd = np.gradient(y, t, axis=0, edge_order=2)
-    ydd = np.gradient(yd, t, axis=0, edge_order=2)
+    step = (t[-1] - t[0]) / (len(t) - 1)
+    spacing = step if np.abs(np.diff(t) - step).max() <= 1e-9 * max(abs(step), 1e-300) else t   # uniform: faster
+    yd = np.gradient(y, spacing, axis=0, edge_order=2)
+    ydd = np.gradient(yd, spacing, axis=0, edge_order=2)
     return yd, ydd
 
 
@@ -186,7 +204,7 @@ class DmpModel(Model):
     # ---- the primitive ----
     def forcing(self, s: np.ndarray) -> np.ndarray:
         """The learned forcing term f(s), shape (len(s), n)."""
-        return features(s, self.centres, self.widths) @ self.weights
+        return design(s, self.centres, self.widths) @ self.weights
 
     def drive(self, s: np.ndarray, y0: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """G(s) of the formulation for a movement from y0 (its origin) to goal, shape (len(s), n)."""
