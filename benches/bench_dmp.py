@@ -53,7 +53,7 @@ def rows() -> list[dict]:
             best_anchor, best_name, best_err = tm, step, err
     out.append(row("dmp_rollout_1000_steps", ours_roll, f"movement_primitives open_loop {best_name}", best_anchor,
                    motiond_rmse=ours_err, anchor_rmse=best_err))
-    return out + cartesian_rows()
+    return out + cartesian_rows() + promp_rows()
 
 
 def cartesian_rows() -> list[dict]:
@@ -94,4 +94,41 @@ def cartesian_rows() -> list[dict]:
                    "movement_primitives CartesianDMP.open_loop", best_of(lambda: mp.open_loop(), repeat=3),
                    motiond_max_deg=ours_err, anchor_max_deg=mp_err,
                    motiond_rmse_m=fit["position_rmse"]))
+    return out
+
+
+def promp_rows() -> list[dict]:
+    """ProMP, 7 DoF, 20 demos × 200 samples, 20 bases: fit and one via-point plan vs movement_primitives ProMP."""
+    from movement_primitives.promp import ProMP
+
+    from plugins.learners.promp import ProMpLearner
+
+    rng = np.random.default_rng(0)
+    t = np.linspace(0, 1, 200)
+    demos = []
+    for _ in range(20):
+        _, y = demo_arrays(T=200)
+        y = y * rng.normal(1, 0.1, 7) + rng.normal(0, 0.02, 7)
+        demos.append(Demo(t=t, positions=y, joint_names=[f"j{i}" for i in range(7)]))
+    learner = ProMpLearner()
+    params = {"n_bases": 20}
+    model, _ = learner.fit(demos, params)
+    Ts, Ys = np.tile(t, (20, 1)), np.stack([d.positions for d in demos])
+
+    def mp_fit():
+        p = ProMP(n_dims=7, n_weights_per_dim=20)
+        p.imitate(Ts, Ys)
+        return p
+    mp = mp_fit()
+    out = [row("promp_fit_7dof_20demos", best_of(lambda: learner.fit(demos, params)),
+               "movement_primitives ProMP.imitate (EM; ours: per-demo ridge + ML Gaussian)", best_of(mp_fit, repeat=3))]
+    via = demos[3].positions[100]
+    req = PlanRequest.from_wire({"via_points": [{"t": 0.5, "positions": via.tolist(), "std": 1e-3}], "dt": 0.001})
+    z = np.linspace(0, 1, 1001)
+
+    def mp_cond():
+        c = mp.condition_position(via, y_cov=np.eye(7) * 1e-6, t=0.5, t_max=1.0)
+        return c.mean_trajectory(z), c.var_trajectory(z)
+    out.append(row("promp_condition_and_plan_1001_points", best_of(lambda: model.plan(req)),
+                   "movement_primitives condition_position + mean/var_trajectory", best_of(mp_cond, repeat=3)))
     return out

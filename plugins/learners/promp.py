@@ -1,0 +1,199 @@
+"""The ``promp`` learner: probabilistic movement primitives (Paraschos et al. 2013).
+
+Each demo of one skill is ``y_j(z) = φ(z)ᵀ w_j`` per joint, on normalised Gaussian
+bases in the phase ``z = t / duration`` ∈ [0, 1] (centres evenly spaced,
+``φ_i ∝ exp(−(z − c_i)²/(2h))`` with ``h = −1/(8 B² ln overlap)``, as in
+movement_primitives). Every demo's weights are fitted by ridge regression
+(DoF-major, n·B numbers). The model is the Gaussian of those weights: their mean
+and covariance over the demos (maximum likelihood, plus a small ridge).
+
+Planning conditions the Gaussian (eq. 5–6 of the paper) on everything the
+request fixes, all at once:
+
+* ``via_points: [{t, positions, std?}]`` — t in seconds from the start;
+* ``start`` — at z = 0, with std ``start_std``;
+* ``goal`` — at z = 1, with std ``goal_tolerance`` when it is given.
+
+The default std for these is 1e-4, i.e. the point is held almost exactly. The plan
+returns the conditioned mean as ``positions`` and the per-point standard deviation
+of the trajectory distribution as ``std``, with the same shape. Velocities use the
+bases' analytic derivative.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from daemon import hookimpl
+from daemon.codec import as_array
+from daemon.errors import BadRequest
+from daemon.learning import MAX_PLAN_POINTS, Learner, Model, PlanRequest, PlanResult, check_params
+
+PARAMS = {
+    "n_bases": (int, 20, lambda v: 2 <= v <= 500, "Gaussian bases per joint"),
+    "overlap": (float, 0.7, lambda v: 0 < v < 1, "how much neighbouring bases overlap (movement_primitives' overlap)"),
+    "ridge": (float, 1e-10, lambda v: v >= 0, "ridge of the per-demo regression, relative to the feature energy"),
+    "cov_reg": (float, 1e-8, lambda v: v >= 0, "added to the weight covariance's diagonal, relative to its trace"),
+}
+DEFAULT_STD = 1e-4
+
+
+def bases(z: np.ndarray, n_bases: int, overlap: float, derivative: bool = False):
+    """Normalised RBF activations (len(z), B) — and their z-derivative when asked."""
+    c = np.linspace(0.0, 1.0, n_bases)
+    h = -1.0 / (8.0 * n_bases ** 2 * math.log(overlap))
+    d = z[:, None] - c
+    g = np.exp(-d * d / (2.0 * h))
+    total = g.sum(axis=1, keepdims=True)
+    phi = g / total
+    if not derivative:
+        return phi
+    dg = -d / h * g
+    dphi = (dg * total - g * dg.sum(axis=1, keepdims=True)) / (total * total)
+    return phi, dphi
+
+
+class ProMpModel(Model):
+    learner = "promp"
+    version = 1
+
+    def __init__(self, *, joint_names, robot, duration, mean, cov, noise, n_bases, overlap, params, n_demos):
+        self.joint_names = list(joint_names)
+        self.robot = robot
+        self.duration = float(duration)
+        self.mean = np.asarray(mean, float)
+        self.cov = np.asarray(cov, float)
+        self.noise = float(noise)
+        self.n_bases = int(n_bases)
+        self.overlap = float(overlap)
+        self.params = params
+        self.n_demos = int(n_demos)
+
+    def to_data(self) -> dict:
+        return {"version": self.version, "joint_names": self.joint_names, "robot": self.robot,
+                "duration": self.duration, "mean": self.mean, "cov": self.cov, "noise": self.noise,
+                "n_bases": self.n_bases, "overlap": self.overlap, "params": self.params, "n_demos": self.n_demos}
+
+    def conditions(self, req: PlanRequest, duration: float):
+        """(z (m,), values (m, n), std (m, n)) of the via points, start and goal."""
+        n = len(self.joint_names)
+        zs, ys, ss = [], [], []
+
+        def add(z, value, std, field):
+            zs.append(z)
+            ys.append(as_array(value, f"{field}.positions" if "via" in field else field, ndim=1, cols=n))
+            s = np.broadcast_to(np.asarray(DEFAULT_STD if std is None else std, float), (n,))
+            if (s <= 0).any() or not np.isfinite(s).all():
+                raise BadRequest(f"{field}: std must be positive and finite")
+            ss.append(s)
+
+        for i, vp in enumerate(req.raw.get("via_points") or []):
+            if not isinstance(vp, dict) or "t" not in vp or "positions" not in vp:
+                raise BadRequest(f"via_points[{i}]: expected {{t, positions, std?}}")
+            t = float(vp["t"])
+            if not 0.0 <= t <= duration:
+                raise BadRequest(f"via_points[{i}].t: {t} s is outside the movement [0, {duration}] s")
+            add(t / duration, vp["positions"], vp.get("std"), f"via_points[{i}]")
+        if req.start is not None:
+            add(0.0, req.start, req.raw.get("start_std"), "start")
+        if req.goal is not None:
+            add(1.0, req.goal, req.goal_tolerance, "goal")
+        return np.array(zs), np.array(ys).reshape(-1, n), np.array(ss).reshape(-1, n)
+
+    def conditioned(self, z: np.ndarray, values: np.ndarray, std: np.ndarray):
+        """The weight Gaussian given y_j(z_k) = values[k, j] ± std[k, j] (eq. 5–6 of Paraschos 2013)."""
+        if len(z) == 0:
+            return self.mean, self.cov
+        n, B = len(self.joint_names), self.n_bases
+        phi = bases(z, B, self.overlap)                                  # (m, B)
+        m = len(z)
+        H = np.zeros((n * m, n * B))                                     # rows DoF-major: (joint, point)
+        for j in range(n):
+            H[j * m:(j + 1) * m, j * B:(j + 1) * B] = phi
+        y = values.T.reshape(-1)
+        R = np.diag((std.T.reshape(-1)) ** 2)
+        SH = self.cov @ H.T
+        S = H @ SH + R
+        gain = np.linalg.solve(S, SH.T).T
+        mean = self.mean + gain @ (y - H @ self.mean)
+        cov = self.cov - gain @ SH.T
+        return mean, 0.5 * (cov + cov.T)
+
+    def plan(self, req: PlanRequest) -> PlanResult:
+        n, B = len(self.joint_names), self.n_bases
+        duration = float(req.duration) if req.duration is not None else self.duration
+        if req.t0:
+            raise BadRequest("t0: promp plans the whole movement; condition on via_points instead")
+        steps = int(round(duration / req.dt))
+        if steps < 1:
+            raise BadRequest(f"duration: {duration} s is shorter than one step dt = {req.dt} s")
+        if (steps + 1) * n > MAX_PLAN_POINTS:
+            raise BadRequest(f"dt: {steps + 1} points × {n} joints exceeds the plan cap {MAX_PLAN_POINTS}")
+        z_c, y_c, s_c = self.conditions(req, duration)
+        mean, cov = self.conditioned(z_c, y_c, s_c)
+        t = np.arange(steps + 1) * req.dt
+        z = t / duration
+        phi, dphi = bases(np.minimum(z, 1.0), B, self.overlap, derivative=True)
+        W = mean.reshape(n, B).T                                          # (B, n)
+        y = phi @ W
+        v = dphi @ W / duration
+        a = np.gradient(v, t, axis=0) if len(t) > 2 else np.zeros_like(v)
+        blocks = cov.reshape(n, B, n, B)[np.arange(n), :, np.arange(n), :]   # (n, B, B) per-joint blocks
+        var = np.einsum("tb,jbc,tc->tj", phi, blocks, phi)
+        std = np.sqrt(np.maximum(var, 0.0))
+        goal_error, reached = 0.0, True
+        if req.goal is not None:
+            goal_error = float(np.abs(y[-1] - y_c[-1]).max())
+            reached = goal_error <= (req.goal_tolerance if req.goal_tolerance is not None else 1e-2)
+        return PlanResult(t=t, positions=y, velocities=v, accelerations=a, reached_goal=bool(reached),
+                          stop_reason="duration", goal_error=goal_error, extra={"std": std})
+
+
+class ProMpLearner(Learner):
+    name = "promp"
+    space = "joint"
+    min_demos = 2
+    max_demos = None
+
+    def fit(self, demos, params):
+        p = check_params(params, PARAMS, self.name)
+        names = demos[0].joint_names
+        for i, d in enumerate(demos):
+            if d.space != "joint":
+                raise BadRequest(f"demos[{i}]: demo {d.id} is in {d.space!r} space; promp learns joint-space demos")
+            if d.joint_names != names:
+                raise BadRequest(f"demos[{i}]: demo {d.id} has joint_names {d.joint_names}, the first has {names}")
+        B, n = p["n_bases"], len(names)
+        Ws, sq, count = [], 0.0, 0
+        for d in demos:
+            z = (d.t - d.t[0]) / d.duration
+            phi = bases(z, B, p["overlap"])
+            A = phi.T @ phi
+            A[np.diag_indices_from(A)] += p["ridge"] * np.trace(A) / B
+            W = np.linalg.solve(A, phi.T @ d.positions)                   # (B, n)
+            sq += float(((phi @ W - d.positions) ** 2).sum())
+            count += d.positions.size
+            Ws.append(W.T.reshape(-1))                                    # DoF-major
+        Ws = np.array(Ws)
+        mean = Ws.mean(axis=0)
+        cov = np.cov(Ws, rowvar=False, ddof=1) if len(Ws) > 1 else np.zeros((n * B, n * B))
+        cov[np.diag_indices_from(cov)] += p["cov_reg"] * max(float(np.trace(cov)), 1e-12) / (n * B)
+        model = ProMpModel(joint_names=names, robot=demos[0].robot,
+                           duration=float(np.mean([d.duration for d in demos])), mean=mean, cov=cov,
+                           noise=sq / max(count, 1), n_bases=B, overlap=p["overlap"], params=p, n_demos=len(demos))
+        std = np.sqrt(np.maximum(np.diag(cov), 0.0)).reshape(n, B)
+        return model, {"demos": len(demos), "n_bases": B, "rmse": math.sqrt(sq / max(count, 1)),
+                       "weight_std_mean": std.mean(axis=1).tolist()}
+
+    def load(self, data):
+        data = dict(data)
+        if data.pop("version", 1) != ProMpModel.version:
+            raise BadRequest("model: unsupported promp model version")
+        return ProMpModel(**data)
+
+
+@hookimpl
+def register_learners(register):
+    register(ProMpLearner, name="promp")
