@@ -129,6 +129,7 @@ class PlanRequest:
     max_duration: float | None = None
     t0: float = 0.0
     origin: object = None
+    kinematics: object = None   # set by the daemon for coupled plans: f(y, ẏ) -> (x, ẋ, J) of a robot frame
     obstacles: list = field(default_factory=list)
     raw: dict = field(default_factory=dict)
 

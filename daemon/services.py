@@ -201,6 +201,9 @@ class Services:
     def plan(self, msg):
         model, summary = self.model(msg.get("model"))
         req = PlanRequest.from_wire(msg)
+        if msg.get("coupling") and model.space == "joint" and model.robot is not None:
+            frame = msg["coupling"].get("frame") if isinstance(msg["coupling"], dict) else None
+            req.kinematics = self.d.robots.get(model.robot).point_kinematics(list(model.joint_names), frame)
         result = model.plan(req)
         plan = {"model": summary["id"], "robot": model.robot, "joint_names": list(model.joint_names),
                 "t": result.t, "positions": result.positions, "velocities": result.velocities,

@@ -175,3 +175,21 @@ def test_pose_demo_checks_name_the_field(client):
         client.call("plan", {"model": model, "goal": {"orientation": [0, 0, 0, 3]}})
     plan = client.call("plan", {"model": model})
     assert plan["joint_names"] == ["x", "y", "z"] and "check" not in plan
+
+
+def test_obstacle_coupling_steers_the_cartesian_path_around_a_sphere():
+    t = np.linspace(0, 2.0, 200)
+    u = t / 2.0
+    s = 10 * u ** 3 - 15 * u ** 4 + 6 * u ** 5
+    P = np.stack([0.5 * s, 0.01 * np.sin(np.pi * u), np.zeros_like(s)], axis=1)
+    demo = Demo(t=t, positions=P, space="pose", frame="tool", orientations=np.tile([0, 0, 0, 1.0], (200, 1)))
+    model, _ = CartesianDmpLearner().fit([demo], {})
+    ball = [{"name": "ball", "shape": "sphere", "size": [0.05], "pose": {"position": [0.25, 0.0, 0.0]}}]
+    free = model.plan(PlanRequest.from_wire({"obstacles": ball, "dt": 0.01}))
+    steer = model.plan(PlanRequest.from_wire({"obstacles": ball, "coupling": True, "dt": 0.01,
+                                              "goal_tolerance": 2e-3, "max_duration": 6.0}))
+    dist = lambda plan: np.linalg.norm(plan.extra["poses"]["positions"] - [0.25, 0, 0], axis=1).min()  # noqa: E731
+    assert dist(free) < 0.05 < dist(steer), (dist(free), dist(steer))
+    assert steer.reached_goal
+    with pytest.raises(Exception, match="coupling.gamma"):
+        model.plan(PlanRequest.from_wire({"obstacles": ball, "coupling": {"gamma": -1}}))

@@ -99,3 +99,21 @@ def test_persistent_obstacles_from_config(tmp_path):
             assert rep["ok"]  # the wall belongs to the panda's cell only
     finally:
         d.stop()
+
+
+def test_dmp_obstacle_coupling_on_the_panda_end_effector(client, daemon):
+    demo = client.call("demos/add", panda_demo())["id"]
+    model = client.call("learn", {"learner": "dmp", "demos": [demo]})["model"]["id"]
+    panda = daemon.robots.get("panda")
+    free = client.call("plan", {"model": model, "dt": 0.02, "check": False})
+    X = as_array(free["positions"], "p")
+    P, _ = panda.fk(panda.to_q(PANDA, X))
+    centre = P[len(P) // 2] + [0.0, 0.0, -0.03]                 # just under the end effector's path
+    ball = [{"name": "ball", "shape": "sphere", "size": [0.04], "pose": {"position": centre.tolist(), "orientation": [0, 0, 0, 1]}}]
+    steer = client.call("plan", {"model": model, "dt": 0.02, "obstacles": ball, "coupling": {"reach": 0.05}})
+    Ps, _ = panda.fk(panda.to_q(PANDA, as_array(steer["positions"], "p")))
+    d_free = np.linalg.norm(P - centre, axis=1).min()
+    d_steer = np.linalg.norm(Ps - centre, axis=1).min()
+    assert d_free < 0.04 < d_steer, (d_free, d_steer)
+    with pytest.raises(RemoteError, match="coupling"):
+        client.call("plan", {"model": model, "coupling": True})     # no obstacles to avoid

@@ -34,6 +34,7 @@ from daemon.codec import as_array
 from daemon.errors import BadRequest
 from daemon.learning import Learner, Model, PlanRequest, PlanResult, check_params
 
+from . import coupling
 from . import quaternion as quat
 from .dmp import PARAMS, DmpModel, derivatives, fit_weights
 
@@ -78,7 +79,7 @@ class CartesianDmpModel(Model):
         return {"version": self.version, "frame": self.frame, "robot": self.robot, "joint_names": self.joint_names,
                 "p0": self.p0, "q0": self.q0, "pg": self.pg, "qg": self.qg, "inner": inner}
 
-    def rollout(self, p0, q0, pg, qg, tau, dt, t_end, v0=None, w0=None, t0=0.0, origin=None):
+    def rollout(self, p0, q0, pg, qg, tau, dt, t_end, v0=None, w0=None, t0=0.0, origin=None, coupled=None):
         """Poses from (p0, q0) to (pg, qg): t, P (N,3), Q (N,4), V (N,3), W (N,3), A (N,3), Wd (N,3)."""
         e0 = quat.log(quat.mul(qg, quat.conj(q0)))
         y0 = np.concatenate([p0, e0])
@@ -92,7 +93,7 @@ class CartesianDmpModel(Model):
         if origin is not None:
             po, qo = origin
             org = np.concatenate([po, quat.log(quat.mul(qg, quat.conj(qo)))])
-        t, y, v, a = self.inner.rollout(y0, goal, tau, dt, t_end, v0=vel0, t0=t0, origin=org)
+        t, y, v, a = self.inner.rollout(y0, goal, tau, dt, t_end, v0=vel0, t0=t0, origin=org, coupled=coupled)
         E, Ed, Edd = y[:, 3:], v[:, 3:], a[:, 3:]
         Q = quat.mul(quat.conj(quat.exp(E)), qg[None, :])
         W = -quat.right_jacobian_apply(E, Ed)
@@ -118,7 +119,11 @@ class CartesianDmpModel(Model):
             t_end = float(req.max_duration) if req.max_duration is not None else 2.0 * duration + 1.0
             if t_end < duration:
                 raise BadRequest(f"max_duration: {t_end} s is shorter than duration {duration} s")
-        t, P, Q, V, W, A, Wd = self.rollout(p0, q0, pg, qg, duration, req.dt, t_end, v0, w0, req.t0, origin)
+        coupled = None
+        if req.raw.get("coupling"):      # the obstacles act on the position channels directly
+            coupled = (*coupling.parse(req.raw["coupling"], req.obstacles), lambda y, v: (y[:3], v[:3], None))
+        t, P, Q, V, W, A, Wd = self.rollout(p0, q0, pg, qg, duration, req.dt, t_end, v0, w0, req.t0, origin,
+                                            coupled)
         pos_err = np.linalg.norm(P - pg, axis=1)
         ang_err = quat.angle_between(Q, qg[None, :])
         stop = "duration"

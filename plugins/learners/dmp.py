@@ -50,6 +50,8 @@ from daemon import hookimpl
 from daemon.errors import BadRequest
 from daemon.learning import MAX_PLAN_POINTS, Learner, Model, PlanRequest, PlanResult, check_params
 
+from . import coupling
+
 FORMULATIONS = ("pastor2009", "ijspeert2013", "ijspeert2013_noscale")
 REGRESSIONS = ("ridge", "trajectory", "lwr")
 
@@ -112,9 +114,10 @@ def design(s: np.ndarray, c: np.ndarray, h: np.ndarray):
 def features(s: np.ndarray, c: np.ndarray, h: np.ndarray) -> np.ndarray:
     """Normalised basis activations times the phase, shape (len(s), n_bases)."""
     idx, psi = banded(s, c, h)
-    X = np.zeros((len(s), len(c)))
-    np.put_along_axis(X, np.ascontiguousarray(idx), psi, axis=1)
-    return X
+    B = len(c)
+    X = np.zeros(len(s) * B)
+    X[(idx + (np.arange(len(s)) * B)[:, None]).ravel()] = psi.ravel()
+    return X.reshape(len(s), B)
 
 
 @functools.lru_cache(maxsize=256)
@@ -217,7 +220,7 @@ class DmpModel(Model):
             return f * scale
         return f
 
-    def rollout(self, y0, goal, tau, dt, t_end, v0=None, t0=0.0, origin=None):
+    def rollout(self, y0, goal, tau, dt, t_end, v0=None, t0=0.0, origin=None, coupled=None):
         """Integrate from state (y0, v0) at time ``t0`` to ``t_end`` (s) in steps ``dt``; returns t, y, ẏ, ÿ.
 
         ``origin`` is where the movement started (default y0): replanning at t0 > 0 from the current
@@ -231,10 +234,15 @@ class DmpModel(Model):
                              f"{MAX_PLAN_POINTS}; use a larger dt or a shorter duration")
         tt = np.arange(n_steps + 1) * dt
         t = t0 + tt
+        v0 = np.zeros_like(y0) if v0 is None else v0
+        org = y0 if origin is None else origin
+        if coupled is not None:      # (params, centres, radii, task): state-dependent, integrated step by step
+            p, centres, radii, task = coupled
+            drive = lambda tq: self.drive(np.exp(-self.alpha_s * tq / tau), org, goal)   # noqa: E731
+            return coupling.integrate(drive, y0, v0, goal, self.K, tau, t0, dt, t_end, task, centres, radii, p)
         s = np.exp(-self.alpha_s * t / tau)
         omega = math.sqrt(self.K) / tau
-        u = self.drive(s, y0 if origin is None else origin, goal) / (tau * tau)
-        v0 = np.zeros_like(y0) if v0 is None else v0
+        u = self.drive(s, org, goal) / (tau * tau)
         e, v, a = spring_response(y0 - goal, v0, u, omega, dt, tt)
         return t, e + goal, v, a
 
@@ -254,7 +262,14 @@ class DmpModel(Model):
             if max_duration < duration:
                 raise BadRequest(f"max_duration: {max_duration} s is shorter than duration {duration} s")
             t_end = max_duration
-        t, y, v, a = self.rollout(y0, goal, duration, req.dt, t_end, v0=v0, t0=req.t0, origin=origin)
+        coupled = None
+        if req.raw.get("coupling"):
+            if req.kinematics is None:
+                raise BadRequest("coupling: a joint-space model needs a robot to place its frame among the "
+                                 "obstacles; this model has none")
+            coupled = (*coupling.parse(req.raw["coupling"], req.obstacles), req.kinematics)
+        t, y, v, a = self.rollout(y0, goal, duration, req.dt, t_end, v0=v0, t0=req.t0, origin=origin,
+                                  coupled=coupled)
         err = np.abs(y - goal).max(axis=1)
         n_dur = int(round((duration - req.t0) / req.dt))
         stop = "duration"

@@ -59,7 +59,7 @@ def right_jacobian_apply(phi: np.ndarray, v: np.ndarray) -> np.ndarray:
     """J_r(φ) v for SO(3): the body angular velocity of exp(φ) moving with φ̇ = v."""
     theta, c1, c2 = _hat_terms(phi, v)
     small = theta < 1e-6
-    t = np.maximum(theta, 1e-300)
+    t = np.maximum(theta, 1e-6)
     a = np.where(small, 0.5 - theta ** 2 / 24.0, (1.0 - np.cos(t)) / t ** 2)
     b = np.where(small, 1.0 / 6.0 - theta ** 2 / 120.0, (t - np.sin(t)) / t ** 3)
     return v - a * c1 + b * c2
@@ -69,9 +69,8 @@ def right_jacobian_inv_apply(phi: np.ndarray, w: np.ndarray) -> np.ndarray:
     """J_r(φ)⁻¹ w: the φ̇ that gives body angular velocity w."""
     theta, c1, c2 = _hat_terms(phi, w)
     small = theta < 1e-6
-    t = np.maximum(theta, 1e-300)
-    b = np.where(small, 1.0 / 12.0 + theta ** 2 / 720.0,
-                 1.0 / t ** 2 - (1.0 + np.cos(t)) / (2.0 * t * np.sin(np.maximum(t, 1e-12))))
+    t = np.maximum(theta, 1e-6)                       # the small branch is taken below 1e-6
+    b = np.where(small, 1.0 / 12.0 + theta ** 2 / 720.0, 1.0 / t ** 2 - (1.0 + np.cos(t)) / (2.0 * t * np.sin(t)))
     return w + 0.5 * c1 + b * c2
 
 

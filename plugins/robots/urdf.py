@@ -212,6 +212,23 @@ class UrdfRobot:
             P[i], R[i] = M.translation, M.rotation
         return P, R
 
+    def point_kinematics(self, names: list[str], frame: str | None = None):
+        """``f(x, ẋ) -> (p, ṗ, J)`` for a frame's position: joint values of ``names`` in, J (3, len(names)).
+
+        Used by the DMP obstacle coupling term. Its own pinocchio data, so it is safe beside other users.
+        """
+        fid = self.frame_id(frame, "coupling.frame")
+        cols = self.columns(names)
+        v_idx = np.array([j.idx_v for j in cols])
+        model, data = self.model, self.model.createData()
+
+        def f(x: np.ndarray, xd: np.ndarray):
+            q = self.to_q(names, x[None, :])[0]
+            pin.framesForwardKinematics(model, data, q)
+            J = pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL_WORLD_ALIGNED)[:3, v_idx]
+            return data.oMf[fid].translation.copy(), J @ xd, J
+        return f
+
     def describe(self) -> dict:
         lim = lambda x: None if not math.isfinite(x) else x  # noqa: E731
         return {
