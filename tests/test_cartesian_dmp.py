@@ -135,7 +135,7 @@ def test_epfl_demos_reproduce_within_2mm_and_1deg():
         u = t / t[-1]
         r = np.stack([0.6 * np.sin(np.pi * u), 0.4 * (1 - np.cos(np.pi * u)), 0.8 * u], axis=1)   # smooth rotation
         demo = Demo(t=t, positions=P, space="pose", frame="tool", orientations=quat.exp(r))
-        _, fit = CartesianDmpLearner().fit([demo], {"regression": "trajectory"})
+        _, fit = CartesianDmpLearner().fit([demo], {})          # "auto" picks trajectory regression here
         worst_p, worst_a = max(worst_p, fit["position_rmse"]), max(worst_a, fit["orientation_max_error_deg"])
     assert worst_p < 2e-3 and worst_a < 1.0, (worst_p, worst_a)
 

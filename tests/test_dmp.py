@@ -117,3 +117,109 @@ def test_plan_request_errors_name_the_field():
         model.plan(PlanRequest(start=[float("nan")] * 7))
     with pytest.raises(BadRequest, match="plan cap"):
         model.plan(PlanRequest(dt=1e-7))
+
+
+# ---- oracle tests against movement_primitives 0.9.1 where the formulations coincide ----
+# Its DMP is our ijspeert2013_noscale: α_y β_y = 25 · 6.25 = K, α_y = D = 2√K, phase s(τ) = 0.01, bases evenly
+# spaced in time, each worth `overlap` = 0.8 at its neighbour's centre (our width factor √(4 ln 2 / −ln 0.8)).
+MP_OVERLAP = 0.8
+MP_WIDTH = float(np.sqrt(4 * np.log(2) / -np.log(MP_OVERLAP)))
+
+
+def minimum_jerk(T=501, n=3, duration=1.0):
+    t = np.linspace(0, duration, T)
+    x = t / duration
+    mj = 10 * x ** 3 - 15 * x ** 4 + 6 * x ** 5
+    y = np.stack([(0.5 + 0.2 * j) * mj + 0.1 * np.sin(np.pi * x) ** 3 * (-1) ** j for j in range(n)], axis=1)
+    return t, y
+
+
+def mp_dmp(t, y, n_bases, **kw):
+    from movement_primitives.dmp import DMP
+    dmp = DMP(n_dims=y.shape[1], execution_time=float(t[-1]), dt=float(t[1] - t[0]), n_weights_per_dim=n_bases,
+              int_dt=1e-4, **kw)
+    dmp.imitate(t, y)
+    return dmp
+
+
+def test_oracle_basis_functions_equal_movement_primitives():
+    from plugins.learners.dmp import basis_centres, features
+    t, y = minimum_jerk()
+    dmp = mp_dmp(t, y, 20)
+    assert dmp.forcing_term.overlap == MP_OVERLAP
+    c, h = basis_centres(20, np.log(100.0), MP_WIDTH)
+    np.testing.assert_allclose(c, dmp.forcing_term.centers, rtol=1e-12)
+    np.testing.assert_allclose(h, dmp.forcing_term.widths, rtol=1e-9)
+    s = np.exp(-np.log(100.0) * t / t[-1])
+    np.testing.assert_allclose(features(s, c, h), dmp.forcing_term.design_matrix(t).T, atol=1e-12)
+
+
+def test_oracle_same_weights_same_trajectory_as_movement_primitives():
+    t, y = minimum_jerk()
+    dmp = mp_dmp(t, y, 20)
+    demo = Demo(t=t, positions=y, joint_names=["a", "b", "c"])
+    model, _ = DmpLearner().fit([demo], {"n_bases": 20, "formulation": "ijspeert2013_noscale",
+                                         "width": MP_WIDTH, "ridge": 0.0})
+    # weights: the same least-squares problem, up to how each estimates ÿ from samples
+    w_mp = dmp.forcing_term.weights_.T
+    assert np.abs(model.weights - w_mp).max() < 0.02 * np.abs(w_mp).max()
+    # dynamics: with its weights, our closed form is its rollout integrated at int_dt = 1e-4 (its Euler step;
+    # its "rk4" steps only at dt and is 15x further off the demo), and ours is the nearer to the demo
+    model.weights = w_mp.copy()
+    for goal in (None, y[-1] + [0.2, -0.1, 0.3]):
+        if goal is not None:
+            dmp.configure(goal_y=goal)
+        T_mp, Y_mp = dmp.open_loop(step_function="euler")
+        plan = model.plan(PlanRequest(dt=float(t[1] - t[0]), goal=None if goal is None else goal.tolist()))
+        n = min(len(T_mp), len(plan.t))
+        assert np.abs(plan.positions[:n] - Y_mp[:n]).max() < 3e-4 * np.ptp(y, axis=0).max()
+        if goal is None:
+            assert np.abs(plan.positions[:n] - y[:n]).max() <= np.abs(Y_mp[:n] - y[:n]).max()
+
+
+# ---- properties where the formulations differ ----
+
+def test_start_close_to_goal_is_finite_and_keeps_the_shape():
+    msg = wave_demo()
+    for form in ("pastor2009", "ijspeert2013"):
+        model, _ = fit(msg, formulation=form)
+        start = msg["positions"][0]
+        p = model.plan(PlanRequest(start=start.tolist(), goal=(start + 1e-6).tolist(), dt=0.01))
+        assert np.isfinite(p.positions).all() and np.abs(p.positions).max() < 10
+        assert np.ptp(p.positions, 0).min() > 0.5 * np.ptp(msg["positions"], 0).min(), form
+
+
+def test_new_start_reaches_the_goal_and_still_ends_are_kept():
+    t = np.linspace(0, 3.0, 300)
+    x = np.clip((t - 0.5) / 2.0, 0, 1)                    # still for 0.5 s at each end
+    y = np.stack([10 * x ** 3 - 15 * x ** 4 + 6 * x ** 5, np.sin(np.pi * x) ** 2], 1)
+    model, report = fit({"t": t, "positions": y, "joint_names": ["a", "b"]})
+    assert (np.array(report["rmse"]) < 0.01).all()
+    p = model.plan(PlanRequest(start=[0.3, -0.2], goal_tolerance=1e-3, dt=0.01))
+    assert p.reached_goal and np.abs(p.positions[0] - [0.3, -0.2]).max() < 1e-12
+
+
+def test_noisy_demo_reproduces_the_clean_shape():
+    msg = reach_demo()
+    rng = np.random.default_rng(0)
+    clean = msg["positions"].copy()
+    noisy = {**msg, "positions": clean + rng.normal(0, 0.002, clean.shape)}
+    for regression in ("trajectory", "auto"):
+        model, _ = fit(noisy, regression=regression)
+        p = model.plan(PlanRequest(dt=float(msg["t"][1] - msg["t"][0])))
+        ref = np.stack([np.interp(p.t, msg["t"], clean[:, j]) for j in range(clean.shape[1])], 1)
+        err = np.sqrt(((p.positions - ref) ** 2).mean(0)) / np.ptp(clean, 0)
+        assert err.max() < 0.02, (regression, err.max())
+
+
+def test_replanning_at_t0_from_the_current_state_continues_the_same_path():
+    msg = reach_demo()
+    model, _ = fit(msg)
+    start = (msg["positions"][0] + 0.1).tolist()
+    whole = model.plan(PlanRequest(start=start, dt=0.01))
+    k = 70
+    rest = model.plan(PlanRequest.from_wire({"t0": float(whole.t[k]), "origin": start, "dt": 0.01,
+                                             "start": whole.positions[k].tolist(),
+                                             "start_velocity": whole.velocities[k].tolist()}))
+    np.testing.assert_allclose(rest.positions, whole.positions[k:], atol=1e-9)
+    np.testing.assert_allclose(rest.t, whole.t[k:], atol=1e-12)

@@ -36,7 +36,7 @@ from daemon.learning import Learner, Model, PlanRequest, PlanResult, check_param
 
 from . import coupling
 from . import quaternion as quat
-from .dmp import PARAMS, DmpModel, derivatives, fit_weights
+from .dmp import PARAMS, DmpModel, auto_fit, fit_weights, start_velocity
 
 CHANNELS = ["x", "y", "z", "ex", "ey", "ez"]
 
@@ -167,13 +167,16 @@ class CartesianDmpLearner(Learner):
             p["n_bases"] = max(5, int(round(p["bases_per_second"] * float(t[-1]))))
         Q, E = orientation_path(demo)
         Y = np.hstack([demo.positions, E])
-        w, c, h = fit_weights(t, Y, p)
-        inner = DmpModel(joint_names=CHANNELS, robot=None, tau=float(t[-1]), y0=Y[0], goal=Y[-1], weights=w,
-                         centres=c, widths=h, K=p["K"], alpha_s=p["alpha_s"], formulation=p["formulation"],
-                         scale_eps=p["scale_eps"], params=p)
-        model = CartesianDmpModel(frame=demo.frame, robot=demo.robot, p0=demo.positions[0], q0=Q[0],
-                                  pg=demo.positions[-1], qg=Q[-1], inner=inner, joint_names=demo.joint_names)
-        return model, fit_report(model, demo, t, Q)
+
+        def make(regression):
+            w, c, h = fit_weights(t, Y, {**p, "regression": regression})
+            inner = DmpModel(joint_names=CHANNELS, robot=None, tau=float(t[-1]), y0=Y[0], goal=Y[-1], weights=w,
+                             centres=c, widths=h, K=p["K"], alpha_s=p["alpha_s"], formulation=p["formulation"],
+                             scale_eps=p["scale_eps"], params=p)
+            model = CartesianDmpModel(frame=demo.frame, robot=demo.robot, p0=demo.positions[0], q0=Q[0],
+                                      pg=demo.positions[-1], qg=Q[-1], inner=inner, joint_names=demo.joint_names)
+            return model, {**fit_report(model, demo, t, Q), "regression": regression}
+        return auto_fit(make, p["regression"])
 
     def load(self, data):
         data = dict(data)
@@ -185,9 +188,9 @@ class CartesianDmpLearner(Learner):
 def fit_report(model: CartesianDmpModel, demo, t: np.ndarray, Q: np.ndarray) -> dict:
     """Reproduction on the demo's own time grid: position RMSE/max [m], orientation RMSE/max [deg]."""
     dt = float(t[-1]) / (len(t) - 1)
-    vel = derivatives(t[:3], demo.positions[:3])[0][0]
+    vel = start_velocity(t, demo.positions)
     _, E = orientation_path(demo)
-    e_dot0 = derivatives(t[:3], E[:3])[0][0]
+    e_dot0 = start_velocity(t, E)
     w0 = -quat.right_jacobian_apply(E[0], e_dot0)
     tt, P, Qr, _, _, _, _ = model.rollout(model.p0, model.q0, model.pg, model.qg, model.duration, dt,
                                            model.duration, v0=vel, w0=w0)
@@ -197,6 +200,7 @@ def fit_report(model: CartesianDmpModel, demo, t: np.ndarray, Q: np.ndarray) -> 
     perr = np.linalg.norm(P - ref_p, axis=1)
     ang = np.degrees(quat.angle_between(Qr, ref_q))
     return {"position_rmse": float(np.sqrt((perr ** 2).mean())), "position_max_error": float(perr.max()),
+            "range": float(np.ptp(demo.positions, axis=0).max()),
             "orientation_rmse_deg": float(np.sqrt((ang ** 2).mean())), "orientation_max_error_deg": float(ang.max()),
             "n_bases": int(model.inner.weights.shape[0]), "samples": int(len(t))}
 

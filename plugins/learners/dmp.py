@@ -53,7 +53,8 @@ from daemon.learning import MAX_PLAN_POINTS, Learner, Model, PlanRequest, PlanRe
 from . import coupling
 
 FORMULATIONS = ("pastor2009", "ijspeert2013", "ijspeert2013_noscale")
-REGRESSIONS = ("ridge", "trajectory", "lwr")
+REGRESSIONS = ("auto", "ridge", "trajectory", "lwr")
+AUTO_TOLERANCE = 0.002  # "auto": refit by trajectory when ridge reproduces worse than 0.2 % of a range (RMSE)
 
 PARAMS = {
     "n_bases": (int, None, lambda v: 2 <= v <= 2000, "number of basis functions per joint; default 20 per second of demo"),
@@ -61,8 +62,9 @@ PARAMS = {
     "formulation": (str, "pastor2009", lambda v: v in FORMULATIONS, f"one of {FORMULATIONS}"),
     "K": (float, 156.25, lambda v: v > 0, "spring stiffness in scaled time (Ijspeert: α_z β_z = 25·25/4)"),
     "alpha_s": (float, math.log(100.0), lambda v: v > 0, "phase decay: s(τ) = exp(−alpha_s)"),
-    "regression": (str, "ridge", lambda v: v in REGRESSIONS,
-                   "'ridge' (forcing term least squares), 'trajectory' (position least squares) or 'lwr'"),
+    "regression": (str, "auto", lambda v: v in REGRESSIONS,
+                   "'ridge' (forcing-term least squares), 'trajectory' (position least squares), 'lwr', or 'auto': "
+                   "ridge, and trajectory when ridge reproduces the demo worse than 0.2 % of its range (noisy demos)"),
     "ridge": (float, 1e-6, lambda v: v >= 0, "ridge regularisation, relative to the mean feature energy"),
     "width": (float, 1.0, lambda v: v > 0, "basis width factor: 1 = neighbours cross at half height"),
     "scale_eps": (float, 1e-3, lambda v: v >= 0, "ijspeert2013: demo amplitude below which a joint is not scaled"),
@@ -78,24 +80,37 @@ def basis_centres(n_bases: int, alpha_s: float, width: float) -> tuple[np.ndarra
     return c, h
 
 
-BAND = 4  # bases either side of the nearest one that are evaluated (the rest are < 1e-20 of it)
+BAND = 4  # bases either side of the nearest one that are evaluated at the default width (see band())
+
+
+def band(c: np.ndarray, h: np.ndarray) -> int:
+    """Bases either side of the nearest one to evaluate.
+
+    BAND for the default width and 40 or more bases. Wider bases need more. So do few bases,
+    because the centres are spaced exponentially in phase and early bases are wide relative
+    to later samples. The dropped activations were measured below 1e-14 of the nearest.
+    """
+    if len(c) < 2:
+        return 1
+    w = math.sqrt(4.0 * math.log(2.0) / h[0]) / (c[0] - c[1])        # the width factor of basis_centres
+    return int(math.ceil(BAND * max(w, 1.0))) + (2 if len(c) < 40 else 0)
 
 
 def banded(s: np.ndarray, c: np.ndarray, h: np.ndarray):
     """The nonzero part of the features: column indices (len(s), W) and values s·ψ/Σψ (len(s), W).
 
-    Only the 2·BAND+1 bases nearest each sample are evaluated (centres are evenly
-    spaced in time, so the nearest index follows from the phase directly); the
-    others are below 1e-20 of the nearest and are left at zero.
+    Only the bases nearest each sample are evaluated (``band``); centres are evenly spaced
+    in time, so the nearest index follows from the phase directly.
     """
     B = len(c)
-    width = 2 * BAND + 1
+    k = band(c, h)
+    width = 2 * k + 1
     if B <= width:
         idx = np.broadcast_to(np.arange(B), (len(s), B))
     else:
         alpha = -math.log(c[-1])
         nearest = np.rint(-np.log(np.maximum(s, 1e-300)) * ((B - 1) / alpha)).astype(np.intp)
-        start = np.clip(nearest - BAND, 0, B - width)
+        start = np.clip(nearest - k, 0, B - width)
         idx = start[:, None] + np.arange(width)
     d = s[:, None] - np.take(c, idx)
     psi = np.exp(-np.take(h, idx) * (d * d))
@@ -174,6 +189,18 @@ def derivatives(t: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     yd = np.gradient(y, spacing, axis=0, edge_order=2)
     ydd = np.gradient(yd, spacing, axis=0, edge_order=2)
     return yd, ydd
+
+
+def start_velocity(t: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """The demo's velocity at t[0] from a quadratic least-squares fit over its first samples.
+
+    A difference of the first two samples would carry the recording noise (σ/dt); the fit averages it.
+    """
+    m = min(len(t), max(5, min(len(t) // 20, 50)))
+    if m < 3:
+        return (y[1] - y[0]) / (t[1] - t[0])
+    coef = np.polyfit(t[:m] - t[0], y[:m], 2)
+    return coef[1]
 
 
 class DmpModel(Model):
@@ -303,19 +330,38 @@ class DmpLearner(Learner):
         t = demo.t - demo.t[0]
         if not p["n_bases"]:
             p["n_bases"] = max(5, int(round(p["bases_per_second"] * float(t[-1]))))
-        w, c, h = fit_weights(t, demo.positions, p)
         y0, goal = demo.positions[0].copy(), demo.positions[-1].copy()
-        tau, K = float(t[-1]), p["K"]
-        model = DmpModel(joint_names=demo.joint_names, robot=demo.robot, tau=tau, y0=y0, goal=goal,
-                         weights=w, centres=c, widths=h, K=K, alpha_s=p["alpha_s"],
-                         formulation=p["formulation"], scale_eps=p["scale_eps"], params=p)
-        return model, fit_report(model, demo)
+
+        def make(regression):
+            w, c, h = fit_weights(t, demo.positions, {**p, "regression": regression})
+            model = DmpModel(joint_names=demo.joint_names, robot=demo.robot, tau=float(t[-1]), y0=y0, goal=goal,
+                             weights=w, centres=c, widths=h, K=p["K"], alpha_s=p["alpha_s"],
+                             formulation=p["formulation"], scale_eps=p["scale_eps"], params=p)
+            return model, {**fit_report(model, demo), "regression": regression}
+        return auto_fit(make, p["regression"])
 
     def load(self, data):
         data = dict(data)
         if data.pop("version", 1) != DmpModel.version:
             raise BadRequest("model: unsupported dmp model version")
         return DmpModel(**data)
+
+
+def relative_error(report: dict) -> float:
+    rmse = np.atleast_1d(report.get("rmse", report.get("position_rmse")))
+    rng = np.maximum(np.atleast_1d(report.get("range", 1.0)), 1e-9)
+    return float((rmse / rng).max())
+
+
+def auto_fit(make, regression: str):
+    """``make(regression) -> (model, report)``; with "auto", ridge first and trajectory if it reproduces badly."""
+    if regression != "auto":
+        return make(regression)
+    model, report = make("ridge")
+    if relative_error(report) <= AUTO_TOLERANCE:
+        return model, report
+    other, other_report = make("trajectory")
+    return (other, other_report) if relative_error(other_report) < relative_error(report) else (model, report)
 
 
 def fit_weights(t: np.ndarray, y: np.ndarray, p: dict):
@@ -332,7 +378,7 @@ def fit_weights(t: np.ndarray, y: np.ndarray, p: dict):
     spring = tau * tau * ydd - K * (goal - y) + 2.0 * math.sqrt(K) * tau * yd   # what the forcing must supply
     target = spring / K + (goal - y0) * s[:, None] if p["formulation"] == "pastor2009" else spring
     if p["regression"] == "trajectory":
-        return fit_trajectory(t, y, yd[0], p, c, h), c, h
+        return fit_trajectory(t, y, start_velocity(t, y), p, c, h), c, h
     if p["regression"] == "lwr":
         # per basis i: w_i = Σ ψ_i s f / Σ ψ_i s² (Schaal & Atkeson; seed 002 eq. 8–9)
         psi = np.exp(-h * (s[:, None] - c) ** 2)
@@ -380,7 +426,7 @@ def fit_report(model: DmpModel, demo) -> dict:
     t = demo.t - demo.t[0]
     T = len(t)
     dt = model.tau / (T - 1)
-    v0 = derivatives(t[:3], demo.positions[:3])[0][0]   # reproduce from the demo's own start state
+    v0 = start_velocity(t, demo.positions)   # reproduce from the demo's own start state
     tt, y, _, _ = model.rollout(model.y0, model.goal, model.tau, dt, model.tau, v0=v0)
     ref = np.stack([np.interp(tt, t, demo.positions[:, j]) for j in range(demo.n)], axis=1)
     err = y - ref
