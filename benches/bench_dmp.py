@@ -53,7 +53,7 @@ def rows() -> list[dict]:
             best_anchor, best_name, best_err = tm, step, err
     out.append(row("dmp_rollout_1000_steps", ours_roll, f"movement_primitives open_loop {best_name}", best_anchor,
                    motiond_rmse=ours_err, anchor_rmse=best_err))
-    return out + cartesian_rows() + promp_rows()
+    return out + cartesian_rows() + promp_rows() + real_rows()
 
 
 def cartesian_rows() -> list[dict]:
@@ -132,3 +132,36 @@ def promp_rows() -> list[dict]:
     out.append(row("promp_condition_and_plan_1001_points", best_of(lambda: model.plan(req)),
                    "movement_primitives condition_position + mean/var_trajectory", best_of(mp_cond, repeat=3)))
     return out
+
+
+def real_rows() -> list[dict]:
+    """Cartesian DMP on a real recording: hand-guided Panda at 1 kHz (../shared/data), vs CartesianDMP."""
+    from pathlib import Path
+
+    import scipy.io as sio
+    from movement_primitives.dmp import CartesianDMP
+
+    from plugins.learners.cartesian_dmp import CartesianDmpLearner
+
+    path = Path(__file__).resolve().parents[2] / "shared/data/panda_comanipulation/Panda_CoManipulation_Data/17/symbol_data.mat"
+    if not path.exists():
+        return []
+    P = sio.loadmat(str(path))["symbol_data"][0, 1]["pos"].T
+    t = np.arange(len(P)) * 0.001
+    Q = np.tile([0, 0, 0, 1.0], (len(P), 1))
+    demo = Demo(t=t, positions=P, space="pose", frame="panda_EE", orientations=Q)
+    learner = CartesianDmpLearner()
+    model, fit = learner.fit([demo], {})
+    n_bases = fit["n_bases"]
+
+    def mp_fit():
+        dmp = CartesianDMP(execution_time=float(t[-1]), dt=0.001, n_weights_per_dim=n_bases, int_dt=0.001)
+        dmp.imitate(t, np.hstack([P, Q[:, [3, 0, 1, 2]]]))
+        return dmp
+    dmp = mp_fit()
+    _, Y = dmp.open_loop()
+    n = min(len(Y), len(P))
+    mp_rmse = float(np.sqrt(((Y[:n, :3] - P[:n]) ** 2).sum(1).mean()))
+    return [row(f"cartesian_dmp_fit_panda_1khz_{len(P)}_samples", best_of(lambda: learner.fit([demo], {}), repeat=3),
+                "movement_primitives CartesianDMP.imitate", best_of(mp_fit, repeat=1, number=1),
+                motiond_rmse_m=fit["position_rmse"], anchor_rmse_m=mp_rmse, regression=fit["regression"])]

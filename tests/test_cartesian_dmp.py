@@ -193,3 +193,19 @@ def test_obstacle_coupling_steers_the_cartesian_path_around_a_sphere():
     assert steer.reached_goal
     with pytest.raises(Exception, match="coupling.gamma"):
         model.plan(PlanRequest.from_wire({"obstacles": ball, "coupling": {"gamma": -1}}))
+
+
+def panda_recordings():
+    import scipy.io as sio
+    path = need_shared("panda_comanipulation/Panda_CoManipulation_Data/17/symbol_data.mat")
+    m = sio.loadmat(str(path))
+    return [m["symbol_data"][0, k]["pos"].T for k in range(m["symbol_data"].shape[1])]
+
+
+def test_panda_1khz_recordings_reproduce_within_1mm():
+    """Hand-guided Panda tracing a symbol at 1 kHz, 5.5–17.7 s with pauses: every recording reproduced."""
+    for P in panda_recordings():
+        t = np.arange(len(P)) * 0.001
+        demo = Demo(t=t, positions=P, space="pose", frame="panda_EE", orientations=np.tile([1.0, 0, 0, 0], (len(P), 1)))
+        _, fit = CartesianDmpLearner().fit([demo], {})
+        assert fit["position_rmse"] < 1e-3, fit

@@ -82,3 +82,18 @@ def test_promp_over_zenoh(client):
     plan = client.call("plan", {"model": model, "via_points": [{"t": 1.0, "positions": [0.3, 0.9, 1.4], "std": 0.001}]})
     Y, S = as_array(plan["positions"], "p"), as_array(plan["std"], "std")
     assert Y.shape == S.shape and np.abs(Y[50] - [0.3, 0.9, 1.4]).max() < 0.005
+
+
+def test_promp_on_the_panda_recordings():
+    """Six 1 kHz recordings of one traced symbol (same path, very different timing), x, y, z as DoFs."""
+    from tests.test_cartesian_dmp import panda_recordings
+    demos = [Demo(t=np.arange(len(P)) * 0.001, positions=P, joint_names=["x", "y", "z"]) for P in panda_recordings()]
+    model, fit = ProMpLearner().fit(demos, {"n_bases": 30})
+    free = model.plan(PlanRequest.from_wire({"dt": 0.01}))
+    std = free.extra["std"][:, :2].max(axis=1)
+    assert std[0] < 0.5 * std[len(std) // 2]                 # the fixed start is surer than the middle
+    via = demos[0].positions[len(demos[0].t) // 2]
+    plan = model.plan(PlanRequest.from_wire({"via_points": [{"t": 0.5 * model.duration, "positions": via.tolist(),
+                                                             "std": 1e-4}], "dt": 0.01}))
+    k = int(round(0.5 * model.duration / 0.01))
+    assert np.abs(plan.positions[k] - via).max() < 1e-3
