@@ -138,6 +138,7 @@ class Services:
         model_id = self.store.add_model(msg["learner"], model.robot, summary, model.to_data())
         if msg.get("activate", True):
             self.store.set_setting(ACTIVE, model_id)
+        self.d.viz.model(model_id, model, demos[0])
         self.d.emit("model_learned", id=model_id, learner=msg["learner"])
         full, _ = self.store.get_model(model_id)
         return {"model": self._summary(full), "fit": fit}
@@ -182,6 +183,7 @@ class Services:
         with self._lock:
             self._models[msg["id"]] = model
         self.d.emit("model_updated", id=msg["id"], demos=len(msg["demos"]))
+        self.d.viz.model(msg["id"], model, None)
         full, _ = self.store.get_model(msg["id"])
         return {"model": self._summary(full)}
 

@@ -44,3 +44,78 @@ def test_recording_holds_demos_plans_checks_and_executions(tmp_path):
                          env={"CI": "true", "PATH": str(rerun.parent)})
     assert out.returncode == 0, out.stderr
     assert not bad["check"]["ok"] and as_array(plan["positions"], "p").shape[1] == 7
+
+
+def chunks_by_path(rrd: Path) -> dict:
+    out: dict = {}
+    for ch in RrdReader(str(rrd)).store().stream().to_chunks():
+        out.setdefault(ch.entity_path, []).append(ch.to_record_batch())
+    return out
+
+
+def column(batches, name):
+    vals = []
+    for rb in batches:
+        if name in rb.schema.names:
+            vals.extend(rb.column(name).to_pylist())
+    return vals
+
+
+def test_values_in_the_recording_match_what_was_served(tmp_path):
+    """Read chunk contents back: joint curves, robot joint transforms, model insides, limit points."""
+    from daemon.client import Client
+    from tests.conftest import start_daemon
+    from tests.test_motion_library import demos_of, wire
+    from tests.test_promp import skill
+    d, ep = start_daemon(tmp_path / "data")
+    try:
+        with Client([ep], timeout=30) as c:
+            t = np.linspace(0, 1.0, 51)
+            q = DEFAULT + np.outer(t, [0.3, 0.1, 0, 0.1, 0, 0, 0])
+            demo = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": q})["id"]
+            dmp = c.call("learn", {"learner": "dmp", "demos": [demo]})["model"]["id"]
+            plan = c.call("plan", {"dt": 0.05})
+            fast = c.call("plan", {"dt": 0.01, "duration": 0.05, "goal": (DEFAULT + 1.0).tolist()})   # too fast
+            lib_ids = [c.call("demos/add", wire(x))["id"] for x in demos_of(3)]
+            lib = c.call("learn", {"learner": "motion_library", "demos": lib_ids, "params": {"samples": 40}})
+            pro_ids = [c.call("demos/add", {"t": x.t, "joint_names": x.joint_names, "positions": x.positions})["id"]
+                       for x in skill(4)]
+            pro = c.call("learn", {"learner": "promp", "demos": pro_ids})
+        d.viz.flush()
+    finally:
+        d.stop()
+    rrd = tmp_path / "data" / "motiond.rrd"
+    by = chunks_by_path(rrd)
+    # the plan's joint curve holds the plan's values, on plan_time
+    X = as_array(plan["positions"], "p")
+    got = np.array([v[0] for v in column(by[f"/plans/{plan['id']}/joints/panda_joint1"], "Scalars:scalars")])
+    np.testing.assert_allclose(got, X[:, 0])
+    # the robot is animated: one transform per plan point for panda_joint1 (+ the default pose, the demo)
+    tf = by["/robots/panda/joints/panda_joint1"]
+    assert sum(rb.num_rows for rb in tf) >= len(X)
+    visuals = [p for p in by if p.startswith("/robots/panda/visual_geometries/")]
+    assert len(visuals) >= 10                                      # every link shows (the .dae ones as STL)
+    frames = column(tf, "Transform3D:child_frame")
+    assert frames and all(f[0] == "panda/panda_link1" for f in frames)            # frames prefixed per robot
+    # model insides: learned forcing term vs target, phase, bases; eigenforces and spectrum; ProMP mean ± std
+    for p in (f"/models/{dmp}/phase", f"/models/{dmp}/bases", f"/models/{dmp}/forcing/panda_joint1/learned",
+              f"/models/{dmp}/forcing/panda_joint1/target", f"/models/{lib['model']['id']}/all/spectrum",
+              f"/models/{lib['model']['id']}/all/eigenforces/0/x", f"/models/{pro['model']['id']}/j0/upper"):
+        assert p in by, p
+    phase = [v[0] for v in column(by[f"/models/{dmp}/phase"], "Scalars:scalars")]
+    assert phase[0] == 1.0 and abs(phase[-1] - 0.01) < 1e-9
+    # the too-fast plan's velocity violations are points on the joint curves at the violating times
+    assert not fast["check"]["ok"]
+    lim = [p for p in by if p.startswith(f"/checks/{fast['id']}/limits/") and not p.endswith("/why")]
+    assert lim and column(by[lim[0]], "plan_time")
+
+
+def test_dae_visuals_are_replaced_by_collision_meshes(tmp_path):
+    from daemon.viz import displayable_urdf
+    from plugins.robots import PRESETS
+    from plugins.robots.urdf import erd_share
+    src = erd_share() / "example-robot-data" / "robots" / PRESETS["panda"]["urdf"]
+    assert ".dae" in src.read_text()
+    out = displayable_urdf(src, tmp_path / "panda.urdf")
+    text = out.read_text()
+    assert ".dae" not in text and text.count("<visual>") >= 10 and "collision/link1.stl" in text

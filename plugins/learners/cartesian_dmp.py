@@ -79,6 +79,18 @@ class CartesianDmpModel(Model):
         return {"version": self.version, "frame": self.frame, "robot": self.robot, "joint_names": self.joint_names,
                 "p0": self.p0, "q0": self.q0, "pg": self.pg, "qg": self.qg, "inner": inner}
 
+    def insides(self, demo=None) -> dict:
+        """The inner DMP's phase, forcing terms (x, y, z and the log error ex, ey, ez) and bases."""
+        out = self.inner.insides(None)
+        if demo is not None and demo.space == "pose":
+            _, E = orientation_path(demo)
+            td = demo.t - demo.t[0]
+            t = out["t"]
+            for j, name in enumerate(CHANNELS):
+                src = demo.positions[:, j] if j < 3 else E[:, j - 3]
+                out["series"][f"demo/{name}"] = np.interp(t, td, src)
+        return out
+
     def rollout(self, p0, q0, pg, qg, tau, dt, t_end, v0=None, w0=None, t0=0.0, origin=None, coupled=None):
         """Poses from (p0, q0) to (pg, qg): t, P (N,3), Q (N,4), V (N,3), W (N,3), A (N,3), Wd (N,3)."""
         e0 = quat.log(quat.mul(qg, quat.conj(q0)))

@@ -247,6 +247,26 @@ class DmpModel(Model):
             return f * scale
         return f
 
+    def insides(self, demo=None) -> dict:
+        """What the viewer shows under models/<id>/: phase, forcing term (learned vs target), bases."""
+        n_t = 400
+        t = np.linspace(0.0, self.tau, n_t)
+        s = np.exp(-self.alpha_s * t / self.tau)
+        f = self.forcing(s)
+        out = {"t": t, "series": {"phase": s, "bases": features(s, self.centres, self.widths)}}
+        for j, name in enumerate(self.joint_names):
+            out["series"][f"forcing/{name}/learned"] = f[:, j]
+        if demo is not None and demo.space == "joint" and len(demo.t) > 3:
+            td = demo.t - demo.t[0]
+            yd, ydd = derivatives(td, demo.positions)
+            sd = np.exp(-self.alpha_s * td / self.tau)
+            y0, g = demo.positions[0], demo.positions[-1]
+            spring = self.tau ** 2 * ydd - self.K * (g - demo.positions) + 2 * math.sqrt(self.K) * self.tau * yd
+            target = spring / self.K + (g - y0) * sd[:, None] if self.formulation == "pastor2009" else spring
+            for j, name in enumerate(self.joint_names):
+                out["series"][f"forcing/{name}/target"] = np.interp(t, td, target[:, j])
+        return out
+
     def rollout(self, y0, goal, tau, dt, t_end, v0=None, t0=0.0, origin=None, coupled=None):
         """Integrate from state (y0, v0) at time ``t0`` to ``t_end`` (s) in steps ``dt``; returns t, y, ẏ, ÿ.
 

@@ -423,6 +423,22 @@ class MotionLibrary(Model):
         return PlanResult(t=t, positions=y, velocities=v, accelerations=a, reached_goal=goal_error <= tol,
                           stop_reason=stop, goal_error=goal_error, extra=extra)
 
+    def insides(self, demo=None, k: int = 5) -> dict:
+        """The first k eigenforces of each library (per DoF) over normalised time, and the spectra."""
+        u = np.linspace(0.0, 1.0, self.T)
+        out = {"t": u, "series": {}, "bars": {}, "text": {}}
+        for name, dofs in self.group_dofs():
+            lam, V = self.library(dofs)
+            out["bars"][f"{name}/spectrum"] = lam[:min(50, len(lam))]
+            for i in range(min(k, V.shape[1])):
+                for c, j in enumerate(dofs):
+                    out["series"][f"{name}/eigenforces/{i}/{self.joint_names[j]}"] = V[c * self.T:(c + 1) * self.T, i]
+        for c, dof in enumerate(self.joint_names):
+            out["series"][f"mean_force/{dof}"] = self.mean[c * self.T:(c + 1) * self.T]
+        out["text"]["summary"] = (f"{self.N} demos, labels {self.labels}, T = {self.T}, K = {self.K}, "
+                                  f"d = {self.d}, architecture {self.architecture}")
+        return out
+
     # ---- reports ----
     def spectrum(self) -> list[dict]:
         out = []

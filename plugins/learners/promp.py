@@ -76,6 +76,15 @@ class ProMpModel(Model):
                 "duration": self.duration, "mean": self.mean, "cov": self.cov, "noise": self.noise,
                 "n_bases": self.n_bases, "overlap": self.overlap, "params": self.params, "n_demos": self.n_demos}
 
+    def insides(self, demo=None) -> dict:
+        """Mean ± std of the learned distribution per joint, and the bases."""
+        plan = self.plan(PlanRequest(dt=self.duration / 399))
+        out = {"t": plan.t, "series": {"bases": bases(plan.t / self.duration, self.n_bases, self.overlap)}}
+        for j, name in enumerate(self.joint_names):
+            m, s = plan.positions[:, j], plan.extra["std"][:, j]
+            out["series"].update({f"{name}/mean": m, f"{name}/upper": m + s, f"{name}/lower": m - s})
+        return out
+
     def conditions(self, req: PlanRequest, duration: float):
         """(z (m,), values (m, n), std (m, n)) of the via points, start and goal."""
         n = len(self.joint_names)
