@@ -1,21 +1,28 @@
-"""The viewer: the only module that imports rerun. Everything the daemon sees and does,
-in one recording of its own (not rerun's global one).
+"""The viewer: everything the daemon sees and does, in one rerun recording of its own.
+
+The logging itself runs in a child process (``python -m daemon.viz``), the only place
+rerun is imported. The daemon side prepares plain data on a thread of its own: FK for
+end-effector paths, joint columns for the robot's animation, a model's insides. It then
+writes length-prefixed msgpack frames to the child's stdin. rerun's Python-side arrow
+conversion therefore never holds the daemon's GIL, so logging does not slow the
+services. If the child dies, logging stops and the daemon goes on.
 
 Destinations (config ``[rerun] mode = ...``): ``save`` (default: ``<data_dir>/motiond.rrd``),
 ``serve`` (gRPC server, ``port``), ``connect`` (``url = "rerun+http://127.0.0.1:9876/proxy"``),
-``off``. Logging runs on a worker thread, so it never blocks a service.
+``off``.
 
 Entity tree::
 
     robots/<robot>/...           the URDF (static; .dae visuals replaced by the link's collision mesh)
     robots/<robot>/joints/<j>    joint transforms that animate it: on demo_time (each demo), plan_time
-                                 (each plan: the robot replays the latest plan) and wall_time (executions)
-    demos/<id>/joints/<joint>    joint curves on the ``demo_time`` timeline
-    demos/<id>/ee_path           end-effector path (line strip) when the robot is known
-    plans/<id>/joints/<joint>    joint curves on the ``plan_time`` timeline
-    plans/<id>/ee_path
-    checks/<id>/collisions       points where the gate found collisions, with labels
-    checks/<id>/verdict          text: ok / the first failure
+                                 (each plan: the robot replays the latest plan)
+    demos/<id>/joints/<joint>    joint curves on the ``demo_time`` timeline (raw/... before smoothing)
+    demos/<id>/ee_path           end-effector path (line strip) when the robot is known; pose_path for poses
+    plans/<id>/joints/<joint>    joint curves on the ``plan_time`` timeline (upper/lower: ProMP ± std)
+    plans/<id>/ee_path, pose_path
+    checks/<id>/collisions       points where the gate found collisions, labelled with both geometries
+    checks/<id>/verdict          text: ok / the first failure; first_failure on plan_time
+    checks/<id>/limits/<joint>   violating samples as points on the joint curve, with the reason (why)
     executions/<id>/index        index reached, on wall-clock time
     models/<id>/...              a model's insides on ``model_time`` (learner-defined: phase, forcing term vs
                                  target, basis activations; eigenforces and spectrum; ProMP mean ± std)
@@ -26,201 +33,233 @@ from __future__ import annotations
 import logging
 import os
 import queue
+import struct
+import subprocess
+import sys
 import threading
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
-import rerun as rr
+
+from . import codec
 
 log = logging.getLogger("motiond.viz")
+FRAME = struct.Struct(">I")
+MAX_FRAME = 1 << 30
 
 
 class Viewer:
+    """Daemon side: turns demos, plans, checks, models and executions into logging frames."""
+
     def __init__(self, cfg, robots):
         self.robots = robots
         opts = dict(cfg.rerun or {})
         self.mode = opts.get("mode", "save")
-        self.path = None
+        if self.mode not in ("save", "serve", "connect", "off"):
+            raise ValueError(f"rerun.mode: {self.mode!r} is not one of save, serve, connect, off")
+        self.path = Path(cfg.data_dir) / "motiond.rrd" if self.mode == "save" else None
         self.viz_dir = Path(cfg.data_dir) / "viz"
-        self._trees: dict = {}
-        self.rec = None
-        self._logged_robots: set = set()
+        self._robots_sent: set = set()
+        self._proc = None
+        self._acks: dict[int, threading.Event] = {}
+        self._ack_lock = threading.Lock()
+        self._n = 0
         if self.mode == "off":
             return
-        self.rec = rr.RecordingStream("motiond", recording_id=f"motiond-{cfg.name}")
-        if self.mode == "save":
-            self.path = cfg.data_dir / "motiond.rrd"
-            self.rec.save(str(self.path))
-        elif self.mode == "serve":
-            self.url = self.rec.serve_grpc(grpc_port=int(opts.get("port", 9876)))
-        elif self.mode == "connect":
-            self.rec.connect_grpc(opts.get("url", "rerun+http://127.0.0.1:9876/proxy"))
-        else:
-            raise ValueError(f"rerun.mode: {self.mode!r} is not one of save, serve, connect, off")
+        from plugins.robots.urdf import erd_share
+        env = {**os.environ, "ROS_PACKAGE_PATH": os.environ.get("ROS_PACKAGE_PATH") or str(erd_share()),
+               "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+        self._proc = subprocess.Popen([sys.executable, "-m", "daemon.viz"], stdin=subprocess.PIPE,
+                                      stdout=subprocess.PIPE, env=env, close_fds=True)
         self._q: queue.Queue = queue.Queue(maxsize=10_000)
         self._thread = threading.Thread(target=self._work, name="motiond-viz", daemon=True)
         self._thread.start()
+        self._reader = threading.Thread(target=self._read_acks, name="motiond-viz-acks", daemon=True)
+        self._reader.start()
+        self._send(["open", {"mode": self.mode, "path": str(self.path) if self.path else None,
+                             "name": cfg.name, "port": int(opts.get("port", 9876)),
+                             "url": opts.get("url", "rerun+http://127.0.0.1:9876/proxy")}])
 
     # ---- plumbing ----
+    @property
+    def on(self) -> bool:
+        return self._proc is not None and self._proc.poll() is None
+
+    def _send(self, frame) -> None:
+        data = codec.pack({"k": frame[0], "m": frame[1] if len(frame) > 1 else None})
+        try:
+            self._proc.stdin.write(FRAME.pack(len(data)) + data)
+            self._proc.stdin.flush()
+        except (BrokenPipeError, OSError, ValueError):
+            log.warning("the rerun logging process is gone; logging stops")
+
+    def _read_acks(self) -> None:
+        for line in self._proc.stdout:
+            try:
+                n = int(line)
+            except ValueError:
+                continue
+            with self._ack_lock:
+                ev = self._acks.pop(n, None)
+            if ev is not None:
+                ev.set()
+
     def _work(self) -> None:
         while True:
             job = self._q.get()
             if job is None:
                 return
             try:
-                job()
+                for frame in job():
+                    self._send(frame)
             except Exception:  # noqa: BLE001 - a viewer problem never reaches a client
                 log.exception("rerun logging failed")
 
     def _submit(self, fn, *args) -> None:
-        if self.rec is None:
+        if not self.on:
             return
         try:
             self._q.put_nowait(lambda: fn(*args))
         except queue.Full:
             log.warning("rerun queue full: dropping a log call")
 
-    def close(self) -> None:
-        if self.rec is None:
-            return
-        self._q.put(None)
-        self._thread.join(timeout=10)
-        self.rec.flush()
-        self.rec.disconnect()
-
     def flush(self, timeout: float = 10.0) -> None:
-        """Wait until everything submitted so far is logged (tests, the demo)."""
-        if self.rec is None:
+        """Wait until everything submitted so far is logged and written (tests, the demo)."""
+        if not self.on:
             return
-        done = threading.Event()
-        self._q.put(done.set)
-        done.wait(timeout)
-        self.rec.flush()
+        with self._ack_lock:
+            self._n += 1
+            n, ev = self._n, threading.Event()
+            self._acks[n] = ev
+        self._q.put(lambda: [["flush", n]])
+        ev.wait(timeout)
 
-    # ---- what is logged ----
-    def _robot(self, name: str):
+    def close(self) -> None:
+        if self._proc is None:
+            return
+        if self.on:
+            self.flush()
+            self._q.put(None)
+            self._thread.join(timeout=10)
+            self._send(["close"])
+            try:
+                self._proc.stdin.close()
+            except OSError:
+                pass
+        try:
+            self._proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+        self._proc = None
+
+    # ---- preparing frames (on the viewer thread) ----
+    def _robot(self, name: str | None):
+        """The robot (or None for abstract DoFs); its URDF frame goes out the first time."""
+        if not name:
+            return None, []
         try:
             robot = self.robots.get(name)
         except Exception:  # noqa: BLE001 - abstract DoFs or an unknown robot
-            return None
-        if name not in self._logged_robots:
-            self._logged_robots.add(name)
-            from plugins.robots.urdf import erd_share
-            os.environ.setdefault("ROS_PACKAGE_PATH", str(erd_share()))
+            return None, []
+        frames = []
+        if name not in self._robots_sent:
+            self._robots_sent.add(name)
             try:
                 # the copy is named after the configured robot: its entities are robots/<name>/..., and
                 # its frames are prefixed with <name>/ so two robots of one model do not share frames
                 path = displayable_urdf(Path(robot.urdf), self.viz_dir / f"{name}.urdf", name=name)
-                tree = rr.urdf.UrdfTree.from_file_path(str(path), entity_path_prefix="robots",
-                                                       frame_prefix=f"{name}/")
-                tree.log_urdf_to_recording(self.rec)
-                self._trees[name] = tree
-                self._animate(name, "plan_time", np.zeros(1), [], np.zeros((1, 0)))   # the default pose
+                frames.append(["robot", {"name": name, "urdf": str(path)}])
+                frames.append(self._animate(robot, "plan_time", np.zeros(1), [], np.zeros((1, 0))))
             except Exception:  # noqa: BLE001
-                log.exception("could not log the URDF of %s", name)
-        return robot
+                log.exception("could not prepare the URDF of %s", name)
+        return robot, frames
 
-    def _animate(self, name: str, timeline: str, t, names, X) -> None:
-        """Joint transforms of robot ``name`` along a trajectory; joints not in ``names`` hold their default."""
-        tree = self._trees.get(name)
-        if tree is None:
-            return
-        robot = self.robots.get(name)
-        t = np.asarray(t, dtype=float)
+    @staticmethod
+    def _animate(robot, timeline: str, t, names, X) -> list:
+        """Joint values of every joint of ``robot`` along a trajectory (the others at their default)."""
         X = np.asarray(X, dtype=float)
         col = {n: j for j, n in enumerate(names)}
-        for joint in tree.joints():
-            if joint.joint_type == "fixed" or joint.name not in robot.by_name:
-                continue
-            if joint.name in col:
-                values = X[:, col[joint.name]]
-            else:
-                values = np.full(len(t), robot.default_values([joint.name])[0])
-            self.rec.send_columns(f"robots/{name}/joints/{joint.name}",
-                                  indexes=[rr.TimeColumn(timeline, duration=t)],
-                                  columns=joint.compute_transform_columns(values.tolist(), clamp=False))
+        values = {}
+        for joint in robot.joint_names:
+            values[joint] = X[:, col[joint]] if joint in col else np.full(len(t), robot.default_values([joint])[0])
+        return ["animate", {"robot": robot.name, "timeline": timeline, "t": np.asarray(t, float), "joints": values}]
 
-    def _curves(self, prefix: str, timeline: str, t, names, X) -> None:
-        t = np.asarray(t, dtype=float)
-        for j, n in enumerate(names):
-            self.rec.send_columns(f"{prefix}/joints/{n}", indexes=[rr.TimeColumn(timeline, duration=t)],
-                                  columns=rr.Scalars.columns(scalars=np.asarray(X)[:, j]))
+    @staticmethod
+    def _curves(prefix: str, timeline: str, t, names, X) -> list:
+        return ["curves", {"prefix": prefix, "timeline": timeline, "t": np.asarray(t, float), "names": list(names),
+                           "X": np.asarray(X, float)}]
 
-    def _ee_path(self, prefix: str, robot_name, names, X) -> None:
-        robot = self._robot(robot_name) if robot_name else None
-        if robot is None:
-            return
+    @staticmethod
+    def _ee_path(prefix: str, robot, names, X) -> list:
         P, _ = robot.fk(robot.to_q(names, np.asarray(X)))
-        self.rec.log(f"{prefix}/ee_path", rr.LineStrips3D([P]), static=True)
+        return ["strip", {"path": f"{prefix}/ee_path", "points": P}]
 
     def demo(self, demo_id: str, wire: dict) -> None:
         def job():
             prefix = f"demos/{demo_id}"
-            self._curves(prefix, "demo_time", wire["t"], wire["joint_names"], wire["positions"])
+            out = [self._curves(prefix, "demo_time", wire["t"], wire["joint_names"], wire["positions"])]
             raw = (wire.get("meta") or {}).get("raw")
             if raw is not None:
-                self._curves(f"{prefix}/raw", "demo_time", np.asarray(raw["t"]) - raw["t"][0],
-                             wire["joint_names"], raw["positions"])
-            if wire.get("space", "joint") == "joint" and wire.get("robot"):
-                self._ee_path(prefix, wire["robot"], wire["joint_names"], wire["positions"])
-                self._animate(wire["robot"], "demo_time", wire["t"], wire["joint_names"], wire["positions"])
-            elif wire.get("space") == "pose":
-                self.rec.log(f"{prefix}/pose_path", rr.LineStrips3D([np.asarray(wire["positions"])]), static=True)
+                out.append(self._curves(f"{prefix}/raw", "demo_time", np.asarray(raw["t"]) - raw["t"][0],
+                                        wire["joint_names"], raw["positions"]))
+            if wire.get("space", "joint") == "joint":
+                robot, frames = self._robot(wire.get("robot"))
+                out += frames
+                if robot is not None:
+                    out.append(self._ee_path(prefix, robot, wire["joint_names"], wire["positions"]))
+                    out.append(self._animate(robot, "demo_time", wire["t"], wire["joint_names"], wire["positions"]))
+            else:
+                out.append(["strip", {"path": f"{prefix}/pose_path", "points": np.asarray(wire["positions"])}])
+            return out
         self._submit(job)
 
     def plan(self, plan_id: str, plan: dict) -> None:
         def job():
             prefix = f"plans/{plan_id}"
-            self._curves(prefix, "plan_time", plan["t"], plan["joint_names"], plan["positions"])
-            if plan.get("robot"):
-                self._ee_path(prefix, plan["robot"], plan["joint_names"], plan["positions"])
-                self._animate(plan["robot"], "plan_time", plan["t"], plan["joint_names"], plan["positions"])
+            out = [self._curves(prefix, "plan_time", plan["t"], plan["joint_names"], plan["positions"])]
+            robot, frames = self._robot(plan.get("robot"))
+            out += frames
+            if robot is not None:
+                out.append(self._ee_path(prefix, robot, plan["joint_names"], plan["positions"]))
+                out.append(self._animate(robot, "plan_time", plan["t"], plan["joint_names"], plan["positions"]))
             if plan.get("poses") is not None:
-                self.rec.log(f"{prefix}/pose_path", rr.LineStrips3D([np.asarray(plan["poses"]["positions"])]),
-                             static=True)
+                out.append(["strip", {"path": f"{prefix}/pose_path", "points": np.asarray(plan["poses"]["positions"])}])
             if plan.get("std") is not None:
-                std = np.asarray(plan["std"])
-                X = np.asarray(plan["positions"])
-                self._curves(f"{prefix}/upper", "plan_time", plan["t"], plan["joint_names"], X + std)
-                self._curves(f"{prefix}/lower", "plan_time", plan["t"], plan["joint_names"], X - std)
-            report = plan.get("check")
-            if report is not None:
-                self._check(f"checks/{plan_id}", plan, report)
+                std, X = np.asarray(plan["std"]), np.asarray(plan["positions"])
+                out.append(self._curves(f"{prefix}/upper", "plan_time", plan["t"], plan["joint_names"], X + std))
+                out.append(self._curves(f"{prefix}/lower", "plan_time", plan["t"], plan["joint_names"], X - std))
+            if plan.get("check") is not None:
+                out += self._check(f"checks/{plan_id}", plan, plan["check"], robot)
+            return out
         self._submit(job)
 
-    def _check(self, prefix: str, plan: dict, report: dict) -> None:
-        verdict = "ok" if report["ok"] else f"UNSAFE: {report['first_failure']}"
-        self.rec.log(f"{prefix}/verdict", rr.TextLog(verdict), static=True)
-        robot = self._robot(plan["robot"])
+    @staticmethod
+    def _check(prefix: str, plan: dict, report: dict, robot) -> list:
+        out = [["text", {"path": f"{prefix}/verdict", "text": "ok" if report["ok"] else
+                         f"UNSAFE: {report.get('first_failure')}"}]]
         if report["collisions"] and robot is not None:
             idx = [c["index"] for c in report["collisions"]]
             P, _ = robot.fk(robot.to_q(plan["joint_names"], np.asarray(plan["positions"])[idx]))
             labels = [f"{c['a']} × {c['b']} at {c['time']:.2f} s" for c in report["collisions"]]
-            self.rec.log(f"{prefix}/collisions", rr.Points3D(P, labels=labels, radii=0.02,
-                                                            colors=[255, 0, 0]), static=True)
+            out.append(["points", {"path": f"{prefix}/collisions", "points": P, "labels": labels}])
         by_joint: dict = {}
         for v in report["limit_violations"]:
             by_joint.setdefault(v["joint"], []).append(v)
         cols = {n: j for j, n in enumerate(plan["joint_names"])}
-        X = np.asarray(plan["positions"])
+        X, t = np.asarray(plan["positions"]), np.asarray(plan["t"], dtype=float)
         for joint, vs in by_joint.items():
             # the violating samples as points on the joint's curve (plans/<id>/joints/<joint> is the curve)
             idx = np.array([v["index"] for v in vs])
-            times = np.asarray(plan["t"], dtype=float)[idx]
-            self.rec.log(f"{prefix}/limits/{joint}", rr.SeriesPoints(colors=[255, 0, 0], markers="cross",
-                                                                     names=f"{joint} limit"), static=True)
-            self.rec.send_columns(f"{prefix}/limits/{joint}", indexes=[rr.TimeColumn("plan_time", duration=times)],
-                                  columns=rr.Scalars.columns(scalars=X[idx, cols[joint]] if joint in cols
-                                                             else np.array([v["value"] for v in vs])))
-            for v in vs[:20]:
-                self.rec.set_time("plan_time", duration=v["time"])
-                self.rec.log(f"{prefix}/limits/{joint}/why",
-                             rr.TextLog(f"{v['kind']} {v['value']:.3f} beyond {v['limit']:.3f}", level="WARN"))
+            values = X[idx, cols[joint]] if joint in cols else np.array([v["value"] for v in vs], float)
+            out.append(["limits", {"path": f"{prefix}/limits/{joint}", "name": f"{joint} limit", "t": t[idx],
+                                   "values": values,
+                                   "why": [f"{v['kind']} {v['value']:.3f} beyond {v['limit']:.3f}" for v in vs[:20]]}])
         if report.get("first_failure"):
             ff = report["first_failure"]
-            self.rec.set_time("plan_time", duration=ff["time"])
-            self.rec.log(f"{prefix}/first_failure", rr.TextLog(f"{ff['kind']} at index {ff['index']}", level="ERROR"))
+            out.append(["text", {"path": f"{prefix}/first_failure", "text": f"{ff['kind']} at index {ff['index']}",
+                                 "timeline": "plan_time", "time": float(ff["time"]), "level": "ERROR"}])
+        return out
 
     def model(self, model_id: str, model, demo) -> None:
         """A model's insides (``model.insides(demo)``: plain arrays the learner chooses) under models/<id>/."""
@@ -229,23 +268,131 @@ class Viewer:
 
         def job():
             inside = model.insides(demo)
-            prefix = f"models/{model_id}"
-            t = np.asarray(inside.get("t", []), dtype=float)
-            for path, values in inside.get("series", {}).items():
-                self.rec.send_columns(f"{prefix}/{path}", indexes=[rr.TimeColumn("model_time", duration=t)],
-                                      columns=rr.Scalars.columns(scalars=np.asarray(values, dtype=float)))
-            for path, values in inside.get("bars", {}).items():
-                self.rec.log(f"{prefix}/{path}", rr.BarChart(np.asarray(values, dtype=float)), static=True)
-            for path, text in inside.get("text", {}).items():
-                self.rec.log(f"{prefix}/{path}", rr.TextDocument(text), static=True)
+            return [["model", {"prefix": f"models/{model_id}", "t": np.asarray(inside.get("t", []), float),
+                               "series": {k: np.asarray(v, float) for k, v in inside.get("series", {}).items()},
+                               "bars": {k: np.asarray(v, float) for k, v in inside.get("bars", {}).items()},
+                               "text": dict(inside.get("text", {}))}]]
         self._submit(job)
 
     def execution(self, progress: dict) -> None:
-        def job():
-            self.rec.set_time("wall_time", timestamp=progress["time"])
-            self.rec.log(f"executions/{progress['execution']}/index", rr.Scalars(float(progress["index"])))
-            self.rec.log(f"executions/{progress['execution']}/state", rr.TextLog(progress["state"]))
-        self._submit(job)
+        self._submit(lambda: [["execution", {"execution": progress["execution"], "time": float(progress["time"]),
+                                             "index": float(progress["index"]), "state": progress["state"]}]])
+
+
+# ---------------------------------------------------------------- the logging process
+
+class Logger:
+    """Child side: one RecordingStream; each frame kind is one method."""
+
+    def __init__(self, opts: dict):
+        import rerun as rr
+        self.rr = rr
+        self.rec = rr.RecordingStream("motiond", recording_id=f"motiond-{opts['name']}")
+        if opts["mode"] == "save":
+            self.rec.save(opts["path"])
+        elif opts["mode"] == "serve":
+            self.rec.serve_grpc(grpc_port=opts["port"])
+        elif opts["mode"] == "connect":
+            self.rec.connect_grpc(opts["url"])
+        self.trees: dict = {}
+
+    def robot(self, m):
+        tree = self.rr.urdf.UrdfTree.from_file_path(m["urdf"], entity_path_prefix="robots",
+                                                    frame_prefix=f"{m['name']}/")
+        tree.log_urdf_to_recording(self.rec)
+        self.trees[m["name"]] = tree
+
+    def animate(self, m):
+        rr, tree = self.rr, self.trees.get(m["robot"])
+        if tree is None:
+            return
+        t = np.asarray(m["t"], float)
+        for joint in tree.joints():
+            values = m["joints"].get(joint.name)
+            if joint.joint_type == "fixed" or values is None:
+                continue
+            self.rec.send_columns(f"robots/{m['robot']}/joints/{joint.name}", indexes=[rr.TimeColumn(m["timeline"], duration=t)],
+                                  columns=joint.compute_transform_columns(np.asarray(values, float).tolist(), clamp=False))
+
+    def curves(self, m):
+        rr = self.rr
+        X = np.asarray(m["X"], float)
+        for j, n in enumerate(m["names"]):
+            self.rec.send_columns(f"{m['prefix']}/joints/{n}", indexes=[rr.TimeColumn(m["timeline"], duration=m["t"])],
+                                  columns=rr.Scalars.columns(scalars=X[:, j]))
+
+    def strip(self, m):
+        self.rec.log(m["path"], self.rr.LineStrips3D([np.asarray(m["points"], float)]), static=True)
+
+    def points(self, m):
+        self.rec.log(m["path"], self.rr.Points3D(np.asarray(m["points"], float), labels=m["labels"], radii=0.02,
+                                                 colors=[255, 0, 0]), static=True)
+
+    def text(self, m):
+        rr = self.rr
+        if m.get("timeline"):
+            self.rec.set_time(m["timeline"], duration=m["time"])
+            self.rec.log(m["path"], rr.TextLog(m["text"], level=m.get("level", "INFO")))
+        else:
+            self.rec.log(m["path"], rr.TextLog(m["text"]), static=True)
+
+    def limits(self, m):
+        rr = self.rr
+        self.rec.log(m["path"], rr.SeriesPoints(colors=[255, 0, 0], markers="cross", names=m["name"]), static=True)
+        self.rec.send_columns(m["path"], indexes=[rr.TimeColumn("plan_time", duration=m["t"])],
+                              columns=rr.Scalars.columns(scalars=np.asarray(m["values"], float)))
+        for time, why in zip(m["t"], m["why"]):
+            self.rec.set_time("plan_time", duration=float(time))
+            self.rec.log(f"{m['path']}/why", rr.TextLog(why, level="WARN"))
+
+    def model(self, m):
+        rr, prefix = self.rr, m["prefix"]
+        for path, values in m["series"].items():
+            self.rec.send_columns(f"{prefix}/{path}", indexes=[rr.TimeColumn("model_time", duration=m["t"])],
+                                  columns=rr.Scalars.columns(scalars=np.asarray(values, float)))
+        for path, values in m["bars"].items():
+            self.rec.log(f"{prefix}/{path}", rr.BarChart(np.asarray(values, float)), static=True)
+        for path, text in m["text"].items():
+            self.rec.log(f"{prefix}/{path}", rr.TextDocument(text), static=True)
+
+    def execution(self, m):
+        rr = self.rr
+        self.rec.set_time("wall_time", timestamp=m["time"])
+        self.rec.log(f"executions/{m['execution']}/index", rr.Scalars(m["index"]))
+        self.rec.log(f"executions/{m['execution']}/state", rr.TextLog(m["state"]))
+
+
+KINDS = ("robot", "animate", "curves", "strip", "points", "text", "limits", "model", "execution")
+
+
+def worker(stdin=None, stdout=None) -> None:
+    """``python -m daemon.viz``: read frames from stdin until ``close`` or end of input."""
+    stdin = stdin or sys.stdin.buffer
+    stdout = stdout or sys.stdout
+    logger = None
+    while True:
+        head = stdin.read(FRAME.size)
+        if len(head) < FRAME.size:
+            break
+        frame = codec.decode_arrays(codec.unpack(stdin.read(FRAME.unpack(head)[0]), MAX_FRAME))
+        kind, payload = frame["k"], frame["m"]
+        if kind == "close":
+            break
+        try:
+            if kind == "open":
+                logger = Logger(payload)
+            elif kind == "flush":
+                if logger is not None:
+                    logger.rec.flush()
+                stdout.write(f"{payload}\n")
+                stdout.flush()
+            elif logger is not None and kind in KINDS:
+                getattr(logger, kind)(payload)
+        except Exception:  # noqa: BLE001 - one bad frame never ends the recording
+            log.exception("rerun logging failed on a %s frame", kind)
+    if logger is not None:
+        logger.rec.flush()
+        logger.rec.disconnect()
 
 
 def displayable_urdf(urdf: Path, out: Path, name: str | None = None) -> Path:
@@ -287,3 +434,8 @@ def displayable_urdf(urdf: Path, out: Path, name: str | None = None) -> Path:
     out.parent.mkdir(parents=True, exist_ok=True)
     ET.ElementTree(root).write(out, encoding="utf-8", xml_declaration=True)
     return out
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.WARNING)
+    worker()
