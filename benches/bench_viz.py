@@ -24,6 +24,7 @@ def plan_latency(mode: str) -> float:
         demo = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": q})["id"]
         c.call("learn", {"learner": "dmp", "demos": [demo]})
         c.call("plan", {})
+        d.viz.flush(timeout=60)      # steady state: the logging process has started and caught up
         lat = best_of(lambda: c.call("plan", {}), repeat=5, number=10)
         d.viz.flush()
     return lat

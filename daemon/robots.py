@@ -35,7 +35,7 @@ class RobotManager:
             if factory is None or (kind == "urdf" and name not in self.cfg.robots):
                 raise BadRequest(f"{field}: unknown robot {name!r}; known: {self.names()}")
             robot = factory(name, entry)
-            if not robot.has_srdf:
+            if not robot.has_srdf and self.store is not None:   # store None: the viewer process, FK only
                 self._self_collision(robot)
             self._robots[name] = robot
             return robot

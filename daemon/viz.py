@@ -59,8 +59,6 @@ class Viewer:
         if self.mode not in ("save", "serve", "connect", "off"):
             raise ValueError(f"rerun.mode: {self.mode!r} is not one of save, serve, connect, off")
         self.path = Path(cfg.data_dir) / "motiond.rrd" if self.mode == "save" else None
-        self.viz_dir = Path(cfg.data_dir) / "viz"
-        self._robots_sent: set = set()
         self._proc = None
         self._acks: dict[int, threading.Event] = {}
         self._ack_lock = threading.Lock()
@@ -79,7 +77,8 @@ class Viewer:
         self._reader.start()
         self._send(["open", {"mode": self.mode, "path": str(self.path) if self.path else None,
                              "name": cfg.name, "port": int(opts.get("port", 9876)),
-                             "url": opts.get("url", "rerun+http://127.0.0.1:9876/proxy")}])
+                             "url": opts.get("url", "rerun+http://127.0.0.1:9876/proxy"),
+                             "data_dir": str(cfg.data_dir), "robots": cfg.robots, "margin": cfg.margin}])
 
     # ---- plumbing ----
     @property
@@ -153,7 +152,41 @@ class Viewer:
             self._proc.kill()
         self._proc = None
 
-    # ---- preparing frames (on the viewer thread) ----
+    # ---- events (forwarded as they are; the child prepares and logs them) ----
+    def _event(self, kind: str, payload: dict) -> None:
+        self._submit(lambda: [[kind, payload]])
+
+    def demo(self, demo_id: str, wire: dict) -> None:
+        self._event("demo", {"id": demo_id, "wire": wire})
+
+    def plan(self, plan_id: str, plan: dict) -> None:
+        keep = ("t", "joint_names", "positions", "robot", "check", "std")
+        view = {k: plan[k] for k in keep if plan.get(k) is not None}
+        if plan.get("poses") is not None:
+            view["poses"] = {"positions": plan["poses"]["positions"]}
+        self._event("plan", {"id": plan_id, "plan": view})
+
+    def model(self, model_id: str, model, demo) -> None:
+        """A model's insides, computed in the child from the model's plain data."""
+        if not hasattr(model, "insides"):
+            return
+        self._event("model", {"id": model_id, "learner": model.learner, "data": model.to_data(),
+                              "demo": demo.to_wire() if demo is not None else None})
+
+    def execution(self, progress: dict) -> None:
+        self._event("execution", {"execution": progress["execution"], "time": float(progress["time"]),
+                                  "index": float(progress["index"]), "state": progress["state"]})
+
+
+# ---------------------------------------------------------------- the logging process
+
+class Preparer:
+    """Child side: turns daemon events into logging frames (FK for paths, joint columns, insides)."""
+
+    def __init__(self, robots, host, viz_dir: Path):
+        self.robots, self.host, self.viz_dir = robots, host, viz_dir
+        self._robots_sent: set = set()
+
     def _robot(self, name: str | None):
         """The robot (or None for abstract DoFs); its URDF frame goes out the first time."""
         if not name:
@@ -195,44 +228,42 @@ class Viewer:
         P, _ = robot.fk(robot.to_q(names, np.asarray(X)))
         return ["strip", {"path": f"{prefix}/ee_path", "points": P}]
 
-    def demo(self, demo_id: str, wire: dict) -> None:
-        def job():
-            prefix = f"demos/{demo_id}"
-            out = [self._curves(prefix, "demo_time", wire["t"], wire["joint_names"], wire["positions"])]
-            raw = (wire.get("meta") or {}).get("raw")
-            if raw is not None:
-                out.append(self._curves(f"{prefix}/raw", "demo_time", np.asarray(raw["t"]) - raw["t"][0],
-                                        wire["joint_names"], raw["positions"]))
-            if wire.get("space", "joint") == "joint":
-                robot, frames = self._robot(wire.get("robot"))
-                out += frames
-                if robot is not None:
-                    out.append(self._ee_path(prefix, robot, wire["joint_names"], wire["positions"]))
-                    out.append(self._animate(robot, "demo_time", wire["t"], wire["joint_names"], wire["positions"]))
-            else:
-                out.append(["strip", {"path": f"{prefix}/pose_path", "points": np.asarray(wire["positions"])}])
-            return out
-        self._submit(job)
-
-    def plan(self, plan_id: str, plan: dict) -> None:
-        def job():
-            prefix = f"plans/{plan_id}"
-            out = [self._curves(prefix, "plan_time", plan["t"], plan["joint_names"], plan["positions"])]
-            robot, frames = self._robot(plan.get("robot"))
+    def demo(self, m: dict) -> list:
+        demo_id, wire = m["id"], m["wire"]
+        prefix = f"demos/{demo_id}"
+        out = [self._curves(prefix, "demo_time", wire["t"], wire["joint_names"], wire["positions"])]
+        raw = (wire.get("meta") or {}).get("raw")
+        if raw is not None:
+            out.append(self._curves(f"{prefix}/raw", "demo_time", np.asarray(raw["t"]) - raw["t"][0],
+                                    wire["joint_names"], raw["positions"]))
+        if wire.get("space", "joint") == "joint":
+            robot, frames = self._robot(wire.get("robot"))
             out += frames
             if robot is not None:
-                out.append(self._ee_path(prefix, robot, plan["joint_names"], plan["positions"]))
-                out.append(self._animate(robot, "plan_time", plan["t"], plan["joint_names"], plan["positions"]))
-            if plan.get("poses") is not None:
-                out.append(["strip", {"path": f"{prefix}/pose_path", "points": np.asarray(plan["poses"]["positions"])}])
-            if plan.get("std") is not None:
-                std, X = np.asarray(plan["std"]), np.asarray(plan["positions"])
-                out.append(self._curves(f"{prefix}/upper", "plan_time", plan["t"], plan["joint_names"], X + std))
-                out.append(self._curves(f"{prefix}/lower", "plan_time", plan["t"], plan["joint_names"], X - std))
-            if plan.get("check") is not None:
-                out += self._check(f"checks/{plan_id}", plan, plan["check"], robot)
-            return out
-        self._submit(job)
+                out.append(self._ee_path(prefix, robot, wire["joint_names"], wire["positions"]))
+                out.append(self._animate(robot, "demo_time", wire["t"], wire["joint_names"], wire["positions"]))
+        else:
+            out.append(["strip", {"path": f"{prefix}/pose_path", "points": np.asarray(wire["positions"])}])
+        return out
+
+    def plan(self, m: dict) -> list:
+        plan_id, plan = m["id"], m["plan"]
+        prefix = f"plans/{plan_id}"
+        out = [self._curves(prefix, "plan_time", plan["t"], plan["joint_names"], plan["positions"])]
+        robot, frames = self._robot(plan.get("robot"))
+        out += frames
+        if robot is not None:
+            out.append(self._ee_path(prefix, robot, plan["joint_names"], plan["positions"]))
+            out.append(self._animate(robot, "plan_time", plan["t"], plan["joint_names"], plan["positions"]))
+        if plan.get("poses") is not None:
+            out.append(["strip", {"path": f"{prefix}/pose_path", "points": np.asarray(plan["poses"]["positions"])}])
+        if plan.get("std") is not None:
+            std, X = np.asarray(plan["std"]), np.asarray(plan["positions"])
+            out.append(self._curves(f"{prefix}/upper", "plan_time", plan["t"], plan["joint_names"], X + std))
+            out.append(self._curves(f"{prefix}/lower", "plan_time", plan["t"], plan["joint_names"], X - std))
+        if plan.get("check") is not None:
+            out += self._check(f"checks/{plan_id}", plan, plan["check"], robot)
+        return out
 
     @staticmethod
     def _check(prefix: str, plan: dict, report: dict, robot) -> list:
@@ -261,25 +292,23 @@ class Viewer:
                                  "timeline": "plan_time", "time": float(ff["time"]), "level": "ERROR"}])
         return out
 
-    def model(self, model_id: str, model, demo) -> None:
-        """A model's insides (``model.insides(demo)``: plain arrays the learner chooses) under models/<id>/."""
-        if not hasattr(model, "insides"):
-            return
+    def model(self, m: dict) -> list:
+        from .learning import Demo
+        cls = self.host.get("learners", m["learner"]) if self.host is not None else None
+        if cls is None:
+            return []
+        model = cls().load(m["data"])
+        demo = Demo.from_wire(m["demo"]) if m.get("demo") else None
+        inside = model.insides(demo)
+        return [["model", {"prefix": f"models/{m['id']}", "t": np.asarray(inside.get("t", []), float),
+                           "series": {k: np.asarray(v, float) for k, v in inside.get("series", {}).items()},
+                           "bars": {k: np.asarray(v, float) for k, v in inside.get("bars", {}).items()},
+                           "text": dict(inside.get("text", {}))}]]
 
-        def job():
-            inside = model.insides(demo)
-            return [["model", {"prefix": f"models/{model_id}", "t": np.asarray(inside.get("t", []), float),
-                               "series": {k: np.asarray(v, float) for k, v in inside.get("series", {}).items()},
-                               "bars": {k: np.asarray(v, float) for k, v in inside.get("bars", {}).items()},
-                               "text": dict(inside.get("text", {}))}]]
-        self._submit(job)
-
-    def execution(self, progress: dict) -> None:
-        self._submit(lambda: [["execution", {"execution": progress["execution"], "time": float(progress["time"]),
-                                             "index": float(progress["index"]), "state": progress["state"]}]])
+    def execution(self, m: dict) -> list:
+        return [["execution", m]]
 
 
-# ---------------------------------------------------------------- the logging process
 
 class Logger:
     """Child side: one RecordingStream; each frame kind is one method."""
@@ -362,14 +391,28 @@ class Logger:
         self.rec.log(f"executions/{m['execution']}/state", rr.TextLog(m["state"]))
 
 
-KINDS = ("robot", "animate", "curves", "strip", "points", "text", "limits", "model", "execution")
+EVENTS = ("demo", "plan", "model", "execution")
+
+
+def make_preparer(opts: dict) -> Preparer:
+    """The child's own plugin host and robots (FK only: no store, no self-collision matrix)."""
+    from .config import Config
+    from .plugins import PluginHost
+    from .robots import RobotManager
+    host = PluginHost()
+    try:
+        host.load_entry_points()
+    except Exception:  # noqa: BLE001 - without plugins the robots are not drawn; the rest is
+        log.exception("viewer: plugins did not load")
+    cfg = Config(data_dir=Path(opts["data_dir"]), robots=dict(opts.get("robots") or {}), margin=opts.get("margin", 0.01))
+    return Preparer(RobotManager(host, cfg, None), host, Path(opts["data_dir"]) / "viz")
 
 
 def worker(stdin=None, stdout=None) -> None:
     """``python -m daemon.viz``: read frames from stdin until ``close`` or end of input."""
     stdin = stdin or sys.stdin.buffer
     stdout = stdout or sys.stdout
-    logger = None
+    logger = preparer = None
     while True:
         head = stdin.read(FRAME.size)
         if len(head) < FRAME.size:
@@ -381,13 +424,15 @@ def worker(stdin=None, stdout=None) -> None:
         try:
             if kind == "open":
                 logger = Logger(payload)
+                preparer = make_preparer(payload)
             elif kind == "flush":
                 if logger is not None:
                     logger.rec.flush()
                 stdout.write(f"{payload}\n")
                 stdout.flush()
-            elif logger is not None and kind in KINDS:
-                getattr(logger, kind)(payload)
+            elif logger is not None and kind in EVENTS:
+                for sub, m in getattr(preparer, kind)(payload):
+                    getattr(logger, sub)(m)
         except Exception:  # noqa: BLE001 - one bad frame never ends the recording
             log.exception("rerun logging failed on a %s frame", kind)
     if logger is not None:

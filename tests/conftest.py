@@ -26,7 +26,10 @@ def endpoint() -> str:
 
 
 def start_daemon(data_dir, ep=None, **kw):
+    """A daemon in this process. rerun is off unless asked for (``rerun={"mode": "save"}``): its logging
+    process costs ~1.5 s of CPU to start, and tests/test_viz.py is where the recording is checked."""
     ep = ep or endpoint()
+    kw.setdefault("rerun", {"mode": "off"})
     cfg = Config.load(None, listen=[ep], data_dir=str(data_dir), check_replies=True, **kw)
     return Daemon(cfg).start(), ep
 

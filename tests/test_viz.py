@@ -15,7 +15,7 @@ from tests.test_record_execute import DEFAULT, PANDA
 def test_recording_holds_demos_plans_checks_and_executions(tmp_path):
     from daemon.client import Client
     from tests.conftest import start_daemon
-    d, ep = start_daemon(tmp_path / "data", simulate=["panda"], sim_rate=100.0)
+    d, ep = start_daemon(tmp_path / "data", simulate=["panda"], sim_rate=100.0, rerun={"mode": "save"})
     try:
         with Client([ep], timeout=30) as c:
             t = np.linspace(0, 1.0, 51)
@@ -67,7 +67,7 @@ def test_values_in_the_recording_match_what_was_served(tmp_path):
     from tests.conftest import start_daemon
     from tests.test_motion_library import demos_of, wire
     from tests.test_promp import skill
-    d, ep = start_daemon(tmp_path / "data")
+    d, ep = start_daemon(tmp_path / "data", rerun={"mode": "save"})
     try:
         with Client([ep], timeout=30) as c:
             t = np.linspace(0, 1.0, 51)
@@ -119,3 +119,20 @@ def test_dae_visuals_are_replaced_by_collision_meshes(tmp_path):
     out = displayable_urdf(src, tmp_path / "panda.urdf")
     text = out.read_text()
     assert ".dae" not in text and text.count("<visual>") >= 10 and "collision/link1.stl" in text
+
+
+def test_the_daemon_outlives_its_logging_process(tmp_path):
+    from daemon.client import Client
+    from tests.conftest import start_daemon, wave_demo
+    d, ep = start_daemon(tmp_path / "data", rerun={"mode": "save"})
+    try:
+        with Client([ep], timeout=30) as c:
+            d.viz.flush(timeout=60)
+            d.viz._proc.kill()
+            d.viz._proc.wait(10)
+            demo = c.call("demos/add", wave_demo())["id"]
+            c.call("learn", {"learner": "dmp", "demos": [demo]})
+            assert c.call("plan", {"dt": 0.05})["stop_reason"] == "duration"
+            d.viz.flush(timeout=1)          # returns at once: logging is off now
+    finally:
+        d.stop()
