@@ -196,6 +196,8 @@ class Services:
         demo = self.demo(demo) if isinstance(demo, str) else Demo.from_wire(demo)
         fraction = float(msg.get("fraction", 1.0))
         d = msg.get("d")
+        if msg.get("architecture") is not None or msg.get("groups") is not None:
+            model = model.view(msg.get("architecture") or "groups", msg.get("groups"))
         result = model.recognize(demo, fraction, d)
         return {"model": summary["id"], "label": result["label"], "scores": result["scores"],
                 "weights": result["weights"], "fraction": fraction}

@@ -187,3 +187,17 @@ def test_uci_characters_recognised():
 def test_flat_is_dof_major():
     f = np.arange(6.0).reshape(3, 2)
     assert flat(f).tolist() == [0, 2, 4, 1, 3, 5]
+
+
+def test_architectures_from_one_set_of_statistics_over_zenoh(client):
+    ids = [client.call("demos/add", wire(d))["id"] for d in demos_of(10, seed=4)]
+    mid = client.call("learn", {"learner": "motion_library", "demos": ids, "params": {"d": 6}})["model"]["id"]
+    probe = {**wire(demos_of(1, seed=8)[0]), "label": None}
+    joint = client.call("recognize", {"model": mid, "demo": probe})
+    indep = client.call("recognize", {"model": mid, "demo": probe, "architecture": "independent"})
+    only_y = client.call("recognize", {"model": mid, "demo": probe, "groups": {"pen_y": ["y"]}})
+    assert as_array(joint["weights"], "w").shape == (6,) and as_array(indep["weights"], "w").shape == (12,)
+    assert as_array(only_y["weights"], "w").shape == (6,)
+    assert joint["label"] == indep["label"] == "line"
+    with pytest.raises(RemoteError, match="groups.pen"):
+        client.call("recognize", {"model": mid, "demo": probe, "groups": {"pen": ["z"]}})

@@ -187,6 +187,25 @@ class MotionLibrary(Model):
                 "label_offset": self.label_offset, "label_duration": self.label_duration,
                 "norm_mean": self.norm_mean, "duration_mean": self.duration_mean, "params": self.params}
 
+    def view(self, architecture: str | None = None, groups: dict | None = None) -> "MotionLibrary":
+        """The same statistics under another architecture (§3.4.2): sub-libraries without a rebuild."""
+        if architecture is None or (architecture == self.architecture and not groups):
+            return self
+        if architecture not in ARCHITECTURES:
+            raise BadRequest(f"architecture: {architecture!r} is not one of {ARCHITECTURES}")
+        if architecture == "groups":
+            if not groups:
+                raise BadRequest("groups: required with architecture 'groups', e.g. {\"pen\": [\"x\"]}")
+            for g, names in groups.items():
+                if not isinstance(names, list) or not names or any(x not in self.joint_names for x in names):
+                    raise BadRequest(f"groups.{g}: expected a list of DoF names out of {self.joint_names}")
+        data = self.to_data()
+        data.pop("version")
+        data.update(architecture=architecture, groups=groups or {})
+        other = MotionLibrary(**data)
+        other._eig = self._eig          # eigendecompositions are per DoF set: shared, not recomputed
+        return other
+
     # ---- libraries ----
     def rows(self, dofs: list[int], rows: np.ndarray | None = None) -> np.ndarray:
         """Indices into the DoF-major vector of ``dofs`` (and only ``rows`` of each)."""
