@@ -162,6 +162,20 @@ class PlanResult:
     extra: dict = field(default_factory=dict)
 
 
+def settle(err: np.ndarray, n_dur: int, tol: float | None) -> tuple[int, str]:
+    """Where a plan with ``goal_tolerance`` ends: the last index to keep and the stop reason.
+
+    err: distance to the goal per point; n_dur: the index where ``duration`` is reached. The plan
+    runs past ``duration`` until err ≤ tol, up to the end of the grid (``max_duration``).
+    """
+    if tol is None:
+        return len(err) - 1, "duration"
+    within = np.nonzero(err[n_dur:] <= tol)[0]
+    if not within.size:
+        return len(err) - 1, "max_duration"
+    return n_dur + int(within[0]), "duration" if within[0] == 0 else "goal_reached"
+
+
 class Model:
     """A learned primitive. Subclasses set the attributes and implement ``plan``/``to_data``."""
 

@@ -32,11 +32,11 @@ import numpy as np
 from daemon import hookimpl
 from daemon.codec import as_array
 from daemon.errors import BadRequest
-from daemon.learning import Learner, Model, PlanRequest, PlanResult, check_params
+from daemon.learning import Learner, Model, PlanRequest, PlanResult, settle
 
 from . import coupling
 from . import quaternion as quat
-from .dmp import PARAMS, DmpModel, auto_fit, fit_weights, start_velocity
+from .dmp import DmpModel, auto_fit, fit_weights, one_demo, start_velocity
 
 CHANNELS = ["x", "y", "z", "ex", "ey", "ez"]
 
@@ -106,7 +106,7 @@ class CartesianDmpModel(Model):
             po, qo = origin
             org = np.concatenate([po, quat.log(quat.mul(qg, quat.conj(qo)))])
         t, y, v, a = self.inner.rollout(y0, goal, tau, dt, t_end, v0=vel0, t0=t0, origin=org, coupled=coupled)
-        E, Ed, Edd = y[:, 3:], v[:, 3:], a[:, 3:]
+        E, Ed = y[:, 3:], v[:, 3:]
         Q = quat.mul(quat.conj(quat.exp(E)), qg[None, :])
         W = -quat.right_jacobian_apply(E, Ed)
         Wd = np.gradient(W, t, axis=0) if len(t) > 2 else np.zeros_like(W)
@@ -138,14 +138,9 @@ class CartesianDmpModel(Model):
                                             coupled)
         pos_err = np.linalg.norm(P - pg, axis=1)
         ang_err = quat.angle_between(Q, qg[None, :])
-        stop = "duration"
-        if tol is not None:
-            n_dur = int(round((duration - req.t0) / req.dt))
-            within = np.nonzero(np.maximum(pos_err, ang_err)[n_dur:] <= tol)[0]
-            end = n_dur + int(within[0]) if within.size else len(t) - 1
-            stop = ("duration" if within[0] == 0 else "goal_reached") if within.size else "max_duration"
-            t, P, Q, V, W, A, Wd = (x[:end + 1] for x in (t, P, Q, V, W, A, Wd))
-            pos_err, ang_err = pos_err[:end + 1], ang_err[:end + 1]
+        end, stop = settle(np.maximum(pos_err, ang_err), int(round((duration - req.t0) / req.dt)), tol)
+        t, P, Q, V, W, A, Wd = (x[:end + 1] for x in (t, P, Q, V, W, A, Wd))
+        pos_err, ang_err = pos_err[:end + 1], ang_err[:end + 1]
         goal_error = float(max(pos_err[-1], ang_err[-1]))
         reached = goal_error <= (tol if tol is not None else 1e-2)
         poses = {"frame": self.frame, "positions": P, "orientations": Q,
@@ -167,16 +162,8 @@ class CartesianDmpLearner(Learner):
     space = "pose"
 
     def fit(self, demos, params):
-        p = check_params(params, PARAMS, self.name)
-        if len(demos) != 1:
-            raise BadRequest(f"demos: the cartesian_dmp learner learns from exactly one demo, got {len(demos)}")
-        demo = demos[0]
-        if demo.space != "pose":
-            raise BadRequest(f"demos: demo {demo.id} is in {demo.space!r} space; cartesian_dmp needs a pose-space "
-                             "demo (frame, positions [T,3], orientations [T,4]); use dmp for joints")
-        t = demo.t - demo.t[0]
-        if not p["n_bases"]:
-            p["n_bases"] = max(5, int(round(p["bases_per_second"] * float(t[-1]))))
+        p, demo, t = one_demo(demos, params, self.name, "pose",
+                              "frame, positions [T,3], orientations [T,4]; use dmp for joints")
         Q, E = orientation_path(demo)
         Y = np.hstack([demo.positions, E])
 

@@ -48,7 +48,7 @@ from scipy.signal import lfilter
 
 from daemon import hookimpl
 from daemon.errors import BadRequest
-from daemon.learning import MAX_PLAN_POINTS, Learner, Model, PlanRequest, PlanResult, check_params
+from daemon.learning import MAX_PLAN_POINTS, Learner, Model, PlanRequest, PlanResult, check_params, settle
 
 from . import coupling
 
@@ -317,22 +317,27 @@ class DmpModel(Model):
             coupled = (*coupling.parse(req.raw["coupling"], req.obstacles), req.kinematics)
         t, y, v, a = self.rollout(y0, goal, duration, req.dt, t_end, v0=v0, t0=req.t0, origin=origin,
                                   coupled=coupled)
-        err = np.abs(y - goal).max(axis=1)
-        n_dur = int(round((duration - req.t0) / req.dt))
-        stop = "duration"
-        if tol is not None:
-            within = np.nonzero(err[n_dur:] <= tol)[0]
-            if within.size:
-                end = n_dur + int(within[0])
-                stop = "duration" if within[0] == 0 else "goal_reached"
-            else:
-                end = len(t) - 1
-                stop = "max_duration"
-            t, y, v, a = t[:end + 1], y[:end + 1], v[:end + 1], a[:end + 1]
+        end, stop = settle(np.abs(y - goal).max(axis=1), int(round((duration - req.t0) / req.dt)), tol)
+        t, y, v, a = t[:end + 1], y[:end + 1], v[:end + 1], a[:end + 1]
         goal_error = float(np.abs(y[-1] - goal).max())
         reached = goal_error <= (tol if tol is not None else 1e-2)
         return PlanResult(t=t, positions=y, velocities=v, accelerations=a, reached_goal=bool(reached),
                           stop_reason=stop, goal_error=goal_error)
+
+
+def one_demo(demos, params: dict, learner: str, space: str, hint: str):
+    """The checked params, the single demo of a one-demo learner and its times from 0; n_bases filled in."""
+    p = check_params(params, PARAMS, learner)
+    if len(demos) != 1:
+        raise BadRequest(f"demos: the {learner} learner learns from exactly one demo, got {len(demos)}")
+    demo = demos[0]
+    if demo.space != space:
+        raise BadRequest(f"demos: demo {demo.id} is in {demo.space!r} space; {learner} needs a {space}-space demo "
+                         f"({hint})")
+    t = demo.t - demo.t[0]
+    if not p["n_bases"]:
+        p["n_bases"] = max(5, int(round(p["bases_per_second"] * float(t[-1]))))
+    return p, demo, t
 
 
 class DmpLearner(Learner):
@@ -340,16 +345,7 @@ class DmpLearner(Learner):
     space = "joint"
 
     def fit(self, demos, params):
-        p = check_params(params, PARAMS, self.name)
-        if len(demos) != 1:
-            raise BadRequest(f"demos: the dmp learner learns from exactly one demo, got {len(demos)}")
-        demo = demos[0]
-        if demo.space != "joint":
-            raise BadRequest(f"demos: demo {demo.id} is in {demo.space!r} space; dmp needs a joint-space demo "
-                             "(use cartesian_dmp for poses)")
-        t = demo.t - demo.t[0]
-        if not p["n_bases"]:
-            p["n_bases"] = max(5, int(round(p["bases_per_second"] * float(t[-1]))))
+        p, demo, t = one_demo(demos, params, self.name, "joint", "use cartesian_dmp for poses")
         y0, goal = demo.positions[0].copy(), demo.positions[-1].copy()
 
         def make(regression):

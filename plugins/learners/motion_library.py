@@ -64,7 +64,7 @@ from scipy.linalg import cho_factor, cho_solve, eigh
 from daemon import hookimpl
 from daemon.codec import as_array
 from daemon.errors import BadRequest
-from daemon.learning import Demo, Learner, Model, PlanRequest, PlanResult, check_params
+from daemon.learning import Demo, Learner, Model, PlanRequest, PlanResult, check_params, settle
 
 from .dmp import spring_response
 
@@ -428,14 +428,8 @@ class MotionLibrary(Model):
         if (t_end / req.dt + 1) * n > 2_000_000:
             raise BadRequest("dt: the plan would exceed the plan cap; use a larger dt")
         t, y, v, a = self.integrate(f, y0, goal, v0, duration, req.dt, t_end)
-        stop = "duration"
-        if req.goal_tolerance is not None:
-            err = np.abs(y - goal).max(axis=1)
-            n_dur = int(round(duration / req.dt))
-            within = np.nonzero(err[n_dur:] <= req.goal_tolerance)[0]
-            end = n_dur + int(within[0]) if within.size else len(t) - 1
-            stop = ("duration" if within.size and within[0] == 0 else "goal_reached") if within.size else "max_duration"
-            t, y, v, a = t[:end + 1], y[:end + 1], v[:end + 1], a[:end + 1]
+        end, stop = settle(np.abs(y - goal).max(axis=1), int(round(duration / req.dt)), req.goal_tolerance)
+        t, y, v, a = t[:end + 1], y[:end + 1], v[:end + 1], a[:end + 1]
         goal_error = float(np.abs(y[-1] - goal).max())
         tol = req.goal_tolerance if req.goal_tolerance is not None else 1e-2 * max(1.0, float(np.abs(goal - y0).max()))
         extra["goal"] = goal
