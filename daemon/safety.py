@@ -232,8 +232,8 @@ class Gate:
                         for h in hits_sub], key=lambda x: x[0])
         collisions = []
         for tt, index, q, between in found[:MAX_DIAGNOSED]:
-            for a, b in self.pairs_in_collision(q, s):
-                collisions.append({"index": index, "time": tt, "a": a, "b": b, "between": between})
+            for a, b, point in self.pairs_in_collision(q, s):
+                collisions.append({"index": index, "time": tt, "a": a, "b": b, "between": between, "point": point})
         n_hits = len(found)
         n_checked = int(Q.shape[1] + coarse.size + Qs.shape[1] + n_static)
         failures = [(c["time"], c["index"], "collision") for c in collisions]
@@ -267,13 +267,17 @@ class Gate:
         lam = k / np.repeat(extra + 1, extra)
         return X[seg_of] + lam[:, None] * d[seg_of], seg_of, lam
 
-    def pairs_in_collision(self, q: np.ndarray, s: Setup) -> list[tuple[str, str]]:
+    def pairs_in_collision(self, q: np.ndarray, s: Setup) -> list[tuple[str, str, list[float]]]:
+        """The colliding pairs at q, each with the contact point [m, base frame]: the midpoint of the two
+        geometries' nearest points (within the margin they need not touch)."""
         r = self.robot
         pin.computeCollisions(r.model, r.data, s.geom, s.gdata, q, False)
         out = []
         for k, cp in enumerate(s.geom.collisionPairs):
             if s.gdata.collisionResults[k].isCollision():
-                out.append((s.names[cp.first], s.names[cp.second]))
+                dr = pin.computeDistance(s.geom, s.gdata, k)
+                point = 0.5 * (np.asarray(dr.getNearestPoint1()) + np.asarray(dr.getNearestPoint2()))
+                out.append((s.names[cp.first], s.names[cp.second], [float(x) for x in point]))
         return out
 
     def limits(self, joints, names, t, X, V=None, A=None):

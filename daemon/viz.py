@@ -269,9 +269,12 @@ class Preparer:
     def _check(prefix: str, plan: dict, report: dict, robot) -> list:
         out = [["text", {"path": f"{prefix}/verdict", "text": "ok" if report["ok"] else
                          f"UNSAFE: {report.get('first_failure')}"}]]
-        if report["collisions"] and robot is not None:
-            idx = [c["index"] for c in report["collisions"]]
-            P, _ = robot.fk(robot.to_q(plan["joint_names"], np.asarray(plan["positions"])[idx]))
+        if report["collisions"] and (robot is not None or all("point" in c for c in report["collisions"])):
+            if all("point" in c for c in report["collisions"]):
+                P = np.array([c["point"] for c in report["collisions"]], dtype=float)    # contact points
+            else:
+                idx = [c["index"] for c in report["collisions"]]
+                P, _ = robot.fk(robot.to_q(plan["joint_names"], np.asarray(plan["positions"])[idx]))
             labels = [f"{c['a']} × {c['b']} at {c['time']:.2f} s" for c in report["collisions"]]
             out.append(["points", {"path": f"{prefix}/collisions", "points": P, "labels": labels}])
         by_joint: dict = {}

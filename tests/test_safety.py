@@ -89,6 +89,10 @@ def test_sweeping_joint1_through_a_box_is_refused_naming_the_box(panda):
     rep = panda.check(PANDA, t, X, obstacles=[box])
     assert not rep["ok"] and rep["collisions"] and all("crate" in (c["a"], c["b"]) for c in rep["collisions"])
     assert rep["first_failure"]["kind"] == "collision"
+    # each collision says where: within the margin of the box
+    for c in rep["collisions"]:
+        outside = np.maximum(np.abs(np.array(c["point"]) - [0.25, 0.35, 0.4]) - [0.1, 0.1, 0.2], 0.0)
+        assert np.linalg.norm(outside) <= panda.margin + 1e-6, c
 
 
 def test_thin_rod_between_two_free_samples_is_caught(panda):
