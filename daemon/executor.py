@@ -76,6 +76,7 @@ class Executor:
 
     def _run(self, ex: Execution) -> None:
         key = self.d.keys.command(ex.robot)
+        wall_start = time.time()
         start = time.monotonic()
         last_progress = 0.0
         self._progress(ex)
@@ -100,6 +101,8 @@ class Executor:
         else:
             ex.state = "done"
         self._progress(ex)
+        # the robot replays what was actually sent, on wall_time
+        self.d.viz.executed(ex.id, ex.robot, ex.names, wall_start + ex.t[:ex.index + 1], ex.X[:ex.index + 1])
         self.d.emit("execution_" + ex.state, execution=ex.id, robot=ex.robot, index=ex.index)
 
     def cancel(self, msg: dict, key: str) -> dict:

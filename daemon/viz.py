@@ -15,7 +15,8 @@ Entity tree::
 
     robots/<robot>/...           the URDF (static; .dae visuals replaced by the link's collision mesh)
     robots/<robot>/joints/<j>    joint transforms that animate it: on demo_time (each demo), plan_time
-                                 (each plan: the robot replays the latest plan)
+                                 (each plan: the robot replays the latest plan), wall_time (what each
+                                 execution sent, logged when it ends)
     demos/<id>/joints/<joint>    joint curves on the ``demo_time`` timeline (raw/... before smoothing)
     demos/<id>/ee_path           end-effector path (line strip) when the robot is known; pose_path for poses
     plans/<id>/joints/<joint>    joint curves on the ``plan_time`` timeline (upper/lower: ProMP ± std)
@@ -173,6 +174,11 @@ class Viewer:
         self._event("model", {"id": model_id, "learner": model.learner, "data": model.to_data(),
                               "demo": demo.to_wire() if demo is not None else None})
 
+    def executed(self, execution: str, robot: str, names: list, times, X) -> None:
+        """The points an execution sent (wall-clock times): the robot replays them on wall_time."""
+        self._event("executed", {"execution": execution, "robot": robot, "names": list(names),
+                                 "times": np.asarray(times, float), "X": np.asarray(X, float)})
+
     def execution(self, progress: dict) -> None:
         self._event("execution", {"execution": progress["execution"], "time": float(progress["time"]),
                                   "index": float(progress["index"]), "state": progress["state"]})
@@ -311,6 +317,12 @@ class Preparer:
     def execution(self, m: dict) -> list:
         return [["execution", m]]
 
+    def executed(self, m: dict) -> list:
+        robot, frames = self._robot(m["robot"])
+        if robot is None:
+            return frames
+        return frames + [self._animate(robot, "wall_time", m["times"], m["names"], m["X"])]
+
 
 
 class Logger:
@@ -339,11 +351,13 @@ class Logger:
         if tree is None:
             return
         t = np.asarray(m["t"], float)
+        index = (rr.TimeColumn(m["timeline"], timestamp=t) if m["timeline"] == "wall_time"
+                 else rr.TimeColumn(m["timeline"], duration=t))
         for joint in tree.joints():
             values = m["joints"].get(joint.name)
             if joint.joint_type == "fixed" or values is None:
                 continue
-            self.rec.send_columns(f"robots/{m['robot']}/joints/{joint.name}", indexes=[rr.TimeColumn(m["timeline"], duration=t)],
+            self.rec.send_columns(f"robots/{m['robot']}/joints/{joint.name}", indexes=[index],
                                   columns=joint.compute_transform_columns(np.asarray(values, float).tolist(), clamp=False))
 
     def curves(self, m):
@@ -394,7 +408,7 @@ class Logger:
         self.rec.log(f"executions/{m['execution']}/state", rr.TextLog(m["state"]))
 
 
-EVENTS = ("demo", "plan", "model", "execution")
+EVENTS = ("demo", "plan", "model", "execution", "executed")
 
 
 def make_preparer(opts: dict) -> Preparer:

@@ -39,6 +39,10 @@ def test_recording_holds_demos_plans_checks_and_executions(tmp_path):
               f"/executions/{ex['execution']}/index"):
         assert p in paths, p
     assert any(p.startswith("/robots/panda/") for p in paths)
+    # the execution replays on wall_time: panda_joint1's transforms carry wall-clock rows
+    chunks = [ch for ch in RrdReader(str(rrd)).store().stream().to_chunks()
+              if ch.entity_path == "/robots/panda/joints/panda_joint1"]
+    assert any("wall_time" in ch.timeline_names for ch in chunks)
     rerun = Path(sys.executable).parent / "rerun"
     out = subprocess.run([str(rerun), "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=120,
                          env={"CI": "true", "PATH": str(rerun.parent)})
