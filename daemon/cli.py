@@ -84,9 +84,15 @@ def build_parser() -> argparse.ArgumentParser:
     learn.add_argument("demos", nargs="+")
     learn.add_argument("--learner", default="dmp")
     learn.add_argument("--param", action="append", type=_param, default=[], metavar="NAME=VALUE")
-    models = client("models", help="list, get, delete or activate models")
-    models.add_argument("action", choices=["list", "get", "delete", "activate"])
+    models = client("models", help="list, get, delete, activate or update (motion library) models")
+    models.add_argument("action", choices=["list", "get", "delete", "activate", "update"])
     models.add_argument("id", nargs="?")
+    models.add_argument("demos", nargs="*", help="update: the demos to add")
+    recognize = client("recognize", help="which label of a motion library a (partial) demo is")
+    recognize.add_argument("demo")
+    recognize.add_argument("--model")
+    recognize.add_argument("--fraction", type=float, help="share of the whole movement the demo covers")
+    recognize.add_argument("--d", type=int, help="eigenforces per library")
     plan = client("plan", help="plan the active (or given) model to a goal")
     plan.add_argument("--model")
     plan.add_argument("--start", type=_floats)
@@ -248,7 +254,14 @@ def _request(args) -> tuple[str, dict]:
             return "models/list", {}
         if not args.id:
             raise SystemExit(f"motiond models {args.action} ID")
+        if args.action == "update":
+            if not args.demos:
+                raise SystemExit("motiond models update ID DEMO [DEMO ...]")
+            return "models/update", {"id": args.id, "demos": args.demos}
         return f"models/{args.action}", {"id": args.id}
+    if args.cmd == "recognize":
+        return "recognize", {k: v for k, v in (("demo", args.demo), ("model", args.model),
+                                               ("fraction", args.fraction), ("d", args.d)) if v is not None}
     if args.cmd == "plan":
         req = {k: v for k, v in (("model", args.model), ("start", args.start), ("goal", args.goal),
                                  ("duration", args.duration), ("dt", args.dt),
@@ -292,9 +305,15 @@ def _summarise(service: str, r: dict) -> str:
         return "\n".join(lines) or "(no models)"
     if service == "learn":
         m, fit = r["model"], r["fit"]
-        rmse = fit.get("rmse")
+        rmse = fit.get("rmse", fit.get("position_rmse"))
+        if isinstance(rmse, (int, float)):
+            rmse = [rmse]
         return f"learned {m['id']} ({m['learner']}, active={m['active']})" + (
-            f"; reproduction RMSE per joint: {', '.join(f'{x:.4g}' for x in rmse)}" if rmse else "")
+            f"; reproduction RMSE: {', '.join(f'{x:.4g}' for x in rmse)}" if rmse else
+            f"; {fit['demos']} demos, labels {', '.join(fit.get('labels') or []) or '-'}" if "demos" in fit else "")
+    if service == "recognize":
+        near = ", ".join(f"{s['label']} {s['distance']:.3g}" for s in r["scores"][:5])
+        return f"{r['label']}  (nearest: {near})"
     if service == "plan":
         t, q = r["t"], r["positions"]
         check = r.get("check")

@@ -54,6 +54,23 @@ def test_run_serves_and_stops_on_sigterm(tmp_path):
         assert out.returncode == 1 and "bad_request: goal: has 3 values, expected 2" in out.stderr
         out = run("info", "--json", *common)
         assert '"protocol": 1' in out.stdout
+        # a motion library from the command line: learn, update, recognize
+        ids = []
+        for k, amp in enumerate((0.5, 0.6, 1.0, 1.1)):
+            path = tmp_path / f"stroke{k}.csv"
+            tt = np.linspace(0, 1, 60)
+            shape = np.sin(np.pi * tt) if k < 2 else np.sin(2 * np.pi * tt)
+            np.savetxt(path, np.column_stack([tt, amp * tt, amp * shape]), delimiter=",", header="t,x,y", comments="")
+            out = run("demos", "add", str(path), "--label", "arc" if k < 2 else "wave", *common)
+            ids.append(out.stdout.strip())
+        out = run("learn", ids[0], ids[2], "--learner", "motion_library", "--param", "d=2", "--param", "samples=30",
+                  *common)
+        assert out.returncode == 0 and "2 demos" in out.stdout, out.stdout + out.stderr
+        lib = out.stdout.split()[1]
+        out = run("models", "update", lib, ids[1], ids[3], *common)
+        assert out.returncode == 0, out.stderr
+        out = run("recognize", ids[3], "--model", lib, *common)
+        assert out.returncode == 0 and out.stdout.startswith("wave"), out.stdout + out.stderr
 
         t0 = time.time()
         proc.send_signal(signal.SIGTERM)
