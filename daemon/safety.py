@@ -42,6 +42,7 @@ configurations found colliding are re-run pair by pair to name the geometries.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -112,6 +113,7 @@ class Gate:
         self.threads = threads
         self.persistent = list(obstacles or [])
         self._setups: OrderedDict = OrderedDict()
+        self._lock = threading.Lock()
 
     def setup(self, obstacles: list) -> Setup:
         key = repr(obstacles)
@@ -192,7 +194,13 @@ class Gate:
     # ---- the check ----
     def check(self, names: list[str], t: np.ndarray, X: np.ndarray, velocities=None, accelerations=None,
               obstacles: list | None = None) -> dict:
-        """Check a trajectory: names (k joints), t (T,) [s], X (T, k) positions; returns a CheckReport."""
+        """Check a trajectory: names (k joints), t (T,) [s], X (T, k) positions; returns a CheckReport.
+
+        Checks of one robot take turns (its pinocchio data and collision pools are shared)."""
+        with self._lock:
+            return self._check(names, t, X, velocities, accelerations, obstacles)
+
+    def _check(self, names, t, X, velocities, accelerations, obstacles) -> dict:
         t0 = time.perf_counter()
         r = self.robot
         joints = r.columns(names)

@@ -57,6 +57,7 @@ class Services:
         self._learners: dict[str, object] = {}
         self._models: OrderedDict[str, object] = OrderedDict()
         self._lock = threading.Lock()
+        self._update_lock = threading.Lock()
 
     # ---- helpers ----
     def learner(self, name: str):
@@ -168,6 +169,10 @@ class Services:
         return {"model": self._summary(summary)}
 
     def models_update(self, msg):
+        with self._update_lock:        # two updates of one model at once must not lose either's demos
+            return self._models_update(msg)
+
+    def _models_update(self, msg):
         summary, data = self.store.get_model(msg["id"])
         learner = self.learner(summary["learner"])
         if not hasattr(learner, "update"):
@@ -242,11 +247,12 @@ class Services:
             seed_x = as_array(msg["seed"], "seed", ndim=1, cols=len(solver.joint_names))
             seed = solver.robot.to_q(solver.joint_names, seed_x[None, :])[0]
         X, ok, _, _ = solver.solve(poses["positions"], poses["orientations"], seed)
+        poses["unreachable"] = np.nonzero(~ok)[0].tolist()      # also when the plan is not checked
         t = result.t
         V = np.gradient(X, t, axis=0) if len(t) > 2 else np.zeros_like(X)
         plan.update(robot=robot, joint_names=list(solver.joint_names), positions=X, velocities=V,
                     accelerations=np.gradient(V, t, axis=0) if len(t) > 2 else np.zeros_like(X))
-        return np.nonzero(~ok)[0].tolist()
+        return poses["unreachable"]
 
     def describe(self, msg, key):
         return self.d.robots.get(self.d.keys.chunk(key, 1)).describe()

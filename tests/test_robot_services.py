@@ -117,3 +117,19 @@ def test_dmp_obstacle_coupling_on_the_panda_end_effector(client, daemon):
     assert d_free < 0.04 < d_steer, (d_free, d_steer)
     with pytest.raises(RemoteError, match="coupling"):
         client.call("plan", {"model": model, "coupling": True})     # no obstacles to avoid
+
+
+def test_concurrent_plans_get_the_same_gate_verdict(client):
+    """Four service workers share each robot's gate and IK: concurrent requests take turns, none garbles another."""
+    from concurrent.futures import ThreadPoolExecutor
+    model = client.call("learn", {"learner": "dmp", "demos": [client.call("demos/add", panda_demo())["id"]]})
+    box = {"name": "crate", "shape": "box", "size": [0.3, 0.3, 0.3],
+           "pose": {"position": [0.3, 0.3, 0.5], "orientation": [0, 0, 0, 1]}}
+    reqs = [{"model": model["model"]["id"], "dt": 0.02, **({"obstacles": [box]} if i % 2 else {})} for i in range(12)]
+    with ThreadPoolExecutor(6) as pool:
+        reports = list(pool.map(lambda r: client.call("plan", r)["check"], reqs))
+    free = {(r["ok"], r["collision_count"]) for r in reports[0::2]}
+    boxed = {(r["ok"], r["collision_count"], tuple((c["index"], c["a"], c["b"]) for c in r["collisions"]))
+             for r in reports[1::2]}
+    assert len(free) == 1 and len(boxed) == 1, (free, boxed)
+    assert next(iter(free))[0] and not next(iter(boxed))[0]          # the crate is in the sweep's way

@@ -8,6 +8,8 @@ and its residual (position in [m], orientation in [rad]).
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import pinocchio as pin
 
@@ -53,6 +55,7 @@ class IkSolver:
         self.joint_names = [j.name for j in self.joints]
         self.v_idx = np.array([j.idx_v for j in self.joints])
         self.rng = np.random.default_rng(0)
+        self._lock = threading.Lock()      # one pinocchio data per solver: service workers take turns
 
     def _clamp(self, q: np.ndarray) -> np.ndarray:
         for j in self.joints:
@@ -101,6 +104,10 @@ class IkSolver:
     def solve(self, positions: np.ndarray, orientations: np.ndarray, seed: np.ndarray | None = None):
         """Poses (T, 3) + quaternions (T, 4) → joint values (T, k) of ``joint_names``, success (T,),
         position residual (T,) [m], orientation residual (T,) [rad]."""
+        with self._lock:
+            return self._solve(positions, orientations, seed)
+
+    def _solve(self, positions, orientations, seed):
         T = positions.shape[0]
         R = quat_xyzw_to_matrix(orientations)
         q = self.robot.q_default.copy() if seed is None else seed.copy()
