@@ -500,4 +500,8 @@ def displayable_urdf(urdf: Path, out: Path, name: str | None = None) -> Path:
 
 if __name__ == "__main__":
     logging.basicConfig(level=logging.WARNING)
+    try:
+        os.nice(10)        # on a busy machine the daemon's services go first; logging catches up when idle
+    except OSError:
+        pass
     worker()
