@@ -135,6 +135,7 @@ def main() -> int:
         daemon.viz.flush()
     rrd = data_dir / "motiond.rrd"
     print(f"data directory: {data_dir} (SQLite store motiond.db); done in {time.time() - t_start:.1f} s")
-    print(f"rerun recording: {rrd}\n  view it with: .venv/bin/rerun {rrd}   "
-          "(look at demos/…, plans/…, checks/… and robots/panda)")
+    print(f"rerun recording: {rrd}\n  view it with: .venv/bin/rerun {rrd}"
+          "\n  robots/panda replays the demo (demo_time), the plan (plan_time) and the execution (wall_time);"
+          "\n  checks/… marks where the boxed plan hits; models/… shows the DMP's forcing term vs its target")
     return 0
