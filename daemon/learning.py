@@ -194,6 +194,16 @@ class Model:
         raise NotImplementedError
 
 
+def from_data(cls, data: dict, learner: str):
+    """A model class from its plain data, refusing versions this daemon cannot read."""
+    data = dict(data)
+    version = data.pop("version", 1)
+    if version != cls.version:
+        raise BadRequest(f"model: {learner} model version {version} cannot be read here (this daemon reads "
+                         f"version {cls.version}); learn it again")
+    return cls(**data)
+
+
 class Learner:
     """A learner plugin: ``fit`` demos into a Model; ``load`` it back from plain data."""
 

@@ -32,11 +32,11 @@ import numpy as np
 from daemon import hookimpl
 from daemon.codec import as_array
 from daemon.errors import BadRequest
-from daemon.learning import Learner, Model, PlanRequest, PlanResult, settle
+from daemon.learning import Learner, Model, PlanRequest, PlanResult, from_data, settle
 
 from . import coupling
 from . import quaternion as quat
-from .dmp import DmpModel, auto_fit, fit_weights, one_demo, start_velocity
+from .dmp import DmpModel, auto_fit, fitted, one_demo, start_velocity
 
 CHANNELS = ["x", "y", "z", "ex", "ey", "ez"]
 
@@ -168,20 +168,14 @@ class CartesianDmpLearner(Learner):
         Y = np.hstack([demo.positions, E])
 
         def make(regression):
-            w, c, h = fit_weights(t, Y, {**p, "regression": regression})
-            inner = DmpModel(joint_names=CHANNELS, robot=None, tau=float(t[-1]), y0=Y[0], goal=Y[-1], weights=w,
-                             centres=c, widths=h, K=p["K"], alpha_s=p["alpha_s"], formulation=p["formulation"],
-                             scale_eps=p["scale_eps"], params=p)
+            inner = fitted(t, Y, p, regression, CHANNELS, None)
             model = CartesianDmpModel(frame=demo.frame, robot=demo.robot, p0=demo.positions[0], q0=Q[0],
                                       pg=demo.positions[-1], qg=Q[-1], inner=inner, joint_names=demo.joint_names)
             return model, {**fit_report(model, demo, t, Q), "regression": regression}
         return auto_fit(make, p["regression"])
 
     def load(self, data):
-        data = dict(data)
-        if data.pop("version", 1) != CartesianDmpModel.version:
-            raise BadRequest("model: unsupported cartesian_dmp model version")
-        return CartesianDmpModel(**data)
+        return from_data(CartesianDmpModel, data, self.name)
 
 
 def fit_report(model: CartesianDmpModel, demo, t: np.ndarray, Q: np.ndarray) -> dict:

@@ -48,7 +48,8 @@ from scipy.signal import lfilter
 
 from daemon import hookimpl
 from daemon.errors import BadRequest
-from daemon.learning import MAX_PLAN_POINTS, Learner, Model, PlanRequest, PlanResult, check_params, settle
+from daemon.learning import (MAX_PLAN_POINTS, Learner, Model, PlanRequest, PlanResult, check_params, from_data,
+                              settle)
 
 from . import coupling
 
@@ -346,21 +347,22 @@ class DmpLearner(Learner):
 
     def fit(self, demos, params):
         p, demo, t = one_demo(demos, params, self.name, "joint", "use cartesian_dmp for poses")
-        y0, goal = demo.positions[0].copy(), demo.positions[-1].copy()
 
         def make(regression):
-            w, c, h = fit_weights(t, demo.positions, {**p, "regression": regression})
-            model = DmpModel(joint_names=demo.joint_names, robot=demo.robot, tau=float(t[-1]), y0=y0, goal=goal,
-                             weights=w, centres=c, widths=h, K=p["K"], alpha_s=p["alpha_s"],
-                             formulation=p["formulation"], scale_eps=p["scale_eps"], params=p)
+            model = fitted(t, demo.positions, p, regression, demo.joint_names, demo.robot)
             return model, {**fit_report(model, demo), "regression": regression}
         return auto_fit(make, p["regression"])
 
     def load(self, data):
-        data = dict(data)
-        if data.pop("version", 1) != DmpModel.version:
-            raise BadRequest("model: unsupported dmp model version")
-        return DmpModel(**data)
+        return from_data(DmpModel, data, self.name)
+
+
+def fitted(t: np.ndarray, y: np.ndarray, p: dict, regression: str, names: list[str], robot) -> DmpModel:
+    """A DmpModel fitted to y (T, n) at times t from 0, with ``regression`` (not "auto")."""
+    w, c, h = fit_weights(t, y, {**p, "regression": regression})
+    return DmpModel(joint_names=names, robot=robot, tau=float(t[-1]), y0=y[0].copy(), goal=y[-1].copy(), weights=w,
+                    centres=c, widths=h, K=p["K"], alpha_s=p["alpha_s"], formulation=p["formulation"],
+                    scale_eps=p["scale_eps"], params=p)
 
 
 def relative_error(report: dict) -> float:

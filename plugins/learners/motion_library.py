@@ -64,7 +64,7 @@ from scipy.linalg import cho_factor, cho_solve, eigh
 from daemon import hookimpl
 from daemon.codec import as_array
 from daemon.errors import BadRequest
-from daemon.learning import Demo, Learner, Model, PlanRequest, PlanResult, check_params, settle
+from daemon.learning import Demo, Learner, Model, PlanRequest, PlanResult, check_params, from_data, settle
 
 from .dmp import spring_response
 
@@ -546,10 +546,7 @@ class MotionLibraryLearner(Learner):
                 "seconds": seconds}
 
     def load(self, data):
-        data = dict(data)
-        if data.pop("version", 1) != MotionLibrary.version:
-            raise BadRequest("model: unsupported motion_library model version")
-        return MotionLibrary(**data)
+        return from_data(MotionLibrary, data, self.name)
 
 
 def add_forces(model: MotionLibrary, F, norms, offsets, durations, labels) -> None:

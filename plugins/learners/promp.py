@@ -29,7 +29,7 @@ import numpy as np
 from daemon import hookimpl
 from daemon.codec import as_array
 from daemon.errors import BadRequest
-from daemon.learning import MAX_PLAN_POINTS, Learner, Model, PlanRequest, PlanResult, check_params
+from daemon.learning import MAX_PLAN_POINTS, Learner, Model, PlanRequest, PlanResult, check_params, from_data
 
 PARAMS = {
     "n_bases": (int, 20, lambda v: 2 <= v <= 500, "Gaussian bases per joint"),
@@ -197,10 +197,7 @@ class ProMpLearner(Learner):
                        "weight_std_mean": std.mean(axis=1).tolist()}
 
     def load(self, data):
-        data = dict(data)
-        if data.pop("version", 1) != ProMpModel.version:
-            raise BadRequest("model: unsupported promp model version")
-        return ProMpModel(**data)
+        return from_data(ProMpModel, data, self.name)
 
 
 @hookimpl
