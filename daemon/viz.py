@@ -24,6 +24,7 @@ Entity tree::
     checks/<id>/collisions       points where the gate found collisions, labelled with both geometries
     checks/<id>/verdict          text: ok / the first failure; first_failure on plan_time
     checks/<id>/limits/<joint>   violating samples as points on the joint curve, with the reason (why)
+    checks/<id>/links/<geom>     the colliding robot geometries at the first colliding configuration, in red
     executions/<id>/index        index reached, on wall-clock time
     models/<id>/...              a model's insides on ``model_time`` (learner-defined: phase, forcing term vs
                                  target, basis activations; eigenforces and spectrum; ProMP mean ± std)
@@ -283,6 +284,14 @@ class Preparer:
                 P, _ = robot.fk(robot.to_q(plan["joint_names"], np.asarray(plan["positions"])[idx]))
             labels = [f"{c['a']} × {c['b']} at {c['time']:.2f} s" for c in report["collisions"]]
             out.append(["points", {"path": f"{prefix}/collisions", "points": P, "labels": labels}])
+        if report["collisions"] and robot is not None and hasattr(robot, "geometry_poses"):
+            # the colliding geometries at the first colliding configuration, drawn in red where they were
+            first = report["collisions"][0]["index"]
+            names = sorted({c[k] for c in report["collisions"] if c["index"] == first for k in ("a", "b")})
+            q = robot.to_q(plan["joint_names"], np.asarray(plan["positions"])[first][None, :])[0]
+            for g in robot.geometry_poses(q, names):
+                if g["mesh"] and Path(g["mesh"]).suffix.lower() in (".stl", ".obj", ".glb", ".gltf"):
+                    out.append(["mesh", {"path": f"{prefix}/links/{g['name']}", **g}])
         by_joint: dict = {}
         for v in report["limit_violations"]:
             by_joint.setdefault(v["joint"], []).append(v)
@@ -373,6 +382,12 @@ class Logger:
     def points(self, m):
         self.rec.log(m["path"], self.rr.Points3D(np.asarray(m["points"], float), labels=m["labels"], radii=0.02,
                                                  colors=[255, 0, 0]), static=True)
+
+    def mesh(self, m):
+        rr = self.rr
+        self.rec.log(m["path"], rr.Transform3D(translation=m["translation"], mat3x3=m["rotation"],
+                                               scale=m["scale"]), static=True)
+        self.rec.log(m["path"], rr.Asset3D(path=m["mesh"], albedo_factor=[255, 40, 40, 200]), static=True)
 
     def text(self, m):
         rr = self.rr

@@ -39,6 +39,7 @@ def test_recording_holds_demos_plans_checks_and_executions(tmp_path):
               f"/executions/{ex['execution']}/index"):
         assert p in paths, p
     assert any(p.startswith("/robots/panda/") for p in paths)
+    assert any(p.startswith(f"/checks/{bad['id']}/links/panda_") for p in paths)    # the colliding links, in red
     # the execution replays on wall_time: panda_joint1's transforms carry wall-clock rows
     chunks = [ch for ch in RrdReader(str(rrd)).store().stream().to_chunks()
               if ch.entity_path == "/robots/panda/joints/panda_joint1"]

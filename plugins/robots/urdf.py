@@ -212,6 +212,24 @@ class UrdfRobot:
             P[i], R[i] = M.translation, M.rotation
         return P, R
 
+    def geometry_poses(self, q: np.ndarray, geometries: list[str]) -> list[dict]:
+        """Base-frame poses of the named collision geometries at configuration q (nq,): for drawing them.
+
+        Each is {name, mesh (file or None), scale, rotation (3, 3), translation (3,)}; unknown names are skipped.
+        """
+        data = self.model.createData()
+        gdata = pin.GeometryData(self.geom)
+        pin.updateGeometryPlacements(self.model, data, self.geom, gdata, q)
+        out = []
+        for name in geometries:
+            if not self.geom.existGeometryName(name):
+                continue
+            k = self.geom.getGeometryId(name)
+            go, M = self.geom.geometryObjects[k], gdata.oMg[k]
+            out.append({"name": name, "mesh": go.meshPath or None, "scale": np.asarray(go.meshScale, float),
+                        "rotation": np.asarray(M.rotation), "translation": np.asarray(M.translation)})
+        return out
+
     def point_kinematics(self, names: list[str], frame: str | None = None):
         """``f(x, ẋ) -> (p, ṗ, J)`` for a frame's position: joint values of ``names`` in, J (3, len(names)).
 
