@@ -72,13 +72,20 @@ PARAMS = {
 }
 
 
-def basis_centres(n_bases: int, alpha_s: float, width: float) -> tuple[np.ndarray, np.ndarray]:
-    """Centres in phase, evenly spaced in time over [0, τ], and widths ``h`` (ψ = exp(−h (s−c)²))."""
+@functools.lru_cache(maxsize=64)
+def _centres(n_bases: int, alpha_s: float, width: float) -> tuple[np.ndarray, np.ndarray]:
     c = np.exp(-alpha_s * np.linspace(0.0, 1.0, n_bases))
     dc = np.abs(np.diff(c))
     dc = np.append(dc, dc[-1])
     h = 4.0 * math.log(2.0) / (width * dc) ** 2
+    c.setflags(write=False)
+    h.setflags(write=False)
     return c, h
+
+
+def basis_centres(n_bases: int, alpha_s: float, width: float) -> tuple[np.ndarray, np.ndarray]:
+    """Centres in phase, evenly spaced in time over [0, τ], and widths ``h`` (ψ = exp(−h (s−c)²)); read-only."""
+    return _centres(int(n_bases), float(alpha_s), float(width))
 
 
 BAND = 4  # bases either side of the nearest one that are evaluated at the default width (see band())
@@ -186,10 +193,20 @@ def spring_response(e0: np.ndarray, v0: np.ndarray, u: np.ndarray, omega: float,
 def derivatives(t: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Velocity and acceleration by second-order finite differences (non-uniform t allowed)."""
     step = (t[-1] - t[0]) / (len(t) - 1)
-    spacing = step if np.abs(np.diff(t) - step).max() <= 1e-9 * max(abs(step), 1e-300) else t   # uniform: faster
-    yd = np.gradient(y, spacing, axis=0, edge_order=2)
-    ydd = np.gradient(yd, spacing, axis=0, edge_order=2)
-    return yd, ydd
+    if len(t) < 3 or np.abs(np.diff(t) - step).max() > 1e-9 * max(abs(step), 1e-300):
+        yd = np.gradient(y, t, axis=0, edge_order=2)
+        return yd, np.gradient(yd, t, axis=0, edge_order=2)
+    yd = _uniform_gradient(y, step)
+    return yd, _uniform_gradient(yd, step)
+
+
+def _uniform_gradient(y: np.ndarray, h: float) -> np.ndarray:
+    """``np.gradient(y, h, axis=0, edge_order=2)`` for a uniform step, without its generality's cost."""
+    g = np.empty_like(y)
+    g[1:-1] = (y[2:] - y[:-2]) * (0.5 / h)
+    g[0] = (-3.0 * y[0] + 4.0 * y[1] - y[2]) * (0.5 / h)
+    g[-1] = (3.0 * y[-1] - 4.0 * y[-2] + y[-3]) * (0.5 / h)
+    return g
 
 
 def start_velocity(t: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -393,8 +410,14 @@ def fit_weights(t: np.ndarray, y: np.ndarray, p: dict):
     y0, goal = y[0], y[-1]
     yd, ydd = derivatives(t, y)
     s = np.exp(-alpha_s * t / tau)
-    spring = tau * tau * ydd - K * (goal - y) + 2.0 * math.sqrt(K) * tau * yd   # what the forcing must supply
-    target = spring / K + (goal - y0) * s[:, None] if p["formulation"] == "pastor2009" else spring
+    # what the forcing must supply: spring = τ²ÿ − K(g − y) + Dτẏ (in place: fewer temporaries)
+    spring = ydd * (tau * tau)
+    spring += yd * (2.0 * math.sqrt(K) * tau)
+    spring += (y - goal) * K
+    if p["formulation"] == "pastor2009":
+        spring *= 1.0 / K
+        spring += np.outer(s, goal - y0)        # target of f: spring/K + (g − y0) s
+    target = spring
     if p["regression"] == "trajectory":
         return fit_trajectory(t, y, start_velocity(t, y), p, c, h), c, h
     if p["regression"] == "lwr":
