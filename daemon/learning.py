@@ -162,6 +162,19 @@ class PlanResult:
     extra: dict = field(default_factory=dict)
 
 
+def horizon(req: "PlanRequest", duration: float) -> float:
+    """Where integration stops: ``duration``, or ``max_duration`` (default 2·duration + 1 s) with a goal
+    tolerance. Checks that ``t0`` is inside the movement and ``max_duration`` is not shorter than it."""
+    if req.t0 >= duration:
+        raise BadRequest(f"t0: {req.t0} s is not before the end of the movement ({duration} s)")
+    if req.goal_tolerance is None:
+        return duration
+    t_end = float(req.max_duration) if req.max_duration is not None else 2.0 * duration + 1.0
+    if t_end < duration:
+        raise BadRequest(f"max_duration: {t_end} s is shorter than duration {duration} s")
+    return t_end
+
+
 def settle(err: np.ndarray, n_dur: int, tol: float | None) -> tuple[int, str]:
     """Where a plan with ``goal_tolerance`` ends: the last index to keep and the stop reason.
 

@@ -32,7 +32,7 @@ import numpy as np
 from daemon import hookimpl
 from daemon.codec import as_array
 from daemon.errors import BadRequest
-from daemon.learning import Learner, Model, PlanRequest, PlanResult, from_data, settle
+from daemon.learning import Learner, Model, PlanRequest, PlanResult, from_data, horizon, settle
 
 from . import coupling
 from . import quaternion as quat
@@ -123,14 +123,8 @@ class CartesianDmpModel(Model):
         if req.t0 > 0:
             origin = parse_pose(req.origin, "origin", self.p0, self.q0)
         duration = float(req.duration) if req.duration is not None else self.duration
-        if req.t0 >= duration:
-            raise BadRequest(f"t0: {req.t0} s is not before the end of the movement ({duration} s)")
         tol = req.goal_tolerance
-        t_end = duration
-        if tol is not None:
-            t_end = float(req.max_duration) if req.max_duration is not None else 2.0 * duration + 1.0
-            if t_end < duration:
-                raise BadRequest(f"max_duration: {t_end} s is shorter than duration {duration} s")
+        t_end = horizon(req, duration)
         coupled = None
         if req.raw.get("coupling"):      # the obstacles act on the position channels directly
             coupled = (*coupling.parse(req.raw["coupling"], req.obstacles), lambda y, v: (y[:3], v[:3], None))

@@ -49,7 +49,7 @@ from scipy.signal import lfilter
 from daemon import hookimpl
 from daemon.errors import BadRequest
 from daemon.learning import (MAX_PLAN_POINTS, Learner, Model, PlanRequest, PlanResult, check_params, from_data,
-                              settle)
+                              horizon, settle)
 
 from . import coupling
 
@@ -319,14 +319,7 @@ class DmpModel(Model):
         origin = req.vector("origin", n, self.y0 if req.t0 > 0 else y0)
         duration = float(req.duration) if req.duration is not None else self.tau
         tol = req.goal_tolerance
-        if req.t0 >= duration:
-            raise BadRequest(f"t0: {req.t0} s is not before the end of the movement ({duration} s)")
-        t_end = duration
-        if tol is not None:
-            max_duration = float(req.max_duration) if req.max_duration is not None else 2.0 * duration + 1.0
-            if max_duration < duration:
-                raise BadRequest(f"max_duration: {max_duration} s is shorter than duration {duration} s")
-            t_end = max_duration
+        t_end = horizon(req, duration)
         coupled = None
         if req.raw.get("coupling"):
             if req.kinematics is None:

@@ -64,7 +64,8 @@ from scipy.linalg import cho_factor, cho_solve, eigh
 from daemon import hookimpl
 from daemon.codec import as_array
 from daemon.errors import BadRequest
-from daemon.learning import Demo, Learner, Model, PlanRequest, PlanResult, check_params, from_data, settle
+from daemon.learning import (MAX_PLAN_POINTS, Demo, Learner, Model, PlanRequest, PlanResult, check_params, from_data,
+                             horizon, settle)
 
 from .dmp import spring_response
 
@@ -422,10 +423,8 @@ class MotionLibrary(Model):
 
     def finish(self, req: PlanRequest, f, y0, goal, v0, duration: float, extra: dict) -> PlanResult:
         n = self.n
-        t_end = duration
-        if req.goal_tolerance is not None:
-            t_end = float(req.max_duration) if req.max_duration is not None else 2.0 * duration + 1.0
-        if (t_end / req.dt + 1) * n > 2_000_000:
+        t_end = horizon(req, duration)
+        if (t_end / req.dt + 1) * n > MAX_PLAN_POINTS:
             raise BadRequest("dt: the plan would exceed the plan cap; use a larger dt")
         t, y, v, a = self.integrate(f, y0, goal, v0, duration, req.dt, t_end)
         end, stop = settle(np.abs(y - goal).max(axis=1), int(round(duration / req.dt)), req.goal_tolerance)
