@@ -1,20 +1,39 @@
 """The safety gate: limits and collisions at every point and *between* points.
 
+The interpolation contract
+--------------------------
+A robot (simulator or bridge) moves between consecutive command points along
+
+* a straight line in joint space when the points carry no velocities (``linear``), or
+* the cubic Hermite curve through the two positions with the two velocities when they
+  do (``hermite``): ``h(s) = h00 q0 + h10 Δt v0 + h01 q1 + h11 Δt v1``, s ∈ [0, 1].
+
+The gate checks exactly that curve. Continuous joints are unwrapped first (every step
+wrapped to (−π, π]) and the executor sends the unwrapped values, so "the short way" is
+the way that was checked and the way the robot turns.
+
+Limits are never taken from the client: velocities and accelerations are recomputed
+from positions and times (linear: the chord velocity of each segment, the robot starting
+at rest; hermite: the exact maxima of |h'| and |h''| on each segment). Supplied
+velocities or accelerations that disagree with the ones recomputed from the positions
+(``np.gradient``; tolerance 10 % of the limit + 0.05 rad/s, 25 % + 0.5 rad/s²) are
+failures of kind ``velocity_mismatch`` / ``acceleration_mismatch``.
+
 Between-point guarantee
 -----------------------
-Consecutive trajectory points are joined by linear interpolation in joint space
-(continuous joints along the shortest way, as ``pin.interpolate``). For every
-collision pair (a, b) a configuration-independent bound on their *relative*
+For every joint j and segment, S_j is a bound on |dq_j/ds| along the followed curve
+(linear: |Δq_j|; hermite: Δt · max |velocity|, exact: the velocity is quadratic in s).
+For every collision pair (a, b) a configuration-independent bound on their *relative*
 motion over a segment is
 
-    δ_ab ≤ Σ_j |Δq_j| · L_j,ab
+    δ_ab ≤ Σ_j S_j · L_j,ab
 
-where j runs over the joints that move a but not b or b but not a (common
-ancestors move both rigidly), and L_j,ab is a lever arm: the sum of joint
-offsets along the chain from j plus the geometry's offset and bounding radius
-(1 for a prismatic j). Obstacles do not move. The bound over part of a segment is
-proportional to its length, so a configuration inside a segment is within δ_ab/2
-of relative motion of the nearer end point.
+where j runs over the joints that move a or b but are not a common tree ancestor of
+both (those move them rigidly), and L_j,ab is the sum of the lever arms of j on a and
+on b: the sum of joint offsets along the chain from j plus the geometry's offset and
+bounding radius (1 for a prismatic j; a mimic joint adds |scaling| × its lever arm to
+its master). Obstacles do not move. A configuration inside a segment at s is within
+S·s of the start and S·(1 − s) of the end, so within δ_ab/2 of the nearer end point.
 
 Two levels, both with coal's security margin (a pair counts as colliding when
 closer than its margin):
@@ -23,9 +42,9 @@ closer than its margin):
    ``μ_ab = max(margin, (margin + D_ab)/2)``, D_ab the pair's largest δ over any
    segment. A segment whose two end points pass is certified: clearance ≥ μ_ab ≥
    margin at the points and ≥ μ_ab − D_ab/2 ≥ margin/2 in between.
-2. only the segments next to a point that failed level 1 are sub-sampled, with
-   ``n = ceil(max δ / margin)`` sub-steps (adjacent samples ≤ margin of relative
-   motion apart) and tested at ``margin``: again clearance ≥ margin/2 in between.
+2. only the segments next to a point that failed level 1 are sub-sampled on the
+   followed curve, with ``n = ceil(max δ / margin)`` sub-steps (adjacent samples ≤ margin
+   of relative motion apart) and tested at ``margin``: again clearance ≥ margin/2 in between.
 
 Pairs that no joint of the trajectory moves relative to each other (δ = 0 on every
 segment) are tested once, at the first point, and left out of both levels.
@@ -55,6 +74,9 @@ from .codec import as_array
 from .errors import BadRequest
 
 DEFAULT_MARGIN = 0.01       # [m]
+MAX_VERTICES = 10_000       # vertices of one mesh obstacle
+V_TOL = (0.1, 0.05)         # supplied velocity may differ from the recomputed one by 10 % of the limit + 0.05 rad/s
+A_TOL = (0.25, 0.5)         # supplied acceleration: 25 % of the limit + 0.5 rad/s²
 MAX_CONFIGS = 2_000_000     # configurations one check may test
 MAX_REPORTED = 200          # collisions / violations listed in one report (counts are exact)
 MAX_DIAGNOSED = 20          # colliding configurations re-run pair by pair to name the geometries
@@ -62,17 +84,25 @@ MAX_DIAGNOSED = 20          # colliding configurations re-run pair by pair to na
 
 # ---- obstacles ----
 
-def obstacle_geometry(ob: dict, i: int):
-    """A wire obstacle → (name, coal geometry, SE3 placement); raises BadRequest naming the field."""
-    field = f"obstacles[{i}]"
+SHAPES = {"box": 3, "sphere": 1, "cylinder": 2, "halfspace": 0, "mesh": 0}
+
+
+def obstacle_geometry(ob: dict, i: int, robot=None, field: str | None = None):
+    """A wire obstacle → (name, coal geometry, SE3 placement in the base frame); raises BadRequest naming the field.
+
+    ``frame`` (optional) names a frame of ``robot`` fixed to its base that the pose is relative to;
+    absent or ``"world"``: the robot's base frame. ``mesh`` obstacles give ``vertices`` [[x, y, z], ...]
+    and are tested as their convex hull."""
+    field = field or f"obstacles[{i}]"
+    if not isinstance(ob, dict):
+        raise BadRequest(f"{field}: expected an obstacle {{name, shape, size, pose}}")
     shape = ob.get("shape")
-    size = [float(x) for x in (ob.get("size") or [])]
-    need = {"box": 3, "sphere": 1, "cylinder": 2, "halfspace": 0}
-    if shape not in need:
-        raise BadRequest(f"{field}.shape: {shape!r} is not one of {sorted(need)}")
-    if len(size) != need[shape]:
-        raise BadRequest(f"{field}.size: a {shape} takes {need[shape]} value(s), got {len(size)}")
-    if any(not math.isfinite(x) or x <= 0 for x in size):
+    if shape not in SHAPES:
+        raise BadRequest(f"{field}.shape: {shape!r} is not one of {sorted(SHAPES)}")
+    size = as_array(ob.get("size") or [], f"{field}.size", ndim=1).tolist()
+    if len(size) != SHAPES[shape]:
+        raise BadRequest(f"{field}.size: a {shape} takes {SHAPES[shape]} value(s), got {len(size)}")
+    if any(x <= 0 for x in size):
         raise BadRequest(f"{field}.size: sizes must be positive and finite")
     if shape == "box":
         geom = coal.Box(*size)
@@ -80,16 +110,83 @@ def obstacle_geometry(ob: dict, i: int):
         geom = coal.Sphere(size[0])
     elif shape == "cylinder":
         geom = coal.Cylinder(size[0], size[1])
+    elif shape == "mesh":
+        V = as_array(ob.get("vertices"), f"{field}.vertices", ndim=2, cols=3)
+        if not 4 <= len(V) <= MAX_VERTICES:
+            raise BadRequest(f"{field}.vertices: a mesh takes 4 to {MAX_VERTICES} vertices, got {len(V)}")
+        if np.linalg.matrix_rank(V - V.mean(axis=0), tol=1e-9) < 3:
+            raise BadRequest(f"{field}.vertices: the vertices are flat (coplanar); a mesh obstacle needs a volume")
+        pts = coal.StdVec_Vec3s()
+        for v in V:
+            pts.append(v)
+        geom = coal.Convex.convexHull(pts, False, None)
     else:
         geom = coal.Halfspace(np.array([0.0, 0.0, 1.0]), 0.0)   # solid below local z = 0
     pose = ob.get("pose") or {}
+    if not isinstance(pose, dict):
+        raise BadRequest(f"{field}.pose: expected {{position, orientation}}")
     p = as_array(pose.get("position", [0, 0, 0]), f"{field}.pose.position", ndim=1, cols=3)
     q = as_array(pose.get("orientation", [0, 0, 0, 1]), f"{field}.pose.orientation", ndim=1, cols=4)
     nq = np.linalg.norm(q)
     if abs(nq - 1) > 1e-3:
         raise BadRequest(f"{field}.pose.orientation: norm {nq:.6g}; expected a unit quaternion [x, y, z, w]")
     M = pin.SE3(pin.Quaternion(q[3], q[0], q[1], q[2]).normalized().matrix(), p)
+    frame = ob.get("frame")
+    if frame not in (None, "world") and robot is not None:
+        M = base_frame_placement(robot, frame, f"{field}.frame") * M
     return str(ob.get("name") or f"obstacle_{i}"), geom, M
+
+
+def base_frame_placement(robot, frame, field: str):
+    """The placement of a frame fixed to the robot's base (obstacles are given relative to it)."""
+    m = robot.model
+    if not isinstance(frame, str) or not m.existFrame(frame):
+        raise BadRequest(f"{field}: robot {robot.name!r} has no frame {frame!r}")
+    f = m.frames[m.getFrameId(frame)]
+    if f.parentJoint != 0:
+        raise BadRequest(f"{field}: frame {frame!r} moves with joint {m.names[f.parentJoint]!r}; scene obstacles "
+                         "are static: give a frame fixed to the base, or 'world'")
+    return f.placement
+
+
+def hermite(X0, V0, X1, V1, dt, s):
+    """Points of the cubic Hermite segments at s ∈ [0, 1]; all arguments broadcast."""
+    s2, s3 = s * s, s * s * s
+    return ((2 * s3 - 3 * s2 + 1) * X0 + (s3 - 2 * s2 + s) * dt * V0 + (-2 * s3 + 3 * s2) * X1
+            + (s3 - s2) * dt * V1)
+
+
+def followed_motion(t: np.ndarray, X: np.ndarray, V: np.ndarray | None):
+    """What the robot follows between points (module docstring, "The interpolation contract").
+
+    Returns S (T-1, k): a bound on |dq/ds| per segment and joint; velocity and acceleration
+    samples as (values (N, k), index (N,), time (N,)) for the limit checks."""
+    T = X.shape[0]
+    if T < 2:
+        z = np.zeros((0, X.shape[1]))
+        return z, (z, np.zeros(0, int), np.zeros(0)), (z, np.zeros(0, int), np.zeros(0))
+    dt = np.diff(t)[:, None]
+    d = X[1:] - X[:-1]
+    idx = np.arange(T)
+    if V is None:
+        vel = np.zeros_like(X)
+        vel[1:] = d / dt                                  # the chord of the segment arriving at each point
+        acc = np.zeros_like(X)
+        acc[1:] = np.diff(vel, axis=0) / dt               # the robot starts at rest
+        return np.abs(d), (vel, idx, t), (acc, idx, t)
+    c, v0, v1 = d / dt, V[:-1], V[1:]
+    alpha, beta = -6 * c + 3 * v0 + 3 * v1, 6 * c - 4 * v0 - 2 * v1   # v(s) = alpha s² + beta s + v0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s_star = np.where(alpha != 0, -beta / (2 * alpha), -1.0)
+    inside = (s_star > 0) & (s_star < 1)
+    v_star = np.where(inside, alpha * s_star ** 2 + beta * s_star + v0, 0.0)
+    vmax = np.maximum(np.maximum(np.abs(v0), np.abs(v1)), np.abs(v_star))
+    a0, a1 = beta / dt, (2 * alpha + beta) / dt
+    amax = np.where(np.abs(a0) >= np.abs(a1), a0, a1)
+    vsigned = np.where(np.abs(v_star) >= np.maximum(np.abs(v0), np.abs(v1)), v_star,
+                       np.where(np.abs(v0) >= np.abs(v1), v0, v1))
+    seg = idx[:-1]
+    return vmax * dt, (vsigned, seg, t[:-1]), (amax, seg, t[:-1])
 
 
 @dataclass
@@ -125,7 +222,7 @@ class Gate:
         n_robot = len(gm.geometryObjects)
         all_obs = self.persistent + list(obstacles)
         for i, ob in enumerate(all_obs):
-            name, geom, M = obstacle_geometry(ob, i - len(self.persistent) if i >= len(self.persistent) else i)
+            name, geom, M = obstacle_geometry(ob, i - len(self.persistent) if i >= len(self.persistent) else i, r)
             if gm.existGeometryName(name):
                 raise BadRequest(f"obstacles[{i}].name: {name!r} is already the name of a geometry")
             oid = gm.addGeometryObject(pin.GeometryObject(name, 0, 0, M, geom))
@@ -150,12 +247,13 @@ class Gate:
         """Lever arms of relative motion per (joint of a, joint of b) group of collision pairs."""
         L = np.zeros((self.robot.lever.shape[0], len(gm.geometryObjects)))
         L[:, :n_robot] = self.robot.lever
-        anc = L > 0
+        anc = np.zeros(L.shape, dtype=bool)
+        anc[:, :n_robot] = self.robot.ancestor
         cols, index, pair_group = {}, {}, []
         for cp in gm.collisionPairs:
             a, b = cp.first, cp.second
             key = (gm.geometryObjects[a].parentJoint, gm.geometryObjects[b].parentJoint, a >= n_robot or b >= n_robot)
-            lev = L[:, a] * ~anc[:, b] + L[:, b] * ~anc[:, a]
+            lev = (L[:, a] + L[:, b]) * ~(anc[:, a] & anc[:, b])   # a common tree ancestor moves both rigidly
             cols[key] = np.maximum(cols[key], lev) if key in cols else lev
             pair_group.append(index.setdefault(key, len(index)))
         groups = np.stack(list(cols.values()), axis=1) if cols else np.zeros((L.shape[0], 1))
@@ -196,7 +294,10 @@ class Gate:
               obstacles: list | None = None) -> dict:
         """Check a trajectory: names (k joints), t (T,) [s], X (T, k) positions; returns a CheckReport.
 
-        Checks of one robot take turns (its pinocchio data and collision pools are shared)."""
+        ``velocities`` (T, k), when given, are what the robot is sent: the motion between points
+        is then the cubic Hermite curve (module docstring). ``accelerations`` are only compared
+        with the recomputed ones. Checks of one robot take turns (its pinocchio data and
+        collision pools are shared)."""
         with self._lock:
             return self._check(names, t, X, velocities, accelerations, obstacles)
 
@@ -204,12 +305,16 @@ class Gate:
         t0 = time.perf_counter()
         r = self.robot
         joints = r.columns(names)
-        violations, n_viol = self.limits(joints, names, t, X, velocities, accelerations)
+        X = r.unwrap(names, X)
+        S, vel, acc = followed_motion(t, X, velocities)
+        violations, n_viol = self.limits(joints, names, t, X, vel, acc)
+        mismatch, n_mis = self.mismatches(joints, names, t, X, velocities, accelerations)
+        violations += mismatch[: max(0, MAX_REPORTED - len(violations))]
+        n_viol += n_mis
         s = self.setup(list(obstacles or []))
         T, m = X.shape[0], self.margin
         cols = [r.joints.index(j) for j in joints]
-        d = r.difference(names, X[:-1], X[1:])                               # (T-1, k)
-        bound = np.abs(d) @ s.groups[cols]                                    # (T-1, groups): relative motion
+        bound = S @ s.groups[cols]                                            # (T-1, groups): relative motion
         worst = bound.max(axis=0) if T > 1 else np.ones(s.groups.shape[1])
         Q = np.ascontiguousarray(r.to_q(names, X).T)
         # pairs the trajectory never moves relative to each other: one test, at the first point
@@ -232,7 +337,7 @@ class Gate:
         # level 2: the segments next to a point that failed level 1 are sub-sampled at the margin
         segs = np.unique(np.concatenate([coarse - 1, coarse]))
         segs = segs[(segs >= 0) & (segs < T - 1)]
-        Xs, seg_of, lam = self.substeps(X, d, bound, segs)
+        Xs, seg_of, lam = self.substeps(t, X, velocities, bound, segs)
         Qs = np.ascontiguousarray(r.to_q(names, Xs).T) if len(Xs) else np.zeros((r.model.nq, 0))
         hits_sub = self._collide(s, Qs)
         found = sorted([(float(t[i]), int(i), Q[:, i], False) for i in hits_pt] +
@@ -247,6 +352,7 @@ class Gate:
         failures = [(c["time"], c["index"], "collision") for c in collisions]
         failures += [(v["time"], v["index"], v["kind"]) for v in violations]
         first = min(failures) if failures else None
+        n_robot = len(r.geom.geometryObjects)
         return {
             "ok": not failures,
             "first_failure": None if first is None else {"index": first[1], "time": first[0], "kind": first[2]},
@@ -257,12 +363,15 @@ class Gate:
             "unreachable": [],
             "checked": n_checked,
             "margin": self.margin,
-            "guarantee": "clearance >= margin at checked configurations, >= margin/2 between them",
+            "interpolation": "linear" if velocities is None else "hermite",
+            "obstacles": s.names[n_robot:],
+            "guarantee": "clearance >= margin at checked configurations, >= margin/2 between them "
+                         "(on the interpolation the robot follows)",
             "seconds": time.perf_counter() - t0,
         }
 
-    def substeps(self, X, d, bound, segs):
-        """Sub-steps of segments ``segs`` so adjacent samples differ by ≤ margin of relative motion."""
+    def substeps(self, t, X, V, bound, segs):
+        """Sub-steps of segments ``segs`` on the followed curve, adjacent samples ≤ margin of relative motion apart."""
         if segs.size == 0:
             return np.zeros((0, X.shape[1])), np.zeros(0, dtype=np.intp), np.zeros(0)
         extra = np.maximum(np.ceil(bound[segs].max(axis=1) / self.margin).astype(np.int64) - 1, 0)
@@ -273,7 +382,10 @@ class Gate:
         starts = np.cumsum(extra) - extra
         k = np.arange(int(extra.sum())) - np.repeat(starts, extra) + 1
         lam = k / np.repeat(extra + 1, extra)
-        return X[seg_of] + lam[:, None] * d[seg_of], seg_of, lam
+        if V is None:
+            return X[seg_of] + lam[:, None] * (X[seg_of + 1] - X[seg_of]), seg_of, lam
+        dt = (t[seg_of + 1] - t[seg_of])[:, None]
+        return hermite(X[seg_of], V[seg_of], X[seg_of + 1], V[seg_of + 1], dt, lam[:, None]), seg_of, lam
 
     def pairs_in_collision(self, q: np.ndarray, s: Setup) -> list[tuple[str, str, list[float]]]:
         """The colliding pairs at q, each with the contact point [m, base frame]: the midpoint of the two
@@ -288,32 +400,56 @@ class Gate:
                 out.append((s.names[cp.first], s.names[cp.second], [float(x) for x in point]))
         return out
 
-    def limits(self, joints, names, t, X, V=None, A=None):
-        """Every position/velocity/acceleration limit violation (at most MAX_REPORTED listed)."""
+    def limits(self, joints, names, t, X, vel, acc):
+        """Every position/velocity/acceleration limit violation of the followed motion (at most MAX_REPORTED listed).
+
+        ``vel`` and ``acc`` are (values, index, time) from :func:`followed_motion`."""
         eps = 1e-9
         out, count = [], 0
         lo = np.array([j.lower for j in joints])
         hi = np.array([j.upper for j in joints])
         vmax = np.array([j.velocity for j in joints])
         amax = np.array([j.acceleration for j in joints])
-        if V is None and len(t) > 1:
-            V = np.zeros_like(X)
-            V[1:] = self.robot.difference(names, X[:-1], X[1:]) / np.diff(t)[:, None]
-        if A is None and V is not None and len(t) > 1:
-            A = np.zeros_like(X)
-            A[1:] = np.diff(V, axis=0) / np.diff(t)[:, None]
-        checks = [("position", X, lambda v: (v < lo - eps) | (v > hi + eps), lambda v, c: lo[c] if v < lo[c] else hi[c])]
-        if V is not None:
-            checks.append(("velocity", V, lambda v: np.abs(v) > vmax * (1 + 1e-6) + eps, lambda v, c: vmax[c]))
-        if A is not None and np.isfinite(amax).any():
-            checks.append(("acceleration", A, lambda v: np.abs(v) > amax * (1 + 1e-6) + eps, lambda v, c: amax[c]))
-        for kind, values, bad, limit in checks:
+        idx = np.arange(len(t))
+        checks = [("position", (X, idx, t), lambda v: (v < lo - eps) | (v > hi + eps),
+                   lambda v, c: lo[c] if v < lo[c] else hi[c]),
+                  ("velocity", vel, lambda v: np.abs(v) > vmax * (1 + 1e-6) + eps, lambda v, c: vmax[c])]
+        if np.isfinite(amax).any():
+            checks.append(("acceleration", acc, lambda v: np.abs(v) > amax * (1 + 1e-6) + eps, lambda v, c: amax[c]))
+        for kind, (values, index, times), bad, limit in checks:
             mask = bad(values)
             count += int(mask.sum())
             for i, c in np.argwhere(mask)[: max(0, MAX_REPORTED - len(out))]:
                 v = float(values[i, c])
-                out.append({"index": int(i), "time": float(t[i]), "joint": names[c], "kind": kind,
+                out.append({"index": int(index[i]), "time": float(times[i]), "joint": names[c], "kind": kind,
                             "value": v, "limit": float(limit(v, c))})
+        return out, count
+
+    def mismatches(self, joints, names, t, X, V, A):
+        """Supplied velocities / accelerations that disagree with the ones recomputed from positions and times."""
+        out, count = [], 0
+        if len(t) < 2 or (V is None and A is None):
+            return out, count
+        V_ref = np.gradient(X, t, axis=0) if len(t) > 2 else np.tile((X[1] - X[0]) / (t[1] - t[0]), (2, 1))
+        vlim = np.array([j.velocity for j in joints])
+        alim = np.array([j.acceleration for j in joints])
+        pairs = []
+        if V is not None:
+            pairs.append(("velocity_mismatch", V, V_ref, vlim, V_TOL))
+        if A is not None:
+            base = V if V is not None else V_ref
+            A_ref = np.gradient(base, t, axis=0) if len(t) > 2 else np.zeros_like(X)
+            pairs.append(("acceleration_mismatch", A, A_ref, alim, A_TOL))
+        for kind, given, ref, lim, (rel, absolute) in pairs:
+            scale = np.where(np.isfinite(lim), lim, np.abs(ref).max(axis=0))
+            tol = rel * scale + absolute
+            err = np.abs(given - ref)
+            mask = err > tol
+            count += int(mask.sum())
+            for i, c in np.argwhere(mask)[: max(0, MAX_REPORTED - len(out))]:
+                out.append({"index": int(i), "time": float(t[i]), "joint": names[c], "kind": kind,
+                            "value": float(err[i, c]), "limit": float(tol[c]),
+                            "supplied": float(given[i, c]), "expected": float(ref[i, c])})
         return out, count
 
 

@@ -3,8 +3,11 @@
 The interface to a robot is its *named joints*: one value per joint, in [rad] or
 [m]. A continuous joint (pinocchio ``nq = 2, nv = 1``, e.g. a wheel) is one angle
 at the interface; differences wrap to (−π, π] exactly as ``pin.difference`` does.
-Joints a trajectory does not name stay at the robot's default configuration.
-Free-flyer, planar and spherical joints are held at the default configuration.
+Joints a trajectory does not name stay at the robot's default configuration (the
+executor fills them with their measured values before it checks). Mimic joints (the
+panda's second finger) are parsed by pinocchio and follow their master everywhere
+(FK, collision, the gate's lever arms); they are not interface joints. Free-flyer,
+planar and spherical joints are held at the default configuration.
 """
 
 from __future__ import annotations
@@ -62,7 +65,7 @@ class UrdfRobot:
         dirs = [str(p) for p in package_dirs] or [str(erd_share())]
         if not self.urdf.exists():
             raise BadRequest(f"robot {name!r}: URDF {self.urdf} does not exist")
-        self.model, self.geom, self.visual = pin.buildModelsFromUrdf(str(self.urdf), package_dirs=dirs)
+        self.model, self.geom, self.visual = pin.buildModelsFromUrdf(str(self.urdf), package_dirs=dirs, mimic=True)
         self.data = self.model.createData()
         self.geom.addAllCollisionPairs()
         self.has_srdf = self.srdf is not None and self.srdf.exists()
@@ -88,7 +91,7 @@ class UrdfRobot:
                 g.geometry.buildConvexHull(True, "Qt")
                 g.geometry = g.geometry.convex
             g.geometry.computeLocalAABB()
-        self.lever = self._lever_arms()
+        self.lever, self.ancestor = self._lever_arms()
 
     # ---- structure ----
     def _joints(self, acc: dict) -> list[Joint]:
@@ -102,7 +105,7 @@ class UrdfRobot:
             elif jm.nq == 2 and jm.nv == 1:
                 kind = "continuous"
             else:
-                continue  # free-flyer, planar, spherical, mimic: held at the default
+                continue  # mimic (nq = 0: follows its master), free-flyer, planar, spherical: held at the default
             lo, hi = (float(m.lowerPositionLimit[jm.idx_q]), float(m.upperPositionLimit[jm.idx_q])) \
                 if kind != "continuous" else (-math.inf, math.inf)
             vel = float(m.velocityLimit[jm.idx_v])
@@ -121,30 +124,45 @@ class UrdfRobot:
                 return ee[0]
         return self.model.frames[len(self.model.frames) - 1].name
 
-    def _lever_arms(self) -> np.ndarray:
-        """L[j, g]: a bound on how far any point of geometry g moves per unit motion of joint j.
+    def _lever_arms(self) -> tuple[np.ndarray, np.ndarray]:
+        """L[j, g]: a bound on how far any point of geometry g moves per unit motion of joint j,
+        and A[j, g]: whether j is a tree ancestor of g (it then moves g rigidly with everything below it).
 
         Revolute/continuous j: the distance from j's origin to any point of g, bounded by
         the sum of joint offsets along the chain (+ prismatic travel) plus the geometry's
         offset and bounding radius — independent of the configuration. Prismatic j: 1.
-        Zero when j is not an ancestor of g.
+        A mimic joint on g's chain adds |scaling| × its own lever arm to its master's L
+        (the master then moves g, but not rigidly with the master's own subtree: A stays
+        False there, so the two panda fingers count as moving relative to each other).
+        Zero when j does not move g.
         """
         m = self.model
         col = {j.index: c for c, j in enumerate(self.joints)}
+        by_q = {j.idx_q: c for c, j in enumerate(self.joints) if j.kind != "continuous"}
         L = np.zeros((len(self.joints), len(self.geom.geometryObjects)))
+        A = np.zeros(L.shape, dtype=bool)
         for gi, g in enumerate(self.geom.geometryObjects):
             reach = (np.linalg.norm(g.placement.translation) + np.linalg.norm(g.geometry.aabb_center)
                      + g.geometry.aabb_radius)
             k = g.parentJoint
             while k > 0:
+                jm = m.joints[k]
                 if k in col:
                     j = self.joints[col[k]]
-                    L[col[k], gi] = 1.0 if j.kind == "prismatic" else reach
+                    L[col[k], gi] += 1.0 if j.kind == "prismatic" else reach
+                    A[col[k], gi] = True
                     if j.kind == "prismatic":
                         reach += max(abs(j.lower), abs(j.upper)) if math.isfinite(j.upper) else 0.0
+                elif jm.shortname() == "JointModelMimic" and jm.idx_q in by_q:
+                    mimic = jm.extract()
+                    master = self.joints[by_q[jm.idx_q]]
+                    L[by_q[jm.idx_q], gi] += abs(mimic.scaling) * (1.0 if master.kind == "prismatic" else reach)
+                    if master.kind == "prismatic":
+                        reach += abs(mimic.scaling) * max(abs(master.lower), abs(master.upper)) + abs(mimic.offset) \
+                            if math.isfinite(master.upper) else 0.0
                 reach += np.linalg.norm(m.jointPlacements[k].translation)
                 k = m.parents[k]
-        return L
+        return L, A
 
     @property
     def joint_names(self) -> list[str]:
@@ -165,7 +183,8 @@ class UrdfRobot:
         return [self.by_name[n] for n in names]
 
     def to_q(self, names: list[str], X: np.ndarray) -> np.ndarray:
-        """Interface values X (T, k) of joints ``names`` → pinocchio configurations (T, nq)."""
+        """Interface values X (T, k) of joints ``names`` → pinocchio configurations (T, nq);
+        joints not named are at the default configuration."""
         Q = np.tile(self.q_default, (X.shape[0], 1))
         for c, j in enumerate(self.columns(names)):
             if j.kind == "continuous":
@@ -193,6 +212,24 @@ class UrdfRobot:
             if j.kind == "continuous":
                 d[..., c] = np.remainder(d[..., c] + np.pi, 2 * np.pi) - np.pi
         return d
+
+    def unwrap(self, names: list[str], X: np.ndarray, near: np.ndarray | None = None) -> np.ndarray:
+        """X with every continuous joint made continuous: steps wrapped to (−π, π], and with ``near``
+        (values per joint, e.g. the measured state) the first point moved by whole turns next to it.
+
+        The gate checks, and the executor sends, the unwrapped path: a robot that turns a
+        continuous joint by the value difference then turns it the way that was checked."""
+        X = np.array(X, dtype=float, copy=True)
+        for c, j in enumerate(self.columns(names)):
+            if j.kind != "continuous" or X.shape[0] == 0:
+                continue
+            x = X[:, c]
+            steps = np.remainder(np.diff(x) + np.pi, 2 * np.pi) - np.pi
+            first = x[0]
+            if near is not None:
+                first = near[c] + (np.remainder(x[0] - near[c] + np.pi, 2 * np.pi) - np.pi)
+            X[:, c] = first + np.concatenate([[0.0], np.cumsum(steps)])
+        return X
 
     # ---- kinematics ----
     def frame_id(self, frame: str | None, field: str = "frame") -> int:
