@@ -101,6 +101,16 @@ class Bus:
                 pub = self._publishers[key] = self.session.declare_publisher(key, encoding=MSGPACK)
         pub.put(payload)
 
+    def forget(self, key: str) -> None:
+        """Undeclare the publisher of ``key`` (keys used once, e.g. an execution's progress)."""
+        with self._lock:
+            pub = self._publishers.pop(key, None)
+        if pub is not None:
+            try:
+                pub.undeclare()
+            except Exception:  # noqa: BLE001 - already gone
+                pass
+
     def subscribe(self, key: str, callback: Callable[[bytes, str], None]):
         def on_sample(sample):
             try:

@@ -13,6 +13,14 @@
     simulate = ["panda"]          # simulated robots to start
     margin = 0.01                 # safety gate security margin [m]
 
+    [execution]                   # see daemon/executor.py
+    max_state_age = 0.5           # [s] refuse to start on an older joint state
+    stale_after = 0.1             # [s] stop the robot when joint states stop coming
+    start_tolerance = 0.01        # measured state vs the plan's first point (else approach: true)
+    tracking_tolerance = 0.1      # measured vs commanded while executing
+    tracking_lag = 0.2            # [s]
+    approach_speed = 0.25         # share of the limits for an approach segment
+
     [robots.myarm]                # a URDF robot (see plugins/robots)
     urdf = "/path/to/arm.urdf"
 
@@ -58,6 +66,7 @@ class Config:
     robots: dict = field(default_factory=dict)
     obstacles: list = field(default_factory=list)
     rerun: dict = field(default_factory=dict)
+    execution: dict = field(default_factory=dict)
     margin: float = 0.01          # safety gate security margin [m]
     check_replies: bool = False  # validate every reply against schemas/ (tests turn it on)
 
@@ -111,6 +120,11 @@ class Config:
             raise ConfigError("robots: expected tables [robots.<name>] with urdf = ... or preset = ...")
         if not isinstance(self.obstacles, list) or not all(isinstance(v, dict) for v in self.obstacles):
             raise ConfigError("obstacles: expected an array of tables [[obstacles]]")
+        from .executor import execution_options
+        try:
+            execution_options(self.execution if isinstance(self.execution, dict) else {"?": self.execution})
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
         if not (isinstance(self.sim_rate, (int, float)) and 1 <= self.sim_rate <= 1000):
             raise ConfigError("sim_rate: expected a rate in Hz between 1 and 1000")
 

@@ -99,7 +99,7 @@ def obstacle_geometry(ob: dict, i: int, robot=None, field: str | None = None):
     shape = ob.get("shape")
     if shape not in SHAPES:
         raise BadRequest(f"{field}.shape: {shape!r} is not one of {sorted(SHAPES)}")
-    size = as_array(ob.get("size") or [], f"{field}.size", ndim=1).tolist()
+    size = as_array(ob["size"] if ob.get("size") is not None else [], f"{field}.size", ndim=1).tolist()
     if len(size) != SHAPES[shape]:
         raise BadRequest(f"{field}.size: a {shape} takes {SHAPES[shape]} value(s), got {len(size)}")
     if any(x <= 0 for x in size):

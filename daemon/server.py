@@ -20,6 +20,7 @@ from .plugins import PluginHost
 from .executor import Executor
 from .recorder import Recorder
 from .robots import RobotManager
+from .scene import Scene
 from .services import Services
 from .store import Store
 from .viz import Viewer
@@ -55,12 +56,15 @@ class Daemon:
             self.host.load_entry_points()
         self.store = Store(self.cfg.data_dir)
         self.robots = RobotManager(self.host, self.cfg, self.store)
+        self.scene = Scene(self.store, self.robots)
         self.services = Services(self)
         self.viz = Viewer(self.cfg, self.robots)
         self.bus = Bus.for_daemon(self.cfg)
         self.recorder = Recorder(self)
         self.recorder.start()          # recovers recordings a crash left open
         self.executor = Executor(self)
+        self.scene.listeners += [self._scene_changed, self.executor.on_scene_change]
+        self.viz.scene(self.scene.get(), self.robots.names())
         for name, (req_schema, reply_schema, method) in self.services.TABLE.items():
             self.bus.serve(self.keys.service(name), self._handler(name, req_schema, reply_schema,
                                                                   getattr(self.services, method)))
@@ -152,11 +156,30 @@ class Daemon:
             self.robots.get(demo.robot).columns(demo.joint_names)
 
     def gate(self, plan: dict, request: dict):
-        """The safety gate's report for a plan; None when there is no robot to check against."""
+        """The safety gate's report for a plan (scene + request obstacles); None when there is no robot."""
         robot = request.get("robot") or plan.get("robot")
         if robot is None:
             return None
-        gate = self.robots.gate(robot)
-        gate.robot.columns(plan["joint_names"], "joint_names")
-        return gate.check(plan["joint_names"], plan["t"], plan["positions"], plan["velocities"],
-                          plan["accelerations"], obstacles=request.get("obstacles"))
+        self.robots.get(robot).columns(plan["joint_names"], "joint_names")
+        return self.check_trajectory(robot, plan["joint_names"], plan["t"], plan["positions"], plan["velocities"],
+                                     plan["accelerations"], request.get("obstacles"))
+
+    def check_trajectory(self, robot: str, names, t, X, V=None, A=None, obstacles=None) -> dict:
+        """The gate's report against the config's obstacles, the current scene and ``obstacles``;
+        it names the scene version and every obstacle used."""
+        version, scene = self.scene.for_robot(robot)
+        extra, seen = [], {o.get("name") for o in scene}
+        for ob in obstacles or []:
+            if isinstance(ob, dict) and ob.get("name") is not None and ob.get("name") in seen:
+                if ob in scene or ob in extra:
+                    continue            # the same obstacle twice (e.g. the plan's and the request's)
+                raise BadRequest(f"obstacles: {ob.get('name')!r} is already the name of a scene obstacle")
+            seen.add(ob.get("name") if isinstance(ob, dict) else None)
+            extra.append(ob)
+        report = self.robots.gate(robot).check(names, t, X, V, A, obstacles=scene + extra)
+        report["scene_version"] = version
+        return report
+
+    def _scene_changed(self, version: int, changed: list[str]) -> None:
+        self.emit("scene_changed", version=version, changed=changed)
+        self.viz.scene(self.scene.get(), self.robots.names())

@@ -43,6 +43,10 @@ class Services:
         "record/stop": ("RecordStop", "RecordStopReply", "record_stop"),
         "record/cancel": ("RecordCancel", "RecordCancelReply", "record_cancel"),
         "execute": ("ExecuteRequest", "ExecuteReply", "execute"),
+        "scene/get": ("Empty", "Scene", "scene_get"),
+        "scene/set": ("SceneSet", "SceneReply", "scene_set"),
+        "scene/add": ("SceneAdd", "SceneReply", "scene_add"),
+        "scene/remove": ("SceneRemove", "SceneReply", "scene_remove"),
     }
     #: wildcard services: key pattern (relative) -> (request schema, reply schema, method); the method gets the key
     PATTERNS = {
@@ -225,7 +229,9 @@ class Services:
             report["ok"] = False
         if report is not None:
             plan["check"] = report
-        plan_id = self.store.add_plan(summary["id"], lambda pid: {**plan, "id": pid})
+        # the plan remembers what it was checked against; execute re-checks with it and refuses a failed check
+        record = {**plan, "obstacles": list(msg.get("obstacles") or [])}
+        plan_id = self.store.add_plan(summary["id"], lambda pid: {**record, "id": pid})
         self.d.viz.plan(plan_id, plan)
         self.d.emit("planned", id=plan_id, model=summary["id"], ok=None if report is None else report["ok"])
         return {**plan, "id": plan_id}
@@ -272,9 +278,8 @@ class Services:
             V = as_array(traj["velocities"], "trajectory.velocities", ndim=2, rows=t.shape[0], cols=len(names))
         if traj.get("accelerations") is not None:
             A = as_array(traj["accelerations"], "trajectory.accelerations", ndim=2, rows=t.shape[0], cols=len(names))
-        gate = self.d.robots.gate(msg["robot"])
-        gate.robot.columns(names, "trajectory.joint_names")
-        return gate.check(names, t, X, V, A, obstacles=msg.get("obstacles"))
+        self.d.robots.get(msg["robot"]).columns(names, "trajectory.joint_names")
+        return self.d.check_trajectory(msg["robot"], names, t, X, V, A, msg.get("obstacles"))
 
     def ik(self, msg):
         poses = msg["poses"]
@@ -314,6 +319,18 @@ class Services:
 
     def execute(self, msg):
         return self.d.executor.execute(msg)
+
+    def scene_get(self, msg):
+        return self.d.scene.get()
+
+    def scene_set(self, msg):
+        return self.d.scene.set(msg["obstacles"])
+
+    def scene_add(self, msg):
+        return self.d.scene.add(msg["obstacles"], replace=bool(msg.get("replace", False)))
+
+    def scene_remove(self, msg):
+        return self.d.scene.remove(msg["names"])
 
     def cancel_execution(self, msg, key):
         return self.d.executor.cancel(msg, key)

@@ -25,6 +25,9 @@ Entity tree::
     checks/<id>/verdict          text: ok / the first failure; first_failure on plan_time
     checks/<id>/limits/<joint>   violating samples as points on the joint curve, with the reason (why)
     checks/<id>/links/<geom>     the colliding robot geometries at the first colliding configuration, in red
+                                 (meshes, and primitives: the panda's finger boxes)
+    scene/<robot>/<obstacle>     the scene's and the config's obstacles where they are, per robot (static,
+                                 re-logged on every scene change; removed obstacles are cleared)
     executions/<id>/index        index reached, on wall-clock time
     models/<id>/...              a model's insides on ``model_time`` (learner-defined: phase, forcing term vs
                                  target, basis activations; eigenforces and spectrum; ProMP mean ± std)
@@ -56,6 +59,7 @@ class Viewer:
 
     def __init__(self, cfg, robots):
         self.robots = robots
+        self.cfg_obstacles = list(cfg.obstacles or [])
         opts = dict(cfg.rerun or {})
         self.mode = opts.get("mode", "save")
         if self.mode not in ("save", "serve", "connect", "off"):
@@ -175,6 +179,12 @@ class Viewer:
         self._event("model", {"id": model_id, "learner": model.learner, "data": model.to_data(),
                               "demo": demo.to_wire() if demo is not None else None})
 
+    def scene(self, scene: dict, robots: list[str]) -> None:
+        """The scene's obstacles (and the config's), per robot, drawn where they are."""
+        cfg_obs = [dict(o, name=o.get("name") or f"obstacle_{i}") for i, o in enumerate(self.cfg_obstacles)]
+        self._event("scene", {"version": scene["version"], "obstacles": cfg_obs + scene["obstacles"],
+                              "robots": list(robots)})
+
     def executed(self, execution: str, robot: str, names: list, times, X) -> None:
         """The points an execution sent (wall-clock times): the robot replays them on wall_time."""
         self._event("executed", {"execution": execution, "robot": robot, "names": list(names),
@@ -292,6 +302,8 @@ class Preparer:
             for g in robot.geometry_poses(q, names):
                 if g["mesh"] and Path(g["mesh"]).suffix.lower() in (".stl", ".obj", ".glb", ".gltf"):
                     out.append(["mesh", {"path": f"{prefix}/links/{g['name']}", **g}])
+                elif g.get("shape"):
+                    out.append(["shape", {"path": f"{prefix}/links/{g['name']}", "color": [255, 40, 40, 200], **g}])
         by_joint: dict = {}
         for v in report["limit_violations"]:
             by_joint.setdefault(v["joint"], []).append(v)
@@ -325,6 +337,28 @@ class Preparer:
 
     def execution(self, m: dict) -> list:
         return [["execution", m]]
+
+    def scene(self, m: dict) -> list:
+        """Each obstacle under scene/<robot>/<name>, posed in the robot's base frame; old ones cleared."""
+        from .safety import base_frame_placement, obstacle_geometry
+        out = [["clear", {"path": "scene"}]]
+        for rname in m["robots"]:
+            robot = None
+            for i, ob in enumerate(m["obstacles"]):
+                if ob.get("robot") not in (None, rname):
+                    continue
+                try:
+                    if ob.get("frame") not in (None, "world") and robot is None:
+                        robot = self.robots.get(rname)
+                    _, geom, M = obstacle_geometry(ob, i, robot)
+                except Exception:  # noqa: BLE001 - a robot that does not build here is not drawn
+                    continue
+                shape = {"shape": ob["shape"], "size": [float(x) for x in (ob["size"] if ob.get("size") is not None else [])],
+                         "rotation": np.asarray(M.rotation), "translation": np.asarray(M.translation)}
+                if ob["shape"] == "mesh":
+                    shape["vertices"] = np.asarray(ob["vertices"], float)
+                out.append(["shape", {"path": f"scene/{rname}/{ob['name']}", "color": [120, 160, 255, 160], **shape}])
+        return out
 
     def executed(self, m: dict) -> list:
         robot, frames = self._robot(m["robot"])
@@ -389,6 +423,28 @@ class Logger:
                                                scale=m["scale"]), static=True)
         self.rec.log(m["path"], rr.Asset3D(path=m["mesh"], albedo_factor=[255, 40, 40, 200]), static=True)
 
+    def shape(self, m):
+        """A box, sphere, cylinder, halfspace (a 4 m square below local z = 0) or convex mesh, posed."""
+        rr, kind, size = self.rr, m["shape"], m["size"]
+        self.rec.log(m["path"], rr.Transform3D(translation=m["translation"], mat3x3=m["rotation"]), static=True)
+        color = m.get("color", [255, 40, 40, 200])
+        if kind == "box":
+            arch = rr.Boxes3D(sizes=[size], colors=[color], fill_mode="solid")
+        elif kind == "sphere":
+            arch = rr.Ellipsoids3D(radii=[size[0]], colors=[color], fill_mode="solid")
+        elif kind == "cylinder":
+            arch = rr.Cylinders3D(radii=[size[0]], lengths=[size[1]], colors=[color], fill_mode="solid")
+        elif kind == "halfspace":
+            arch = rr.Boxes3D(sizes=[[4.0, 4.0, 0.002]], centers=[[0, 0, -0.001]], colors=[color], fill_mode="solid")
+        else:
+            from scipy.spatial import ConvexHull
+            V = np.asarray(m["vertices"], float)
+            arch = rr.Mesh3D(vertex_positions=V, triangle_indices=ConvexHull(V).simplices, albedo_factor=color)
+        self.rec.log(m["path"], arch, static=True)
+
+    def clear(self, m):
+        self.rec.log(m["path"], self.rr.Clear(recursive=True), static=True)
+
     def text(self, m):
         rr = self.rr
         if m.get("timeline"):
@@ -423,7 +479,7 @@ class Logger:
         self.rec.log(f"executions/{m['execution']}/state", rr.TextLog(m["state"]))
 
 
-EVENTS = ("demo", "plan", "model", "execution", "executed")
+EVENTS = ("demo", "plan", "model", "execution", "executed", "scene")
 
 
 def make_preparer(opts: dict) -> Preparer:

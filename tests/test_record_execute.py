@@ -149,6 +149,7 @@ def test_execute_follows_the_plan_and_unsafe_is_refused(sim):
     time.sleep(0.2)
     # the simulator starts at its default configuration; put it where the plan starts
     d.simulators["panda"].set_state(PANDA, start)
+    time.sleep(0.1)                       # the executor starts from the measured joint states
     ex = c.call("execute", {"plan": plan["id"], "target": "panda"})
     assert schemas.errors("ExecuteReply", ex) == []
     assert done.wait(15) and events[-1]["state"] == "done"
@@ -156,7 +157,8 @@ def test_execute_follows_the_plan_and_unsafe_is_refused(sim):
     end = arr(plan["positions"])[-1]
     assert wait_for(lambda: np.abs(d.simulators["panda"].state()["positions"][:7] - end).max() < 0.01)
 
-    bad = {"joint_names": PANDA, "t": [0.0, 0.5], "positions": [DEFAULT.tolist(), (DEFAULT + [4, 0, 0, 0, 0, 0, 0]).tolist()]}
+    here = d.simulators["panda"].state()["positions"][:7]
+    bad = {"joint_names": PANDA, "t": [0.0, 0.5], "positions": [here.tolist(), (here + [4, 0, 0, 0, 0, 0, 0]).tolist()]}
     with pytest.raises(RemoteError) as e:
         c.call("execute", {"plan": bad, "target": "panda"})
     assert e.value.code == "unsafe" and not e.value.payload["report"]["ok"]
@@ -166,21 +168,26 @@ def test_execute_follows_the_plan_and_unsafe_is_refused(sim):
 def test_cancel_and_stop_during_execution_stop_the_robot(tmp_path):
     d, ep = start_daemon(tmp_path / "data", simulate=["panda"], sim_rate=100.0)
     commands = []
-    with Client([ep], timeout=30) as c:
-        c.bus.subscribe("motiond/robots/panda/command", lambda p, k: commands.append(msgpack.unpackb(p)))
-        time.sleep(0.2)
-        t = np.linspace(0, 5, 251)
-        slow = {"joint_names": PANDA, "t": t, "positions": DEFAULT + np.outer(t / 5, [0.5, 0, 0, 0, 0, 0, 0])}
-        ex = c.call("execute", {"plan": slow, "target": "panda"})["execution"]
-        time.sleep(0.3)
-        r = c.call(f"executions/{ex}/cancel")
-        assert r["state"] == "aborted" and 0 < r["index"] < 250
-        assert wait_for(lambda: any(m.get("stop") for m in commands))
-        commands.clear()
-        c.call("execute", {"plan": slow, "target": "panda"})
-        time.sleep(0.3)
-        d.stop()   # what SIGTERM does
-        assert any(m.get("stop") for m in commands)
+    try:
+        with Client([ep], timeout=30) as c:
+            c.bus.subscribe("motiond/robots/panda/command", lambda p, k: commands.append(msgpack.unpackb(p)))
+            time.sleep(0.2)
+            t = np.linspace(0, 5, 251)
+            slow = {"joint_names": PANDA, "t": t, "positions": DEFAULT + np.outer(t / 5, [0.5, 0, 0, 0, 0, 0, 0])}
+            ex = c.call("execute", {"plan": slow, "target": "panda"})["execution"]
+            time.sleep(0.3)
+            r = c.call(f"executions/{ex}/cancel")
+            assert r["state"] == "aborted" and 0 < r["index"] < 250
+            assert wait_for(lambda: any(m.get("stop") for m in commands))
+            commands.clear()
+            # the robot stopped part-way: the same plan again needs an approach back to its start
+            ex = c.call("execute", {"plan": slow, "target": "panda", "approach": True})
+            assert ex["check"]["start"]["approach"] > 0
+            time.sleep(0.3)
+            d.stop()   # what SIGTERM does
+            assert any(m.get("stop") for m in commands)
+    finally:
+        d.stop()
 
 
 def test_kill_9_mid_recording_loses_at_most_100_ms(tmp_path):

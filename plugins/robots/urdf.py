@@ -252,7 +252,8 @@ class UrdfRobot:
     def geometry_poses(self, q: np.ndarray, geometries: list[str]) -> list[dict]:
         """Base-frame poses of the named collision geometries at configuration q (nq,): for drawing them.
 
-        Each is {name, mesh (file or None), scale, rotation (3, 3), translation (3,)}; unknown names are skipped.
+        Each is {name, mesh (file or None), scale, rotation (3, 3), translation (3,)}, and for primitives
+        shape (box | sphere | cylinder) with size as in obstacles; unknown names are skipped.
         """
         data = self.model.createData()
         gdata = pin.GeometryData(self.geom)
@@ -263,8 +264,17 @@ class UrdfRobot:
                 continue
             k = self.geom.getGeometryId(name)
             go, M = self.geom.geometryObjects[k], gdata.oMg[k]
-            out.append({"name": name, "mesh": go.meshPath or None, "scale": np.asarray(go.meshScale, float),
-                        "rotation": np.asarray(M.rotation), "translation": np.asarray(M.translation)})
+            g = {"name": name, "mesh": go.meshPath if go.meshPath and go.meshPath != "BOX" else None,
+                 "scale": np.asarray(go.meshScale, float),
+                 "rotation": np.asarray(M.rotation), "translation": np.asarray(M.translation)}
+            geom = go.geometry
+            if isinstance(geom, coal.Box):
+                g.update(shape="box", size=(2 * np.asarray(geom.halfSide)).tolist())
+            elif isinstance(geom, coal.Sphere):
+                g.update(shape="sphere", size=[float(geom.radius)])
+            elif isinstance(geom, (coal.Cylinder, coal.Capsule)):
+                g.update(shape="cylinder", size=[float(geom.radius), 2 * float(geom.halfLength)])
+            out.append(g)
         return out
 
     def point_kinematics(self, names: list[str], frame: str | None = None):

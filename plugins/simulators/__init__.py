@@ -1,7 +1,15 @@
 """The ``kinematic`` simulator: a robot that holds a joint state, follows the points
-the daemon sends on ``<ns>/robots/<robot>/command`` within its velocity limits, and
-publishes ``<ns>/robots/<robot>/joint_states`` at ``rate`` Hz (default 50, up to 1 kHz).
+the daemon sends on ``<ns>/robots/<robot>/command``, and publishes
+``<ns>/robots/<robot>/joint_states`` at ``rate`` Hz (default 50, up to 1 kHz).
 It is what the daemon executes on when no real robot bridge is present.
+
+It follows the interpolation contract of the protocol (``daemon/safety.py``): each
+command point starts a segment from where the simulator is to the point, traversed
+in the time between the point and the one before it — along a straight line in joint
+space without velocities, along the cubic Hermite curve with them. A point with no
+predecessor (a bare ``{names, positions}`` command) is reached along a straight line at
+the velocity limits. Joint steps never exceed the velocity limits: when a segment
+would, it is slowed down along the same path. ``{stop: true}`` holds the current state.
 """
 
 from __future__ import annotations
@@ -26,9 +34,10 @@ class KinematicSimulator:
         self.index = {n: i for i, n in enumerate(self.names)}
         self.q = self.robot.default_values().copy()
         self.v = np.zeros_like(self.q)
-        self.target = self.q.copy()
         vmax = np.array([j.velocity for j in self.robot.joints])
         self.vmax = np.where(np.isfinite(vmax), vmax, 1.0)
+        self.segment = None          # (q0, v0, q1, v1 or None, duration, s)
+        self.last_point = None       # (execution, t) of the previous command point
         self.lock = threading.Lock()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"sim-{robot}", daemon=True)
@@ -50,18 +59,61 @@ class KinematicSimulator:
         with self.lock:
             for n, p in zip(names, positions):
                 self.q[self.index[n]] = p
-            self.target = self.q.copy()
+            self.v[:] = 0
+            self.segment = None
 
     def _on_command(self, payload: bytes, key: str) -> None:
         msg = codec.unpack(payload, self.d.cfg.max_payload)
         with self.lock:
             if msg.get("stop"):
-                self.target = self.q.copy()
+                self.segment, self.last_point = None, None
+                self.v[:] = 0
                 return
+            target, vel = self.q.copy(), None
             for n, p in zip(msg.get("names", []), msg.get("positions", [])):
                 i = self.index.get(n)
                 if i is not None:
-                    self.target[i] = float(p)
+                    target[i] = float(p)
+            if msg.get("velocities") is not None:
+                vel = np.zeros_like(self.q)
+                for n, v in zip(msg.get("names", []), msg["velocities"]):
+                    i = self.index.get(n)
+                    if i is not None:
+                        vel[i] = float(v)
+            prev, t = self.last_point, msg.get("t")
+            if prev is not None and prev[0] == msg.get("execution") and isinstance(t, (int, float)) and t > prev[1]:
+                duration = float(t - prev[1])
+            else:
+                duration = float(np.max(np.abs(target - self.q) / self.vmax)) if len(self.q) else 0.0
+                vel = None if prev is None else vel
+            self.last_point = (msg.get("execution"), float(t)) if isinstance(t, (int, float)) else None
+            self.segment = [self.q.copy(), self.v.copy() if vel is not None else None, target, vel,
+                            max(duration, 1e-6), 0.0]
+
+    def _at(self, seg, s: float) -> np.ndarray:
+        q0, v0, q1, v1, T, _ = seg
+        if v1 is None or v0 is None:
+            return q0 + s * (q1 - q0)
+        s2, s3 = s * s, s * s * s
+        return (2 * s3 - 3 * s2 + 1) * q0 + (s3 - 2 * s2 + s) * T * v0 + (-2 * s3 + 3 * s2) * q1 + (s3 - s2) * T * v1
+
+    def _advance(self, dt: float) -> None:
+        seg = self.segment
+        if seg is None:
+            self.v[:] = 0
+            return
+        s0 = seg[5]
+        s1 = min(1.0, s0 + dt / seg[4])
+        q_new = self._at(seg, s1)
+        over = float(np.max(np.abs(q_new - self.q) / (self.vmax * dt))) if len(self.q) else 0.0
+        if over > 1.0 + 1e-9:        # slow down along the same path, never faster than the limits
+            s1 = s0 + (s1 - s0) / over
+            q_new = self._at(seg, s1)
+        self.v = (q_new - self.q) / dt
+        self.q = q_new
+        seg[5] = s1
+        if s1 >= 1.0:
+            self.segment = None
 
     def _run(self) -> None:
         dt = 1.0 / self.rate
@@ -69,9 +121,7 @@ class KinematicSimulator:
         next_t = time.monotonic()
         while not self._stop.is_set():
             with self.lock:
-                step = np.clip(self.target - self.q, -self.vmax * dt, self.vmax * dt)
-                self.q = self.q + step
-                self.v = step / dt
+                self._advance(dt)
                 msg = {"t": time.time(), "names": self.names, "positions": self.q.tolist(),
                        "velocities": self.v.tolist()}
             try:
