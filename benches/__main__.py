@@ -14,7 +14,8 @@ import importlib  # noqa: E402
 import json  # noqa: E402
 import sys  # noqa: E402
 
-MODULES = ["benches.bench_dmp", "benches.bench_gate", "benches.bench_recorder", "benches.bench_viz", "benches.bench_library"]
+MODULES = ["benches.bench_dmp", "benches.bench_gate", "benches.bench_recorder", "benches.bench_viz",
+           "benches.bench_library", "benches.bench_execution"]
 
 
 def main() -> int:

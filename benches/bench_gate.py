@@ -33,6 +33,22 @@ def gesture(robot, names, T=600, duration=12.0):
     return t, robot.default_values(names) + wave
 
 
+def scene_of(n: int, seed: int = 0) -> list[dict]:
+    """n obstacles on a shell 0.9–1.2 m from the panda's base (around it, out of the gesture's reach)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        d = rng.normal(size=3)
+        d[2] = abs(d[2])
+        p = d / np.linalg.norm(d) * rng.uniform(0.9, 1.2)
+        if i % 2:
+            ob = {"shape": "sphere", "size": [float(rng.uniform(0.03, 0.1))]}
+        else:
+            ob = {"shape": "box", "size": rng.uniform(0.05, 0.2, 3).tolist()}
+        out.append({"name": f"ob{i}", **ob, "pose": {"position": p.tolist(), "orientation": [0, 0, 0, 1]}})
+    return out
+
+
 def rows() -> list[dict]:
     host = PluginHost()
     host.load_entry_points()
@@ -47,7 +63,7 @@ def rows() -> list[dict]:
         rep = gate.check(names, t, X)
         ours = best_of(lambda: gate.check(names, t, X), repeat=5)
         # the naive anchor: the URDF's meshes, the same enabled pairs, one computeCollisions per point
-        model, geom, _ = pin.buildModelsFromUrdf(str(r.urdf), package_dirs=[str(erd_share())])
+        model, geom, _ = pin.buildModelsFromUrdf(str(r.urdf), package_dirs=[str(erd_share())], mimic=True)
         geom.addAllCollisionPairs()
         keep = {(r.geom.geometryObjects[cp.first].name, r.geom.geometryObjects[cp.second].name)
                 for cp in r.geom.collisionPairs}
@@ -64,6 +80,17 @@ def rows() -> list[dict]:
         out.append(row(f"gate_600pt_{name}", ours, "naive per-point pin.computeCollisions (meshes)", anchor,
                        checked=rep["checked"], ok=rep["ok"], pairs=len(r.geom.collisionPairs),
                        between_points="guaranteed (margin 1 cm)", reem_s=4.2))
+
+    # the panda gesture against a 20-obstacle scene (spheres and boxes around the workspace, none hit)
+    gate = robots.gate("panda")
+    names = ARMS["panda"]
+    t, X = gesture(gate.robot, names)
+    scene = scene_of(20)
+    rep = gate.check(names, t, X, obstacles=scene)
+    with_scene = best_of(lambda: gate.check(names, t, X, obstacles=scene), repeat=5)
+    bare = best_of(lambda: gate.check(names, t, X), repeat=5)
+    out.append(row("gate_600pt_panda_20_obstacles", with_scene, "the same gate without a scene", bare,
+                   ok=rep["ok"], obstacles=len(rep["obstacles"]), target_ms=3.0))
 
     # IK: warm-started along a 600-pose path, and cold starts on 200 random reachable poses
     from plugins.robots.ik import matrix_to_quat_xyzw

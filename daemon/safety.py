@@ -74,6 +74,7 @@ from .codec import as_array
 from .errors import BadRequest
 
 DEFAULT_MARGIN = 0.01       # [m]
+MARGIN_STEP = 0.0005        # level-1 margins are rounded up to this [m]
 MAX_VERTICES = 10_000       # vertices of one mesh obstacle
 V_TOL = (0.1, 0.05)         # supplied velocity may differ from the recomputed one by 10 % of the limit + 0.05 rad/s
 A_TOL = (0.25, 0.5)         # supplied acceleration: 25 % of the limit + 0.5 rad/s²
@@ -199,6 +200,8 @@ class Setup:
     names: list
     margins: np.ndarray | None = None  # security margins currently set in the pool
     active: np.ndarray | None = None   # pairs currently active in the pool
+    static_gdata: object = None        # pin.GeometryData with only the static pairs active (at the margin)
+    static_mask: np.ndarray | None = None
 
 
 class Gate:
@@ -260,14 +263,31 @@ class Gate:
         return groups, np.array(pair_group, dtype=np.intp)
 
     def _set_margins(self, s: Setup, margins: np.ndarray) -> None:
-        """Per-pair security margins in every pool geometry data (skipped when unchanged)."""
-        if s.margins is not None and np.array_equal(s.margins, margins):
+        """Per-pair security margins in every pool geometry data (only the pairs whose margin changed)."""
+        changed = np.arange(len(margins)) if s.margins is None else np.nonzero(s.margins != margins)[0]
+        if changed.size == 0:
             return
-        values = margins.tolist()
+        values = margins[changed].tolist()
+        changed = changed.tolist()
         for gd in s.pool.getGeometryDatas():
-            for req, mu in zip(gd.collisionRequests, values):
-                req.security_margin = mu
+            reqs = gd.collisionRequests
+            for k, mu in zip(changed, values):
+                reqs[k].security_margin = mu
         s.margins = margins.copy()
+
+    def _static_hits(self, s: Setup, static: np.ndarray, q: np.ndarray) -> bool:
+        """Whether a static pair collides (at the margin) at configuration q: a geometry data of its own,
+        so the pool's activations and margins stay as level 1 needs them."""
+        if s.static_gdata is None:
+            s.static_gdata = pin.GeometryData(s.geom)
+            for req in s.static_gdata.collisionRequests:
+                req.security_margin = self.margin
+        if s.static_mask is None or not np.array_equal(s.static_mask, static):
+            for k, on in enumerate(static.tolist()):
+                (s.static_gdata.activateCollisionPair if on else s.static_gdata.deactivateCollisionPair)(k)
+            s.static_mask = static.copy()
+        r = self.robot
+        return bool(pin.computeCollisions(r.model, r.data, s.geom, s.static_gdata, q, True))
 
     def _set_active(self, s: Setup, active: np.ndarray) -> None:
         """Activate exactly the pairs in ``active`` in every pool geometry data."""
@@ -319,19 +339,16 @@ class Gate:
         Q = np.ascontiguousarray(r.to_q(names, X).T)
         # pairs the trajectory never moves relative to each other: one test, at the first point
         static = worst[s.pair_group] == 0
-        n_static = 0
-        if static.any():
-            self._set_active(s, np.ones(len(static), dtype=bool))
-            self._set_margins(s, np.full(len(static), m))
-            hits0 = self._collide(s, Q[:, :1])
-            n_static = 1
-        else:
-            hits0 = np.zeros(0, dtype=np.intp)
+        n_static = int(static.any())
+        hits0 = np.zeros(int(n_static and self._static_hits(s, static, Q[:, 0])), dtype=np.intp)
         self._set_active(s, ~static)
-        # level 1: every point, each pair inflated by half its largest motion over any segment
-        self._set_margins(s, np.maximum(m, 0.5 * (m + worst))[s.pair_group])
+        # level 1: every point, each pair inflated by half its largest motion over any segment (rounded up to
+        # 0.5 mm: similar trajectories then share margins, and only changed ones are set in the pool)
+        inflated = np.ceil(np.maximum(m, 0.5 * (m + worst)) / MARGIN_STEP) * MARGIN_STEP
+        self._set_margins(s, inflated[s.pair_group])
         coarse = self._collide(s, Q)
-        self._set_margins(s, np.full(len(s.pair_group), m))
+        if coarse.size:
+            self._set_margins(s, np.full(len(s.pair_group), m))
         hits_pt = coarse[self._collide(s, Q[:, coarse])] if coarse.size else coarse
         hits_pt = np.union1d(hits_pt, hits0)
         # level 2: the segments next to a point that failed level 1 are sub-sampled at the margin

@@ -23,13 +23,18 @@ PRESETS = {
                   # Franka's published joint acceleration limits [rad/s²]
                   acceleration_limits={f"panda_joint{i + 1}": a for i, a in enumerate((15, 7.5, 10, 12.5, 15, 20, 20))},
                   description="Franka Emika Panda (7 DoF + gripper)"),
+    # UR publishes torque limits, not joint acceleration limits; 5 rad/s² is Universal Robots' own MoveIt
+    # configuration (ur_moveit_config joint_limits.yaml, "chosen conservatively")
     "ur5": dict(urdf="ur_description/urdf/ur5_robot.urdf", srdf="ur_description/srdf/ur5.srdf",
-                end_effector="tool0", description="Universal Robots UR5 (6 DoF)"),
+                end_effector="tool0", default_acceleration=5.0, description="Universal Robots UR5 (6 DoF)"),
+    # PAL publishes no joint acceleration limits for TIAGo or TALOS: a conservative default for every
+    # joint (rad/s², m/s² for the torso lift); override per robot with acceleration_limits in the config
     "tiago": dict(urdf="tiago_description/robots/tiago.urdf", srdf=None, end_effector="arm_tool_link",
+                  default_acceleration=5.0,
                   description="PAL Robotics TIAGo (REEM's successor); no SRDF shipped: the self-collision "
                               "matrix is computed once and cached"),
     "talos": dict(urdf="talos_data/robots/talos_reduced.urdf", srdf="talos_data/srdf/talos.srdf",
-                  default_state="half_sitting", end_effector="gripper_right_base_link",
+                  default_state="half_sitting", end_effector="gripper_right_base_link", default_acceleration=5.0,
                   description="PAL Robotics TALOS humanoid, fixed base"),
 }
 
@@ -40,7 +45,10 @@ def preset_factory(preset: str):
         share = erd_share()
         kw["urdf"] = share / ROBOTS / kw["urdf"]
         kw["srdf"] = share / ROBOTS / kw["srdf"] if kw.get("srdf") else None
-        kw.update({k: v for k, v in config.items() if k != "preset"})
+        over = {k: v for k, v in config.items() if k != "preset"}
+        if "acceleration_limits" in over:        # the config overrides joint by joint
+            over["acceleration_limits"] = {**(kw.get("acceleration_limits") or {}), **over["acceleration_limits"]}
+        kw.update(over)
         return UrdfRobot(name, **kw)
     factory.preset = preset
     return factory
@@ -51,7 +59,7 @@ def urdf_factory(name: str, config: dict) -> UrdfRobot:
     if "urdf" not in config:
         raise BadRequest(f"robots.{name}: a URDF robot needs 'urdf' (or 'preset': one of {sorted(PRESETS)})")
     allowed = {"urdf", "srdf", "package_dirs", "default_state", "default", "end_effector",
-               "acceleration_limits", "description", "convex"}
+               "acceleration_limits", "default_acceleration", "description", "convex"}
     unknown = sorted(set(config) - allowed)
     if unknown:
         raise BadRequest(f"robots.{name}: unknown key(s) {unknown}; known: {sorted(allowed)}")

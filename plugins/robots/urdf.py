@@ -50,14 +50,16 @@ class UrdfRobot:
     urdf/srdf: file paths; package_dirs: folders that contain the packages named by
     ``package://`` URIs; default_state: SRDF group_state used as default configuration;
     default: {joint: value} overrides; end_effector: default IK/FK frame;
-    acceleration_limits: {joint: rad/s²}; convex: replace each collision mesh by its convex
+    acceleration_limits: {joint: rad/s²}; default_acceleration: the limit of every other joint
+    (None: unlimited); convex: replace each collision mesh by its convex
     hull (conservative — a hull contains its mesh — and ~50× faster to test with a security
     margin: tiago 32 µs instead of 1.7 ms per configuration).
     """
 
     def __init__(self, name: str, urdf, srdf=None, package_dirs=(), default_state: str | None = "default",
                  default: dict | None = None, end_effector: str | None = None,
-                 acceleration_limits: dict | None = None, description: str = "", convex: bool = True):
+                 acceleration_limits: dict | None = None, description: str = "", convex: bool = True,
+                 default_acceleration: float | None = None):
         self.name = name
         self.description = description
         self.urdf = Path(urdf)
@@ -77,7 +79,7 @@ class UrdfRobot:
             if default_state in states:
                 pin.loadReferenceConfigurations(self.model, str(self.srdf), False)
                 self.q_default = self.model.referenceConfigurations[default_state].copy()
-        self.joints = self._joints(acceleration_limits or {})
+        self.joints = self._joints(acceleration_limits or {}, default_acceleration)
         self.by_name = {j.name: j for j in self.joints}
         if default:
             self.q_default = self.to_q(list(default), np.array([list(default.values())], dtype=float))[0]
@@ -94,7 +96,7 @@ class UrdfRobot:
         self.lever, self.ancestor = self._lever_arms()
 
     # ---- structure ----
-    def _joints(self, acc: dict) -> list[Joint]:
+    def _joints(self, acc: dict, default_acc: float | None = None) -> list[Joint]:
         m = self.model
         out = []
         for i in range(1, m.njoints):
@@ -111,7 +113,8 @@ class UrdfRobot:
             vel = float(m.velocityLimit[jm.idx_v])
             vel = vel if vel > 0 and math.isfinite(vel) else math.inf
             name = m.names[i]
-            out.append(Joint(name, i, jm.idx_q, jm.idx_v, kind, lo, hi, vel, float(acc.get(name, math.inf))))
+            a = acc.get(name, default_acc if default_acc is not None else math.inf)
+            out.append(Joint(name, i, jm.idx_q, jm.idx_v, kind, lo, hi, vel, float(a)))
         unknown = sorted(set(acc) - {j.name for j in out})
         if unknown:
             raise BadRequest(f"robot {self.name!r}: acceleration_limits name unknown joint(s) {unknown}")
