@@ -93,6 +93,11 @@ def build_parser() -> argparse.ArgumentParser:
     recognize.add_argument("--model")
     recognize.add_argument("--fraction", type=float, help="share of the whole movement the demo covers")
     recognize.add_argument("--d", type=int, help="eigenforces per library")
+    scene = client("scene", help="the world model: get, add, set (from a JSON file), remove or clear obstacles")
+    scene.add_argument("action", choices=["get", "add", "set", "remove", "clear"])
+    scene.add_argument("args", nargs="*", help="add/set: a .json file holding a list of obstacles (or "
+                                               "{obstacles: [...]}); remove: obstacle names")
+    scene.add_argument("--replace", action="store_true", help="add: replace obstacles of the same name")
     plan = client("plan", help="plan the active (or given) model to a goal")
     plan.add_argument("--model")
     plan.add_argument("--start", type=_floats)
@@ -262,6 +267,29 @@ def _request(args) -> tuple[str, dict]:
     if args.cmd == "recognize":
         return "recognize", {k: v for k, v in (("demo", args.demo), ("model", args.model),
                                                ("fraction", args.fraction), ("d", args.d)) if v is not None}
+    if args.cmd == "scene":
+        if args.action == "get":
+            return "scene/get", {}
+        if args.action == "clear":
+            return "scene/set", {"obstacles": []}
+        if args.action == "remove":
+            if not args.args:
+                raise SystemExit("motiond scene remove NAME [NAME ...]")
+            return "scene/remove", {"names": args.args}
+        if len(args.args) != 1:
+            raise SystemExit(f"motiond scene {args.action} FILE.json")
+        try:
+            obstacles = json.loads(Path(args.args[0]).read_text())
+        except FileNotFoundError:
+            raise SystemExit(f"motiond: {args.args[0]}: no such file") from None
+        except json.JSONDecodeError as e:
+            raise SystemExit(f"motiond: {args.args[0]}: not JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
+        if isinstance(obstacles, dict):
+            obstacles = obstacles.get("obstacles")
+        req = {"obstacles": obstacles}
+        if args.action == "add" and args.replace:
+            req["replace"] = True
+        return f"scene/{args.action}", req
     if args.cmd == "plan":
         req = {k: v for k, v in (("model", args.model), ("start", args.start), ("goal", args.goal),
                                  ("duration", args.duration), ("dt", args.dt),
@@ -314,6 +342,16 @@ def _summarise(service: str, r: dict) -> str:
     if service == "recognize":
         near = ", ".join(f"{s['label']} {s['distance']:.3g}" for s in r["scores"][:5])
         return f"{r['label']}  (nearest: {near})"
+    if service == "scene/get":
+        lines = [f"scene version {r['version']}: {len(r['obstacles'])} obstacle(s)"]
+        for o in r["obstacles"]:
+            p = (o.get("pose") or {}).get("position", [0, 0, 0])
+            where = f"in {o['frame']} of {o.get('robot')}" if o.get("frame") not in (None, "world") else "in world"
+            lines.append(f"  {o['name']:<16} {o['shape']:<9} at ({', '.join(f'{float(x):.3g}' for x in p)}) {where}"
+                         + (f", robot {o['robot']} only" if o.get("robot") else ""))
+        return "\n".join(lines)
+    if service.startswith("scene/"):
+        return f"scene version {r['version']}: {', '.join(r['obstacles']) or '(empty)'} (changed: {', '.join(r['changed'])})"
     if service == "plan":
         t, q = r["t"], r["positions"]
         check = r.get("check")

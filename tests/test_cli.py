@@ -71,6 +71,21 @@ def test_run_serves_and_stops_on_sigterm(tmp_path):
         assert out.returncode == 0, out.stderr
         out = run("recognize", ids[3], "--model", lib, *common)
         assert out.returncode == 0 and out.stdout.startswith("wave"), out.stdout + out.stderr
+        # the scene from a JSON file
+        scene = tmp_path / "scene.json"
+        scene.write_text('[{"name": "table", "shape": "box", "size": [1, 1, 0.05], '
+                         '"pose": {"position": [0.5, 0, -0.03], "orientation": [0, 0, 0, 1]}}]')
+        out = run("scene", "add", str(scene), *common)
+        assert out.returncode == 0 and "scene version 1: table" in out.stdout, out.stdout + out.stderr
+        out = run("scene", "get", *common)
+        assert "table" in out.stdout and "box" in out.stdout
+        out = run("scene", "add", str(scene), *common)
+        assert out.returncode == 1 and "conflict" in out.stderr
+        out = run("scene", "remove", "table", *common)
+        assert out.returncode == 0 and "scene version 2: (empty)" in out.stdout
+        (tmp_path / "broken.json").write_text("[{")
+        out = run("scene", "set", str(tmp_path / "broken.json"), *common)
+        assert out.returncode != 0 and "not JSON" in out.stderr and "Traceback" not in out.stderr
 
         t0 = time.time()
         proc.send_signal(signal.SIGTERM)

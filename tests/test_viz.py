@@ -23,6 +23,12 @@ def test_recording_holds_demos_plans_checks_and_executions(tmp_path):
             demo = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": q})["id"]
             c.call("learn", {"learner": "dmp", "demos": [demo]})
             plan = c.call("plan", {"dt": 0.05})
+            cube = [[x, y, z] for x in (0, 0.1) for y in (0, 0.1) for z in (0, 0.1)]
+            c.call("scene/add", {"obstacles": [
+                {"name": "ball", "shape": "sphere", "size": [0.05], "pose": {"position": [-0.5, 0, 0.3],
+                                                                             "orientation": [0, 0, 0, 1]}},
+                {"name": "hull", "shape": "mesh", "vertices": cube, "pose": {"position": [-0.4, 0.4, 0.2],
+                                                                             "orientation": [0, 0, 0, 1]}}]})
             box = {"name": "crate", "shape": "box", "size": [0.3, 0.3, 0.3],
                    "pose": {"position": [0.3, 0.1, 0.5], "orientation": [0, 0, 0, 1]}}
             bad = c.call("plan", {"obstacles": [box]})
@@ -40,6 +46,10 @@ def test_recording_holds_demos_plans_checks_and_executions(tmp_path):
         assert p in paths, p
     assert any(p.startswith("/robots/panda/") for p in paths)
     assert any(p.startswith(f"/checks/{bad['id']}/links/panda_") for p in paths)    # the colliding links, in red
+    for g in {c[k] for c in bad["check"]["collisions"] for k in ("a", "b")}:
+        if "finger" in g:                                    # primitives (the finger boxes) are drawn too
+            assert f"/checks/{bad['id']}/links/{g}" in paths, g
+    assert {"/scene/panda/ball", "/scene/panda/hull"} <= paths           # the scene, where it is
     # the execution replays on wall_time: panda_joint1's transforms carry wall-clock rows
     chunks = [ch for ch in RrdReader(str(rrd)).store().stream().to_chunks()
               if ch.entity_path == "/robots/panda/joints/panda_joint1"]
