@@ -422,8 +422,10 @@ def test_an_error_in_the_execution_thread_ends_it_aborted(sim, monkeypatch):
     monkeypatch.undo()
     put(d, DEFAULT)
     progress = Progress(c)
-    c.call("execute", {"plan": plan, "target": "panda"})         # no "conflict": the robot is free again
+    ex = c.call("execute", {"plan": plan, "target": "panda"})    # no "conflict": the robot is free again
     assert progress.final(10)["state"] == "done"
+    time.sleep(0.1)
+    assert f"motiond/executions/{ex['execution']}" not in d.bus._publishers     # its publisher is released
 
 
 def test_random_scenes_and_plans_never_collide_on_the_simulator(sim):

@@ -205,3 +205,22 @@ def test_ik_cold_start_with_restarts(robots):
     P, R = r.fk(r.to_q(names, X))
     _, ok, perr, _ = solver.solve(P, matrix_to_quat_xyzw(R))
     assert ok.all(), perr
+
+
+def test_mimic_joints_follow_their_master(robots):
+    """The panda's second finger mimics the first: not an interface joint, moved by its master in FK and in
+    the gate's lever arms, and the two fingers count as moving relative to each other."""
+    panda = robots.get("panda")
+    assert "panda_finger_joint2" not in panda.joint_names and "panda_finger_joint1" in panda.joint_names
+    names = ["panda_finger_joint1"]
+    closed, open_ = panda.to_q(names, np.array([[0.0]])), panda.to_q(names, np.array([[0.04]]))
+    gap = []
+    for q in (closed[0], open_[0]):
+        g = {x["name"]: x["translation"] for x in panda.geometry_poses(q, ["panda_leftfinger_0", "panda_rightfinger_0"])}
+        gap.append(np.linalg.norm(g["panda_leftfinger_0"] - g["panda_rightfinger_0"]))
+    assert gap[1] - gap[0] == pytest.approx(0.08, abs=1e-6)          # both fingers moved 4 cm
+    c = panda.joint_names.index("panda_finger_joint1")
+    right = panda.geom.getGeometryId("panda_rightfinger_0")
+    left = panda.geom.getGeometryId("panda_leftfinger_0")
+    assert panda.lever[c, right] == pytest.approx(1.0) and not panda.ancestor[c, right]
+    assert panda.ancestor[c, left]
