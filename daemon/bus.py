@@ -19,6 +19,7 @@ import zenoh
 
 from . import codec
 from .errors import Internal, MotiondError
+from .keys import valid_name
 
 log = logging.getLogger("motiond.bus")
 MSGPACK = zenoh.Encoding("application/msgpack")
@@ -47,10 +48,21 @@ def daemon_config(cfg) -> "zenoh.Config":
     return zenoh.Config.from_json5(cfg.zenoh_json())
 
 
+def key_matches(declared: str, key: str) -> bool:
+    """Whether ``key`` is exactly the service key ``declared``; a ``*`` chunk of ``declared`` stands for one
+    name chunk (letters, digits, '_', '-', '.'), never for a wildcard."""
+    if "*" not in declared:
+        return key == declared
+    want, got = declared.split("/"), key.split("/")
+    return len(want) == len(got) and all(w == g or (w == "*" and valid_name(g)) for w, g in zip(want, got))
+
+
 class Bus:
-    def __init__(self, conf: "zenoh.Config", workers: int = 4):
+    def __init__(self, conf: "zenoh.Config", workers: int = 4, light_workers: int = 2):
         self.session = zenoh.open(conf)
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="motiond-svc")
+        # cheap services (info, list, get, describe, cancel) have threads of their own: heavy plans never queue them
+        self._light = ThreadPoolExecutor(max_workers=light_workers, thread_name_prefix="motiond-light")
         self._entities: list = []
         self._publishers: dict[str, object] = {}
         self._lock = threading.Lock()
@@ -65,11 +77,23 @@ class Bus:
         return cls(client_config(connect), workers=1)
 
     # ---- serving ----
-    def serve(self, key: str, handler: Handler) -> None:
-        """Declare a queryable on ``key``; ``handler(payload, key) -> reply bytes``."""
+    def serve(self, key: str, handler: Handler, light: bool = False) -> None:
+        """Declare a queryable on ``key``; ``handler(payload, key) -> reply bytes``.
+
+        Only a query on exactly ``key`` runs the handler: a wildcard query (``motiond/**``) reaches every
+        queryable it intersects, with the same payload, and gets a ``bad_request`` from each instead."""
+        pool = self._light if light else self._pool
+
         def on_query(query):
+            concrete = str(query.key_expr)
+            if not key_matches(key, concrete):
+                with query:
+                    query.reply_err(codec.pack({"code": "bad_request", "message":
+                                                f"key: {concrete[:200]!r} is not the exact key of a service; services "
+                                                f"answer only their exact key (this one: {key})"}), encoding=MSGPACK)
+                return
             try:
-                self._pool.submit(self._answer, query, handler)
+                pool.submit(self._answer, query, handler)
             except RuntimeError:  # pool shut down: we are stopping
                 with query:
                     query.reply_err(codec.pack({"code": "internal", "message": "daemon is stopping"}),
@@ -155,6 +179,7 @@ class Bus:
             except Exception:  # noqa: BLE001 - already gone
                 pass
         self._pool.shutdown(wait=True, cancel_futures=False)  # answers in flight still go out
+        self._light.shutdown(wait=True, cancel_futures=False)
         for pub in self._publishers.values():
             try:
                 pub.undeclare()

@@ -51,6 +51,36 @@ def pack(obj) -> bytes:
     return msgpack.packb(obj, default=_default, use_bin_type=True)
 
 
+MAX_DEPTH = 32             # nesting of maps and arrays in one message
+MAX_STRING = 65536         # characters of one string
+
+
+def check_values(obj, field: str = "payload") -> None:
+    """Reject what no field of the protocol means: NaN or infinite numbers, nesting deeper than MAX_DEPTH,
+    strings longer than MAX_STRING. Iterative (a deeply nested message cannot exhaust the stack)."""
+    stack = [(obj, field, 0)]
+    while stack:
+        v, where, depth = stack.pop()
+        if isinstance(v, float):
+            if not math.isfinite(v):
+                raise BadRequest(f"{where}: {v!r} is not a finite number")
+        elif isinstance(v, str):
+            if len(v) > MAX_STRING:
+                raise BadRequest(f"{where}: a string of {len(v)} characters (at most {MAX_STRING})")
+        elif isinstance(v, dict):
+            if depth >= MAX_DEPTH:
+                raise BadRequest(f"{where}: nested deeper than {MAX_DEPTH} levels")
+            if is_typed_array(v):
+                continue
+            for k, x in v.items():
+                stack.append((x, f"{where}.{k}" if where != "payload" else str(k), depth + 1))
+        elif isinstance(v, list):
+            if depth >= MAX_DEPTH:
+                raise BadRequest(f"{where}: nested deeper than {MAX_DEPTH} levels")
+            for i, x in enumerate(v):
+                stack.append((x, f"{where}[{i}]", depth + 1))
+
+
 def unpack(data: bytes, max_size: int) -> dict:
     """Parse a request payload (an empty payload is ``{}``); raise BadRequest/TooLarge."""
     if len(data) > max_size:
@@ -71,6 +101,7 @@ def unpack(data: bytes, max_size: int) -> dict:
         raise BadRequest(f"payload: not decodable as msgpack ({type(e).__name__}: {e})") from None
     if not isinstance(obj, dict):
         raise BadRequest(f"payload: expected a msgpack map, got {type(obj).__name__}")
+    check_values(obj)
     return obj
 
 
@@ -89,8 +120,9 @@ def as_array(value, field: str, *, ndim: int | None = None, cols: int | None = N
         name, shape, data = value["dtype"], value["shape"], value["data"]
         if name not in DTYPES:
             raise BadRequest(f"{field}: unknown dtype {name!r} (one of {', '.join(DTYPES)})")
-        if not isinstance(shape, list) or not all(isinstance(s, int) and s >= 0 for s in shape):
-            raise BadRequest(f"{field}: shape must be a list of non-negative integers")
+        if (not isinstance(shape, list) or len(shape) > 8
+                or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape)):
+            raise BadRequest(f"{field}: shape must be a list of at most 8 non-negative integers")
         if not isinstance(data, (bytes, bytearray)):
             raise BadRequest(f"{field}: data must be msgpack bin, got {type(data).__name__}")
         need = math.prod(shape) * DTYPES[name].itemsize
@@ -102,7 +134,7 @@ def as_array(value, field: str, *, ndim: int | None = None, cols: int | None = N
             raise BadRequest(f"{field}: expected an array of numbers, got {type(value).__name__}")
         try:
             arr = np.array(value, dtype=dtype)
-        except (ValueError, TypeError):
+        except (ValueError, TypeError, OverflowError):
             raise BadRequest(f"{field}: expected a rectangular array of numbers") from None
     if ndim is not None and arr.ndim != ndim:
         raise BadRequest(f"{field}: expected {ndim} dimension(s), got shape {list(arr.shape)}")

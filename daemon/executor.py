@@ -48,6 +48,8 @@ log = logging.getLogger("motiond.executor")
 PROGRESS_S = 0.1
 WATCH_S = 0.01          # the watch runs at least every 10 ms while streaming
 KEEP_FINISHED = 64      # finished executions kept for cancel / status queries
+MAX_DURATION = 3600.0   # [s] of one execution
+MAX_POINTS = 1_000_000  # points of one execution
 
 DEFAULTS = {
     "max_state_age": 0.5,        # [s] the latest joint state must be this recent to start
@@ -177,6 +179,11 @@ class Executor:
         t = as_array(plan.get("t"), "plan.t", ndim=1)
         if t.shape[0] < 1 or (np.diff(t) <= 0).any():
             raise BadRequest("plan.t: expected strictly increasing times")
+        if t[-1] - t[0] > MAX_DURATION:
+            raise BadRequest(f"plan.t: the plan lasts {t[-1] - t[0]:.4g} s; an execution lasts at most "
+                             f"{MAX_DURATION:.0f} s")
+        if len(t) > MAX_POINTS:
+            raise BadRequest(f"plan.t: {len(t)} points; an execution streams at most {MAX_POINTS}")
         X = as_array(plan.get("positions"), "plan.positions", ndim=2, rows=len(t), cols=len(names))
         V = as_array(plan["velocities"], "plan.velocities", ndim=2, rows=len(t), cols=len(names)) \
             if plan.get("velocities") is not None else None

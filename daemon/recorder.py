@@ -28,6 +28,8 @@ class Session:
         self.rejected = 0
         self.last_error = None
         self.lock = threading.Lock()
+        self.flush_lock = threading.Lock()   # one flush at a time: a swap and its write are one step
+        self.closed = False
         self.sub = None
 
 
@@ -59,12 +61,19 @@ class Recorder:
                     log.exception("flushing recording %s", s.id)
 
     def _flush(self, s: Session) -> None:
-        with s.lock:
-            batch, s.buffer = s.buffer, []
-            first = s.seq
-            s.seq += len(batch)
-        if batch:
-            self.d.store.append_samples(s.id, first, batch)
+        with s.flush_lock:
+            with s.lock:
+                batch, s.buffer = s.buffer, []
+                first = s.seq
+                s.seq += len(batch)
+            if batch:
+                try:
+                    self.d.store.append_samples(s.id, first, batch)
+                except Exception:
+                    with s.lock:           # put them back: the next flush retries, nothing is lost
+                        s.buffer[:0] = batch
+                        s.seq -= len(batch)
+                    raise
 
     def recover(self) -> None:
         """Open recordings left by a crash become demos marked incomplete."""
@@ -77,7 +86,10 @@ class Recorder:
                     log.warning("recovered interrupted recording %s as incomplete demo %s (%d samples)",
                                 sid, demo_id, len(samples))
             except Exception:  # noqa: BLE001 - a broken recording must not stop the daemon
-                log.exception("could not recover recording %s", sid)
+                log.exception("could not recover recording %s; its samples are kept in the store (recordings "
+                              "table, state 'failed') for another try", sid)
+                self.d.store.mark_recording(sid, "failed")
+                continue
             self.d.store.end_recording(sid)
 
     # ---- services ----
@@ -105,6 +117,8 @@ class Recorder:
             self.sessions[sid] = s
 
         def on_sample(payload: bytes, key: str) -> None:
+            if s.closed:
+                return
             try:
                 sample = inp.parse(codec.unpack(payload, self.d.cfg.max_payload))
             except Exception as e:  # noqa: BLE001 - a bad sample is counted, never fatal
@@ -114,7 +128,13 @@ class Recorder:
             with s.lock:
                 s.buffer.append(sample)
                 s.received += 1
-        s.sub = self.d.bus.subscribe(topic, on_sample)
+        try:
+            s.sub = self.d.bus.subscribe(topic, on_sample)
+        except Exception:
+            with self._lock:                      # no half-started session is left behind
+                self.sessions.pop(sid, None)
+            self.d.store.end_recording(sid)
+            raise
         self.d.emit("recording_started", session=sid, robot=robot, input=msg["input"], topic=topic)
         return {"session": sid, "topic": topic}
 
@@ -124,6 +144,8 @@ class Recorder:
         if s is None:
             raise NotFound(f"session: no recording {sid!r} in progress")
         self.d.bus.unsubscribe(s.sub)
+        with s.lock:
+            s.closed = True
         self._flush(s)
         return s
 

@@ -31,10 +31,16 @@ def names() -> list[str]:
     return sorted(_load()[0])
 
 
+def _is_integer(checker, instance) -> bool:
+    """JSON Schema's "integer" accepts 1.0; msgpack tells integers from floats, so an integer is an int here."""
+    return isinstance(instance, int) and not isinstance(instance, bool)
+
+
 @lru_cache(maxsize=None)
 def validator(name: str):
     docs, registry = _load()
-    cls = jsonschema.validators.validator_for(docs[name])
+    base = jsonschema.validators.validator_for(docs[name])
+    cls = jsonschema.validators.extend(base, type_checker=base.TYPE_CHECKER.redefine("integer", _is_integer))
     return cls(docs[name], registry=registry)
 
 

@@ -65,12 +65,14 @@ class Daemon:
         self.executor = Executor(self)
         self.scene.listeners += [self._scene_changed, self.executor.on_scene_change]
         self.viz.scene(self.scene.get(), self.robots.names())
+        light = self.services.LIGHT
         for name, (req_schema, reply_schema, method) in self.services.TABLE.items():
             self.bus.serve(self.keys.service(name), self._handler(name, req_schema, reply_schema,
-                                                                  getattr(self.services, method)))
+                                                                  getattr(self.services, method)), light=name in light)
         for pattern, (req_schema, reply_schema, method) in self.services.PATTERNS.items():
             self.bus.serve(self.keys.service(pattern), self._handler(pattern, req_schema, reply_schema,
-                                                                     getattr(self.services, method), with_key=True))
+                                                                     getattr(self.services, method), with_key=True),
+                           light=pattern in light)
         self.simulators = {}
         for robot in self.cfg.simulate:
             self.start_simulator(robot)

@@ -54,6 +54,10 @@ class Services:
         "executions/*/cancel": ("Empty", "CancelReply", "cancel_execution"),
     }
 
+    #: cheap services, served by threads of their own so heavy requests never queue them
+    LIGHT = {"info", "demos/list", "demos/get", "models/list", "models/get", "scene/get", "record/cancel",
+             "robots/*/describe", "executions/*/cancel"}
+
     def __init__(self, daemon):
         self.d = daemon
         self.store = daemon.store

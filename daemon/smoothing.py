@@ -14,6 +14,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.interpolate import make_interp_spline
 from scipy.signal import butter, sosfiltfilt
@@ -39,10 +41,13 @@ def options(raw: dict | str | None) -> dict:
     if o["method"] not in METHODS:
         raise BadRequest(f"smoothing.method: {o['method']!r} is not one of {METHODS}")
     for k in ("dt", "cutoff", "still"):
-        if not isinstance(o[k], (int, float)) or o[k] <= 0:
+        if not isinstance(o[k], (int, float)) or isinstance(o[k], bool) or not math.isfinite(o[k]) or o[k] <= 0:
             raise BadRequest(f"smoothing.{k}: expected a positive number")
-    if o["keep_every"] is not None and (not isinstance(o["keep_every"], int) or o["keep_every"] < 1):
+    if o["keep_every"] is not None and (not isinstance(o["keep_every"], int) or isinstance(o["keep_every"], bool)
+                                        or not 1 <= o["keep_every"] <= 100_000):
         raise BadRequest("smoothing.keep_every: expected a positive integer")
+    if not isinstance(o["order"], int) or isinstance(o["order"], bool) or not 1 <= o["order"] <= 12:
+        raise BadRequest(f"smoothing.order: expected a Butterworth order, an integer from 1 to 12, got {o['order']!r}")
     if o["method"] == "none":
         o["trim"] = raw.get("trim", False)
     return o

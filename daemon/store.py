@@ -190,6 +190,9 @@ class Store:
         rows = self._exec("SELECT session, meta FROM recordings WHERE state = 'recording'")
         return [(r[0], _unpack(r[1])) for r in rows]
 
+    def mark_recording(self, session: str, state: str) -> None:
+        self._exec("UPDATE recordings SET state = ? WHERE session = ?", (state, session))
+
     def end_recording(self, session: str) -> None:
         with self._lock:
             self._db.execute("DELETE FROM samples WHERE session = ?", (session,))

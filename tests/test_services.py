@@ -90,9 +90,9 @@ def good_demo():
 @pytest.mark.parametrize("service, req, code, words", [
     ("demos/add", {**good_demo(), "positions": [[0, 0], [1, 1]]}, "bad_request", "positions: has 2 rows"),
     ("demos/add", {**good_demo(), "positions": [[0, 0, 0]] * 3}, "bad_request", "positions: has 3 columns"),
-    ("demos/add", {**good_demo(), "positions": [[0, float("nan")]] * 3}, "bad_request", "positions: holds NaN"),
+    ("demos/add", {**good_demo(), "positions": [[0, float("nan")]] * 3}, "bad_request", "positions[2][1]: nan is not a finite"),
     ("demos/add", {**good_demo(), "t": [0.0, 1.0, 1.0]}, "bad_request", "t: time must be strictly increasing"),
-    ("demos/add", {**good_demo(), "t": [0.0, float("inf"), 2.0]}, "bad_request", "t: holds NaN or inf"),
+    ("demos/add", {**good_demo(), "t": [0.0, float("inf"), 2.0]}, "bad_request", "t[1]: inf is not a finite"),
     ("demos/add", {**good_demo(), "t": {"dtype": "float16", "shape": [3], "data": b"123456"}}, "bad_request", "t.dtype"),
     ("demos/add", {**good_demo(), "t": [], "positions": []}, "bad_request", "empty"),
     ("demos/add", {**good_demo(), "joint_names": None}, "bad_request", "joint_names"),

@@ -25,6 +25,8 @@ import numpy as np
 from daemon.codec import as_array
 from daemon.errors import BadRequest
 
+MIN_SUBSTEP = 1e-4          # [s]
+MAX_STEPS = 50_000          # sub-steps of one coupled plan (a few seconds of work at most)
 DEFAULTS = {"gamma": 1000.0, "beta": 20.0 / math.pi, "reach": 0.1, "substep": 0.002, "frame": None}
 
 
@@ -39,8 +41,11 @@ def parse(spec, obstacles: list) -> tuple[dict, np.ndarray, np.ndarray]:
         raise BadRequest(f"coupling: unknown field(s) {unknown}; known: {sorted(DEFAULTS)}")
     p = {**DEFAULTS, **spec}
     for k in ("gamma", "beta", "reach", "substep"):
-        if not isinstance(p[k], (int, float)) or not p[k] > 0:
+        if not isinstance(p[k], (int, float)) or isinstance(p[k], bool) or not math.isfinite(p[k]) or not p[k] > 0:
             raise BadRequest(f"coupling.{k}: expected a positive number")
+    if p["substep"] < MIN_SUBSTEP:
+        raise BadRequest(f"coupling.substep: {p['substep']:g} s is below {MIN_SUBSTEP:g} s (each sub-step is a "
+                         "Python step: the work of one plan is bounded)")
     centres, radii = [], []
     for i, ob in enumerate(obstacles):
         shape, size = ob.get("shape"), [float(x) for x in (ob.get("size") or [])]
@@ -80,6 +85,9 @@ def integrate(drive_fn, y0, v0, goal, K: float, tau: float, t0: float, dt: float
     """
     n_out = int(round((t_end - t0) / dt))
     sub = max(1, int(math.ceil(dt / p["substep"])))
+    if n_out * sub > MAX_STEPS:
+        raise BadRequest(f"coupling: {n_out * sub} integration steps (duration / substep) exceed {MAX_STEPS}; "
+                         "use a larger substep or a shorter plan")
     h = dt / sub
     t_all = t0 + np.arange(n_out * sub + 1) * h
     G = drive_fn(t_all)

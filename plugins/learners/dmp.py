@@ -336,6 +336,9 @@ class DmpModel(Model):
                           stop_reason=stop, goal_error=goal_error)
 
 
+MIN_DEMO_SAMPLES = 3
+
+
 def one_demo(demos, params: dict, learner: str, space: str, hint: str):
     """The checked params, the single demo of a one-demo learner and its times from 0; n_bases filled in."""
     p = check_params(params, PARAMS, learner)
@@ -345,9 +348,12 @@ def one_demo(demos, params: dict, learner: str, space: str, hint: str):
     if demo.space != space:
         raise BadRequest(f"demos: demo {demo.id} is in {demo.space!r} space; {learner} needs a {space}-space demo "
                          f"({hint})")
+    if len(demo.t) < MIN_DEMO_SAMPLES:
+        raise BadRequest(f"demos: demo {demo.id} has {len(demo.t)} samples; the {learner} learner needs at least "
+                         f"{MIN_DEMO_SAMPLES} (it fits accelerations)")
     t = demo.t - demo.t[0]
     if not p["n_bases"]:
-        p["n_bases"] = max(5, int(round(p["bases_per_second"] * float(t[-1]))))
+        p["n_bases"] = min(2000, max(5, int(round(p["bases_per_second"] * float(t[-1])))))
     return p, demo, t
 
 

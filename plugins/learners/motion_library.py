@@ -188,6 +188,14 @@ class MotionLibrary(Model):
                 "label_offset": self.label_offset, "label_duration": self.label_duration,
                 "norm_mean": self.norm_mean, "duration_mean": self.duration_mean, "params": self.params}
 
+    def checked_d(self, d) -> int:
+        """The number of eigenforces to use: the model's, or ``d`` (1 ≤ d ≤ the library's dimension)."""
+        if d is None:
+            return self.d
+        if not isinstance(d, int) or isinstance(d, bool) or not 1 <= d <= self.n * self.T:
+            raise BadRequest(f"d: expected an integer from 1 to {self.n * self.T} (DoFs × samples), got {d!r}")
+        return d
+
     def view(self, architecture: str | None = None, groups: dict | None = None) -> "MotionLibrary":
         """The same statistics under another architecture (§3.4.2): sub-libraries without a rebuild."""
         if architecture is None or (architecture == self.architecture and not groups):
@@ -197,9 +205,13 @@ class MotionLibrary(Model):
         if architecture == "groups":
             if not groups:
                 raise BadRequest("groups: required with architecture 'groups', e.g. {\"pen\": [\"x\"]}")
+            if len(groups) > self.n:
+                raise BadRequest(f"groups: {len(groups)} groups for {self.n} DoFs")
             for g, names in groups.items():
                 if not isinstance(names, list) or not names or any(x not in self.joint_names for x in names):
                     raise BadRequest(f"groups.{g}: expected a list of DoF names out of {self.joint_names}")
+                if len(set(names)) != len(names):
+                    raise BadRequest(f"groups.{g}: a DoF is named twice")
         data = self.to_data()
         data.pop("version")
         data.update(architecture=architecture, groups=groups or {})
@@ -234,7 +246,7 @@ class MotionLibrary(Model):
 
     def basis(self, d: int | None = None) -> np.ndarray:
         """Block-diagonal matrix (T·n, Σ d_g) of the first d eigenforces of each library."""
-        d = self.d if d is None else d
+        d = self.checked_d(d)
         blocks = []
         for _, dofs in self.group_dofs():
             _, V = self.library(dofs)
@@ -299,7 +311,7 @@ class MotionLibrary(Model):
 
     def recognize(self, demo: Demo, fraction: float = 1.0, d: int | None = None) -> dict:
         """Label scores, the weights and the completed normalised force of a (partial) demo."""
-        d = self.d if d is None else d
+        d = self.checked_d(d)
         b, M, y0, v0, a0, tau, norm = self.observe(demo, fraction)
         Sig, means = self.label_model(d)
         if M is None:

@@ -1,0 +1,190 @@
+"""Fuzzing every service from its schema (hypothesis + hypothesis-jsonschema) against a running daemon.
+
+Valid instances first, then field-wise mutations: wrong types, NaN and infinity, huge, negative and
+65-dimensional typed-array shapes, long and key-breaking strings. Every reply must come (no timeout),
+none may be ``internal``, and afterwards the daemon answers and the data it held is intact.
+"""
+
+import copy
+import json
+import math
+import os
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis_jsonschema import from_schema
+
+from daemon import schemas
+from daemon.client import Client
+from daemon.services import Services
+from tests.conftest import start_daemon
+
+EXAMPLES = int(os.environ.get("MOTIOND_FUZZ_EXAMPLES", "25"))
+PANDA = [f"panda_joint{i}" for i in range(1, 8)]
+DEFAULT = [0, -0.785398, 0, -2.35619, 0, 1.5707, 0.785398]
+
+
+def inline(schema, docs, depth=0):
+    """The schema with every $ref (also across files) replaced by its target (hypothesis-jsonschema needs that)."""
+    if isinstance(schema, dict):
+        if "$ref" in schema:
+            ref = schema["$ref"]
+            doc, _, pointer = ref.partition("#")
+            target = docs[doc.removesuffix(".json")] if doc else docs["common"]
+            for part in [p for p in pointer.split("/") if p]:
+                target = target[part]
+            rest = {k: v for k, v in schema.items() if k != "$ref"}
+            return inline({**target, **rest}, docs, depth + 1) if depth < 8 else {}
+        return {k: inline(v, docs, depth) for k, v in schema.items() if k not in ("$schema", "$id", "$defs")}
+    if isinstance(schema, list):
+        return [inline(v, docs, depth) for v in schema]
+    return schema
+
+
+DOCS = {name: json.loads((schemas.SCHEMA_DIR / f"{name}.json").read_text()) for name in schemas.names()}
+SERVICES = {**Services.TABLE, "robots/panda/describe": Services.PATTERNS["robots/*/describe"],
+            "executions/e-00000000/cancel": Services.PATTERNS["executions/*/cancel"]}
+
+BAD_STRINGS = ["", "#", "a?b", "a//b", "**", "*", "$x", "a" * 70_000, "\x00", "é" * 300]
+BAD_NUMBERS = [math.nan, math.inf, -math.inf, 1e300, -1e300, 5e-324, 2**63, -(2**63), 1.5, -1]
+BAD_ARRAYS = [
+    {"dtype": "float64", "shape": [2**31, 2**31], "data": b""},
+    {"dtype": "float64", "shape": [-1, 7], "data": b""},
+    {"dtype": "float64", "shape": [1] * 65, "data": b"\0" * 8},
+    {"dtype": "float64", "shape": [3], "data": b"\0" * 7},
+    {"dtype": "complex128", "shape": [1], "data": b"\0" * 16},
+    {"dtype": "float64", "shape": 3, "data": b"\0" * 24},
+    {"dtype": "float64", "shape": [2, 7], "data": np.full(14, np.nan).tobytes()},
+    [[1, 2], [3]], [[[[[[1]]]]]], [], [None], "1,2,3",
+]
+BAD_VALUES = BAD_STRINGS + BAD_NUMBERS + BAD_ARRAYS + [None, True, {}, {"a": {"b": {}}}, [[]] * 5]
+
+
+@pytest.fixture(scope="module")
+def fuzzed(tmp_path_factory):
+    d, ep = start_daemon(tmp_path_factory.mktemp("fuzz") / "data", simulate=["panda"], sim_rate=50.0)
+    c = Client([ep], timeout=30)
+    t = np.linspace(0, 1, 51)
+    q = np.array(DEFAULT) + np.outer(t, [0.3, 0.1, 0, 0.1, 0, 0, 0])
+    demo = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": q, "label": "keep"})["id"]
+    model = c.call("learn", {"learner": "dmp", "demos": [demo]})["model"]["id"]
+    plan = c.call("plan", {})["id"]
+    strokes = []
+    for k in range(4):
+        tt = np.linspace(0, 1, 40)
+        shape = np.sin(np.pi * tt) if k % 2 else np.sin(2 * np.pi * tt)
+        strokes.append(c.call("demos/add", {"joint_names": ["x", "y"], "t": tt, "label": "ab"[k % 2],
+                                            "positions": np.stack([tt, (1 + 0.1 * k) * shape], 1)})["id"])
+    library = c.call("learn", {"learner": "motion_library", "demos": strokes[:2], "activate": False,
+                               "params": {"samples": 30, "d": 2}})["model"]["id"]
+    try:
+        yield d, c, {"demo": demo, "model": model, "plan": plan, "library": library, "stroke": strokes[2]}
+    finally:
+        c.close()
+        d.stop()
+
+
+def send(c, service, msg):
+    """One request; returns the error code or None. A missing reply or an ``internal`` one fails."""
+    try:
+        payload = msgpack.packb(msg, use_bin_type=True)
+    except (OverflowError, TypeError, ValueError):
+        return "unsendable"
+    replies = c.raw(service, payload, timeout=30)
+    assert replies, f"no reply from {service} to {str(msg)[:300]}"
+    ok, body = replies[0]
+    if ok:
+        return None
+    try:
+        err = msgpack.unpackb(body)
+    except Exception:  # noqa: BLE001 - zenoh's own timeout text
+        raise AssertionError(f"{service}: not a motiond error reply ({body[:200]!r}) to {str(msg)[:300]}") from None
+    assert err["code"] != "internal", f"{service}: internal reply {err['message']!r} to {str(msg)[:500]}"
+    assert isinstance(err.get("message"), str) and err["message"]
+    return err["code"]
+
+
+def paths(obj, prefix=()):
+    """Every (path) to a value in a nested request."""
+    yield prefix
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            yield from paths(v, prefix + (k,))
+    elif isinstance(obj, list):
+        for i, v in enumerate(obj[:3]):
+            yield from paths(v, prefix + (i,))
+
+
+def mutate(obj, path, value):
+    obj = copy.deepcopy(obj)
+    if not path:
+        return value
+    cur = obj
+    for p in path[:-1]:
+        cur = cur[p]
+    cur[path[-1]] = value
+    return obj
+
+
+VALID = {
+    "demos/add": lambda ids: {"robot": "panda", "joint_names": PANDA, "t": np.linspace(0, 1, 20).tolist(),
+                              "positions": [DEFAULT] * 20, "label": "x"},
+    "learn": lambda ids: {"learner": "dmp", "demos": [ids["demo"]], "params": {"n_bases": 10}},
+    "plan": lambda ids: {"model": ids["model"], "goal": DEFAULT, "duration": 1.0, "dt": 0.02,
+                         "coupling": {"gamma": 100.0, "substep": 0.01},
+                         "obstacles": [{"name": "b", "shape": "sphere", "size": [0.05],
+                                        "pose": {"position": [0.5, 0, 0.5], "orientation": [0, 0, 0, 1]}}]},
+    "check": lambda ids: {"robot": "panda", "trajectory": {"joint_names": PANDA, "t": [0.0, 0.1],
+                                                           "positions": [DEFAULT, DEFAULT]}},
+    "ik": lambda ids: {"robot": "panda", "poses": [{"position": [0.4, 0, 0.4], "orientation": [1, 0, 0, 0]}]},
+    "record/start": lambda ids: {"robot": "panda", "input": "pose", "source": "teleop", "label": "x"},
+    "recognize": lambda ids: {"model": ids["library"], "demo": ids["stroke"], "fraction": 0.5, "d": 2,
+                              "architecture": "groups", "groups": {"g": ["x", "y"]}},
+    "execute": lambda ids: {"plan": {"joint_names": PANDA, "t": [0.0, 0.1], "positions": [DEFAULT, DEFAULT]},
+                            "target": "panda"},
+    "models/update": lambda ids: {"id": ids["library"], "demos": [ids["stroke"]]},
+    "scene/add": lambda ids: {"obstacles": [{"name": "far", "shape": "box", "size": [0.1, 0.1, 0.1],
+                                             "pose": {"position": [3, 3, 3], "orientation": [0, 0, 0, 1]}}]},
+    "demos/get": lambda ids: {"id": ids["demo"]},
+    "models/get": lambda ids: {"id": ids["model"]},
+}
+DESTRUCTIVE = {"demos/delete", "models/delete", "models/activate", "scene/set", "scene/remove"}
+
+
+@pytest.mark.parametrize("service", sorted(SERVICES))
+def test_schema_instances_get_no_internal_reply(fuzzed, service):
+    d, c, ids = fuzzed
+    schema = inline(DOCS[SERVICES[service][0]], DOCS)
+
+    @settings(max_examples=EXAMPLES, deadline=None, database=None,
+              suppress_health_check=list(HealthCheck))
+    @given(from_schema(schema))
+    def run(msg):
+        if service in DESTRUCTIVE and isinstance(msg, dict) and msg.get("id") in ids.values():
+            return
+        send(c, service, msg)
+    run()
+
+
+@pytest.mark.parametrize("service", sorted(VALID))
+def test_field_mutations_get_bad_request_not_internal(fuzzed, service):
+    d, c, ids = fuzzed
+    base = VALID[service](ids)
+    assert send(c, service, base) in (None, "conflict"), service        # the valid request works
+    targets = [p for p in paths(base) if p]
+
+    @settings(max_examples=EXAMPLES * 2, deadline=None, database=None, suppress_health_check=list(HealthCheck))
+    @given(st.sampled_from(targets), st.sampled_from(BAD_VALUES))
+    def run(path, value):
+        send(c, service, mutate(base, path, value))
+    run()
+
+
+def test_after_fuzzing_the_daemon_answers_and_kept_its_data(fuzzed):
+    d, c, ids = fuzzed
+    assert c.call("info")["protocol"] == 1
+    assert c.call("demos/get", {"id": ids["demo"]})["label"] == "keep"
+    assert c.call("models/get", {"id": ids["model"]})["model"]["id"] == ids["model"]

@@ -1,0 +1,203 @@
+"""What the outside testers found (issue: hardened), one test each, over Zenoh against a running daemon."""
+
+import json
+import math
+import subprocess
+import sys
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from daemon.client import Client, RemoteError
+from tests.conftest import endpoint, start_daemon
+
+PANDA = [f"panda_joint{i}" for i in range(1, 8)]
+DEFAULT = [0, -0.785398, 0, -2.35619, 0, 1.5707, 0.785398]
+HUGE = {"dtype": "float64", "shape": [2**31, 2**31], "data": b""}
+NEG = {"dtype": "float64", "shape": [-1, 7], "data": b""}
+DIMS65 = {"dtype": "float64", "shape": [1] * 65, "data": b"\0" * 8}
+
+
+@pytest.fixture(scope="module")
+def ctx(tmp_path_factory):
+    d, ep = start_daemon(tmp_path_factory.mktemp("hard") / "data", simulate=["panda"])
+    c = Client([ep], timeout=30)
+    t = np.linspace(0, 1, 51)
+    q = np.array(DEFAULT) + np.outer(t, [0.3, 0.1, 0, 0.1, 0, 0, 0])
+    demo = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": q})["id"]
+    model = c.call("learn", {"learner": "dmp", "demos": [demo]})["model"]["id"]
+    strokes = []
+    for k in range(4):
+        tt = np.linspace(0, 1, 40)
+        shape = np.sin(np.pi * tt) if k % 2 else np.sin(2 * np.pi * tt)
+        strokes.append(c.call("demos/add", {"joint_names": ["x", "y"], "t": tt, "label": "ab"[k % 2],
+                                            "positions": np.stack([tt, (1 + 0.1 * k) * shape], 1)})["id"])
+    lib = c.call("learn", {"learner": "motion_library", "demos": strokes, "activate": False,
+                           "params": {"samples": 30, "d": 2}})["model"]["id"]
+    try:
+        yield d, c, ep, {"demo": demo, "model": model, "library": lib, "stroke": strokes[0]}
+    finally:
+        c.close()
+        d.stop()
+
+
+def code(c, service, msg, timeout=30):
+    try:
+        c.call(service, msg, timeout=timeout)
+    except RemoteError as e:
+        assert e.code != "internal", e.message
+        return e.code, e.message
+    return None, None
+
+
+# ---- the 28 internal replies, by kind ----
+
+def traj(**kw):
+    return {"joint_names": PANDA, "t": [0.0, 0.1], "positions": [DEFAULT, DEFAULT], **kw}
+
+
+@pytest.mark.parametrize("bad", [HUGE, NEG, DIMS65], ids=["huge", "negative", "65-dim"])
+def test_odd_typed_array_shapes_are_bad_requests(ctx, bad):
+    d, c, ep, ids = ctx
+    cases = [("check", {"robot": "panda", "trajectory": traj(positions=bad)}, "trajectory.positions"),
+             ("demos/add", {"joint_names": ["a"], "t": bad, "positions": [[0.0], [1.0]]}, "t"),
+             ("execute", {"plan": traj(t=bad), "target": "panda"}, "plan.t"),
+             ("ik", {"robot": "panda", "poses": {"positions": bad, "orientations": [[0, 0, 0, 1]]}}, "poses.positions"),
+             ("plan", {"model": ids["model"], "goal": bad}, "goal"),
+             ("recognize", {"model": ids["library"], "demo": {"joint_names": ["x", "y"], "t": bad,
+                                                               "positions": [[0, 0]]}}, "t")]
+    for service, msg, field in cases:
+        got, message = code(c, service, msg)
+        assert got == "bad_request" and field in message, (service, message)
+
+
+@pytest.mark.parametrize("field,value", [("duration", math.nan), ("duration", math.inf), ("dt", -math.inf),
+                                         ("goal_tolerance", math.nan), ("max_duration", math.inf)])
+def test_non_finite_numbers_are_refused_naming_the_field(ctx, field, value):
+    d, c, ep, ids = ctx
+    got, message = code(c, "plan", {"model": ids["model"], field: value})
+    assert got == "bad_request" and message.startswith(field) and "finite" in message
+
+
+def test_integers_are_integers_and_d_is_bounded(ctx):
+    d, c, ep, ids = ctx
+    for value in (1.0, 1.5, math.nan, True):
+        got, message = code(c, "recognize", {"model": ids["library"], "demo": ids["stroke"], "d": value})
+        assert got == "bad_request" and "d" in message.split(":")[0], (value, message)
+    got, message = code(c, "recognize", {"model": ids["library"], "demo": ids["stroke"], "d": 99_999})
+    assert got == "bad_request" and message.startswith("d:")           # no 500,000 × 500,000 allocation
+    got, message = code(c, "learn", {"learner": "dmp", "demos": [ids["demo"]], "params": {"n_bases": 10.5}})
+    assert got == "bad_request"
+
+
+@pytest.mark.parametrize("order", [1.5, math.nan, 0, 100])
+def test_smoothing_order(ctx, order):
+    d, c, ep, ids = ctx
+    s = c.call("record/start", {"robot": "panda", "input": "joint"})
+    time.sleep(0.15)
+    got, message = code(c, "record/stop", {"session": s["session"], "smoothing": {"method": "lowpass", "order": order}})
+    assert got == "bad_request" and "order" in message
+    c.call("record/cancel", {"session": s["session"]})
+
+
+def test_wrong_types_where_a_string_or_a_map_belongs(ctx):
+    d, c, ep, ids = ctx
+    assert code(c, "plan", {"model": {"id": ids["model"]}})[0] == "bad_request"
+    assert code(c, "plan", {"model": ids["model"], "label": {"x": 1}})[0] == "bad_request"
+    assert code(c, "learn", {"learner": "dmp", "demos": [ids["demo"]], "params": None})[0] in (None, "bad_request")
+    assert code(c, "learn", {"learner": "dmp", "demos": [ids["demo"]], "params": {"n_bases": None}})[0] in (
+        None, "bad_request")
+
+
+def test_two_sample_demos_are_refused_by_the_dmps(ctx):
+    d, c, ep, ids = ctx
+    two = c.call("demos/add", {"joint_names": ["a"], "t": [0.0, 1.0], "positions": [[0.0], [1.0]]})["id"]
+    got, message = code(c, "learn", {"learner": "dmp", "demos": [two]})
+    assert got == "bad_request" and "samples" in message
+    pose = c.call("demos/add", {"space": "pose", "frame": "tool", "t": [0.0, 1.0], "positions": [[0, 0, 0], [1, 0, 0]],
+                                "orientations": [[0, 0, 0, 1], [0, 0, 0, 1]]})["id"]
+    got, message = code(c, "learn", {"learner": "cartesian_dmp", "demos": [pose]})
+    assert got == "bad_request" and "samples" in message
+
+
+# ---- keys ----
+
+@pytest.mark.parametrize("source", ["#", "a?b", "a//b", "**", "*", "a" * 70_000, "$x", ""])
+def test_key_breaking_sources_are_refused_and_leave_nothing_behind(ctx, source):
+    d, c, ep, ids = ctx
+    got, message = code(c, "record/start", {"robot": "ur5", "input": "pose", "source": source})
+    assert got in ("bad_request", "too_large") and "source" in message, message
+    s = c.call("record/start", {"robot": "ur5", "input": "pose", "source": "teleop"})     # not "already recorded"
+    c.call("record/cancel", {"session": s["session"]})
+    assert c.call("info")["protocol"] == 1                                               # not wedged
+
+
+def test_a_wildcard_query_runs_no_service(ctx):
+    d, c, ep, ids = ctx
+    victim = c.call("demos/add", {"joint_names": ["a"], "t": [0.0, 1.0, 2.0], "positions": [[0.0], [1.0], [2.0]]})["id"]
+    for key in ("motiond/**", "motiond/demos/*", "motiond/*/delete", "motiond/demos/del$*"):
+        replies = c.bus.get(key, msgpack.packb({"id": victim}), timeout=10)
+        for ok, body in replies:
+            assert not ok
+            err = msgpack.unpackb(body)
+            assert err["code"] == "bad_request" and "exact key" in err["message"]
+    assert c.call("demos/get", {"id": victim})["t"] is not None       # still there
+    replies = c.bus.get("motiond/robots/*/describe", b"", timeout=10)
+    assert replies and all(not ok for ok, _ in replies)
+
+
+def test_deep_meta_is_refused_before_it_is_stored(ctx):
+    d, c, ep, ids = ctx
+    meta = {}
+    for _ in range(495):
+        meta = {"m": meta}
+    got, message = code(c, "demos/add", {"joint_names": ["a"], "t": [0.0, 1.0], "positions": [[0.0], [1.0]],
+                                         "meta": meta})
+    assert got == "bad_request" and "nested deeper" in message
+
+
+# ---- bounded work ----
+
+def test_expensive_requests_are_bounded_and_cheap_ones_keep_answering(ctx):
+    d, c, ep, ids = ctx
+    got, message = code(c, "plan", {"model": ids["model"], "coupling": {"substep": 3e-5}, "obstacles": [
+        {"name": "b", "shape": "sphere", "size": [0.05], "pose": {"position": [0.5, 0, 0.5], "orientation": [0, 0, 0, 1]}}]})
+    assert got == "bad_request" and "coupling.substep" in message
+    got, message = code(c, "recognize", {"model": ids["library"], "demo": ids["stroke"], "architecture": "groups",
+                                         "groups": {"g": ["x"] * 30}})
+    assert got == "bad_request" and "twice" in message
+    long = c.call("demos/add", {"joint_names": ["a"], "t": np.linspace(0, 400, 4001),
+                                "positions": np.sin(np.linspace(0, 400, 4001))[:, None]})["id"]
+    t0 = time.perf_counter()
+    r = c.call("learn", {"learner": "dmp", "demos": [long], "activate": False})
+    assert r["model"]["params"]["n_bases"] <= 2000
+    assert time.perf_counter() - t0 < 20
+    got, message = code(c, "execute", {"plan": {"joint_names": PANDA, "t": [0.0, 1e300], "positions": [DEFAULT, DEFAULT]},
+                                       "target": "panda"})
+    assert got == "bad_request" and "plan.t" in message
+
+
+def test_cheap_services_answer_while_heavy_ones_run(ctx):
+    d, c, ep, ids = ctx
+    heavy_done = []
+
+    def heavy():
+        with Client([ep], timeout=60) as h:
+            h.call("plan", {"model": ids["model"], "coupling": {"substep": 1e-4}, "duration": 2.0, "check": False,
+                            "obstacles": [{"name": "b", "shape": "sphere", "size": [0.05],
+                                           "pose": {"position": [0.5, 0, 0.5], "orientation": [0, 0, 0, 1]}}]})
+            heavy_done.append(time.perf_counter())
+    threads = [threading.Thread(target=heavy) for _ in range(6)]
+    for th in threads:
+        th.start()
+    time.sleep(0.3)
+    t0 = time.perf_counter()
+    for service in ("info", "models/list", "demos/list", "robots/panda/describe", "scene/get"):
+        c.call(service, {}, timeout=10)
+    cheap = time.perf_counter() - t0
+    for th in threads:
+        th.join()
+    assert cheap < 2.0, f"cheap services took {cheap:.2f} s behind heavy plans"
