@@ -325,6 +325,8 @@ class Gate:
         t0 = time.perf_counter()
         r = self.robot
         joints = r.columns(names)
+        if not (np.isfinite(X).all() and np.isfinite(t).all()):
+            raise BadRequest("trajectory: positions and times must be finite")
         X = r.unwrap(names, X)
         S, vel, acc = followed_motion(t, X, velocities)
         violations, n_viol = self.limits(joints, names, t, X, vel, acc)
@@ -391,10 +393,11 @@ class Gate:
         """Sub-steps of segments ``segs`` on the followed curve, adjacent samples ≤ margin of relative motion apart."""
         if segs.size == 0:
             return np.zeros((0, X.shape[1])), np.zeros(0, dtype=np.intp), np.zeros(0)
-        extra = np.maximum(np.ceil(bound[segs].max(axis=1) / self.margin).astype(np.int64) - 1, 0)
-        if extra.sum() > MAX_CONFIGS:
-            raise BadRequest(f"trajectory: checking it needs {int(extra.sum())} configurations (limit {MAX_CONFIGS}); "
+        need = np.maximum(np.ceil(bound[segs].max(axis=1) / self.margin) - 1, 0)      # float: no overflow
+        if not np.isfinite(need).all() or need.sum() > MAX_CONFIGS:
+            raise BadRequest(f"trajectory: checking it needs {need.sum():.3g} configurations (limit {MAX_CONFIGS}); "
                              "the motion between points is too large — use a finer time step")
+        extra = need.astype(np.int64)
         seg_of = np.repeat(segs, extra)
         starts = np.cumsum(extra) - extra
         k = np.arange(int(extra.sum())) - np.repeat(starts, extra) + 1

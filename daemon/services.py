@@ -222,6 +222,11 @@ class Services:
             frame = msg["coupling"].get("frame") if isinstance(msg["coupling"], dict) else None
             req.kinematics = self.d.robots.get(model.robot).point_kinematics(list(model.joint_names), frame)
         result = model.plan(req)
+        for name in ("t", "positions", "velocities", "accelerations"):
+            value = getattr(result, name)
+            if value is None or not np.all(np.isfinite(value)):
+                raise BadRequest(f"plan: the {summary['learner']} model gave {name} that are not finite numbers "
+                                 "(start, goal or duration far out of range?)")
         plan = {"model": summary["id"], "robot": model.robot, "joint_names": list(model.joint_names),
                 "t": result.t, "positions": result.positions, "velocities": result.velocities,
                 "accelerations": result.accelerations, "reached_goal": result.reached_goal,
