@@ -18,7 +18,7 @@ from typing import Callable
 import zenoh
 
 from . import codec
-from .errors import Internal, MotiondError
+from .errors import Internal, MotiondError, StartError
 from .keys import valid_name
 
 log = logging.getLogger("motiond.bus")
@@ -59,7 +59,16 @@ def key_matches(declared: str, key: str) -> bool:
 
 class Bus:
     def __init__(self, conf: "zenoh.Config", workers: int = 4, light_workers: int = 2):
-        self.session = zenoh.open(conf)
+        try:
+            self._listen = json.loads(conf.get_json("listen/endpoints") or "[]")
+        except Exception:  # noqa: BLE001 - a config without listen endpoints
+            self._listen = []
+        try:
+            self.session = zenoh.open(conf)
+        except Exception as e:  # noqa: BLE001 - zenoh.ZError: one line for the user, not a Rust source path
+            text = str(e).split(" at /")[0].strip().splitlines()[0] if str(e) else type(e).__name__
+            raise StartError(f"zenoh could not open a session: {text} (is the endpoint already in use by "
+                             "another motiond?)") from None
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="motiond-svc")
         # cheap services (info, list, get, describe, cancel) have threads of their own: heavy plans never queue them
         self._light = ThreadPoolExecutor(max_workers=light_workers, thread_name_prefix="motiond-light")
@@ -149,6 +158,13 @@ class Bus:
         if sub in self._entities:
             self._entities.remove(sub)
         sub.undeclare()
+
+    def locators(self) -> list[str]:
+        """The endpoints this session listens on (for the startup line)."""
+        eps = self._listen
+        if isinstance(eps, dict):          # per-mode endpoints {peer: [...], router: [...]}
+            eps = [e for v in eps.values() for e in (v or [])]
+        return [str(e) for e in eps or []]
 
     def token(self, key: str) -> None:
         self._entities.append(self.session.liveliness().declare_token(key))

@@ -22,7 +22,7 @@ import numpy as np
 
 from . import __version__
 from .config import DEFAULT_ENDPOINT, Config
-from .errors import ConfigError, PluginError
+from .errors import ConfigError, PluginError, StartError
 
 
 def _floats(text: str) -> list[float]:
@@ -123,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
             from .demo import main as demo_main
             return demo_main()
         return cmd_client(args)
-    except (ConfigError, PluginError) as e:
+    except (ConfigError, PluginError, StartError) as e:
         print(f"motiond: {e}", file=sys.stderr)
         return 2
 
@@ -147,13 +147,17 @@ def cmd_run(args) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     daemon.start()
-    print(f"motiond {cfg.name} serving on {', '.join(cfg.listen or ['(zenoh config)'])}, "
+    print(f"motiond {cfg.name} serving on {', '.join(daemon.bus.locators()) or '(no listen endpoint)'}, "
           f"namespace {cfg.namespace!r}, data {cfg.data_dir}", flush=True)
     try:
         daemon.serve_forever()
     finally:
         daemon.stop()
-    return 0
+    log = logging.getLogger("motiond")
+    log.info("stopped")
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)        # everything is closed and on disk; interpreter teardown (pinocchio, zenoh) only costs time
 
 
 def cmd_view(args) -> int:

@@ -81,8 +81,10 @@ def check_values(obj, field: str = "payload") -> None:
                 stack.append((x, f"{where}[{i}]", depth + 1))
 
 
-def unpack(data: bytes, max_size: int) -> dict:
-    """Parse a request payload (an empty payload is ``{}``); raise BadRequest/TooLarge."""
+def unpack(data: bytes, max_size: int, check: bool = True) -> dict:
+    """Parse a request payload (an empty payload is ``{}``); raise BadRequest/TooLarge.
+
+    ``check`` (default): refuse NaN/inf, deep nesting and huge strings anywhere (:func:`check_values`)."""
     if len(data) > max_size:
         raise TooLarge(f"payload is {len(data)} bytes, the limit is {max_size} (config max_payload)")
     if not data:
@@ -101,7 +103,8 @@ def unpack(data: bytes, max_size: int) -> dict:
         raise BadRequest(f"payload: not decodable as msgpack ({type(e).__name__}: {e})") from None
     if not isinstance(obj, dict):
         raise BadRequest(f"payload: expected a msgpack map, got {type(obj).__name__}")
-    check_values(obj)
+    if check:
+        check_values(obj)
     return obj
 
 

@@ -133,7 +133,7 @@ def main() -> int:
         step(6, f"executed {ex['execution']} on the simulated {ROBOT}: {progress[-1]['state']} after "
                 f"{len(progress)} progress messages; final joint error {err:.4f} rad")
         daemon.viz.flush()
-    rrd = data_dir / "motiond.rrd"
+    rrd = (data_dir / "motiond.rrd").resolve()
     print(f"data directory: {data_dir} (SQLite store motiond.db); done in {time.time() - t_start:.1f} s")
     print(f"rerun recording: {rrd}\n  view it with: .venv/bin/rerun {rrd}"
           "\n  robots/panda replays the demo (demo_time), the plan (plan_time) and the execution (wall_time);"

@@ -51,3 +51,7 @@ class PluginError(Exception):
 
 class ConfigError(Exception):
     """The configuration (TOML file or CLI flags) is invalid."""
+
+
+class StartError(Exception):
+    """The daemon cannot start (port in use, data directory locked, store damaged): one line for the user."""

@@ -8,13 +8,14 @@ reverse order of startup and closes the Zenoh session last so final messages
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 
 from . import codec, schemas
 from .bus import Bus
 from .config import Config
-from .errors import BadRequest, Internal
+from .errors import BadRequest, Internal, StartError
 from .keys import Keys
 from .plugins import PluginHost
 from .executor import Executor
@@ -22,7 +23,7 @@ from .recorder import Recorder
 from .robots import RobotManager
 from .scene import Scene
 from .services import Services
-from .store import Store
+from .store import Store, StoreDamaged
 from .viz import Viewer
 
 log = logging.getLogger("motiond")
@@ -47,14 +48,58 @@ class Daemon:
         self.services: Services | None = None
         self._stop = threading.Event()
         self.started = False
+        self._lock_file = None
 
     # ---- startup ----
     def start(self) -> "Daemon":
+        """Start everything, or — when a step fails — undo the steps that ran and raise (StartError for the
+        failures a user can act on: port in use, data directory locked, store damaged)."""
+        try:
+            return self._start()
+        except BaseException:
+            self._undo_start()
+            raise
+
+    def _undo_start(self) -> None:
+        for name in ("executor", "recorder", "bus", "viz", "store"):
+            part = getattr(self, name, None)
+            if part is None:
+                continue
+            try:
+                {"executor": lambda p: p.stop_all(), "recorder": lambda p: p.close()}.get(name, lambda p: p.close())(part)
+            except Exception:  # noqa: BLE001 - best effort: the start already failed
+                log.debug("undoing %s after a failed start", name, exc_info=True)
+        for sim in getattr(self, "simulators", {}).values():
+            sim.stop()
+        if getattr(self, "_lock_file", None) is not None:
+            self._lock_file.release()
+            self._lock_file = None
+
+    def _lock_data_dir(self) -> None:
+        """One daemon per data directory: a second one refuses while the first holds ``motiond.lock``."""
+        from filelock import FileLock, Timeout
+        self.cfg.data_dir.mkdir(parents=True, exist_ok=True)
+        lock = FileLock(str(self.cfg.data_dir / "motiond.lock"), timeout=0)
+        pid_file = self.cfg.data_dir / "motiond.pid"
+        try:
+            lock.acquire()
+        except Timeout:
+            who = pid_file.read_text().strip() if pid_file.exists() else "?"
+            raise StartError(f"data directory {self.cfg.data_dir} is in use by another motiond (pid {who}); "
+                             "stop it, or give this one another --data-dir") from None
+        pid_file.write_text(f"{os.getpid()}\n")
+        self._lock_file = lock
+
+    def _start(self) -> "Daemon":
         pin_blas_threads()
         if self.host is None:
             self.host = PluginHost()
             self.host.load_entry_points()
-        self.store = Store(self.cfg.data_dir)
+        self._lock_data_dir()
+        try:
+            self.store = Store(self.cfg.data_dir)
+        except StoreDamaged as e:
+            raise StartError(str(e)) from None
         self.robots = RobotManager(self.host, self.cfg, self.store)
         self.scene = Scene(self.store, self.robots)
         self.services = Services(self)
@@ -81,7 +126,7 @@ class Daemon:
         self.host.call("daemon_started", daemon=self)
         self.emit("started", name=self.cfg.name)
         log.info("motiond %r serving on %s (namespace %r, data %s)", self.cfg.name,
-                 self.cfg.listen or "zenoh config", self.cfg.namespace, self.cfg.data_dir)
+                 ", ".join(self.bus.locators()) or "(no endpoint)", self.cfg.namespace, self.cfg.data_dir)
         return self
 
     def _handler(self, name, req_schema, reply_schema, method, with_key=False):
@@ -125,6 +170,9 @@ class Daemon:
         self.bus.close()
         self.viz.close()
         self.store.close()
+        if self._lock_file is not None:
+            self._lock_file.release()
+            self._lock_file = None
 
     def __enter__(self):
         return self.start()

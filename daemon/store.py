@@ -40,6 +40,13 @@ CREATE TABLE IF NOT EXISTS cache (key TEXT PRIMARY KEY, value BLOB);
 """
 
 TABLES = {"d": "demos", "m": "models", "p": "plans"}
+SCHEMA_VERSION = 1
+#: version -> SQL that takes a store from version - 1 to it (version 1: the tables above)
+MIGRATIONS: dict[int, str] = {}
+
+
+class StoreDamaged(Exception):
+    """The database file cannot be trusted; the daemon refuses to start over it (never on the wire)."""
 
 
 def new_id(prefix: str) -> str:
@@ -58,15 +65,53 @@ class Store:
         data_dir = Path(data_dir)
         data_dir.mkdir(parents=True, exist_ok=True)
         self.path = data_dir / "motiond.db"
-        self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None, timeout=10)
-        self._lock = threading.RLock()
-        with self._lock:
-            self._db.execute("PRAGMA journal_mode=WAL")
-            self._db.execute("PRAGMA synchronous=NORMAL")
-            self._db.executescript(SCHEMA)
+        fresh = not self.path.exists()
+        if not fresh and self.path.stat().st_size == 0:
+            raise StoreDamaged(f"{self.path} is empty (0 bytes) but exists: it was truncated. motiond will not start "
+                               "empty over it; restore a backup, or move it away to start with an empty store")
+        try:
+            self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None, timeout=10)
+            self._lock = threading.RLock()
+            with self._lock:
+                self._db.execute("PRAGMA journal_mode=WAL")
+                self._db.execute("PRAGMA synchronous=NORMAL")
+                if not fresh:
+                    self._check()
+                self._db.executescript(SCHEMA)
+                self._migrate(fresh)
+        except sqlite3.DatabaseError as e:
+            raise StoreDamaged(f"{self.path} is damaged ({e}); restore a backup, or move it away (with its -wal "
+                               "and -shm files) to start with an empty store") from None
+
+    def _check(self) -> None:
+        """SQLite's quick check, and the tables a motiond store has: a file that fails either is refused."""
+        rows = self._db.execute("PRAGMA quick_check").fetchall()
+        if [r[0] for r in rows] != ["ok"]:
+            raise StoreDamaged(f"{self.path} is damaged (quick_check: {'; '.join(str(r[0]) for r in rows[:3])}); "
+                               "restore a backup, or move it away (with its -wal and -shm files) to start empty")
+        have = {r[0] for r in self._db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+        if not {"demos", "models", "settings"} <= have:
+            raise StoreDamaged(f"{self.path} is not a motiond store (tables: {sorted(have) or 'none'}); motiond will "
+                               "not start empty over it: move it away, or point --data-dir elsewhere")
+
+    def _migrate(self, fresh: bool) -> None:
+        version = self._db.execute("PRAGMA user_version").fetchone()[0]
+        if fresh or version == 0:
+            version = max(version, 1)     # version 1: the original tables (stores from before versions are 1)
+        if version > SCHEMA_VERSION:
+            raise StoreDamaged(f"{self.path} has schema version {version}, newer than this motiond's "
+                               f"{SCHEMA_VERSION}: upgrade motiond")
+        for v in range(version + 1, SCHEMA_VERSION + 1):
+            self._db.executescript(MIGRATIONS[v])
+        self._db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+        self.version = SCHEMA_VERSION
 
     def close(self) -> None:
         with self._lock:
+            try:
+                self._db.execute("PRAGMA wal_checkpoint(TRUNCATE)")   # a clean stop leaves nothing in the WAL
+            except sqlite3.DatabaseError:
+                pass
             self._db.close()
 
     def _exec(self, sql: str, args=()):

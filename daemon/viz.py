@@ -7,7 +7,9 @@ writes length-prefixed msgpack frames to the child's stdin. rerun's Python-side 
 conversion therefore never holds the daemon's GIL, so logging does not slow the
 services. If the child dies, logging stops and the daemon goes on.
 
-Destinations (config ``[rerun] mode = ...``): ``save`` (default: ``<data_dir>/motiond.rrd``),
+Destinations (config ``[rerun] mode = ...``): ``save`` (default: one file per run,
+``<data_dir>/recordings/motiond-<start time>.rrd``, the newest linked as ``<data_dir>/motiond.rrd``;
+``keep`` = 10 runs),
 ``serve`` (gRPC server, ``port``), ``connect`` (``url = "rerun+http://127.0.0.1:9876/proxy"``),
 ``off``.
 
@@ -54,6 +56,35 @@ FRAME = struct.Struct(">I")
 MAX_FRAME = 1 << 30
 
 
+def new_recording(data_dir: Path, keep: int = 10) -> Path:
+    """A recording of its own for this run: ``<data_dir>/recordings/motiond-<start time>.rrd``, with
+    ``<data_dir>/motiond.rrd`` a link to the newest. A restart never truncates the run before it (the one
+    a user most wants after a crash); only the oldest beyond ``keep`` (config ``[rerun] keep``) are removed."""
+    import time
+    folder = data_dir / "recordings"
+    folder.mkdir(parents=True, exist_ok=True)
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime())
+    path = folder / f"motiond-{stamp}.rrd"
+    k = 1
+    while path.exists():
+        k += 1
+        path = folder / f"motiond-{stamp}-{k}.rrd"
+    old = sorted(folder.glob("motiond-*.rrd"), key=lambda p: p.stat().st_mtime)
+    for p in old[: max(0, len(old) - max(keep, 1) + 1)]:
+        p.unlink(missing_ok=True)
+    link = data_dir / "motiond.rrd"
+    if link.is_symlink() or link.exists():
+        if link.is_symlink():
+            link.unlink()
+        else:                                   # a recording from before per-run files: keep it with the others
+            link.rename(folder / f"motiond-before-{stamp}.rrd")
+    try:
+        link.symlink_to(path.relative_to(data_dir))
+    except OSError:                             # no symlinks here: the per-run file is still there
+        pass
+    return path
+
+
 class Viewer:
     """Daemon side: turns demos, plans, checks, models and executions into logging frames."""
 
@@ -64,7 +95,7 @@ class Viewer:
         self.mode = opts.get("mode", "save")
         if self.mode not in ("save", "serve", "connect", "off"):
             raise ValueError(f"rerun.mode: {self.mode!r} is not one of save, serve, connect, off")
-        self.path = Path(cfg.data_dir) / "motiond.rrd" if self.mode == "save" else None
+        self.path = new_recording(Path(cfg.data_dir), int(opts.get("keep", 10))) if self.mode == "save" else None
         self._proc = None
         self._acks: dict[int, threading.Event] = {}
         self._ack_lock = threading.Lock()
@@ -497,7 +528,13 @@ def make_preparer(opts: dict) -> Preparer:
 
 
 def worker(stdin=None, stdout=None) -> None:
-    """``python -m daemon.viz``: read frames from stdin until ``close`` or end of input."""
+    """``python -m daemon.viz``: read frames from stdin until ``close`` or end of input.
+
+    SIGINT and SIGTERM are ignored: a terminal's Ctrl-C and systemd's stop reach the whole process group,
+    and the daemon closes this process itself after flushing (else frames are lost and the file has no footer)."""
+    import signal
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     stdin = stdin or sys.stdin.buffer
     stdout = stdout or sys.stdout
     logger = preparer = None
@@ -505,7 +542,7 @@ def worker(stdin=None, stdout=None) -> None:
         head = stdin.read(FRAME.size)
         if len(head) < FRAME.size:
             break
-        frame = codec.decode_arrays(codec.unpack(stdin.read(FRAME.unpack(head)[0]), MAX_FRAME))
+        frame = codec.decode_arrays(codec.unpack(stdin.read(FRAME.unpack(head)[0]), MAX_FRAME, check=False))
         kind, payload = frame["k"], frame["m"]
         if kind == "close":
             break
@@ -525,7 +562,9 @@ def worker(stdin=None, stdout=None) -> None:
             log.exception("rerun logging failed on a %s frame", kind)
     if logger is not None:
         logger.rec.flush()
-        logger.rec.disconnect()
+        logger.rec.disconnect()          # the file sink is dropped: its footer is written
+    stdout.flush()
+    os._exit(0)                          # rerun's interpreter teardown took ~2 s; everything is on disk
 
 
 def displayable_urdf(urdf: Path, out: Path, name: str | None = None) -> Path:

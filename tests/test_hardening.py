@@ -201,3 +201,92 @@ def test_cheap_services_answer_while_heavy_ones_run(ctx):
     for th in threads:
         th.join()
     assert cheap < 2.0, f"cheap services took {cheap:.2f} s behind heavy plans"
+
+
+# ---- start-up, the data directory, the store, the recording ----
+
+def run_daemon(*args, timeout=60):
+    return subprocess.run([sys.executable, "-m", "daemon", "run", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_two_daemons_on_one_data_directory_and_a_port_in_use_are_one_line(tmp_path):
+    d, ep = start_daemon(tmp_path / "data", rerun={"mode": "save"})
+    try:
+        out = run_daemon("--listen", endpoint(), "--data-dir", str(tmp_path / "data"))
+        assert out.returncode == 2 and "in use by another motiond" in out.stderr, out.stderr
+        assert "Traceback" not in out.stderr and len(out.stderr.strip().splitlines()) == 1
+        out = run_daemon("--listen", ep, "--data-dir", str(tmp_path / "other"))
+        assert out.returncode == 2 and "zenoh could not open a session" in out.stderr, out.stderr
+        assert "Traceback" not in out.stderr and ".rs:" not in out.stderr
+        assert len(list((tmp_path / "data" / "recordings").glob("*.rrd"))) == 1     # the other left no recording
+    finally:
+        d.stop()
+    d, ep = start_daemon(tmp_path / "data", rerun={"mode": "save"})     # the lock went with the first daemon
+    d.stop()
+    runs = sorted((tmp_path / "data" / "recordings").glob("*.rrd"))
+    assert len(runs) == 2 and all(p.stat().st_size > 0 for p in runs)   # a restart truncated nothing
+    assert (tmp_path / "data" / "motiond.rrd").resolve() == max(runs, key=lambda p: p.stat().st_mtime)
+
+
+def test_a_damaged_store_is_refused_in_one_line(tmp_path):
+    d, ep = start_daemon(tmp_path / "data")
+    with Client([ep]) as c:
+        c.call("demos/add", {"joint_names": ["a"], "t": [0.0, 1.0, 2.0], "positions": [[0.0], [1.0], [2.0]]})
+    d.stop()
+    db = tmp_path / "data" / "motiond.db"
+    for damage in ("empty", "garbage"):
+        if damage == "empty":
+            saved = db.read_bytes()
+            db.write_bytes(b"")
+        else:
+            db.write_bytes(saved[:4096] + b"\xde\xad" * 2048 + saved[8192:])
+        out = run_daemon("--listen", endpoint(), "--data-dir", str(tmp_path / "data"))
+        assert out.returncode == 2 and str(db) in out.stderr and "Traceback" not in out.stderr, out.stderr
+        assert len(out.stderr.strip().splitlines()) == 1
+    db.write_bytes(b"this is not a database at all" * 100)
+    out = run_daemon("--listen", endpoint(), "--data-dir", str(tmp_path / "data"))
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
+
+
+def test_the_store_has_a_schema_version(tmp_path):
+    import sqlite3
+    d, ep = start_daemon(tmp_path / "data")
+    d.stop()
+    with sqlite3.connect(tmp_path / "data" / "motiond.db") as db:
+        assert db.execute("PRAGMA user_version").fetchone()[0] >= 1
+        db.execute("PRAGMA user_version = 99")
+    out = run_daemon("--listen", endpoint(), "--data-dir", str(tmp_path / "data"))
+    assert out.returncode == 2 and "newer than this motiond" in out.stderr
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
+def test_a_signal_to_the_process_group_stops_in_2_s_and_the_recording_verifies(tmp_path, sig):
+    import os
+    import signal
+    from pathlib import Path
+    from tests.conftest import client_when_up
+    ep = endpoint()
+    proc = subprocess.Popen([sys.executable, "-m", "daemon", "run", "--listen", ep, "--data-dir", str(tmp_path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        with client_when_up(ep) as c:
+            for k in range(5):
+                c.call("demos/add", {"joint_names": ["a"], "t": [0.0, 1.0, 2.0], "positions": [[0.0], [1.0], [k]]})
+        time.sleep(0.5)
+        t0 = time.perf_counter()
+        os.killpg(proc.pid, getattr(signal, sig))         # what a terminal's Ctrl-C or systemd's stop does
+        proc.wait(timeout=30)
+        took = time.perf_counter() - t0
+        err = proc.stderr.read()
+        print(f"{sig}: stopped in {took:.2f} s")
+        assert took < 2.0, f"stopping took {took:.1f} s"
+        assert "KeyboardInterrupt" not in err and "Traceback" not in err, err
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    rrd = (tmp_path / "motiond.rrd").resolve()
+    rerun = Path(sys.executable).parent / "rerun"
+    out = subprocess.run([str(rerun), "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=120,
+                         env={"CI": "true", "PATH": str(rerun.parent)})
+    assert out.returncode == 0, out.stderr
