@@ -11,7 +11,16 @@ from referencing import Registry, Resource
 
 from .errors import BadRequest
 
-SCHEMA_DIR = Path(__file__).resolve().parent.parent / "schemas"
+def _schema_dir() -> Path:
+    """The installed ``schemas`` package (package data of the wheel), else the source tree's folder."""
+    try:
+        from importlib.resources import files
+        return Path(str(files("schemas")))
+    except (ImportError, ModuleNotFoundError, TypeError):
+        return Path(__file__).resolve().parent.parent / "schemas"
+
+
+SCHEMA_DIR = _schema_dir()
 
 
 def _bytes_ok(checker, instance):

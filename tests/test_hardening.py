@@ -290,3 +290,24 @@ def test_a_signal_to_the_process_group_stops_in_2_s_and_the_recording_verifies(t
     out = subprocess.run([str(rerun), "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=120,
                          env={"CI": "true", "PATH": str(rerun.parent)})
     assert out.returncode == 0, out.stderr
+
+
+def test_the_wheel_carries_the_schemas(tmp_path):
+    """A normal install answers requests: the schemas are package data of the wheel, and a daemon importing
+    motiond from the unpacked wheel (not the source tree) finds them."""
+    import zipfile
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w",
+                          str(tmp_path), str(root)], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    wheel = next(tmp_path.glob("motiond-*.whl"))
+    names = zipfile.ZipFile(wheel).namelist()
+    assert "schemas/PlanRequest.json" in names and "schemas/common.json" in names
+    site = tmp_path / "site"
+    zipfile.ZipFile(wheel).extractall(site)
+    code = ("import daemon.schemas as s, sys; assert str(s.SCHEMA_DIR).startswith(sys.argv[1]), s.SCHEMA_DIR; "
+            "s.check('PlanRequest', {'dt': 0.02}); print(len(s.names()))")
+    run = subprocess.run([sys.executable, "-c", code, str(site)], capture_output=True, text=True, timeout=60,
+                         cwd=str(tmp_path), env={"PYTHONPATH": str(site), "PATH": "/usr/bin:/bin"})
+    assert run.returncode == 0 and int(run.stdout) >= 40, run.stderr
