@@ -34,6 +34,9 @@ def client_config(connect: list[str], mode: str = "client") -> "zenoh.Config":
         "connect": {"endpoints": list(connect)},
         "listen": {"endpoints": []},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        # zenoh maps a 16 MiB shared-memory pool per peer that ever sent ≥ 8 KB and keeps it after the peer's
+        # session closes (+16 MB RSS per CLI call with a big demo); loopback TCP is fast enough
+        "transport": {"shared_memory": {"enabled": False}},
     }))
 
 
@@ -79,13 +82,17 @@ class Bus:
 
     @classmethod
     def for_daemon(cls, cfg) -> "Bus":
-        return cls(daemon_config(cfg), workers=cfg.workers)
+        bus = cls(daemon_config(cfg), workers=cfg.workers)
+        bus.max_payload = cfg.max_payload
+        return bus
 
     @classmethod
     def for_client(cls, connect: list[str]) -> "Bus":
         return cls(client_config(connect), workers=1)
 
     # ---- serving ----
+    max_payload: int = 64 * 1024 * 1024
+
     def serve(self, key: str, handler: Handler, light: bool = False) -> None:
         """Declare a queryable on ``key``; ``handler(payload, key) -> reply bytes``.
 
@@ -100,6 +107,12 @@ class Bus:
                     query.reply_err(codec.pack({"code": "bad_request", "message":
                                                 f"key: {concrete[:200]!r} is not the exact key of a service; services "
                                                 f"answer only their exact key (this one: {key})"}), encoding=MSGPACK)
+                return
+            size = len(query.payload) if query.payload is not None else 0
+            if size > self.max_payload:       # refused before the payload is copied out of zenoh
+                with query:
+                    query.reply_err(codec.pack({"code": "too_large", "message": f"payload is {size} bytes, the limit "
+                                                f"is {self.max_payload} (config max_payload)"}), encoding=MSGPACK)
                 return
             try:
                 pool.submit(self._answer, query, handler)

@@ -13,6 +13,10 @@
     simulate = ["panda"]          # simulated robots to start
     margin = 0.01                 # safety gate security margin [m]
 
+    [plans]                       # retention: named (plan {name}) and executed plans are kept for good
+    keep = 1000                   # the newest other plans kept
+    max_age_days = 7
+
     [execution]                   # see daemon/executor.py
     max_state_age = 0.5           # [s] refuse to start on an older joint state
     stale_after = 0.1             # [s] stop the robot when joint states stop coming
@@ -67,6 +71,7 @@ class Config:
     obstacles: list = field(default_factory=list)
     rerun: dict = field(default_factory=dict)
     execution: dict = field(default_factory=dict)
+    plans: dict = field(default_factory=dict)     # retention: keep (newest unnamed plans), max_age_days
     margin: float = 0.01          # safety gate security margin [m]
     check_replies: bool = False  # validate every reply against schemas/ (tests turn it on)
 
@@ -120,6 +125,9 @@ class Config:
             raise ConfigError("robots: expected tables [robots.<name>] with urdf = ... or preset = ...")
         if not isinstance(self.obstacles, list) or not all(isinstance(v, dict) for v in self.obstacles):
             raise ConfigError("obstacles: expected an array of tables [[obstacles]]")
+        if not isinstance(self.plans, dict) or set(self.plans) - {"keep", "max_age_days"} or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 for v in self.plans.values()):
+            raise ConfigError("plans: expected {keep = <count>, max_age_days = <days>} with positive numbers")
         from .executor import execution_options
         try:
             execution_options(self.execution if isinstance(self.execution, dict) else {"?": self.execution})
@@ -135,4 +143,7 @@ class Config:
             "listen": {"endpoints": list(self.listen if self.listen is not None else [DEFAULT_ENDPOINT])},
             "connect": {"endpoints": list(self.connect)},
             "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+            # zenoh maps a 16 MiB shared-memory pool per peer that ever sent ≥ 8 KB and keeps it after the peer's
+            # session closes (+16 MB RSS per CLI call with a big demo); loopback TCP is fast enough
+            "transport": {"shared_memory": {"enabled": False}},
         })

@@ -244,6 +244,8 @@ class Executor:
                            plan_obstacles + list(msg.get("obstacles") or []))
             self.executions[ex.id] = ex
             self._release_finished()
+        if isinstance(msg["plan"], str):
+            self.d.store.keep_plan(msg["plan"])          # executed plans outlive the retention policy
         ex.thread = threading.Thread(target=self._run, args=(ex,), name=f"exec-{ex.id}", daemon=True)
         ex.thread.start()
         return {"execution": ex.id, "state": "running", "points": int(len(tf)), "duration": float(tf[-1]),

@@ -43,6 +43,9 @@ class Services:
         "record/stop": ("RecordStop", "RecordStopReply", "record_stop"),
         "record/cancel": ("RecordCancel", "RecordCancelReply", "record_cancel"),
         "execute": ("ExecuteRequest", "ExecuteReply", "execute"),
+        "plans/list": ("PlanListRequest", "PlanList", "plans_list"),
+        "plans/get": ("IdRequest", "Plan", "plans_get"),
+        "plans/delete": ("IdRequest", "IdReply", "plans_delete"),
         "scene/get": ("Empty", "Scene", "scene_get"),
         "scene/set": ("SceneSet", "SceneReply", "scene_set"),
         "scene/add": ("SceneAdd", "SceneReply", "scene_add"),
@@ -56,6 +59,7 @@ class Services:
 
     #: cheap services, served by threads of their own so heavy requests never queue them
     LIGHT = {"info", "demos/list", "demos/get", "models/list", "models/get", "scene/get", "record/cancel",
+             "plans/list", "plans/get",
              "robots/*/describe", "executions/*/cancel"}
 
     def __init__(self, daemon):
@@ -240,7 +244,13 @@ class Services:
             plan["check"] = report
         # the plan remembers what it was checked against; execute re-checks with it and refuses a failed check
         record = {**plan, "obstacles": list(msg.get("obstacles") or [])}
-        plan_id = self.store.add_plan(summary["id"], lambda pid: {**record, "id": pid})
+        if msg.get("name") is not None:
+            record["name"] = msg["name"]
+        retention = self.d.cfg.plans
+        plan_id = self.store.add_plan(summary["id"], lambda pid: {**record, "id": pid}, name=msg.get("name"),
+                                      ok=None if report is None else bool(report["ok"]),
+                                      keep=int(retention.get("keep", 1000)),
+                                      max_age=float(retention.get("max_age_days", 7)) * 86400.0)
         self.d.viz.plan(plan_id, plan)
         self.d.emit("planned", id=plan_id, model=summary["id"], ok=None if report is None else report["ok"])
         return {**plan, "id": plan_id}
@@ -328,6 +338,20 @@ class Services:
 
     def execute(self, msg):
         return self.d.executor.execute(msg)
+
+    def plans_list(self, msg):
+        return {"plans": self.store.list_plans(model=msg.get("model"), limit=int(msg.get("limit", 100)))}
+
+    def plans_get(self, msg):
+        plan = self.store.get_plan(msg["id"])
+        return {k: v for k, v in plan.items() if k != "obstacles"} | {"obstacles": plan.get("obstacles", [])}
+
+    def plans_delete(self, msg):
+        if not msg["id"].startswith("p-"):
+            raise NotFound(f"{msg['id']!r} is not a plan id")
+        self.store.delete(msg["id"])
+        self.d.emit("plan_deleted", id=msg["id"])
+        return {"id": msg["id"]}
 
     def scene_get(self, msg):
         return self.d.scene.get()

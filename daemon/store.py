@@ -40,9 +40,15 @@ CREATE TABLE IF NOT EXISTS cache (key TEXT PRIMARY KEY, value BLOB);
 """
 
 TABLES = {"d": "demos", "m": "models", "p": "plans"}
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 #: version -> SQL that takes a store from version - 1 to it (version 1: the tables above)
-MIGRATIONS: dict[int, str] = {}
+MIGRATIONS: dict[int, str] = {
+    # plans are kept by a retention policy: named and executed plans are kept for good
+    2: """ALTER TABLE plans ADD COLUMN kept INTEGER NOT NULL DEFAULT 0;
+          ALTER TABLE plans ADD COLUMN name TEXT;
+          ALTER TABLE plans ADD COLUMN ok INTEGER;
+          CREATE INDEX IF NOT EXISTS plans_created ON plans(created);""",
+}
 
 
 class StoreDamaged(Exception):
@@ -178,14 +184,34 @@ class Store:
         return {"id": model_id, "created": rows[0][0], **_unpack(rows[0][1])}, _unpack(rows[0][2])
 
     # ---- plans ----
-    def add_plan(self, model: str | None, data_fn) -> str:
-        """Store a plan; ``data_fn(id)`` builds the record once the id is known."""
+    def add_plan(self, model: str | None, data_fn, name: str | None = None, ok: bool | None = None,
+                 keep: int = 1000, max_age: float = 7 * 86400.0) -> str:
+        """Store a plan; ``data_fn(id)`` builds the record once the id is known. Unnamed, unexecuted plans
+        beyond the newest ``keep`` or older than ``max_age`` seconds are deleted (config ``[plans]``)."""
         with self._lock:
             rid = new_id("p")
             while self._db.execute("SELECT 1 FROM plans WHERE id = ?", (rid,)).fetchall():
                 rid = new_id("p")
-            self._db.execute("INSERT INTO plans VALUES (?,?,?,?)", (rid, time.time(), model, _pack(data_fn(rid))))
+            self._db.execute("INSERT INTO plans (id, created, model, data, kept, name, ok) VALUES (?,?,?,?,?,?,?)",
+                             (rid, time.time(), model, _pack(data_fn(rid)), int(name is not None), name,
+                              None if ok is None else int(ok)))
+            self._db.execute("DELETE FROM plans WHERE kept = 0 AND (created < ? OR id NOT IN "
+                             "(SELECT id FROM plans WHERE kept = 0 ORDER BY created DESC LIMIT ?))",
+                             (time.time() - max_age, keep))
             return rid
+
+    def keep_plan(self, plan_id: str) -> None:
+        """An executed plan is kept whatever the retention policy says."""
+        self._exec("UPDATE plans SET kept = 1 WHERE id = ?", (plan_id,))
+
+    def list_plans(self, model: str | None = None, limit: int = 100) -> list[dict]:
+        sql, args = "SELECT id, created, model, name, kept, ok FROM plans", []
+        if model is not None:
+            sql += " WHERE model = ?"
+            args.append(model)
+        rows = self._exec(sql + " ORDER BY created DESC, id LIMIT ?", (*args, limit))
+        return [{"id": r[0], "created": r[1], "model": r[2], "name": r[3], "kept": bool(r[4]),
+                 "ok": None if r[5] is None else bool(r[5])} for r in rows]
 
     def get_plan(self, plan_id: str) -> dict:
         rows = self._exec("SELECT data FROM plans WHERE id = ?", (plan_id,))

@@ -311,3 +311,91 @@ def test_the_wheel_carries_the_schemas(tmp_path):
     run = subprocess.run([sys.executable, "-c", code, str(site)], capture_output=True, text=True, timeout=60,
                          cwd=str(tmp_path), env={"PYTHONPATH": str(site), "PATH": "/usr/bin:/bin"})
     assert run.returncode == 0 and int(run.stdout) >= 40, run.stderr
+
+
+def test_plans_are_kept_by_a_retention_policy(tmp_path):
+    d, ep = start_daemon(tmp_path / "data", plans={"keep": 5}, simulate=["panda"])
+    try:
+        with Client([ep]) as c:
+            t = np.linspace(0, 1, 51)
+            q = np.array(DEFAULT) + np.outer(t, [0.3, 0.1, 0, 0.1, 0, 0, 0])
+            demo = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": q})["id"]
+            c.call("learn", {"learner": "dmp", "demos": [demo]})
+            named = c.call("plan", {"name": "keeper"})["id"]
+            executed = c.call("plan", {})["id"]
+            time.sleep(0.15)
+            c.call("execute", {"plan": executed, "target": "panda"})
+            for _ in range(12):
+                c.call("plan", {})
+            plans = c.call("plans/list", {"limit": 100})["plans"]
+            ids = [p["id"] for p in plans]
+            assert len(plans) == 7 and named in ids and executed in ids          # 5 newest + named + executed
+            assert c.call("plans/get", {"id": named})["name"] == "keeper"
+            assert c.call("plans/delete", {"id": named})["id"] == named
+            with pytest.raises(RemoteError) as e:
+                c.call("plans/get", {"id": named})
+            assert e.value.code == "not_found"
+    finally:
+        d.stop()
+
+
+def test_an_acl_deny_is_not_walked_around_by_a_wildcard(tmp_path):
+    """A Zenoh ACL denies queries on motiond/demos/delete; before, `get motiond/**` still deleted the demo."""
+    ep = endpoint()
+    acl = {"mode": "peer", "listen": {"endpoints": [ep]},
+           "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+           "access_control": {"enabled": True, "default_permission": "allow",
+                              "rules": [{"id": "no-delete", "messages": ["query"], "flows": ["ingress", "egress"],
+                                         "permission": "deny", "key_exprs": ["motiond/demos/delete"]}],
+                              "subjects": [{"id": "everyone"}],
+                              "policies": [{"rules": ["no-delete"], "subjects": ["everyone"]}]}}
+    (tmp_path / "zenoh.json5").write_text(json.dumps(acl))
+    d, _ = start_daemon(tmp_path / "data", ep=ep, zenoh_config=str(tmp_path / "zenoh.json5"))
+    try:
+        with Client([ep]) as c:
+            demo = c.call("demos/add", {"joint_names": ["a"], "t": [0.0, 1.0, 2.0],
+                                        "positions": [[0.0], [1.0], [2.0]]})["id"]
+            assert c.bus.get("motiond/demos/delete", msgpack.packb({"id": demo}), timeout=5) == []   # denied
+            for key in ("motiond/**", "motiond/demos/*", "motiond/*/delete"):
+                replies = c.bus.get(key, msgpack.packb({"id": demo}), timeout=5)
+                assert all(not ok and msgpack.unpackb(b)["code"] == "bad_request" for ok, b in replies)
+            assert c.call("demos/get", {"id": demo})["t"] is not None
+    finally:
+        d.stop()
+
+
+def test_an_oversized_payload_is_refused(ctx):
+    d, c, ep, ids = ctx
+    big = b"\0" * (d.cfg.max_payload + 1)
+    replies = c.raw("demos/add", big, timeout=30)
+    assert replies and not replies[0][0] and msgpack.unpackb(replies[0][1])["code"] == "too_large"
+
+
+def test_closed_client_sessions_leave_no_memory_behind(tmp_path):
+    """200 sessions that each send a 64 KB request and close: the daemon's RSS stays within 50 MB. (The cause
+    was zenoh's shared-memory transport: a 16 MiB pool mapped per peer that sent >= 8 KB, kept after it left.)"""
+    from tests.conftest import client_when_up
+
+    def rss(pid):
+        with open(f"/proc/{pid}/status") as f:
+            return next(int(x.split()[1]) for x in f if x.startswith("VmRSS:")) / 1024
+    ep = endpoint()
+    proc = subprocess.Popen([sys.executable, "-m", "daemon", "run", "--listen", ep, "--data-dir", str(tmp_path)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        client_when_up(ep).close()
+        t = np.linspace(0, 1, 4096)
+        demo = {"joint_names": ["a", "b"], "t": t, "positions": np.stack([t, t], 1)}       # ~64 KB of float64
+        for _ in range(10):                                                                # warm-up
+            with Client([ep], timeout=10) as c:
+                c.call("demos/add", demo)
+        before = rss(proc.pid)
+        for _ in range(200):
+            with Client([ep], timeout=10) as c:
+                c.call("demos/add", demo)
+        time.sleep(0.5)
+        grew = rss(proc.pid) - before
+        assert grew < 50, f"RSS grew by {grew:.0f} MB over 200 sessions"
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
