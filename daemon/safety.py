@@ -76,6 +76,7 @@ from .errors import BadRequest
 DEFAULT_MARGIN = 0.01       # [m]
 MARGIN_STEP = 0.0005        # level-1 margins are rounded up to this [m]
 MAX_VERTICES = 10_000       # vertices of one mesh obstacle
+MAX_EXTENT = 1000.0         # [m] obstacle sizes and positions (coal's bounding volumes overflow far beyond)
 V_TOL = (0.1, 0.05)         # supplied velocity may differ from the recomputed one by 10 % of the limit + 0.05 rad/s
 A_TOL = (0.25, 0.5)         # supplied acceleration: 25 % of the limit + 0.5 rad/s²
 MAX_CONFIGS = 2_000_000     # configurations one check may test
@@ -103,8 +104,8 @@ def obstacle_geometry(ob: dict, i: int, robot=None, field: str | None = None):
     size = as_array(ob["size"] if ob.get("size") is not None else [], f"{field}.size", ndim=1).tolist()
     if len(size) != SHAPES[shape]:
         raise BadRequest(f"{field}.size: a {shape} takes {SHAPES[shape]} value(s), got {len(size)}")
-    if any(x <= 0 for x in size):
-        raise BadRequest(f"{field}.size: sizes must be positive and finite")
+    if any(not 0 < x <= MAX_EXTENT for x in size):
+        raise BadRequest(f"{field}.size: sizes must be positive and at most {MAX_EXTENT:g} m")
     if shape == "box":
         geom = coal.Box(*size)
     elif shape == "sphere":
@@ -113,6 +114,8 @@ def obstacle_geometry(ob: dict, i: int, robot=None, field: str | None = None):
         geom = coal.Cylinder(size[0], size[1])
     elif shape == "mesh":
         V = as_array(ob.get("vertices"), f"{field}.vertices", ndim=2, cols=3)
+        if V.size and np.abs(V).max() > MAX_EXTENT:
+            raise BadRequest(f"{field}.vertices: a vertex is more than {MAX_EXTENT:g} m from the origin")
         if not 4 <= len(V) <= MAX_VERTICES:
             raise BadRequest(f"{field}.vertices: a mesh takes 4 to {MAX_VERTICES} vertices, got {len(V)}")
         if np.linalg.matrix_rank(V - V.mean(axis=0), tol=1e-9) < 3:
@@ -127,6 +130,8 @@ def obstacle_geometry(ob: dict, i: int, robot=None, field: str | None = None):
     if not isinstance(pose, dict):
         raise BadRequest(f"{field}.pose: expected {{position, orientation}}")
     p = as_array(pose.get("position", [0, 0, 0]), f"{field}.pose.position", ndim=1, cols=3)
+    if np.abs(p).max() > MAX_EXTENT:
+        raise BadRequest(f"{field}.pose.position: more than {MAX_EXTENT:g} m from the origin")
     q = as_array(pose.get("orientation", [0, 0, 0, 1]), f"{field}.pose.orientation", ndim=1, cols=4)
     nq = np.linalg.norm(q)
     if abs(nq - 1) > 1e-3:

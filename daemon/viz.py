@@ -50,6 +50,7 @@ from pathlib import Path
 import numpy as np
 
 from . import codec
+from .errors import ConfigError
 
 log = logging.getLogger("motiond.viz")
 FRAME = struct.Struct(">I")
@@ -95,6 +96,11 @@ class Viewer:
         self.mode = opts.get("mode", "save")
         if self.mode not in ("save", "serve", "connect", "off"):
             raise ValueError(f"rerun.mode: {self.mode!r} is not one of save, serve, connect, off")
+        if self.mode == "serve" and not opts.get("allow_remote", False):
+            # rerun's gRPC server has no bind address: it listens on every interface
+            raise ConfigError("rerun.mode = 'serve': rerun's gRPC server listens on every interface (it has no "
+                              "loopback option); set [rerun] allow_remote = true to accept that, or use mode = "
+                              "'connect' to a viewer on this machine (rerun --serve-web, or rerun)")
         self.path = new_recording(Path(cfg.data_dir), int(opts.get("keep", 10))) if self.mode == "save" else None
         self._proc = None
         self._acks: dict[int, threading.Event] = {}

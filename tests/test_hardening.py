@@ -399,3 +399,11 @@ def test_closed_client_sessions_leave_no_memory_behind(tmp_path):
     finally:
         proc.terminate()
         proc.wait(timeout=30)
+
+
+def test_rerun_serve_is_not_exposed_unless_configured(tmp_path):
+    from daemon.errors import ConfigError
+    with pytest.raises(ConfigError, match="allow_remote"):
+        start_daemon(tmp_path / "data", rerun={"mode": "serve", "port": 9999})
+    from filelock import FileLock
+    FileLock(str(tmp_path / "data" / "motiond.lock"), timeout=0).acquire()     # the failed start let it go
