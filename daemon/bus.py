@@ -70,8 +70,10 @@ class Bus:
             self.session = zenoh.open(conf)
         except Exception as e:  # noqa: BLE001 - zenoh.ZError: one line for the user, not a Rust source path
             text = str(e).split(" at /")[0].strip().splitlines()[0] if str(e) else type(e).__name__
-            raise StartError(f"zenoh could not open a session: {text} (is the endpoint already in use by "
-                             "another motiond?)") from None
+            listening = bool(self._listen)
+            raise StartError(f"zenoh could not open a session: {text}" + (
+                " (is the endpoint already in use by another motiond?)" if listening else
+                " (is a daemon running there? start one with: motiond run)")) from None
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="motiond-svc")
         # cheap services (info, list, get, describe, cancel) have threads of their own: heavy plans never queue them
         self._light = ThreadPoolExecutor(max_workers=light_workers, thread_name_prefix="motiond-light")

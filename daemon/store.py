@@ -8,6 +8,7 @@ strings with a kind prefix: ``d-3fk2m9qa`` (demo), ``m-…`` (model), ``p-…`` 
 
 from __future__ import annotations
 
+import json
 import secrets
 import sqlite3
 import threading
@@ -85,6 +86,8 @@ class Store:
                     self._check()
                 self._db.executescript(SCHEMA)
                 self._migrate(fresh)
+                self._check_counts()
+                self._db.execute("PRAGMA wal_checkpoint(TRUNCATE)")    # the tables are in the main file
         except sqlite3.DatabaseError as e:
             raise StoreDamaged(f"{self.path} is damaged ({e}); restore a backup, or move it away (with its -wal "
                                "and -shm files) to start with an empty store") from None
@@ -99,6 +102,36 @@ class Store:
         if not {"demos", "models", "settings"} <= have:
             raise StoreDamaged(f"{self.path} is not a motiond store (tables: {sorted(have) or 'none'}); motiond will "
                                "not start empty over it: move it away, or point --data-dir elsewhere")
+
+    # ---- a witness of what the store holds, outside the database ----
+    @property
+    def _counts_path(self) -> Path:
+        return self.path.with_name("motiond.db.counts")
+
+    def _counts(self) -> dict:
+        return {t: self._db.execute(f"SELECT COUNT(*) FROM {t}").fetchone()[0] for t in ("demos", "models")}
+
+    def _check_counts(self) -> None:
+        """A truncated WAL (or a replaced database) loses committed rows silently; the counts written beside
+        the database after every change say how many there were."""
+        p = self._counts_path
+        if p.exists():
+            try:
+                want = json.loads(p.read_text())
+            except ValueError:
+                want = {}
+            have = self._counts()
+            missing = {t: int(want[t]) - have[t] for t in have if isinstance(want.get(t), int) and want[t] > have[t]}
+            if missing:
+                raise StoreDamaged(f"{self.path} holds fewer records than it did ({', '.join(f'{n} {t}' for t, n in missing.items())} "
+                                   "missing: was its -wal file truncated or deleted?); restore a backup, or delete "
+                                   f"{p.name} to start with what is left")
+        self._write_counts()
+
+    def _write_counts(self) -> None:
+        tmp = self._counts_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self._counts()))
+        tmp.replace(self._counts_path)
 
     def _migrate(self, fresh: bool) -> None:
         version = self._db.execute("PRAGMA user_version").fetchone()[0]
@@ -136,9 +169,12 @@ class Store:
 
     # ---- demos ----
     def add_demo(self, summary: dict, data: dict) -> str:
-        return self._insert_new("d", "INSERT INTO demos VALUES (?,?,?,?,?,?,?)",
-                                (summary.get("robot"), summary.get("label"), summary["space"],
-                                 _pack(summary), _pack(data)))
+        rid = self._insert_new("d", "INSERT INTO demos VALUES (?,?,?,?,?,?,?)",
+                               (summary.get("robot"), summary.get("label"), summary["space"],
+                                _pack(summary), _pack(data)))
+        with self._lock:
+            self._write_counts()
+        return rid
 
     def list_demos(self, robot: str | None = None, label: str | None = None) -> list[dict]:
         sql, args = "SELECT id, created, summary FROM demos WHERE 1=1", []
@@ -165,8 +201,11 @@ class Store:
 
     # ---- models ----
     def add_model(self, learner: str, robot: str | None, summary: dict, data: dict) -> str:
-        return self._insert_new("m", "INSERT INTO models VALUES (?,?,?,?,?,?)",
-                                (learner, robot, _pack(summary), _pack(data)))
+        rid = self._insert_new("m", "INSERT INTO models VALUES (?,?,?,?,?,?)",
+                               (learner, robot, _pack(summary), _pack(data)))
+        with self._lock:
+            self._write_counts()
+        return rid
 
     def update_model(self, model_id: str, summary: dict, data: dict) -> None:
         """Replace a model's summary and data in one transaction (recursive updates)."""
@@ -227,6 +266,8 @@ class Store:
         with self._lock:
             if self._db.execute(f"DELETE FROM {table} WHERE id = ?", (rid,)).rowcount == 0:
                 raise NotFound(f"{table[:-1]} {rid!r} does not exist")
+            if table != "plans":
+                self._write_counts()
 
     def get_setting(self, key: str, default=None):
         rows = self._exec("SELECT value FROM settings WHERE key = ?", (key,))

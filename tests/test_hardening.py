@@ -244,6 +244,22 @@ def test_a_damaged_store_is_refused_in_one_line(tmp_path):
         out = run_daemon("--listen", endpoint(), "--data-dir", str(tmp_path / "data"))
         assert out.returncode == 2 and str(db) in out.stderr and "Traceback" not in out.stderr, out.stderr
         assert len(out.stderr.strip().splitlines()) == 1
+    # a truncated WAL: the daemon was killed with rows only in the WAL, and the WAL was then cut off
+    import shutil
+    shutil.rmtree(tmp_path / "data")
+    proc = subprocess.Popen([sys.executable, "-m", "daemon", "run", "--listen", (ep2 := endpoint()), "--data-dir",
+                             str(tmp_path / "data")], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    from tests.conftest import client_when_up
+    with client_when_up(ep2) as c:
+        for k in range(5):
+            c.call("demos/add", {"joint_names": ["a"], "t": [0.0, 1.0, 2.0], "positions": [[0.0], [1.0], [k]]})
+    proc.kill()
+    proc.wait()
+    wal = tmp_path / "data" / "motiond.db-wal"
+    assert wal.exists() and wal.stat().st_size > 0
+    wal.write_bytes(b"")
+    out = run_daemon("--listen", endpoint(), "--data-dir", str(tmp_path / "data"))
+    assert out.returncode == 2 and "fewer records than it did" in out.stderr and "Traceback" not in out.stderr, out.stderr
     db.write_bytes(b"this is not a database at all" * 100)
     out = run_daemon("--listen", endpoint(), "--data-dir", str(tmp_path / "data"))
     assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
@@ -293,24 +309,46 @@ def test_a_signal_to_the_process_group_stops_in_2_s_and_the_recording_verifies(t
 
 
 def test_the_wheel_carries_the_schemas(tmp_path):
-    """A normal install answers requests: the schemas are package data of the wheel, and a daemon importing
-    motiond from the unpacked wheel (not the source tree) finds them."""
+    """A normal install answers requests: motiond installed from its wheel into a fresh virtual environment
+    (no source tree on the path) serves a request that needs the schemas. The dependencies come from the
+    test environment's site-packages through a .pth path entry (its editable install of motiond is not loaded),
+    so the test needs no download."""
+    import sysconfig
     import zipfile
     from pathlib import Path
+    from tests.conftest import client_when_up
     root = Path(__file__).resolve().parents[1]
     out = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w",
-                          str(tmp_path), str(root)], capture_output=True, text=True, timeout=300)
+                          str(tmp_path / "dist"), str(root)], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
-    wheel = next(tmp_path.glob("motiond-*.whl"))
-    names = zipfile.ZipFile(wheel).namelist()
-    assert "schemas/PlanRequest.json" in names and "schemas/common.json" in names
-    site = tmp_path / "site"
-    zipfile.ZipFile(wheel).extractall(site)
-    code = ("import daemon.schemas as s, sys; assert str(s.SCHEMA_DIR).startswith(sys.argv[1]), s.SCHEMA_DIR; "
-            "s.check('PlanRequest', {'dt': 0.02}); print(len(s.names()))")
-    run = subprocess.run([sys.executable, "-c", code, str(site)], capture_output=True, text=True, timeout=60,
-                         cwd=str(tmp_path), env={"PYTHONPATH": str(site), "PATH": "/usr/bin:/bin"})
-    assert run.returncode == 0 and int(run.stdout) >= 40, run.stderr
+    wheel = next((tmp_path / "dist").glob("motiond-*.whl"))
+    assert "schemas/PlanRequest.json" in zipfile.ZipFile(wheel).namelist()
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120)
+    py = venv / "bin" / "python"
+    site = Path(subprocess.check_output([str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                                        text=True).strip())
+    deps = sysconfig.get_paths()["purelib"]          # and the folders its .pth files add (cmeel: pin, coal)
+    (site / "deps.pth").write_text("\n".join([deps] + [p for p in sys.path if p.startswith(deps + "/")]) + "\n")
+    out = subprocess.run([sys.executable, "-m", "pip", "--python", str(py), "install", "--no-deps", "-q", str(wheel)],
+                         capture_output=True, text=True, timeout=300)
+    if out.returncode != 0:       # pip too old for --python: unpack the wheel into the fresh site-packages
+        zipfile.ZipFile(wheel).extractall(site)
+    where = subprocess.check_output([str(py), "-c", "import daemon.schemas as s; print(s.SCHEMA_DIR)"], text=True,
+                                    cwd=str(tmp_path)).strip()
+    assert where.startswith(str(venv)), where
+    ep = endpoint()
+    proc = subprocess.Popen([str(py), "-m", "daemon", "run", "--listen", ep, "--data-dir", str(tmp_path / "data")],
+                            cwd=str(tmp_path), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        with client_when_up(ep) as c:
+            with pytest.raises(RemoteError) as e:
+                c.call("plan", {"dt": "fast"})
+            assert e.value.code == "bad_request" and e.value.message.startswith("dt")    # validated by the schemas
+            assert c.call("demos/add", {"joint_names": ["a"], "t": [0.0, 1.0, 2.0], "positions": [[0.0], [1.0], [2.0]]})
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
 
 
 def test_plans_are_kept_by_a_retention_policy(tmp_path):
@@ -407,3 +445,17 @@ def test_rerun_serve_is_not_exposed_unless_configured(tmp_path):
         start_daemon(tmp_path / "data", rerun={"mode": "serve", "port": 9999})
     from filelock import FileLock
     FileLock(str(tmp_path / "data" / "motiond.lock"), timeout=0).acquire()     # the failed start let it go
+
+
+def test_a_recovery_that_fails_keeps_the_samples(tmp_path):
+    """Before, recovery deleted a crashed recording's samples even when it could not turn them into a demo."""
+    from daemon.store import Store
+    store = Store(tmp_path / "data")
+    store.start_recording("r-broken", {"robot": "panda", "input": "no-such-input", "topic": "x", "request": {}})
+    store.append_samples("r-broken", 0, [{"t": float(i), "names": ["panda_joint1"], "p": [0.0]} for i in range(5)])
+    store.close()
+    d, ep = start_daemon(tmp_path / "data")
+    try:
+        assert len(d.store.recording_samples("r-broken")) == 5
+    finally:
+        d.stop()
