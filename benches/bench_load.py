@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-from benches.common import loopback_endpoint, row
+from benches.common import loopback_endpoint, row, seed
 from daemon.client import Client, RemoteError
 
 CLIENTS = int(os.environ.get("MOTIOND_BENCH_LOAD_CLIENTS", "20"))
@@ -58,18 +58,10 @@ def rows() -> list[dict]:
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         c = _up(ep)
+        ids = seed(c)
+        demo, model, lib, strokes = ids["demo"], ids["model"], ids["library"], ids["strokes"]
         t = np.linspace(0, 1, 51)
         q = np.array(DEFAULT) + np.outer(t, [0.3, 0.1, 0, 0.1, 0, 0, 0])
-        demo = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": q})["id"]
-        model = c.call("learn", {"learner": "dmp", "demos": [demo]})["model"]["id"]
-        strokes = []
-        for k in range(4):
-            tt = np.linspace(0, 1, 40)
-            shape = np.sin(np.pi * tt) if k % 2 else np.sin(2 * np.pi * tt)
-            strokes.append(c.call("demos/add", {"joint_names": ["x", "y"], "t": tt, "label": "ab"[k % 2],
-                                                "positions": np.stack([tt, (1 + 0.1 * k) * shape], 1)})["id"])
-        lib = c.call("learn", {"learner": "motion_library", "demos": strokes, "activate": False,
-                               "params": {"samples": 30, "d": 2}})["model"]["id"]
         mix = [("info", {}), ("demos/list", {}), ("demos/get", {"id": demo}), ("models/list", {}),
                ("plan", {"model": model}), ("plan", {"model": model, "goal": (q[-1] + 0.05).tolist()}),
                ("check", {"robot": "panda", "trajectory": {"joint_names": PANDA, "t": t, "positions": q}}),
@@ -111,7 +103,7 @@ def rows() -> list[dict]:
         proc.terminate()
         proc.wait(timeout=30)
     n = sum(len(v) for v in lat.values())
-    out = [row("load_20_clients_mixed", total_s / max(n, 1), "per request, all services", total_s / max(n, 1),
+    out = [row(f"load_{CLIENTS}_clients_mixed", total_s / max(n, 1), "per request, all services", total_s / max(n, 1),
                requests=n, errors=len(errors), first_errors="; ".join(errors[:3]),
                rss_mb=" → ".join(f"{x:.0f}" for x in rss), requests_per_s=n / total_s)]
     for service, v in sorted(lat.items()):

@@ -32,3 +32,27 @@ def loopback_endpoint() -> str:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+PANDA_ARM = [f"panda_joint{i}" for i in range(1, 8)]
+PANDA_DEFAULT = [0, -0.785398, 0, -2.35619, 0, 1.5707, 0.785398]
+
+
+def seed(c, library_demos: int = 4, label: str | None = None) -> dict:
+    """A panda reach demo with its active DMP, and four labelled pen strokes ("a", "b") with a motion library
+    learned from the first ``library_demos``; returns their ids."""
+    import numpy as np
+    t = np.linspace(0, 1, 51)
+    q = np.array(PANDA_DEFAULT) + np.outer(t, [0.3, 0.1, 0, 0.1, 0, 0, 0])
+    demo = c.call("demos/add", {"robot": "panda", "joint_names": PANDA_ARM, "t": t, "positions": q,
+                                **({"label": label} if label else {})})["id"]
+    model = c.call("learn", {"learner": "dmp", "demos": [demo]})["model"]["id"]
+    strokes = []
+    for k in range(4):
+        tt = np.linspace(0, 1, 40)
+        shape = np.sin(np.pi * tt) if k % 2 else np.sin(2 * np.pi * tt)
+        strokes.append(c.call("demos/add", {"joint_names": ["x", "y"], "t": tt, "label": "ab"[k % 2],
+                                            "positions": np.stack([tt, (1 + 0.1 * k) * shape], 1)})["id"])
+    library = c.call("learn", {"learner": "motion_library", "demos": strokes[:library_demos], "activate": False,
+                               "params": {"samples": 30, "d": 2}})["model"]["id"]
+    return {"demo": demo, "model": model, "library": library, "strokes": strokes}

@@ -94,3 +94,6 @@ def client_when_up(ep, namespace="motiond", timeout=30.0):
             if time.time() > deadline:
                 raise
             time.sleep(0.2)
+
+
+from benches.common import seed  # noqa: E402,F401 - one seeding for tests and the load bench

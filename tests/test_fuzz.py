@@ -20,7 +20,7 @@ from hypothesis_jsonschema import from_schema
 from daemon import schemas
 from daemon.client import Client
 from daemon.services import Services
-from tests.conftest import start_daemon
+from tests.conftest import seed, start_daemon
 
 EXAMPLES = int(os.environ.get("MOTIOND_FUZZ_EXAMPLES", "25"))
 PANDA = [f"panda_joint{i}" for i in range(1, 8)]
@@ -67,21 +67,11 @@ BAD_VALUES = BAD_STRINGS + BAD_NUMBERS + BAD_ARRAYS + [None, True, {}, {"a": {"b
 def fuzzed(tmp_path_factory):
     d, ep = start_daemon(tmp_path_factory.mktemp("fuzz") / "data", simulate=["panda"], sim_rate=50.0)
     c = Client([ep], timeout=30)
-    t = np.linspace(0, 1, 51)
-    q = np.array(DEFAULT) + np.outer(t, [0.3, 0.1, 0, 0.1, 0, 0, 0])
-    demo = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": q, "label": "keep"})["id"]
-    model = c.call("learn", {"learner": "dmp", "demos": [demo]})["model"]["id"]
+    ids = seed(c, library_demos=2, label="keep")
     plan = c.call("plan", {})["id"]
-    strokes = []
-    for k in range(4):
-        tt = np.linspace(0, 1, 40)
-        shape = np.sin(np.pi * tt) if k % 2 else np.sin(2 * np.pi * tt)
-        strokes.append(c.call("demos/add", {"joint_names": ["x", "y"], "t": tt, "label": "ab"[k % 2],
-                                            "positions": np.stack([tt, (1 + 0.1 * k) * shape], 1)})["id"])
-    library = c.call("learn", {"learner": "motion_library", "demos": strokes[:2], "activate": False,
-                               "params": {"samples": 30, "d": 2}})["model"]["id"]
     try:
-        yield d, c, {"demo": demo, "model": model, "plan": plan, "library": library, "stroke": strokes[2]}
+        yield d, c, {"demo": ids["demo"], "model": ids["model"], "plan": plan, "library": ids["library"],
+                     "stroke": ids["strokes"][2]}
     finally:
         c.close()
         d.stop()

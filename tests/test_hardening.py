@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from daemon.client import Client, RemoteError
-from tests.conftest import endpoint, start_daemon
+from tests.conftest import endpoint, seed, start_daemon
 
 PANDA = [f"panda_joint{i}" for i in range(1, 8)]
 DEFAULT = [0, -0.785398, 0, -2.35619, 0, 1.5707, 0.785398]
@@ -25,20 +25,9 @@ DIMS65 = {"dtype": "float64", "shape": [1] * 65, "data": b"\0" * 8}
 def ctx(tmp_path_factory):
     d, ep = start_daemon(tmp_path_factory.mktemp("hard") / "data", simulate=["panda"])
     c = Client([ep], timeout=30)
-    t = np.linspace(0, 1, 51)
-    q = np.array(DEFAULT) + np.outer(t, [0.3, 0.1, 0, 0.1, 0, 0, 0])
-    demo = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": q})["id"]
-    model = c.call("learn", {"learner": "dmp", "demos": [demo]})["model"]["id"]
-    strokes = []
-    for k in range(4):
-        tt = np.linspace(0, 1, 40)
-        shape = np.sin(np.pi * tt) if k % 2 else np.sin(2 * np.pi * tt)
-        strokes.append(c.call("demos/add", {"joint_names": ["x", "y"], "t": tt, "label": "ab"[k % 2],
-                                            "positions": np.stack([tt, (1 + 0.1 * k) * shape], 1)})["id"])
-    lib = c.call("learn", {"learner": "motion_library", "demos": strokes, "activate": False,
-                           "params": {"samples": 30, "d": 2}})["model"]["id"]
+    ids = seed(c)
     try:
-        yield d, c, ep, {"demo": demo, "model": model, "library": lib, "stroke": strokes[0]}
+        yield d, c, ep, {**ids, "stroke": ids["strokes"][0]}
     finally:
         c.close()
         d.stop()

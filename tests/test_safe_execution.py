@@ -14,6 +14,8 @@ from daemon import codec, schemas
 from daemon.client import Client, RemoteError
 from daemon.codec import as_array
 from tests.conftest import start_daemon
+from tests.test_record_execute import sim  # noqa: F401 - the fixture: a daemon with a simulated panda at 100 Hz
+from tests.test_record_execute import wait_for as wait_until
 
 PANDA = [f"panda_joint{i}" for i in range(1, 8)]
 DEFAULT = np.array([0, -0.785398, 0, -2.35619, 0, 1.5707, 0.785398])
@@ -87,28 +89,9 @@ class Progress:
         return self.events[-1]
 
 
-@pytest.fixture
-def sim(tmp_path):
-    d, ep = start_daemon(tmp_path / "data", simulate=["panda"], sim_rate=100.0)
-    try:
-        with Client([ep], timeout=30) as c:
-            yield d, c
-    finally:
-        d.stop()
-
-
 def put(d, q, robot="panda", names=PANDA):
     d.simulators[robot].set_state(names, list(q))
     time.sleep(0.12)      # a few joint states reach the executor
-
-
-def wait_until(pred, timeout=10.0):
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return False
 
 
 # ---- route 1: a plan that failed the gate is executed by id ----
