@@ -145,5 +145,8 @@ class Config:
             "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
             # zenoh maps a 16 MiB shared-memory pool per peer that ever sent ≥ 8 KB and keeps it after the peer's
             # session closes (+16 MB RSS per CLI call with a big demo); loopback TCP is fast enough
-            "transport": {"shared_memory": {"enabled": False}},
+            "transport": {"shared_memory": {"enabled": False},
+                          # zenoh reassembles a message up to this size before motiond sees it: a payload far
+                          # beyond max_payload is dropped by the transport instead of filling memory
+                          "link": {"rx": {"max_message_size": 2 * self.max_payload + (1 << 20)}}},
         })
