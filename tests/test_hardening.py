@@ -448,3 +448,54 @@ def test_a_recovery_that_fails_keeps_the_samples(tmp_path):
         assert len(d.store.recording_samples("r-broken")) == 5
     finally:
         d.stop()
+
+
+def test_a_failed_start_leaks_nothing(tmp_path):
+    """A port in use: before, the viewer child, two threads and the database handle stayed behind."""
+    from daemon.config import Config
+    from daemon.errors import StartError
+    from daemon.server import Daemon
+    d, ep = start_daemon(tmp_path / "a")
+    try:
+        before = threading.active_count()
+        cfg = Config.load(None, listen=[ep], data_dir=str(tmp_path / "b"), rerun={"mode": "save"})
+        second = Daemon(cfg)
+        with pytest.raises(StartError, match="zenoh could not open a session"):
+            second.start()
+        time.sleep(0.3)
+        assert threading.active_count() <= before
+        assert second.viz._proc is None                                  # the logging child is gone
+        with pytest.raises(Exception):
+            second.store._db.execute("SELECT 1")                        # the database handle is closed
+        from filelock import FileLock
+        FileLock(str(tmp_path / "b" / "motiond.lock"), timeout=0).acquire()
+    finally:
+        d.stop()
+
+
+def test_a_slow_store_loses_no_sample_at_record_stop(tmp_path, monkeypatch):
+    """Before, a slow flush racing record/stop lost 70 of 201 samples and left 70 orphan rows."""
+    from daemon import codec
+    d, ep = start_daemon(tmp_path / "data")
+    try:
+        real = d.store.append_samples
+
+        def slow(*a, **kw):
+            time.sleep(0.15)
+            return real(*a, **kw)
+        monkeypatch.setattr(d.store, "append_samples", slow)
+        with Client([ep]) as c:
+            s = c.call("record/start", {"robot": "ur5", "input": "joint"})
+            time.sleep(0.2)
+            t0 = time.time()
+            for i in range(201):
+                c.bus.publish("motiond/robots/ur5/joint_states", codec.pack(
+                    {"t": t0 + 0.005 * i, "names": ["shoulder_pan_joint"], "positions": [0.001 * i]}))
+                time.sleep(0.001)
+            time.sleep(0.1)
+            r = c.call("record/stop", {"session": s["session"], "smoothing": "none"})
+            assert r["demo"]["received"] == 201 and r["demo"]["samples"] == 201
+        time.sleep(0.4)
+        assert d.store._exec("SELECT COUNT(*) FROM samples")[0][0] == 0          # no orphan rows
+    finally:
+        d.stop()

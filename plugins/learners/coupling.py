@@ -19,14 +19,17 @@ pseudo-inverse of the frame's position Jacobian.
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 
 from daemon.codec import as_array
 from daemon.errors import BadRequest
+from daemon.safety import obstacle_geometry
 
 MIN_SUBSTEP = 1e-4          # [s]
 MAX_STEPS = 50_000          # sub-steps of one coupled plan (a few seconds of work at most)
+DEADLINE_S = 10.0           # and a deadline, should a loaded machine make them slow
 DEFAULTS = {"gamma": 1000.0, "beta": 20.0 / math.pi, "reach": 0.1, "substep": 0.002, "frame": None}
 
 
@@ -48,7 +51,15 @@ def parse(spec, obstacles: list) -> tuple[dict, np.ndarray, np.ndarray]:
                          "Python step: the work of one plan is bounded)")
     centres, radii = [], []
     for i, ob in enumerate(obstacles):
-        shape, size = ob.get("shape"), [float(x) for x in (ob.get("size") or [])]
+        _, _, M = obstacle_geometry(ob, i)             # shape, size and pose checked, naming the field
+        shape = ob.get("shape")
+        size = [float(x) for x in (ob["size"] if ob.get("size") is not None else [])]
+        if shape == "mesh":
+            V = np.asarray(as_array(ob["vertices"], f"obstacles[{i}].vertices", ndim=2, cols=3))
+            c = 0.5 * (V.min(axis=0) + V.max(axis=0))
+            centres.append(np.asarray(M.translation) + np.asarray(M.rotation) @ c)
+            radii.append(float(np.linalg.norm(V - c, axis=1).max()))
+            continue
         if shape == "halfspace":
             continue
         pos = (ob.get("pose") or {}).get("position", [0, 0, 0])
@@ -97,7 +108,11 @@ def integrate(drive_fn, y0, v0, goal, K: float, tau: float, t0: float, dt: float
     V = np.empty_like(Y)
     A = np.empty_like(Y)
     damping = 1e-4
+    deadline = time.monotonic() + DEADLINE_S
     for k in range(n_out * sub + 1):
+        if k % 1000 == 999 and time.monotonic() > deadline:
+            raise BadRequest(f"coupling: the coupled plan took longer than {DEADLINE_S:g} s ({k} of {n_out * sub} "
+                             "steps); use a larger substep or a shorter plan")
         x, xd, J = task(y, v)
         a_task = steering(x, xd, centres, radii, p)
         if J is None:
