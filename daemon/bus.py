@@ -23,6 +23,7 @@ from .keys import valid_name
 
 log = logging.getLogger("motiond.bus")
 MSGPACK = zenoh.Encoding("application/msgpack")
+JSON = zenoh.Encoding("application/json")
 
 Handler = Callable[[bytes, str], bytes]
 
@@ -126,20 +127,37 @@ class Bus:
 
     @staticmethod
     def _answer(query, handler: Handler) -> None:
+        """Run the handler and reply. A request sent with encoding ``application/json`` (or whose payload is a
+        JSON object) is answered in JSON, typed arrays as nested lists: curl-like tools and languages without
+        msgpack work too."""
         with query:
             key = str(query.key_expr)
+            as_json = False
             try:
                 payload = query.payload.to_bytes() if query.payload is not None else b""
+                as_json = str(query.encoding).startswith(("application/json", "text/json")) or payload[:1] == b"{"
+                if as_json:
+                    payload = codec.json_to_msgpack(payload)
                 out = handler(payload, key)
             except MotiondError as e:
-                query.reply_err(codec.pack(e.to_wire()), encoding=MSGPACK)
+                Bus._reply_err(query, codec.pack(e.to_wire()), as_json)
                 return
             except Exception as e:  # noqa: BLE001 - the daemon must keep serving
                 log.error("internal error serving %s:\n%s", key, traceback.format_exc())
                 err = Internal(f"{type(e).__name__}: {e} (see the daemon log)")
-                query.reply_err(codec.pack(err.to_wire()), encoding=MSGPACK)
+                Bus._reply_err(query, codec.pack(err.to_wire()), as_json)
                 return
-            query.reply(query.key_expr, out, encoding=MSGPACK)
+            if as_json:
+                query.reply(query.key_expr, codec.msgpack_to_json(out), encoding=JSON)
+            else:
+                query.reply(query.key_expr, out, encoding=MSGPACK)
+
+    @staticmethod
+    def _reply_err(query, packed: bytes, as_json: bool) -> None:
+        if as_json:
+            query.reply_err(codec.msgpack_to_json(packed), encoding=JSON)
+        else:
+            query.reply_err(packed, encoding=MSGPACK)
 
     # ---- pub/sub and liveliness ----
     def publish(self, key: str, payload: bytes) -> None:
@@ -188,10 +206,10 @@ class Bus:
         return [str(r.ok.key_expr) for r in self.session.liveliness().get(key, timeout=timeout) if r.ok is not None]
 
     # ---- querying ----
-    def get(self, key: str, payload: bytes = b"", timeout: float = 10.0) -> list[tuple[bool, bytes]]:
+    def get(self, key: str, payload: bytes = b"", timeout: float = 10.0, json: bool = False) -> list[tuple[bool, bytes]]:
         """Query ``key``; a list of ``(ok, payload)`` (empty when nobody serves the key)."""
         out = []
-        for r in self.session.get(key, payload=payload, encoding=MSGPACK, timeout=timeout):
+        for r in self.session.get(key, payload=payload, encoding=JSON if json else MSGPACK, timeout=timeout):
             if r.ok is not None:
                 out.append((True, r.ok.payload.to_bytes()))
             else:

@@ -79,7 +79,8 @@ def build_parser() -> argparse.ArgumentParser:
     demos.add_argument("target", nargs="?", help="FILE (add: .csv with a time column, or .npz) or demo id")
     demos.add_argument("--robot")
     demos.add_argument("--label")
-    demos.add_argument("--time-column", default=None, help="CSV column holding time (default: t, time or the first)")
+    demos.add_argument("--time-column", default=None, help="CSV column holding time (default: t or time)")
+    demos.add_argument("--dt", type=float, default=None, help="CSV without a time column: the sample period [s]")
     learn = client("learn", help="learn a model from demos")
     learn.add_argument("demos", nargs="+")
     learn.add_argument("--learner", default="dmp")
@@ -167,7 +168,8 @@ def cmd_view(args) -> int:
     rrd = cfg.data_dir / "motiond.rrd"
     rerun = shutil.which("rerun") or str(Path(sys.executable).parent / "rerun")
     if not rrd.exists():
-        print(f"motiond: no recording at {rrd} (is [rerun] mode = 'save'?)", file=sys.stderr)
+        hint = "" if args.data_dir else " (the daemon's data directory is another one? give it with --data-dir)"
+        print(f"motiond: no recording at {rrd}{hint}; is [rerun] mode = 'save'?", file=sys.stderr)
         return 1
     if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         print(f"no display here; copy {rrd} to a machine with one and run: rerun {rrd.name}\n"
@@ -193,36 +195,75 @@ def cmd_plugins(args) -> int:
 
 # ---- client commands ----
 
-def read_demo_file(path: str, time_column: str | None = None) -> dict:
-    """A demo from ``.npz`` (t, positions, joint_names?, label?) or ``.csv`` (header row, a time column)."""
+def read_demo_file(path: str, time_column: str | None = None, dt: float | None = None) -> dict:
+    """A demo from ``.npz`` (t, positions, joint_names?, label?) or ``.csv`` (header row, a time column ``t`` or
+    ``time``, one column per joint; or no time column and ``dt``). Every problem is one line naming the file,
+    and the row and column where there is one."""
     p = Path(path)
+    if not p.exists():
+        raise SystemExit(f"motiond: {p}: no such file")
     if p.suffix == ".npz":
-        with np.load(p, allow_pickle=False) as z:
+        try:
+            z = np.load(p, allow_pickle=False)
+        except Exception as e:  # noqa: BLE001 - a broken or foreign file
+            raise SystemExit(f"motiond: {p}: not a readable .npz ({e})") from None
+        with z:
             if "t" not in z or "positions" not in z:
-                raise SystemExit(f"{p}: an .npz demo needs arrays 't' and 'positions'")
+                raise SystemExit(f"motiond: {p}: an .npz demo needs arrays 't' and 'positions'")
             pos = np.atleast_2d(z["positions"].T).T
             names = [str(x) for x in z["joint_names"]] if "joint_names" in z else [f"q{i}" for i in range(pos.shape[1])]
             out = {"t": z["t"].astype(float), "positions": pos.astype(float), "joint_names": names}
             if "label" in z:
                 out["label"] = str(z["label"])
             return out
+    import csv
     with open(p, newline="") as f:
-        header = [h.strip() for h in f.readline().strip().split(",")]
-    data = np.loadtxt(p, delimiter=",", skiprows=1, ndmin=2)
+        rows = [r for r in csv.reader(f) if r and any(c.strip() for c in r)]
+    if not rows:
+        raise SystemExit(f"motiond: {p}: empty file (expected a header row, e.g. t,joint1,joint2)")
+    header = [h.strip() for h in rows[0]]
+    if len(header) < 2:
+        sep = ";" if ";" in rows[0][0] else "\t" if "\t" in rows[0][0] else None
+        raise SystemExit(f"motiond: {p}: the header has one column{f' (the separator looks like {sep!r}; use commas)' if sep else ''}")
+    if len(rows) < 2:
+        raise SystemExit(f"motiond: {p}: a header and no data rows")
     if time_column is None:
-        time_column = next((c for c in ("t", "time") if c in header), header[0])
-    if time_column not in header:
-        raise SystemExit(f"{p}: no column {time_column!r} (columns: {header})")
-    ti = header.index(time_column)
-    cols = [i for i in range(len(header)) if i != ti]
-    return {"t": data[:, ti], "positions": data[:, cols], "joint_names": [header[i] for i in cols]}
+        time_column = next((c for c in ("t", "time") if c in header), None)
+    elif time_column not in header:
+        raise SystemExit(f"motiond: {p}: no column {time_column!r} (columns: {', '.join(header)})")
+    if time_column is None and dt is None:
+        raise SystemExit(f"motiond: {p}: no time column (t or time) in {', '.join(header)}; name it with "
+                         "--time-column, or give the sample period with --dt SECONDS")
+    data = np.empty((len(rows) - 1, len(header)))
+    for i, row in enumerate(rows[1:], start=2):
+        if len(row) != len(header):
+            raise SystemExit(f"motiond: {p}: row {i} has {len(row)} cells, the header has {len(header)}")
+        for j, cell in enumerate(row):
+            try:
+                data[i - 2, j] = float(cell)
+            except ValueError:
+                raise SystemExit(f"motiond: {p}: row {i}, column {j + 1} ({header[j]}): {cell.strip()!r} is not a "
+                                 "number") from None
+    if time_column is None:
+        t = np.arange(len(data)) * float(dt)
+        cols = list(range(len(header)))
+    else:
+        ti = header.index(time_column)
+        t = data[:, ti]
+        cols = [i for i in range(len(header)) if i != ti]
+    return {"t": t, "positions": data[:, cols], "joint_names": [header[i] for i in cols]}
 
 
 def cmd_client(args) -> int:
     from .client import Client, NoReply, RemoteError
+    out = getattr(args, "out", None)
+    if out and Path(out).suffix.lower() not in (".npz", ".csv", ".json"):
+        print(f"motiond: --out {out}: unknown format {Path(out).suffix or '(no suffix)'}; use .npz, .csv or .json",
+              file=sys.stderr)
+        return 2
+    service, request = _request(args)          # a bad file is reported before anything connects
     try:
         with Client([args.connect], namespace=args.namespace, timeout=args.timeout) as c:
-            service, request = _request(args)
             reply = c.call(service, request)
     except RemoteError as e:
         print(f"motiond: {e.code}: {e.message}", file=sys.stderr)
@@ -246,7 +287,7 @@ def _request(args) -> tuple[str, dict]:
         if args.action == "add":
             if not args.target:
                 raise SystemExit("motiond demos add FILE")
-            req = read_demo_file(args.target, args.time_column)
+            req = read_demo_file(args.target, args.time_column, args.dt)
             for k in ("robot", "label"):
                 if getattr(args, k):
                     req[k] = getattr(args, k)
@@ -354,6 +395,11 @@ def _summarise(service: str, r: dict) -> str:
             lines.append(f"  {o['name']:<16} {o['shape']:<9} at ({', '.join(f'{float(x):.3g}' for x in p)}) {where}"
                          + (f", robot {o['robot']} only" if o.get("robot") else ""))
         return "\n".join(lines)
+    if service in ("models/update", "models/activate"):
+        m = r["model"]
+        return (f"{m['id']} ({m['learner']}): {len(m.get('demos') or [])} demos"
+                + (f", labels {', '.join(m['fit'].get('labels') or [])}" if isinstance(m.get("fit"), dict)
+                   and m["fit"].get("labels") else "") + (" (active)" if m.get("active") else ""))
     if service.startswith("scene/"):
         return f"scene version {r['version']}: {', '.join(r['obstacles']) or '(empty)'} (changed: {', '.join(r['changed'])})"
     if service == "plan":
@@ -368,10 +414,17 @@ def _summarise(service: str, r: dict) -> str:
 
 
 def _write_plan(reply: dict, out: str) -> None:
+    """The plan to ``out``, in the format its suffix names: .npz, .csv or .json."""
     r = decode(reply)
-    if out.endswith(".csv"):
+    suffix = Path(out).suffix.lower()
+    if suffix == ".csv":
         header = ",".join(["t", *r["joint_names"]])
         np.savetxt(out, np.column_stack([r["t"], r["positions"]]), delimiter=",", header=header, comments="")
+    elif suffix == ".json":
+        Path(out).write_text(json.dumps(_jsonable(r)))
+    elif suffix == ".npz":
+        with open(out, "wb") as f:       # a file object: numpy does not append .npz to the name
+            np.savez(f, t=r["t"], positions=r["positions"], velocities=r["velocities"],
+                     accelerations=r["accelerations"], joint_names=np.array(r["joint_names"]))
     else:
-        np.savez(out, t=r["t"], positions=r["positions"], velocities=r["velocities"],
-                 accelerations=r["accelerations"], joint_names=np.array(r["joint_names"]))
+        raise SystemExit(f"motiond: --out {out}: unknown format {suffix or '(no suffix)'}; use .npz, .csv or .json")

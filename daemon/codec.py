@@ -162,3 +162,36 @@ def decode_arrays(v):
     if isinstance(v, list):
         return [decode_arrays(x) for x in v]
     return v
+
+
+def json_to_msgpack(data: bytes) -> bytes:
+    """A JSON request as the msgpack the services read; raises BadRequest naming the position of a syntax error."""
+    import json
+    if not data.strip():
+        return b""
+    try:
+        obj = json.loads(data, parse_constant=lambda c: float(c))   # NaN/Infinity are refused later, by path
+    except (ValueError, UnicodeDecodeError) as e:
+        raise BadRequest(f"payload: not valid JSON ({e})") from None
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+def _plain(v):
+    if isinstance(v, np.ndarray):
+        return _plain(v.tolist())
+    if isinstance(v, dict):
+        return {str(k): _plain(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, (bytes, bytearray)):
+        return v.hex()
+    return v
+
+
+def msgpack_to_json(data: bytes) -> bytes:
+    """A msgpack reply as JSON: typed arrays as nested lists, NaN/inf as null, bin as hex."""
+    import json
+    obj = decode_arrays(msgpack.unpackb(data, raw=False))
+    return json.dumps(_plain(obj)).encode()

@@ -221,6 +221,13 @@ class Services:
 
     def plan(self, msg):
         model, summary = self.model(msg.get("model"))
+        if isinstance(msg.get("observed"), str):        # a stored demo, as recognize takes it
+            demo = self.demo(msg["observed"])
+            names = list(model.joint_names)
+            if sorted(demo.joint_names) != sorted(names):
+                raise BadRequest(f"observed: demo {msg['observed']} has joints {demo.joint_names}; the model's are {names}")
+            cols = [demo.joint_names.index(n) for n in names]
+            msg = {**msg, "observed": {"t": demo.t, "positions": demo.positions[:, cols]}}
         req = PlanRequest.from_wire(msg)
         if msg.get("coupling") and model.space == "joint" and model.robot is not None:
             frame = msg["coupling"].get("frame") if isinstance(msg["coupling"], dict) else None

@@ -111,3 +111,41 @@ def test_bad_config_is_a_clear_error(tmp_path):
 
 def test_env_is_clean():
     assert "MOTIOND_PLUGINS" not in os.environ
+
+
+def test_csv_problems_are_one_line_each(tmp_path):
+    cases = {
+        "missing.csv": (None, "no such file"),
+        "cell.csv": ("t,a,b\n0,1,2\n1,3\n", "row 3 has 2 cells"),
+        "abc.csv": ("t,a\n0,1\n1,abc\n", "row 3, column 2 (a): 'abc' is not a number"),
+        "semi.csv": ("t;a;b\n0;1;2\n", "separator looks like ';'"),
+        "header.csv": ("t,a,b\n", "a header and no data rows"),
+        "notime.csv": ("a,b\n0,1\n1,2\n", "no time column"),
+    }
+    for name, (text, words) in cases.items():
+        path = tmp_path / name
+        if text is not None:
+            path.write_text(text)
+        out = run("demos", "add", str(path), "--connect", endpoint())
+        assert out.returncode != 0 and words in out.stderr and "Traceback" not in out.stderr, (name, out.stderr)
+        assert len(out.stderr.strip().splitlines()) == 1, out.stderr
+    from daemon.cli import read_demo_file
+    d = read_demo_file(str(tmp_path / "notime.csv"), dt=0.5)
+    assert d["t"].tolist() == [0.0, 0.5] and d["joint_names"] == ["a", "b"]
+
+
+def test_out_writes_the_name_given_and_an_unknown_suffix_is_refused(tmp_path):
+    from daemon.cli import _write_plan
+    reply = {"t": np.array([0.0, 1.0]), "positions": np.zeros((2, 1)), "velocities": np.zeros((2, 1)),
+             "accelerations": np.zeros((2, 1)), "joint_names": ["a"]}
+    for name in ("p.npz", "p.csv", "p.json"):
+        _write_plan(reply, str(tmp_path / name))
+        assert (tmp_path / name).exists()
+    assert not (tmp_path / "p.npz.npz").exists()
+    out = run("plan", "--out", str(tmp_path / "plan.txt"), "--connect", endpoint())
+    assert out.returncode == 2 and "unknown format .txt" in out.stderr
+
+
+def test_no_daemon_gives_a_hint_without_a_rust_path():
+    out = run("info", "--connect", endpoint(), "--timeout", "3")
+    assert out.returncode != 0 and ".rs" not in out.stderr and "Traceback" not in out.stderr, out.stderr

@@ -499,3 +499,23 @@ def test_a_slow_store_loses_no_sample_at_record_stop(tmp_path, monkeypatch):
         assert d.store._exec("SELECT COUNT(*) FROM samples")[0][0] == 0          # no orphan rows
     finally:
         d.stop()
+
+
+def test_observed_takes_a_demo_id_as_recognize_does(ctx):
+    d, c, ep, ids = ctx
+    demo = c.call("demos/get", {"id": ids["stroke"]})
+    by_id = c.call("plan", {"model": ids["library"], "observed": ids["stroke"], "fraction": 0.5})
+    inline = c.call("plan", {"model": ids["library"], "observed": {"t": demo["t"], "positions": demo["positions"]},
+                             "fraction": 0.5})
+    from daemon.codec import as_array
+    assert np.array_equal(as_array(by_id["positions"], "p"), as_array(inline["positions"], "p"))
+
+
+def test_the_readme_json_call_works(ctx):
+    import zenoh
+    d, c, ep, ids = ctx
+    z = c.bus.session
+    reply = next(iter(z.get("motiond/demos/get", payload=json.dumps({"id": ids["stroke"]}),
+                            encoding=zenoh.Encoding("application/json"), timeout=10)))
+    demo = json.loads(reply.ok.payload.to_bytes())
+    assert demo["joint_names"] == ["x", "y"] and len(demo["positions"]) == 40

@@ -187,3 +187,21 @@ def test_every_service_in_the_table_has_schemas():
     from daemon.services import Services
     for name, (req, rep, method) in Services.TABLE.items():
         assert req in schemas.names() and rep in schemas.names() and hasattr(Services, method)
+
+
+def test_json_on_the_wire(daemon, client):
+    """A request in JSON (encoding application/json, or a payload that is a JSON object) is answered in JSON,
+    typed arrays as nested lists; errors too."""
+    import json as _json
+    demo = {"joint_names": ["a"], "t": [0.0, 0.5, 1.0, 1.5], "positions": [[0.0], [0.2], [0.6], [1.0]]}
+    ok, body = client.bus.get("motiond/demos/add", _json.dumps(demo).encode(), json=True)[0]
+    assert ok and _json.loads(body)["id"].startswith("d-")
+    did = _json.loads(body)["id"]
+    ok, body = client.bus.get("motiond/demos/get", _json.dumps({"id": did}).encode())[0]     # no encoding: sniffed
+    got = _json.loads(body)
+    assert ok and got["positions"] == [[0.0], [0.2], [0.6], [1.0]] and got["t"][-1] == 1.5
+    ok, body = client.bus.get("motiond/plan", b'{"dt": "fast"}', json=True)[0]
+    err = _json.loads(body)
+    assert not ok and err["code"] == "bad_request" and err["message"].startswith("dt")
+    ok, body = client.bus.get("motiond/info", b"{not json", json=True)[0]
+    assert not ok and "not valid JSON" in _json.loads(body)["message"]
