@@ -54,7 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--data-dir", help="directory of the SQLite store (default ~/.local/share/motiond)")
     run.add_argument("--namespace", help="key-expression prefix (default motiond)")
     run.add_argument("--name", help="daemon name (liveliness token <ns>/alive/<name>)")
-    run.add_argument("--simulate", action="append", metavar="ROBOT", help="start a simulated ROBOT (repeatable)")
+    run.add_argument("--simulate", action="append", metavar="ROBOT[:KIND]",
+                     help="start a simulated ROBOT (repeatable); KIND is the simulator (default kinematic)")
     run.add_argument("-v", "--verbose", action="store_true")
 
     pl = sub.add_parser("plugins", help="list the plugins that load and what they register")
@@ -185,12 +186,14 @@ def cmd_plugins(args) -> int:
     rows = [{"name": i.name, "module": i.module, "distribution": i.distribution, "registered": i.registered}
             for i in host.plugins.values()]
     if args.json:
-        print(json.dumps(rows, indent=2))
-        return 0
+        print(json.dumps({"plugins": rows, "failed": host.failed}, indent=2))
+        return 1 if host.failed else 0
     for r in rows:
         reg = "; ".join(f"{k}: {', '.join(v)}" for k, v in r["registered"].items()) or "(registers nothing)"
         print(f"{r['name']:<16} {r['module']:<32} [{r['distribution']}]  {reg}")
-    return 0
+    for f in host.failed:
+        print(f"{f['name']:<16} {f['entry']:<32} FAILED: {f['error']}")
+    return 1 if host.failed else 0
 
 
 # ---- client commands ----

@@ -10,7 +10,7 @@
     zenoh_config = "zenoh.json5"  # optional: a full Zenoh config (routers, TLS, ACL…)
     max_payload = 67108864        # bytes; bigger requests get `too_large`
     workers = 4                   # threads serving requests
-    simulate = ["panda"]          # simulated robots to start
+    simulate = ["panda"]          # simulated robots to start ("panda:kinematic": the simulator kind)
     margin = 0.01                 # safety gate security margin [m]
 
     [plans]                       # retention: named (plan {name}) and executed plans are kept for good

@@ -25,8 +25,9 @@ hookimpl = pluggy.HookimplMarker("motiond")
 def register_robots(register):
     """Register robot factories: ``register(factory, name="panda")``.
 
-    ``factory(config: dict) -> Robot`` is called lazily, the first time the robot
-    is used; ``config`` is the robot's table from the motiond TOML (may be empty).
+    ``factory(name: str, config: dict) -> robot`` is called lazily, the first time the
+    robot is used: ``name`` is the robot's name, ``config`` its table from the motiond TOML
+    without ``preset`` (may be empty). The built-in robots are ``plugins.robots.urdf.UrdfRobot``.
     """
 
 

@@ -1,12 +1,20 @@
 """The plugin manager: one door (entry-point group ``motiond``) for built-ins and third parties.
 
-``MOTIOND_PLUGINS=dmp,panda`` restricts loading to the named entry points
-(unset or empty: load all). ``motiond plugins`` lists what loaded and from where.
+``MOTIOND_PLUGINS=dmp,robots`` restricts loading to the named entry points (the
+names in ``[project.entry-points.motiond]``: the built-ins are ``dmp``, ``cartesian_dmp``,
+``promp``, ``motion_library``, ``robots``, ``inputs``, ``simulators``; unset or empty:
+load all). ``motiond plugins`` lists what loaded and from where, and what failed to.
+
+A plugin that fails to import, or whose ``register_*`` hook raises, is reported
+(``failed``: in ``motiond plugins`` and in ``info``) and the others load. A plugin
+that registers nothing, or defines a function that looks like a misspelled hook,
+is a warning in the log.
 """
 
 from __future__ import annotations
 
 import importlib.metadata
+import logging
 import os
 from dataclasses import dataclass, field
 
@@ -15,6 +23,7 @@ import pluggy
 from . import hookspecs
 from .errors import PluginError
 
+log = logging.getLogger("motiond.plugins")
 GROUP = "motiond"
 ENV_FILTER = "MOTIOND_PLUGINS"
 KINDS = ("robots", "inputs", "learners", "simulators")
@@ -42,6 +51,7 @@ class PluginHost:
         self.pm.add_hookspecs(hookspecs)
         self.registry: dict[str, dict[str, Entry]] = {k: {} for k in KINDS}
         self.plugins: dict[str, PluginInfo] = {}
+        self.failed: list[dict] = []          # {name, entry, error}: plugins that did not load
 
     # ---- loading ----
     def load_entry_points(self, only: list[str] | None = None) -> None:
@@ -59,10 +69,12 @@ class PluginHost:
                 continue
             try:
                 mod = ep.load()
-            except Exception as e:
-                raise PluginError(f"plugin {ep.name!r} ({ep.value}) failed to import: {e}") from e
-            dist = ep.dist.name if ep.dist is not None else None
-            self.register_plugin(mod, ep.name, distribution=dist)
+                dist = ep.dist.name if ep.dist is not None else None
+                self.register_plugin(mod, ep.name, distribution=dist)
+            except Exception as e:  # noqa: BLE001 - one broken plugin must not stop the others
+                error = f"{type(e).__name__}: {e}"
+                log.error("plugin %r (%s) did not load: %s", ep.name, ep.value, error)
+                self.failed.append({"name": ep.name, "entry": ep.value, "error": error})
 
     def register_plugin(self, plugin: object, name: str, distribution: str | None = None) -> PluginInfo:
         """Register one plugin object and run its ``register_*`` hooks."""
@@ -80,6 +92,14 @@ class PluginHost:
         except Exception:
             self.unregister_plugin(name)
             raise
+        hooks = {h for h in dir(hookspecs) if h.startswith(("register_", "daemon_"))}
+        near = [f for f in dir(plugin) if f.startswith(("register", "daemon")) and f not in hooks
+                and callable(getattr(plugin, f, None))]
+        if near:
+            log.warning("plugin %r: %s look like hooks but are not (hooks: %s)", name, near, sorted(hooks))
+        elif not info.registered and not any(
+                impl.plugin is plugin for h in hooks for impl in getattr(self.pm.hook, h).get_hookimpls()):
+            log.warning("plugin %r (%s) registers nothing: no @hookimpl function found", name, module)
         return info
 
     def unregister_plugin(self, name: str) -> None:

@@ -119,8 +119,12 @@ class Daemon:
                                                                      getattr(self.services, method), with_key=True),
                            light=pattern in light)
         self.simulators = {}
-        for robot in self.cfg.simulate:
-            self.start_simulator(robot)
+        for spec in self.cfg.simulate:           # "panda" or "panda:kinematic"
+            robot, _, kind = spec.partition(":")
+            try:
+                self.start_simulator(robot, kind or "kinematic")
+            except BadRequest as e:
+                raise StartError(f"simulate {spec!r}: {e.message}") from None
         self.bus.token(self.keys.alive(self.cfg.name))
         self.started = True
         self.host.call("daemon_started", daemon=self)

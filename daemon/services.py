@@ -15,7 +15,7 @@ from . import PROTOCOL, __version__
 import numpy as np
 
 from .codec import as_array
-from .errors import BadRequest, NotFound
+from .errors import BadRequest, Internal, NotFound
 from .learning import Demo, PlanRequest
 
 ACTIVE = "active_model"
@@ -111,7 +111,8 @@ class Services:
         return {"name": self.d.cfg.name, "version": __version__, "protocol": PROTOCOL,
                 "namespace": self.d.cfg.namespace,
                 "robots": self.d.robots.names(),
-                **{k: self.host.names(k) for k in ("inputs", "learners", "simulators")}}
+                **{k: self.host.names(k) for k in ("inputs", "learners", "simulators")},
+                "failed": [f"{f['name']}: {f['error']}" for f in self.host.failed]}
 
     def demos_add(self, msg):
         demo = Demo.from_wire(msg)
@@ -233,11 +234,7 @@ class Services:
             frame = msg["coupling"].get("frame") if isinstance(msg["coupling"], dict) else None
             req.kinematics = self.d.robots.get(model.robot).point_kinematics(list(model.joint_names), frame)
         result = model.plan(req)
-        for name in ("t", "positions", "velocities", "accelerations"):
-            value = getattr(result, name)
-            if value is None or not np.all(np.isfinite(value)):
-                raise BadRequest(f"plan: the {summary['learner']} model gave {name} that are not finite numbers "
-                                 "(start, goal or duration far out of range?)")
+        self._check_result(result, model, summary["learner"])
         plan = {"model": summary["id"], "robot": model.robot, "joint_names": list(model.joint_names),
                 "t": result.t, "positions": result.positions, "velocities": result.velocities,
                 "accelerations": result.accelerations, "reached_goal": result.reached_goal,
@@ -261,6 +258,24 @@ class Services:
         self.d.viz.plan(plan_id, plan)
         self.d.emit("planned", id=plan_id, model=summary["id"], ok=None if report is None else report["ok"])
         return {**plan, "id": plan_id}
+
+    def _check_result(self, result, model, learner: str) -> None:
+        """The host checks every learner's PlanResult at the door, always: shapes, columns = joint names, finite.
+        A wrong shape is the plugin's bug (internal, naming it); non-finite values come from extreme requests."""
+        t = np.asarray(result.t) if result.t is not None else None
+        n = len(model.joint_names)
+        if t is None or t.ndim != 1 or len(t) < 1:
+            raise Internal(f"learner {learner!r}: plan t must be a 1-D array of times, got {getattr(t, 'shape', None)}")
+        for name in ("positions", "velocities", "accelerations"):
+            value = getattr(result, name)
+            shape = getattr(value, "shape", None)
+            if value is None or shape != (len(t), n if "poses" not in result.extra else shape[1] if shape else n):
+                raise Internal(f"learner {learner!r}: plan {name} has shape {shape}; the contract is "
+                               f"({len(t)}, {n}) = (len(t), len(joint_names))")
+        for name in ("t", "positions", "velocities", "accelerations"):
+            if not np.all(np.isfinite(getattr(result, name))):
+                raise BadRequest(f"plan: the {learner} model gave {name} that are not finite numbers "
+                                 "(start, goal or duration far out of range?)")
 
     def _pose_plan(self, model, plan: dict, result, msg) -> list[int]:
         """A pose-space plan: joint path through warm-started IK when the model has a robot.

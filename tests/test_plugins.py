@@ -75,3 +75,42 @@ def test_every_hook_is_documented():
     for name in ("register_robots", "register_inputs", "register_learners", "register_simulators",
                  "daemon_started", "daemon_stopping"):
         assert getattr(hookspecs, name).__doc__
+
+
+def test_a_plugin_that_fails_or_registers_nothing_does_not_stop_the_others(tmp_path, monkeypatch, caplog):
+    import logging
+    import sys
+    import types
+    from daemon import hookimpl
+    from daemon.plugins import PluginHost
+    pkg = tmp_path / "brokenplug"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("raise ImportError('no such dependency: unobtainium')\n")
+    (tmp_path / "quietplug.py").write_text("def register_lerners(register):\n    pass\n")
+    dist = tmp_path / "fake-0.1.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: fake\nVersion: 0.1\n")
+    (dist / "entry_points.txt").write_text("[motiond]\nbroken = brokenplug\nquiet = quietplug\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    host = PluginHost()
+    with caplog.at_level(logging.WARNING, logger="motiond.plugins"):
+        host.load_entry_points()
+    assert [f["name"] for f in host.failed] == ["broken"] and "unobtainium" in host.failed[0]["error"]
+    assert "dmp" in host.names("learners")                            # the others loaded
+    assert any("register_lerners" in r.getMessage() for r in caplog.records)   # the misspelled hook is named
+    out = subprocess.run([sys.executable, "-m", "daemon", "plugins"], capture_output=True, text=True, timeout=60,
+                         env={**__import__("os").environ, "PYTHONPATH": str(tmp_path)})
+    assert out.returncode == 1 and "broken" in out.stdout and "FAILED" in out.stdout and "unobtainium" in out.stdout
+    assert "Traceback" not in out.stderr
+
+
+def test_the_simulator_kind_is_chosen_per_robot(tmp_path):
+    from daemon.errors import StartError
+    from tests.conftest import start_daemon
+    d, ep = start_daemon(tmp_path / "a", simulate=["panda:kinematic"])
+    try:
+        assert type(d.simulators["panda"]).__name__ == "KinematicSimulator"
+    finally:
+        d.stop()
+    with pytest.raises(StartError, match="unknown simulator 'warp'"):
+        start_daemon(tmp_path / "b", simulate=["panda:warp"])

@@ -205,3 +205,39 @@ def test_json_on_the_wire(daemon, client):
     assert not ok and err["code"] == "bad_request" and err["message"].startswith("dt")
     ok, body = client.bus.get("motiond/info", b"{not json", json=True)[0]
     assert not ok and "not valid JSON" in _json.loads(body)["message"]
+
+
+def test_a_learner_reply_is_checked_at_the_door(daemon, client):
+    """A plan with fewer columns than joint names, or velocities None, is the plugin's bug: named, never sent."""
+    from daemon.learning import Learner, Model, PlanResult
+
+    class Sloppy(Model):
+        learner, joint_names, duration, space, robot = "sloppy", ["a", "b"], 1.0, "joint", None
+
+        def plan(self, req):
+            t = np.linspace(0, 1, 5)
+            return PlanResult(t=t, positions=np.zeros((5, 1)), velocities=None, accelerations=np.zeros((5, 2)),
+                              reached_goal=True, stop_reason="duration", goal_error=0.0)
+
+        def to_data(self):
+            return {"version": 1}
+
+    class SloppyLearner(Learner):
+        name = "sloppy"
+
+        def fit(self, demos, params):
+            return Sloppy(), {}
+
+        def load(self, data):
+            return Sloppy()
+    mod = types.ModuleType("sloppy_plugin")
+    mod.register_learners = hookimpl(lambda register: register(SloppyLearner, name="sloppy"))
+    daemon.host.register_plugin(mod, "sloppy_plugin")
+    try:
+        demo = client.call("demos/add", good_demo())["id"]
+        model = client.call("learn", {"learner": "sloppy", "demos": [demo]})["model"]["id"]
+        with pytest.raises(RemoteError) as e:
+            client.call("plan", {"model": model})
+        assert "learner 'sloppy'" in e.value.message and "(5, 2)" in e.value.message
+    finally:
+        daemon.host.unregister_plugin("sloppy_plugin")
