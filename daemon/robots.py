@@ -60,10 +60,11 @@ class RobotManager:
             return self._gates[name]
 
     def ik(self, name: str, frame: str | None):
-        from plugins.robots.ik import IkSolver
         robot = self.get(name)
         key = (name, frame or robot.end_effector)
         with self._lock:
             if key not in self._ik:
-                self._ik[key] = IkSolver(robot, frame)
+                if not hasattr(robot, "ik_solver"):
+                    raise BadRequest(f"robot {name!r} ({type(robot).__name__}) offers no IK (no ik_solver method)")
+                self._ik[key] = robot.ik_solver(frame)
             return self._ik[key]

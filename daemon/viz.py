@@ -108,9 +108,7 @@ class Viewer:
         self._n = 0
         if self.mode == "off":
             return
-        from plugins.robots.urdf import erd_share
-        env = {**os.environ, "ROS_PACKAGE_PATH": os.environ.get("ROS_PACKAGE_PATH") or str(erd_share()),
-               "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+        env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
         self._proc = subprocess.Popen([sys.executable, "-m", "daemon.viz"], stdin=subprocess.PIPE,
                                       stdout=subprocess.PIPE, env=env, close_fds=True)
         self._q: queue.Queue = queue.Queue(maxsize=10_000)
@@ -252,6 +250,10 @@ class Preparer:
         frames = []
         if name not in self._robots_sent:
             self._robots_sent.add(name)
+            dirs = [d for d in getattr(robot, "package_dirs", []) if d]
+            if dirs:                          # rerun resolves package:// through ROS_PACKAGE_PATH (this process)
+                known = [p for p in os.environ.get("ROS_PACKAGE_PATH", "").split(os.pathsep) if p]
+                os.environ["ROS_PACKAGE_PATH"] = os.pathsep.join(known + [d for d in dirs if d not in known])
             try:
                 # the copy is named after the configured robot: its entities are robots/<name>/..., and
                 # its frames are prefixed with <name>/ so two robots of one model do not share frames

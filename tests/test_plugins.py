@@ -114,3 +114,14 @@ def test_the_simulator_kind_is_chosen_per_robot(tmp_path):
         d.stop()
     with pytest.raises(StartError, match="unknown simulator 'warp'"):
         start_daemon(tmp_path / "b", simulate=["panda:warp"])
+
+
+def test_the_core_imports_no_plugin():
+    """daemon/ reaches robots, IK and URDF folders only through what plugins register (robot.ik_solver,
+    robot.package_dirs), never by importing plugins/."""
+    import re
+    from pathlib import Path
+    core = Path(__file__).resolve().parents[1] / "daemon"
+    hits = [f"{p.name}:{i}" for p in sorted(core.glob("*.py"))
+            for i, line in enumerate(p.read_text().splitlines(), 1) if re.search(r"\b(from|import) plugins\b", line)]
+    assert hits == []

@@ -65,6 +65,7 @@ class UrdfRobot:
         self.urdf = Path(urdf)
         self.srdf = Path(srdf) if srdf else None
         dirs = [str(p) for p in package_dirs] or [str(erd_share())]
+        self.package_dirs = dirs         # where package:// resolves (the viewer sets ROS_PACKAGE_PATH from it)
         if not self.urdf.exists():
             raise BadRequest(f"robot {name!r}: URDF {self.urdf} does not exist")
         self.model, self.geom, self.visual = pin.buildModelsFromUrdf(str(self.urdf), package_dirs=dirs, mimic=True)
@@ -235,6 +236,11 @@ class UrdfRobot:
         return X
 
     # ---- kinematics ----
+    def ik_solver(self, frame: str | None = None):
+        """A warm-started IK solver of ``frame`` (default: the end effector); the host caches it."""
+        from .ik import IkSolver
+        return IkSolver(self, frame)
+
     def frame_id(self, frame: str | None, field: str = "frame") -> int:
         frame = frame or self.end_effector
         if not self.model.existFrame(frame):
