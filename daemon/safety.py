@@ -60,6 +60,7 @@ configurations found colliding are re-run pair by pair to name the geometries.
 
 from __future__ import annotations
 
+import hashlib
 import math
 import threading
 import time
@@ -70,7 +71,7 @@ import coal
 import numpy as np
 import pinocchio as pin
 
-from .codec import as_array
+from .codec import as_array, pack
 from .errors import BadRequest
 
 DEFAULT_MARGIN = 0.01       # [m]
@@ -221,7 +222,8 @@ class Gate:
         self._lock = threading.Lock()
 
     def setup(self, obstacles: list) -> Setup:
-        key = repr(obstacles)
+        # the whole obstacle list, exactly: repr() would abbreviate a large vertex array with "..."
+        key = hashlib.sha256(pack(obstacles)).hexdigest()
         if key in self._setups:
             self._setups.move_to_end(key)
             return self._setups[key]

@@ -224,3 +224,16 @@ def test_mimic_joints_follow_their_master(robots):
     left = panda.geom.getGeometryId("panda_leftfinger_0")
     assert panda.lever[c, right] == pytest.approx(1.0) and not panda.ancestor[c, right]
     assert panda.ancestor[c, left]
+
+
+def test_two_large_meshes_alike_at_the_ends_are_two_obstacles(robots):
+    """The gate caches a setup per obstacle list: the key is the whole list, not an abbreviated repr."""
+    from daemon.safety import Gate
+    gate = Gate(robots.get("panda"))
+    rng = np.random.default_rng(0)
+    V = rng.uniform(-0.05, 0.05, (2000, 3))
+    W = V.copy()
+    W[1000] = [0.5, 0.5, 0.5]                      # differs only in the middle
+    a = gate.setup([{"name": "m", "shape": "mesh", "vertices": V}])
+    b = gate.setup([{"name": "m", "shape": "mesh", "vertices": W}])
+    assert a is not b
