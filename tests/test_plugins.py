@@ -125,3 +125,35 @@ def test_the_core_imports_no_plugin():
     hits = [f"{p.name}:{i}" for p in sorted(core.glob("*.py"))
             for i, line in enumerate(p.read_text().splitlines(), 1) if re.search(r"\b(from|import) plugins\b", line)]
     assert hits == []
+
+
+def test_every_hookspec_is_documented_and_called_with_its_documented_arguments(tmp_path):
+    """A meta-test over daemon/hookspecs.py: each hook has a docstring, and a plugin implementing every hook
+    with exactly the documented argument names is called by a running daemon (pluggy refuses an implementation
+    whose arguments are not the spec's)."""
+    import inspect
+    from daemon import hookimpl, hookspecs
+    from daemon.config import Config
+    from daemon.plugins import PluginHost
+    from daemon.server import Daemon
+    from tests.conftest import endpoint
+    specs = {n: f for n, f in vars(hookspecs).items() if callable(f) and n.startswith(("register_", "daemon_"))}
+    assert specs, "no hookspecs found"
+    calls = {}
+    plugin = types.ModuleType("every_hook")
+    for name, spec in specs.items():
+        assert (spec.__doc__ or "").strip(), f"hookspec {name} has no docstring"
+        args = list(inspect.signature(spec).parameters)
+
+        # a real function with exactly the spec's argument names (pluggy passes only the names it declares)
+        ns = {"calls": calls}
+        exec(f"def {name}({', '.join(args)}):\n    calls[{name!r}] = dict({', '.join(f'{a}={a}' for a in args)})", ns)
+        setattr(plugin, name, hookimpl(ns[name]))
+    host = PluginHost()
+    host.load_entry_points()
+    host.register_plugin(plugin, "every_hook")
+    cfg = Config.load(None, listen=[endpoint()], data_dir=str(tmp_path), rerun={"mode": "off"})
+    Daemon(cfg, host).start().stop()
+    assert set(calls) == set(specs), f"never called: {sorted(set(specs) - set(calls))}"
+    for name, kw in calls.items():
+        assert list(kw) == list(inspect.signature(specs[name]).parameters), name
