@@ -61,12 +61,13 @@ class Daemon:
             raise
 
     def _undo_start(self) -> None:
+        """Close what a failed start opened, in reverse order (each part that exists)."""
         for name in ("executor", "recorder", "bus", "viz", "store"):
             part = getattr(self, name, None)
             if part is None:
                 continue
             try:
-                {"executor": lambda p: p.stop_all(), "recorder": lambda p: p.close()}.get(name, lambda p: p.close())(part)
+                part.stop_all() if name == "executor" else part.close()
             except Exception:  # noqa: BLE001 - best effort: the start already failed
                 log.debug("undoing %s after a failed start", name, exc_info=True)
         for sim in getattr(self, "simulators", {}).values():

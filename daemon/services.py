@@ -128,11 +128,15 @@ class Services:
     def demos_get(self, msg):
         return {**self.store.get_demo(msg["id"]), "id": msg["id"]}
 
+    def _delete(self, rid: str, kind: str) -> None:
+        """Delete a demo, model or plan by id (its prefix must match ``kind``) and announce it."""
+        if not rid.startswith(kind[0] + "-"):
+            raise NotFound(f"{rid!r} is not a {kind} id")
+        self.store.delete(rid)
+        self.d.emit(f"{kind}_deleted", id=rid)
+
     def demos_delete(self, msg):
-        if not msg["id"].startswith("d-"):
-            raise NotFound(f"{msg['id']!r} is not a demo id")
-        self.store.delete(msg["id"])
-        self.d.emit("demo_deleted", id=msg["id"])
+        self._delete(msg["id"], "demo")
         return {"id": msg["id"]}
 
     def learn(self, msg):
@@ -166,9 +170,7 @@ class Services:
         return {"model": self._summary(summary), "data": data}
 
     def models_delete(self, msg):
-        if not msg["id"].startswith("m-"):
-            raise NotFound(f"{msg['id']!r} is not a model id")
-        self.store.delete(msg["id"])
+        self._delete(msg["id"], "model")
         with self._lock:
             self._models.pop(msg["id"], None)
         if self.store.get_setting(ACTIVE) == msg["id"]:
@@ -369,10 +371,7 @@ class Services:
         return {k: v for k, v in plan.items() if k != "obstacles"} | {"obstacles": plan.get("obstacles", [])}
 
     def plans_delete(self, msg):
-        if not msg["id"].startswith("p-"):
-            raise NotFound(f"{msg['id']!r} is not a plan id")
-        self.store.delete(msg["id"])
-        self.d.emit("plan_deleted", id=msg["id"])
+        self._delete(msg["id"], "plan")
         return {"id": msg["id"]}
 
     def scene_get(self, msg):
