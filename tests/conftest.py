@@ -87,7 +87,8 @@ def client_when_up(ep, namespace="motiond", timeout=30.0):
             time.sleep(0.2)
             continue
         try:
-            if c.call("info", timeout=2)["protocol"] == 1:
+            # the liveliness token is declared after every service: once it is visible, so are they all
+            if c.bus.alive(f"{namespace}/alive/*", timeout=2) and c.call("info", timeout=2)["protocol"] == 1:
                 return c
         except Exception:  # noqa: BLE001
             c.close()
