@@ -93,7 +93,7 @@ def rows() -> list[dict]:
                    ok=rep["ok"], obstacles=len(rep["obstacles"]), target_ms=3.0))
 
     # IK: warm-started along a 600-pose path, and cold starts on 200 random reachable poses
-    from plugins.robots.ik import matrix_to_quat_xyzw
+    from daemon.ik import matrix_to_quat_xyzw
     r = robots.get("panda")
     solver = robots.ik("panda", None)
     t, X = gesture(r, solver.joint_names)

@@ -25,15 +25,19 @@ hookimpl = pluggy.HookimplMarker("motiond")
 def register_robots(register):
     """Register robot factories: ``register(factory, name="panda")``.
 
-    ``factory(name: str, config: dict) -> robot`` is called lazily, the first time the
-    robot is used: ``name`` is the robot's name, ``config`` its table from the motiond TOML
-    without ``preset`` (may be empty). The built-in robots are ``plugins.robots.urdf.UrdfRobot``.
+    ``factory(name: str, config: dict) -> daemon.robot.Robot`` is called lazily, the first time
+    the robot is used: ``name`` is the robot's name, ``config`` its table from the motiond TOML
+    without ``preset`` (may be empty). See ``daemon/robot.py`` for what a robot provides.
     """
 
 
 @hookspec
 def register_inputs(register):
-    """Register demonstration sources: ``register(JointInput, name="joint")``."""
+    """Register demonstration sources: ``register(JointInput, name="joint")``.
+
+    ``cls(context, robot, request)`` with ``topic()``, ``parse(msg)``, ``build(samples, meta)``;
+    see ``daemon/input.py``.
+    """
 
 
 @hookspec
@@ -46,16 +50,24 @@ def register_learners(register):
 
 @hookspec
 def register_simulators(register):
-    """Register simulator classes: ``register(KinematicSimulator, name="kinematic")``."""
+    """Register simulator classes: ``register(KinematicSimulator, name="kinematic")``.
+
+    ``cls(context, robot, rate=hz)`` with ``start()``, ``stop()``, ``state()``, ``set_state(names, positions)``;
+    it follows ``robots/<robot>/command`` and publishes ``joint_states``. See ``daemon/simulator.py``.
+    """
 
 
 # ---- lifecycle: called by the running daemon ----
 
 @hookspec
-def daemon_started(daemon):
-    """The daemon is serving (bus open, store open, services declared)."""
+def daemon_started(context):
+    """The daemon is serving (bus open, store open, services declared).
+
+    ``context`` is this plugin's :class:`daemon.context.PluginContext` (publish, subscribe,
+    keys, log, robots). An exception is logged with the plugin's name; the daemon goes on.
+    """
 
 
 @hookspec
-def daemon_stopping(daemon):
-    """The daemon is about to stop; the bus is still open."""
+def daemon_stopping(context):
+    """The daemon is about to stop; the bus is still open (``context`` as in ``daemon_started``)."""

@@ -130,5 +130,15 @@ class PluginHost:
         entry = self.registry[kind].get(name)
         return None if entry is None else entry.obj
 
-    def call(self, hook: str, **kwargs) -> None:
-        getattr(self.pm.hook, hook)(**kwargs)
+    def plugin_of(self, kind: str, name: str) -> str:
+        """The name of the plugin that registered ``name`` of ``kind``."""
+        return self.registry[kind][name].plugin
+
+    def call(self, hook: str, context) -> None:
+        """Call a lifecycle hook of every plugin, each with its own context: ``context(plugin_name)``.
+        A hook that raises is logged with its plugin's name; the others still run."""
+        for impl in getattr(self.pm.hook, hook).get_hookimpls():
+            try:
+                impl.function(context=context(impl.plugin_name))
+            except Exception:  # noqa: BLE001 - one plugin's hook must not stop the daemon or the others
+                log.exception("plugin %r: %s failed", impl.plugin_name, hook)

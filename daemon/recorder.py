@@ -97,7 +97,7 @@ class Recorder:
         cls = self.d.host.get("inputs", name)
         if cls is None:
             raise BadRequest(f"input: unknown input {name!r}; registered: {self.d.host.names('inputs')}")
-        return cls(self.d, robot, request)
+        return cls(self.d.context(self.d.host.plugin_of("inputs", name)), robot, request)
 
     def record_start(self, msg: dict) -> dict:
         robot = msg["robot"]

@@ -210,11 +210,53 @@ class Setup:
     static_mask: np.ndarray | None = None
 
 
+def lever_arms(robot) -> tuple[np.ndarray, np.ndarray]:
+    """L[j, g]: a bound on how far any point of geometry g moves per unit motion of joint j,
+    and A[j, g]: whether j is a tree ancestor of g (it then moves g rigidly with everything below it).
+
+    Revolute/continuous j: the distance from j's origin to any point of g, bounded by
+    the sum of joint offsets along the chain (+ prismatic travel) plus the geometry's
+    offset and bounding radius — independent of the configuration. Prismatic j: 1.
+    A mimic joint on g's chain adds |scaling| × its own lever arm to its master's L
+    (the master then moves g, but not rigidly with the master's own subtree: A stays
+    False there, so the two panda fingers count as moving relative to each other).
+    Zero when j does not move g.
+    """
+    m = robot.model
+    col = {j.index: c for c, j in enumerate(robot.joints)}
+    by_q = {j.idx_q: c for c, j in enumerate(robot.joints) if j.kind != "continuous"}
+    L = np.zeros((len(robot.joints), len(robot.geom.geometryObjects)))
+    A = np.zeros(L.shape, dtype=bool)
+    for gi, g in enumerate(robot.geom.geometryObjects):
+        reach = (np.linalg.norm(g.placement.translation) + np.linalg.norm(g.geometry.aabb_center)
+                 + g.geometry.aabb_radius)
+        k = g.parentJoint
+        while k > 0:
+            jm = m.joints[k]
+            if k in col:
+                j = robot.joints[col[k]]
+                L[col[k], gi] += 1.0 if j.kind == "prismatic" else reach
+                A[col[k], gi] = True
+                if j.kind == "prismatic":
+                    reach += max(abs(j.lower), abs(j.upper)) if math.isfinite(j.upper) else 0.0
+            elif jm.shortname() == "JointModelMimic" and jm.idx_q in by_q:
+                mimic = jm.extract()
+                master = robot.joints[by_q[jm.idx_q]]
+                L[by_q[jm.idx_q], gi] += abs(mimic.scaling) * (1.0 if master.kind == "prismatic" else reach)
+                if master.kind == "prismatic":
+                    reach += abs(mimic.scaling) * max(abs(master.lower), abs(master.upper)) + abs(mimic.offset) \
+                        if math.isfinite(master.upper) else 0.0
+            reach += np.linalg.norm(m.jointPlacements[k].translation)
+            k = m.parents[k]
+    return L, A
+
+
 class Gate:
     """Checks trajectories of one robot; obstacle sets are cached (pools copy the geometry)."""
 
     def __init__(self, robot, obstacles: list | None = None, margin: float = DEFAULT_MARGIN, threads: int = 2):
         self.robot = robot
+        self.lever, self.ancestor = lever_arms(robot)
         self.margin = float(margin)
         self.threads = threads
         self.persistent = list(obstacles or [])
@@ -255,10 +297,10 @@ class Gate:
 
     def _groups(self, gm, n_robot: int) -> np.ndarray:
         """Lever arms of relative motion per (joint of a, joint of b) group of collision pairs."""
-        L = np.zeros((self.robot.lever.shape[0], len(gm.geometryObjects)))
-        L[:, :n_robot] = self.robot.lever
+        L = np.zeros((self.lever.shape[0], len(gm.geometryObjects)))
+        L[:, :n_robot] = self.lever
         anc = np.zeros(L.shape, dtype=bool)
-        anc[:, :n_robot] = self.robot.ancestor
+        anc[:, :n_robot] = self.ancestor
         cols, index, pair_group = {}, {}, []
         for cp in gm.collisionPairs:
             a, b = cp.first, cp.second
@@ -498,7 +540,8 @@ def self_collision_matrix(robot, margin: float = DEFAULT_MARGIN, samples: int = 
         ja, jb = gm.geometryObjects[a].parentJoint, gm.geometryObjects[b].parentJoint
         if m.parents[ja] == jb or m.parents[jb] == ja or ja == jb:
             disabled[k] = "adjacent"
-    pin.computeCollisions(m, robot.data, gm, gd, robot.q_default, False)
+    data = m.createData()
+    pin.computeCollisions(m, data, gm, gd, robot.q_default, False)
     for k in range(len(pairs)):
         if k not in disabled and gd.collisionResults[k].isCollision():
             disabled[k] = "default"
@@ -509,7 +552,7 @@ def self_collision_matrix(robot, margin: float = DEFAULT_MARGIN, samples: int = 
         hits = np.zeros(len(pairs), dtype=np.int64)
         for _ in range(samples):
             q = pin.randomConfiguration(m)
-            pin.computeCollisions(m, robot.data, gm, gd, q, False)
+            pin.computeCollisions(m, data, gm, gd, q, False)
             hits += np.fromiter((r.isCollision() for r in gd.collisionResults), dtype=bool, count=len(pairs))
     finally:
         np.random.set_state(rng_state)

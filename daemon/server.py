@@ -15,6 +15,7 @@ import time
 from . import codec, schemas
 from .bus import Bus
 from .config import Config
+from .context import PluginContext
 from .errors import BadRequest, Internal, StartError
 from .keys import Keys
 from .plugins import PluginHost
@@ -49,6 +50,7 @@ class Daemon:
         self._stop = threading.Event()
         self.started = False
         self._lock_file = None
+        self._contexts: dict = {}
 
     # ---- startup ----
     def start(self) -> "Daemon":
@@ -128,7 +130,7 @@ class Daemon:
                 raise StartError(f"simulate {spec!r}: {e.message}") from None
         self.bus.token(self.keys.alive(self.cfg.name))
         self.started = True
-        self.host.call("daemon_started", daemon=self)
+        self.host.call("daemon_started", self.context)
         self.emit("started", name=self.cfg.name)
         log.info("motiond %r serving on %s (namespace %r, data %s)", self.cfg.name,
                  ", ".join(self.bus.locators()) or "(no endpoint)", self.cfg.namespace, self.cfg.data_dir)
@@ -163,10 +165,7 @@ class Daemon:
         if not self.started:
             return
         self.started = False
-        try:
-            self.host.call("daemon_stopping", daemon=self)
-        except Exception:  # noqa: BLE001
-            log.exception("a daemon_stopping hook failed")
+        self.host.call("daemon_stopping", self.context)
         self.executor.stop_all()       # the robots stop first
         self.recorder.close()
         for sim in self.simulators.values():
@@ -189,12 +188,18 @@ class Daemon:
         cls = self.host.get("simulators", kind)
         if cls is None:
             raise BadRequest(f"simulate: unknown simulator {kind!r}; registered: {self.host.names('simulators')}")
-        sim = cls(self, robot, rate=self.cfg.sim_rate)
+        sim = cls(self.context(self.host.plugin_of("simulators", kind)), robot, rate=self.cfg.sim_rate)
         sim.start()
         self.simulators[robot] = sim
         return sim
 
     # ---- used by services and plugins ----
+    def context(self, plugin: str) -> PluginContext:
+        """The narrow view of this daemon a plugin gets (one per plugin)."""
+        if plugin not in self._contexts:
+            self._contexts[plugin] = PluginContext(self, plugin)
+        return self._contexts[plugin]
+
     def emit(self, event: str, **fields) -> None:
         """Publish ``{event, time, ...}`` on ``<ns>/events``."""
         if self.bus is not None:

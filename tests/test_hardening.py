@@ -175,9 +175,12 @@ def test_cheap_services_answer_while_heavy_ones_run(ctx):
 
     def heavy():
         with Client([ep], timeout=60) as h:
-            h.call("plan", {"model": ids["model"], "coupling": {"substep": 1e-4}, "duration": 2.0, "check": False,
-                            "obstacles": [{"name": "b", "shape": "sphere", "size": [0.05],
-                                           "pose": {"position": [0.5, 0, 0.5], "orientation": [0, 0, 0, 1]}}]})
+            try:
+                h.call("plan", {"model": ids["model"], "coupling": {"substep": 1e-4}, "duration": 2.0, "check": False,
+                                "obstacles": [{"name": "b", "shape": "sphere", "size": [0.05],
+                                               "pose": {"position": [0.5, 0, 0.5], "orientation": [0, 0, 0, 1]}}]})
+            except RemoteError as e:        # six at once on two cores may hit the 10 s bound: still bad_request
+                assert e.code == "bad_request", e
             heavy_done.append(time.perf_counter())
     threads = [threading.Thread(target=heavy) for _ in range(6)]
     for th in threads:

@@ -69,7 +69,7 @@ def test_record_from_a_pose_stream_through_ik(sim):
     lam = np.linspace(0, 1, 100)[:, None]
     X = DEFAULT + 0.3 * np.sin(np.pi * lam) * np.array([1, 0.5, 0, 0.4, 0, -0.3, 0])
     P, R = robot.fk(robot.to_q(PANDA, X), "panda_hand_tcp")
-    from plugins.robots.ik import matrix_to_quat_xyzw
+    from daemon.ik import matrix_to_quat_xyzw
     O = matrix_to_quat_xyzw(R)
     s = c.call("record/start", {"robot": "panda", "input": "pose", "source": "vr"})
     time.sleep(0.2)

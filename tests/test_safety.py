@@ -178,7 +178,7 @@ def test_property_gate_never_passes_what_dense_sampling_shows_colliding(panda):
 
 
 def test_ik_along_a_path_is_continuous_and_accurate(robots):
-    from plugins.robots.ik import matrix_to_quat_xyzw
+    from daemon.ik import matrix_to_quat_xyzw
     r = robots.get("panda")
     solver = robots.ik("panda", None)
     q0 = r.default_values(solver.joint_names)
@@ -193,7 +193,7 @@ def test_ik_along_a_path_is_continuous_and_accurate(robots):
 
 
 def test_ik_cold_start_with_restarts(robots):
-    from plugins.robots.ik import matrix_to_quat_xyzw
+    from daemon.ik import matrix_to_quat_xyzw
     r = robots.get("panda")
     solver = robots.ik("panda", None)
     rng = np.random.default_rng(3)
@@ -222,8 +222,10 @@ def test_mimic_joints_follow_their_master(robots):
     c = panda.joint_names.index("panda_finger_joint1")
     right = panda.geom.getGeometryId("panda_rightfinger_0")
     left = panda.geom.getGeometryId("panda_leftfinger_0")
-    assert panda.lever[c, right] == pytest.approx(1.0) and not panda.ancestor[c, right]
-    assert panda.ancestor[c, left]
+    from daemon.safety import lever_arms
+    lever, ancestor = lever_arms(panda)
+    assert lever[c, right] == pytest.approx(1.0) and not ancestor[c, right]
+    assert ancestor[c, left]
 
 
 def test_two_large_meshes_alike_at_the_ends_are_two_obstacles(robots):

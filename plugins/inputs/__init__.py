@@ -17,17 +17,18 @@ import numpy as np
 from daemon import hookimpl
 from daemon.codec import as_array
 from daemon.errors import BadRequest
+from daemon.input import Input
 
 
-class JointInput:
+class JointInput(Input):
     name = "joint"
 
-    def __init__(self, daemon, robot: str, request: dict):
-        self.daemon, self.robot = daemon, robot
-        self.known = set(daemon.robots.get(robot).joint_names)
+    def __init__(self, context, robot: str, request: dict):
+        self.context, self.robot = context, robot
+        self.known = set(context.robot(robot).joint_names)
 
     def topic(self) -> str:
-        return self.daemon.keys.joint_states(self.robot)
+        return self.context.keys.joint_states(self.robot)
 
     def parse(self, msg: dict) -> dict:
         names = msg.get("names")
@@ -56,17 +57,17 @@ class JointInput:
         return {"t": np.array(t), "joint_names": names, "positions": np.array(rows)}
 
 
-class PoseInput:
+class PoseInput(Input):
     name = "pose"
 
-    def __init__(self, daemon, robot: str, request: dict):
-        self.daemon, self.robot = daemon, robot
+    def __init__(self, context, robot: str, request: dict):
+        self.context, self.robot = context, robot
         self.source = request.get("source") or "teleop"
         self.frame = request.get("frame")
-        self.solver = daemon.robots.ik(robot, self.frame)   # raises BadRequest for an unknown frame
+        self.solver = context.ik(robot, self.frame)   # raises BadRequest for an unknown frame
 
     def topic(self) -> str:
-        return self.daemon.keys.pose(self.source)
+        return self.context.keys.pose(self.source)
 
     def parse(self, msg: dict) -> dict:
         p = as_array(msg.get("position"), "position", ndim=1, cols=3)
@@ -85,7 +86,7 @@ class PoseInput:
         O = np.array([s["quat"] for s in samples])
         flip = np.sign(np.sum(O[1:] * O[:-1], axis=1))          # quaternion sign continuity
         O[1:] *= np.cumprod(np.where(flip == 0, 1, flip))[:, None]
-        robot = self.daemon.robots.get(self.robot)
+        robot = self.context.robot(self.robot)
         seed = robot.q_default
         X, ok, pos_err, rot_err = self.solver.solve(P, O, seed)
         unreachable = [{"index": int(i), "t": float(t[i]), "position_error": float(pos_err[i]),

@@ -1,0 +1,76 @@
+"""What a plugin may use of the running daemon: the narrow door instead of the whole ``Daemon``.
+
+Inputs, simulators and the lifecycle hooks receive a :class:`PluginContext`; with it
+a plugin publishes and subscribes (msgpack dicts in and out, payloads size-checked),
+builds its keys, logs under its own name, and looks up robots — nothing else.
+
+    ctx.publish(ctx.keys.joint_states("panda"), {"t": time.time(), "names": [...], "positions": [...]})
+    sub = ctx.subscribe(ctx.keys.command("panda"), lambda msg, key: ...)
+    ctx.unsubscribe(sub)
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Callable
+
+from . import codec
+from .keys import Keys
+
+
+class PluginContext:
+    """The daemon as a plugin sees it.
+
+    keys: the daemon's :class:`daemon.keys.Keys` (its namespace); log: a logger named
+    ``motiond.plugin.<plugin>``; max_payload: the largest message [bytes] the daemon accepts.
+    """
+
+    def __init__(self, daemon, plugin: str):
+        self._d = daemon
+        self.plugin = plugin
+        self.keys: Keys = daemon.keys
+        self.log = logging.getLogger(f"motiond.plugin.{plugin}")
+        self.max_payload: int = daemon.cfg.max_payload
+
+    # ---- robots ----
+    def robot(self, name: str, field: str = "robot"):
+        """The :class:`daemon.robot.Robot` called ``name`` (``BadRequest`` naming ``field`` if unknown)."""
+        return self._d.robots.get(name, field)
+
+    def robot_names(self) -> list[str]:
+        return self._d.robots.names()
+
+    def ik(self, robot: str, frame: str | None = None):
+        """The daemon's cached IK solver of ``frame`` (default: the end effector): ``solve(P, O, seed)``."""
+        return self._d.robots.ik(robot, frame)
+
+    # ---- bus ----
+    def publish(self, key: str, msg: dict) -> None:
+        """Publish a dict (numpy arrays become typed arrays) on ``key``."""
+        self._d.bus.publish(key, codec.pack(msg))
+
+    def subscribe(self, key: str, callback: Callable[[dict, str], None]):
+        """Call ``callback(msg, key)`` for every message on ``key`` (wildcards allowed). A payload that is
+        too large or not msgpack is logged and dropped; an exception in ``callback`` is logged."""
+        def on_sample(payload: bytes, k: str) -> None:
+            try:
+                msg = codec.unpack(payload, self.max_payload)
+            except Exception as e:  # noqa: BLE001 - a bad message is dropped, never fatal
+                self.log.debug("dropped a message on %s: %s", k, e)
+                return
+            try:
+                callback(msg, k)
+            except Exception:  # noqa: BLE001
+                self.log.exception("plugin %r: subscriber of %s failed", self.plugin, k)
+        return self._d.bus.subscribe(key, on_sample)
+
+    def unsubscribe(self, sub) -> None:
+        self._d.bus.unsubscribe(sub)
+
+    def forget(self, key: str) -> None:
+        """Release the publisher kept for ``key`` (after a plugin's last message on it)."""
+        self._d.bus.forget(key)
+
+    def emit(self, event: str, **fields) -> None:
+        """Publish ``{event, time, plugin, ...}`` on ``<ns>/events``."""
+        self._d.emit(event, plugin=self.plugin, **fields)

@@ -1,0 +1,193 @@
+"""The simulator contract: a robot in software that follows commands and reports its joint states.
+
+``--simulate panda:<kind>`` (or ``simulate = ["panda:<kind>"]`` in the TOML) makes
+``cls(context, robot, rate=<Hz>)`` with a :class:`daemon.context.PluginContext` and the
+robot's name, then calls ``start()``; ``stop()`` at shutdown. In between a simulator
+
+* follows the command points the executor publishes on ``<ns>/robots/<robot>/command``:
+  ``{execution, t [s from the start], names, positions [rad|m], velocities?, interpolation}``,
+  or ``{stop: true}`` (hold where you are). It moves from where it is to each point in
+  the time since the point before it, along the **interpolation contract**: a straight
+  line in joint space without velocities (``linear``), the cubic Hermite curve through
+  both positions and velocities with them (``hermite``). That curve is what the safety
+  gate checked; a simulator that cuts corners leaves the checked path.
+* publishes ``{t [s, wall clock], names, positions, velocities, efforts?}`` on
+  ``<ns>/robots/<robot>/joint_states`` at ``rate`` Hz. The executor watches these:
+  states older than 0.1 s or a tracking error over 0.1 rad stop the execution.
+* offers ``state()`` → ``{names, positions, velocities}`` and ``set_state(names, positions)``
+  (teleport, at rest), used by tests and the demo.
+
+:class:`Simulator` does the loop, the subscription and the publishing; a subclass writes
+``step(dt)`` (advance the world by dt seconds) and uses :class:`Follower` for the path.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+
+
+class Follower:
+    """The reference a robot follows under the interpolation contract, one command point at a time.
+
+    ``command(msg)`` starts a segment from the current reference to the point; ``advance(dt)``
+    moves the reference along it (never faster than ``vmax`` per joint: a segment that would be
+    is slowed down along the same path) and returns (q, v). A point with no predecessor of the
+    same execution (a bare ``{names, positions}``) is reached along a straight line at ``vmax``.
+    """
+
+    def __init__(self, names: list[str], q0: np.ndarray, vmax: np.ndarray):
+        self.names = list(names)
+        self.index = {n: i for i, n in enumerate(self.names)}
+        self.q = np.array(q0, dtype=float)
+        self.v = np.zeros_like(self.q)
+        vmax = np.asarray(vmax, dtype=float)
+        self.vmax = np.where(np.isfinite(vmax) & (vmax > 0), vmax, 1.0)
+        self.segment = None          # [q0, v0, q1, v1 or None, duration, s]
+        self.last_point = None       # (execution, t) of the previous command point
+
+    @property
+    def moving(self) -> bool:
+        return self.segment is not None
+
+    def hold(self, names=None, positions=None) -> None:
+        """Stop where the reference is (or jump to ``positions`` of ``names``), at rest."""
+        for n, p in zip(names or [], positions or []):
+            self.q[self.index[n]] = p
+        self.v[:] = 0
+        self.segment, self.last_point = None, None
+
+    def command(self, msg: dict) -> None:
+        if msg.get("stop"):
+            self.hold()
+            return
+        target, vel = self.q.copy(), None
+        names = msg.get("names") or []
+        for n, p in zip(names, msg.get("positions") or []):
+            i = self.index.get(n)
+            if i is not None:
+                target[i] = float(p)
+        if msg.get("velocities") is not None:
+            vel = np.zeros_like(self.q)
+            for n, v in zip(names, msg["velocities"]):
+                i = self.index.get(n)
+                if i is not None:
+                    vel[i] = float(v)
+        prev, t = self.last_point, msg.get("t")
+        if prev is not None and prev[0] == msg.get("execution") and isinstance(t, (int, float)) and t > prev[1]:
+            duration = float(t - prev[1])
+        else:
+            duration = float(np.max(np.abs(target - self.q) / self.vmax)) if len(self.q) else 0.0
+            vel = None if prev is None else vel
+        self.last_point = (msg.get("execution"), float(t)) if isinstance(t, (int, float)) else None
+        self.segment = [self.q.copy(), self.v.copy() if vel is not None else None, target, vel,
+                        max(duration, 1e-6), 0.0]
+
+    @staticmethod
+    def _at(seg, s: float) -> np.ndarray:
+        q0, v0, q1, v1, T, _ = seg
+        if v1 is None or v0 is None:
+            return q0 + s * (q1 - q0)
+        s2, s3 = s * s, s * s * s
+        return (2 * s3 - 3 * s2 + 1) * q0 + (s3 - 2 * s2 + s) * T * v0 + (-2 * s3 + 3 * s2) * q1 + (s3 - s2) * T * v1
+
+    def advance(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        seg = self.segment
+        if seg is None:
+            self.v[:] = 0
+            return self.q, self.v
+        s0 = seg[5]
+        s1 = min(1.0, s0 + dt / seg[4])
+        q_new = self._at(seg, s1)
+        over = float(np.max(np.abs(q_new - self.q) / (self.vmax * dt))) if len(self.q) else 0.0
+        if over > 1.0 + 1e-9:        # slow down along the same path, never faster than the limits
+            s1 = s0 + (s1 - s0) / over
+            q_new = self._at(seg, s1)
+        self.v = (q_new - self.q) / dt
+        self.q = q_new
+        seg[5] = s1
+        if s1 >= 1.0:
+            self.segment = None
+        return self.q, self.v
+
+
+class Simulator:
+    """Base class: a thread that calls ``step(dt)`` at ``rate`` Hz and publishes ``joint_state()``.
+
+    Subclasses implement ``command(msg)`` (a command point arrived), ``step(dt)`` and
+    ``joint_state()`` → ``{names, positions, velocities, efforts?}`` (lists or arrays), and
+    may override ``state``/``set_state``. All four run under ``self.lock``.
+    """
+
+    name = "simulator"
+
+    def __init__(self, context, robot: str, rate: float = 50.0):
+        self.context = context
+        self.robot_name = robot
+        self.robot = context.robot(robot)
+        self.rate = float(rate)
+        self.lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"sim-{robot}", daemon=True)
+        self._sub = None
+
+    # ---- what a subclass writes ----
+    def command(self, msg: dict) -> None:
+        raise NotImplementedError
+
+    def step(self, dt: float) -> None:
+        raise NotImplementedError
+
+    def joint_state(self) -> dict:
+        raise NotImplementedError
+
+    def set_state(self, names, positions) -> None:
+        raise NotImplementedError
+
+    def state(self) -> dict:
+        with self.lock:
+            s = self.joint_state()
+        return {"names": list(s["names"]), "positions": np.array(s["positions"], dtype=float),
+                "velocities": np.array(s["velocities"], dtype=float)}
+
+    # ---- the loop ----
+    def start(self) -> None:
+        self._sub = self.context.subscribe(self.context.keys.command(self.robot_name), self._on_command)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=2)
+        if self._sub is not None:
+            try:
+                self.context.unsubscribe(self._sub)
+            except Exception:  # noqa: BLE001 - the bus is closing
+                pass
+            self._sub = None
+
+    def _on_command(self, msg: dict, key: str) -> None:
+        with self.lock:
+            self.command(msg)
+
+    def _run(self) -> None:
+        dt = 1.0 / self.rate
+        key = self.context.keys.joint_states(self.robot_name)
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            with self.lock:
+                self.step(dt)
+                s = self.joint_state()
+            msg = {"t": time.time(), **{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in s.items()}}
+            try:
+                self.context.publish(key, msg)
+            except Exception:  # noqa: BLE001 - the bus is closing
+                return
+            next_t += dt
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                self._stop.wait(delay)
+            else:
+                next_t = time.monotonic()
