@@ -11,7 +11,8 @@ import time
 import numpy as np
 
 from . import codec, smoothing
-from .errors import BadRequest, Conflict, NotFound
+from .codec import as_array
+from .errors import BadRequest, Conflict, Internal, NotFound
 from .learning import Demo
 from .store import new_id
 
@@ -172,10 +173,22 @@ class Recorder:
         self.d.emit("recording_cancelled", session=s.id)
         return {"session": s.id, "cancelled": True, "samples": s.received}
 
+    @staticmethod
+    def _built(built, name: str):
+        """The input plugin's demo, checked at the door: a wrong one is the plugin's bug, named."""
+        try:
+            t = as_array(built["t"], "t", ndim=1)
+            y = as_array(built["positions"], "positions", ndim=2, rows=t.shape[0], cols=len(built["joint_names"]))
+        except (KeyError, TypeError, BadRequest) as e:
+            raise Internal(f"input {name!r}: build() must return {{t (T,), joint_names (k), positions (T, k)}}: "
+                           f"{getattr(e, 'message', None) or repr(e)}") from None
+        return t, y
+
     def _save(self, inp, samples: list, meta: dict, opts: dict, incomplete: bool = False) -> str:
-        samples.sort(key=lambda x: x["t"])
+        # by time stamp; a sample without a numeric "t" (e.g. a header line) sorts first, in arrival order
+        samples.sort(key=lambda x: (1, x["t"]) if isinstance(x.get("t"), (int, float)) else (0, 0.0))
         built = inp.build(samples, meta)
-        t, y = built["t"], built["positions"]
+        t, y = self._built(built, meta["input"])
         keep = np.r_[True, np.diff(t) > 0]          # duplicate stamps: keep the first
         t, y = t[keep], y[keep]
         if len(t) < 2:

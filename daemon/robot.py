@@ -291,5 +291,5 @@ class Robot:
             "frames": self.frames,
             "collision_pairs": len(self.geom.collisionPairs),
             "urdf": str(self.urdf) if self.urdf is not None else None,
-            "srdf": str(self.srdf) if self.has_srdf else None,
+            "srdf": str(self.srdf) if getattr(self, "srdf", None) and self.has_srdf else None,
         }

@@ -7,15 +7,17 @@ replies against the second before sending.
 
 from __future__ import annotations
 
+import logging
 import threading
 from collections import OrderedDict
+from contextlib import contextmanager
 
 
 from . import PROTOCOL, __version__
 import numpy as np
 
 from .codec import as_array
-from .errors import BadRequest, Internal, NotFound
+from .errors import BadRequest, Internal, MotiondError, NotFound
 from .learning import Demo, PlanRequest
 
 ACTIVE = "active_model"
@@ -72,6 +74,20 @@ class Services:
         self._update_lock = threading.Lock()
 
     # ---- helpers ----
+    @contextmanager
+    def blame(self, learner: str, what: str):
+        """An unexpected exception inside a learner plugin is an ``internal`` error naming the learner, its
+        plugin and the method (our own errors — bad_request and the like — pass through unchanged)."""
+        try:
+            yield
+        except MotiondError:
+            raise
+        except Exception as e:  # noqa: BLE001 - anything else is the plugin's bug
+            entry = self.host.registry["learners"].get(learner)
+            plugin = entry.plugin if entry is not None else "?"
+            logging.getLogger("motiond.services").exception("learner %r (plugin %r) failed in %s", learner, plugin, what)
+            raise Internal(f"learner {learner!r} (plugin {plugin!r}) failed in {what}: {type(e).__name__}: {e}") from e
+
     def learner(self, name: str):
         with self._lock:
             if name not in self._learners:
@@ -96,7 +112,8 @@ class Services:
             if model is not None:
                 self._models.move_to_end(model_id)
         if model is None:
-            model = self.learner(summary["learner"]).load(data)
+            with self.blame(summary["learner"], "load"):
+                model = self.learner(summary["learner"]).load(data)
             with self._lock:
                 self._models[model_id] = model
                 while len(self._models) > 32:
@@ -147,7 +164,8 @@ class Services:
                     else f"at least {learner.min_demos}")
             raise BadRequest(f"demos: learner {msg['learner']!r} needs {want} demo(s), got {len(ids)}")
         demos = [self.demo(i) for i in ids]
-        model, fit = learner.fit(demos, dict(msg.get("params") or {}))
+        with self.blame(msg["learner"], "fit"):
+            model, fit = learner.fit(demos, dict(msg.get("params") or {}))
         summary = {"learner": msg["learner"], "version": model.version, "robot": model.robot,
                    "space": model.space, "joint_names": list(model.joint_names), "demos": list(ids),
                    "params": getattr(model, "params", {}), "duration": float(model.duration), "fit": fit}
@@ -194,8 +212,9 @@ class Services:
             raise BadRequest(f"id: model {msg['id']} ({summary['learner']}) cannot be updated recursively; "
                              "learn a new model from the demos (motion_library models can be updated)")
         demos = [self.demo(i) for i in msg["demos"]]
-        model = learner.load(data)          # a fresh copy: plans running on the cached one are not disturbed
-        fit = learner.update(model, demos)
+        with self.blame(summary["learner"], "update"):
+            model = learner.load(data)          # a fresh copy: plans running on the cached one are not disturbed
+            fit = learner.update(model, demos)
         summary = {k: v for k, v in summary.items() if k not in ("id", "created")}
         summary.update(demos=list(summary.get("demos", [])) + list(msg["demos"]), fit=fit,
                        duration=float(model.duration))
@@ -235,7 +254,8 @@ class Services:
         if msg.get("coupling") and model.space == "joint" and model.robot is not None:
             frame = msg["coupling"].get("frame") if isinstance(msg["coupling"], dict) else None
             req.kinematics = self.d.robots.get(model.robot).point_kinematics(list(model.joint_names), frame)
-        result = model.plan(req)
+        with self.blame(summary["learner"], "plan"):
+            result = model.plan(req)
         self._check_result(result, model, summary["learner"])
         plan = {"model": summary["id"], "robot": model.robot, "joint_names": list(model.joint_names),
                 "t": result.t, "positions": result.positions, "velocities": result.velocities,

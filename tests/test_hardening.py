@@ -6,6 +6,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -522,3 +523,24 @@ def test_the_readme_json_call_works(ctx):
                             encoding=zenoh.Encoding("application/json"), timeout=10)))
     demo = json.loads(reply.ok.payload.to_bytes())
     assert demo["joint_names"] == ["x", "y"] and len(demo["positions"]) == 40
+
+
+def test_zenoh_cli_drives_the_daemon_in_json(ctx, tmp_path):
+    """An independent client from the package registry (zenoh-cli) with its JSON codec: the README's call."""
+    import shutil
+    d, c, ep, ids = ctx
+    zenoh_cli = shutil.which("zenoh", path=str(Path(sys.executable).parent))
+    assert zenoh_cli, "zenoh-cli is a test dependency (pyproject [test])"
+    conf = tmp_path / "client.json5"
+    conf.write_text('{mode: "client", scouting: {multicast: {enabled: false}, gossip: {enabled: false}}}')
+
+    def cli(service, value):
+        return subprocess.run([zenoh_cli, "--config", str(conf), "--connect", ep, "get", "-s", f"motiond/{service}",
+                               "-v", value, "--encoder", "json", "--decoder", "json"],
+                              capture_output=True, text=True, timeout=60)
+    out = cli("demos/add", '{"joint_names": ["a"], "t": [0, 1, 2], "positions": [[0], [1], [2]]}')
+    assert out.returncode == 0 and json.loads(out.stdout)["id"].startswith("d-"), out.stderr
+    out = cli("demos/get", json.dumps({"id": json.loads(out.stdout)["id"]}))
+    assert json.loads(out.stdout)["positions"] == [[0.0], [1.0], [2.0]]
+    out = cli("plan", '{"dt": "fast"}')                 # the error reply is JSON too, naming the field
+    assert '"code": "bad_request"' in out.stderr and "dt:" in out.stderr

@@ -157,3 +157,71 @@ def test_every_hookspec_is_documented_and_called_with_its_documented_arguments(t
     assert set(calls) == set(specs), f"never called: {sorted(set(specs) - set(calls))}"
     for name, kw in calls.items():
         assert list(kw) == list(inspect.signature(specs[name]).parameters), name
+
+
+def test_plugins_get_a_narrow_context_and_errors_name_the_plugin(tmp_path):
+    """Inputs, simulators and lifecycle hooks receive a PluginContext (publish, subscribe, keys, log, robots),
+    not the Daemon; an exception inside a learner is an internal error that names the learner and its plugin."""
+    import numpy as np
+    from daemon.client import Client, RemoteError
+    from daemon.context import PluginContext
+    from daemon.learning import Learner
+    from daemon.plugins import PluginHost
+    from tests.conftest import start_daemon
+
+    seen = {}
+
+    class Broken(Learner):
+        name = "broken"
+
+        def fit(self, demos, params):
+            raise ZeroDivisionError("division by zero in my fit")
+
+    mod = types.ModuleType("brokenlearner")
+
+    @hookimpl
+    def register_learners(register):
+        register(Broken, name="broken")
+
+    @hookimpl
+    def daemon_started(context):
+        seen["started"] = context
+
+    mod.register_learners, mod.daemon_started = register_learners, daemon_started
+    host = PluginHost()
+    host.load_entry_points()
+    host.register_plugin(mod, "brokenplug")
+    from daemon.config import Config
+    from daemon.server import Daemon
+    from tests.conftest import endpoint
+    ep = endpoint()
+    d = Daemon(Config.load(None, listen=[ep], data_dir=str(tmp_path / "data"), rerun={"mode": "off"},
+                           simulate=["panda"]), host=host).start()
+    try:
+        ctx = seen["started"]
+        assert isinstance(ctx, PluginContext) and ctx.plugin == "brokenplug" and ctx.log.name == "motiond.plugin.brokenplug"
+        assert not hasattr(ctx, "store") and not hasattr(ctx, "services")
+        assert isinstance(d.simulators["panda"].context, PluginContext)
+        assert d.simulators["panda"].context.plugin == "simulators"
+        with Client([ep], timeout=20) as c:
+            demo = c.call("demos/add", {"joint_names": ["a"], "t": [0.0, 1.0, 2.0], "positions": [[0.0], [1.0], [2.0]]})
+            with pytest.raises(RemoteError) as e:
+                c.call("learn", {"learner": "broken", "demos": [demo["id"]]})
+        assert e.value.code == "internal"
+        assert "learner 'broken' (plugin 'brokenplug') failed in fit" in e.value.message and "ZeroDivision" in e.value.message
+    finally:
+        d.stop()
+
+
+def test_the_docs_stand_alone():
+    """A user who installs motiond has no ../shared: the README and docs/ link only to what ships with them."""
+    import re
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    for doc in [root / "README.md", *sorted((root / "docs").glob("*.md"))]:
+        text = doc.read_text()
+        assert "../shared" not in text, doc
+        for target in re.findall(r"\]\(([^)#:]+)(?:#[^)]*)?\)", text):
+            assert (doc.parent / target).exists(), f"{doc.name} links to {target}, which does not exist"
+    for name in ("architecture.md", "protocol.md", "plugins.md"):
+        assert (root / "docs" / name).exists()
