@@ -72,6 +72,7 @@ class Config:
     rerun: dict = field(default_factory=dict)
     execution: dict = field(default_factory=dict)
     plans: dict = field(default_factory=dict)     # retention: keep (newest unnamed plans), max_age_days
+    plugins: dict = field(default_factory=dict)   # [plugins.<plugin name>]: each plugin's own table (context.config)
     margin: float = 0.01          # safety gate security margin [m]
     check_replies: bool = False  # validate every reply against schemas/ (tests turn it on)
 
@@ -123,6 +124,8 @@ class Config:
             raise ConfigError("margin: expected a security margin in metres, 0 < margin ≤ 0.5")
         if not isinstance(self.robots, dict) or not all(isinstance(v, dict) for v in self.robots.values()):
             raise ConfigError("robots: expected tables [robots.<name>] with urdf = ... or preset = ...")
+        if not isinstance(self.plugins, dict) or not all(isinstance(v, dict) for v in self.plugins.values()):
+            raise ConfigError("plugins: expected tables [plugins.<plugin name>] of that plugin's options")
         if not isinstance(self.obstacles, list) or not all(isinstance(v, dict) for v in self.obstacles):
             raise ConfigError("obstacles: expected an array of tables [[obstacles]]")
         if not isinstance(self.plans, dict) or set(self.plans) - {"keep", "max_age_days"} or not all(

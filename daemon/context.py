@@ -22,7 +22,8 @@ class PluginContext:
     """The daemon as a plugin sees it.
 
     keys: the daemon's :class:`daemon.keys.Keys` (its namespace); log: a logger named
-    ``motiond.plugin.<plugin>``; max_payload: the largest message [bytes] the daemon accepts.
+    ``motiond.plugin.<plugin>``; max_payload: the largest message [bytes] the daemon accepts;
+    config: this plugin's table of the TOML (``[plugins.<plugin>]``, empty when absent).
     """
 
     def __init__(self, daemon, plugin: str):
@@ -31,6 +32,7 @@ class PluginContext:
         self.keys: Keys = daemon.keys
         self.log = logging.getLogger(f"motiond.plugin.{plugin}")
         self.max_payload: int = daemon.cfg.max_payload
+        self.config: dict = dict(daemon.cfg.plugins.get(plugin, {}))
 
     # ---- robots ----
     def robot(self, name: str, field: str = "robot"):
@@ -43,6 +45,19 @@ class PluginContext:
     def ik(self, robot: str, frame: str | None = None):
         """The daemon's cached IK solver of ``frame`` (default: the end effector): ``solve(P, O, seed)``."""
         return self._d.robots.ik(robot, frame)
+
+    # ---- the world ----
+    def obstacles(self, robot: str) -> tuple[int, list[dict]]:
+        """The scene version and the static obstacles the gate checks ``robot`` against (the config's
+        ``[[obstacles]]`` and the scene), in wire form: ``{name, shape, size, pose, frame?, vertices?}``."""
+        persistent = [{k: v for k, v in o.items() if k != "robot"} for o in self._d.cfg.obstacles
+                      if o.get("robot") in (None, robot)]
+        version, scene = self._d.scene.for_robot(robot)
+        return version, persistent + scene
+
+    def on_scene_change(self, callback: Callable[[int, list], None]) -> None:
+        """Call ``callback(version, changed_names)`` after every scene change (in the changing thread)."""
+        self._d.scene.listeners.append(callback)
 
     # ---- bus ----
     def publish(self, key: str, msg: dict) -> None:

@@ -65,7 +65,8 @@ class Follower:
             return
         target, vel = self.q.copy(), None
         names = msg.get("names") or []
-        for n, p in zip(names, msg.get("positions") or []):
+        positions = msg.get("positions")
+        for n, p in zip(names, [] if positions is None else positions):
             i = self.index.get(n)
             if i is not None:
                 target[i] = float(p)

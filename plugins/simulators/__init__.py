@@ -40,7 +40,24 @@ class KinematicSimulator(Simulator):
         with self.lock:
             self.follower.hold(names, positions)
 
+    def rollout(self, names: list[str], t, X, V=None, start=None, obstacles: list | None = None,
+                settle: float = 0.0) -> dict:
+        """A plan as this simulator would follow it, at once and without topics: exactly the command
+        points (the interpolation between them is the gate's business); no contacts, no efforts."""
+        X = np.asarray(X, dtype=float)
+        t = np.asarray(t, dtype=float)
+        V = np.gradient(X, t, axis=0) if V is None and len(t) > 1 else (np.zeros_like(X) if V is None else V)
+        return {"names": list(names), "t": t, "positions": X, "velocities": np.asarray(V, dtype=float),
+                "efforts": np.zeros_like(X), "contacts": []}
+
+
+def _mujoco(context, robot: str, rate: float = 50.0):
+    """MuJoCo is imported only when a robot is simulated with it."""
+    from .mujoco_sim import MujocoSimulator
+    return MujocoSimulator(context, robot, rate)
+
 
 @hookimpl
 def register_simulators(register):
     register(KinematicSimulator, name="kinematic")
+    register(_mujoco, name="mujoco")

@@ -1,0 +1,349 @@
+"""The ``mujoco`` simulator: the robot with mass, gravity, joint damping and contacts (MuJoCo).
+
+    motiond run --simulate panda:mujoco          # or simulate = ["panda:mujoco"] in the TOML
+
+The robot's URDF is compiled by MuJoCo (``package://`` resolved through the robot's
+``package_dirs``, visual meshes dropped: MuJoCo collides the collision geometry). Mimic
+joints become joint equality constraints. The scene's obstacles (the config's
+``[[obstacles]]`` and ``scene/*``) are static geoms; a scene change rebuilds the world
+with the robot's state kept.
+
+Control: one torque motor per interface joint, limited by the URDF's effort limit, driven
+by a joint-space PD on the reference the executor's command points define (the same
+interpolation contract as the ``kinematic`` simulator: ``daemon.simulator.Follower``),
+with velocity feed-forward and gravity compensation (MuJoCo's ``gravcomp``, counted in the
+actuator force and so in the published ``efforts`` and their limits):
+
+    τ = kp (q_ref − q) + kd (v_ref − v) + g(q),   clipped to ±effort
+
+Gains default to a ``bandwidth`` (Hz) and ``damping_ratio`` per joint from the joint-space
+inertia at the default configuration (``kp = M_jj ω²``, ``kd = 2 ζ M_jj ω``); ``kp`` and
+``kd`` tables override them joint by joint. Options, in ``[plugins.simulators.mujoco]``:
+
+    timestep = 0.001          # [s]: the physics (and control) step, 1 kHz
+    bandwidth = 8.0           # [Hz]
+    damping_ratio = 1.0
+    joint_damping = 0.5       # [N·m·s/rad] for joints whose URDF gives none
+    kp = { panda_joint1 = 900.0 }
+    kd = { panda_joint1 = 60.0 }
+
+``rollout(...)`` runs a plan faster than real time in a private copy of the world (no
+topics) and returns the measured trajectory, the contacts and the efforts: what
+refinement learns from.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import re
+import threading
+
+import numpy as np
+import pinocchio as pin
+
+from daemon.codec import pack
+from daemon.errors import BadRequest
+from daemon.safety import obstacle_geometry
+from daemon.simulator import Follower, Simulator
+
+DEFAULTS = {"timestep": 0.001, "bandwidth": 8.0, "damping_ratio": 1.0, "joint_damping": 0.5, "kp": {}, "kd": {}}
+
+
+def options(config: dict) -> dict:
+    unknown = sorted(set(config) - set(DEFAULTS))
+    if unknown:
+        raise BadRequest(f"plugins.simulators.mujoco: unknown option(s) {unknown}; known: {sorted(DEFAULTS)}")
+    out = {**DEFAULTS, **config}
+    for key in ("timestep", "bandwidth", "damping_ratio", "joint_damping"):
+        v = out[key]
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0:
+            raise BadRequest(f"plugins.simulators.mujoco.{key}: expected a non-negative number")
+    if not 1e-5 <= out["timestep"] <= 0.01:
+        raise BadRequest("plugins.simulators.mujoco.timestep: expected 1e-5 to 0.01 s")
+    return out
+
+
+def _urdf_text(robot) -> str:
+    if robot.urdf is None:
+        raise BadRequest(f"simulate: robot {robot.name!r} has no URDF; the mujoco simulator compiles the URDF")
+    text = robot.urdf.read_text()
+
+    def resolve(m):
+        package, rest = m.group(1), m.group(2)
+        for d in robot.package_dirs:
+            for candidate in (f"{d}/{package}", f"{d}/{package}".replace("//", "/")):
+                import os
+                if os.path.exists(f"{candidate}/{rest}"):
+                    return f"{candidate}/{rest}"
+        return f"{robot.package_dirs[0]}/{package}/{rest}" if robot.package_dirs else m.group(0)
+    text = re.sub(r"package://([^/\"]+)/([^\"]+)", resolve, text)
+    text = re.sub(r"<visual\b.*?</visual>", "", text, flags=re.S)
+    if not text.lstrip().startswith("<?xml") and "<robot" not in text:
+        raise BadRequest(f"simulate: {robot.urdf} is not a URDF")
+    # relative mesh paths resolve next to the URDF; keep MuJoCo from stripping them
+    return re.sub(r"(<robot\b[^>]*>)", r'\1<mujoco><compiler strippath="false" discardvisual="true" '
+                  r'balanceinertia="true"/></mujoco>', text, count=1)
+
+
+class World:
+    """A compiled MuJoCo model of one robot and its static obstacles, with the joint maps and gains."""
+
+    def __init__(self, robot, obstacles: list, opts: dict):
+        import mujoco
+        self.mj = mujoco
+        self.robot = robot
+        self.names = robot.joint_names
+        spec = mujoco.MjSpec.from_string(_urdf_text(robot))
+        spec.option.timestep = float(opts["timestep"])
+        effort = {}
+        for k in range(1, robot.model.njoints):
+            name = robot.model.names[k]
+            jm = robot.model.joints[k]
+            if jm.nv == 1 and jm.nq in (1, 2):
+                effort[name] = float(robot.model.effortLimit[jm.idx_v])
+        for body in spec.bodies:
+            body.gravcomp = 1.0
+        for j in spec.joints:
+            j.actgravcomp = True
+            if not np.any(np.asarray(j.damping)):
+                j.damping = float(opts["joint_damping"])
+        self._mimic(spec)
+        for name in self.names:
+            a = spec.add_actuator()
+            a.name, a.target = f"motor_{name}", name
+            a.trntype = mujoco.mjtTrn.mjTRN_JOINT
+            e = effort.get(name, 0.0)
+            if e > 0 and math.isfinite(e):
+                a.ctrllimited, a.ctrlrange = True, [-e, e]
+        self.obstacle_names = []
+        for i, ob in enumerate(obstacles):
+            self._add_obstacle(spec, ob, i)
+        try:
+            self.model = spec.compile()
+        except Exception as e:  # noqa: BLE001 - mujoco.FatalError / ValueError: one line naming the robot
+            raise BadRequest(f"simulate: MuJoCo could not compile robot {robot.name!r}: {e}") from None
+        m = self.model
+        jid = [m.joint(n).id for n in self.names]
+        self.qadr = np.array([m.jnt_qposadr[j] for j in jid])
+        self.dadr = np.array([m.jnt_dofadr[j] for j in jid])
+        self.act = np.array([m.actuator(f"motor_{n}").id for n in self.names])
+        self.lo = np.where(m.actuator_ctrllimited[self.act], m.actuator_ctrlrange[self.act, 0], -np.inf)
+        self.hi = np.where(m.actuator_ctrllimited[self.act], m.actuator_ctrlrange[self.act, 1], np.inf)
+        self.kp, self.kd = self._gains(opts)
+        self.n_obstacles = len(self.obstacle_names)
+        self.geom_label = [self._label(g) for g in range(m.ngeom)]
+        self.obstacle_geoms = {g for g in range(m.ngeom) if m.geom(g).name.startswith("obstacle:")}
+
+    def _mimic(self, spec) -> None:
+        """Joint equalities for mimic joints the URDF importer did not already couple."""
+        coupled = {e.name1 for e in spec.equalities}
+        m = self.robot.model
+        by_q = {m.joints[k].idx_q: m.names[k] for k in range(1, m.njoints) if m.joints[k].nq == 1}
+        for k in range(1, m.njoints):
+            jm = m.joints[k]
+            if jm.shortname() == "JointModelMimic" and jm.idx_q in by_q and m.names[k] not in coupled:
+                mimic = jm.extract()
+                eq = spec.add_equality()
+                eq.type = self.mj.mjtEq.mjEQ_JOINT
+                eq.objtype = self.mj.mjtObj.mjOBJ_JOINT
+                eq.name1, eq.name2 = m.names[k], by_q[jm.idx_q]
+                eq.data[:5] = [float(mimic.offset), float(mimic.scaling), 0.0, 0.0, 0.0]
+
+    def _add_obstacle(self, spec, ob: dict, i: int) -> None:
+        import coal
+        name, geom, M = obstacle_geometry(ob, i, self.robot)
+        g = spec.worldbody.add_geom()
+        g.name = f"obstacle:{name}"
+        q = pin.Quaternion(M.rotation)
+        g.pos, g.quat = M.translation.tolist(), [q.w, q.x, q.y, q.z]
+        t = self.mj.mjtGeom
+        if isinstance(geom, coal.Box):
+            g.type, g.size = t.mjGEOM_BOX, np.asarray(geom.halfSide).tolist()
+        elif isinstance(geom, coal.Sphere):
+            g.type, g.size = t.mjGEOM_SPHERE, [geom.radius, 0, 0]
+        elif isinstance(geom, coal.Cylinder):
+            g.type, g.size = t.mjGEOM_CYLINDER, [geom.radius, geom.halfLength, 0]
+        elif isinstance(geom, coal.Halfspace):
+            g.type, g.size = t.mjGEOM_PLANE, [0, 0, 1]          # infinite; collides as the solid below
+        else:                                                    # a convex mesh
+            key = hashlib.sha1(pack(ob)).hexdigest()[:12]
+            mesh = spec.add_mesh()
+            mesh.name = f"obstacle_mesh_{key}_{i}"
+            mesh.uservert = np.asarray(ob["vertices"], dtype=float).ravel().tolist()
+            g.type, g.meshname = t.mjGEOM_MESH, mesh.name
+        self.obstacle_names.append(name)
+
+    def _label(self, g: int) -> str:
+        m = self.model
+        name = m.geom(g).name
+        if name:
+            return name.removeprefix("obstacle:")
+        return m.body(m.geom_bodyid[g]).name
+
+    def _gains(self, opts: dict):
+        m = self.model
+        d = self.mj.MjData(m)
+        d.qpos[:] = self.full_q(self.robot.default_values())
+        self.mj.mj_forward(m, d)
+        M = np.zeros((m.nv, m.nv))
+        self.mj.mj_fullM(m, d, M)
+        inertia = np.maximum(np.diag(M)[self.dadr], 1e-4)
+        w = 2 * math.pi * float(opts["bandwidth"])
+        kp = inertia * w * w
+        kd = 2 * float(opts["damping_ratio"]) * inertia * w
+        for table, arr in (("kp", kp), ("kd", kd)):
+            unknown = sorted(set(opts[table]) - set(self.names))
+            if unknown:
+                raise BadRequest(f"plugins.simulators.mujoco.{table}: no joint(s) {unknown} on {self.robot.name!r}")
+            for n, v in opts[table].items():
+                arr[self.names.index(n)] = float(v)
+        return kp, kd
+
+    def full_q(self, values: np.ndarray) -> np.ndarray:
+        """MuJoCo qpos with the interface joints at ``values`` (mimic joints follow, the rest at 0)."""
+        q = np.zeros(self.model.nq)
+        q[self.qadr] = values
+        m = self.robot.model
+        for k in range(1, m.njoints):
+            jm = m.joints[k]
+            if jm.shortname() == "JointModelMimic":
+                mimic = jm.extract()
+                master = next((c for c, j in enumerate(self.robot.joints) if j.idx_q == jm.idx_q), None)
+                if master is not None:
+                    q[self.model.jnt_qposadr[self.model.joint(m.names[k]).id]] = \
+                        mimic.offset + mimic.scaling * values[master]
+        return q
+
+    def new_data(self, values: np.ndarray):
+        d = self.mj.MjData(self.model)
+        d.qpos[:] = self.full_q(values)
+        self.mj.mj_forward(self.model, d)
+        return d
+
+    def control_step(self, d, q_ref: np.ndarray, v_ref: np.ndarray) -> None:
+        q, v = d.qpos[self.qadr], d.qvel[self.dadr]
+        d.ctrl[self.act] = np.clip(self.kp * (q_ref - q) + self.kd * (v_ref - v), self.lo, self.hi)
+        self.mj.mj_step(self.model, d)
+
+    def contacts(self, d) -> list[dict]:
+        """Touching pairs now: {a, b, depth [m], force [N]} (normal force), robot parts by link name."""
+        out = []
+        f6 = np.zeros(6)
+        for i in range(d.ncon):
+            c = d.contact[i]
+            if c.dist > 0:
+                continue
+            self.mj.mj_contactForce(self.model, d, i, f6)
+            out.append({"a": self.geom_label[c.geom1], "b": self.geom_label[c.geom2],
+                        "depth": float(-c.dist), "force": float(abs(f6[0])),
+                        "obstacle": bool(c.geom1 in self.obstacle_geoms or c.geom2 in self.obstacle_geoms)})
+        return out
+
+    def state(self, d) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return d.qpos[self.qadr].copy(), d.qvel[self.dadr].copy(), d.qfrc_actuator[self.dadr].copy()
+
+    def rollout(self, t: np.ndarray, X: np.ndarray, V: np.ndarray | None = None, start: np.ndarray | None = None,
+                settle: float = 0.0) -> dict:
+        """Follow the command points (t (N,), X (N, k) of all interface joints, V optional) from ``start``
+        (default X[0]) at rest, faster than real time; the state at every point's time (and ``settle`` s
+        after the last), every contact (deduplicated per pair and point), the effort."""
+        dt = self.model.opt.timestep
+        start = X[0] if start is None else start
+        d = self.new_data(start)
+        vmax = np.array([j.velocity for j in self.robot.joints])
+        f = Follower(self.names, start, vmax)
+        times = list(np.asarray(t, float)) + ([float(t[-1]) + settle] if settle > 0 else [])
+        P, Vm, E = (np.empty((len(times), len(self.names))) for _ in range(3))
+        contacts, now = [], float(t[0])
+        for i, ti in enumerate(times):
+            if i < len(t):
+                f.command({"execution": "rollout", "t": float(t[i]), "names": self.names, "positions": X[i],
+                           "velocities": None if V is None else V[i]})
+            while now < ti - 1e-12:
+                q_ref, v_ref = f.advance(dt)
+                self.control_step(d, q_ref, v_ref)
+                now += dt
+            P[i], Vm[i], E[i] = self.state(d)
+            for c in self.contacts(d):
+                contacts.append({"t": float(ti), "index": i, **c})
+        return {"t": np.array(times), "positions": P, "velocities": Vm, "efforts": E, "contacts": contacts}
+
+
+class MujocoSimulator(Simulator):
+    name = "mujoco"
+
+    def __init__(self, context, robot: str, rate: float = 50.0):
+        super().__init__(context, robot, rate)
+        self.opts = options(dict(context.config.get("mujoco", {})))
+        self.names = self.robot.joint_names
+        _, obstacles = context.obstacles(robot)
+        self.world = World(self.robot, obstacles, self.opts)
+        self.data = self.world.new_data(self.robot.default_values())
+        self.follower = Follower(self.names, self.robot.default_values(),
+                                 np.array([j.velocity for j in self.robot.joints]))
+        self._worlds: dict = {}
+        self._world_lock = threading.Lock()
+        context.on_scene_change(self._scene_changed)
+
+    # ---- the running robot ----
+    def command(self, msg: dict) -> None:
+        if msg.get("stop"):
+            q, _, _ = self.world.state(self.data)
+            self.follower.hold(self.names, list(q))
+            return
+        self.follower.command(msg)
+
+    def step(self, dt: float) -> None:
+        h = self.world.model.opt.timestep
+        for _ in range(max(1, int(round(dt / h)))):
+            q_ref, v_ref = self.follower.advance(h)
+            self.world.control_step(self.data, q_ref, v_ref)
+
+    def joint_state(self) -> dict:
+        q, v, e = self.world.state(self.data)
+        return {"names": self.names, "positions": q, "velocities": v, "efforts": e}
+
+    def set_state(self, names, positions) -> None:
+        with self.lock:
+            q, _, _ = self.world.state(self.data)
+            for n, p in zip(names, positions):
+                q[self.names.index(n)] = float(p)
+            self.data = self.world.new_data(q)
+            self.follower.hold(self.names, list(q))
+
+    def contacts(self) -> list[dict]:
+        with self.lock:
+            return self.world.contacts(self.data)
+
+    def _scene_changed(self, version: int, changed: list) -> None:
+        _, obstacles = self.context.obstacles(self.robot_name)
+        world = World(self.robot, obstacles, self.opts)
+        with self.lock:
+            q, v, _ = self.world.state(self.data)
+            data = world.new_data(q)
+            data.qvel[world.dadr] = v
+            self.world, self.data = world, data
+
+    # ---- learning ----
+    def rollout(self, names: list[str], t, X, V=None, start=None, obstacles: list | None = None,
+                settle: float = 0.0) -> dict:
+        """A plan in a private copy of the world: ``names`` must be the robot's joints in any order."""
+        cols = [names.index(n) for n in self.names] if list(names) != self.names else None
+        if cols is not None and (sorted(names) != sorted(self.names)):
+            raise BadRequest(f"joint_names: a mujoco rollout needs all joints of {self.robot_name!r}: {self.names}")
+        X = np.asarray(X, float)[:, cols] if cols else np.asarray(X, float)
+        V = None if V is None else (np.asarray(V, float)[:, cols] if cols else np.asarray(V, float))
+        world = self.world
+        if obstacles:
+            key = hashlib.sha256(pack(obstacles)).hexdigest()
+            with self._world_lock:
+                if key not in self._worlds:
+                    _, scene = self.context.obstacles(self.robot_name)
+                    self._worlds[key] = World(self.robot, scene + list(obstacles), self.opts)
+                    while len(self._worlds) > 8:
+                        self._worlds.pop(next(iter(self._worlds)))
+                world = self._worlds[key]
+        out = world.rollout(np.asarray(t, float), X, V, start, settle)
+        out["names"] = self.names
+        return out
