@@ -61,7 +61,8 @@ def build_parser() -> argparse.ArgumentParser:
     pl = sub.add_parser("plugins", help="list the plugins that load and what they register")
     pl.add_argument("--json", action="store_true")
 
-    sub.add_parser("demo", help="the main job: run the whole loop in-process on the embedded default")
+    demo = sub.add_parser("demo", help="the main job: run the whole loop in-process on the embedded default")
+    demo.add_argument("--simulator", default="kinematic", help="kinematic (default) or mujoco")
     view = sub.add_parser("view", help="open the rerun viewer on the daemon's recording")
     view.add_argument("--data-dir", help="the daemon's data directory (default ~/.local/share/motiond)")
     view.add_argument("--config")
@@ -100,6 +101,13 @@ def build_parser() -> argparse.ArgumentParser:
     scene.add_argument("args", nargs="*", help="add/set: a .json file holding a list of obstacles (or "
                                                "{obstacles: [...]}); remove: obstacle names")
     scene.add_argument("--replace", action="store_true", help="add: replace obstacles of the same name")
+    refine = client("refine", help="improve a model by PoWER in a simulator: motiond refine REWARDS.json [--model ID]")
+    refine.add_argument("rewards", help="a .json file: a list of reward terms, or a refine request {rewards, ...}")
+    refine.add_argument("--model")
+    refine.add_argument("--simulator", help="kinematic (default) or mujoco")
+    refine.add_argument("--episodes", type=int)
+    refine.add_argument("--seed", type=int)
+    refine.add_argument("--activate", action="store_true", help="make the refined model the active one")
     plan = client("plan", help="plan the active (or given) model to a goal")
     plan.add_argument("--model")
     plan.add_argument("--start", type=_floats)
@@ -123,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_view(args)
         if args.cmd == "demo":
             from .demo import main as demo_main
-            return demo_main()
+            return demo_main(args.simulator)
         return cmd_client(args)
     except (ConfigError, PluginError, StartError) as e:
         print(f"motiond: {e}", file=sys.stderr)
@@ -338,6 +346,19 @@ def _request(args) -> tuple[str, dict]:
         if args.action == "add" and args.replace:
             req["replace"] = True
         return f"scene/{args.action}", req
+    if args.cmd == "refine":
+        try:
+            spec = json.loads(Path(args.rewards).read_text())
+        except FileNotFoundError:
+            raise SystemExit(f"motiond: {args.rewards}: no such file") from None
+        except json.JSONDecodeError as e:
+            raise SystemExit(f"motiond: {args.rewards}: not JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
+        req = dict(spec) if isinstance(spec, dict) else {"rewards": spec}
+        req.update({k: v for k, v in (("model", args.model), ("simulator", args.simulator),
+                                      ("episodes", args.episodes), ("seed", args.seed)) if v is not None})
+        if args.activate:
+            req["activate"] = True
+        return "refine", req
     if args.cmd == "plan":
         req = {k: v for k, v in (("model", args.model), ("start", args.start), ("goal", args.goal),
                                  ("duration", args.duration), ("dt", args.dt),
@@ -370,7 +391,7 @@ def _summarise(service: str, r: dict) -> str:
     r = decode(r)
     if service == "info":
         return (f"{r['name']} {r['version']} (protocol {r['protocol']}, namespace {r.get('namespace')})\n"
-                + "\n".join(f"  {k}: {', '.join(r[k]) or '-'}" for k in ("robots", "inputs", "learners", "simulators")))
+                + "\n".join(f"  {k}: {', '.join(r[k]) or '-'}" for k in ("robots", "inputs", "learners", "simulators", "rewards")))
     if service == "demos/list":
         lines = [f"{d['id']}  {d.get('label') or '-':<12} {d.get('robot') or '-':<8} {d['space']:<5} "
                  f"{d['samples']:>6} samples {d['duration']:.2f} s" for d in r["demos"]]
@@ -403,6 +424,11 @@ def _summarise(service: str, r: dict) -> str:
         return (f"{m['id']} ({m['learner']}): {len(m.get('demos') or [])} demos"
                 + (f", labels {', '.join(m['fit'].get('labels') or [])}" if isinstance(m.get("fit"), dict)
                    and m["fit"].get("labels") else "") + (" (active)" if m.get("active") else ""))
+    if service == "refine":
+        m = r["model"]
+        return (f"refined {m['id']} from {r['parent']}: return {r['initial_return']:.3g} → {r['best_return']:.3g} "
+                f"in {r['episodes']} episodes ({r['unsafe']} unsafe candidates never run; stopped: {r['stopped']})"
+                + (" (active)" if m.get("active") else ""))
     if service.startswith("scene/"):
         return f"scene version {r['version']}: {', '.join(r['obstacles']) or '(empty)'} (changed: {', '.join(r['changed'])})"
     if service == "plan":

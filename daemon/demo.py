@@ -57,16 +57,16 @@ def step(n: int, text: str) -> None:
     print(f"[{n}] {text}", flush=True)
 
 
-def main() -> int:
+def main(simulator: str = "kinematic") -> int:
     t_start = time.time()
     root = Path(".demo")
     root.mkdir(exist_ok=True)
     data_dir = Path(tempfile.mkdtemp(prefix="run-", dir=root))
     endpoint = _endpoint()
-    cfg = Config.load(None, listen=[endpoint], data_dir=str(data_dir), name="demo", simulate=[ROBOT])
+    cfg = Config.load(None, listen=[endpoint], data_dir=str(data_dir), name="demo", simulate=[f"{ROBOT}:{simulator}"])
     with Daemon(cfg) as daemon, Client([endpoint], timeout=60) as c:
         info = c.call("info")
-        step(1, f"motiond {info['version']} on {endpoint}; simulating {ROBOT}; learners {', '.join(info['learners'])}")
+        step(1, f"motiond {info['version']} on {endpoint}; simulating {ROBOT} ({simulator}); learners {', '.join(info['learners'])}")
 
         states = {}
         c.bus.subscribe(f"motiond/robots/{ROBOT}/joint_states", lambda p, k: states.update(last=msgpack.unpackb(p)))
@@ -132,6 +132,25 @@ def main() -> int:
         err = np.abs(reached - arr(plan["positions"])[-1]).max()
         step(6, f"executed {ex['execution']} on the simulated {ROBOT}: {progress[-1]['state']} after "
                 f"{len(progress)} progress messages; final joint error {err:.4f} rad")
+
+        # learning from outcomes: the hand must pass 4 cm above where it was at mid-movement
+        mid = len(arr(plan["t"])) // 2
+        hand = daemon.robots.get(ROBOT)
+        Xp = arr(plan["positions"])
+        tcp = hand.fk(hand.to_q(names, Xp[mid:mid + 1]), hand.end_effector)[0][0]
+        refined = c.call("refine", {"model": learned["model"]["id"], "simulator": simulator, "episodes": 300, "rollouts": 10,
+                                    "exploration": 0.1, "seed": 0,
+                                    "request": {"start": here.tolist(), "goal": goal.tolist()},
+                                    "rewards": [{"term": "via", "frame": hand.end_effector, "t": float(arr(plan["t"])[mid]),
+                                                 "point": (tcp + [0, 0, 0.04]).tolist()},
+                                                {"term": "demo", "weight": 0.1, "tolerance": 0.05}]}, timeout=600)
+        better = c.call("plan", {"model": refined["model"]["id"], "start": here.tolist(), "goal": goal.tolist()})
+        Xr = arr(better["positions"])
+        miss = np.linalg.norm(hand.fk(hand.to_q(names, Xr[mid:mid + 1]), hand.end_effector)[0][0] - tcp - [0, 0, 0.04])
+        step(7, f"refined {learned['model']['id']} by PoWER in the {simulator} simulator to pass 4 cm higher at "
+                f"mid-movement: the miss went from 4.0 cm to {100 * miss:.1f} cm in {refined['episodes']} episodes "
+                f"({refined['unsafe']} unsafe candidates never run); new model {refined['model']['id']}, "
+                f"its plan {'safe' if better['check']['ok'] else 'UNSAFE'}")
         daemon.viz.flush()
     rrd = (data_dir / "motiond.rrd").resolve()
     print(f"data directory: {data_dir} (SQLite store motiond.db); done in {time.time() - t_start:.1f} s")

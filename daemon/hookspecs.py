@@ -57,6 +57,15 @@ def register_simulators(register):
     """
 
 
+@hookspec
+def register_rewards(register):
+    """Register reward terms for refinement: ``register(fn, name="upright")``.
+
+    ``fn(term: dict, rollout: daemon.rewards.Rollout) -> float`` returns a cost ≥ 0 of one rollout;
+    ``term`` is the request's ``{term: "upright", weight, ...}``. See ``daemon/rewards.py``.
+    """
+
+
 # ---- lifecycle: called by the running daemon ----
 
 @hookspec

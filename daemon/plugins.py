@@ -26,7 +26,7 @@ from .errors import PluginError
 log = logging.getLogger("motiond.plugins")
 GROUP = "motiond"
 ENV_FILTER = "MOTIOND_PLUGINS"
-KINDS = ("robots", "inputs", "learners", "simulators")
+KINDS = ("robots", "inputs", "learners", "simulators", "rewards")
 
 
 @dataclass

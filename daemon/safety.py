@@ -17,7 +17,9 @@ from positions and times (linear: the chord velocity of each segment, the robot 
 at rest; hermite: the exact maxima of |h'| and |h''| on each segment). Supplied
 velocities or accelerations that disagree with the ones recomputed from the positions
 (``np.gradient``; tolerance 10 % of the limit + 0.05 rad/s, 25 % + 0.5 rad/s²) are
-failures of kind ``velocity_mismatch`` / ``acceleration_mismatch``.
+failures of kind ``velocity_mismatch`` / ``acceleration_mismatch`` (accelerations at the interior
+points: at the two ends a one-sided difference cannot tell a jump from a lie, and the
+follower never uses them).
 
 Between-point guarantee
 -----------------------
@@ -514,6 +516,10 @@ class Gate:
             tol = rel * scale + absolute
             err = np.abs(given - ref)
             mask = err > tol
+            if kind == "acceleration_mismatch" and len(t) > 2:
+                # at the two ends a one-sided difference cannot tell a jump (a DMP starts with one) from a lie,
+                # and supplied accelerations never steer the robot: the interior points are compared
+                mask[0] = mask[-1] = False
             count += int(mask.sum())
             for i, c in np.argwhere(mask)[: max(0, MAX_REPORTED - len(out))]:
                 out.append({"index": int(i), "time": float(t[i]), "joint": names[c], "kind": kind,

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections import OrderedDict
 from contextlib import contextmanager
 
@@ -52,6 +53,10 @@ class Services:
         "scene/set": ("SceneSet", "SceneReply", "scene_set"),
         "scene/add": ("SceneAdd", "SceneReply", "scene_add"),
         "scene/remove": ("SceneRemove", "SceneReply", "scene_remove"),
+        "refine": ("RefineRequest", "RefineReply", "refine"),
+        "refine/start": ("RefineRequest", "RefineCandidates", "refine_start"),
+        "refine/tell": ("RefineTell", "RefineCandidates", "refine_tell"),
+        "refine/stop": ("RefineStop", "RefineReply", "refine_stop"),
     }
     #: wildcard services: key pattern (relative) -> (request schema, reply schema, method); the method gets the key
     PATTERNS = {
@@ -72,6 +77,8 @@ class Services:
         self._models: OrderedDict[str, object] = OrderedDict()
         self._lock = threading.Lock()
         self._update_lock = threading.Lock()
+        self._refining: OrderedDict[str, object] = OrderedDict()     # ask/tell sessions
+        self._rollout_sims: dict = {}
 
     # ---- helpers ----
     @contextmanager
@@ -128,7 +135,7 @@ class Services:
         return {"name": self.d.cfg.name, "version": __version__, "protocol": PROTOCOL,
                 "namespace": self.d.cfg.namespace,
                 "robots": self.d.robots.names(),
-                **{k: self.host.names(k) for k in ("inputs", "learners", "simulators")},
+                **{k: self.host.names(k) for k in ("inputs", "learners", "simulators", "rewards")},
                 "failed": [f"{f['name']}: {f['error']}" for f in self.host.failed]}
 
     def demos_add(self, msg):
@@ -408,3 +415,101 @@ class Services:
 
     def cancel_execution(self, msg, key):
         return self.d.executor.cancel(msg, key)
+
+    # ---- refinement (daemon/refine.py) ----
+    def rollout_simulator(self, kind: str, robot: str):
+        """A simulator instance for rollouts only (never started: no topics), cached per (kind, robot)."""
+        key = (kind, robot)
+        with self._lock:
+            sim = self._rollout_sims.get(key)
+        if sim is None:
+            cls = self.host.get("simulators", kind)
+            if cls is None:
+                raise BadRequest(f"simulator: unknown simulator {kind!r}; registered: {self.host.names('simulators')}")
+            sim = cls(self.d.context(self.host.plugin_of("simulators", kind)), robot, rate=self.d.cfg.sim_rate)
+            if not hasattr(sim, "rollout"):
+                raise BadRequest(f"simulator: {kind!r} offers no rollout (a faster-than-real-time run for learning)")
+            with self._lock:
+                sim = self._rollout_sims.setdefault(key, sim)
+        return sim
+
+    def refine(self, msg):
+        from .refine import Session
+        session = Session(self, msg)
+        episodes = int(msg.get("episodes", 100))
+        deadline = time.monotonic() + float(msg.get("max_seconds", 300.0))
+        initial, _ = session.evaluate(session.candidate(session.theta0))
+        stopped = "episodes"
+        while session.episodes < episodes:
+            if time.monotonic() > deadline:
+                stopped = "max_seconds"
+                break
+            cands = session.ask()
+            session.tell([session.evaluate(c)[0] for c in cands])
+            self.d.emit("refine_progress", model=session.parent["id"], episodes=session.episodes,
+                        best_return=session.power.best()[1], iteration_returns=session.power.returns[-len(cands):])
+        return self._refined(session, msg, initial, stopped)
+
+    def refine_start(self, msg):
+        from .refine import MAX_SESSIONS, Session
+        from .store import new_id
+        session = Session(self, msg)
+        session.id = new_id("r")
+        with self._lock:
+            self._refining[session.id] = session
+            while len(self._refining) > MAX_SESSIONS:
+                self._refining.popitem(last=False)
+        return self._candidates(session)
+
+    def _session(self, sid: str):
+        with self._lock:
+            session = self._refining.get(sid)
+        if session is None:
+            raise NotFound(f"session: no refinement session {sid!r} (finished, or one of the oldest of "
+                           "more than 16 open sessions)")
+        return session
+
+    def refine_tell(self, msg):
+        session = self._session(msg["session"])
+        with session.lock:
+            session.tell(msg["returns"])
+            self.d.emit("refine_progress", session=session.id, episodes=session.episodes,
+                        best_return=session.power.best()[1])
+            return self._candidates(session)
+
+    def refine_stop(self, msg):
+        session = self._session(msg["session"])
+        with session.lock:
+            with self._lock:
+                self._refining.pop(session.id, None)
+            return self._refined(session, msg, None, "stop")
+
+    def _candidates(self, session) -> dict:
+        with_lock = session.ask()
+        best = session.power.best()[1]
+        return {"session": session.id, "iteration": session.episodes // session.power.rollouts,
+                "episodes": session.episodes, "best_return": None if best != best else best,
+                "candidates": [{"index": i, "safe": c["safe"], "why": c["why"], "plan": c["plan"],
+                                "check": c["check"]} for i, c in enumerate(with_lock)]}
+
+    def _refined(self, session, msg, initial, stopped: str) -> dict:
+        theta, best = session.power.best()
+        if best != best:
+            raise BadRequest("session: no episode was evaluated; tell returns first")
+        model = session.model.with_parameters(theta)
+        parent = session.parent
+        _, parts = session.evaluate(session.candidate(theta)) if initial is not None else (None, {})
+        summary = {"learner": parent["learner"], "version": model.version, "robot": model.robot,
+                   "space": model.space, "joint_names": list(model.joint_names), "demos": list(parent.get("demos", [])),
+                   "params": getattr(model, "params", {}), "duration": float(model.duration),
+                   "parent": parent["id"], "fit": {"refined": {"episodes": session.episodes, "best_return": best,
+                                                                "rewards": session.terms}}}
+        model_id = self.store.add_model(parent["learner"], model.robot, summary, model.to_data())
+        if msg.get("activate", False):
+            self.store.set_setting(ACTIVE, model_id)
+        self.d.emit("model_refined", id=model_id, parent=parent["id"], best_return=best)
+        self.d.viz.refine(session.id or model_id, np.array(session.power.returns))
+        full, _ = self.store.get_model(model_id)
+        return {"model": self._summary(full), "parent": parent["id"], "returns": list(session.power.returns),
+                "best_return": float(best), "initial_return": initial, "episodes": session.episodes,
+                "unsafe": session.unsafe, "costs": parts, "stopped": stopped}

@@ -225,6 +225,10 @@ class Viewer:
         self._event("executed", {"execution": execution, "robot": robot, "names": list(names),
                                  "times": np.asarray(times, float), "X": np.asarray(X, float)})
 
+    def refine(self, session: str, returns) -> None:
+        """The return of every episode of a refinement, under refine/<session>/return."""
+        self._event("refine", {"session": session, "returns": np.asarray(returns, float)})
+
     def execution(self, progress: dict) -> None:
         self._event("execution", {"execution": progress["execution"], "time": float(progress["time"]),
                                   "index": float(progress["index"]), "state": progress["state"]})
@@ -377,6 +381,9 @@ class Preparer:
     def execution(self, m: dict) -> list:
         return [["execution", m]]
 
+    def refine(self, m: dict) -> list:
+        return [["refine", m]]
+
     def scene(self, m: dict) -> list:
         """Each obstacle under scene/<robot>/<name>, posed in the robot's base frame; old ones cleared."""
         from .safety import base_frame_placement, obstacle_geometry
@@ -511,6 +518,12 @@ class Logger:
         for path, text in m["text"].items():
             self.rec.log(f"{prefix}/{path}", rr.TextDocument(text), static=True)
 
+    def refine(self, m):
+        rr = self.rr
+        R = np.asarray(m["returns"], float)
+        self.rec.send_columns(f"refine/{m['session']}/return", indexes=[rr.TimeColumn("episode", sequence=np.arange(len(R)))],
+                              columns=rr.Scalars.columns(scalars=R))
+
     def execution(self, m):
         rr = self.rr
         self.rec.set_time("wall_time", timestamp=m["time"])
@@ -518,7 +531,7 @@ class Logger:
         self.rec.log(f"executions/{m['execution']}/state", rr.TextLog(m["state"]))
 
 
-EVENTS = ("demo", "plan", "model", "execution", "executed", "scene")
+EVENTS = ("demo", "plan", "model", "execution", "executed", "scene", "refine")
 
 
 def make_preparer(opts: dict) -> Preparer:

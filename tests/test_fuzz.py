@@ -140,6 +140,12 @@ VALID = {
                                              "pose": {"position": [3, 3, 3], "orientation": [0, 0, 0, 1]}}]},
     "demos/get": lambda ids: {"id": ids["demo"]},
     "models/get": lambda ids: {"id": ids["model"]},
+    "refine": lambda ids: {"model": ids["model"], "episodes": 5, "rollouts": 5, "seed": 1, "exploration": 0.05,
+                           "request": {"duration": 1.0, "dt": 0.05},
+                           "rewards": [{"term": "via", "t": 0.5, "point": DEFAULT, "tolerance": 0.05},
+                                       {"term": "demo", "weight": 0.5}, {"term": "jerk", "scale": 10.0}]},
+    "refine/start": lambda ids: {"model": ids["model"], "rollouts": 2, "request": {"dt": 0.05},
+                                 "rewards": [{"term": "goal", "point": DEFAULT, "frame": "panda_hand_tcp"}]},
 }
 DESTRUCTIVE = {"demos/delete", "models/delete", "models/activate", "scene/set", "scene/remove"}
 

@@ -239,3 +239,28 @@ def test_two_large_meshes_alike_at_the_ends_are_two_obstacles(robots):
     a = gate.setup([{"name": "m", "shape": "mesh", "vertices": V}])
     b = gate.setup([{"name": "m", "shape": "mesh", "vertices": W}])
     assert a is not b
+
+
+def test_a_dmp_plan_that_starts_with_an_acceleration_jump_passes(robots):
+    """A DMP starts with a jump in acceleration (its forcing term is not zero at s = 1). The gate compared the
+    supplied acceleration at the first point with a one-sided difference and failed the plan
+    (acceleration_mismatch at index 0, found while refining); the ends are no longer compared."""
+    from daemon.safety import Gate
+    from plugins.learners.dmp import DmpLearner
+    from daemon.learning import Demo, PlanRequest
+    panda = robots.get("panda")
+    names = [f"panda_joint{i}" for i in range(1, 8)]
+    q0 = panda.default_values(names)
+    t = np.linspace(0, 1.0, 51)
+    s = t / t[-1]
+    X = q0 + (10 * s**3 - 15 * s**4 + 6 * s**5)[:, None] * np.array([0.6, 0.3, 0, 0.3, 0, 0, 0])
+    demo = Demo(t=t, positions=X, joint_names=names, robot="panda")
+    model, _ = DmpLearner().fit([demo], {"n_bases": 10})
+    plan = model.plan(PlanRequest.from_wire({}))
+    assert abs(plan.accelerations[0]).max() > 1.0                      # the jump
+    report = Gate(panda).check(names, plan.t, plan.positions, plan.velocities, plan.accelerations)
+    assert report["ok"], report["first_failure"]
+    lying = plan.accelerations.copy()
+    lying[25] += 20.0                                                 # an interior lie is still caught
+    report = Gate(panda).check(names, plan.t, plan.positions, plan.velocities, lying)
+    assert report["first_failure"]["kind"] == "acceleration_mismatch"

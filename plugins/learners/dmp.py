@@ -249,6 +249,22 @@ class DmpModel(Model):
                 "widths": self.widths, "K": self.K, "alpha_s": self.alpha_s, "formulation": self.formulation,
                 "scale_eps": self.scale_eps, "params": self.params}
 
+    # ---- refinement (daemon/refine.py) ----
+    def parameters(self, options: dict) -> tuple[np.ndarray, np.ndarray]:
+        """The forcing-term weights (B·n,), flattened basis-major, and an exploration scale per weight
+        (the spread of each joint's weights)."""
+        for key in ("demo", "label", "d"):
+            if options.get(key) is not None:
+                raise BadRequest(f"{key}: a dmp refines its own movement; {key} is for a motion_library")
+        spread = np.maximum(self.weights.std(axis=0), 1e-3 * max(1.0, float(np.abs(self.goal - self.y0).max())))
+        return self.weights.ravel().copy(), np.broadcast_to(spread, self.weights.shape).ravel().copy()
+
+    def with_parameters(self, theta: np.ndarray) -> "DmpModel":
+        data = self.to_data()
+        data.pop("version")
+        data["weights"] = np.asarray(theta, dtype=float).reshape(self.weights.shape)
+        return DmpModel(**data)
+
     # ---- the primitive ----
     def forcing(self, s: np.ndarray) -> np.ndarray:
         """The learned forcing term f(s), shape (len(s), n)."""

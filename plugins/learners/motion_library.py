@@ -147,7 +147,7 @@ class MotionLibrary(Model):
 
     def __init__(self, *, joint_names, robot=None, T, K, d, architecture, groups, N, mean, scatter, within,
                  labels, label_count, label_mean, label_norm, label_offset, label_duration, norm_mean,
-                 duration_mean, params):
+                 duration_mean, params, refined=None):
         self.joint_names = list(joint_names)
         self.robot = robot
         self.T, self.K, self.d = int(T), float(K), int(d)
@@ -168,6 +168,13 @@ class MotionLibrary(Model):
         self.duration_mean = float(duration_mean)
         self.duration = self.duration_mean
         self.params = params
+        # a refined movement (daemon/refine.py): eigenforce weights, their d, the size and duration;
+        # planned when a request names no label, weights or observed samples
+        self.refined = None if refined is None else {
+            "weights": np.asarray(refined["weights"], float).reshape(-1), "d": int(refined["d"]),
+            "norm": float(refined["norm"]), "duration": float(refined["duration"]), "label": refined.get("label"),
+            # the part of the starting force outside the first d eigenforces: kept, so θ₀ is that force exactly
+            "residual": None if refined.get("residual") is None else np.asarray(refined["residual"], float).reshape(-1)}
         self._eig: dict[tuple, tuple] = {}
         self._sig: dict[int, tuple] = {}
 
@@ -186,7 +193,55 @@ class MotionLibrary(Model):
                 "mean": self.mean, "scatter": self.scatter, "within": self.within, "labels": self.labels,
                 "label_count": self.label_count, "label_mean": self.label_mean, "label_norm": self.label_norm,
                 "label_offset": self.label_offset, "label_duration": self.label_duration,
-                "norm_mean": self.norm_mean, "duration_mean": self.duration_mean, "params": self.params}
+                "norm_mean": self.norm_mean, "duration_mean": self.duration_mean, "params": self.params,
+                **({"refined": self.refined} if self.refined is not None else {})}
+
+    # ---- refinement (daemon/refine.py): explore the first d eigenforce weights ----
+    def parameters(self, options: dict) -> tuple[np.ndarray, np.ndarray]:
+        """The first ``d`` eigenforce weights of the movement to refine (``demo``'s own force, ``label``'s
+        mean force, the refined movement, or the library mean) and their scale, the square root of each
+        eigenvalue."""
+        d = self.checked_d(options.get("d"))
+        if options.get("demo") is not None:             # a demo's own movement, in the library's terms
+            if options.get("label") is not None:
+                raise BadRequest("demo: give a label or a demo to start from, not both")
+            F, norms, _, durations = MotionLibraryLearner().forces([options["demo"]], self.joint_names, self.T, self.K)
+            f, norm, duration, label = F[0], float(norms[0]), float(durations[0]), options["demo"].label
+        else:
+            f, norm, duration, label = self._movement(options.get("label"))
+        scale = np.concatenate([np.sqrt(np.maximum(self.library(dofs)[0][:min(d, self.library(dofs)[1].shape[1])],
+                                                   1e-12)) for _, dofs in self.group_dofs()])
+        theta0 = self.weights_of(f, d)
+        self._refining = {"d": d, "norm": norm, "duration": duration, "label": label,
+                          "residual": f - self.force_of(theta0, d)}
+        return theta0, scale
+
+    def _movement(self, label):
+        if label is not None:
+            if label not in self.labels:
+                raise BadRequest(f"label: {label!r} is not in the library; labels: {self.labels}")
+            i = self.labels.index(label)
+            return self.label_mean[i], float(self.label_norm[i]), float(self.label_duration[i]), label
+        if self.refined is not None:
+            r = self.refined
+            return self.refined_force(), r["norm"], r["duration"], r["label"]
+        return self.mean, self.norm_mean, self.duration_mean, None
+
+    def refined_force(self) -> np.ndarray:
+        r = self.refined
+        f = self.force_of(r["weights"], r["d"])
+        return f if r.get("residual") is None else f + r["residual"]
+
+    def with_parameters(self, theta: np.ndarray) -> "MotionLibrary":
+        """The same library (statistics untouched: it still recognises and updates) planning ``theta``."""
+        data = self.to_data()
+        data.pop("version")
+        data["refined"] = {**getattr(self, "_refining", {"d": self.d, "norm": self.norm_mean, "residual": None,
+                                                          "duration": self.duration_mean, "label": None}),
+                           "weights": np.asarray(theta, float)}
+        out = MotionLibrary(**data)
+        out._eig = self._eig              # the same scatter: share its eigendecompositions
+        return out
 
     def checked_d(self, d) -> int:
         """The number of eigenforces to use: the model's, or ``d`` (1 ≤ d ≤ the library's dimension)."""
@@ -410,6 +465,9 @@ class MotionLibrary(Model):
                 fhat = unflat(self.force_of(raw["weights"]), n)
                 norm = self.norm_mean
                 duration_default = self.duration_mean
+            elif label is None and self.refined is not None:
+                fhat = unflat(self.refined_force(), n)
+                norm, duration_default = self.refined["norm"], self.refined["duration"]
             elif label is not None:
                 if label not in self.labels:
                     raise BadRequest(f"label: {label!r} is not in the library; labels: {self.labels}")

@@ -1,0 +1,238 @@
+"""Refinement: a learned primitive improved from how it does, by PoWER (Kober & Peters 2009).
+
+A model that can be refined offers ``parameters(options) -> (θ₀, scale)`` and
+``with_parameters(θ) -> Model``: the ``dmp`` its forcing-term weights, the
+``motion_library`` the first ``d`` eigenforce weights of a movement (seed 000's claim:
+exploring there "accelerates the discovery of new motions"). Each iteration PoWER draws
+``rollouts`` candidates ``θ + ε``, ``ε ~ N(0, diag(σ²))`` with ``σ = exploration · scale``,
+and moves to the return-weighted mean of the best ``n_best`` episodes so far:
+
+    θ ← θ + Σᵢ (θᵢ − θ) Rᵢ / Σᵢ Rᵢ          (Rᵢ ≥ 0; importance sampling over the best episodes)
+
+Every candidate is planned, checked at the door and passed through the safety gate
+first; an unsafe one gets R = 0 and is never rolled out. A safe one is rolled out in a
+simulator (``kinematic``: the commanded path; ``mujoco``: physics, contacts, effort) or,
+in ask/tell mode, wherever the client likes. Its return is ``exp(−cost / temperature)``
+with the declarative cost of ``daemon/rewards.py``. The result is a new model (its parent
+named) planning the best episode's parameters, and the learning curve.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import numpy as np
+
+from .errors import BadRequest
+from .learning import PlanRequest
+from .rewards import Rollout, check_terms, cost
+
+MAX_EPISODES = 5000
+MAX_ROLLOUTS = 64
+MAX_SESSIONS = 16
+
+
+def power_update(theta: np.ndarray, samples: np.ndarray, returns: np.ndarray, n_best: int) -> np.ndarray:
+    """PoWER's update: θ + Σ (θᵢ − θ) Rᵢ / Σ Rᵢ over the ``n_best`` episodes of highest return."""
+    returns = np.asarray(returns, dtype=float)
+    order = np.argsort(-returns, kind="stable")[:n_best]
+    R = returns[order]
+    if not R.sum() > 0:
+        return np.array(theta, dtype=float, copy=True)
+    return theta + (R[:, None] * (np.asarray(samples)[order] - theta)).sum(axis=0) / R.sum()
+
+
+class Power:
+    """PoWER as ask/tell: ``ask()`` → candidates (rollouts, P); ``tell(returns)``."""
+
+    def __init__(self, theta0, scale, exploration: float = 0.1, rollouts: int = 5, n_best: int = 10,
+                 decay: float = 1.0, seed: int = 0):
+        self.theta = np.array(theta0, dtype=float)
+        self.sigma = exploration * np.asarray(scale, dtype=float)
+        self.rollouts, self.n_best, self.decay = rollouts, n_best, decay
+        self.rng = np.random.default_rng(seed)
+        self.samples: list[np.ndarray] = []
+        self.returns: list[float] = []
+        self.pending: np.ndarray | None = None
+
+    def ask(self) -> np.ndarray:
+        if self.pending is None:
+            eps = self.rng.standard_normal((self.rollouts, self.theta.size)) * self.sigma
+            self.pending = self.theta + eps
+        return self.pending
+
+    def tell(self, returns) -> None:
+        if self.pending is None:
+            raise BadRequest("returns: no candidates are waiting for returns (ask first)")
+        R = np.asarray(returns, dtype=float)
+        if R.shape != (len(self.pending),):
+            raise BadRequest(f"returns: expected {len(self.pending)} returns, one per candidate, got {R.shape}")
+        if not np.all(np.isfinite(R)) or (R < 0).any():
+            raise BadRequest("returns: expected finite returns ≥ 0 (PoWER weights episodes by their return)")
+        self.samples.extend(self.pending)
+        self.returns.extend(R.tolist())
+        self.pending = None
+        self.theta = power_update(self.theta, np.array(self.samples), np.array(self.returns), self.n_best)
+        self.sigma = self.sigma * self.decay
+
+    def best(self) -> tuple[np.ndarray, float]:
+        if not self.returns:
+            return self.theta, math.nan
+        i = int(np.argmax(self.returns))
+        return self.samples[i], self.returns[i]
+
+
+def _num(msg, key, default, lo, hi, integer=False):
+    v = msg.get(key, default)
+    ok = isinstance(v, int) if integer else isinstance(v, (int, float))
+    if not ok or isinstance(v, bool) or not math.isfinite(v) or not lo <= v <= hi:
+        kind = "an integer" if integer else "a number"
+        raise BadRequest(f"{key}: expected {kind} from {lo} to {hi}, got {v!r}")
+    return v
+
+
+class Session:
+    """One refinement: the model, the plan request every candidate uses, the reward, where it is rolled out."""
+
+    def __init__(self, services, msg: dict):
+        self.id = None
+        self.lock = threading.Lock()
+        self.d = services.d
+        self.services = services
+        summary, data = services.store.get_model(msg["model"]) if msg.get("model") else (None, None)
+        if summary is None:
+            _, summary = services.model(None)
+            summary, data = services.store.get_model(summary["id"])
+        self.parent = summary
+        learner = services.learner(summary["learner"])
+        self.model = learner.load(data)                     # a private copy: parameters() may keep state
+        if not hasattr(self.model, "parameters") or not hasattr(self.model, "with_parameters"):
+            raise BadRequest(f"model: {summary['learner']} models cannot be refined (dmp and motion_library can)")
+        self.names = list(self.model.joint_names)
+        self.robot_name = self.model.robot
+        self.robot = self.d.robots.get(self.robot_name) if self.robot_name else None
+        request = msg.get("request") or {}
+        if not isinstance(request, dict):
+            raise BadRequest("request: expected a plan request {start?, goal?, duration?, dt?}")
+        for key in ("model", "check", "coupling", "observed", "weights", "name", "label", "robot", "via_points"):
+            if key in request:
+                raise BadRequest(f"request.{key}: not allowed here (refinement plans every candidate itself; "
+                                 "a motion library's label goes at the top level)")
+        self.request = dict(request)
+        self.obstacles = list(msg.get("obstacles") or [])
+        self.terms = check_terms(msg.get("rewards"), self._plugin_rewards())
+        self.temperature = float(_num(msg, "temperature", 1.0, 1e-9, 1e9))
+        options = {"d": msg.get("d"), "label": msg.get("label"),
+                   "demo": services.demo(msg["demo"]) if msg.get("demo") is not None else None}
+        with services.blame(summary["learner"], "parameters"):
+            theta0, scale = self.model.parameters(options)
+        self.theta0 = theta0
+        self.power = Power(theta0, scale, exploration=float(_num(msg, "exploration", 0.1, 0.0, 100.0)),
+                           rollouts=int(_num(msg, "rollouts", 5, 1, MAX_ROLLOUTS, True)),
+                           n_best=int(_num(msg, "n_best", 10, 1, 10_000, True)),
+                           decay=float(_num(msg, "decay", 1.0, 0.5, 1.0)),
+                           seed=int(_num(msg, "seed", 0, 0, 2**32 - 1, True)))
+        self.simulator = msg.get("simulator", "kinematic")
+        self.sim = self._simulator(self.simulator)
+        self.demos = {}
+        for term in self.terms:
+            if term["term"] == "demo" and term.get("demo") is not None:
+                demo = services.demo(term["demo"])
+                cols = [demo.joint_names.index(n) for n in self.names if n in demo.joint_names]
+                if len(cols) != len(self.names):
+                    raise BadRequest(f"rewards: demo {term['demo']} has joints {demo.joint_names}, not {self.names}")
+                self.demos[term["demo"]] = demo.positions[:, cols]
+        first = self.candidate(theta0)
+        if first["plan"] is None:
+            raise BadRequest(f"model: the movement to refine does not plan: {first['why']}")
+        self.reference = first["plan"]["positions"]
+        self.candidates: list[dict] = []
+        self.unsafe = 0
+        self.created = time.time()
+
+    def _plugin_rewards(self) -> dict:
+        return {n: self.d.host.get("rewards", n) for n in self.d.host.names("rewards")}
+
+    def _simulator(self, kind):
+        if kind == "kinematic" or self.robot is None:
+            if kind not in ("kinematic", None):
+                raise BadRequest(f"simulator: {kind!r} needs a robot; this model has none (use kinematic)")
+            return None
+        running = self.d.simulators.get(self.robot_name)
+        if running is not None and getattr(running, "name", None) == kind and hasattr(running, "rollout"):
+            return running
+        return self.services.rollout_simulator(kind, self.robot_name)
+
+    # ---- one candidate ----
+    def candidate(self, theta: np.ndarray) -> dict:
+        """Plan θ, check it at the door and at the gate. {theta, plan | None, safe, why, check}."""
+        with self.services.blame(self.parent["learner"], "with_parameters"):
+            model = self.model.with_parameters(theta)
+        req = PlanRequest.from_wire({**self.request, "check": False})
+        try:
+            with self.services.blame(self.parent["learner"], "plan"):
+                result = model.plan(req)
+            self.services._check_result(result, model, self.parent["learner"])
+        except BadRequest as e:
+            return {"theta": theta, "plan": None, "safe": False, "why": e.message, "check": None}
+        plan = {"joint_names": self.names, "t": result.t, "positions": result.positions,
+                "velocities": result.velocities, "accelerations": result.accelerations}
+        report = None
+        if self.robot is not None:
+            report = self.d.check_trajectory(self.robot_name, self.names, result.t, result.positions,
+                                             result.velocities, result.accelerations, self.obstacles)
+        safe = report is None or bool(report["ok"])
+        why = None if safe else f"unsafe: {report['first_failure']}"
+        return {"theta": theta, "plan": plan, "safe": safe, "why": why, "check": report, "model": model}
+
+    def rollout(self, cand: dict) -> Rollout:
+        plan = cand["plan"]
+        t, X, V = plan["t"], plan["positions"], plan["velocities"]
+        _, scene = (0, [])
+        if self.robot is not None:
+            _, scene = self.d.scene.for_robot(self.robot_name)
+            scene = [{k: v for k, v in o.items() if k != "robot"} for o in self.d.cfg.obstacles
+                     if o.get("robot") in (None, self.robot_name)] + scene
+        obstacles = scene + self.obstacles
+        if self.sim is None:
+            return Rollout(t=t, joint_names=self.names, positions=X, velocities=V, efforts=np.zeros_like(X),
+                           contacts=[], plan=plan, obstacles=obstacles, reference=self.reference, robot=self.robot,
+                           demos=self.demos)
+        all_names = self.robot.joint_names
+        full = np.tile(self.robot.default_values(), (len(t), 1))
+        fullV = np.zeros_like(full)
+        cols = [all_names.index(n) for n in self.names]
+        full[:, cols], fullV[:, cols] = X, V
+        out = self.sim.rollout(all_names, t, full, fullV, obstacles=self.obstacles or None)
+        P = np.asarray(out["positions"])[:, cols]
+        Vm = np.asarray(out["velocities"])[:, cols]
+        return Rollout(t=np.asarray(out["t"]), joint_names=self.names, positions=P, velocities=Vm,
+                       efforts=np.asarray(out["efforts"]), contacts=out["contacts"], plan=plan, obstacles=obstacles,
+                       reference=self.reference, robot=self.robot, demos=self.demos)
+
+    def evaluate(self, cand: dict) -> tuple[float, dict]:
+        """The return of a safe candidate (its rollout's cost), or 0 for an unsafe one (never rolled out)."""
+        if not cand["safe"]:
+            return 0.0, {"unsafe": cand["why"]}
+        c, parts = cost(self.terms, self.rollout(cand), self._plugin_rewards())
+        return math.exp(-c / self.temperature), parts
+
+    # ---- ask / tell ----
+    def ask(self) -> list[dict]:
+        if not self.candidates:
+            self.candidates = [self.candidate(theta) for theta in self.power.ask()]
+        return self.candidates
+
+    def tell(self, returns) -> None:
+        R = np.asarray(returns, dtype=float)
+        if R.shape == (len(self.candidates),):          # an unsafe candidate's return is 0 whatever is told
+            R = np.where([c["safe"] for c in self.candidates], R, 0.0)
+        self.unsafe += sum(not c["safe"] for c in self.candidates)
+        self.power.tell(R)
+        self.candidates = []
+
+    @property
+    def episodes(self) -> int:
+        return len(self.power.returns)

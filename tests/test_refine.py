@@ -1,0 +1,167 @@
+"""Refinement by PoWER: the update by hand, better returns on a via-point task, ask/tell = the built-in
+loop, unsafe candidates never rolled out, the eigenforce space of a motion library, MuJoCo rollouts."""
+
+import numpy as np
+import pytest
+
+from daemon import codec
+from daemon.client import Client, RemoteError
+from daemon.refine import Power, power_update
+from daemon.rewards import Rollout, cost
+from tests.conftest import reach_demo, start_daemon
+
+
+def test_power_update_equals_the_hand_computed_one():
+    theta = np.array([1.0, -1.0])
+    samples = np.array([[2.0, -1.0], [1.0, 0.0], [0.0, -3.0]])
+    returns = np.array([0.5, 0.25, 0.0])
+    # the best two: θ + ((1, 0)·0.5 + (0, 1)·0.25) / 0.75 = (1 + 2/3, −1 + 1/3)
+    assert np.allclose(power_update(theta, samples, returns, n_best=2), [1 + 2 / 3, -1 + 1 / 3])
+    # all three: the zero-return episode adds nothing
+    assert np.allclose(power_update(theta, samples, returns, n_best=3), [1 + 2 / 3, -1 + 1 / 3])
+    assert np.allclose(power_update(theta, samples, np.zeros(3), n_best=3), theta)   # nothing to learn from
+    p = Power(theta, [1.0, 1.0], exploration=0.5, rollouts=3, n_best=2, seed=0)
+    cands = p.ask()
+    assert cands.shape == (3, 2) and np.array_equal(p.ask(), cands)     # asked twice: the same candidates
+    p.tell([0.5, 0.25, 0.0])
+    assert np.allclose(p.theta, power_update(theta, cands, np.array([0.5, 0.25, 0.0]), 2))
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory):
+    d, ep = start_daemon(tmp_path_factory.mktemp("refine") / "data", simulate=["panda"])
+    c = Client([ep], timeout=120)
+    demo = reach_demo(n=3)
+    did = c.call("demos/add", demo)["id"]
+    model = c.call("learn", {"learner": "dmp", "demos": [did], "params": {"n_bases": 15}})["model"]
+    plan = codec.decode_arrays(c.call("plan", {"model": model["id"]}))
+    k = len(plan["t"]) // 2
+    task = {"model": model["id"], "rollouts": 5, "exploration": 0.3, "seed": 7,
+            "rewards": [{"term": "via", "t": float(plan["t"][k]), "point": (plan["positions"][k] + [0.05, 0, 0]).tolist()},
+                        {"term": "demo", "weight": 0.1, "tolerance": 0.05}]}
+    try:
+        yield d, c, task, did
+    finally:
+        c.close()
+        d.stop()
+
+
+def test_refinement_raises_the_return_on_a_via_point_task_and_is_deterministic(lab):
+    d, c, task, _ = lab
+    a = c.call("refine", {**task, "episodes": 100})
+    b = c.call("refine", {**task, "episodes": 100})
+    assert a["returns"] == b["returns"] and a["best_return"] == b["best_return"]     # the same seed, the same run
+    assert a["episodes"] == 100 and len(a["returns"]) == 100
+    assert a["best_return"] > 100 * a["initial_return"]        # the via point is 5 cm off: exp(−25) at the start
+    assert a["model"]["parent"] == task["model"] and a["model"]["id"] != task["model"]
+    plan = codec.decode_arrays(c.call("plan", {"model": a["model"]["id"]}))
+    k = len(plan["t"]) // 2
+    miss = np.linalg.norm(plan["positions"][k] - task["rewards"][0]["point"])
+    assert miss < 0.02, miss                                   # from 5 cm to under 2 cm in 100 episodes
+    other = c.call("refine", {**task, "episodes": 100, "seed": 8})
+    assert other["returns"] != a["returns"]
+
+
+def test_ask_tell_gives_the_built_in_loops_result_with_the_same_returns(lab):
+    d, c, task, _ = lab
+    built_in = c.call("refine", {**task, "episodes": 30})
+    first = c.call("refine/start", task)
+    session, cands = first["session"], first["candidates"]
+    reference = None
+    terms = [dict(t, weight=float(t.get("weight", 1.0))) for t in task["rewards"]]
+    while True:
+        returns = []
+        for cand in cands:
+            plan = codec.decode_arrays(cand["plan"])
+            if reference is None:        # the movement refinement started from: the model's own plan
+                reference = codec.decode_arrays(c.call("plan", {"model": task["model"]}))["positions"]
+            r = Rollout(t=plan["t"], joint_names=plan["joint_names"], positions=plan["positions"],
+                        velocities=plan["velocities"], efforts=np.zeros_like(plan["positions"]), contacts=[],
+                        plan=plan, reference=reference)
+            returns.append(float(np.exp(-cost(terms, r, {})[0])))      # evaluated here, by the client
+        reply = c.call("refine/tell", {"session": session, "returns": returns})
+        if reply["episodes"] >= 30:
+            break
+        cands = reply["candidates"]
+    done = c.call("refine/stop", {"session": session})
+    assert np.allclose(done["returns"], built_in["returns"], rtol=1e-9, atol=1e-300)
+    a = codec.decode_arrays(c.call("models/get", {"id": done["model"]["id"]})["data"])
+    b = codec.decode_arrays(c.call("models/get", {"id": built_in["model"]["id"]})["data"])
+    assert np.allclose(a["weights"], b["weights"])
+    with pytest.raises(RemoteError) as e:
+        c.call("refine/tell", {"session": session, "returns": [1.0]})
+    assert e.value.code == "not_found"
+
+
+def test_bad_refine_requests_name_the_field(lab):
+    d, c, task, _ = lab
+    for bad, field in [({"rewards": [{"term": "vai"}]}, "rewards[0].term"),
+                       ({"rewards": [{"term": "via", "t": 1.0, "point": [1, 2]}]}, "rewards[0].point"),
+                       ({"request": {"dt": "fast"}}, "request.dt"),
+                       ({"request": {"coupling": True}}, "request.coupling"),
+                       ({"simulator": "warp"}, "simulator")]:
+        with pytest.raises(RemoteError) as e:
+            c.call("refine", {**task, "episodes": 5, **bad})
+        assert e.value.code == "bad_request" and e.value.message.startswith(field), (bad, e.value.message)
+
+
+def test_unsafe_candidates_get_the_worst_return_and_are_never_rolled_out(lab, monkeypatch):
+    """A panda reach with a ball beside its path: wide exploration makes some candidates hit it; those get
+    return 0 and never reach a rollout."""
+    from daemon import refine
+    from tests.test_safe_execution import DEFAULT, PANDA, ee, quintic, sphere
+    d, c, _, _ = lab
+    panda = d.robots.get("panda")
+    t, X, _ = quintic(DEFAULT, DEFAULT + np.array([0.6, 0.3, 0, 0.3, 0, 0, 0]), 1.0, 51)
+    did = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": X})["id"]
+    model = c.call("learn", {"learner": "dmp", "demos": [did], "params": {"n_bases": 10}})["model"]
+    P = ee(panda, PANDA, X)
+    ball = sphere("ball", P[25] + np.array([0.0, 0.0, -0.08]), r=0.05)
+    rolled = []
+    real = refine.Session.rollout
+
+    def spy(self, cand):
+        rolled.append(cand["safe"])
+        return real(self, cand)
+    monkeypatch.setattr(refine.Session, "rollout", spy)
+    r = c.call("refine", {"model": model["id"], "obstacles": [ball], "episodes": 40, "rollouts": 10,
+                          "exploration": 0.1, "seed": 3, "rewards": [{"term": "demo", "tolerance": 0.1}]})
+    assert r["initial_return"] > 0, r
+    assert r["unsafe"] > 0 and r["returns"].count(0.0) >= r["unsafe"]
+    assert rolled and all(rolled)                            # only safe candidates were rolled out
+    assert len(rolled) == 40 - r["unsafe"] + 2               # + the initial and the final evaluation
+
+
+def test_a_motion_library_is_refined_in_its_first_eigenforces(lab):
+    d, c, _, _ = lab
+    rng = np.random.default_rng(0)
+    ids = []
+    for i in range(8):
+        demo = reach_demo(n=3)
+        demo["positions"] = demo["positions"] * (1 + 0.1 * rng.standard_normal(3)) + 0.02 * np.sin(
+            np.linspace(0, np.pi, len(demo["t"])))[:, None] * rng.standard_normal(3)
+        ids.append(c.call("demos/add", {**demo, "label": "reach"})["id"])
+    lib = c.call("learn", {"learner": "motion_library", "demos": ids, "params": {"d": 4}})["model"]
+    base = codec.decode_arrays(c.call("plan", {"model": lib["id"], "label": "reach", "start": [0, 0, 0]}))
+    k = len(base["t"]) // 2
+    via = (base["positions"][k] + [0.03, -0.02, 0]).tolist()
+    r = c.call("refine", {"model": lib["id"], "label": "reach", "d": 3, "request": {"start": [0, 0, 0]},
+                          "episodes": 100, "exploration": 0.5, "seed": 1,
+                          "rewards": [{"term": "via", "t": float(base["t"][k]), "point": via}]})
+    assert r["best_return"] > 10 * r["initial_return"]
+    data = codec.decode_arrays(c.call("models/get", {"id": r["model"]["id"]})["data"])
+    assert data["refined"]["d"] == 3 and data["refined"]["weights"].shape == (3,) and data["refined"]["label"] == "reach"
+    assert c.call("recognize", {"model": r["model"]["id"], "demo": ids[0]})["label"] == "reach"   # still a library
+
+
+def test_refinement_rolls_out_in_mujoco(lab, tmp_path):
+    pytest.importorskip("mujoco")
+    from tests.test_safe_execution import DEFAULT, PANDA, quintic
+    d, c, _, _ = lab
+    t, X, _ = quintic(DEFAULT, DEFAULT + np.array([0.4, 0.2, 0, 0.3, 0, 0, 0]), 1.0, 51)
+    did = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": X})["id"]
+    model = c.call("learn", {"learner": "dmp", "demos": [did], "params": {"n_bases": 8}})["model"]
+    r = c.call("refine", {"model": model["id"], "simulator": "mujoco", "episodes": 10, "rollouts": 5, "seed": 0,
+                          "rewards": [{"term": "effort", "scale": 20.0}, {"term": "demo", "tolerance": 0.05}]})
+    assert r["episodes"] == 10 and r["best_return"] >= max(r["returns"]) > 0
+    assert r["costs"]["0:effort"] > 0                         # MuJoCo measured efforts (kinematic gives 0)
