@@ -62,6 +62,16 @@ def task(demo: Demo):
     return terms, [ball]
 
 
+def family_task(demo: Demo, demos: list[Demo]):
+    """A new motion of the same family: pass, at mid time, the mid point of the demo whose mid point is
+    farthest from this one's (every demo passes the dataset's via point; this one is elsewhere on it)."""
+    k = len(demo.t) // 2
+    mids = np.array([d.positions[len(d.t) // 2] for d in demos])
+    other = int(np.argmax(np.linalg.norm(mids - demo.positions[k], axis=1)))
+    terms = [{"term": "via", "t": float(demo.t[k]), "point": mids[other].tolist(), "tolerance": 0.1, "weight": 1.0}]
+    return terms, [], float(np.linalg.norm(mids[other] - demo.positions[k]))
+
+
 class Evaluator:
     """Returns of parameter vectors of one model on the task (kinematic rollouts: the plan itself)."""
 
@@ -105,12 +115,17 @@ def to_reach(returns, target: float) -> int:
     return int(hit[0]) + 1 if hit.size else EPISODES + 1
 
 
-def via_point_rows() -> list[dict]:
+def via_point_rows(family: bool = False) -> list[dict]:
     from plugins.learners.dmp import DmpLearner
     from plugins.learners.motion_library import MotionLibraryLearner
     demos = load_demos()
     demo = demos[0]
-    terms, obstacles = task(demo)
+    if family:
+        terms, obstacles, offset = family_task(demo, demos)
+        tag = f"family via ({100 * offset:.0f} cm)"
+    else:
+        terms, obstacles = task(demo)
+        tag = "new via 5 cm + clearance"
     dmp, _ = DmpLearner().fit([demo], {})
     lib, _ = MotionLibraryLearner().fit(demos, {"d": D})
     request = {"start": demo.positions[0].tolist(), "goal": demo.positions[-1].tolist(), "duration": demo.duration,
@@ -141,7 +156,7 @@ def via_point_rows() -> list[dict]:
         score, ex, curves, secs = chosen[name]
         reach = [to_reach(c, target[i]) for i, c in enumerate(curves)]
         per = secs / (SEEDS * EPISODES)
-        rows.append(row(f"refine: {name}", per, f"episodes to 95 % of the best return (median of {SEEDS} seeds)",
+        rows.append(row(f"refine {tag}: {name}", per, f"episodes to 95 % of the best return (median of {SEEDS} seeds)",
                         per, episodes_median=float(np.median(reach)), episodes_each=",".join(map(str, reach)),
                         exploration=ex, best_return_median=score,
                         initial_return=Evaluator(model, request, terms, obstacles, reference)(th)))
@@ -167,13 +182,62 @@ def mujoco_rows() -> list[dict]:
     for _ in range(n):
         world.rollout(t, X)
     wall = (time.perf_counter() - t0) / n
-    return [row("mujoco: panda 2 s rollout at 1 kHz", wall, "real time (2 s)", 2.0, real_time_factor=2.0 / wall)]
+    out = [row("mujoco: panda 2 s rollout at 1 kHz", wall, "real time (2 s)", 2.0, real_time_factor=2.0 / wall)]
+    out.append(mujoco_refine_row(panda, world, t, X))
+    return out
+
+
+def mujoco_refine_row(panda, world, t, X) -> dict:
+    """The panda reaches past a ball with low effort, rolled out in MuJoCo: PoWER on the DMP's weights."""
+    from daemon.safety import Gate
+    from plugins.learners.dmp import DmpLearner
+    names = panda.joint_names[:7]
+    demo = Demo(t=t, positions=X[:, :7], joint_names=names, robot="panda")
+    dmp, _ = DmpLearner().fit([demo], {"n_bases": 10})
+    P = panda.fk(panda.to_q(names, X[:, :7]), "panda_link7")[0]
+    ball = {"name": "ball", "shape": "sphere", "size": [0.05],
+            "pose": {"position": (P[100] + [0.0, 0.0, 0.15]).tolist(), "orientation": [0, 0, 0, 1]}}
+    from plugins.simulators.mujoco_sim import World, options
+    world = World(panda, [ball], options({}))
+    gate = Gate(panda, margin=0.01)
+    terms = [{"term": "effort", "scale": 20.0}, {"term": "clearance", "frame": "panda_link7", "distance": 0.2,
+                                                  "tolerance": 0.02},
+             {"term": "demo", "tolerance": 0.05, "weight": 0.5}]
+    request = {"dt": 0.01}
+    ref = dmp.plan(PlanRequest.from_wire(dict(request))).positions
+    full_default = panda.default_values()
+    unsafe = [0]
+
+    def ev(theta):
+        res = dmp.with_parameters(theta).plan(PlanRequest.from_wire(dict(request)))
+        if not gate.check(names, res.t, res.positions, res.velocities, res.accelerations, obstacles=[ball])["ok"]:
+            unsafe[0] += 1
+            return 0.0
+        full = np.tile(full_default, (len(res.t), 1))
+        full[:, :7] = res.positions
+        V = np.zeros_like(full)
+        V[:, :7] = res.velocities
+        out = world.rollout(res.t, full, V)
+        r = Rollout(t=out["t"], joint_names=names, positions=out["positions"][:, :7],
+                    velocities=out["velocities"][:, :7], efforts=out["efforts"], contacts=out["contacts"], plan={},
+                    obstacles=[ball], reference=ref, robot=panda)
+        return math.exp(-cost(terms, r, {})[0])
+    th, sc = dmp.parameters({})
+    initial = ev(th)
+    t0 = time.perf_counter()
+    p = Power(th, sc, exploration=0.05, rollouts=5, n_best=10, seed=0)
+    while len(p.returns) < 50:
+        p.tell([ev(c) for c in p.ask()])
+    per = (time.perf_counter() - t0) / 50
+    return row("refine in mujoco: panda past a ball, low effort", per, "seconds per episode (gate + 2 s rollout)", per,
+               initial_return=initial, best_return=max(p.returns), episodes=50, unsafe=unsafe[0])
 
 
 def rows() -> list[dict]:
     out = []
     if DATA.exists():
         out.extend(via_point_rows())
+        out.extend(via_point_rows(family=True))
     else:
         print(f"(refine bench: {DATA} is absent; the EPFL via-point task is skipped)")
     out.extend(mujoco_rows())

@@ -24,6 +24,8 @@ from .keys import valid_name
 log = logging.getLogger("motiond.bus")
 MSGPACK = zenoh.Encoding("application/msgpack")
 JSON = zenoh.Encoding("application/json")
+#: how long a peer that stopped answering (kill -9, a cable pulled) stays in the fleet [ms]; Zenoh's default is 10 s
+LEASE_MS = 3000
 
 Handler = Callable[[bytes, str], bytes]
 
@@ -39,6 +41,39 @@ def client_config(connect: list[str], mode: str = "client") -> "zenoh.Config":
         # session closes (+16 MB RSS per CLI call with a big demo); loopback TCP is fast enough
         "transport": {"shared_memory": {"enabled": False}},
     }))
+
+
+def client_config_from(path, connect: list[str]) -> "zenoh.Config":
+    """A client's Zenoh config from a json5 file (credentials, TLS, ...), with ``connect`` endpoints."""
+    conf = zenoh.Config.from_file(str(path))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    return conf
+
+
+def router_config(listen: list[str], connect: list[str] = (), path=None) -> "zenoh.Config":
+    """A plain Zenoh router (``motiond router``): explicit endpoints, no scouting, unless a file says more."""
+    if path is not None:
+        conf = zenoh.Config.from_file(str(path))
+        if listen:
+            conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        if connect:
+            conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        return conf
+    return zenoh.Config.from_json5(json.dumps({
+        "mode": "router", "listen": {"endpoints": list(listen)}, "connect": {"endpoints": list(connect)},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {"shared_memory": {"enabled": False}, "link": {"tx": {"lease": LEASE_MS}}},
+    }))
+
+
+def open_router(conf: "zenoh.Config"):
+    """Open a router session (the Python binding runs a full router; ``zenohd`` is not on the registries)."""
+    try:
+        return zenoh.open(conf)
+    except Exception as e:  # noqa: BLE001 - one line, not a Rust source path
+        text = str(e).split(" at /")[0].strip().splitlines()[0] if str(e) else type(e).__name__
+        raise StartError(f"zenoh could not open the router: {text} (is the endpoint already in use?)") from None
 
 
 def daemon_config(cfg) -> "zenoh.Config":
@@ -90,8 +125,9 @@ class Bus:
         return bus
 
     @classmethod
-    def for_client(cls, connect: list[str]) -> "Bus":
-        return cls(client_config(connect), workers=1)
+    def for_client(cls, connect: list[str], zenoh_config=None) -> "Bus":
+        conf = client_config(connect) if zenoh_config is None else client_config_from(zenoh_config, connect)
+        return cls(conf, workers=1)
 
     # ---- serving ----
     max_payload: int = 64 * 1024 * 1024
@@ -204,6 +240,15 @@ class Bus:
 
     def alive(self, key: str, timeout: float = 2.0) -> list[str]:
         return [str(r.ok.key_expr) for r in self.session.liveliness().get(key, timeout=timeout) if r.ok is not None]
+
+    def watch_alive(self, key: str, callback: Callable[[str, bool], None]) -> None:
+        """``callback(token_key, alive)`` whenever a liveliness token matching ``key`` appears or goes."""
+        def on_sample(sample):
+            try:
+                callback(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+            except Exception:  # noqa: BLE001 - never let an exception into zenoh's thread
+                log.exception("liveliness watcher of %s failed", key)
+        self._entities.append(self.session.liveliness().declare_subscriber(key, on_sample))
 
     # ---- querying ----
     def get(self, key: str, payload: bytes = b"", timeout: float = 10.0, json: bool = False) -> list[tuple[bool, bytes]]:

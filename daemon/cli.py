@@ -56,7 +56,14 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--name", help="daemon name (liveliness token <ns>/alive/<name>)")
     run.add_argument("--simulate", action="append", metavar="ROBOT[:KIND]",
                      help="start a simulated ROBOT (repeatable); KIND is the simulator (default kinematic)")
+    run.add_argument("--mode", choices=["peer", "client", "router"],
+                     help="Zenoh mode (default peer; client: reach the others through a router, --connect it)")
     run.add_argument("-v", "--verbose", action="store_true")
+
+    router = sub.add_parser("router", help="host a plain Zenoh router for daemons and clients on other machines")
+    router.add_argument("--listen", action="append", metavar="ENDPOINT", help=f"default {DEFAULT_ENDPOINT}")
+    router.add_argument("--connect", action="append", metavar="ENDPOINT", help="other routers to join")
+    router.add_argument("--zenoh-config", help="a Zenoh json5 file (TLS, users, access control); endpoints override it")
 
     pl = sub.add_parser("plugins", help="list the plugins that load and what they register")
     pl.add_argument("--json", action="store_true")
@@ -73,6 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
         c.add_argument("--namespace", default="motiond")
         c.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for the reply")
         c.add_argument("--json", action="store_true", help="print the reply as JSON")
+        c.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh json5 file: user/password, TLS certificates")
         return c
 
     client("info", help="the daemon's version and registered plugins")
@@ -87,10 +95,13 @@ def build_parser() -> argparse.ArgumentParser:
     learn.add_argument("demos", nargs="+")
     learn.add_argument("--learner", default="dmp")
     learn.add_argument("--param", action="append", type=_param, default=[], metavar="NAME=VALUE")
-    models = client("models", help="list, get, delete, activate or update (motion library) models")
-    models.add_argument("action", choices=["list", "get", "delete", "activate", "update"])
+    models = client("models", help="list, get, delete, activate, update (motion library) or copy models")
+    models.add_argument("action", choices=["list", "get", "delete", "activate", "update", "copy"])
     models.add_argument("id", nargs="?")
     models.add_argument("demos", nargs="*", help="update: the demos to add")
+    models.add_argument("--from", dest="from_ns", metavar="NS", help="copy: the namespace to export from")
+    models.add_argument("--to", dest="to_ns", metavar="NS", help="copy: the namespace to import into")
+    client("fleet", help="the daemons reachable from here, in every namespace, and what each offers")
     recognize = client("recognize", help="which label of a motion library a (partial) demo is")
     recognize.add_argument("demo")
     recognize.add_argument("--model")
@@ -132,6 +143,12 @@ def main(argv: list[str] | None = None) -> int:
         if args.cmd == "demo":
             from .demo import main as demo_main
             return demo_main(args.simulator)
+        if args.cmd == "router":
+            return cmd_router(args)
+        if args.cmd == "fleet":
+            return cmd_fleet(args)
+        if args.cmd == "models" and args.action == "copy":
+            return cmd_models_copy(args)
         return cmd_client(args)
     except (ConfigError, PluginError, StartError) as e:
         print(f"motiond: {e}", file=sys.stderr)
@@ -143,7 +160,7 @@ def cmd_run(args) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     overrides = {"listen": args.listen, "connect": args.connect, "data_dir": args.data_dir,
-                 "namespace": args.namespace, "name": args.name, "simulate": args.simulate}
+                 "namespace": args.namespace, "name": args.name, "simulate": args.simulate, "mode": args.mode}
     cfg = Config.load(args.config, **overrides)
     daemon = Daemon(cfg)
     stopping = {"n": 0}
@@ -168,6 +185,92 @@ def cmd_run(args) -> int:
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(0)        # everything is closed and on disk; interpreter teardown (pinocchio, zenoh) only costs time
+
+
+def cmd_router(args) -> int:
+    """A Zenoh router until SIGINT/SIGTERM: what zenohd would be, from the Python binding."""
+    import threading
+    from .bus import open_router, router_config
+    listen = args.listen or [DEFAULT_ENDPOINT]
+    session = open_router(router_config(listen, args.connect or [], args.zenoh_config))
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *a: stop.set())
+    signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    print(f"motiond router on {', '.join(listen)} (zid {session.info.zid()}); daemons and clients --connect here",
+          flush=True)
+    while not stop.wait(0.5):
+        pass
+    session.close()
+    sys.stdout.flush()
+    os._exit(0)
+
+
+def _client(args, namespace: str | None = None):
+    from .client import Client
+    return Client([args.connect], namespace=namespace or args.namespace, timeout=args.timeout,
+                  zenoh_config=getattr(args, "zenoh_config", None))
+
+
+def fleet(c, timeout: float = 3.0) -> list[dict]:
+    """The live daemons reachable from client ``c``: {name, namespace, robots, learners, simulators} each."""
+    from .keys import FLEET, Keys, parse_fleet_key
+    from .codec import unpack
+    out = []
+    for key in sorted(set(c.bus.alive(f"{FLEET}/**", timeout=timeout))):
+        who = parse_fleet_key(key)
+        if who is None:
+            continue
+        entry = {"name": who[0], "namespace": who[1]}
+        replies = c.bus.get(Keys(who[1]).service("info"), b"", timeout=timeout)
+        if replies and replies[0][0]:
+            info = unpack(replies[0][1], 1 << 24)
+            entry.update({k: info.get(k) for k in ("version", "robots", "learners", "simulators")})
+        else:
+            entry["error"] = "no info reply"
+        out.append(entry)
+    return out
+
+
+def cmd_fleet(args) -> int:
+    from .client import NoReply
+    try:
+        with _client(args) as c:
+            daemons = fleet(c, timeout=min(args.timeout, 5.0))
+    except NoReply as e:
+        print(f"motiond: {e}", file=sys.stderr)
+        return 3
+    if args.json:
+        print(json.dumps(daemons, indent=2))
+    elif not daemons:
+        print(f"no daemon is reachable from {args.connect}")
+    else:
+        for d in daemons:
+            print(f"{d['name']:<16} {d['namespace']:<28} robots {', '.join(d.get('robots') or []) or '-'}; "
+                  f"learners {', '.join(d.get('learners') or []) or '-'}" + (f"  ({d['error']})" if "error" in d else ""))
+    return 0
+
+
+def cmd_models_copy(args) -> int:
+    """Export a model from one namespace and import it into another (lineage kept)."""
+    from .client import NoReply, RemoteError
+    if not (args.id and args.from_ns and args.to_ns):
+        print("motiond: motiond models copy ID --from NAMESPACE --to NAMESPACE", file=sys.stderr)
+        return 2
+    try:
+        with _client(args, args.from_ns) as src:
+            exported = src.call("models/get", {"id": args.id})
+            reply = src.call("models/put", {"model": exported["model"], "data": exported["data"],
+                                            "source": {"namespace": args.from_ns}}, namespace=args.to_ns)
+    except RemoteError as e:
+        print(f"motiond: {e.code}: {e.message}", file=sys.stderr)
+        return 1
+    except NoReply as e:
+        print(f"motiond: {e}", file=sys.stderr)
+        return 3
+    m = reply["model"]
+    print(json.dumps(_jsonable(reply), indent=2) if args.json else
+          f"copied {args.id} from {args.from_ns} to {args.to_ns} as {m['id']} ({m['learner']})")
+    return 0
 
 
 def cmd_view(args) -> int:
@@ -274,7 +377,7 @@ def cmd_client(args) -> int:
         return 2
     service, request = _request(args)          # a bad file is reported before anything connects
     try:
-        with Client([args.connect], namespace=args.namespace, timeout=args.timeout) as c:
+        with _client(args) as c:
             reply = c.call(service, request)
     except RemoteError as e:
         print(f"motiond: {e.code}: {e.message}", file=sys.stderr)

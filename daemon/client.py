@@ -26,16 +26,20 @@ class NoReply(Exception):
 
 
 class Client:
-    def __init__(self, connect: list[str], namespace: str = "motiond", timeout: float = 30.0):
+    def __init__(self, connect: list[str], namespace: str = "motiond", timeout: float = 30.0, zenoh_config=None):
+        """``zenoh_config``: a json5 file for what a plain client lacks (user/password, TLS certificates)."""
         self.keys = Keys(namespace)
         self.timeout = timeout
         try:
-            self.bus = Bus.for_client(connect)
+            self.bus = Bus.for_client(connect, zenoh_config)
         except Exception as e:  # noqa: BLE001 - zenoh.ZError; the bus is the only zenoh importer
             raise NoReply(f"cannot reach a daemon at {', '.join(connect)}: {e}") from None
 
-    def call(self, service: str, request: dict | None = None, timeout: float | None = None) -> dict:
-        key = self.keys.service(service) if not service.startswith(self.keys.ns + "/") else service
+    def call(self, service: str, request: dict | None = None, timeout: float | None = None,
+             namespace: str | None = None) -> dict:
+        """Call ``service`` of the daemon in this client's namespace (or in ``namespace``: another daemon)."""
+        keys = self.keys if namespace is None else Keys(namespace)
+        key = keys.service(service) if not service.startswith(keys.ns + "/") else service
         replies = self.bus.get(key, codec.pack(request or {}), timeout=timeout or self.timeout)
         if not replies:
             raise NoReply(f"no motiond answered {key!r} (is the daemon running, and on this namespace?)")

@@ -141,9 +141,11 @@ class Config:
 
     def zenoh_json(self) -> str:
         """The default Zenoh config as json5 text: loopback, explicit endpoints, no scouting."""
+        from .bus import LEASE_MS
+        listen = self.listen if self.listen is not None else ([] if self.mode == "client" else [DEFAULT_ENDPOINT])
         return json.dumps({
             "mode": self.mode,
-            "listen": {"endpoints": list(self.listen if self.listen is not None else [DEFAULT_ENDPOINT])},
+            "listen": {"endpoints": list(listen)},
             "connect": {"endpoints": list(self.connect)},
             "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
             # zenoh maps a 16 MiB shared-memory pool per peer that ever sent ≥ 8 KB and keeps it after the peer's
@@ -151,5 +153,7 @@ class Config:
             "transport": {"shared_memory": {"enabled": False},
                           # zenoh reassembles a message up to this size before motiond sees it: a payload far
                           # beyond max_payload is dropped by the transport instead of filling memory
-                          "link": {"rx": {"max_message_size": 2 * self.max_payload + (1 << 20)}}},
+                          "link": {"rx": {"max_message_size": 2 * self.max_payload + (1 << 20)},
+                                   # a daemon killed with -9 leaves the fleet after this lease, not Zenoh's 10 s
+                                   "tx": {"lease": LEASE_MS}}},
         })

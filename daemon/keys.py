@@ -10,6 +10,22 @@ import re
 _NS = re.compile(r"^[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*$")
 _NAME = re.compile(r"^[A-Za-z0-9_\-.]+$")
 
+#: every daemon's fleet token is FLEET/<name>/<namespace>: one liveliness query lists them all, in any namespace
+FLEET = "motiond-fleet"
+
+
+def fleet_key(name: str, namespace: str) -> str:
+    return f"{FLEET}/{name}/{namespace}"
+
+
+def parse_fleet_key(key: str) -> tuple[str, str] | None:
+    """(name, namespace) of a fleet token key, or None."""
+    parts = key.split("/")
+    if len(parts) < 3 or parts[0] != FLEET:
+        return None
+    return parts[1], "/".join(parts[2:])
+
+
 def valid_namespace(ns: str) -> bool:
     return bool(_NS.match(ns))
 

@@ -200,5 +200,5 @@ def cost(terms: list[dict], rollout: Rollout, plugins: dict) -> tuple[float, dic
                 raise BadRequest(f"{fld}: reward term {term['term']!r} returned {c!r}; a cost must be ≥ 0")
         c = min(float(c), MAX_COST) if c == c else MAX_COST       # an overflow is a very bad rollout, not a NaN
         parts[f"{i}:{term['term']}"] = c
-        total = min(total + term["weight"] * c, MAX_COST)
+        total = min(total + float(term.get("weight", 1.0)) * c, MAX_COST)
     return total, parts

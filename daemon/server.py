@@ -17,7 +17,7 @@ from .bus import Bus
 from .config import Config
 from .context import PluginContext
 from .errors import BadRequest, Internal, StartError
-from .keys import Keys
+from .keys import FLEET, Keys, fleet_key, parse_fleet_key
 from .plugins import PluginHost
 from .executor import Executor
 from .recorder import Recorder
@@ -129,6 +129,9 @@ class Daemon:
             except BadRequest as e:
                 raise StartError(f"simulate {spec!r}: {e.message}") from None
         self.bus.token(self.keys.alive(self.cfg.name))
+        # the fleet: one token per daemon under one prefix (motiond fleet lists them); others coming and going
+        self.bus.token(fleet_key(self.cfg.name, self.cfg.namespace))
+        self.bus.watch_alive(f"{FLEET}/**", self._fleet_changed)
         self.started = True
         self.host.call("daemon_started", self.context)
         self.emit("started", name=self.cfg.name)
@@ -239,6 +242,12 @@ class Daemon:
         report = self.robots.gate(robot).check(names, t, X, V, A, obstacles=scene + extra)
         report["scene_version"] = version
         return report
+
+    def _fleet_changed(self, key: str, alive: bool) -> None:
+        who = parse_fleet_key(key)
+        if who is None or who == (self.cfg.name, self.cfg.namespace):
+            return
+        self.emit("daemon_joined" if alive else "daemon_left", daemon=who[0], daemon_namespace=who[1])
 
     def _scene_changed(self, version: int, changed: list[str]) -> None:
         self.emit("scene_changed", version=version, changed=changed)

@@ -38,6 +38,7 @@ class Services:
         "models/delete": ("IdRequest", "IdReply", "models_delete"),
         "models/activate": ("IdRequest", "ModelReply", "models_activate"),
         "models/update": ("ModelUpdate", "ModelReply", "models_update"),
+        "models/put": ("ModelPut", "ModelReply", "models_put"),
         "recognize": ("RecognizeRequest", "RecognizeReply", "recognize"),
         "plan": ("PlanRequest", "Plan", "plan"),
         "check": ("CheckRequest", "CheckReport", "check"),
@@ -201,6 +202,40 @@ class Services:
         if self.store.get_setting(ACTIVE) == msg["id"]:
             self.store.set_setting(ACTIVE, None)
         return {"id": msg["id"]}
+
+    def models_put(self, msg):
+        """Import an exported model: its learner reads the data (or the request is refused naming why), the
+        joints must match, the robot must be known here; the summary keeps where it came from."""
+        from .codec import decode_arrays
+        src = msg["model"]
+        learner = self.learner(src["learner"])
+        robot = src.get("robot")
+        if robot is not None and robot not in self.d.robots.names():
+            raise BadRequest(f"model.robot: this daemon has no robot {robot!r}; its robots: {self.d.robots.names()}")
+        try:
+            model = learner.load(decode_arrays(msg["data"]))
+        except BadRequest as e:
+            raise BadRequest(f"data: {e.message}") from None
+        except Exception as e:  # noqa: BLE001 - data from elsewhere that the learner cannot read is a bad request
+            raise BadRequest(f"data: the {src['learner']} learner cannot read this model "
+                             f"({type(e).__name__}: {str(e)[:200]})") from None
+        if list(model.joint_names) != list(src["joint_names"]):
+            raise BadRequest(f"model.joint_names: {src['joint_names']} do not match the data's {model.joint_names}")
+        if (model.robot or None) != robot:
+            raise BadRequest(f"model.robot: {robot!r} does not match the data's {model.robot!r}")
+        summary = {"learner": src["learner"], "version": model.version, "robot": model.robot, "space": model.space,
+                   "joint_names": list(model.joint_names), "demos": list(src.get("demos") or []),
+                   "params": getattr(model, "params", {}), "duration": float(model.duration),
+                   "parent": src.get("parent"),
+                   "imported": {"id": src.get("id"), "namespace": (msg.get("source") or {}).get("namespace")}}
+        if src.get("label") is not None:
+            summary["label"] = src["label"]
+        model_id = self.store.add_model(src["learner"], model.robot, summary, model.to_data())
+        if msg.get("activate", False):
+            self.store.set_setting(ACTIVE, model_id)
+        self.d.emit("model_imported", id=model_id, source=summary["imported"])
+        full, _ = self.store.get_model(model_id)
+        return {"model": self._summary(full)}
 
     def models_activate(self, msg):
         summary, _ = self.store.get_model(msg["id"])
@@ -509,6 +544,9 @@ class Services:
             self.store.set_setting(ACTIVE, model_id)
         self.d.emit("model_refined", id=model_id, parent=parent["id"], best_return=best)
         self.d.viz.refine(session.id or model_id, np.array(session.power.returns))
+        best_plan = session.candidate(theta)["plan"]
+        if best_plan is not None:            # the refined movement, drawn beside the plans (and the demo)
+            self.d.viz.plan(f"{model_id}-refined", {**best_plan, "robot": model.robot})
         full, _ = self.store.get_model(model_id)
         return {"model": self._summary(full), "parent": parent["id"], "returns": list(session.power.returns),
                 "best_return": float(best), "initial_return": initial, "episodes": session.episodes,

@@ -165,3 +165,47 @@ def test_refinement_rolls_out_in_mujoco(lab, tmp_path):
                           "rewards": [{"term": "effort", "scale": 20.0}, {"term": "demo", "tolerance": 0.05}]})
     assert r["episodes"] == 10 and r["best_return"] >= max(r["returns"]) > 0
     assert r["costs"]["0:effort"] > 0                         # MuJoCo measured efforts (kinematic gives 0)
+
+
+def test_a_reward_term_comes_in_as_a_plugin(tmp_path):
+    """register_rewards: a plugin's cost term (here: the height of the last point) is used by name; a term
+    that returns a negative cost is refused naming it."""
+    import types
+    from daemon import hookimpl
+    from daemon.config import Config
+    from daemon.plugins import PluginHost
+    from daemon.server import Daemon
+    from tests.conftest import endpoint
+
+    def low_end(term, rollout):
+        return float(rollout.positions[-1, 2] ** 2) / term.get("scale", 0.01) ** 2
+
+    def broken(term, rollout):
+        return -1.0
+
+    mod = types.ModuleType("myrewards")
+
+    @hookimpl
+    def register_rewards(register):
+        register(low_end, name="low_end")
+        register(broken, name="broken")
+    mod.register_rewards = register_rewards
+    host = PluginHost()
+    host.load_entry_points()
+    host.register_plugin(mod, "myrewards")
+    ep = endpoint()
+    d = Daemon(Config.load(None, listen=[ep], data_dir=str(tmp_path / "data"), rerun={"mode": "off"},
+                           check_replies=True), host=host).start()
+    try:
+        with Client([ep], timeout=60) as c:
+            assert "low_end" in c.call("info")["rewards"]
+            did = c.call("demos/add", reach_demo(n=3))["id"]
+            model = c.call("learn", {"learner": "dmp", "demos": [did], "params": {"n_bases": 10}})["model"]
+            r = c.call("refine", {"model": model["id"], "episodes": 50, "exploration": 0.3, "seed": 2,
+                                  "rewards": [{"term": "low_end", "scale": 0.1}]})
+            assert r["best_return"] > r["initial_return"] and "0:low_end" in r["costs"]
+            with pytest.raises(RemoteError) as e:
+                c.call("refine", {"model": model["id"], "episodes": 5, "rewards": [{"term": "broken"}]})
+            assert e.value.code == "bad_request" and "rewards[0]" in e.value.message and "broken" in e.value.message
+    finally:
+        d.stop()

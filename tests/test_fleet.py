@@ -1,0 +1,130 @@
+"""A fleet on one Zenoh network: a router (motiond router), three daemons in client mode in their own
+namespaces and data directories (one with a simulated panda), discovery, kill -9, shared models."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from daemon import codec
+from daemon.cli import fleet
+from daemon.client import Client
+from tests.conftest import endpoint, reach_demo
+
+NAMESPACES = {"a": "lab/a/motiond", "b": "lab/b/motiond", "c": "lab/c/motiond"}
+
+
+def start(args, tmp_path, name):
+    log = open(tmp_path / f"{name}.log", "w")
+    return subprocess.Popen([sys.executable, "-m", "daemon", *args], stdout=log, stderr=subprocess.STDOUT,
+                            cwd=str(tmp_path))
+
+
+def wait_until(fn, timeout=30.0, step=0.2):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        v = fn()
+        if v:
+            return v
+        time.sleep(step)
+    return fn()
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("fleet")
+    ep = endpoint()
+    procs = {"router": start(["router", "--listen", ep], tmp, "router")}
+    time.sleep(0.5)
+    for name, ns in NAMESPACES.items():
+        extra = ["--simulate", "panda"] if name == "c" else []
+        procs[name] = start(["run", "--mode", "client", "--connect", ep, "--namespace", ns, "--name", name,
+                             "--data-dir", str(tmp / name), *extra], tmp, name)
+    c = Client([ep], namespace=NAMESPACES["a"], timeout=60)
+    try:
+        assert wait_until(lambda: len(fleet(c, timeout=1.0)) == 3, 60), [p.poll() for p in procs.values()]
+        yield c, procs, ep
+    finally:
+        c.close()
+        for p in procs.values():
+            if p.poll() is None:
+                p.terminate()
+        for p in procs.values():
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def test_fleet_lists_every_daemon_and_what_it_offers(lab):
+    c, procs, ep = lab
+    daemons = {d["name"]: d for d in fleet(c)}
+    assert {n: d["namespace"] for n, d in daemons.items()} == NAMESPACES
+    assert "dmp" in daemons["a"]["learners"] and "panda" in daemons["c"]["robots"]
+    out = subprocess.run([sys.executable, "-m", "daemon", "fleet", "--connect", ep, "--json"], capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0 and {d["name"] for d in __import__("json").loads(out.stdout)} == {"a", "b", "c"}
+    # each namespace is its own daemon: a demo added in a is not in b
+    c.call("demos/add", {**reach_demo(n=2), "label": "only-a"})
+    assert all(d.get("label") != "only-a" for d in c.call("demos/list", namespace=NAMESPACES["b"])["demos"])
+
+
+def test_a_model_learned_on_a_plans_identically_on_b(lab):
+    c, procs, ep = lab
+    a, b = NAMESPACES["a"], NAMESPACES["b"]
+    did = c.call("demos/add", reach_demo(n=3), namespace=a)["id"]
+    model = c.call("learn", {"learner": "dmp", "demos": [did]}, namespace=a)["model"]
+    out = subprocess.run([sys.executable, "-m", "daemon", "models", "copy", model["id"], "--from", a, "--to", b,
+                          "--connect", ep], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    copied = out.stdout.split(" as ")[1].split()[0]
+    summary = c.call("models/get", {"id": copied}, namespace=b)["model"]
+    assert summary["imported"] == {"id": model["id"], "namespace": a} and summary["demos"] == [did]
+    req = {"goal": [0.5, 0.2, -0.3], "duration": 2.0}
+    pa = codec.decode_arrays(c.call("plan", {**req, "model": model["id"]}, namespace=a))
+    pb = codec.decode_arrays(c.call("plan", {**req, "model": copied}, namespace=b))
+    assert np.array_equal(pa["positions"], pb["positions"]) and np.array_equal(pa["t"], pb["t"])
+
+
+def test_a_library_updated_on_b_from_as_export_equals_a_batch_build(lab):
+    c, procs, ep = lab
+    a, b = NAMESPACES["a"], NAMESPACES["b"]
+    rng = np.random.default_rng(3)
+    demos = []
+    for i in range(8):
+        d = reach_demo(n=2)
+        d["positions"] = d["positions"] * (1 + 0.2 * rng.standard_normal(2))
+        demos.append({**d, "label": "reach" if i % 2 else "wide"})
+    on_a = [c.call("demos/add", d, namespace=a)["id"] for d in demos[:5]]
+    on_b = [c.call("demos/add", d, namespace=b)["id"] for d in demos[5:]]
+    lib = c.call("learn", {"learner": "motion_library", "demos": on_a}, namespace=a)["model"]
+    exported = c.call("models/get", {"id": lib["id"]}, namespace=a)
+    put = c.call("models/put", {"model": exported["model"], "data": exported["data"]}, namespace=b)["model"]
+    updated = c.call("models/update", {"id": put["id"], "demos": on_b}, namespace=b)["model"]
+    all_on_a = on_a + [c.call("demos/add", d, namespace=a)["id"] for d in demos[5:]]
+    batch = c.call("learn", {"learner": "motion_library", "demos": all_on_a}, namespace=a)["model"]
+    x = codec.decode_arrays(c.call("models/get", {"id": updated["id"]}, namespace=b)["data"])
+    y = codec.decode_arrays(c.call("models/get", {"id": batch["id"]}, namespace=a)["data"])
+    assert x["N"] == y["N"] == 8 and sorted(x["labels"]) == sorted(y["labels"])
+    for key in ("mean", "scatter", "within"):
+        assert np.allclose(x[key], y[key], rtol=1e-9, atol=1e-12), key
+
+
+def test_a_daemon_killed_with_sigkill_leaves_the_fleet_within_the_lease(lab):
+    """Zenoh's lease (3 s in motiond's default config; Zenoh's own is 10 s) bounds how long a dead daemon is
+    listed; the others announce it on their events as daemon_left."""
+    c, procs, ep = lab
+    left = []
+    sub = c.bus.subscribe(f"{NAMESPACES['a']}/events", lambda p, k: left.append(codec.unpack(p, 1 << 20)))
+    time.sleep(0.3)
+    t0 = time.time()
+    os.kill(procs["b"].pid, signal.SIGKILL)
+    assert wait_until(lambda: {d["name"] for d in fleet(c, timeout=0.5)} == {"a", "c"}, 15.0, 0.1)
+    gone = time.time() - t0
+    assert gone < 8.0, f"listed {gone:.1f} s after kill -9"
+    assert wait_until(lambda: any(e.get("event") == "daemon_left" and e.get("daemon") == "b" for e in left), 5.0)
+    c.bus.unsubscribe(sub)
