@@ -125,6 +125,7 @@ def test_a_daemon_killed_with_sigkill_leaves_the_fleet_within_the_lease(lab):
     os.kill(procs["b"].pid, signal.SIGKILL)
     assert wait_until(lambda: {d["name"] for d in fleet(c, timeout=0.5)} == {"a", "c"}, 15.0, 0.1)
     gone = time.time() - t0
+    print(f"kill -9: gone from the fleet after {gone:.2f} s")
     assert gone < 8.0, f"listed {gone:.1f} s after kill -9"
     assert wait_until(lambda: any(e.get("event") == "daemon_left" and e.get("daemon") == "b" for e in left), 5.0)
     c.bus.unsubscribe(sub)
