@@ -79,26 +79,36 @@ def rows() -> list[dict]:
     ds = (5, 10, 20, 30, 40)
     fractions = (0.25, 0.5, 0.75, 1.0)
     acc = {(d, f): [] for d in ds for f in fractions}
+    lda = {f: [] for f in fractions}
     for k, te in enumerate(parts):
         tr = np.concatenate([p for j, p in enumerate(parts) if j != k])
         lib, _ = learner.fit([demos[i] for i in tr], {})
         for f in fractions:
             obs = [demos[i] if f >= 1 else head(demos[i], f) for i in te]
             for d in ds:
-                hit = [lib.recognize(o, f, d)["label"] == demos[i].label for o, i in zip(obs, te)]
+                hit = [lib.recognize(o, f, d, "eigenforces")["label"] == demos[i].label for o, i in zip(obs, te)]
                 acc[(d, f)].append(np.mean(hit))
+            lda[f].append(np.mean([lib.recognize(o, f, None, "positions")["label"] == demos[i].label
+                                   for o, i in zip(obs, te)]))
     nn = {f: nn_baseline(demos, parts, f) for f in fractions}
     say(f"  motion library, UCI characters ({len(demos)} demos, 20 letters, {FOLDS}-fold CV):")
     say("    d \\ observed   " + "  ".join(f"{int(f * 100):>5d}%" for f in fractions))
     for d in ds:
         say(f"    d = {d:<10d} " + "  ".join(f"{100 * np.mean(acc[(d, f)]):5.1f}%" for f in fractions))
+    say("    positions (LDA)" + "  ".join(f"{100 * np.mean(lda[f]):5.1f}%" for f in fractions)
+        + "   the default: per-label Gaussians of positions, pooled shrunk covariance (statistics only)")
     say("    baseline (NN)  " + "  ".join(f"{100 * nn[f]:5.1f}%" for f in fractions)
         + "   nearest neighbour on resampled positions (keeps all demos)")
+    n_dim = model.T * model.n
+    say(f"    memory: library statistics {8 * (2 * n_dim * n_dim + 3 * len(model.labels) * n_dim) / 1e6:.1f} MB "
+        f"whatever the number of demos; nearest neighbour keeps {len(demos)} × {n_dim} values = "
+        f"{8 * len(demos) * n_dim / 1e6:.1f} MB and grows with every demo")
     say(f"    build (1000 demos): {build * 1e3:.0f} ms (target < 1000); update: {per_update * 1e3:.1f} ms per demo")
     d0 = model.d
     return [row("library_build_1000_demos", build, "target 1 s", 1.0,
-                accuracy_full=float(np.mean(acc[(d0, 1.0)])), accuracy_half=float(np.mean(acc[(d0, 0.5)])),
-                nn_baseline_full=nn[1.0], d=d0),
+                accuracy_full=float(np.mean(lda[1.0])), accuracy_half=float(np.mean(lda[0.5])),
+                eigenforces_full=float(np.mean(acc[(d0, 1.0)])), eigenforces_half=float(np.mean(acc[(d0, 0.5)])),
+                nn_baseline_full=nn[1.0], nn_baseline_half=nn[0.5], d=d0),
             row("library_update_one_demo", per_update, "rebuild from 1000 demos", build)]
 
 

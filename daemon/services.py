@@ -279,9 +279,12 @@ class Services:
         d = msg.get("d")
         if msg.get("architecture") is not None or msg.get("groups") is not None:
             model = model.view(msg.get("architecture") or "groups", msg.get("groups"))
-        result = model.recognize(demo, fraction, d)
-        return {"model": summary["id"], "label": result["label"], "scores": result["scores"],
-                "weights": result["weights"], "fraction": fraction}
+        result = model.recognize(demo, fraction, d, msg.get("method"))
+        out = {"model": summary["id"], "label": result["label"], "scores": result["scores"],
+               "weights": result["weights"], "fraction": fraction, "method": result["method"]}
+        if result.get("goal") is not None:
+            out.update(goal=result["goal"], goal_std=result["goal_std"])
+        return out
 
     def plan(self, msg):
         model, summary = self.model(msg.get("model"))

@@ -50,7 +50,7 @@ def test_recursive_update_equals_batch():
         np.testing.assert_allclose(getattr(part, name), getattr(full, name), atol=1e-11, err_msg=name)
     assert part.N == full.N == 30 and part.labels == full.labels
     # eq. 3.14/3.15 applied one demo at a time gives the same as the pairwise merge
-    F, _, _, _ = learner.forces(demos, ["x", "y"], 50, 400.0)
+    F, _, _, _, _ = learner.forces(demos, ["x", "y"], 50, 400.0)
     N, mu, C = 0, np.zeros(F.shape[1]), np.zeros((F.shape[1],) * 2)
     for f in F:
         N, mu, C = update_one(N, mu, C, f) if N else (1, f.copy(), np.zeros_like(C))
@@ -70,7 +70,7 @@ def test_eigenforces_orthonormal_ordered_and_reconstruction_falls():
     assert all(b < a for a, b in zip(errs, errs[1:])), errs
     assert fit["libraries"][0]["explained"] > 0.9
     # a force is its weights: f = μ + V w (eq. 3.11) with all eigenforces
-    F, _, _, _ = learner.forces(demos_of(1, seed=5), ["x", "y"], 40, 400.0)
+    F, _, _, _, _ = learner.forces(demos_of(1, seed=5), ["x", "y"], 40, 400.0)
     w = model.weights_of(F[0], d=80)
     np.testing.assert_allclose(model.force_of(w, d=80), F[0], atol=1e-10)
 
@@ -79,7 +79,7 @@ def test_sub_library_from_the_joint_one_equals_a_direct_build():
     demos = demos_of(8)
     learner = MotionLibraryLearner()
     joint, _ = learner.fit(demos, {"samples": 30})
-    F, _, _, _ = learner.forces(demos, ["x", "y"], 30, 400.0)
+    F, _, _, _, _ = learner.forces(demos, ["x", "y"], 30, 400.0)
     _, _, Cy = batch_stats(F[:, 30:])                        # y's block, built directly
     lam_direct = np.sort(np.linalg.eigvalsh(Cy))[::-1] / len(F)
     lam, V = joint.library((1,))
@@ -201,3 +201,61 @@ def test_architectures_from_one_set_of_statistics_over_zenoh(client):
     assert joint["label"] == indep["label"] == "line"
     with pytest.raises(RemoteError, match="groups.pen"):
         client.call("recognize", {"model": mid, "demo": probe, "groups": {"pen": ["z"]}})
+
+
+def test_the_default_recogniser_beats_the_eigenforce_one_and_keeps_only_statistics():
+    """Found: on the UCI characters the eigenforce recogniser lost to nearest neighbour (95.9 % / 85.9 % vs
+    98.2 % / 96.2 %). The default now classifies the start-shifted positions with per-label Gaussians and a
+    pooled, shrunk covariance (LDA): statistics only, updated recursively; the seed's method stays available."""
+    need_shared("uci_character_trajectories/characters_dev.npz")
+    from benches.bench_library import head, load_characters
+    demos = load_characters()
+    learner = MotionLibraryLearner()
+    model, _ = learner.fit(demos[:400], {})
+    test = demos[400:600]
+    acc = {}
+    for method in ("positions", "eigenforces"):
+        acc[method] = (np.mean([model.recognize(d, 1.0, None, method)["label"] == d.label for d in test]),
+                       np.mean([model.recognize(head(d, 0.5), 0.5, None, method)["label"] == d.label for d in test]))
+    assert model.recognize(test[0])["method"] == "positions"
+    assert acc["positions"][0] >= acc["eigenforces"][0] and acc["positions"][1] >= acc["eigenforces"][1] + 0.05, acc
+    # the statistics are the same whether built at once or recursively (memory independent of the demos)
+    part, _ = learner.fit(demos[:200], {})
+    learner.update(part, demos[200:400])
+    assert np.allclose(part.pos_mean, model.pos_mean) and np.allclose(part.pos_within, model.pos_within)
+    assert part.pos_within.shape == (model.T * 2, model.T * 2)
+
+
+def test_the_goal_of_a_partial_reach_is_estimated_better_than_by_doubling():
+    """Found: from the first half of a min-jerk reach the goal was off by a median 17 % (doubling the half-way
+    displacement: 3.5 %). The goal is now the end of the movement conditioned on the observed positions
+    under the recognised label's Gaussian, with its standard deviation."""
+    rng = np.random.default_rng(0)
+
+    def reach(goal, T=121, duration=1.0):
+        """A curved min-jerk reach (the hand bows to the left of the line), with sensor noise."""
+        t = np.linspace(0, duration, T)
+        s = t / duration
+        mj = 10 * s**3 - 15 * s**4 + 6 * s**5
+        start = rng.normal(0, 0.05, 2)
+        d = goal - start
+        bow = 0.15 * np.sin(np.pi * mj)[:, None] * np.array([-d[1], d[0]])
+        noise = rng.normal(0, 2e-3, (T, 2))
+        return Demo(t=t, positions=start + mj[:, None] * d + bow + noise, joint_names=["x", "y"], label="reach")
+    train = [reach(rng.uniform(-1, 1, 2)) for _ in range(30)]
+    model, _ = MotionLibraryLearner().fit(train, {})
+    errors, doubling, inside = [], [], []
+    for _ in range(20):
+        goal = rng.uniform(-1, 1, 2)
+        whole = reach(goal)
+        half = Demo(t=whole.t[:61], positions=whole.positions[:61], joint_names=["x", "y"])
+        amplitude = np.linalg.norm(goal - whole.positions[0])
+        rec = model.recognize(half, 0.5)
+        errors.append(np.linalg.norm(rec["goal"] - goal) / amplitude)
+        doubling.append(np.linalg.norm(2 * half.positions[-1] - half.positions[0] - goal) / amplitude)
+        inside.append(np.all(np.abs(rec["goal"] - goal) <= 3 * rec["goal_std"] + 1e-6))
+        plan = model.plan(PlanRequest.from_wire({"observed": {"t": half.t, "positions": half.positions},
+                                                 "fraction": 0.5}))
+        assert np.allclose(plan.extra["goal_estimate"]["goal"], rec["goal"])
+    assert np.median(errors) < np.median(doubling), (np.median(errors), np.median(doubling))
+    assert np.median(errors) < 0.02 and np.mean(inside) >= 0.8, (np.median(errors), np.mean(inside))

@@ -147,7 +147,7 @@ class MotionLibrary(Model):
 
     def __init__(self, *, joint_names, robot=None, T, K, d, architecture, groups, N, mean, scatter, within,
                  labels, label_count, label_mean, label_norm, label_offset, label_duration, norm_mean,
-                 duration_mean, params, refined=None):
+                 duration_mean, params, refined=None, pos_mean=None, pos_within=None):
         self.joint_names = list(joint_names)
         self.robot = robot
         self.T, self.K, self.d = int(T), float(K), int(d)
@@ -175,8 +175,13 @@ class MotionLibrary(Model):
             "norm": float(refined["norm"]), "duration": float(refined["duration"]), "label": refined.get("label"),
             # the part of the starting force outside the first d eigenforces: kept, so θ₀ is that force exactly
             "residual": None if refined.get("residual") is None else np.asarray(refined["residual"], float).reshape(-1)}
+        # position statistics (start-shifted positions on the grid, per label + pooled within-label scatter):
+        # the default recogniser and the goal estimate of a partial movement; None in libraries from before
+        self.pos_mean = None if pos_mean is None else np.asarray(pos_mean, float).reshape(len(self.labels), self.T * n)
+        self.pos_within = None if pos_within is None else np.asarray(pos_within, float).reshape(self.T * n, self.T * n)
         self._eig: dict[tuple, tuple] = {}
         self._sig: dict[int, tuple] = {}
+        self._pos: dict = {}
 
     @property
     def space(self):
@@ -194,7 +199,8 @@ class MotionLibrary(Model):
                 "label_count": self.label_count, "label_mean": self.label_mean, "label_norm": self.label_norm,
                 "label_offset": self.label_offset, "label_duration": self.label_duration,
                 "norm_mean": self.norm_mean, "duration_mean": self.duration_mean, "params": self.params,
-                **({"refined": self.refined} if self.refined is not None else {})}
+                **({"refined": self.refined} if self.refined is not None else {}),
+                **({"pos_mean": self.pos_mean, "pos_within": self.pos_within} if self.pos_mean is not None else {})}
 
     # ---- refinement (daemon/refine.py): explore the first d eigenforce weights ----
     def parameters(self, options: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -205,7 +211,7 @@ class MotionLibrary(Model):
         if options.get("demo") is not None:             # a demo's own movement, in the library's terms
             if options.get("label") is not None:
                 raise BadRequest("demo: give a label or a demo to start from, not both")
-            F, norms, _, durations = MotionLibraryLearner().forces([options["demo"]], self.joint_names, self.T, self.K)
+            F, norms, _, durations, _ = MotionLibraryLearner().forces([options["demo"]], self.joint_names, self.T, self.K)
             f, norm, duration, label = F[0], float(norms[0]), float(durations[0]), options["demo"].label
         else:
             f, norm, duration, label = self._movement(options.get("label"))
@@ -336,6 +342,68 @@ class MotionLibrary(Model):
             self._sig[d] = (Sig, means)
         return self._sig[d]
 
+    # ---- recognition from positions (the default) ----
+    SHRINK = 0.1     # pooled covariance shrunk towards its mean variance: (1 − α) S + α s̄ I
+
+    def _pos_stats(self, rows: int):
+        """Observed rows 1..rows−1 of each DoF (row 0 is 0 after the shift), the label means there and the
+        Cholesky factor of the shrunk pooled within-label covariance there."""
+        if rows not in self._pos:
+            idx = self.rows(list(range(self.n)), np.arange(1, rows))
+            dof = max(float(self.label_count.sum()) - len(self.labels), 1.0)
+            S = self.pos_within[np.ix_(idx, idx)] / dof
+            s_bar = max(float(np.trace(S)) / max(len(S), 1), 1e-18)
+            S = (1 - self.SHRINK) * S + self.SHRINK * s_bar * np.eye(len(S))
+            self._pos[rows] = (idx, self.pos_mean[:, idx], cho_factor(S, lower=True))
+        return self._pos[rows]
+
+    def observed_positions(self, demo: Demo, fraction: float) -> tuple[np.ndarray, int, np.ndarray]:
+        """The observed demo on the library's own grid rows u = r/(T−1) ≤ fraction (start-shifted, row 0
+        dropped), how many rows that is, and the start."""
+        if demo.positions.shape[1] != self.n:
+            raise BadRequest(f"demo: {demo.positions.shape[1]} columns, the library has {self.n} DoFs "
+                             f"{self.joint_names}")
+        rows = int(math.floor(fraction * (self.T - 1) + 1e-9)) + 1
+        if rows < 3:
+            raise BadRequest(f"fraction: {fraction} covers fewer than 3 of the library's {self.T} samples")
+        m = len(demo.t)
+        u = (demo.t - demo.t[0]) / (demo.t[-1] - demo.t[0]) * fraction
+        sp = make_interp_spline(u, demo.positions, k=5 if m >= 6 else (3 if m >= 4 else 1))
+        Y = sp(np.arange(rows) / (self.T - 1))
+        return flat(Y[1:] - Y[0]), rows, Y[0]
+
+    def recognize_positions(self, demo: Demo, fraction: float) -> list[dict]:
+        """Scores from the positions: a Gaussian per label with a pooled, shrunk covariance (LDA) on the
+        observed part of normalised time. Statistics only: memory O((T·n)²), independent of the demos."""
+        obs, rows, _ = self.observed_positions(demo, fraction)
+        idx, means, cf = self._pos_stats(rows)
+        Z = obs[None, :] - means
+        dist = np.sqrt(np.maximum(np.einsum("lm,ml->l", Z, cho_solve(cf, Z.T)), 0.0))
+        return [{"label": self.labels[i], "distance": float(dist[i])} for i in np.argsort(dist)]
+
+    def goal_estimate(self, demo: Demo, fraction: float, label: str) -> tuple[np.ndarray, np.ndarray]:
+        """The goal of a partial movement and its standard deviation: the last grid row conditioned on the
+        observed rows under ``label``'s Gaussian of start-shifted positions (the mean with a ridge of
+        1e-9 · s̄, the spread under the shrunk covariance)."""
+        obs, rows, y0 = self.observed_positions(demo, fraction)
+        i = self.labels.index(label)
+        o = self.rows(list(range(self.n)), np.arange(1, rows))
+        g = self.rows(list(range(self.n)), np.array([self.T - 1]))
+        dof = max(float(self.label_count.sum()) - len(self.labels), 1.0)
+        S = self.pos_within / dof
+        Soo = S[np.ix_(o, o)]
+        ridge = 1e-9 * max(float(np.trace(Soo)) / max(len(o), 1), 1e-18)
+        cf = cho_factor(Soo + ridge * np.eye(len(o)), lower=True)
+        Sgo = S[np.ix_(g, o)]
+        mean = self.pos_mean[i, g] + Sgo @ cho_solve(cf, obs - self.pos_mean[i, o])
+        # the spread: under the shrunk covariance (as recognition uses), which also carries the variance the
+        # few demos leave out (the unshrunk one has rank N − labels and would claim certainty)
+        s_bar = max(float(np.trace(S)) / len(S), 1e-18)
+        Sh = (1 - self.SHRINK) * S + self.SHRINK * s_bar * np.eye(len(S))
+        Sho = Sh[np.ix_(g, o)]
+        cov = Sh[np.ix_(g, g)] - Sho @ cho_solve(cho_factor(Sh[np.ix_(o, o)], lower=True), Sho.T)
+        return y0 + mean, np.sqrt(np.maximum(np.diag(cov), 0.0))
+
     # ---- recognition ----
     def observe(self, demo: Demo, fraction: float):
         """The observed force rows: (b, selection operator rows, y0, ẏ0, ÿ0, duration of the whole)."""
@@ -364,8 +432,17 @@ class MotionLibrary(Model):
         first = np.repeat(np.arange(self.n) * self.T, rows)
         return rel[keep], (idx[keep], first[keep]), Y[0], Yd[0] / tau, Ydd[0] / tau ** 2, tau, None
 
-    def recognize(self, demo: Demo, fraction: float = 1.0, d: int | None = None) -> dict:
-        """Label scores, the weights and the completed normalised force of a (partial) demo."""
+    def recognize(self, demo: Demo, fraction: float = 1.0, d: int | None = None, method: str | None = None) -> dict:
+        """Label scores, the weights and the completed normalised force of a (partial) demo.
+
+        ``method``: ``positions`` (the default when the library has position statistics: LDA on the
+        start-shifted positions) or ``eigenforces`` (the seed's: the Mahalanobis distance of the force's
+        weights on the first d eigenforces). A partial demo also gets its goal estimate and std."""
+        if method not in (None, "positions", "eigenforces"):
+            raise BadRequest(f"method: {method!r} is not one of positions, eigenforces")
+        if method == "positions" and self.pos_mean is None:
+            raise BadRequest("method: this library has no position statistics (learn it again to get them)")
+        use_positions = method != "eigenforces" and self.pos_mean is not None and bool(self.labels)
         d = self.checked_d(d)
         b, M, y0, v0, a0, tau, norm = self.observe(demo, fraction)
         Sig, means = self.label_model(d)
@@ -390,7 +467,9 @@ class MotionLibrary(Model):
             dist = np.sqrt(np.maximum(np.einsum("lm,ml->l", Z, cho_solve(cf, Z.T)), 0.0))
             order = np.argsort(dist)
             scores = [{"label": self.labels[i], "distance": float(dist[i])} for i in order]
-            prior = means[int(order[0])]
+            if use_positions:
+                scores = self.recognize_positions(demo, fraction)
+            prior = means[self.labels.index(scores[0]["label"])]
         else:
             prior = self.mean
         if M is None:
@@ -398,9 +477,12 @@ class MotionLibrary(Model):
         else:
             # the most plausible whole force: the conditional mean given the observed rows
             fhat = prior + (Sig[:, sel] - Sig[:, first]) @ cho_solve(cf, obs - (prior[sel] - prior[first]))
-        return {"label": scores[0]["label"] if scores else None, "scores": scores,
-                "weights": self.weights_of(fhat, d), "force": fhat, "scale": c,
-                "y0": y0, "v0": v0, "a0": a0, "tau": tau}
+        out = {"label": scores[0]["label"] if scores else None, "scores": scores,
+               "weights": self.weights_of(fhat, d), "force": fhat, "scale": c,
+               "y0": y0, "v0": v0, "a0": a0, "tau": tau, "method": "positions" if use_positions else "eigenforces"}
+        if use_positions and fraction < 1.0:
+            out["goal"], out["goal_std"] = self.goal_estimate(demo, fraction, out["label"])
+        return out
 
     # ---- generation ----
     def rescale(self, fhat: np.ndarray, y0: np.ndarray, implied: np.ndarray, goal: np.ndarray | None,
@@ -449,14 +531,19 @@ class MotionLibrary(Model):
             fhat, c = unflat(rec["force"], n), rec["scale"]
             f_est = fhat / c
             y0, v0n, a0n, tau = rec["y0"], rec["v0"], rec["a0"], rec["tau"]
-            g_est = y0 + (a0n * tau ** 2 + 2 * math.sqrt(self.K) * v0n * tau - f_est[0]) / self.K   # eq. 3.8
+            if rec.get("goal") is not None:           # conditioned on the observed positions (with its std)
+                g_est = rec["goal"]
+                extra["goal_estimate"] = {"goal": rec["goal"], "std": rec["goal_std"]}
+            else:
+                g_est = y0 + (a0n * tau ** 2 + 2 * math.sqrt(self.K) * v0n * tau - f_est[0]) / self.K   # eq. 3.8
             goal = req.vector("goal", n, g_est) if req.goal is not None else None
             if goal is None:
                 f, goal = f_est, g_est
             else:
                 f, goal = self.rescale(f_est, y0, g_est - y0, goal, 1.0)
             v0 = v0n
-            extra["recognized"] = {"label": rec["label"], "scores": rec["scores"][:5], "weights": rec["weights"]}
+            extra["recognized"] = {"label": rec["label"], "scores": rec["scores"][:5], "weights": rec["weights"],
+                                   "method": rec["method"]}
             duration = float(req.duration) if req.duration is not None else tau
             if req.start is not None:
                 y0 = req.vector("start", n, y0)
@@ -550,8 +637,10 @@ class MotionLibraryLearner(Learner):
     max_demos = None
 
     def forces(self, demos: list[Demo], joint_names: list[str], T: int, K: float):
-        """Normalised forces (N, T·n), norms, goal offsets (N, n) and durations; validates each demo."""
+        """Normalised forces (N, T·n), norms, goal offsets (N, n), durations and start-shifted positions
+        (N, T·n); validates each demo."""
         F = np.empty((len(demos), T * len(joint_names)))
+        P = np.empty_like(F)             # the start-shifted positions on the same grid
         norms = np.empty(len(demos))
         offsets = np.empty((len(demos), len(joint_names)))
         for i, demo in enumerate(demos):
@@ -564,13 +653,14 @@ class MotionLibraryLearner(Learner):
             if len(demo.t) < MIN_SAMPLES:
                 raise BadRequest(f"demos[{i}]: demo {demo.id} has {len(demo.t)} samples; at least {MIN_SAMPLES}")
             f, Y = forcing_term(demo.t, demo.positions, T, K)
+            P[i] = flat(Y - Y[0])
             v = flat(f)
             norms[i] = np.linalg.norm(v)
             if norms[i] < 1e-12:
                 raise BadRequest(f"demos[{i}]: demo {demo.id} does not move (its forcing term is zero)")
             F[i] = v / norms[i]
             offsets[i] = Y[-1] - Y[0]
-        return F, norms, offsets, np.array([d.duration for d in demos])
+        return F, norms, offsets, np.array([d.duration for d in demos]), P
 
     def fit(self, demos, params):
         p = check_params(params, PARAMS, self.name)
@@ -585,21 +675,22 @@ class MotionLibraryLearner(Learner):
         elif p["groups"] is not None:
             raise BadRequest("params.groups: only used with architecture 'groups'")
         t0 = time.perf_counter()
-        F, norms, offsets, durations = self.forces(demos, joint_names, p["samples"], p["K"])
+        F, norms, offsets, durations, P = self.forces(demos, joint_names, p["samples"], p["K"])
         T = p["samples"]
         empty = dict(N=0, mean=np.zeros(T * n), scatter=np.zeros((T * n, T * n)), within=np.zeros((T * n, T * n)),
                      labels=[], label_count=np.zeros(0), label_mean=np.zeros((0, T * n)), label_norm=np.zeros(0),
-                     label_offset=np.zeros((0, n)), label_duration=np.zeros(0), norm_mean=0.0, duration_mean=0.0)
+                     label_offset=np.zeros((0, n)), label_duration=np.zeros(0), norm_mean=0.0, duration_mean=0.0,
+                     pos_mean=np.zeros((0, T * n)), pos_within=np.zeros((T * n, T * n)))
         model = MotionLibrary(joint_names=joint_names, robot=demos[0].robot, T=T, K=p["K"], d=p["d"],
                               architecture=p["architecture"], groups=p["groups"] or {}, params=p, **empty)
-        add_forces(model, F, norms, offsets, durations, [d.label for d in demos])
+        add_forces(model, F, norms, offsets, durations, [d.label for d in demos], P)
         return model, self.report(model, F, time.perf_counter() - t0)
 
     def update(self, model: MotionLibrary, demos: list[Demo]) -> dict:
         """Add demos to a library in place (eq. 3.14/3.15); returns the fit report."""
         t0 = time.perf_counter()
-        F, norms, offsets, durations = self.forces(demos, model.joint_names, model.T, model.K)
-        add_forces(model, F, norms, offsets, durations, [d.label for d in demos])
+        F, norms, offsets, durations, P = self.forces(demos, model.joint_names, model.T, model.K)
+        add_forces(model, F, norms, offsets, durations, [d.label for d in demos], P)
         return self.report(model, F, time.perf_counter() - t0)
 
     def report(self, model: MotionLibrary, F: np.ndarray, seconds: float) -> dict:
@@ -618,8 +709,9 @@ class MotionLibraryLearner(Learner):
         return from_data(MotionLibrary, data, self.name)
 
 
-def add_forces(model: MotionLibrary, F, norms, offsets, durations, labels) -> None:
-    """Merge normalised forces into the model's statistics (all of them, per label, within-label)."""
+def add_forces(model: MotionLibrary, F, norms, offsets, durations, labels, P=None) -> None:
+    """Merge normalised forces (and start-shifted positions P) into the model's statistics (all of them,
+    per label, within-label)."""
     N0 = model.N
     model.N, model.mean, model.scatter = merge(model.N, model.mean, model.scatter, *batch_stats(F))
     total = N0 + len(F)
@@ -636,6 +728,8 @@ def add_forces(model: MotionLibrary, F, norms, offsets, durations, labels) -> No
             model.label_norm = np.append(model.label_norm, 0.0)
             model.label_offset = np.vstack([model.label_offset, np.zeros((1, n))])
             model.label_duration = np.append(model.label_duration, 0.0)
+            if model.pos_mean is not None:
+                model.pos_mean = np.vstack([model.pos_mean, np.zeros((1, model.T * n))])
         i = model.labels.index(lab)
         na, nb = model.label_count[i], float(sel.sum())
         # within-label scatter: merge this label's batch into its part (the other labels are unchanged)
@@ -643,6 +737,11 @@ def add_forces(model: MotionLibrary, F, norms, offsets, durations, labels) -> No
         delta = mb - model.label_mean[i]
         model.within += Sb + (np.outer(delta, delta) * (na * nb / (na + nb)) if na else 0.0)
         model.label_mean[i] += delta * (nb / (na + nb))
+        if P is not None and model.pos_mean is not None:
+            _, mp, Sp = batch_stats(P[sel])
+            dp = mp - model.pos_mean[i]
+            model.pos_within += Sp + (np.outer(dp, dp) * (na * nb / (na + nb)) if na else 0.0)
+            model.pos_mean[i] += dp * (nb / (na + nb))
         w = lambda old, new: (old * na + new.sum(axis=0)) / (na + nb)   # noqa: E731
         model.label_norm[i] = w(model.label_norm[i], norms[sel])
         model.label_offset[i] = w(model.label_offset[i], offsets[sel])
@@ -650,6 +749,7 @@ def add_forces(model: MotionLibrary, F, norms, offsets, durations, labels) -> No
         model.label_count[i] = na + nb
     model._eig.clear()
     model._sig.clear()
+    model._pos.clear()
 
 
 @hookimpl
