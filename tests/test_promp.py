@@ -97,3 +97,43 @@ def test_promp_on_the_panda_recordings():
                                                              "std": 1e-4}], "dt": 0.01}))
     k = int(round(0.5 * model.duration / 0.01))
     assert np.abs(plan.positions[k] - via).max() < 1e-3
+
+
+def reach7(n_demos, seed=0):
+    """Noisy demos of a 7-DoF reach (as in the finding)."""
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0, 2.0, 101)
+    s = t / 2.0
+    mj = 10 * s**3 - 15 * s**4 + 6 * s**5
+    goal = np.linspace(0.3, 0.9, 7)
+    return [Demo(t=t, positions=mj[:, None] * (goal + rng.normal(0, 0.02, 7)) + rng.normal(0, 0.003, (101, 7))
+                 + 0.05 * np.sin(np.pi * s)[:, None] * rng.normal(0, 1, 7), joint_names=[f"j{i}" for i in range(7)])
+            for _ in range(n_demos)]
+
+
+@pytest.mark.parametrize("n_demos", [2, 6])
+def test_a_via_point_off_the_demos_is_met_within_its_std_with_few_demos(n_demos):
+    """Found: 6 noisy demos, a via point 0.05 rad off (std 1e-4): the conditioned mean missed it by 0.064 rad,
+    the maximum-likelihood covariance of 6 demos having rank 5. With the smoothness prior it is met, from as
+    few as 2 demos, and the plan reports each condition's residual."""
+    demos = reach7(n_demos)
+    model, _ = ProMpLearner().fit(demos, {"n_bases": 20})
+    mid = np.mean([d.positions[50] for d in demos], axis=0)
+    via = mid + 0.05
+    start, goal = np.zeros(7), np.linspace(0.3, 0.9, 7) + 0.02
+    plan = model.plan(PlanRequest.from_wire({"via_points": [{"t": 1.0, "positions": via.tolist(), "std": 1e-4}],
+                                             "start": start.tolist(), "goal": goal.tolist(), "dt": 0.02}))
+    assert np.abs(plan.positions[50] - via).max() < 3e-4
+    assert np.abs(plan.positions[0] - start).max() < 3e-4 and np.abs(plan.positions[-1] - goal).max() < 3e-4
+    met = {c["kind"]: c for c in plan.extra["conditions"]}
+    assert set(met) == {"via_points[0]", "start", "goal"}
+    assert all((c["residual"] <= 3 * c["std"]).all() for c in met.values())
+
+
+def test_start_velocity_is_conditioned_on_not_ignored():
+    """Found: start_velocity was silently ignored by promp."""
+    model, _ = ProMpLearner().fit(reach7(4), {"n_bases": 20})
+    v0 = np.full(7, 0.2)
+    plan = model.plan(PlanRequest.from_wire({"start_velocity": v0.tolist(), "dt": 0.01}))
+    assert np.abs(plan.velocities[0] - v0).max() < 1e-3
+    assert "start_velocity" in {c["kind"] for c in plan.extra["conditions"]}

@@ -5,14 +5,21 @@ bases in the phase ``z = t / duration`` ∈ [0, 1] (centres evenly spaced,
 ``φ_i ∝ exp(−(z − c_i)²/(2h))`` with ``h = −1/(8 B² ln overlap)``, as in
 movement_primitives). Every demo's weights are fitted by ridge regression
 (DoF-major, n·B numbers). The model is the Gaussian of those weights: their mean
-and covariance over the demos (maximum likelihood, plus a small ridge).
+and covariance over the demos (maximum likelihood) plus a smoothness prior: per joint a
+squared-exponential covariance over the basis centres, ``(prior · range_j)² exp(−Δc²/2ℓ²)``.
+With few demos the maximum-likelihood covariance has rank N − 1 (6 demos of 7 joints: rank
+5 of 140), so a via point off the demos could not be met; with the prior it is met within
+its std from as few as 2 demos.
 
 Planning conditions the Gaussian (eq. 5–6 of the paper) on everything the
 request fixes, all at once:
 
 * ``via_points: [{t, positions, std?}]`` — t in seconds from the start;
 * ``start`` — at z = 0, with std ``start_std``;
-* ``goal`` — at z = 1, with std ``goal_tolerance`` when it is given.
+* ``goal`` — at z = 1, with std ``goal_tolerance`` when it is given;
+* ``start_velocity`` — the velocity at z = 0 [rad/s], held to 1e-4.
+
+The plan reports each condition's residual (``conditions: [{kind, t, residual, std}]``).
 
 The default std for these is 1e-4, i.e. the point is held almost exactly. The plan
 returns the conditioned mean as ``positions`` and the per-point standard deviation
@@ -36,6 +43,9 @@ PARAMS = {
     "overlap": (float, 0.7, lambda v: 0 < v < 1, "how much neighbouring bases overlap (movement_primitives' overlap)"),
     "ridge": (float, 1e-10, lambda v: v >= 0, "ridge of the per-demo regression, relative to the feature energy"),
     "cov_reg": (float, 1e-8, lambda v: v >= 0, "added to the weight covariance's diagonal, relative to its trace"),
+    "prior": (float, 0.05, lambda v: 0 <= v <= 1e3, "smoothness prior on the weights: its std, relative to each "
+              "joint's range in the demos (0: maximum likelihood only)"),
+    "prior_length": (float, 0.1, lambda v: 0.01 <= v <= 1.0, "the prior's correlation length in phase (0..1)"),
 }
 DEFAULT_STD = 1e-4
 
@@ -86,17 +96,20 @@ class ProMpModel(Model):
         return out
 
     def conditions(self, req: PlanRequest, duration: float):
-        """(z (m,), values (m, n), std (m, n)) of the via points, start and goal."""
+        """(z (m,), values (m, n), std (m, n), order (m,), labels) of the via points, start, goal and start
+        velocity (order 1: a velocity, in units per second)."""
         n = len(self.joint_names)
-        zs, ys, ss = [], [], []
+        zs, ys, ss, orders, labels = [], [], [], [], []
 
-        def add(z, value, std, field):
+        def add(z, value, std, field, order=0):
             zs.append(z)
             ys.append(as_array(value, f"{field}.positions" if "via" in field else field, ndim=1, cols=n))
             s = np.broadcast_to(np.asarray(DEFAULT_STD if std is None else std, float), (n,))
             if (s <= 0).any() or not np.isfinite(s).all():
                 raise BadRequest(f"{field}: std must be positive and finite")
             ss.append(s)
+            orders.append(order)
+            labels.append(field)
 
         for i, vp in enumerate(req.raw.get("via_points") or []):
             if not isinstance(vp, dict) or "t" not in vp or "positions" not in vp:
@@ -109,14 +122,23 @@ class ProMpModel(Model):
             add(0.0, req.start, req.raw.get("start_std"), "start")
         if req.goal is not None:
             add(1.0, req.goal, req.goal_tolerance, "goal")
-        return np.array(zs), np.array(ys).reshape(-1, n), np.array(ss).reshape(-1, n)
+        if req.start_velocity is not None:
+            add(0.0, req.start_velocity, None, "start_velocity", order=1)
+        return (np.array(zs), np.array(ys).reshape(-1, n), np.array(ss).reshape(-1, n), np.array(orders, int),
+                labels)
 
-    def conditioned(self, z: np.ndarray, values: np.ndarray, std: np.ndarray):
+    def features(self, z: np.ndarray, orders: np.ndarray, duration: float) -> np.ndarray:
+        """Rows of basis values (order 0) or time derivatives (order 1) at the phases z, (m, B)."""
+        phi, dphi = bases(np.asarray(z, float), self.n_bases, self.overlap, derivative=True)
+        return np.where(np.asarray(orders)[:, None] == 1, dphi / duration, phi)
+
+    def conditioned(self, z: np.ndarray, values: np.ndarray, std: np.ndarray, orders=None, duration=None):
         """The weight Gaussian given y_j(z_k) = values[k, j] ± std[k, j] (eq. 5–6 of Paraschos 2013)."""
         if len(z) == 0:
             return self.mean, self.cov
         n, B = len(self.joint_names), self.n_bases
-        phi = bases(z, B, self.overlap)                                  # (m, B)
+        orders = np.zeros(len(z), int) if orders is None else orders
+        phi = self.features(z, orders, duration or self.duration)        # (m, B)
         m = len(z)
         H = np.zeros((n * m, n * B))                                     # rows DoF-major: (joint, point)
         for j in range(n):
@@ -140,8 +162,8 @@ class ProMpModel(Model):
             raise BadRequest(f"duration: {duration} s is shorter than one step dt = {req.dt} s")
         if (steps + 1) * n > MAX_PLAN_POINTS:
             raise BadRequest(f"dt: {steps + 1} points × {n} joints exceeds the plan cap {MAX_PLAN_POINTS}")
-        z_c, y_c, s_c = self.conditions(req, duration)
-        mean, cov = self.conditioned(z_c, y_c, s_c)
+        z_c, y_c, s_c, o_c, labels = self.conditions(req, duration)
+        mean, cov = self.conditioned(z_c, y_c, s_c, o_c, duration)
         t = np.arange(steps + 1) * req.dt
         z = t / duration
         phi, dphi = bases(np.minimum(z, 1.0), B, self.overlap, derivative=True)
@@ -153,11 +175,17 @@ class ProMpModel(Model):
         var = np.einsum("tb,jbc,tc->tj", phi, blocks, phi)
         std = np.sqrt(np.maximum(var, 0.0))
         goal_error, reached = 0.0, True
+        met = []
+        if len(z_c):
+            got = self.features(z_c, o_c, duration) @ W                    # (m, n) at the conditions themselves
+            for k, label in enumerate(labels):
+                met.append({"kind": label, "t": float(z_c[k] * duration),
+                            "residual": np.abs(got[k] - y_c[k]), "std": s_c[k].copy()})
         if req.goal is not None:
-            goal_error = float(np.abs(y[-1] - y_c[-1]).max())
+            goal_error = float(np.abs(y[-1] - y_c[labels.index("goal")]).max())
             reached = goal_error <= (req.goal_tolerance if req.goal_tolerance is not None else 1e-2)
         return PlanResult(t=t, positions=y, velocities=v, accelerations=a, reached_goal=bool(reached),
-                          stop_reason="duration", goal_error=goal_error, extra={"std": std})
+                          stop_reason="duration", goal_error=goal_error, extra={"std": std, "conditions": met})
 
 
 class ProMpLearner(Learner):
@@ -188,6 +216,13 @@ class ProMpLearner(Learner):
         Ws = np.array(Ws)
         mean = Ws.mean(axis=0)
         cov = np.cov(Ws, rowvar=False, ddof=1) if len(Ws) > 1 else np.zeros((n * B, n * B))
+        if p["prior"] > 0:      # a smooth squared-exponential prior over the bases, per joint, scaled to its range
+            c = np.linspace(0.0, 1.0, B)
+            K = np.exp(-(c[:, None] - c[None, :]) ** 2 / (2 * p["prior_length"] ** 2))
+            spans = np.ptp(np.vstack([d.positions for d in demos]), axis=0)
+            for j in range(n):
+                sig = p["prior"] * max(float(spans[j]), 1e-3)
+                cov[j * B:(j + 1) * B, j * B:(j + 1) * B] += sig * sig * K
         cov[np.diag_indices_from(cov)] += p["cov_reg"] * max(float(np.trace(cov)), 1e-12) / (n * B)
         model = ProMpModel(joint_names=names, robot=demos[0].robot,
                            duration=float(np.mean([d.duration for d in demos])), mean=mean, cov=cov,
