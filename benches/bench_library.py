@@ -100,7 +100,7 @@ def rows() -> list[dict]:
     say("    baseline (NN)  " + "  ".join(f"{100 * nn[f]:5.1f}%" for f in fractions)
         + "   nearest neighbour on resampled positions (keeps all demos)")
     n_dim = model.T * model.n
-    say(f"    memory: library statistics {8 * (2 * n_dim * n_dim + 3 * len(model.labels) * n_dim) / 1e6:.1f} MB "
+    say(f"    memory: library statistics {8 * (3 * n_dim * n_dim + 3 * len(model.labels) * n_dim) / 1e6:.1f} MB "
         f"whatever the number of demos; nearest neighbour keeps {len(demos)} × {n_dim} values = "
         f"{8 * len(demos) * n_dim / 1e6:.1f} MB and grows with every demo")
     say(f"    build (1000 demos): {build * 1e3:.0f} ms (target < 1000); update: {per_update * 1e3:.1f} ms per demo")

@@ -61,7 +61,8 @@ def test_new_goal_reached_within_tolerance():
 
 def test_max_duration_stops_a_plan_that_cannot_settle():
     model, _ = fit(reach_demo())
-    p = model.plan(PlanRequest(goal=[3.0] * 7, goal_tolerance=1e-9, max_duration=3.0))
+    p = model.plan(PlanRequest.from_wire({"goal": [3.0] * 7, "goal_tolerance": 1e-9, "max_duration": 3.0,
+                                          "arrival": "asymptotic"}))
     assert p.stop_reason == "max_duration" and not p.reached_goal and p.t[-1] == pytest.approx(3.0)
 
 
@@ -170,7 +171,8 @@ def test_oracle_same_weights_same_trajectory_as_movement_primitives():
         if goal is not None:
             dmp.configure(goal_y=goal)
         T_mp, Y_mp = dmp.open_loop(step_function="euler")
-        plan = model.plan(PlanRequest(dt=float(t[1] - t[0]), goal=None if goal is None else goal.tolist()))
+        plan = model.plan(PlanRequest.from_wire({"dt": float(t[1] - t[0]), "arrival": "asymptotic",   # the plain DMP
+                                                 **({} if goal is None else {"goal": goal.tolist()})}))
         n = min(len(T_mp), len(plan.t))
         assert np.abs(plan.positions[:n] - Y_mp[:n]).max() < 3e-4 * np.ptp(y, axis=0).max()
         if goal is None:
@@ -216,10 +218,40 @@ def test_replanning_at_t0_from_the_current_state_continues_the_same_path():
     msg = reach_demo()
     model, _ = fit(msg)
     start = (msg["positions"][0] + 0.1).tolist()
-    whole = model.plan(PlanRequest(start=start, dt=0.01))
+    # the spring itself (arrival: asymptotic) continues exactly
+    whole = model.plan(PlanRequest.from_wire({"start": start, "dt": 0.01, "arrival": "asymptotic"}))
     k = 70
     rest = model.plan(PlanRequest.from_wire({"t0": float(whole.t[k]), "origin": start, "dt": 0.01,
-                                             "start": whole.positions[k].tolist(),
+                                             "start": whole.positions[k].tolist(), "arrival": "asymptotic",
                                              "start_velocity": whole.velocities[k].tolist()}))
     np.testing.assert_allclose(rest.positions, whole.positions[k:], atol=1e-9)
     np.testing.assert_allclose(rest.t, whole.t[k:], atol=1e-12)
+    # arriving on time (the default), a replan re-spreads the remaining correction: close, and on time
+    whole = model.plan(PlanRequest.from_wire({"start": start, "dt": 0.01}))
+    rest = model.plan(PlanRequest.from_wire({"t0": float(whole.t[k]), "origin": start, "dt": 0.01,
+                                             "start": whole.positions[k].tolist(),
+                                             "start_velocity": whole.velocities[k].tolist()}))
+    assert np.abs(rest.positions - whole.positions[k:]).max() < 3e-3 * np.ptp(msg["positions"], 0).max()
+    assert np.allclose(rest.positions[-1], whole.positions[-1])
+
+
+def test_a_dmp_arrives_at_its_goal_at_its_duration():
+    """Found: in the Pastor form a new goal was still 1 % of the amplitude short at duration (1e-4 took 4.38 s
+    for a 2 s movement). By default the plan now arrives at duration, at rest; arrival: asymptotic keeps the
+    plain spring. The Pastor form's start ≈ goal robustness is the same in both."""
+    msg = reach_demo()
+    model, _ = fit(msg)
+    goal = (msg["positions"][-1] + 0.4).tolist()
+    amp = np.abs(np.array(goal) - msg["positions"][0]).max()
+    on_time = model.plan(PlanRequest.from_wire({"goal": goal, "dt": 0.01, "goal_tolerance": 1e-4}))
+    late = model.plan(PlanRequest.from_wire({"goal": goal, "dt": 0.01, "goal_tolerance": 1e-4, "arrival": "asymptotic"}))
+    k = int(round(model.tau / 0.01))
+    assert np.abs(on_time.positions[k] - goal).max() < 1e-9 * amp and np.abs(on_time.velocities[k]).max() < 1e-9
+    assert on_time.stop_reason == "duration" and on_time.t[-1] == pytest.approx(model.tau)
+    assert np.abs(late.positions[k] - goal).max() > 1e-3 * amp and late.t[-1] > model.tau + 0.5
+    # start ≈ goal (a gesture): no collapse, the shape is kept and it still ends on time
+    wave = wave_demo()
+    wmodel, _ = fit(wave)
+    w = wmodel.plan(PlanRequest.from_wire({"dt": 0.01}))
+    assert np.ptp(w.positions, 0).min() > 0.5 * np.ptp(wave["positions"], 0).min()
+    assert np.abs(w.positions[-1] - wave["positions"][-1]).max() < 1e-9

@@ -225,3 +225,29 @@ def test_the_docs_stand_alone():
             assert (doc.parent / target).exists(), f"{doc.name} links to {target}, which does not exist"
     for name in ("architecture.md", "protocol.md", "plugins.md"):
         assert (root / "docs" / name).exists()
+
+
+def test_every_learner_honours_or_refuses_t0():
+    """Found: motion_library silently ignored t0. Each registered learner either starts its plan at t0 or
+    refuses the request naming t0."""
+    import numpy as np
+    from daemon.errors import BadRequest
+    from daemon.learning import Demo, PlanRequest
+    from tests.conftest import reach_demo
+    host = PluginHost()
+    host.load_entry_points()
+    msg = reach_demo(n=3)
+    joint = [Demo(t=msg["t"], positions=msg["positions"] * (1 + 0.1 * k), joint_names=msg["joint_names"],
+                  label="reach") for k in range(3)]
+    pose = Demo(t=msg["t"], positions=msg["positions"], space="pose", frame="tool",
+                orientations=np.tile([0.0, 0.0, 0.0, 1.0], (len(msg["t"]), 1)))
+    for name in host.names("learners"):
+        learner = host.get("learners", name)()
+        demos = [pose] if learner.space == "pose" else joint[: max(learner.min_demos, 1 if learner.max_demos == 1 else 3)]
+        model, _ = learner.fit(demos, {})
+        try:
+            plan = model.plan(PlanRequest.from_wire({"t0": 0.5}))
+        except BadRequest as e:
+            assert e.message.startswith("t0"), (name, e.message)
+            continue
+        assert abs(plan.t[0] - 0.5) < 1e-9, name

@@ -168,7 +168,7 @@ def test_refinement_rolls_out_in_mujoco(lab, tmp_path):
 
 
 def test_a_reward_term_comes_in_as_a_plugin(tmp_path):
-    """register_rewards: a plugin's cost term (here: the height of the last point) is used by name; a term
+    """register_rewards: a plugin's cost term (here: the height of the middle point) is used by name; a term
     that returns a negative cost is refused naming it."""
     import types
     from daemon import hookimpl
@@ -178,7 +178,7 @@ def test_a_reward_term_comes_in_as_a_plugin(tmp_path):
     from tests.conftest import endpoint
 
     def low_end(term, rollout):
-        return float(rollout.positions[-1, 2] ** 2) / term.get("scale", 0.01) ** 2
+        return float(rollout.positions[len(rollout.t) // 2, 2] ** 2) / term.get("scale", 0.01) ** 2
 
     def broken(term, rollout):
         return -1.0

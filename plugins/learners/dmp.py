@@ -344,12 +344,39 @@ class DmpModel(Model):
             coupled = (*coupling.parse(req.raw["coupling"], req.obstacles), req.kinematics)
         t, y, v, a = self.rollout(y0, goal, duration, req.dt, t_end, v0=v0, t0=req.t0, origin=origin,
                                   coupled=coupled)
+        arrival = req.raw.get("arrival", "on_time")
+        if arrival not in ("on_time", "asymptotic"):
+            raise BadRequest(f"arrival: {arrival!r} is not one of on_time, asymptotic")
+        if arrival == "on_time" and coupled is None:
+            y, v, a = arrive_on_time(t, y, v, a, goal, req.t0, duration)
         end, stop = settle(np.abs(y - goal).max(axis=1), int(round((duration - req.t0) / req.dt)), tol)
         t, y, v, a = t[:end + 1], y[:end + 1], v[:end + 1], a[:end + 1]
         goal_error = float(np.abs(y[-1] - goal).max())
         reached = goal_error <= (tol if tol is not None else 1e-2)
         return PlanResult(t=t, positions=y, velocities=v, accelerations=a, reached_goal=bool(reached),
                           stop_reason=stop, goal_error=goal_error)
+
+
+def arrive_on_time(t, y, v, a, goal, t0: float, duration: float):
+    """The DMP's path plus the quartic q that takes its remaining position and velocity error at ``duration``
+    to zero: q(t0) = q'(t0) = q''(t0) = 0, q(τ) = g − y(τ), q'(τ) = −ẏ(τ); after τ the plan rests on the goal.
+    The spring, and the Pastor form's start ≈ goal robustness, are unchanged: the correction is only the
+    spring's leftover transient at τ (about 1 % of the amplitude for a new goal), spread over the movement.
+    """
+    k = int(np.searchsorted(t, duration - 1e-9))
+    if k >= len(t) or t[k] - t0 <= 0:
+        return y, v, a
+    T = t[k] - t0
+    e0, e1 = goal - y[k], -v[k] * T
+    c4 = e1 - 3 * e0                      # q(s) = c3 s³ + c4 s⁴, s = (t − t0)/T: q(1) = e0, q'(1) = e1
+    c3 = e0 - c4
+    s = ((t[:k + 1] - t0) / T)[:, None]
+    y, v, a = y.copy(), v.copy(), a.copy()
+    y[:k + 1] += c3 * s**3 + c4 * s**4
+    v[:k + 1] += (3 * c3 * s**2 + 4 * c4 * s**3) / T
+    a[:k + 1] += (6 * c3 * s + 12 * c4 * s**2) / (T * T)
+    y[k + 1:], v[k + 1:], a[k + 1:] = goal, 0.0, 0.0
+    return y, v, a
 
 
 MIN_DEMO_SAMPLES = 3

@@ -517,6 +517,9 @@ class MotionLibrary(Model):
     def plan(self, req: PlanRequest) -> PlanResult:
         raw = req.raw
         n = self.n
+        if req.t0:
+            raise BadRequest("t0: the motion library plans whole movements; to continue a movement under way, "
+                             "give its samples so far as observed (with fraction)")
         label = raw.get("label")
         observed = raw.get("observed")
         extra: dict = {}
