@@ -209,3 +209,31 @@ def test_panda_1khz_recordings_reproduce_within_1mm():
         demo = Demo(t=t, positions=P, space="pose", frame="panda_EE", orientations=np.tile([1.0, 0, 0, 0], (len(P), 1)))
         _, fit = CartesianDmpLearner().fit([demo], {})
         assert fit["position_rmse"] < 1e-3, fit
+
+
+def test_a_demo_rotating_more_than_180_degrees_is_reproduced():
+    """Found: a demo rotating 270° reproduced with 19.6° RMSE (167° worst): the quaternion log took the short
+    way. The log error is now continuous past 180°, and a plan keeps the demo's way round."""
+    T = 300
+    t = np.linspace(0, 3.0, T)
+    s = t / t[-1]
+    ang = np.radians(270) * (10 * s**3 - 15 * s**4 + 6 * s**5)
+    Q = np.stack([np.zeros(T), np.zeros(T), np.sin(ang / 2), np.cos(ang / 2)], axis=1)
+    P = np.stack([0.3 + 0.1 * s, 0.1 * np.sin(np.pi * s), 0.4 + 0 * s], axis=1)
+    demo = Demo(t=t, positions=P, space="pose", frame="tool", orientations=Q)
+    model, fit = CartesianDmpLearner().fit([demo], {})
+    assert fit["orientation_rmse_deg"] < 1.0 and fit["orientation_max_error_deg"] < 3.0, fit
+    plan = model.plan(PlanRequest.from_wire({"dt": 0.01}))
+    Qp = plan.extra["poses"]["orientations"]
+    yaw = np.unwrap(2 * np.arctan2(Qp[:, 2], Qp[:, 3]))
+    assert yaw[-1] - yaw[0] == pytest.approx(np.radians(270), abs=np.radians(1))      # the long way, as shown
+    assert np.all(np.diff(yaw) > -1e-6)                                              # never back
+
+
+def test_auto_regression_judges_orientation_too():
+    """Found: the auto regression's error ignored orientation, so a pose fit could stay on ridge while its
+    orientation reproduced badly."""
+    from plugins.learners.dmp import AUTO_TOLERANCE, relative_error
+    good_position_bad_orientation = {"position_rmse": 1e-5, "range": 0.5, "orientation_rmse_deg": 5.0}
+    assert relative_error(good_position_bad_orientation) > AUTO_TOLERANCE
+    assert relative_error({"position_rmse": 1e-5, "range": 0.5, "orientation_rmse_deg": 0.01}) <= AUTO_TOLERANCE

@@ -93,7 +93,8 @@ class CartesianDmpModel(Model):
 
     def rollout(self, p0, q0, pg, qg, tau, dt, t_end, v0=None, w0=None, t0=0.0, origin=None, coupled=None):
         """Poses from (p0, q0) to (pg, qg): t, P (N,3), Q (N,4), V (N,3), W (N,3), A (N,3), Wd (N,3)."""
-        e0 = quat.log(quat.mul(qg, quat.conj(q0)))
+        # the way round the demo went (its rotation may exceed 180°): the branch of the log nearest the demo's
+        e0 = quat.nearest_branch(quat.log(quat.mul(qg, quat.conj(q0))), self.inner.y0[3:])
         y0 = np.concatenate([p0, e0])
         goal = np.concatenate([pg, np.zeros(3)])
         vel0 = np.zeros(6)
@@ -104,7 +105,7 @@ class CartesianDmpModel(Model):
         org = None
         if origin is not None:
             po, qo = origin
-            org = np.concatenate([po, quat.log(quat.mul(qg, quat.conj(qo)))])
+            org = np.concatenate([po, quat.nearest_branch(quat.log(quat.mul(qg, quat.conj(qo))), self.inner.y0[3:])])
         t, y, v, a = self.inner.rollout(y0, goal, tau, dt, t_end, v0=vel0, t0=t0, origin=org, coupled=coupled)
         E, Ed = y[:, 3:], v[:, 3:]
         Q = quat.mul(quat.conj(quat.exp(E)), qg[None, :])
@@ -145,9 +146,10 @@ class CartesianDmpModel(Model):
 
 
 def orientation_path(demo) -> tuple[np.ndarray, np.ndarray]:
-    """Sign-continuous quaternions of a demo and the log error to its final orientation (T, 3)."""
+    """Sign-continuous quaternions of a demo and the log error to its final orientation (T, 3), continuous
+    (a demo that turns 270° has errors up to 270°, not a jump at 180°)."""
     Q = quat.continuous(demo.orientations)
-    E = quat.log(quat.mul(Q[-1][None, :], quat.conj(Q)))
+    E = quat.unwrap_log(quat.log(quat.mul(Q[-1][None, :], quat.conj(Q))))     # continuous past 180°
     return Q, E
 
 

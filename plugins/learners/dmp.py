@@ -425,9 +425,14 @@ def fitted(t: np.ndarray, y: np.ndarray, p: dict, regression: str, names: list[s
 
 
 def relative_error(report: dict) -> float:
+    """The worst reproduction error relative to the range; a pose model's orientation error counts too (its
+    RMSE in degrees against a 180° range)."""
     rmse = np.atleast_1d(report.get("rmse", report.get("position_rmse")))
     rng = np.maximum(np.atleast_1d(report.get("range", 1.0)), 1e-9)
-    return float((rmse / rng).max())
+    err = float((rmse / rng).max())
+    if "orientation_rmse_deg" in report:
+        err = max(err, float(report["orientation_rmse_deg"]) / 180.0)
+    return err
 
 
 def auto_fit(make, regression: str):

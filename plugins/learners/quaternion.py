@@ -33,6 +33,32 @@ def log(q: np.ndarray) -> np.ndarray:
     return v * factor
 
 
+def unwrap_log(E: np.ndarray) -> np.ndarray:
+    """A path of rotation vectors (T, 3) made continuous past π, anchored at its last row.
+
+    ``log`` takes the short way (angle ≤ π), so a rotation of 270° reads as 90° the other way and the path
+    jumps where the angle crosses π. Here each row keeps its rotation (exp is unchanged) but the angle
+    may exceed π: the axis is made sign-continuous, the signed angle along it is unwrapped (period 2π)."""
+    theta = np.linalg.norm(E, axis=1)
+    axis = E / np.maximum(theta, 1e-300)[:, None]
+    dots = np.einsum("ij,ij->i", E[1:], E[:-1])
+    parity = np.concatenate([[1.0], np.cumprod(np.where(dots < 0, -1.0, 1.0))])
+    phi = parity * theta
+    phi = np.unwrap(phi[::-1])[::-1]          # anchored at the end (the goal: angle 0)
+    phi -= 2 * np.pi * np.round(phi[-1] / (2 * np.pi))
+    return (parity * phi)[:, None] * axis
+
+
+def nearest_branch(e: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """Of the rotation vectors of the same rotation as ``e`` (its angle ± 2π along its axis), the one nearest ``ref``."""
+    theta = float(np.linalg.norm(e))
+    if theta < 1e-12:
+        return e
+    n = e / theta
+    cands = [n * (theta + 2 * np.pi * k) for k in (-2, -1, 0, 1, 2)]
+    return min(cands, key=lambda c: float(np.linalg.norm(c - ref)))
+
+
 def exp(r: np.ndarray) -> np.ndarray:
     """Unit quaternion of the rotation vector r."""
     theta = np.linalg.norm(r, axis=-1, keepdims=True)
