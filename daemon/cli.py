@@ -231,14 +231,26 @@ def fleet(c, timeout: float = 3.0) -> list[dict]:
     return out
 
 
-def cmd_fleet(args) -> int:
-    from .client import NoReply
+def _guarded(call):
+    """``(call(), 0)``, or a remote error / no daemon as one line on stderr and its exit code (1 / 3)."""
+    from .client import NoReply, RemoteError
     try:
-        with _client(args) as c:
-            daemons = fleet(c, timeout=min(args.timeout, 5.0))
+        return call(), 0
+    except RemoteError as e:
+        print(f"motiond: {e.code}: {e.message}", file=sys.stderr)
+        return None, 1
     except NoReply as e:
         print(f"motiond: {e}", file=sys.stderr)
-        return 3
+        return None, 3
+
+
+def cmd_fleet(args) -> int:
+    def listing():
+        with _client(args) as c:
+            return fleet(c, timeout=min(args.timeout, 5.0))
+    daemons, code = _guarded(listing)
+    if code:
+        return code
     if args.json:
         print(json.dumps(daemons, indent=2))
     elif not daemons:
@@ -252,21 +264,18 @@ def cmd_fleet(args) -> int:
 
 def cmd_models_copy(args) -> int:
     """Export a model from one namespace and import it into another (lineage kept)."""
-    from .client import NoReply, RemoteError
     if not (args.id and args.from_ns and args.to_ns):
         print("motiond: motiond models copy ID --from NAMESPACE --to NAMESPACE", file=sys.stderr)
         return 2
-    try:
+
+    def copy():
         with _client(args, args.from_ns) as src:
             exported = src.call("models/get", {"id": args.id})
-            reply = src.call("models/put", {"model": exported["model"], "data": exported["data"],
-                                            "source": {"namespace": args.from_ns}}, namespace=args.to_ns)
-    except RemoteError as e:
-        print(f"motiond: {e.code}: {e.message}", file=sys.stderr)
-        return 1
-    except NoReply as e:
-        print(f"motiond: {e}", file=sys.stderr)
-        return 3
+            return src.call("models/put", {"model": exported["model"], "data": exported["data"],
+                                           "source": {"namespace": args.from_ns}}, namespace=args.to_ns)
+    reply, code = _guarded(copy)
+    if code:
+        return code
     m = reply["model"]
     print(json.dumps(_jsonable(reply), indent=2) if args.json else
           f"copied {args.id} from {args.from_ns} to {args.to_ns} as {m['id']} ({m['learner']})")
@@ -369,22 +378,19 @@ def read_demo_file(path: str, time_column: str | None = None, dt: float | None =
 
 
 def cmd_client(args) -> int:
-    from .client import Client, NoReply, RemoteError
     out = getattr(args, "out", None)
     if out and Path(out).suffix.lower() not in (".npz", ".csv", ".json"):
         print(f"motiond: --out {out}: unknown format {Path(out).suffix or '(no suffix)'}; use .npz, .csv or .json",
               file=sys.stderr)
         return 2
     service, request = _request(args)          # a bad file is reported before anything connects
-    try:
+
+    def call():
         with _client(args) as c:
-            reply = c.call(service, request)
-    except RemoteError as e:
-        print(f"motiond: {e.code}: {e.message}", file=sys.stderr)
-        return 1
-    except NoReply as e:
-        print(f"motiond: {e}", file=sys.stderr)
-        return 3
+            return c.call(service, request)
+    reply, code = _guarded(call)
+    if code:
+        return code
     if getattr(args, "out", None):
         _write_plan(reply, args.out)
     if args.json:
