@@ -370,11 +370,16 @@ def arrive_on_time(t, y, v, a, goal, t0: float, duration: float):
     e0, e1 = goal - y[k], -v[k] * T
     c4 = e1 - 3 * e0                      # q(s) = c3 s³ + c4 s⁴, s = (t − t0)/T: q(1) = e0, q'(1) = e1
     c3 = e0 - c4
-    s = ((t[:k + 1] - t0) / T)[:, None]
-    y, v, a = y.copy(), v.copy(), a.copy()
-    y[:k + 1] += c3 * s**3 + c4 * s**4
-    v[:k + 1] += (3 * c3 * s**2 + 4 * c4 * s**3) / T
-    a[:k + 1] += (6 * c3 * s + 12 * c4 * s**2) / (T * T)
+    s = (t[:k + 1] - t0) / T                     # the rollout's fresh arrays are corrected in place
+    S = np.empty((len(s), 4))                    # s, s², s³, s⁴: each correction is one small product
+    S[:, 0] = s
+    np.multiply(s, s, out=S[:, 1])
+    np.multiply(S[:, 1], s, out=S[:, 2])
+    np.multiply(S[:, 2], s, out=S[:, 3])
+    C = np.stack([c3, c4])
+    y[:k + 1] += S[:, 2:4] @ C
+    v[:k + 1] += S[:, 1:3] @ (C * np.array([[3.0], [4.0]]) / T)
+    a[:k + 1] += S[:, 0:2] @ (C * np.array([[6.0], [12.0]]) / T**2)
     y[k + 1:], v[k + 1:], a[k + 1:] = goal, 0.0, 0.0
     return y, v, a
 
