@@ -80,6 +80,7 @@ def rows() -> list[dict]:
     fractions = (0.25, 0.5, 0.75, 1.0)
     acc = {(d, f): [] for d in ds for f in fractions}
     lda = {f: [] for f in fractions}
+    arch = {(a, f): [] for a in ("independent", "independent_blocks") for f in (0.5, 1.0)}
     for k, te in enumerate(parts):
         tr = np.concatenate([p for j, p in enumerate(parts) if j != k])
         lib, _ = learner.fit([demos[i] for i in tr], {})
@@ -90,6 +91,11 @@ def rows() -> list[dict]:
                 acc[(d, f)].append(np.mean(hit))
             lda[f].append(np.mean([lib.recognize(o, f, None, "positions")["label"] == demos[i].label
                                    for o, i in zip(obs, te)]))
+            if f in (0.5, 1.0):
+                for a in ("independent", "independent_blocks"):
+                    view = lib.view(a)
+                    arch[(a, f)].append(np.mean([view.recognize(o, f, None, "eigenforces")["label"] == demos[i].label
+                                                 for o, i in zip(obs, te)]))
     nn = {f: nn_baseline(demos, parts, f) for f in fractions}
     say(f"  motion library, UCI characters ({len(demos)} demos, 20 letters, {FOLDS}-fold CV):")
     say("    d \\ observed   " + "  ".join(f"{int(f * 100):>5d}%" for f in fractions))
@@ -99,6 +105,9 @@ def rows() -> list[dict]:
         + "   the default: per-label Gaussians of positions, pooled shrunk covariance (statistics only)")
     say("    baseline (NN)  " + "  ".join(f"{100 * nn[f]:5.1f}%" for f in fractions)
         + "   nearest neighbour on resampled positions (keeps all demos)")
+    for a in ("independent", "independent_blocks"):
+        say(f"    eigenforces, architecture {a:<18s} d = {model.d}: {100 * np.mean(arch[(a, 1.0)]):.1f}% whole, "
+            f"{100 * np.mean(arch[(a, 0.5)]):.1f}% first half")
     n_dim = model.T * model.n
     say(f"    memory: library statistics {8 * (3 * n_dim * n_dim + 3 * len(model.labels) * n_dim) / 1e6:.1f} MB "
         f"whatever the number of demos; nearest neighbour keeps {len(demos)} × {n_dim} values = "

@@ -50,7 +50,7 @@ def test_recursive_update_equals_batch():
         np.testing.assert_allclose(getattr(part, name), getattr(full, name), atol=1e-11, err_msg=name)
     assert part.N == full.N == 30 and part.labels == full.labels
     # eq. 3.14/3.15 applied one demo at a time gives the same as the pairwise merge
-    F, _, _, _, _ = learner.forces(demos, ["x", "y"], 50, 400.0)
+    F, _, _, _, _, _ = learner.forces(demos, ["x", "y"], 50, 400.0)
     N, mu, C = 0, np.zeros(F.shape[1]), np.zeros((F.shape[1],) * 2)
     for f in F:
         N, mu, C = update_one(N, mu, C, f) if N else (1, f.copy(), np.zeros_like(C))
@@ -70,7 +70,7 @@ def test_eigenforces_orthonormal_ordered_and_reconstruction_falls():
     assert all(b < a for a, b in zip(errs, errs[1:])), errs
     assert fit["libraries"][0]["explained"] > 0.9
     # a force is its weights: f = μ + V w (eq. 3.11) with all eigenforces
-    F, _, _, _, _ = learner.forces(demos_of(1, seed=5), ["x", "y"], 40, 400.0)
+    F, _, _, _, _, _ = learner.forces(demos_of(1, seed=5), ["x", "y"], 40, 400.0)
     w = model.weights_of(F[0], d=80)
     np.testing.assert_allclose(model.force_of(w, d=80), F[0], atol=1e-10)
 
@@ -79,7 +79,7 @@ def test_sub_library_from_the_joint_one_equals_a_direct_build():
     demos = demos_of(8)
     learner = MotionLibraryLearner()
     joint, _ = learner.fit(demos, {"samples": 30})
-    F, _, _, _, _ = learner.forces(demos, ["x", "y"], 30, 400.0)
+    F, _, _, _, _, _ = learner.forces(demos, ["x", "y"], 30, 400.0)
     _, _, Cy = batch_stats(F[:, 30:])                        # y's block, built directly
     lam_direct = np.sort(np.linalg.eigvalsh(Cy))[::-1] / len(F)
     lam, V = joint.library((1,))
@@ -259,3 +259,30 @@ def test_the_goal_of_a_partial_reach_is_estimated_better_than_by_doubling():
         assert np.allclose(plan.extra["goal_estimate"]["goal"], rec["goal"])
     assert np.median(errors) < np.median(doubling), (np.median(errors), np.median(doubling))
     assert np.median(errors) < 0.02 and np.mean(inside) >= 0.8, (np.median(errors), np.mean(inside))
+
+
+def test_independent_is_built_from_each_dofs_own_normalised_forces():
+    """Found: `independent` came from blocks of the jointly normalised scatter, not from per-DoF normalised
+    forces (seed 000 §3.4.2). Each DoF's library now equals one learned from that DoF alone; the joint-block
+    view stays as independent_blocks."""
+    demos = demos_of(6, seed=2)
+    learner = MotionLibraryLearner()
+    model, _ = learner.fit(demos, {})
+    for j, name in enumerate(["x", "y"]):
+        alone, _ = learner.fit([Demo(t=d.t, positions=d.positions[:, j:j + 1], joint_names=[name], label=d.label)
+                                for d in demos], {})
+        mine = model.dof_library(j)
+        for key in ("mean", "scatter", "within", "label_mean", "label_norm"):
+            assert np.allclose(getattr(mine, key), getattr(alone, key), rtol=1e-9, atol=1e-12), (name, key)
+    part, _ = learner.fit(demos[:7], {})
+    learner.update(part, demos[7:])
+    for key in ("mean", "scatter", "within", "label_mean", "label_norm", "norm_mean"):
+        assert np.allclose(part.dof[key], model.dof[key], rtol=1e-9, atol=1e-12), key
+    seed = model.view("independent")
+    blocks = model.view("independent_blocks")
+    test = demos_of(2, seed=9)
+    for d in test:
+        a = seed.recognize(d, 1.0, None, "eigenforces")
+        b = blocks.recognize(d, 1.0, None, "eigenforces")
+        assert a["scores"] != b["scores"]                       # two different architectures, both available
+    assert np.mean([seed.recognize(d, 1.0, None, "eigenforces")["label"] == d.label for d in test]) >= 0.8

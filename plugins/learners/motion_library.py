@@ -22,10 +22,12 @@ al.), which equals applying eq. 3.14 once per demo.
 
 Architectures (§3.4.2, ``params.architecture``): ``joint`` (default) — one
 library over all DoFs, capturing their correlations; ``independent`` — one
-library per DoF; or ``groups`` — libraries over named groups of DoFs. Only the
-joint scatter is stored: a library over any group is the eigendecomposition of
-the group's diagonal block of C, so sub-libraries are recovered without a
-rebuild and equal a library built from those DoFs' (jointly normalised) forces.
+library per DoF, as the seed builds it: from each DoF's own normalised forces (the
+library keeps per-DoF statistics for it; recognition sums the DoFs' squared
+distances); ``independent_blocks`` — one library per DoF from the diagonal blocks of
+the joint scatter (jointly normalised forces); or ``groups`` — libraries over named
+groups of DoFs. A library over any group is the eigendecomposition of the group's
+diagonal block of C, so these views are recovered without a rebuild.
 
 Recognition (eq. 3.12) uses the first d eigenforces of each library: the
 weights are ``w = Vᵀ(f − μ)``; each label is a Gaussian in the library space,
@@ -69,7 +71,7 @@ from daemon.learning import (MAX_PLAN_POINTS, Demo, Learner, Model, PlanRequest,
 
 from .dmp import spring_response
 
-ARCHITECTURES = ("joint", "independent", "groups")
+ARCHITECTURES = ("joint", "independent", "independent_blocks", "groups")
 
 PARAMS = {
     "samples": (int, 100, lambda v: 8 <= v <= 1000, "T: every demo is resampled to this many points"),
@@ -147,7 +149,7 @@ class MotionLibrary(Model):
 
     def __init__(self, *, joint_names, robot=None, T, K, d, architecture, groups, N, mean, scatter, within,
                  labels, label_count, label_mean, label_norm, label_offset, label_duration, norm_mean,
-                 duration_mean, params, refined=None, pos_mean=None, pos_within=None):
+                 duration_mean, params, refined=None, pos_mean=None, pos_within=None, dof=None):
         self.joint_names = list(joint_names)
         self.robot = robot
         self.T, self.K, self.d = int(T), float(K), int(d)
@@ -179,9 +181,19 @@ class MotionLibrary(Model):
         # the default recogniser and the goal estimate of a partial movement; None in libraries from before
         self.pos_mean = None if pos_mean is None else np.asarray(pos_mean, float).reshape(len(self.labels), self.T * n)
         self.pos_within = None if pos_within is None else np.asarray(pos_within, float).reshape(self.T * n, self.T * n)
+        # per-DoF normalised statistics (the seed's independent architecture): mean (n, T), scatter and within
+        # (n, T, T), label_mean (L, n, T), label_norm (L, n), norm_mean (n,); None in libraries from before
+        self.dof = None if dof is None else {
+            "mean": np.asarray(dof["mean"], float).reshape(n, self.T),
+            "scatter": np.asarray(dof["scatter"], float).reshape(n, self.T, self.T),
+            "within": np.asarray(dof["within"], float).reshape(n, self.T, self.T),
+            "label_mean": np.asarray(dof["label_mean"], float).reshape(len(self.labels), n, self.T),
+            "label_norm": np.asarray(dof["label_norm"], float).reshape(len(self.labels), n),
+            "norm_mean": np.asarray(dof["norm_mean"], float).reshape(n)}
         self._eig: dict[tuple, tuple] = {}
         self._sig: dict[int, tuple] = {}
         self._pos: dict = {}
+        self._dof_libs: dict = {}
 
     @property
     def space(self):
@@ -200,7 +212,23 @@ class MotionLibrary(Model):
                 "label_offset": self.label_offset, "label_duration": self.label_duration,
                 "norm_mean": self.norm_mean, "duration_mean": self.duration_mean, "params": self.params,
                 **({"refined": self.refined} if self.refined is not None else {}),
-                **({"pos_mean": self.pos_mean, "pos_within": self.pos_within} if self.pos_mean is not None else {})}
+                **({"pos_mean": self.pos_mean, "pos_within": self.pos_within} if self.pos_mean is not None else {}),
+                **({"dof": self.dof} if self.dof is not None else {})}
+
+    def dof_library(self, j: int) -> "MotionLibrary":
+        """DoF j's own library (the seed's independent architecture): a one-DoF library on its own
+        normalised forces, from the per-DoF statistics."""
+        if j in self._dof_libs:
+            return self._dof_libs[j]
+        D = self.dof
+        lib = MotionLibrary(joint_names=[self.joint_names[j]], robot=self.robot, T=self.T, K=self.K, d=self.d,
+                            architecture="joint", groups={}, N=self.N, mean=D["mean"][j], scatter=D["scatter"][j],
+                            within=D["within"][j], labels=list(self.labels), label_count=self.label_count,
+                            label_mean=D["label_mean"][:, j], label_norm=D["label_norm"][:, j],
+                            label_offset=self.label_offset[:, j:j + 1], label_duration=self.label_duration,
+                            norm_mean=float(D["norm_mean"][j]), duration_mean=self.duration_mean, params=self.params)
+        self._dof_libs[j] = lib
+        return lib
 
     # ---- refinement (daemon/refine.py): explore the first d eigenforce weights ----
     def parameters(self, options: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -211,7 +239,7 @@ class MotionLibrary(Model):
         if options.get("demo") is not None:             # a demo's own movement, in the library's terms
             if options.get("label") is not None:
                 raise BadRequest("demo: give a label or a demo to start from, not both")
-            F, norms, _, durations, _ = MotionLibraryLearner().forces([options["demo"]], self.joint_names, self.T, self.K)
+            F, norms, _, durations, _, _ = MotionLibraryLearner().forces([options["demo"]], self.joint_names, self.T, self.K)
             f, norm, duration, label = F[0], float(norms[0]), float(durations[0]), options["demo"].label
         else:
             f, norm, duration, label = self._movement(options.get("label"))
@@ -301,7 +329,7 @@ class MotionLibrary(Model):
     def group_dofs(self) -> list[tuple[str, tuple[int, ...]]]:
         if self.architecture == "joint":
             return [("all", tuple(range(self.n)))]
-        if self.architecture == "independent":
+        if self.architecture in ("independent", "independent_blocks"):
             return [(name, (j,)) for j, name in enumerate(self.joint_names)]
         return [(g, tuple(self.joint_names.index(x) for x in names)) for g, names in self.groups.items()]
 
@@ -371,6 +399,17 @@ class MotionLibrary(Model):
         sp = make_interp_spline(u, demo.positions, k=5 if m >= 6 else (3 if m >= 4 else 1))
         Y = sp(np.arange(rows) / (self.T - 1))
         return flat(Y[1:] - Y[0]), rows, Y[0]
+
+    def recognize_per_dof(self, demo: Demo, fraction: float, d: int) -> list[dict]:
+        """The seed's independent architecture: each DoF's own library scores its column; the distances add
+        in quadrature (the DoFs taken as independent)."""
+        total = np.zeros(len(self.labels))
+        for j in range(self.n):
+            col = Demo(t=demo.t, positions=demo.positions[:, j:j + 1], joint_names=[self.joint_names[j]])
+            rec = self.dof_library(j).recognize(col, fraction, d, "eigenforces")
+            for sc in rec["scores"]:
+                total[self.labels.index(sc["label"])] += sc["distance"] ** 2
+        return [{"label": self.labels[i], "distance": float(math.sqrt(total[i]))} for i in np.argsort(total)]
 
     def recognize_positions(self, demo: Demo, fraction: float) -> list[dict]:
         """Scores from the positions: a Gaussian per label with a pooled, shrunk covariance (LDA) on the
@@ -469,6 +508,8 @@ class MotionLibrary(Model):
             scores = [{"label": self.labels[i], "distance": float(dist[i])} for i in order]
             if use_positions:
                 scores = self.recognize_positions(demo, fraction)
+            elif self.architecture == "independent" and self.dof is not None:
+                scores = self.recognize_per_dof(demo, fraction, d)
             prior = means[self.labels.index(scores[0]["label"])]
         else:
             prior = self.mean
@@ -644,6 +685,8 @@ class MotionLibraryLearner(Learner):
         (N, T·n); validates each demo."""
         F = np.empty((len(demos), T * len(joint_names)))
         P = np.empty_like(F)             # the start-shifted positions on the same grid
+        G = np.empty_like(F)             # each DoF's force normalised by its own norm (the seed's independent)
+        dof_norms = np.empty((len(demos), len(joint_names)))
         norms = np.empty(len(demos))
         offsets = np.empty((len(demos), len(joint_names)))
         for i, demo in enumerate(demos):
@@ -662,8 +705,11 @@ class MotionLibraryLearner(Learner):
             if norms[i] < 1e-12:
                 raise BadRequest(f"demos[{i}]: demo {demo.id} does not move (its forcing term is zero)")
             F[i] = v / norms[i]
+            per = np.linalg.norm(f, axis=0)
+            dof_norms[i] = per
+            G[i] = flat(f / np.maximum(per, 1e-12))
             offsets[i] = Y[-1] - Y[0]
-        return F, norms, offsets, np.array([d.duration for d in demos]), P
+        return F, norms, offsets, np.array([d.duration for d in demos]), P, (G, dof_norms)
 
     def fit(self, demos, params):
         p = check_params(params, PARAMS, self.name)
@@ -678,22 +724,24 @@ class MotionLibraryLearner(Learner):
         elif p["groups"] is not None:
             raise BadRequest("params.groups: only used with architecture 'groups'")
         t0 = time.perf_counter()
-        F, norms, offsets, durations, P = self.forces(demos, joint_names, p["samples"], p["K"])
+        F, norms, offsets, durations, P, per_dof = self.forces(demos, joint_names, p["samples"], p["K"])
         T = p["samples"]
         empty = dict(N=0, mean=np.zeros(T * n), scatter=np.zeros((T * n, T * n)), within=np.zeros((T * n, T * n)),
                      labels=[], label_count=np.zeros(0), label_mean=np.zeros((0, T * n)), label_norm=np.zeros(0),
                      label_offset=np.zeros((0, n)), label_duration=np.zeros(0), norm_mean=0.0, duration_mean=0.0,
-                     pos_mean=np.zeros((0, T * n)), pos_within=np.zeros((T * n, T * n)))
+                     pos_mean=np.zeros((0, T * n)), pos_within=np.zeros((T * n, T * n)),
+                     dof={"mean": np.zeros((n, T)), "scatter": np.zeros((n, T, T)), "within": np.zeros((n, T, T)),
+                          "label_mean": np.zeros((0, n, T)), "label_norm": np.zeros((0, n)), "norm_mean": np.zeros(n)})
         model = MotionLibrary(joint_names=joint_names, robot=demos[0].robot, T=T, K=p["K"], d=p["d"],
                               architecture=p["architecture"], groups=p["groups"] or {}, params=p, **empty)
-        add_forces(model, F, norms, offsets, durations, [d.label for d in demos], P)
+        add_forces(model, F, norms, offsets, durations, [d.label for d in demos], P, per_dof)
         return model, self.report(model, F, time.perf_counter() - t0)
 
     def update(self, model: MotionLibrary, demos: list[Demo]) -> dict:
         """Add demos to a library in place (eq. 3.14/3.15); returns the fit report."""
         t0 = time.perf_counter()
-        F, norms, offsets, durations, P = self.forces(demos, model.joint_names, model.T, model.K)
-        add_forces(model, F, norms, offsets, durations, [d.label for d in demos], P)
+        F, norms, offsets, durations, P, per_dof = self.forces(demos, model.joint_names, model.T, model.K)
+        add_forces(model, F, norms, offsets, durations, [d.label for d in demos], P, per_dof)
         return self.report(model, F, time.perf_counter() - t0)
 
     def report(self, model: MotionLibrary, F: np.ndarray, seconds: float) -> dict:
@@ -712,10 +760,19 @@ class MotionLibraryLearner(Learner):
         return from_data(MotionLibrary, data, self.name)
 
 
-def add_forces(model: MotionLibrary, F, norms, offsets, durations, labels, P=None) -> None:
-    """Merge normalised forces (and start-shifted positions P) into the model's statistics (all of them,
-    per label, within-label)."""
+def add_forces(model: MotionLibrary, F, norms, offsets, durations, labels, P=None, per_dof=None) -> None:
+    """Merge normalised forces (and start-shifted positions P, and per-DoF normalised forces) into the
+    model's statistics (all of them, per label, within-label)."""
     N0 = model.N
+    n = model.n
+    D = model.dof if per_dof is not None else None
+    if D is not None:
+        G, dof_norms = per_dof
+        n_, T_ = model.n, model.T
+        Gd = G.reshape(len(G), n_, T_)
+        for j in range(n_):
+            _, D["mean"][j], D["scatter"][j] = merge(N0, D["mean"][j], D["scatter"][j], *batch_stats(Gd[:, j]))
+        D["norm_mean"] = (D["norm_mean"] * N0 + dof_norms.sum(axis=0)) / (N0 + len(G))
     model.N, model.mean, model.scatter = merge(model.N, model.mean, model.scatter, *batch_stats(F))
     total = N0 + len(F)
     model.norm_mean = (model.norm_mean * N0 + norms.sum()) / total
@@ -733,6 +790,9 @@ def add_forces(model: MotionLibrary, F, norms, offsets, durations, labels, P=Non
             model.label_duration = np.append(model.label_duration, 0.0)
             if model.pos_mean is not None:
                 model.pos_mean = np.vstack([model.pos_mean, np.zeros((1, model.T * n))])
+            if D is not None:
+                D["label_mean"] = np.concatenate([D["label_mean"], np.zeros((1, n, model.T))])
+                D["label_norm"] = np.vstack([D["label_norm"], np.zeros((1, n))])
         i = model.labels.index(lab)
         na, nb = model.label_count[i], float(sel.sum())
         # within-label scatter: merge this label's batch into its part (the other labels are unchanged)
@@ -740,6 +800,13 @@ def add_forces(model: MotionLibrary, F, norms, offsets, durations, labels, P=Non
         delta = mb - model.label_mean[i]
         model.within += Sb + (np.outer(delta, delta) * (na * nb / (na + nb)) if na else 0.0)
         model.label_mean[i] += delta * (nb / (na + nb))
+        if D is not None:
+            for j in range(n):
+                _, mg, Sg = batch_stats(Gd[sel, j])
+                dg = mg - D["label_mean"][i, j]
+                D["within"][j] += Sg + (np.outer(dg, dg) * (na * nb / (na + nb)) if na else 0.0)
+                D["label_mean"][i, j] += dg * (nb / (na + nb))
+            D["label_norm"][i] = (D["label_norm"][i] * na + dof_norms[sel].sum(axis=0)) / (na + nb)
         if P is not None and model.pos_mean is not None:
             _, mp, Sp = batch_stats(P[sel])
             dp = mp - model.pos_mean[i]
@@ -753,6 +820,7 @@ def add_forces(model: MotionLibrary, F, norms, offsets, durations, labels, P=Non
     model._eig.clear()
     model._sig.clear()
     model._pos.clear()
+    model._dof_libs.clear()
 
 
 @hookimpl
