@@ -109,7 +109,7 @@ def rows() -> list[dict]:
         say(f"    eigenforces, architecture {a:<18s} d = {model.d}: {100 * np.mean(arch[(a, 1.0)]):.1f}% whole, "
             f"{100 * np.mean(arch[(a, 0.5)]):.1f}% first half")
     n_dim = model.T * model.n
-    say(f"    memory: library statistics {8 * (3 * n_dim * n_dim + 3 * len(model.labels) * n_dim) / 1e6:.1f} MB "
+    say(f"    memory: library statistics {8 * (3 * n_dim * n_dim + 2 * model.n * model.T ** 2 + 4 * len(model.labels) * n_dim) / 1e6:.1f} MB "
         f"whatever the number of demos; nearest neighbour keeps {len(demos)} × {n_dim} values = "
         f"{8 * len(demos) * n_dim / 1e6:.1f} MB and grows with every demo")
     say(f"    build (1000 demos): {build * 1e3:.0f} ms (target < 1000); update: {per_update * 1e3:.1f} ms per demo")
