@@ -110,7 +110,8 @@ class Session:
         self.model = learner.load(data)                     # a private copy: parameters() may keep state
         if not hasattr(self.model, "parameters") or not hasattr(self.model, "with_parameters"):
             raise BadRequest(f"model: {summary['learner']} models cannot be refined (dmp and motion_library can)")
-        self.names = list(self.model.joint_names)
+        # a pose model without a robot is refined on its positions (x, y, z); a joint model on its joints
+        self.names = list(self.model.joint_names) if self.model.space == "joint" else ["x", "y", "z"]
         self.robot_name = self.model.robot
         self.robot = self.d.robots.get(self.robot_name) if self.robot_name else None
         request = msg.get("request") or {}

@@ -534,6 +534,8 @@ class Services:
         theta, best = session.power.best()
         if best != best:
             raise BadRequest("session: no episode was evaluated; tell returns first")
+        if initial is not None and initial >= best:       # nothing explored did better: the movement stays
+            theta, best = session.theta0, initial
         model = session.model.with_parameters(theta)
         parent = session.parent
         _, parts = session.evaluate(session.candidate(theta)) if initial is not None else (None, {})

@@ -209,3 +209,21 @@ def test_a_reward_term_comes_in_as_a_plugin(tmp_path):
             assert e.value.code == "bad_request" and "rewards[0]" in e.value.message and "broken" in e.value.message
     finally:
         d.stop()
+
+
+def test_a_cartesian_dmp_is_refined_on_its_path(lab):
+    """A pose-space primitive (no robot): PoWER on the inner DMP's weights moves its path through a via point."""
+    d, c, _, _ = lab
+    t = np.linspace(0, 2.0, 101)
+    s = t / 2.0
+    P = np.stack([0.3 + 0.2 * s, 0.1 * np.sin(np.pi * s), 0.4 + 0 * s], 1)
+    Q = np.tile([0.0, 0.0, 0.0, 1.0], (101, 1))
+    did = c.call("demos/add", {"space": "pose", "frame": "tool", "t": t, "positions": P, "orientations": Q})["id"]
+    model = c.call("learn", {"learner": "cartesian_dmp", "demos": [did], "params": {"n_bases": 10}})["model"]
+    via = (P[50] + [0.0, 0.0, 0.03]).tolist()
+    r = c.call("refine", {"model": model["id"], "episodes": 200, "exploration": 0.1, "seed": 4,
+                          "rewards": [{"term": "via", "t": 1.0, "point": via}]})
+    assert r["best_return"] > 10 * r["initial_return"]
+    plan = codec.decode_arrays(c.call("plan", {"model": r["model"]["id"]}))
+    miss = np.linalg.norm(plan["poses"]["positions"][50] - via)
+    assert miss < 0.025, miss                              # from 3 cm: on its way in 200 episodes

@@ -73,6 +73,17 @@ class CartesianDmpModel(Model):
         self.duration = self.inner.tau
         self.params = self.inner.params
 
+    # ---- refinement (daemon/refine.py): the inner DMP's weights, position and log-orientation channels ----
+    def parameters(self, options: dict):
+        if self.robot is not None:
+            raise BadRequest("model: refining a cartesian_dmp that drives a robot (through IK) is not supported yet; "
+                             "refine it without a robot, or refine a joint-space dmp of the robot")
+        return self.inner.parameters(options)
+
+    def with_parameters(self, theta) -> "CartesianDmpModel":
+        return CartesianDmpModel(frame=self.frame, robot=self.robot, p0=self.p0, q0=self.q0, pg=self.pg, qg=self.qg,
+                                 inner=self.inner.with_parameters(theta), joint_names=self.joint_names)
+
     def to_data(self) -> dict:
         inner = self.inner.to_data()
         inner.pop("version")

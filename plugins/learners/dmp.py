@@ -256,7 +256,9 @@ class DmpModel(Model):
         for key in ("demo", "label", "d"):
             if options.get(key) is not None:
                 raise BadRequest(f"{key}: a dmp refines its own movement; {key} is for a motion_library")
-        spread = np.maximum(self.weights.std(axis=0), 1e-3 * max(1.0, float(np.abs(self.goal - self.y0).max())))
+        spread = self.weights.std(axis=0)
+        # a joint that hardly moves in the demo still gets explored: at least a tenth of the widest spread
+        spread = np.maximum(spread, max(0.1 * float(spread.max(initial=0.0)), 1e-3))
         return self.weights.ravel().copy(), np.broadcast_to(spread, self.weights.shape).ravel().copy()
 
     def with_parameters(self, theta: np.ndarray) -> "DmpModel":
