@@ -548,7 +548,9 @@ class Services:
         if msg.get("activate", False):
             self.store.set_setting(ACTIVE, model_id)
         self.d.emit("model_refined", id=model_id, parent=parent["id"], best_return=best)
-        self.d.viz.refine(session.id or model_id, np.array(session.power.returns))
+        targets = [(f"{t['term']} {i}", t["point"]) for i, t in enumerate(session.terms)
+                   if t["term"] in ("via", "goal") and isinstance(t.get("point"), list) and len(t["point"]) == 3]
+        self.d.viz.refine(session.id or model_id, np.array(session.power.returns), targets)
         best_plan = session.candidate(theta)["plan"]
         if best_plan is not None:            # the refined movement, drawn beside the plans (and the demo)
             self.d.viz.plan(f"{model_id}-refined", {**best_plan, "robot": model.robot})

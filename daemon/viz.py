@@ -225,9 +225,11 @@ class Viewer:
         self._event("executed", {"execution": execution, "robot": robot, "names": list(names),
                                  "times": np.asarray(times, float), "X": np.asarray(X, float)})
 
-    def refine(self, session: str, returns) -> None:
-        """The return of every episode of a refinement, under refine/<session>/return."""
-        self._event("refine", {"session": session, "returns": np.asarray(returns, float)})
+    def refine(self, session: str, returns, targets=None) -> None:
+        """The return of every episode of a refinement, under refine/<session>/return, and the 3-D points its
+        reward asked for (via points, goals) under refine/<session>/targets."""
+        self._event("refine", {"session": session, "returns": np.asarray(returns, float),
+                               "targets": [[str(label), [float(x) for x in p]] for label, p in (targets or [])]})
 
     def execution(self, progress: dict) -> None:
         self._event("execution", {"execution": progress["execution"], "time": float(progress["time"]),
@@ -382,7 +384,12 @@ class Preparer:
         return [["execution", m]]
 
     def refine(self, m: dict) -> list:
-        return [["refine", m]]
+        out = [["refine", {"session": m["session"], "returns": m["returns"]}]]
+        if m.get("targets"):
+            out.append(["points", {"path": f"refine/{m['session']}/targets",
+                                   "points": np.array([p for _, p in m["targets"]], float),
+                                   "labels": [label for label, _ in m["targets"]]}])
+        return out
 
     def scene(self, m: dict) -> list:
         """Each obstacle under scene/<robot>/<name>, posed in the robot's base frame; old ones cleared."""

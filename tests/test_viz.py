@@ -34,6 +34,8 @@ def test_recording_holds_demos_plans_checks_and_executions(tmp_path):
             bad = c.call("plan", {"obstacles": [box]})
             ex = c.call("execute", {"plan": plan["id"], "target": "panda"})
             time.sleep(ex["duration"] + 0.5)
+            refined = c.call("refine", {"episodes": 10, "exploration": 0.05, "rewards": [
+                {"term": "via", "frame": "panda_hand_tcp", "t": 0.5, "point": [0.35, 0.05, 0.45]}]})
         d.viz.flush()
     finally:
         d.stop()
@@ -50,6 +52,9 @@ def test_recording_holds_demos_plans_checks_and_executions(tmp_path):
         if "finger" in g:                                    # primitives (the finger boxes) are drawn too
             assert f"/checks/{bad['id']}/links/{g}" in paths, g
     assert {"/scene/panda/ball", "/scene/panda/hull"} <= paths           # the scene, where it is
+    rid = refined["model"]["id"]                                          # refinement: returns, targets, the plan
+    assert {f"/refine/{rid}/return", f"/refine/{rid}/targets", f"/plans/{rid}-refined/ee_path"} <= paths, \
+        sorted(p for p in paths if "refine" in p)
     # the execution replays on wall_time: panda_joint1's transforms carry wall-clock rows
     chunks = [ch for ch in RrdReader(str(rrd)).store().stream().to_chunks()
               if ch.entity_path == "/robots/panda/joints/panda_joint1"]
