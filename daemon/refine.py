@@ -110,10 +110,16 @@ class Session:
         self.model = learner.load(data)                     # a private copy: parameters() may keep state
         if not hasattr(self.model, "parameters") or not hasattr(self.model, "with_parameters"):
             raise BadRequest(f"model: {summary['learner']} models cannot be refined (dmp and motion_library can)")
-        # a pose model without a robot is refined on its positions (x, y, z); a joint model on its joints
-        self.names = list(self.model.joint_names) if self.model.space == "joint" else ["x", "y", "z"]
         self.robot_name = self.model.robot
         self.robot = self.d.robots.get(self.robot_name) if self.robot_name else None
+        # a joint model is refined on its joints; a pose model on the robot's joints through IK (its frame's
+        # chain), or without a robot on its positions (x, y, z)
+        if self.model.space == "joint":
+            self.names = list(self.model.joint_names)
+        elif self.robot is not None:
+            self.names = list(self.d.robots.ik(self.robot_name, self.model.frame).joint_names)
+        else:
+            self.names = ["x", "y", "z"]
         request = msg.get("request") or {}
         if not isinstance(request, dict):
             raise BadRequest("request: expected a plan request {start?, goal?, duration?, dt?}")
@@ -180,10 +186,15 @@ class Session:
             return {"theta": theta, "plan": None, "safe": False, "why": e.message, "check": None}
         plan = {"joint_names": self.names, "t": result.t, "positions": result.positions,
                 "velocities": result.velocities, "accelerations": result.accelerations}
+        if "poses" in result.extra and self.robot is not None:       # the pose path to joints, by IK
+            unreachable = self.services._pose_plan(model, plan, result, self.request)
+            if unreachable:
+                return {"theta": theta, "plan": None, "safe": False, "check": None,
+                        "why": f"IK cannot reach {len(unreachable)} pose(s) of the path (first: index {unreachable[0]})"}
         report = None
         if self.robot is not None:
-            report = self.d.check_trajectory(self.robot_name, self.names, result.t, result.positions,
-                                             result.velocities, result.accelerations, self.obstacles)
+            report = self.d.check_trajectory(self.robot_name, self.names, plan["t"], plan["positions"],
+                                             plan["velocities"], plan["accelerations"], self.obstacles)
         safe = report is None or bool(report["ok"])
         why = None if safe else f"unsafe: {report['first_failure']}"
         return {"theta": theta, "plan": plan, "safe": safe, "why": why, "check": report, "model": model}

@@ -227,3 +227,23 @@ def test_a_cartesian_dmp_is_refined_on_its_path(lab):
     plan = codec.decode_arrays(c.call("plan", {"model": r["model"]["id"]}))
     miss = np.linalg.norm(plan["poses"]["positions"][50] - via)
     assert miss < 0.025, miss                              # from 3 cm: on its way in 200 episodes
+
+
+def test_a_cartesian_dmp_of_a_robot_is_refined_through_ik(lab):
+    """A pose-space primitive of the panda: every candidate's pose path goes through IK to joints, is gated on
+    the robot and rolled out; the via point is the hand's."""
+    from daemon.ik import matrix_to_quat_xyzw
+    from tests.test_safe_execution import DEFAULT, PANDA, quintic
+    d, c, _, _ = lab
+    panda = d.robots.get("panda")
+    t, X, _ = quintic(DEFAULT, DEFAULT + np.array([0.5, 0.2, 0, 0.3, 0, 0, 0]), 2.0, 51)
+    P, R = panda.fk(panda.to_q(PANDA, X), "panda_hand_tcp")
+    did = c.call("demos/add", {"robot": "panda", "space": "pose", "frame": "panda_hand_tcp", "t": t, "positions": P,
+                               "orientations": matrix_to_quat_xyzw(R)})["id"]
+    model = c.call("learn", {"learner": "cartesian_dmp", "demos": [did], "params": {"n_bases": 8}})["model"]
+    via = (P[25] + [0.0, 0.0, 0.02]).tolist()
+    r = c.call("refine", {"model": model["id"], "episodes": 30, "exploration": 0.05, "seed": 1,
+                          "rewards": [{"term": "via", "frame": "panda_hand_tcp", "t": 1.0, "point": via}]})
+    assert r["episodes"] == 30 and r["best_return"] > r["initial_return"] > 0
+    plan = c.call("plan", {"model": r["model"]["id"]})
+    assert plan["check"]["ok"] and plan["joint_names"][:7] == PANDA

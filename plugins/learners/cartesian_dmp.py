@@ -75,9 +75,6 @@ class CartesianDmpModel(Model):
 
     # ---- refinement (daemon/refine.py): the inner DMP's weights, position and log-orientation channels ----
     def parameters(self, options: dict):
-        if self.robot is not None:
-            raise BadRequest("model: refining a cartesian_dmp that drives a robot (through IK) is not supported yet; "
-                             "refine it without a robot, or refine a joint-space dmp of the robot")
         return self.inner.parameters(options)
 
     def with_parameters(self, theta) -> "CartesianDmpModel":
