@@ -50,10 +50,7 @@ class PluginContext:
     def obstacles(self, robot: str) -> tuple[int, list[dict]]:
         """The scene version and the static obstacles the gate checks ``robot`` against (the config's
         ``[[obstacles]]`` and the scene), in wire form: ``{name, shape, size, pose, frame?, vertices?}``."""
-        persistent = [{k: v for k, v in o.items() if k != "robot"} for o in self._d.cfg.obstacles
-                      if o.get("robot") in (None, robot)]
-        version, scene = self._d.scene.for_robot(robot)
-        return version, persistent + scene
+        return self._d.static_obstacles(robot)
 
     def on_scene_change(self, callback: Callable[[int, list], None]) -> None:
         """Call ``callback(version, changed_names)`` after every scene change (in the changing thread)."""

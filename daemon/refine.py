@@ -27,7 +27,7 @@ import numpy as np
 
 from .errors import BadRequest
 from .learning import PlanRequest
-from .rewards import Rollout, check_terms, cost
+from .rewards import Rollout, check_terms, cost, obstacle_shapes
 
 MAX_EPISODES = 5000
 MAX_ROLLOUTS = 64
@@ -151,10 +151,11 @@ class Session:
                 if len(cols) != len(self.names):
                     raise BadRequest(f"rewards: demo {term['demo']} has joints {demo.joint_names}, not {self.names}")
                 self.demos[term["demo"]] = demo.positions[:, cols]
-        first = self.candidate(theta0)
-        if first["plan"] is None:
-            raise BadRequest(f"model: the movement to refine does not plan: {first['why']}")
-        self.reference = first["plan"]["positions"]
+        self._shapes = None
+        self.first = self.candidate(theta0)          # the movement refinement starts from
+        if self.first["plan"] is None:
+            raise BadRequest(f"model: the movement to refine does not plan: {self.first['why']}")
+        self.reference = self.first["plan"]["positions"]
         self.candidates: list[dict] = []
         self.unsafe = 0
         self.created = time.time()
@@ -202,16 +203,11 @@ class Session:
     def rollout(self, cand: dict) -> Rollout:
         plan = cand["plan"]
         t, X, V = plan["t"], plan["positions"], plan["velocities"]
-        _, scene = (0, [])
-        if self.robot is not None:
-            _, scene = self.d.scene.for_robot(self.robot_name)
-            scene = [{k: v for k, v in o.items() if k != "robot"} for o in self.d.cfg.obstacles
-                     if o.get("robot") in (None, self.robot_name)] + scene
-        obstacles = scene + self.obstacles
+        obstacles, shapes = self._obstacles()
         if self.sim is None:
             return Rollout(t=t, joint_names=self.names, positions=X, velocities=V, efforts=np.zeros_like(X),
                            contacts=[], plan=plan, obstacles=obstacles, reference=self.reference, robot=self.robot,
-                           demos=self.demos)
+                           demos=self.demos, shapes=shapes)
         all_names = self.robot.joint_names
         full = np.tile(self.robot.default_values(), (len(t), 1))
         fullV = np.zeros_like(full)
@@ -222,7 +218,18 @@ class Session:
         Vm = np.asarray(out["velocities"])[:, cols]
         return Rollout(t=np.asarray(out["t"]), joint_names=self.names, positions=P, velocities=Vm,
                        efforts=np.asarray(out["efforts"]), contacts=out["contacts"], plan=plan, obstacles=obstacles,
-                       reference=self.reference, robot=self.robot, demos=self.demos)
+                       reference=self.reference, robot=self.robot, demos=self.demos, shapes=shapes)
+
+    def _obstacles(self) -> tuple[list, list | None]:
+        """The static obstacles (config + scene) and the request's, and — built once per scene version, only
+        when a clearance term needs them — their coal shapes."""
+        version, static = self.d.static_obstacles(self.robot_name) if self.robot is not None else (0, [])
+        obstacles = static + self.obstacles
+        if not any(t["term"] == "clearance" for t in self.terms):
+            return obstacles, None
+        if self._shapes is None or self._shapes[0] != version:
+            self._shapes = (version, obstacle_shapes(obstacles, self.robot))
+        return obstacles, self._shapes[1]
 
     def evaluate(self, cand: dict) -> tuple[float, dict]:
         """The return of a safe candidate (its rollout's cost), or 0 for an unsafe one (never rolled out)."""

@@ -29,6 +29,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import coal
 import numpy as np
 
 from .codec import as_array
@@ -56,6 +57,7 @@ class Rollout:
     reference: np.ndarray | None = None
     robot: object = None
     demos: dict = field(default_factory=dict)
+    shapes: list | None = None         # the obstacles as coal shapes, when the caller has them built already
     _fk: dict = field(default_factory=dict)
 
     def frame_positions(self, frame: str | None, fld: str) -> np.ndarray:
@@ -106,20 +108,27 @@ def clearance(term, r: Rollout, fld):
     want = _tol(term, fld, None, "distance") if "distance" in term else None
     if want is None:
         raise BadRequest(f"{fld}.distance: required (the clearance to keep, in m)")
-    d = min_distance(X, r.obstacles, r.robot)
+    shapes = r.shapes if r.shapes is not None else obstacle_shapes(r.obstacles, r.robot)
+    d = min_distance(X, shapes)
     return max(0.0, want - d) ** 2 / _tol(term, fld) ** 2
 
 
-def min_distance(X: np.ndarray, obstacles: list, robot=None) -> float:
-    """The smallest distance [m] from the points X (N, 3) to the obstacles (negative inside)."""
-    import coal
+def obstacle_shapes(obstacles: list, robot=None) -> list:
+    """The obstacles (wire form) as (coal geometry, placement) pairs, for ``min_distance``."""
     from .safety import obstacle_geometry
+    out = []
+    for i, ob in enumerate(obstacles):
+        _, geom, M = obstacle_geometry(ob, i, robot)
+        out.append((geom, coal.Transform3s(M.rotation, M.translation)))
+    return out
+
+
+def min_distance(X: np.ndarray, shapes: list) -> float:
+    """The smallest distance [m] from the points X (N, 3) to the obstacle shapes (negative inside)."""
     best = math.inf
     point = coal.Sphere(1e-9)
     req, res = coal.DistanceRequest(), coal.DistanceResult()
-    for i, ob in enumerate(obstacles):
-        _, geom, M = obstacle_geometry(ob, i, robot)
-        T2 = coal.Transform3s(M.rotation, M.translation)
+    for geom, T2 in shapes:
         for x in X[:: max(1, len(X) // 400)]:       # ≤ 400 samples per obstacle
             res.clear()
             best = min(best, coal.distance(point, coal.Transform3s(np.eye(3), x), geom, T2, req, res))

@@ -50,13 +50,16 @@ class RobotManager:
             self.store.cache_put(key, disabled)
         disable_pairs(robot, disabled)
 
+    def config_obstacles(self, name: str) -> list[dict]:
+        """The config's ``[[obstacles]]`` that apply to robot ``name``, in wire form (without ``robot``)."""
+        return [{k: v for k, v in o.items() if k != "robot"} for o in self.cfg.obstacles
+                if o.get("robot") in (None, name)]
+
     def gate(self, name: str) -> Gate:
         robot = self.get(name)
         with self._lock:
             if name not in self._gates:
-                obstacles = [o for o in self.cfg.obstacles if o.get("robot") in (None, name)]
-                obstacles = [{k: v for k, v in o.items() if k != "robot"} for o in obstacles]
-                self._gates[name] = Gate(robot, obstacles=obstacles, margin=self.cfg.margin)
+                self._gates[name] = Gate(robot, obstacles=self.config_obstacles(name), margin=self.cfg.margin)
             return self._gates[name]
 
     def ik(self, name: str, frame: str | None):

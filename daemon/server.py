@@ -227,6 +227,11 @@ class Daemon:
         return self.check_trajectory(robot, plan["joint_names"], plan["t"], plan["positions"], plan["velocities"],
                                      plan["accelerations"], request.get("obstacles"))
 
+    def static_obstacles(self, robot: str) -> tuple[int, list[dict]]:
+        """The scene version and every static obstacle ``robot`` is checked against: the config's and the scene's."""
+        version, scene = self.scene.for_robot(robot)
+        return version, self.robots.config_obstacles(robot) + scene
+
     def check_trajectory(self, robot: str, names, t, X, V=None, A=None, obstacles=None) -> dict:
         """The gate's report against the config's obstacles, the current scene and ``obstacles``;
         it names the scene version and every obstacle used."""

@@ -476,7 +476,7 @@ class Services:
         session = Session(self, msg)
         episodes = int(msg.get("episodes", 100))
         deadline = time.monotonic() + float(msg.get("max_seconds", 300.0))
-        initial, _ = session.evaluate(session.candidate(session.theta0))
+        initial, _ = session.evaluate(session.first)
         stopped = "episodes"
         while session.episodes < episodes:
             if time.monotonic() > deadline:
@@ -523,12 +523,12 @@ class Services:
             return self._refined(session, msg, None, "stop")
 
     def _candidates(self, session) -> dict:
-        with_lock = session.ask()
+        candidates = session.ask()
         best = session.power.best()[1]
         return {"session": session.id, "iteration": session.episodes // session.power.rollouts,
                 "episodes": session.episodes, "best_return": None if best != best else best,
                 "candidates": [{"index": i, "safe": c["safe"], "why": c["why"], "plan": c["plan"],
-                                "check": c["check"]} for i, c in enumerate(with_lock)]}
+                                "check": c["check"]} for i, c in enumerate(candidates)]}
 
     def _refined(self, session, msg, initial, stopped: str) -> dict:
         theta, best = session.power.best()
@@ -536,9 +536,10 @@ class Services:
             raise BadRequest("session: no episode was evaluated; tell returns first")
         if initial is not None and initial >= best:       # nothing explored did better: the movement stays
             theta, best = session.theta0, initial
-        model = session.model.with_parameters(theta)
+        final = session.candidate(theta)
+        model = final.get("model") or session.model.with_parameters(theta)
         parent = session.parent
-        _, parts = session.evaluate(session.candidate(theta)) if initial is not None else (None, {})
+        _, parts = session.evaluate(final) if initial is not None else (None, {})
         summary = {"learner": parent["learner"], "version": model.version, "robot": model.robot,
                    "space": model.space, "joint_names": list(model.joint_names), "demos": list(parent.get("demos", [])),
                    "params": getattr(model, "params", {}), "duration": float(model.duration),
@@ -551,9 +552,8 @@ class Services:
         targets = [(f"{t['term']} {i}", t["point"]) for i, t in enumerate(session.terms)
                    if t["term"] in ("via", "goal") and isinstance(t.get("point"), list) and len(t["point"]) == 3]
         self.d.viz.refine(session.id or model_id, np.array(session.power.returns), targets)
-        best_plan = session.candidate(theta)["plan"]
-        if best_plan is not None:            # the refined movement, drawn beside the plans (and the demo)
-            self.d.viz.plan(f"{model_id}-refined", {**best_plan, "robot": model.robot})
+        if final["plan"] is not None:        # the refined movement, drawn beside the plans (and the demo)
+            self.d.viz.plan(f"{model_id}-refined", {**final["plan"], "robot": model.robot})
         full, _ = self.store.get_model(model_id)
         return {"model": self._summary(full), "parent": parent["id"], "returns": list(session.power.returns),
                 "best_return": float(best), "initial_return": initial, "episodes": session.episodes,

@@ -38,6 +38,7 @@ import hashlib
 import math
 import re
 import threading
+from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
@@ -72,11 +73,10 @@ def _urdf_text(robot) -> str:
     def resolve(m):
         package, rest = m.group(1), m.group(2)
         for d in robot.package_dirs:
-            for candidate in (f"{d}/{package}", f"{d}/{package}".replace("//", "/")):
-                import os
-                if os.path.exists(f"{candidate}/{rest}"):
-                    return f"{candidate}/{rest}"
-        return f"{robot.package_dirs[0]}/{package}/{rest}" if robot.package_dirs else m.group(0)
+            path = Path(d) / package / rest
+            if path.exists():
+                return str(path)
+        return str(Path(robot.package_dirs[0]) / package / rest) if robot.package_dirs else m.group(0)
     text = re.sub(r"package://([^/\"]+)/([^\"]+)", resolve, text)
     text = re.sub(r"<visual\b.*?</visual>", "", text, flags=re.S)
     if not text.lstrip().startswith("<?xml") and "<robot" not in text:
@@ -116,7 +116,6 @@ class World:
             e = effort.get(name, 0.0)
             if e > 0 and math.isfinite(e):
                 a.ctrllimited, a.ctrlrange = True, [-e, e]
-        self.obstacle_names = []
         for i, ob in enumerate(obstacles):
             self._add_obstacle(spec, ob, i)
         try:
@@ -131,7 +130,6 @@ class World:
         self.lo = np.where(m.actuator_ctrllimited[self.act], m.actuator_ctrlrange[self.act, 0], -np.inf)
         self.hi = np.where(m.actuator_ctrllimited[self.act], m.actuator_ctrlrange[self.act, 1], np.inf)
         self.kp, self.kd = self._gains(opts)
-        self.n_obstacles = len(self.obstacle_names)
         self.geom_label = [self._label(g) for g in range(m.ngeom)]
         self.obstacle_geoms = {g for g in range(m.ngeom) if m.geom(g).name.startswith("obstacle:")}
 
@@ -167,12 +165,10 @@ class World:
         elif isinstance(geom, coal.Halfspace):
             g.type, g.size = t.mjGEOM_PLANE, [0, 0, 1]          # infinite; collides as the solid below
         else:                                                    # a convex mesh
-            key = hashlib.sha1(pack(ob)).hexdigest()[:12]
             mesh = spec.add_mesh()
-            mesh.name = f"obstacle_mesh_{key}_{i}"
+            mesh.name = f"obstacle_mesh_{i}"
             mesh.uservert = np.asarray(ob["vertices"], dtype=float).ravel().tolist()
             g.type, g.meshname = t.mjGEOM_MESH, mesh.name
-        self.obstacle_names.append(name)
 
     def _label(self, g: int) -> str:
         m = self.model
