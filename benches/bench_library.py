@@ -45,19 +45,21 @@ def folds(n: int, k: int = FOLDS, seed: int = 0):
 
 
 def nn_baseline(demos, parts, fraction=1.0, T=100) -> float:
-    """Nearest neighbour on positions (shifted to start at 0) over the observed rows of the grid."""
+    """Nearest neighbour on positions (shifted to start at 0) over the observed rows of the grid, k-fold."""
+    return float(np.mean([nn_accuracy(demos, np.concatenate([p for j, p in enumerate(parts) if j != k]), te, fraction, T)
+                          for k, te in enumerate(parts)]))
+
+
+def nn_accuracy(demos, train, test, fraction=1.0, T=100) -> float:
+    """Nearest neighbour's accuracy on the demos indexed by ``test`` among those indexed by ``train``."""
     rows = int(round(fraction * (T - 1))) + 1
-    P = np.stack([(lambda Y: (Y - Y[0])[:rows].T.ravel())(resample(d.t, d.positions, 1.0, T)[0]) for d in demos])
-    Q = P if fraction >= 1 else np.stack([
-        (lambda Y: (Y - Y[0]).T.ravel())(resample(h.t, h.positions, fraction, rows)[0])
-        for h in (head(d, fraction) for d in demos)])
+    P = np.stack([(lambda Y: (Y - Y[0])[:rows].T.ravel())(resample(demos[i].t, demos[i].positions, 1.0, T)[0])
+                  for i in train])
+    Q = np.stack([(lambda Y: (Y - Y[0]).T.ravel())(resample(h.t, h.positions, fraction, rows)[0])
+                  for h in (head(demos[i], fraction) for i in test)])
+    dist = (Q ** 2).sum(1)[:, None] - 2 * Q @ P.T + (P ** 2).sum(1)[None]
     y = np.array([d.label for d in demos])
-    acc = []
-    for k, te in enumerate(parts):
-        tr = np.concatenate([p for j, p in enumerate(parts) if j != k])
-        dist = ((Q[te][:, None] - P[tr][None]) ** 2).sum(-1)
-        acc.append((y[tr][dist.argmin(1)] == y[te]).mean())
-    return float(np.mean(acc))
+    return float((y[train][dist.argmin(1)] == y[test]).mean())
 
 
 def rows() -> list[dict]:
@@ -80,6 +82,7 @@ def rows() -> list[dict]:
     fractions = (0.25, 0.5, 0.75, 1.0)
     acc = {(d, f): [] for d in ds for f in fractions}
     lda = {f: [] for f in fractions}
+    kern = {f: [] for f in fractions}
     arch = {(a, f): [] for a in ("independent", "independent_blocks") for f in (0.5, 1.0)}
     for k, te in enumerate(parts):
         tr = np.concatenate([p for j, p in enumerate(parts) if j != k])
@@ -91,6 +94,8 @@ def rows() -> list[dict]:
                 acc[(d, f)].append(np.mean(hit))
             lda[f].append(np.mean([lib.recognize(o, f, None, "positions")["label"] == demos[i].label
                                    for o, i in zip(obs, te)]))
+            kern[f].append(np.mean([lib.recognize(o, f, None, "kernel")["label"] == demos[i].label
+                                    for o, i in zip(obs, te)]))
             if f in (0.5, 1.0):
                 for a in ("independent", "independent_blocks"):
                     view = lib.view(a)
@@ -101,21 +106,26 @@ def rows() -> list[dict]:
     say("    d \\ observed   " + "  ".join(f"{int(f * 100):>5d}%" for f in fractions))
     for d in ds:
         say(f"    d = {d:<10d} " + "  ".join(f"{100 * np.mean(acc[(d, f)]):5.1f}%" for f in fractions))
+    say("    kernel         " + "  ".join(f"{100 * np.mean(kern[f]):5.1f}%" for f in fractions)
+        + "   the default: LDA on random Fourier features of the positions (statistics only)")
     say("    positions (LDA)" + "  ".join(f"{100 * np.mean(lda[f]):5.1f}%" for f in fractions)
-        + "   the default: per-label Gaussians of positions, pooled shrunk covariance (statistics only)")
+        + "   per-label Gaussians of positions, pooled shrunk covariance (statistics only)")
     say("    baseline (NN)  " + "  ".join(f"{100 * nn[f]:5.1f}%" for f in fractions)
         + "   nearest neighbour on resampled positions (keeps all demos)")
     for a in ("independent", "independent_blocks"):
         say(f"    eigenforces, architecture {a:<18s} d = {model.d}: {100 * np.mean(arch[(a, 1.0)]):.1f}% whole, "
             f"{100 * np.mean(arch[(a, 0.5)]):.1f}% first half")
     n_dim = model.T * model.n
-    say(f"    memory: library statistics {8 * (3 * n_dim * n_dim + 2 * model.n * model.T ** 2 + 4 * len(model.labels) * n_dim) / 1e6:.1f} MB "
-        f"whatever the number of demos; nearest neighbour keeps {len(demos)} × {n_dim} values = "
-        f"{8 * len(demos) * n_dim / 1e6:.1f} MB and grows with every demo")
+    D = len(model.kern["within"])
+    say(f"    memory, whatever the number of demos: eigenforce and position statistics "
+        f"{8 * (3 * n_dim * n_dim + 2 * model.n * model.T ** 2 + 4 * len(model.labels) * n_dim) / 1e6:.1f} MB, "
+        f"kernel statistics {8 * (D * D + len(model.labels) * D) / 1e6:.1f} MB (D = {D}); nearest neighbour keeps "
+        f"{len(demos)} × {n_dim} values = {8 * len(demos) * n_dim / 1e6:.1f} MB and grows with every demo")
     say(f"    build (1000 demos): {build * 1e3:.0f} ms (target < 1000); update: {per_update * 1e3:.1f} ms per demo")
     d0 = model.d
     return [row("library_build_1000_demos", build, "target 1 s", 1.0,
-                accuracy_full=float(np.mean(lda[1.0])), accuracy_half=float(np.mean(lda[0.5])),
+                accuracy_full=float(np.mean(kern[1.0])), accuracy_half=float(np.mean(kern[0.5])),
+                positions_full=float(np.mean(lda[1.0])), positions_half=float(np.mean(lda[0.5])),
                 eigenforces_full=float(np.mean(acc[(d0, 1.0)])), eigenforces_half=float(np.mean(acc[(d0, 0.5)])),
                 nn_baseline_full=nn[1.0], nn_baseline_half=nn[0.5], d=d0),
             row("library_update_one_demo", per_update, "rebuild from 1000 demos", build)]

@@ -107,6 +107,8 @@ def build_parser() -> argparse.ArgumentParser:
     recognize.add_argument("--model")
     recognize.add_argument("--fraction", type=float, help="share of the whole movement the demo covers")
     recognize.add_argument("--d", type=int, help="eigenforces per library")
+    recognize.add_argument("--method", choices=["kernel", "positions", "eigenforces"],
+                           help="the recogniser (default: kernel, where the library has its statistics)")
     scene = client("scene", help="the world model: get, add, set (from a JSON file), remove or clear obstacles")
     scene.add_argument("action", choices=["get", "add", "set", "remove", "clear"])
     scene.add_argument("args", nargs="*", help="add/set: a .json file holding a list of obstacles (or "
@@ -431,7 +433,8 @@ def _request(args) -> tuple[str, dict]:
         return f"models/{args.action}", {"id": args.id}
     if args.cmd == "recognize":
         return "recognize", {k: v for k, v in (("demo", args.demo), ("model", args.model),
-                                               ("fraction", args.fraction), ("d", args.d)) if v is not None}
+                                               ("fraction", args.fraction), ("d", args.d),
+                                                                  ("method", args.method)) if v is not None}
     if args.cmd == "scene":
         if args.action == "get":
             return "scene/get", {}
@@ -519,7 +522,7 @@ def _summarise(service: str, r: dict) -> str:
             f"; {fit['demos']} demos, labels {', '.join(fit.get('labels') or []) or '-'}" if "demos" in fit else "")
     if service == "recognize":
         near = ", ".join(f"{s['label']} {s['distance']:.3g}" for s in r["scores"][:5])
-        return f"{r['label']}  (nearest: {near})"
+        return f"{r['label']}  ({r.get('method', '-')}; nearest: {near})"
     if service == "scene/get":
         lines = [f"scene version {r['version']}: {len(r['obstacles'])} obstacle(s)"]
         for o in r["obstacles"]:

@@ -70,7 +70,9 @@ def test_run_serves_and_stops_on_sigterm(tmp_path):
         out = run("models", "update", lib, ids[1], ids[3], *common)
         assert out.returncode == 0, out.stderr
         out = run("recognize", ids[3], "--model", lib, *common)
-        assert out.returncode == 0 and out.stdout.startswith("wave"), out.stdout + out.stderr
+        assert out.returncode == 0 and out.stdout.startswith("wave  (kernel;"), out.stdout + out.stderr
+        out = run("recognize", ids[3], "--model", lib, "--method", "eigenforces", *common)
+        assert out.returncode == 0 and out.stdout.startswith("wave  (eigenforces;"), out.stdout + out.stderr
         # the scene from a JSON file
         scene = tmp_path / "scene.json"
         scene.write_text('[{"name": "table", "shape": "box", "size": [1, 1, 0.05], '

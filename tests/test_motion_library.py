@@ -5,6 +5,7 @@ import pytest
 
 from daemon.client import RemoteError
 from daemon.codec import as_array
+from daemon.errors import BadRequest
 from daemon.learning import Demo, PlanRequest
 from plugins.learners.motion_library import (MotionLibraryLearner, batch_stats, flat, forcing_term, merge,
                                              update_one)
@@ -43,11 +44,13 @@ def test_recursive_update_equals_batch():
     demos = demos_of(10)
     learner = MotionLibraryLearner()
     full, _ = learner.fit(demos, {"samples": 50})
-    part, _ = learner.fit(demos[:12], {"samples": 50})
+    part, _ = learner.fit(demos[:12], {"samples": 50, "kernel_scale": full.kern["scale"]})
     learner.update(part, demos[12:20])
     learner.update(part, demos[20:])
-    for name in ("mean", "scatter", "within", "label_mean", "label_norm", "label_offset"):
+    for name in ("mean", "scatter", "within", "label_mean", "label_norm", "label_offset", "pos_mean", "pos_within"):
         np.testing.assert_allclose(getattr(part, name), getattr(full, name), atol=1e-11, err_msg=name)
+    for name in ("mean", "within"):     # the recogniser's features: the map is the first fit's, kept by updates
+        np.testing.assert_allclose(part.kern[name], full.kern[name], atol=1e-11, err_msg=f"kern.{name}")
     assert part.N == full.N == 30 and part.labels == full.labels
     # eq. 3.14/3.15 applied one demo at a time gives the same as the pairwise merge
     F, _, _, _, _, _ = learner.forces(demos, ["x", "y"], 50, 400.0)
@@ -203,27 +206,59 @@ def test_architectures_from_one_set_of_statistics_over_zenoh(client):
         client.call("recognize", {"model": mid, "demo": probe, "groups": {"pen": ["z"]}})
 
 
-def test_the_default_recogniser_beats_the_eigenforce_one_and_keeps_only_statistics():
+def test_the_default_recogniser_beats_nearest_neighbour_and_keeps_only_statistics():
     """Found: on the UCI characters the eigenforce recogniser lost to nearest neighbour (95.9 % / 85.9 % vs
-    98.2 % / 96.2 %). The default now classifies the start-shifted positions with per-label Gaussians and a
-    pooled, shrunk covariance (LDA): statistics only, updated recursively; the seed's method stays available."""
+    98.2 % / 96.2 %), and so did LDA on the positions (97.3 % / 94.5 %). The default is now a kernel
+    discriminant on random Fourier features of the observed positions: per-label means and one pooled scatter,
+    statistics only, updated recursively. It must recognise whole and half movements at least as well as
+    nearest neighbour over all the training demos, on the same split; the seed's method stays available."""
     need_shared("uci_character_trajectories/characters_dev.npz")
-    from benches.bench_library import head, load_characters
+    from benches.bench_library import head, load_characters, nn_accuracy
     demos = load_characters()
     learner = MotionLibraryLearner()
-    model, _ = learner.fit(demos[:400], {})
-    test = demos[400:600]
+    train, test = demos[:600], demos[600:]
+    model, _ = learner.fit(train, {})
     acc = {}
-    for method in ("positions", "eigenforces"):
+    for method in ("kernel", "positions", "eigenforces"):
         acc[method] = (np.mean([model.recognize(d, 1.0, None, method)["label"] == d.label for d in test]),
                        np.mean([model.recognize(head(d, 0.5), 0.5, None, method)["label"] == d.label for d in test]))
-    assert model.recognize(test[0])["method"] == "positions"
-    assert acc["positions"][0] >= acc["eigenforces"][0] and acc["positions"][1] >= acc["eigenforces"][1] + 0.05, acc
-    # the statistics are the same whether built at once or recursively (memory independent of the demos)
-    part, _ = learner.fit(demos[:200], {})
-    learner.update(part, demos[200:400])
+    nn = tuple(nn_accuracy(demos, np.arange(600), np.arange(600, len(demos)), f) for f in (1.0, 0.5))
+    assert model.recognize(test[0])["method"] == "kernel"
+    assert acc["kernel"][0] >= nn[0] and acc["kernel"][1] >= nn[1], (acc, nn)
+    assert acc["kernel"][1] >= acc["eigenforces"][1] + 0.05, acc
+    # the statistics are the same whether built at once or recursively, given the same feature map (memory
+    # independent of the demos: D means per label and one D × D scatter)
+    part, _ = learner.fit(train[:200], {"kernel_scale": model.kern["scale"]})
+    learner.update(part, train[200:])
+    assert np.allclose(part.kern["mean"], model.kern["mean"]) and np.allclose(part.kern["within"], model.kern["within"])
     assert np.allclose(part.pos_mean, model.pos_mean) and np.allclose(part.pos_within, model.pos_within)
-    assert part.pos_within.shape == (model.T * 2, model.T * 2)
+    assert part.kern["within"].shape == (1000, 1000) and part.pos_within.shape == (model.T * 2, model.T * 2)
+    assert [s["label"] for s in part.recognize(test[0])["scores"]] == [s["label"] for s in model.recognize(test[0])["scores"]]
+
+
+def test_the_kernel_recogniser_from_a_sliver_falls_back_and_its_params_are_checked():
+    """Below the first feature level (a tenth of the movement) there is no kernel feature: the positions decide.
+    A library built with kernel_features 0 (or before the kernel statistics) recognises from positions, and
+    asking it for the kernel names why not. The feature map survives a round trip through plain data."""
+    demos = demos_of(6)
+    learner = MotionLibraryLearner()
+    model, _ = learner.fit(demos, {"samples": 50})
+    probe = demos_of(1, seed=9)
+    sliver = Demo(t=probe[1].t[:8], positions=probe[1].positions[:8], joint_names=["x", "y"])
+    assert model.recognize(sliver, 0.08)["method"] == "positions"
+    assert model.recognize(probe[1], 0.5)["method"] == "kernel"
+    back = learner.load(model.to_data())
+    assert back.recognize(probe[2])["scores"] == model.recognize(probe[2])["scores"]
+    plain, _ = learner.fit(demos, {"samples": 50, "kernel_features": 0})
+    assert plain.kern is None and plain.recognize(probe[0])["method"] == "positions"
+    with pytest.raises(BadRequest, match="no kernel statistics"):
+        plain.recognize(probe[0], 1.0, None, "kernel")
+    for bad, field in (({"kernel_features": 5000}, "params.kernel_features"), ({"kernel_scale": -1.0}, "params.kernel_scale"),
+                       ({"kernel_scale": float("inf")}, "params.kernel_scale"), ({"kernel_features": "9"}, "params.kernel_features")):
+        with pytest.raises(BadRequest, match=field):
+            learner.fit(demos, bad)
+    one, _ = learner.fit(demos[:1], {"samples": 30})           # one demo: the scale is its own size
+    assert one.kern["scale"] > 0 and one.recognize(demos[0])["label"] == demos[0].label
 
 
 def test_the_goal_of_a_partial_reach_is_estimated_better_than_by_doubling():

@@ -41,6 +41,13 @@ then unknown, so the observed force is taken relative to its first row,
 the library rows are transformed the same way, and the force's unknown norm is
 set from the energy the library expects in those rows.
 
+The default recogniser (``method: "kernel"``) does not use the eigenforces: it is LDA on D random Fourier
+features of the start-shifted positions on the grid (``KernelFeatures``), a kernel discriminant whose
+per-label feature means and pooled within-label scatter are kept and updated like the rest. The features come
+in levels that each see only a prefix of the grid, so a partial movement is scored on the exact marginal of
+the levels it covers. LDA on the positions themselves (``positions``) decides where no level is covered, and
+gives the goal of a partial movement (the end conditioned on the observed rows).
+
 Completion: the conditional mean of the whole normalised force given the
 observed rows, under the recognised label's Gaussian. Its first row gives the
 goal through eq. 3.8, ``g = y0 + (ÿ0 + Dẏ0 − f0)/K``, and a new goal rescales
@@ -79,6 +86,11 @@ PARAMS = {
     "d": (int, 30, lambda v: v >= 1, "eigenforces per library used to recognise and generate"),
     "architecture": (str, "joint", lambda v: v in ARCHITECTURES, f"one of {ARCHITECTURES}"),
     "groups": (dict, None, lambda v: len(v) > 0, "architecture 'groups': {name: [DoF names]}"),
+    "kernel_features": (int, 1000, lambda v: 0 <= v <= 4000,
+                        "random Fourier features of the default recogniser, 0 to 4000 (0: none, LDA on positions)"),
+    "kernel_scale": (float, None, lambda v: math.isfinite(v) and v > 0,
+                     "length scale of the recogniser's kernel on whole movements, in position units (default: "
+                     "0.6 × the RMS distance between the first fit's demos, then kept by every update)"),
 }
 
 MIN_SAMPLES = 4
@@ -143,13 +155,88 @@ def batch_stats(F: np.ndarray):
     return len(F), mean, R.T @ R
 
 
+def merge_label(within: np.ndarray, mean: np.ndarray, na: float, X: np.ndarray) -> None:
+    """Merge a batch X of one label (na demos so far, mean ``mean``) into the pooled within-label scatter and
+    that label's mean, in place."""
+    nb, mb, Sb = batch_stats(X)
+    delta = mb - mean
+    within += Sb + (np.outer(delta, delta) * (na * nb / (na + nb)) if na else 0.0)
+    mean += delta * (nb / (na + nb))
+
+
+# ---------------------------------------------------------------- the default recogniser's features
+
+KERNEL_WIDTH = 0.6    # default length scale: this share of the RMS distance between the first fit's demos
+KERNEL_LEVELS = 10    # feature levels: level k depends only on the grid rows before ends[k]
+KERNEL_SHRINK = 0.03  # their pooled covariance shrunk towards its mean variance
+
+
+def _uniforms(seed: int, m: int) -> np.ndarray:
+    """m uniforms in (0, 1) from PCG64's raw stream (stable across numpy versions, unlike its distributions)."""
+    raw = np.random.PCG64(seed).random_raw(m)
+    return ((raw >> np.uint64(11)).astype(float) + 0.5) * 2.0 ** -53
+
+
+def _normals(seed: int, m: int) -> np.ndarray:
+    u = _uniforms(seed, 2 * m)
+    return np.sqrt(-2.0 * np.log(u[:m])) * np.cos(2.0 * np.pi * u[m:])
+
+
+class KernelFeatures:
+    """Random Fourier features (Rahimi & Recht, 2007) of the start-shifted positions on the grid, in levels.
+
+    ``φ(x) = √(2/m) cos(Wᵀx/ℓ + b)`` with W standard normal and b uniform on [0, 2π) approximates the Gaussian
+    kernel of length scale ℓ, so LDA on φ is a kernel discriminant: per-label means and one pooled scatter,
+    statistics only. The features come in levels: level k sees only the grid rows 1 … ends[k] − 1 (its length
+    scale ℓ·√((ends[k] − 1)/(T − 1)) follows the share of the movement it sees), so a movement observed up to
+    some row has every feature of the levels it covers, and their statistics are the leading block of the
+    whole ones: recognition from a partial movement is the exact marginal. W and b are regenerated from fixed
+    seeds, so a library stores only the length scale.
+    """
+
+    def __init__(self, T: int, n: int, D: int, scale: float):
+        levels = max(1, min(KERNEL_LEVELS, T - 2, D))
+        self.ends = np.unique(np.round(np.linspace((T - 1) / levels, T - 1, levels)).astype(int) + 1)
+        self.per = D // len(self.ends)
+        self.D = self.per * len(self.ends)
+        self.T, self.n, self.scale = T, n, scale
+        self._maps = []
+        for k, e in enumerate(self.ends):
+            m = n * (e - 1)
+            W = _normals(1_000_003 + 2 * k, m * self.per).reshape(m, self.per)
+            self._maps.append((e, W / (scale * math.sqrt((e - 1) / (T - 1))),
+                               2.0 * math.pi * _uniforms(1_000_004 + 2 * k, self.per)))
+
+    def count(self, rows: int) -> int:
+        """How many features the first ``rows`` grid rows determine."""
+        return self.per * int(np.sum(self.ends <= rows))
+
+    def __call__(self, P: np.ndarray, rows: int | None = None) -> np.ndarray:
+        """Features of start-shifted positions P (N, n·r) DoF-major over r ≥ ``rows`` grid rows (row 0
+        included), those the first ``rows`` rows determine: (N, count(rows))."""
+        rows = self.T if rows is None else rows
+        X = P.reshape(len(P), self.n, -1)
+        out = [math.sqrt(2.0 / self.per) * np.cos(X[:, :, 1:e].reshape(len(P), -1) @ W + b)
+               for e, W, b in self._maps if e <= rows]
+        return np.hstack(out) if out else np.zeros((len(P), 0))
+
+
+def kernel_scale_of(P: np.ndarray) -> float:
+    """The default length scale: KERNEL_WIDTH × the RMS distance between the demos (start-shifted positions P);
+    for one demo (or identical ones) its own RMS size."""
+    rms = math.sqrt(2.0 * float(P.var(axis=0).sum())) if len(P) > 1 else 0.0
+    if rms <= 1e-12:
+        rms = math.sqrt(float(np.mean(np.sum(P ** 2, axis=1))))
+    return KERNEL_WIDTH * (rms if rms > 1e-12 else 1.0)
+
+
 class MotionLibrary(Model):
     learner = "motion_library"
     version = 1
 
     def __init__(self, *, joint_names, robot=None, T, K, d, architecture, groups, N, mean, scatter, within,
                  labels, label_count, label_mean, label_norm, label_offset, label_duration, norm_mean,
-                 duration_mean, params, refined=None, pos_mean=None, pos_within=None, dof=None):
+                 duration_mean, params, refined=None, pos_mean=None, pos_within=None, dof=None, kern=None):
         self.joint_names = list(joint_names)
         self.robot = robot
         self.T, self.K, self.d = int(T), float(K), int(d)
@@ -190,6 +277,16 @@ class MotionLibrary(Model):
             "label_mean": np.asarray(dof["label_mean"], float).reshape(len(self.labels), n, self.T),
             "label_norm": np.asarray(dof["label_norm"], float).reshape(len(self.labels), n),
             "norm_mean": np.asarray(dof["norm_mean"], float).reshape(n)}
+        # random-Fourier-feature statistics (the default recogniser, KernelFeatures): the length scale, per-label
+        # means (L, D) and the pooled within-label scatter (D, D); None in libraries from before or built with
+        # kernel_features 0
+        self.kern = None
+        if kern is not None:
+            within = np.asarray(kern["within"], float)
+            D = int(math.isqrt(within.size))
+            self.kern = {"scale": float(kern["scale"]), "within": within.reshape(D, D),
+                         "mean": np.asarray(kern["mean"], float).reshape(len(self.labels), D)}
+        self._features: KernelFeatures | None = None
         self._eig: dict[tuple, tuple] = {}
         self._sig: dict[int, tuple] = {}
         self._pos: dict = {}
@@ -213,7 +310,15 @@ class MotionLibrary(Model):
                 "norm_mean": self.norm_mean, "duration_mean": self.duration_mean, "params": self.params,
                 **({"refined": self.refined} if self.refined is not None else {}),
                 **({"pos_mean": self.pos_mean, "pos_within": self.pos_within} if self.pos_mean is not None else {}),
-                **({"dof": self.dof} if self.dof is not None else {})}
+                **({"dof": self.dof} if self.dof is not None else {}),
+                **({"kern": self.kern} if self.kern is not None else {})}
+
+    @property
+    def features(self) -> "KernelFeatures":
+        """The recogniser's feature map (regenerated from the stored length scale, kept by every update)."""
+        if self._features is None:
+            self._features = KernelFeatures(self.T, self.n, len(self.kern["within"]), self.kern["scale"])
+        return self._features
 
     def dof_library(self, j: int) -> "MotionLibrary":
         """DoF j's own library (the seed's independent architecture): a one-DoF library on its own
@@ -306,6 +411,7 @@ class MotionLibrary(Model):
         data.update(architecture=architecture, groups=groups or {})
         other = MotionLibrary(**data)
         other._eig = self._eig          # eigendecompositions are per DoF set: shared, not recomputed
+        other._features, other._pos = self._features, self._pos
         return other
 
     # ---- libraries ----
@@ -364,7 +470,8 @@ class MotionLibrary(Model):
             Sw = self.within / dof_n
             inner = B.T @ Sw @ B
             rest = max(float(np.trace(Sw) - np.trace(inner)), 0.0) / max(B.shape[0] - B.shape[1], 1)
-            rest = max(rest, 1e-12 * max(float(np.trace(Sw)), 1e-300))
+            # floor: a library with one demo per label has no within-label spread at all (forces have unit norm)
+            rest = max(rest, 1e-12 * max(float(np.trace(Sw)), 1.0 / B.shape[0]))
             Sig = B @ inner @ B.T + rest * (np.eye(B.shape[0]) - P)
             means = self.mean + (self.label_mean - self.mean) @ P
             self._sig[d] = (Sig, means)
@@ -410,6 +517,30 @@ class MotionLibrary(Model):
             for sc in rec["scores"]:
                 total[self.labels.index(sc["label"])] += sc["distance"] ** 2
         return [{"label": self.labels[i], "distance": float(math.sqrt(total[i]))} for i in np.argsort(total)]
+
+    def _kern_stats(self, k: int):
+        """The label means of the first k features and the Cholesky factor of their shrunk pooled covariance."""
+        key = ("kernel", k)
+        if key not in self._pos:
+            dof = max(float(self.label_count.sum()) - len(self.labels), 1.0)
+            S = self.kern["within"][:k, :k] / dof
+            s_bar = max(float(np.trace(S)) / k, 1e-18)
+            S = (1 - KERNEL_SHRINK) * S + KERNEL_SHRINK * s_bar * np.eye(k)
+            self._pos[key] = (self.kern["mean"][:, :k], cho_factor(S, lower=True))
+        return self._pos[key]
+
+    def recognize_kernel(self, demo: Demo, fraction: float) -> list[dict] | None:
+        """Scores from the random Fourier features of the observed positions (a kernel discriminant: a Gaussian
+        per label, pooled shrunk covariance); None when the observed rows cover no feature level."""
+        obs, rows, _ = self.observed_positions(demo, fraction)
+        k = self.features.count(rows)
+        if k == 0:
+            return None
+        X = np.hstack([np.zeros((self.n, 1)), obs.reshape(self.n, rows - 1)]).reshape(1, -1)
+        means, cf = self._kern_stats(k)
+        Z = self.features(X, rows)[0][None, :] - means
+        dist = np.sqrt(np.maximum(np.einsum("lm,ml->l", Z, cho_solve(cf, Z.T)), 0.0))
+        return [{"label": self.labels[i], "distance": float(dist[i])} for i in np.argsort(dist)]
 
     def recognize_positions(self, demo: Demo, fraction: float) -> list[dict]:
         """Scores from the positions: a Gaussian per label with a pooled, shrunk covariance (LDA) on the
@@ -474,14 +605,20 @@ class MotionLibrary(Model):
     def recognize(self, demo: Demo, fraction: float = 1.0, d: int | None = None, method: str | None = None) -> dict:
         """Label scores, the weights and the completed normalised force of a (partial) demo.
 
-        ``method``: ``positions`` (the default when the library has position statistics: LDA on the
-        start-shifted positions) or ``eigenforces`` (the seed's: the Mahalanobis distance of the force's
+        ``method``: ``kernel`` (the default when the library has its statistics: a kernel discriminant on
+        random Fourier features of the start-shifted positions), ``positions`` (LDA on those positions; the
+        default of libraries without kernel statistics, and what ``kernel`` falls back to when too little of
+        the movement is observed) or ``eigenforces`` (the seed's: the Mahalanobis distance of the force's
         weights on the first d eigenforces). A partial demo also gets its goal estimate and std."""
-        if method not in (None, "positions", "eigenforces"):
-            raise BadRequest(f"method: {method!r} is not one of positions, eigenforces")
-        if method == "positions" and self.pos_mean is None:
+        if method not in (None, "kernel", "positions", "eigenforces"):
+            raise BadRequest(f"method: {method!r} is not one of kernel, positions, eigenforces")
+        if method in ("kernel", "positions") and self.pos_mean is None:
             raise BadRequest("method: this library has no position statistics (learn it again to get them)")
+        if method == "kernel" and self.kern is None:
+            raise BadRequest("method: this library has no kernel statistics (it was learnt before they existed or "
+                             "with kernel_features 0; learn it again, or use positions)")
         use_positions = method != "eigenforces" and self.pos_mean is not None and bool(self.labels)
+        use_kernel = use_positions and method != "positions" and self.kern is not None
         d = self.checked_d(d)
         b, M, y0, v0, a0, tau, norm = self.observe(demo, fraction)
         Sig, means = self.label_model(d)
@@ -506,7 +643,10 @@ class MotionLibrary(Model):
             dist = np.sqrt(np.maximum(np.einsum("lm,ml->l", Z, cho_solve(cf, Z.T)), 0.0))
             order = np.argsort(dist)
             scores = [{"label": self.labels[i], "distance": float(dist[i])} for i in order]
-            if use_positions:
+            if use_kernel:
+                scores = self.recognize_kernel(demo, fraction)
+                use_kernel = scores is not None
+            if use_positions and not use_kernel:
                 scores = self.recognize_positions(demo, fraction)
             elif self.architecture == "independent" and self.dof is not None:
                 scores = self.recognize_per_dof(demo, fraction, d)
@@ -520,7 +660,8 @@ class MotionLibrary(Model):
             fhat = prior + (Sig[:, sel] - Sig[:, first]) @ cho_solve(cf, obs - (prior[sel] - prior[first]))
         out = {"label": scores[0]["label"] if scores else None, "scores": scores,
                "weights": self.weights_of(fhat, d), "force": fhat, "scale": c,
-               "y0": y0, "v0": v0, "a0": a0, "tau": tau, "method": "positions" if use_positions else "eigenforces"}
+               "y0": y0, "v0": v0, "a0": a0, "tau": tau,
+               "method": "kernel" if use_kernel else "positions" if use_positions else "eigenforces"}
         if use_positions and fraction < 1.0:
             out["goal"], out["goal_std"] = self.goal_estimate(demo, fraction, out["label"])
         return out
@@ -732,6 +873,11 @@ class MotionLibraryLearner(Learner):
                      pos_mean=np.zeros((0, T * n)), pos_within=np.zeros((T * n, T * n)),
                      dof={"mean": np.zeros((n, T)), "scatter": np.zeros((n, T, T)), "within": np.zeros((n, T, T)),
                           "label_mean": np.zeros((0, n, T)), "label_norm": np.zeros((0, n)), "norm_mean": np.zeros(n)})
+        if p["kernel_features"]:
+            # the feature map is fixed here, by the first fit, and kept by every update (so the update is exact)
+            p["kernel_scale"] = p["kernel_scale"] or kernel_scale_of(P)
+            D = KernelFeatures(T, n, p["kernel_features"], p["kernel_scale"]).D
+            empty["kern"] = {"scale": p["kernel_scale"], "mean": np.zeros((0, D)), "within": np.zeros((D, D))}
         model = MotionLibrary(joint_names=joint_names, robot=demos[0].robot, T=T, K=p["K"], d=p["d"],
                               architecture=p["architecture"], groups=p["groups"] or {}, params=p, **empty)
         add_forces(model, F, norms, offsets, durations, [d.label for d in demos], P, per_dof)
@@ -765,6 +911,8 @@ def add_forces(model: MotionLibrary, F, norms, offsets, durations, labels, P=Non
     model's statistics (all of them, per label, within-label)."""
     N0 = model.N
     n = model.n
+    K = model.kern if P is not None else None
+    Phi = model.features(P) if K is not None else None
     D = model.dof if per_dof is not None else None
     if D is not None:
         G, dof_norms = per_dof
@@ -793,25 +941,20 @@ def add_forces(model: MotionLibrary, F, norms, offsets, durations, labels, P=Non
             if D is not None:
                 D["label_mean"] = np.concatenate([D["label_mean"], np.zeros((1, n, model.T))])
                 D["label_norm"] = np.vstack([D["label_norm"], np.zeros((1, n))])
+            if K is not None:
+                K["mean"] = np.vstack([K["mean"], np.zeros((1, K["mean"].shape[1]))])
         i = model.labels.index(lab)
         na, nb = model.label_count[i], float(sel.sum())
-        # within-label scatter: merge this label's batch into its part (the other labels are unchanged)
-        nb_, mb, Sb = batch_stats(F[sel])
-        delta = mb - model.label_mean[i]
-        model.within += Sb + (np.outer(delta, delta) * (na * nb / (na + nb)) if na else 0.0)
-        model.label_mean[i] += delta * (nb / (na + nb))
+        # within-label scatters: merge this label's batch into its part (the other labels are unchanged)
+        merge_label(model.within, model.label_mean[i], na, F[sel])
         if D is not None:
             for j in range(n):
-                _, mg, Sg = batch_stats(Gd[sel, j])
-                dg = mg - D["label_mean"][i, j]
-                D["within"][j] += Sg + (np.outer(dg, dg) * (na * nb / (na + nb)) if na else 0.0)
-                D["label_mean"][i, j] += dg * (nb / (na + nb))
+                merge_label(D["within"][j], D["label_mean"][i, j], na, Gd[sel, j])
             D["label_norm"][i] = (D["label_norm"][i] * na + dof_norms[sel].sum(axis=0)) / (na + nb)
         if P is not None and model.pos_mean is not None:
-            _, mp, Sp = batch_stats(P[sel])
-            dp = mp - model.pos_mean[i]
-            model.pos_within += Sp + (np.outer(dp, dp) * (na * nb / (na + nb)) if na else 0.0)
-            model.pos_mean[i] += dp * (nb / (na + nb))
+            merge_label(model.pos_within, model.pos_mean[i], na, P[sel])
+        if K is not None:
+            merge_label(K["within"], K["mean"][i], na, Phi[sel])
         w = lambda old, new: (old * na + new.sum(axis=0)) / (na + nb)   # noqa: E731
         model.label_norm[i] = w(model.label_norm[i], norms[sel])
         model.label_offset[i] = w(model.label_offset[i], offsets[sel])
