@@ -249,6 +249,9 @@ def test_the_kernel_recogniser_from_a_sliver_falls_back_and_its_params_are_check
     assert model.recognize(probe[1], 0.5)["method"] == "kernel"
     back = learner.load(model.to_data())
     assert back.recognize(probe[2])["scores"] == model.recognize(probe[2])["scores"]
+    for broken in ({"scale": -1.0}, {"scale": 0.0}, {"within": np.zeros((7, 7))}):
+        with pytest.raises(BadRequest, match="kern"):
+            learner.load({**model.to_data(), "kern": {**model.kern, **broken}})
     plain, _ = learner.fit(demos, {"samples": 50, "kernel_features": 0})
     assert plain.kern is None and plain.recognize(probe[0])["method"] == "positions"
     with pytest.raises(BadRequest, match="no kernel statistics"):

@@ -195,9 +195,7 @@ class KernelFeatures:
     """
 
     def __init__(self, T: int, n: int, D: int, scale: float):
-        levels = max(1, min(KERNEL_LEVELS, T - 2, D))
-        self.ends = np.unique(np.round(np.linspace((T - 1) / levels, T - 1, levels)).astype(int) + 1)
-        self.per = D // len(self.ends)
+        self.ends, self.per = self.layout(T, D)
         self.D = self.per * len(self.ends)
         self.T, self.n, self.scale = T, n, scale
         self._maps = []
@@ -206,6 +204,13 @@ class KernelFeatures:
             W = _normals(1_000_003 + 2 * k, m * self.per).reshape(m, self.per)
             self._maps.append((e, W / (scale * math.sqrt((e - 1) / (T - 1))),
                                2.0 * math.pi * _uniforms(1_000_004 + 2 * k, self.per)))
+
+    @staticmethod
+    def layout(T: int, D: int) -> tuple[np.ndarray, int]:
+        """The levels' ends (each level sees grid rows 1 … end − 1) and the features per level, for about D."""
+        levels = max(1, min(KERNEL_LEVELS, T - 2, D))
+        ends = np.unique(np.round(np.linspace((T - 1) / levels, T - 1, levels)).astype(int) + 1)
+        return ends, D // len(ends)
 
     def count(self, rows: int) -> int:
         """How many features the first ``rows`` grid rows determine."""
@@ -282,10 +287,17 @@ class MotionLibrary(Model):
         # kernel_features 0
         self.kern = None
         if kern is not None:
-            within = np.asarray(kern["within"], float)
+            within, scale = np.asarray(kern["within"], float), float(kern["scale"])
             D = int(math.isqrt(within.size))
-            self.kern = {"scale": float(kern["scale"]), "within": within.reshape(D, D),
-                         "mean": np.asarray(kern["mean"], float).reshape(len(self.labels), D)}
+            ends, per = KernelFeatures.layout(self.T, max(D, 1))
+            if D == 0 or within.size != D * D or per * len(ends) != D:
+                raise BadRequest(f"model: kern.within has {within.size} values, not the D × D of a feature map")
+            if not (math.isfinite(scale) and scale > 0):
+                raise BadRequest(f"model: kern.scale {scale!r} is not a positive length")
+            mean = np.asarray(kern["mean"], float)
+            if mean.size != len(self.labels) * D:
+                raise BadRequest(f"model: kern.mean has {mean.size} values, not {len(self.labels)} labels × {D}")
+            self.kern = {"scale": scale, "within": within.reshape(D, D), "mean": mean.reshape(len(self.labels), D)}
         self._features: KernelFeatures | None = None
         self._eig: dict[tuple, tuple] = {}
         self._sig: dict[int, tuple] = {}
