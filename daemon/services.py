@@ -114,12 +114,13 @@ class Services:
             model_id = self.store.get_setting(ACTIVE)
             if model_id is None:
                 raise BadRequest("model: no model given and no model is active (learn one, or models/activate)")
-        summary, data = self.store.get_model(model_id)
+        summary = self.store.get_model_summary(model_id)       # it exists (and was not deleted meanwhile)
         with self._lock:
             model = self._models.get(model_id)
             if model is not None:
                 self._models.move_to_end(model_id)
         if model is None:
+            summary, data = self.store.get_model(model_id)
             with self.blame(summary["learner"], "load"):
                 model = self.learner(summary["learner"]).load(data)
             with self._lock:

@@ -216,6 +216,13 @@ class Store:
         rows = self._exec("SELECT id, created, summary FROM models ORDER BY created, id")
         return [{"id": r[0], "created": r[1], **_unpack(r[2])} for r in rows]
 
+    def get_model_summary(self, model_id: str) -> dict:
+        """A model's summary without its data (a motion library's data is megabytes)."""
+        rows = self._exec("SELECT created, summary FROM models WHERE id = ?", (model_id,))
+        if not rows:
+            raise NotFound(f"model {model_id!r} does not exist")
+        return {"id": model_id, "created": rows[0][0], **_unpack(rows[0][1])}
+
     def get_model(self, model_id: str) -> tuple[dict, dict]:
         rows = self._exec("SELECT created, summary, data FROM models WHERE id = ?", (model_id,))
         if not rows:
