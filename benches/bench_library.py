@@ -122,6 +122,7 @@ def rows() -> list[dict]:
         f"kernel statistics {8 * (D * D + len(model.labels) * D) / 1e6:.1f} MB (D = {D}); nearest neighbour keeps "
         f"{len(demos)} × {n_dim} values = {8 * len(demos) * n_dim / 1e6:.1f} MB and grows with every demo")
     say(f"    build (1000 demos): {build * 1e3:.0f} ms (target < 1000); update: {per_update * 1e3:.1f} ms per demo")
+    epfl_rows()
     d0 = model.d
     return [row("library_build_1000_demos", build, "target 1 s", 1.0,
                 accuracy_full=float(np.mean(kern[1.0])), accuracy_half=float(np.mean(kern[0.5])),
@@ -129,6 +130,34 @@ def rows() -> list[dict]:
                 eigenforces_full=float(np.mean(acc[(d0, 1.0)])), eigenforces_half=float(np.mean(acc[(d0, 0.5)])),
                 nn_baseline_full=nn[1.0], nn_baseline_half=nn[0.5], d=d0),
             row("library_update_one_demo", per_update, "rebuild from 1000 demos", build)]
+
+
+def epfl_rows() -> None:
+    """The recognisers on a second, robot data set: the 86 EPFL kinesthetic 3-D paths, the 7 files as labels."""
+    from benches.bench_refine import DATA as VIA
+    files = sorted(VIA.parent.glob("*.mat"))
+    if not files:
+        print(f"  library: EPFL skipped, {VIA.parent} is absent", file=sys.stderr)
+        return
+    from benches.bench_refine import load_demos
+    demos = [d for f in files for d in load_demos(f, label=f.stem)]
+    parts = folds(len(demos))
+    fractions = (0.25, 0.5, 1.0)
+    methods = ("kernel", "positions", "eigenforces")
+    acc = {(m, f): [] for m in methods + ("nn",) for f in fractions}
+    for k, te in enumerate(parts):
+        tr = np.concatenate([p for j, p in enumerate(parts) if j != k])
+        lib, _ = MotionLibraryLearner().fit([demos[i] for i in tr], {})
+        for f in fractions:
+            obs = [demos[i] if f >= 1 else head(demos[i], f) for i in te]
+            for m in methods:
+                acc[(m, f)].append(np.mean([lib.recognize(o, f, None, m)["label"] == demos[i].label
+                                            for o, i in zip(obs, te)]))
+            acc[("nn", f)].append(nn_accuracy(demos, tr, te, f))
+    say(f"  motion library, EPFL kinesthetic paths ({len(demos)} demos, {len(files)} tasks, {FOLDS}-fold CV):")
+    say("    recogniser \\ observed " + "  ".join(f"{int(f * 100):>5d}%" for f in fractions))
+    for m in methods + ("nn",):
+        say(f"    {m:<21s}" + "  ".join(f"{100 * np.mean(acc[(m, f)]):5.1f}%" for f in fractions))
 
 
 def say(text: str) -> None:
