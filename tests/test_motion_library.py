@@ -136,6 +136,11 @@ def test_params_and_demos_are_checked():
         learner.fit(demos_of(2), {"architecture": "tree"})
     with pytest.raises(Exception, match="params.groups"):
         learner.fit(demos_of(2), {"architecture": "groups", "groups": {"pen": ["z"]}})
+    # found: d above the library's dimension was accepted, and every recognition then failed naming d
+    with pytest.raises(BadRequest, match="params.d: 30 eigenforces, but a library of 2 DoFs × 8 samples has 16"):
+        learner.fit(demos_of(2), {"samples": 8})
+    small, _ = learner.fit(demos_of(2), {"samples": 8, "d": 4})
+    assert small.recognize(demos_of(1, seed=3)[0])["method"] == "kernel"
     other = demos_of(1)
     other[1].joint_names = ["a", "b"]
     with pytest.raises(Exception, match=r"demos\[1\].*joint_names"):

@@ -876,6 +876,9 @@ class MotionLibraryLearner(Learner):
                     raise BadRequest(f"params.groups.{g}: expected a list of DoF names out of {joint_names}")
         elif p["groups"] is not None:
             raise BadRequest("params.groups: only used with architecture 'groups'")
+        if p["d"] > p["samples"] * n:
+            raise BadRequest(f"params.d: {p['d']} eigenforces, but a library of {n} DoFs × {p['samples']} samples "
+                             f"has {p['samples'] * n}")
         t0 = time.perf_counter()
         F, norms, offsets, durations, P, per_dof = self.forces(demos, joint_names, p["samples"], p["K"])
         T = p["samples"]
