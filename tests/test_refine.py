@@ -247,3 +247,73 @@ def test_a_cartesian_dmp_of_a_robot_is_refined_through_ik(lab):
     assert r["episodes"] == 30 and r["best_return"] > r["initial_return"] > 0
     plan = c.call("plan", {"model": r["model"]["id"]})
     assert plan["check"]["ok"] and plan["joint_names"][:7] == PANDA
+
+
+def test_the_guides_refinable_learner_is_refined(tmp_path):
+    """docs/plugins.md shows the two methods that make a learner refinable, on the example minjerk learner. Those
+    very lines, added to the example's model, let PoWER move its goal onto a reward's point; an option the model
+    does not take is refused naming it."""
+    import importlib.util
+    import textwrap
+    import types
+    from pathlib import Path
+
+    from daemon import hookimpl
+    from daemon.config import Config
+    from daemon.errors import BadRequest
+    from daemon.learning import from_data
+    from daemon.plugins import PluginHost
+    from daemon.server import Daemon
+    from tests.conftest import endpoint
+
+    root = Path(__file__).resolve().parents[1]
+    guide = (root / "docs" / "plugins.md").read_text()
+    block = guide.split("### A refinable learner", 1)[1].split("```python\n", 1)[1].split("```", 1)[0]
+    spec = importlib.util.spec_from_file_location("minjerk_example", root / "examples" / "motiond_examples" / "minjerk.py")
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    ns = {"np": np, "BadRequest": BadRequest}
+    exec(textwrap.dedent(block), ns)                                 # noqa: S102 - the guide's own lines
+    Model = type("MinJerkModel", (example.MinJerkModel,),
+                 {"parameters": ns["parameters"], "with_parameters": ns["with_parameters"]})
+    ns["MinJerkModel"] = Model
+
+    class Learner(example.MinJerkLearner):
+        def fit(self, demos, params):
+            m, report = super().fit(demos, params)
+            return Model(m.joint_names, m.robot, m.duration, m.start, m.goal), report
+
+        def load(self, data):
+            return from_data(Model, data, self.name)
+
+    mod = types.ModuleType("refinable_minjerk")
+
+    @hookimpl
+    def register_learners(register):
+        register(Learner, name="minjerk")
+    mod.register_learners = register_learners
+    host = PluginHost()
+    host.load_entry_points()
+    host.register_plugin(mod, "refinable_minjerk")
+    ep = endpoint()
+    d = Daemon(Config.load(None, listen=[ep], data_dir=str(tmp_path / "data"), rerun={"mode": "off"},
+                           check_replies=True), host=host).start()
+    try:
+        with Client([ep], timeout=60) as c:
+            demo = reach_demo(n=3)
+            did = c.call("demos/add", demo)["id"]
+            model = c.call("learn", {"learner": "minjerk", "demos": [did]})["model"]
+            target = demo["positions"][-1] + np.array([0.05, -0.04, 0.03])
+            r = c.call("refine", {"model": model["id"], "episodes": 60, "exploration": 0.3, "seed": 1,
+                                  "rewards": [{"term": "goal", "point": target.tolist(), "tolerance": 0.05}]})
+            assert r["best_return"] > r["initial_return"], r
+            refined = r["model"]["id"]
+            assert c.call("models/get", {"id": refined})["model"]["parent"] == model["id"]
+            end = codec.decode_arrays(c.call("plan", {"model": refined}))["positions"][-1]
+            assert np.linalg.norm(end - target) < 0.5 * np.linalg.norm(demo["positions"][-1] - target)
+            with pytest.raises(RemoteError) as e:
+                c.call("refine", {"model": model["id"], "episodes": 5, "label": "a",
+                                  "rewards": [{"term": "goal", "point": target.tolist()}]})
+            assert e.value.code == "bad_request" and e.value.message.startswith("label:"), e.value.message
+    finally:
+        d.stop()
