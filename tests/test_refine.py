@@ -1,6 +1,8 @@
 """Refinement by PoWER: the update by hand, better returns on a via-point task, ask/tell = the built-in
 loop, unsafe candidates never rolled out, the eigenforce space of a motion library, MuJoCo rollouts."""
 
+import contextlib
+
 import numpy as np
 import pytest
 
@@ -167,15 +169,31 @@ def test_refinement_rolls_out_in_mujoco(lab, tmp_path):
     assert r["costs"]["0:effort"] > 0                         # MuJoCo measured efforts (kinematic gives 0)
 
 
+@contextlib.contextmanager
+def daemon_with_plugin(tmp_path, module):
+    """A Client of an in-process daemon whose plugin host also has ``module`` registered."""
+    from daemon.config import Config
+    from daemon.plugins import PluginHost
+    from daemon.server import Daemon
+    from tests.conftest import endpoint
+    host = PluginHost()
+    host.load_entry_points()
+    host.register_plugin(module, module.__name__)
+    ep = endpoint()
+    d = Daemon(Config.load(None, listen=[ep], data_dir=str(tmp_path / "data"), rerun={"mode": "off"},
+                           check_replies=True), host=host).start()
+    try:
+        with Client([ep], timeout=60) as c:
+            yield c
+    finally:
+        d.stop()
+
+
 def test_a_reward_term_comes_in_as_a_plugin(tmp_path):
     """register_rewards: a plugin's cost term (here: the height of the middle point) is used by name; a term
     that returns a negative cost is refused naming it."""
     import types
     from daemon import hookimpl
-    from daemon.config import Config
-    from daemon.plugins import PluginHost
-    from daemon.server import Daemon
-    from tests.conftest import endpoint
 
     def low_end(term, rollout):
         return float(rollout.positions[len(rollout.t) // 2, 2] ** 2) / term.get("scale", 0.01) ** 2
@@ -190,25 +208,16 @@ def test_a_reward_term_comes_in_as_a_plugin(tmp_path):
         register(low_end, name="low_end")
         register(broken, name="broken")
     mod.register_rewards = register_rewards
-    host = PluginHost()
-    host.load_entry_points()
-    host.register_plugin(mod, "myrewards")
-    ep = endpoint()
-    d = Daemon(Config.load(None, listen=[ep], data_dir=str(tmp_path / "data"), rerun={"mode": "off"},
-                           check_replies=True), host=host).start()
-    try:
-        with Client([ep], timeout=60) as c:
-            assert "low_end" in c.call("info")["rewards"]
-            did = c.call("demos/add", reach_demo(n=3))["id"]
-            model = c.call("learn", {"learner": "dmp", "demos": [did], "params": {"n_bases": 10}})["model"]
-            r = c.call("refine", {"model": model["id"], "episodes": 50, "exploration": 0.3, "seed": 2,
-                                  "rewards": [{"term": "low_end", "scale": 0.1}]})
-            assert r["best_return"] > r["initial_return"] and "0:low_end" in r["costs"]
-            with pytest.raises(RemoteError) as e:
-                c.call("refine", {"model": model["id"], "episodes": 5, "rewards": [{"term": "broken"}]})
-            assert e.value.code == "bad_request" and "rewards[0]" in e.value.message and "broken" in e.value.message
-    finally:
-        d.stop()
+    with daemon_with_plugin(tmp_path, mod) as c:
+        assert "low_end" in c.call("info")["rewards"]
+        did = c.call("demos/add", reach_demo(n=3))["id"]
+        model = c.call("learn", {"learner": "dmp", "demos": [did], "params": {"n_bases": 10}})["model"]
+        r = c.call("refine", {"model": model["id"], "episodes": 50, "exploration": 0.3, "seed": 2,
+                              "rewards": [{"term": "low_end", "scale": 0.1}]})
+        assert r["best_return"] > r["initial_return"] and "0:low_end" in r["costs"]
+        with pytest.raises(RemoteError) as e:
+            c.call("refine", {"model": model["id"], "episodes": 5, "rewards": [{"term": "broken"}]})
+        assert e.value.code == "bad_request" and "rewards[0]" in e.value.message and "broken" in e.value.message
 
 
 def test_a_cartesian_dmp_is_refined_on_its_path(lab):
@@ -259,12 +268,8 @@ def test_the_guides_refinable_learner_is_refined(tmp_path):
     from pathlib import Path
 
     from daemon import hookimpl
-    from daemon.config import Config
     from daemon.errors import BadRequest
     from daemon.learning import from_data
-    from daemon.plugins import PluginHost
-    from daemon.server import Daemon
-    from tests.conftest import endpoint
 
     root = Path(__file__).resolve().parents[1]
     guide = (root / "docs" / "plugins.md").read_text()
@@ -292,28 +297,19 @@ def test_the_guides_refinable_learner_is_refined(tmp_path):
     def register_learners(register):
         register(Learner, name="minjerk")
     mod.register_learners = register_learners
-    host = PluginHost()
-    host.load_entry_points()
-    host.register_plugin(mod, "refinable_minjerk")
-    ep = endpoint()
-    d = Daemon(Config.load(None, listen=[ep], data_dir=str(tmp_path / "data"), rerun={"mode": "off"},
-                           check_replies=True), host=host).start()
-    try:
-        with Client([ep], timeout=60) as c:
-            demo = reach_demo(n=3)
-            did = c.call("demos/add", demo)["id"]
-            model = c.call("learn", {"learner": "minjerk", "demos": [did]})["model"]
-            target = demo["positions"][-1] + np.array([0.05, -0.04, 0.03])
-            r = c.call("refine", {"model": model["id"], "episodes": 60, "exploration": 0.3, "seed": 1,
-                                  "rewards": [{"term": "goal", "point": target.tolist(), "tolerance": 0.05}]})
-            assert r["best_return"] > r["initial_return"], r
-            refined = r["model"]["id"]
-            assert c.call("models/get", {"id": refined})["model"]["parent"] == model["id"]
-            end = codec.decode_arrays(c.call("plan", {"model": refined}))["positions"][-1]
-            assert np.linalg.norm(end - target) < 0.5 * np.linalg.norm(demo["positions"][-1] - target)
-            with pytest.raises(RemoteError) as e:
-                c.call("refine", {"model": model["id"], "episodes": 5, "label": "a",
-                                  "rewards": [{"term": "goal", "point": target.tolist()}]})
-            assert e.value.code == "bad_request" and e.value.message.startswith("label:"), e.value.message
-    finally:
-        d.stop()
+    with daemon_with_plugin(tmp_path, mod) as c:
+        demo = reach_demo(n=3)
+        did = c.call("demos/add", demo)["id"]
+        model = c.call("learn", {"learner": "minjerk", "demos": [did]})["model"]
+        target = demo["positions"][-1] + np.array([0.05, -0.04, 0.03])
+        r = c.call("refine", {"model": model["id"], "episodes": 60, "exploration": 0.3, "seed": 1,
+                              "rewards": [{"term": "goal", "point": target.tolist(), "tolerance": 0.05}]})
+        assert r["best_return"] > r["initial_return"], r
+        refined = r["model"]["id"]
+        assert c.call("models/get", {"id": refined})["model"]["parent"] == model["id"]
+        end = codec.decode_arrays(c.call("plan", {"model": refined}))["positions"][-1]
+        assert np.linalg.norm(end - target) < 0.5 * np.linalg.norm(demo["positions"][-1] - target)
+        with pytest.raises(RemoteError) as e:
+            c.call("refine", {"model": model["id"], "episodes": 5, "label": "a",
+                              "rewards": [{"term": "goal", "point": target.tolist()}]})
+        assert e.value.code == "bad_request" and e.value.message.startswith("label:"), e.value.message
