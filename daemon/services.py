@@ -281,6 +281,7 @@ class Services:
         if msg.get("architecture") is not None or msg.get("groups") is not None:
             model = model.view(msg.get("architecture") or "groups", msg.get("groups"))
         result = model.recognize(demo, fraction, d, msg.get("method"))
+        self.d.viz.recognition(summary["id"], model.labels, result, fraction)
         out = {"model": summary["id"], "label": result["label"], "scores": result["scores"],
                "weights": result["weights"], "fraction": fraction, "method": result["method"]}
         if result.get("goal") is not None:

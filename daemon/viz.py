@@ -211,7 +211,8 @@ class Viewer:
         """A model's insides, computed in the child from the model's plain data."""
         if not hasattr(model, "insides"):
             return
-        self._event("model", {"id": model_id, "learner": model.learner, "data": model.to_data(),
+        data = model.insides_data() if hasattr(model, "insides_data") else model.to_data()
+        self._event("model", {"id": model_id, "learner": model.learner, "data": data,
                               "demo": demo.to_wire() if demo is not None else None})
 
     def scene(self, scene: dict, robots: list[str]) -> None:
@@ -230,6 +231,17 @@ class Viewer:
         reward asked for (via points, goals) under refine/<session>/targets."""
         self._event("refine", {"session": session, "returns": np.asarray(returns, float),
                                "targets": [[str(label), [float(x) for x in p]] for label, p in (targets or [])]})
+
+    def recognition(self, model_id: str, labels: list, result: dict, fraction: float) -> None:
+        """A recognition: the distance to every label (in the library's label order) as a bar chart and the
+        verdict as text, under recognitions/<model> on the ``recognition`` timeline (one step per call)."""
+        dist = {s["label"]: s["distance"] for s in result["scores"]}
+        goal = result.get("goal")
+        self._event("recognition", {
+            "model": model_id, "labels": [str(x) for x in labels], "label": result["label"],
+            "distances": np.array([dist.get(x, np.nan) for x in labels], float), "method": result["method"],
+            "fraction": float(fraction), "goal": None if goal is None else np.asarray(goal, float),
+            "goal_std": None if goal is None else np.asarray(result["goal_std"], float)})
 
     def execution(self, progress: dict) -> None:
         self._event("execution", {"execution": progress["execution"], "time": float(progress["time"]),
@@ -383,6 +395,9 @@ class Preparer:
     def execution(self, m: dict) -> list:
         return [["execution", m]]
 
+    def recognition(self, m: dict) -> list:
+        return [["recognition", m]]
+
     def refine(self, m: dict) -> list:
         out = [["refine", {"session": m["session"], "returns": m["returns"]}]]
         if m.get("targets"):
@@ -435,6 +450,7 @@ class Logger:
         elif opts["mode"] == "connect":
             self.rec.connect_grpc(opts["url"])
         self.trees: dict = {}
+        self.recognitions: dict = {}      # recognitions logged per model: the step on the recognition timeline
 
     def robot(self, m):
         tree = self.rr.urdf.UrdfTree.from_file_path(m["urdf"], entity_path_prefix="robots",
@@ -531,6 +547,21 @@ class Logger:
         self.rec.send_columns(f"refine/{m['session']}/return", indexes=[rr.TimeColumn("episode", sequence=np.arange(len(R)))],
                               columns=rr.Scalars.columns(scalars=R))
 
+    def recognition(self, m):
+        rr = self.rr
+        step = self.recognitions.get(m["model"], 0)
+        self.recognitions[m["model"]] = step + 1
+        prefix = f"recognitions/{m['model']}"
+        order = np.argsort(np.nan_to_num(m["distances"], nan=np.inf))
+        text = (f"{m['label']} ({m['method']}, from {100 * m['fraction']:.0f} % of the movement); distances: "
+                + ", ".join(f"{m['labels'][i]} {m['distances'][i]:.3g}" for i in order[:10]))
+        if m.get("goal") is not None:
+            text += "; goal " + ", ".join(f"{g:.3g} ± {s:.2g}" for g, s in zip(m["goal"], m["goal_std"]))
+        self.rec.set_time("recognition", sequence=step)
+        self.rec.log(f"{prefix}/distances", rr.BarChart(np.nan_to_num(np.asarray(m["distances"], float))))
+        self.rec.log(f"{prefix}/verdict", rr.TextLog(text))
+        self.rec.reset_time()             # the next frames set their own timelines
+
     def execution(self, m):
         rr = self.rr
         self.rec.set_time("wall_time", timestamp=m["time"])
@@ -538,7 +569,7 @@ class Logger:
         self.rec.log(f"executions/{m['execution']}/state", rr.TextLog(m["state"]))
 
 
-EVENTS = ("demo", "plan", "model", "execution", "executed", "scene", "refine")
+EVENTS = ("demo", "plan", "model", "execution", "executed", "scene", "refine", "recognition")
 
 
 def make_preparer(opts: dict) -> Preparer:

@@ -98,6 +98,11 @@ def test_values_in_the_recording_match_what_was_served(tmp_path):
             fast = c.call("plan", {"dt": 0.01, "duration": 0.05, "goal": (DEFAULT + 1.0).tolist()})   # too fast
             lib_ids = [c.call("demos/add", wire(x))["id"] for x in demos_of(3)]
             lib = c.call("learn", {"learner": "motion_library", "demos": lib_ids, "params": {"samples": 40}})
+            probe = wire(demos_of(1, seed=7)[2])
+            whole = c.call("recognize", {"model": lib["model"]["id"], "demo": probe})
+            half = c.call("recognize", {"model": lib["model"]["id"], "demo": {**probe, "t": probe["t"][:60],
+                                                                             "positions": probe["positions"][:60]},
+                                        "fraction": 0.5})
             pro_ids = [c.call("demos/add", {"t": x.t, "joint_names": x.joint_names, "positions": x.positions})["id"]
                        for x in skill(4)]
             pro = c.call("learn", {"learner": "promp", "demos": pro_ids})
@@ -122,6 +127,20 @@ def test_values_in_the_recording_match_what_was_served(tmp_path):
               f"/models/{dmp}/forcing/panda_joint1/target", f"/models/{lib['model']['id']}/all/spectrum",
               f"/models/{lib['model']['id']}/all/eigenforces/0/x", f"/models/{pro['model']['id']}/j0/upper"):
         assert p in by, p
+    # recognitions: the distance to each label (the library's label order) per call, on the recognition timeline
+    rec = f"/recognitions/{lib['model']['id']}"
+    steps = column(by[f"{rec}/distances"], "recognition")
+    bars = [b for _, b in sorted(zip(steps, column(by[f"{rec}/distances"], "BarChart:values")))]
+    assert sorted(steps) == [0, 1]
+    labels = lib["fit"]["labels"]
+    for served, got in zip((whole, half), bars):
+        want = {sc["label"]: sc["distance"] for sc in served["scores"]}
+        np.testing.assert_allclose(got[0]["buffer"], [want[x] for x in labels])     # a tensor: shape, buffer
+    verdicts = [v for _, v in sorted(zip(column(by[f"{rec}/verdict"], "recognition"),
+                                         column(by[f"{rec}/verdict"], "TextLog:text")))]
+    verdicts = [v[0] if isinstance(v, list) else v for v in verdicts]
+    assert verdicts[0].startswith(f"{whole['label']} (kernel, from 100 % of the movement)"), verdicts
+    assert "goal" in verdicts[1] and "from 50 %" in verdicts[1], verdicts
     phase = [v[0] for v in column(by[f"/models/{dmp}/phase"], "Scalars:scalars")]
     assert phase[0] == 1.0 and abs(phase[-1] - 0.01) < 1e-9
     # the too-fast plan's velocity violations are points on the joint curves at the violating times

@@ -789,6 +789,11 @@ class MotionLibrary(Model):
         return PlanResult(t=t, positions=y, velocities=v, accelerations=a, reached_goal=goal_error <= tol,
                           stop_reason=stop, goal_error=goal_error, extra=extra)
 
+    def insides_data(self) -> dict:
+        """What ``insides`` needs, for the viewer's process: the plain data without the recogniser's D × D
+        kernel statistics (8 MB at the default D, and not shown)."""
+        return {k: v for k, v in self.to_data().items() if k != "kern"}
+
     def insides(self, demo=None, k: int = 5) -> dict:
         """The first k eigenforces of each library (per DoF) over normalised time, and the spectra."""
         u = np.linspace(0.0, 1.0, self.T)
