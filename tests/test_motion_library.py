@@ -207,6 +207,12 @@ def test_architectures_from_one_set_of_statistics_over_zenoh(client):
     assert as_array(joint["weights"], "w").shape == (6,) and as_array(indep["weights"], "w").shape == (12,)
     assert as_array(only_y["weights"], "w").shape == (6,)
     assert joint["label"] == indep["label"] == "line"
+    # found: under the independent view the default (kernel) scores were replaced by the per-DoF eigenforce
+    # ones while the reply still said "kernel"; the architecture changes the eigenforce recogniser only
+    assert indep["method"] == joint["method"] == "kernel" and indep["scores"] == joint["scores"]
+    eig = [client.call("recognize", {"model": mid, "demo": probe, "method": "eigenforces", **a})
+           for a in ({}, {"architecture": "independent"})]
+    assert eig[0]["method"] == eig[1]["method"] == "eigenforces" and eig[0]["scores"] != eig[1]["scores"]
     with pytest.raises(RemoteError, match="groups.pen"):
         client.call("recognize", {"model": mid, "demo": probe, "groups": {"pen": ["z"]}})
 

@@ -164,6 +164,18 @@ def merge_label(within: np.ndarray, mean: np.ndarray, na: float, X: np.ndarray) 
     mean += delta * (nb / (na + nb))
 
 
+def shrunk(S: np.ndarray, alpha: float) -> np.ndarray:
+    """(1 − α) S + α s̄ I, s̄ the mean variance (floored, so a zero scatter of one demo per label still factors)."""
+    s_bar = max(float(np.trace(S)) / max(len(S), 1), 1e-18)
+    return (1 - alpha) * S + alpha * s_bar * np.eye(len(S))
+
+
+def mahalanobis_scores(labels: list, Z: np.ndarray, cf) -> list[dict]:
+    """Labels by the Mahalanobis distance of Z's rows (one per label) under the Cholesky factor cf, nearest first."""
+    dist = np.sqrt(np.maximum(np.einsum("lm,ml->l", Z, cho_solve(cf, Z.T)), 0.0))
+    return [{"label": labels[i], "distance": float(dist[i])} for i in np.argsort(dist)]
+
+
 # ---------------------------------------------------------------- the default recogniser's features
 
 KERNEL_WIDTH = 0.6    # default length scale: this share of the RMS distance between the first fit's demos
@@ -492,15 +504,16 @@ class MotionLibrary(Model):
     # ---- recognition from positions (the default) ----
     SHRINK = 0.1     # pooled covariance shrunk towards its mean variance: (1 − α) S + α s̄ I
 
+    def _within_dof(self) -> float:
+        """Degrees of freedom of the pooled within-label scatters: demos − labels (at least 1)."""
+        return max(float(self.label_count.sum()) - len(self.labels), 1.0)
+
     def _pos_stats(self, rows: int):
         """Observed rows 1..rows−1 of each DoF (row 0 is 0 after the shift), the label means there and the
         Cholesky factor of the shrunk pooled within-label covariance there."""
         if rows not in self._pos:
             idx = self.rows(list(range(self.n)), np.arange(1, rows))
-            dof = max(float(self.label_count.sum()) - len(self.labels), 1.0)
-            S = self.pos_within[np.ix_(idx, idx)] / dof
-            s_bar = max(float(np.trace(S)) / max(len(S), 1), 1e-18)
-            S = (1 - self.SHRINK) * S + self.SHRINK * s_bar * np.eye(len(S))
+            S = shrunk(self.pos_within[np.ix_(idx, idx)] / self._within_dof(), self.SHRINK)
             self._pos[rows] = (idx, self.pos_mean[:, idx], cho_factor(S, lower=True))
         return self._pos[rows]
 
@@ -534,45 +547,39 @@ class MotionLibrary(Model):
         """The label means of the first k features and the Cholesky factor of their shrunk pooled covariance."""
         key = ("kernel", k)
         if key not in self._pos:
-            dof = max(float(self.label_count.sum()) - len(self.labels), 1.0)
-            S = self.kern["within"][:k, :k] / dof
-            s_bar = max(float(np.trace(S)) / k, 1e-18)
-            S = (1 - KERNEL_SHRINK) * S + KERNEL_SHRINK * s_bar * np.eye(k)
+            S = shrunk(self.kern["within"][:k, :k] / self._within_dof(), KERNEL_SHRINK)
             self._pos[key] = (self.kern["mean"][:, :k], cho_factor(S, lower=True))
         return self._pos[key]
 
-    def recognize_kernel(self, demo: Demo, fraction: float) -> list[dict] | None:
-        """Scores from the random Fourier features of the observed positions (a kernel discriminant: a Gaussian
-        per label, pooled shrunk covariance); None when the observed rows cover no feature level."""
-        obs, rows, _ = self.observed_positions(demo, fraction)
+    def recognize_kernel(self, seen) -> list[dict] | None:
+        """Scores from the random Fourier features of the observed positions ``seen`` (observed_positions'
+        result): a kernel discriminant, a Gaussian per label with a pooled shrunk covariance; None when the
+        observed rows cover no feature level."""
+        obs, rows, _ = seen
         k = self.features.count(rows)
         if k == 0:
             return None
         X = np.hstack([np.zeros((self.n, 1)), obs.reshape(self.n, rows - 1)]).reshape(1, -1)
         means, cf = self._kern_stats(k)
-        Z = self.features(X, rows)[0][None, :] - means
-        dist = np.sqrt(np.maximum(np.einsum("lm,ml->l", Z, cho_solve(cf, Z.T)), 0.0))
-        return [{"label": self.labels[i], "distance": float(dist[i])} for i in np.argsort(dist)]
+        return mahalanobis_scores(self.labels, self.features(X, rows)[0][None, :] - means, cf)
 
-    def recognize_positions(self, demo: Demo, fraction: float) -> list[dict]:
-        """Scores from the positions: a Gaussian per label with a pooled, shrunk covariance (LDA) on the
-        observed part of normalised time. Statistics only: memory O((T·n)²), independent of the demos."""
-        obs, rows, _ = self.observed_positions(demo, fraction)
+    def recognize_positions(self, seen) -> list[dict]:
+        """Scores from the observed positions ``seen``: a Gaussian per label with a pooled, shrunk covariance
+        (LDA) on the observed part of normalised time. Statistics only: memory O((T·n)²), independent of the
+        demos."""
+        obs, rows, _ = seen
         idx, means, cf = self._pos_stats(rows)
-        Z = obs[None, :] - means
-        dist = np.sqrt(np.maximum(np.einsum("lm,ml->l", Z, cho_solve(cf, Z.T)), 0.0))
-        return [{"label": self.labels[i], "distance": float(dist[i])} for i in np.argsort(dist)]
+        return mahalanobis_scores(self.labels, obs[None, :] - means, cf)
 
-    def goal_estimate(self, demo: Demo, fraction: float, label: str) -> tuple[np.ndarray, np.ndarray]:
-        """The goal of a partial movement and its standard deviation: the last grid row conditioned on the
-        observed rows under ``label``'s Gaussian of start-shifted positions (the mean with a ridge of
-        1e-9 · s̄, the spread under the shrunk covariance)."""
-        obs, rows, y0 = self.observed_positions(demo, fraction)
+    def goal_estimate(self, seen, label: str) -> tuple[np.ndarray, np.ndarray]:
+        """The goal of a partial movement (``seen``: observed_positions' result) and its standard deviation: the
+        last grid row conditioned on the observed rows under ``label``'s Gaussian of start-shifted positions
+        (the mean with a ridge of 1e-9 · s̄, the spread under the shrunk covariance)."""
+        obs, rows, y0 = seen
         i = self.labels.index(label)
         o = self.rows(list(range(self.n)), np.arange(1, rows))
         g = self.rows(list(range(self.n)), np.array([self.T - 1]))
-        dof = max(float(self.label_count.sum()) - len(self.labels), 1.0)
-        S = self.pos_within / dof
+        S = self.pos_within / self._within_dof()
         Soo = S[np.ix_(o, o)]
         ridge = 1e-9 * max(float(np.trace(Soo)) / max(len(o), 1), 1e-18)
         cf = cho_factor(Soo + ridge * np.eye(len(o)), lower=True)
@@ -580,8 +587,7 @@ class MotionLibrary(Model):
         mean = self.pos_mean[i, g] + Sgo @ cho_solve(cf, obs - self.pos_mean[i, o])
         # the spread: under the shrunk covariance (as recognition uses), which also carries the variance the
         # few demos leave out (the unshrunk one has rank N − labels and would claim certainty)
-        s_bar = max(float(np.trace(S)) / len(S), 1e-18)
-        Sh = (1 - self.SHRINK) * S + self.SHRINK * s_bar * np.eye(len(S))
+        Sh = shrunk(S, self.SHRINK)
         Sho = Sh[np.ix_(g, o)]
         cov = Sh[np.ix_(g, g)] - Sho @ cho_solve(cho_factor(Sh[np.ix_(o, o)], lower=True), Sho.T)
         return y0 + mean, np.sqrt(np.maximum(np.diag(cov), 0.0))
@@ -650,18 +656,16 @@ class MotionLibrary(Model):
             Mmeans = means[:, sel] - means[:, first]
         cf = cho_factor(S + 1e-12 * np.trace(S) / len(S) * np.eye(len(S)), lower=True)
         scores = []
+        seen = self.observed_positions(demo, fraction) if use_positions else None
         if self.labels:
-            Z = obs[None, :] - Mmeans                                     # (L, m)
-            dist = np.sqrt(np.maximum(np.einsum("lm,ml->l", Z, cho_solve(cf, Z.T)), 0.0))
-            order = np.argsort(dist)
-            scores = [{"label": self.labels[i], "distance": float(dist[i])} for i in order]
-            if use_kernel:
-                scores = self.recognize_kernel(demo, fraction)
-                use_kernel = scores is not None
-            if use_positions and not use_kernel:
-                scores = self.recognize_positions(demo, fraction)
-            elif self.architecture == "independent" and self.dof is not None:
+            scores = self.recognize_kernel(seen) if use_kernel else None
+            use_kernel = scores is not None
+            if scores is None and use_positions:
+                scores = self.recognize_positions(seen)
+            elif scores is None and self.architecture == "independent" and self.dof is not None:
                 scores = self.recognize_per_dof(demo, fraction, d)
+            elif scores is None:
+                scores = mahalanobis_scores(self.labels, obs[None, :] - Mmeans, cf)
             prior = means[self.labels.index(scores[0]["label"])]
         else:
             prior = self.mean
@@ -675,7 +679,7 @@ class MotionLibrary(Model):
                "y0": y0, "v0": v0, "a0": a0, "tau": tau,
                "method": "kernel" if use_kernel else "positions" if use_positions else "eigenforces"}
         if use_positions and fraction < 1.0:
-            out["goal"], out["goal_std"] = self.goal_estimate(demo, fraction, out["label"])
+            out["goal"], out["goal_std"] = self.goal_estimate(seen, out["label"])
         return out
 
     # ---- generation ----
