@@ -7,6 +7,7 @@ shifted to start at 0. Also: build time for all 1000 demos, update time per demo
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from pathlib import Path
@@ -68,9 +69,11 @@ def rows() -> list[dict]:
         return []
     demos = load_characters()
     learner = MotionLibraryLearner()
-    t0 = time.perf_counter()
-    model, _ = learner.fit(demos, {})
-    build = time.perf_counter() - t0
+    build = math.inf
+    for _ in range(3):          # the best of three: single timings on these 2-core machines swing ±50 %
+        t0 = time.perf_counter()
+        model, _ = learner.fit(demos, {})
+        build = min(build, time.perf_counter() - t0)
     # update cost per demo: fit on 999, add the last one
     base, _ = learner.fit(demos[:-1], {})
     t0 = time.perf_counter()
