@@ -45,10 +45,15 @@ def folds(n: int, k: int = FOLDS, seed: int = 0):
     return np.array_split(perm, k)
 
 
+def splits(parts):
+    """(train, test) index arrays of each fold."""
+    for k, te in enumerate(parts):
+        yield np.concatenate([p for j, p in enumerate(parts) if j != k]), te
+
+
 def nn_baseline(demos, parts, fraction=1.0, T=100) -> float:
     """Nearest neighbour on positions (shifted to start at 0) over the observed rows of the grid, k-fold."""
-    return float(np.mean([nn_accuracy(demos, np.concatenate([p for j, p in enumerate(parts) if j != k]), te, fraction, T)
-                          for k, te in enumerate(parts)]))
+    return float(np.mean([nn_accuracy(demos, tr, te, fraction, T) for tr, te in splits(parts)]))
 
 
 def nn_accuracy(demos, train, test, fraction=1.0, T=100) -> float:
@@ -87,8 +92,7 @@ def rows() -> list[dict]:
     lda = {f: [] for f in fractions}
     kern = {f: [] for f in fractions}
     arch = {(a, f): [] for a in ("independent", "independent_blocks") for f in (0.5, 1.0)}
-    for k, te in enumerate(parts):
-        tr = np.concatenate([p for j, p in enumerate(parts) if j != k])
+    for tr, te in splits(parts):
         lib, _ = learner.fit([demos[i] for i in tr], {})
         for f in fractions:
             obs = [demos[i] if f >= 1 else head(demos[i], f) for i in te]
@@ -148,8 +152,7 @@ def epfl_rows() -> None:
     fractions = (0.25, 0.5, 1.0)
     methods = ("kernel", "positions", "eigenforces")
     acc = {(m, f): [] for m in methods + ("nn",) for f in fractions}
-    for k, te in enumerate(parts):
-        tr = np.concatenate([p for j, p in enumerate(parts) if j != k])
+    for tr, te in splits(parts):
         lib, _ = MotionLibraryLearner().fit([demos[i] for i in tr], {})
         for f in fractions:
             obs = [demos[i] if f >= 1 else head(demos[i], f) for i in te]

@@ -434,7 +434,7 @@ def _request(args) -> tuple[str, dict]:
     if args.cmd == "recognize":
         return "recognize", {k: v for k, v in (("demo", args.demo), ("model", args.model),
                                                ("fraction", args.fraction), ("d", args.d),
-                                                                  ("method", args.method)) if v is not None}
+                                               ("method", args.method)) if v is not None}
     if args.cmd == "scene":
         if args.action == "get":
             return "scene/get", {}
