@@ -129,7 +129,8 @@ class Session:
                                  "a motion library's label goes at the top level)")
         self.request = dict(request)
         self.obstacles = list(msg.get("obstacles") or [])
-        self.terms = check_terms(msg.get("rewards"), self._plugin_rewards())
+        self.plugin_rewards = {n: self.d.host.get("rewards", n) for n in self.d.host.names("rewards")}
+        self.terms = check_terms(msg.get("rewards"), self.plugin_rewards)
         self.temperature = float(_num(msg, "temperature", 1.0, 1e-9, 1e9))
         options = {"d": msg.get("d"), "label": msg.get("label"),
                    "demo": services.demo(msg["demo"]) if msg.get("demo") is not None else None}
@@ -159,9 +160,6 @@ class Session:
         self.candidates: list[dict] = []
         self.unsafe = 0
         self.created = time.time()
-
-    def _plugin_rewards(self) -> dict:
-        return {n: self.d.host.get("rewards", n) for n in self.d.host.names("rewards")}
 
     def _simulator(self, kind):
         if kind == "kinematic" or self.robot is None:
@@ -235,7 +233,7 @@ class Session:
         """The return of a safe candidate (its rollout's cost), or 0 for an unsafe one (never rolled out)."""
         if not cand["safe"]:
             return 0.0, {"unsafe": cand["why"]}
-        c, parts = cost(self.terms, self.rollout(cand), self._plugin_rewards())
+        c, parts = cost(self.terms, self.rollout(cand), self.plugin_rewards)
         return math.exp(-c / self.temperature), parts
 
     # ---- ask / tell ----
