@@ -87,7 +87,8 @@ PARAMS = {
     "architecture": (str, "joint", lambda v: v in ARCHITECTURES, f"one of {ARCHITECTURES}"),
     "groups": (dict, None, lambda v: len(v) > 0, "architecture 'groups': {name: [DoF names]}"),
     "kernel_features": (int, 1000, lambda v: 0 <= v <= 2000,
-                        "random Fourier features of the default recogniser, 0 to 2000 (0: none, LDA on positions; the D × D statistics are 8·D² bytes)"),
+                        "random Fourier features of the default recogniser, 0 to 2000 (0: none, LDA on positions; "
+                        "the D × D statistics are 8·D² bytes)"),
     "kernel_scale": (float, None, lambda v: math.isfinite(v) and v > 0,
                      "length scale of the recogniser's kernel on whole movements, in position units (default: "
                      "0.6 × the RMS distance between the first fit's demos, then kept by every update)"),
