@@ -159,9 +159,13 @@ def batch_stats(F: np.ndarray):
 def merge_label(within: np.ndarray, mean: np.ndarray, na: float, X: np.ndarray) -> None:
     """Merge a batch X of one label (na demos so far, mean ``mean``) into the pooled within-label scatter and
     that label's mean, in place."""
-    nb, mb, Sb = batch_stats(X)
+    nb, mb = len(X), X.mean(axis=0)
     delta = mb - mean
-    within += Sb + (np.outer(delta, delta) * (na * nb / (na + nb)) if na else 0.0)
+    if nb > 1:                      # one demo has no scatter of its own (an update adds one at a time)
+        R = X - mb
+        within += R.T @ R
+    if na:
+        within += np.outer(delta * (na * nb / (na + nb)), delta)
     mean += delta * (nb / (na + nb))
 
 
