@@ -58,6 +58,8 @@ DEFAULTS = {
     "tracking_tolerance": 0.1,   # [rad or m] measured vs commanded while executing
     "tracking_lag": 0.2,         # [s] how far behind the commanded points the robot may be
     "approach_speed": 0.25,      # share of the velocity (and acceleration) limits of an approach segment
+    "start_velocity": 0.05,      # [rad/s or m/s] a robot moving faster than this at execute is refused
+    "arrival_tolerance": 0.01,   # [rad or m] 'done' only when the robot is this close to the last point
 }
 
 
@@ -79,12 +81,14 @@ class JointStates:
     """The latest measured joint values of every known robot, from ``<ns>/robots/*/joint_states``.
 
     One subscriber for all robots, declared at start-up, so the state is there when the
-    first execute arrives. Updating costs a msgpack decode and a dict update per message
+    first execute arrives. Every joint keeps its own time of arrival: the age of a state is
+    that of the oldest joint asked for, so a publisher of one finger joint cannot keep an
+    arm's state fresh. Updating costs a msgpack decode and a dict update per message
     (a 1 kHz stream per robot is fine)."""
 
     def __init__(self, bus, keys, known: list[str], max_payload: int):
         self.keys, self.known, self.max_payload = keys, set(known), max_payload
-        self._latest: dict[str, tuple[dict, float]] = {}
+        self._latest: dict[str, dict[str, tuple[float, float, float]]] = {}   # robot -> joint -> (q, v, at)
         self._lock = threading.Lock()
         self.bad = 0
         self.received = 0
@@ -96,42 +100,53 @@ class JointStates:
             return
         try:
             msg = codec.unpack(payload, self.max_payload)
-            names, pos = msg.get("names"), msg.get("positions")
+            names, pos, vel = msg.get("names"), msg.get("positions"), msg.get("velocities")
             if not (isinstance(names, list) and isinstance(pos, list) and len(names) == len(pos)
                     and all(isinstance(n, str) for n in names)):
                 raise ValueError("names/positions")
-            values = {n: float(p) for n, p in zip(names, pos)}
-            if not all(math.isfinite(v) for v in values.values()):
+            if not (isinstance(vel, list) and len(vel) == len(names)):
+                vel = [math.nan] * len(names)
+            now = time.monotonic()
+            values = {n: (float(p), float(v) if isinstance(v, (int, float)) else math.nan, now)
+                      for n, p, v in zip(names, pos, vel)}
+            if not all(math.isfinite(v[0]) for v in values.values()):
                 raise ValueError("non-finite position")
         except Exception:  # noqa: BLE001 - a bad message is counted, never trusted
             self.bad += 1
             return
-        now = time.monotonic()
         with self._lock:
             self.received += 1
-            prev = self._latest.get(robot)
-            if prev is not None:
-                prev[0].update(values)
-                self._latest[robot] = (prev[0], now)
-            else:
-                self._latest[robot] = (values, now)
+            self._latest.setdefault(robot, {}).update(values)
 
     def latest(self, robot: str, names: list[str]) -> tuple[np.ndarray | None, float]:
-        """Measured values of ``names`` (NaN for joints never measured) and the age [s]; (None, inf) if none."""
+        """Measured values of ``names`` (NaN for joints never measured) and the age [s] of the oldest measured
+        one; (None, inf) if none."""
+        q, _, age = self.measured(robot, names)
+        return q, age
+
+    def measured(self, robot: str, names: list[str]):
+        """(positions, velocities (NaN where not reported), age of the oldest measured joint [s]) of ``names``."""
         with self._lock:
             entry = self._latest.get(robot)
-            if entry is None:
-                return None, math.inf
-            values, at = entry
-            q = np.array([values.get(n, math.nan) for n in names])
-        return q, time.monotonic() - at
+            if not entry:
+                return None, None, math.inf
+            rows = [entry.get(n) for n in names]
+        now = time.monotonic()
+        q = np.array([r[0] if r else math.nan for r in rows])
+        v = np.array([r[1] if r else math.nan for r in rows])
+        ats = [r[2] for r in rows if r]
+        return q, v, (now - min(ats)) if ats else math.inf
 
 
 class Execution:
-    def __init__(self, eid, robot, names, t, X, V, continuous, obstacles):
+    def __init__(self, eid, robot, names, t, X, V, continuous, obstacles, tube=None, amax=None):
         self.id, self.robot, self.names, self.t, self.X, self.V = eid, robot, names, t, X, V
         self.continuous = continuous          # boolean mask of continuous joints
         self.obstacles = obstacles            # the plan's and the request's obstacles (the scene is added)
+        self.tube = tube                      # Gate.tube(): how far from each point the robot may be
+        self.amax = amax                      # acceleration limits per joint (inf: none), for the stop
+        self.stop_info: dict | None = None    # how the robot was stopped along its path
+        self.started = time.monotonic()       # when streaming began
         self.cancel = threading.Event()
         self.state = "running"
         self.reason: str | None = None
@@ -192,7 +207,7 @@ class Executor:
 
         # the measured state
         full = robot.joint_names
-        q, age = self.states.latest(target, full)
+        q, qd, age = self.states.measured(target, full)
         key = self.d.keys.joint_states(target)
         if q is None:
             raise Unsafe(f"target: no joint states from robot {target!r} on {key}; is its simulator or bridge running?",
@@ -206,6 +221,13 @@ class Executor:
             raise Unsafe(f"target: joints {unknown} of {target!r} are not in its joint states and the plan does not "
                          "name them: the check cannot know where they are", reason="no_state")
         q = np.where(np.isnan(q), 0.0, q)
+        qd = np.where(np.isnan(qd), 0.0, qd)
+        moving = np.abs(qd)
+        if moving.max(initial=0.0) > self.opts["start_velocity"]:
+            j = int(np.argmax(moving))
+            raise Unsafe(f"start: robot {target!r} is moving (joint {full[j]!r} at {qd[j]:.3g}/s; "
+                         f"execution.start_velocity = {self.opts['start_velocity']}); a plan starts from rest — wait "
+                         "until it has stopped", reason="moving")
 
         # the full trajectory: unnamed joints held where they are measured, continuous joints unwrapped
         Xf = np.tile(q, (len(t), 1))
@@ -229,27 +251,50 @@ class Executor:
                              "first, or send approach: true for a checked approach segment", reason="start_mismatch")
             tf, Xf, Vf, Af, n_approach = self._approach(robot, q, tf, Xf, Vf, Af)
 
-        report = self.d.check_trajectory(target, full, tf, Xf, Vf, Af, plan_obstacles + list(msg.get("obstacles") or []))
-        report["start"] = {"age": float(age), "distance": float(dist.max()), "approach": int(n_approach)}
-        if not report["ok"]:
-            ff = report["first_failure"]
-            raise Unsafe(f"plan: refused by the safety gate ({ff['kind']} at index {ff['index']}, t = {ff['time']:.3f} s)",
-                         report=report)
+        obstacles = plan_obstacles + list(msg.get("obstacles") or [])
+        report = self._checked(target, full, tf, Xf, Vf, Af, obstacles, qd)
+        report["start"] = {"age": float(age), "distance": float(dist.max()), "approach": int(n_approach),
+                           "speed": float(moving.max(initial=0.0))}
         continuous = np.array([j.kind == "continuous" for j in robot.joints])
+        amax = np.array([j.acceleration for j in robot.joints])
+        ex = Execution(new_id("e"), target, full, tf, Xf, Vf, continuous, obstacles, amax=amax)
         with self._lock:
             for e in self.executions.values():
                 if e.robot == target and e.state == "running":
                     raise Conflict(f"target: robot {target!r} is executing {e.id}; cancel it first")
-            ex = Execution(new_id("e"), target, full, tf, Xf, Vf, continuous,
-                           plan_obstacles + list(msg.get("obstacles") or []))
+            # registered before its check is final: from here on every scene change re-checks it
             self.executions[ex.id] = ex
             self._release_finished()
+        try:
+            # one scene version per execution: a change that landed while it was being checked (and so before
+            # it was registered for scene changes) is checked now; later ones reach on_scene_change
+            while report["scene_version"] != self.d.scene.version:
+                report = {**self._checked(target, full, tf, Xf, Vf, Af, obstacles, qd, again=report["scene_version"]),
+                          "start": report["start"]}
+            ex.tube = self.d.robots.gate(target).tube(full, tf, Xf, Vf, self.d.gate_obstacles(target, obstacles)[1])
+            if ex.cancel.is_set():
+                raise Unsafe(f"plan: {ex.reason}", report=report)
+        except Exception:
+            with self._lock:
+                self.executions.pop(ex.id, None)
+            raise
         if isinstance(msg["plan"], str):
             self.d.store.keep_plan(msg["plan"])          # executed plans outlive the retention policy
         ex.thread = threading.Thread(target=self._run, args=(ex,), name=f"exec-{ex.id}", daemon=True)
         ex.thread.start()
         return {"execution": ex.id, "state": "running", "points": int(len(tf)), "duration": float(tf[-1]),
                 "check": report}
+
+    def _checked(self, target, names, t, X, V, A, obstacles, qd, again: int | None = None) -> dict:
+        """The gate's report, raising Unsafe when it fails (``again``: the scene version a first check used)."""
+        report = self.d.check_trajectory(target, names, t, X, V, A, obstacles, start_velocity=qd)
+        if not report["ok"]:
+            ff = report["first_failure"]
+            why = "" if again is None else (f" after the scene changed while it was being checked (version {again} → "
+                                            f"{report['scene_version']})")
+            raise Unsafe(f"plan: refused by the safety gate{why} ({ff['kind']} at index {ff['index']}, "
+                         f"t = {ff['time']:.3f} s)", report=report)
+        return report
 
     def _approach(self, robot, q, t, X, V, A):
         """Prepend a quintic (rest-to-rest) segment from the measured state q to the plan's first point."""
@@ -280,9 +325,95 @@ class Executor:
         self.d.viz.execution(msg)
 
     def _stop_robot(self, ex: Execution) -> None:
-        if not ex.stopped:
-            ex.stopped = True
-            self.d.bus.publish(self.d.keys.command(ex.robot), codec.pack({"execution": ex.id, "stop": True}))
+        """Bring the robot to rest: along its own checked path within its acceleration limits when it was
+        moving along one (:meth:`_brake`), then ``{stop: true}`` (hold where you are)."""
+        if ex.stopped:
+            return
+        ex.stopped = True
+        key = self.d.keys.command(ex.robot)
+        try:
+            if ex.index >= 0 and ex.index < len(ex.t) - 1:
+                self._brake(ex, key)
+        finally:
+            self.d.bus.publish(key, codec.pack({"execution": ex.id, "stop": True}))
+
+    def stopping(self, ex: Execution, p0: float):
+        """The stop along the path from plan time ``p0`` at full speed: the time-scaling ṗ = 1 − r·τ, with r
+        the largest deceleration that keeps every joint within its acceleration limit given the path's own
+        velocities and accelerations from p0 on (q̈ = a(p) ṗ² − v(p) r). Returns (r, stop time [s],
+        plan time reached when at rest)."""
+        i0 = int(np.searchsorted(ex.t, p0, side="right")) - 1
+        i0 = max(0, min(i0, len(ex.t) - 2))
+        dt = np.diff(ex.t[i0:])[:, None]
+        dX = np.diff(ex.X[i0:], axis=0)
+        v = np.abs(dX / dt).max(axis=0) if ex.V is None else \
+            np.maximum(np.abs(ex.V[i0:]).max(axis=0), np.abs(dX / dt).max(axis=0))
+        chord = dX / dt
+        a = np.abs(np.diff(chord, axis=0) / dt[1:]).max(axis=0) if len(dt) > 1 else np.zeros_like(v)
+        amax = ex.amax if ex.amax is not None else np.full(v.shape, np.inf)
+        fin = np.isfinite(amax) & (v > 1e-9)
+        if fin.any():
+            head = np.maximum(amax[fin] - a[fin], 0.25 * amax[fin])       # what the path leaves of each limit
+            r = float(np.min(head / v[fin]))
+        else:
+            r = 5.0                                                        # no limits: at rest in 0.2 s
+        r = max(r, 1.0 / max(10.0, float(ex.t[-1])))                       # never slower than the plan itself
+        return r, 1.0 / r, min(float(ex.t[-1]), p0 + 0.5 / r)
+
+    def path(self, ex: Execution, p: np.ndarray):
+        """Positions and velocities of the followed path (the interpolation contract) at plan times p."""
+        t = ex.t
+        i = np.clip(np.searchsorted(t, p, side="right") - 1, 0, len(t) - 2)
+        dt = (t[i + 1] - t[i])[:, None]
+        s = ((p - t[i])[:, None] / dt).clip(0, 1)
+        X0, X1 = ex.X[i], ex.X[i + 1]
+        if ex.V is None:
+            return X0 + s * (X1 - X0), (X1 - X0) / dt
+        V0, V1 = ex.V[i], ex.V[i + 1]
+        s2, s3 = s * s, s * s * s
+        X = (2 * s3 - 3 * s2 + 1) * X0 + (s3 - 2 * s2 + s) * dt * V0 + (-2 * s3 + 3 * s2) * X1 + (s3 - s2) * dt * V1
+        dX = ((6 * s2 - 6 * s) * X0 + (3 * s2 - 4 * s + 1) * dt * V0 + (-6 * s2 + 6 * s) * X1 + (3 * s2 - 2 * s) * dt * V1)
+        return X, dX / dt
+
+    def _brake(self, ex: Execution, key: str) -> None:
+        """Stream the rest of the path slowed down to rest: command points on the same path (sampled from the
+        interpolation the gate checked), so stopping never leaves the certified tube.
+
+        A follower is one segment behind the last point it was sent: its reference is now at plan time
+        p0 = elapsed − Δt of the segment it is on. Each brake point is the path at the time-scaled
+        p(τ + h), sent at τ, reached over h (its ``t`` is h after the previous point's)."""
+        i = ex.index
+        now = time.monotonic() - ex.started
+        p0 = float(ex.t[0]) if i == 0 else float(np.clip(now - (ex.t[i] - ex.t[i - 1]), ex.t[i - 1], ex.t[i]))
+        r, T, _ = self.stopping(ex, p0)
+        h = min(0.01, T / 4)
+        taus = np.arange(1, int(math.ceil(T / h)) + 1) * h
+        taus[-1] = min(taus[-1], T)
+        p = np.minimum(p0 + taus - 0.5 * r * taus ** 2, float(ex.t[-1]))
+        sdot = np.maximum(1.0 - r * taus, 0.0)
+        X, dX = self.path(ex, p)
+        V = dX * sdot[:, None]
+        if ex.V is None:      # linear: a corner of the path is sent as a point of its own, so no corner is cut
+            corners = ex.t[(ex.t > p0) & (ex.t < p[-1])]
+            if corners.size:
+                tau_c = (1 - np.sqrt(np.maximum(1 - 2 * r * (corners - p0), 0))) / r
+                taus = np.concatenate([taus, tau_c])
+                order = np.argsort(taus, kind="stable")
+                taus = taus[order]
+                X = np.vstack([X, ex.X[np.searchsorted(ex.t, corners)]])[order]
+        interpolation = "linear" if ex.V is None else "hermite"
+        t0 = time.monotonic()
+        for k, tau in enumerate(taus):
+            delay = (taus[k - 1] if k else 0.0) - (time.monotonic() - t0)
+            if delay > 0:
+                time.sleep(delay)
+            point = {"execution": ex.id, "index": i, "t": float(ex.t[i]) + float(tau), "names": ex.names,
+                     "positions": X[k].tolist(), "interpolation": interpolation}
+            if ex.V is not None:
+                point["velocities"] = V[k].tolist()
+            self.d.bus.publish(key, codec.pack(point))
+        time.sleep(max(0.0, float(taus[-1]) - (time.monotonic() - t0)))
+        ex.stop_info = {"from": p0, "to": float(p[-1]), "seconds": float(T), "deceleration": float(r)}
 
     def _run(self, ex: Execution) -> None:
         wall_start = time.time()
@@ -314,7 +445,7 @@ class Executor:
     def _stream(self, ex: Execution) -> None:
         key = self.d.keys.command(ex.robot)
         interpolation = "linear" if ex.V is None else "hermite"
-        start = time.monotonic()
+        start = ex.started = time.monotonic()
         last_progress = start
         i, T = 0, len(ex.t)
         while i < T and not ex.cancel.is_set():
@@ -339,9 +470,17 @@ class Executor:
         # the last point is sent; the robot still moves along the last segment: watch it arrive
         settle = (float(ex.t[-1] - ex.t[-2]) if T > 1 else 0.0) + 2 * self.opts["tracking_lag"] + 0.5
         deadline = time.monotonic() + settle
-        while not ex.cancel.is_set() and time.monotonic() < deadline:
+        tol = self.opts["arrival_tolerance"]
+        err = math.inf
+        while not ex.cancel.is_set():
             q, _ = self.states.latest(ex.robot, ex.names)
-            if q is not None and np.nanmax(np.abs(self._near(ex, q, ex.X[-1]) - ex.X[-1])) <= self.opts["start_tolerance"]:
+            if q is not None:
+                err = float(np.nanmax(np.abs(self._near(ex, q, ex.X[-1]) - ex.X[-1])))
+                if err <= tol:
+                    return
+            if time.monotonic() >= deadline:
+                ex.abort(f"did not arrive: {err:.3g} from the last point {settle:.2f} s after it was sent "
+                         f"(execution.arrival_tolerance = {tol})")
                 return
             if ex.cancel.wait(WATCH_S):
                 return
@@ -357,13 +496,13 @@ class Executor:
         return np.where(ex.continuous, ref + np.remainder(q - ref + np.pi, 2 * np.pi) - np.pi, q)
 
     def _watch(self, ex: Execution, now: float) -> str | None:
-        """Why the robot must stop now (stale joint states, tracking error), or None."""
+        """Why the robot must stop now (stale joint states, tracking error, leaving the certified tube), or None."""
         q, age = self.states.latest(ex.robot, ex.names)
         if q is None or age > self.opts["stale_after"]:
             return (f"joint states of {ex.robot!r} went stale: the last one is {age * 1000:.0f} ms old "
                     f"(execution.stale_after = {self.opts['stale_after'] * 1000:.0f} ms)")
-        # a follower is one segment behind the last point sent, plus its lag: the box of the commanded
-        # points from the one before the point current at (now - lag) up to the last one sent
+        # a follower is one segment behind the last point sent, plus its lag: the commanded points from the
+        # one before the point current at (now - lag) up to the last one sent
         hi_i = max(ex.index, 0)
         lo_i = max(0, int(np.searchsorted(ex.t, now - self.opts["tracking_lag"], side="right")) - 2)
         lo_i = min(lo_i, hi_i)
@@ -376,12 +515,33 @@ class Executor:
             j = int(np.argmax(err))
             return (f"tracking error: joint {ex.names[j]!r} is {err[j]:.3g} from the commanded motion "
                     f"(execution.tracking_tolerance = {self.opts['tracking_tolerance']})")
-        return None
+        return self._outside_tube(ex, q, lo_i, hi_i)
+
+    def _outside_tube(self, ex: Execution, q: np.ndarray, lo_i: int, hi_i: int) -> str | None:
+        """Why the measured state may be closer than margin/2 to something, or None: it must be certified by
+        at least one sample of the followed curve between the window's points (``Gate.tube``)."""
+        tube = ex.tube
+        if tube is None:
+            return None
+        a, b = np.searchsorted(tube["t"], [ex.t[lo_i], ex.t[hi_i]])
+        b = max(b + 1, a + 1)
+        moved = np.abs(q[None, :] - tube["X"][a:b]) @ tube["groups"]         # (w, G) relative motion bounds
+        allow = np.where(tube["static"][None, :], tube["static_allow"][None, :], tube["extra"][a:b, None])
+        slack = (allow - moved).min(axis=1)
+        best = int(np.argmax(slack))
+        if slack[best] >= 0:
+            return None
+        g = int(np.argmin(allow[best] - moved[best]))
+        return (f"left the certified tube: the measured state may have moved {moved[best, g] * 1000:.1f} mm "
+                f"toward something from the nearest certified configuration (t = {tube['t'][a + best]:.3f} s), "
+                f"whose clearance allows {allow[best, g] * 1000:.1f} mm before margin/2 = "
+                f"{tube['half_margin'] * 1000:.1f} mm")
 
     # ---- the scene changed ----
     def on_scene_change(self, version: int, changed: list[str]) -> None:
         """Re-check the remaining points of every running execution; stop the robots they would now take into
-        an obstacle (synchronously, before the scene service replies)."""
+        an obstacle (synchronously, before the scene service replies), and narrow the tube of the others to
+        the new clearances."""
         for ex in list(self.executions.values()):
             if ex.state != "running" or ex.cancel.is_set():
                 continue
@@ -390,15 +550,20 @@ class Executor:
             try:
                 report = self.d.check_trajectory(ex.robot, ex.names, ex.t[sl], ex.X[sl],
                                                  None if ex.V is None else ex.V[sl], None, ex.obstacles)
+                if not report["collision_count"]:
+                    ex.tube = self.d.robots.gate(ex.robot).tube(ex.names, ex.t, ex.X, ex.V,
+                                                               self.d.gate_obstacles(ex.robot, ex.obstacles)[1])
             except Exception as e:  # noqa: BLE001 - when in doubt, stop
                 ex.abort(f"scene changed (version {version}) and the remaining path could not be checked: {e}")
-                self._stop_robot(ex)
                 continue
             if report["collision_count"]:
                 c = report["collisions"][0] if report["collisions"] else {}
+                hit_at = float(c.get("time", math.inf))
+                p0 = float(ex.t[max(ex.index, 0)])
+                _, _, p_end = self.stopping(ex, p0)
+                within = " — within the stopping distance" if hit_at <= p_end else ""
                 ex.abort(f"scene changed (version {version}): the remaining path collides ({c.get('a')} with "
-                         f"{c.get('b')} at t = {c.get('time', 0.0):.3f} s)")
-                self._stop_robot(ex)
+                         f"{c.get('b')} at t = {hit_at:.3f} s){within}; stopping along the path by t = {p_end:.3f} s")
 
     # ---- cancel, status, shutdown ----
     def _release_finished(self) -> None:

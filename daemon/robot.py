@@ -290,6 +290,8 @@ class Robot:
             "end_effector": self.end_effector,
             "frames": self.frames,
             "collision_pairs": len(self.geom.collisionPairs),
+            "self_collision": [{"a": a, "b": b, "reason": why, "hits": hits}
+                               for a, b, why, hits in getattr(self, "self_collision", [])],
             "urdf": str(self.urdf) if self.urdf is not None else None,
             "srdf": str(self.srdf) if getattr(self, "srdf", None) and self.has_srdf else None,
         }

@@ -6,9 +6,10 @@ import logging
 import threading
 
 from .errors import BadRequest
-from .safety import Gate, disable_pairs, self_collision_matrix
+from .safety import Gate, disable_pairs, enable_pairs, self_collision_matrix, verify_disabled_pairs
 
 log = logging.getLogger("motiond.robots")
+_VERIFIED: dict = {}          # fingerprint -> verified pairs, for daemons in one process (tests, the demo)
 
 
 class RobotManager:
@@ -35,8 +36,10 @@ class RobotManager:
             if factory is None or (kind == "urdf" and name not in self.cfg.robots):
                 raise BadRequest(f"{field}: unknown robot {name!r}; known: {self.names()}")
             robot = factory(name, entry)
-            if not robot.has_srdf and self.store is not None:   # store None: the viewer process, FK only
-                self._self_collision(robot)
+            if self.store is not None:                          # store None: the viewer process, FK only
+                if not robot.has_srdf:
+                    self._self_collision(robot)
+                self._verify_pairs(robot)
             self._robots[name] = robot
             return robot
 
@@ -49,6 +52,25 @@ class RobotManager:
             disabled = self_collision_matrix(robot, margin=self.cfg.margin)
             self.store.cache_put(key, disabled)
         disable_pairs(robot, disabled)
+
+    def _verify_pairs(self, robot) -> None:
+        """The disabled self-collision pairs checked by sampling (``safety.verify_disabled_pairs``): the ones
+        that really collide are turned back on. Computed once per robot model and kept in the store (and in
+        this process); the verdict per pair is ``robot.self_collision`` (``robots/<r>/describe``)."""
+        key = f"verifiedpairs:v1:{robot.fingerprint()}:{self.cfg.margin}"
+        verified = _VERIFIED.get(key) or self.store.cache_get(key)
+        if verified is None:
+            log.info("checking the disabled self-collision pairs of %s by sampling (cached afterwards)", robot.name)
+            reasons = robot.srdf_reasons() if hasattr(robot, "srdf_reasons") else None
+            verified = verify_disabled_pairs(robot, srdf_reasons=reasons, margin=self.cfg.margin)
+            self.store.cache_put(key, verified)
+        _VERIFIED[key] = verified
+        enable_pairs(robot, verified)
+        robot.self_collision = verified
+        turned_on = [f"{a}–{b}" for a, b, why, _ in verified if why.startswith("enabled")]
+        if turned_on:
+            log.info("%s: self-collision pairs disabled by its SRDF but colliding in sampled configurations are "
+                     "checked: %s", robot.name, ", ".join(turned_on))
 
     def config_obstacles(self, name: str) -> list[dict]:
         """The config's ``[[obstacles]]`` that apply to robot ``name``, in wire form (without ``robot``)."""

@@ -14,12 +14,18 @@ the way that was checked and the way the robot turns.
 
 Limits are never taken from the client: velocities and accelerations are recomputed
 from positions and times (linear: the chord velocity of each segment, the robot starting
-at rest; hermite: the exact maxima of |h'| and |h''| on each segment). Supplied
-velocities or accelerations that disagree with the ones recomputed from the positions
-(``np.gradient``; tolerance 10 % of the limit + 0.05 rad/s, 25 % + 0.5 rad/s²) are
-failures of kind ``velocity_mismatch`` / ``acceleration_mismatch`` (accelerations at the interior
-points: at the two ends a one-sided difference cannot tell a jump from a lie, and the
-follower never uses them).
+at rest; hermite: the exact maxima of |h'| and |h''| on each segment), and position
+limits hold *between* points too (hermite: the extrema of each cubic). The robot leaves
+the first point with the velocity it really has (at rest, or the measured velocity at
+``execute``) whatever the plan's first velocity says, and it is at rest after the last
+point: the first segment is checked from that velocity, and the stop after the last
+point (from the final velocity within one more step) must respect the acceleration
+limits. Supplied velocities that no motion within the acceleration limits through these
+positions can have (farther than a·Δt/2 from the chords on both sides of their point;
+tolerance 10 % of the limit + 0.05 rad/s) are failures of kind ``velocity_mismatch``;
+supplied accelerations that disagree with ``np.gradient`` of the velocities (25 % +
+0.5 rad/s²) are ``acceleration_mismatch`` (at the interior points: at the two ends a
+one-sided difference cannot tell a jump from a lie, and the follower never uses them).
 
 Between-point guarantee
 -----------------------
@@ -84,6 +90,8 @@ V_TOL = (0.1, 0.05)         # supplied velocity may differ from the recomputed o
 A_TOL = (0.25, 0.5)         # supplied acceleration: 25 % of the limit + 0.5 rad/s²
 MAX_CONFIGS = 2_000_000     # configurations one check may test
 MAX_REPORTED = 200          # collisions / violations listed in one report (counts are exact)
+TUBE_LEVELS = (0.00125, 0.0025, 0.005, 0.01, 0.02, 0.04, 0.08, 0.16)   # [m] clearance levels of the executed tube
+MAX_TUBE = 200_000          # samples of one executed-motion tube
 MAX_DIAGNOSED = 20          # colliding configurations re-run pair by pair to name the geometries
 
 
@@ -169,20 +177,31 @@ def followed_motion(t: np.ndarray, X: np.ndarray, V: np.ndarray | None):
     """What the robot follows between points (module docstring, "The interpolation contract").
 
     Returns S (T-1, k): a bound on |dq/ds| per segment and joint; velocity and acceleration
-    samples as (values (N, k), index (N,), time (N,)) for the limit checks."""
+    samples as (values (N, k), index (N,), time (N,)) for the limit checks; and the positions
+    the motion reaches *between* points (hermite: the extrema of each cubic, where its velocity
+    is zero inside the segment; linear: none, a segment stays between its two points).
+
+    The robot is at rest after the last point (the follower holds it there): the last sample
+    of the accelerations is the stop from the final velocity within one more step of the
+    last segment's length, so a plan that ends at full speed fails its acceleration limit."""
     T = X.shape[0]
+    k = X.shape[1]
+    none = (np.zeros((0, k)), np.zeros(0, int), np.zeros(0))
     if T < 2:
-        z = np.zeros((0, X.shape[1]))
-        return z, (z, np.zeros(0, int), np.zeros(0)), (z, np.zeros(0, int), np.zeros(0))
+        z = np.zeros((0, k))
+        return z, none, none, none
     dt = np.diff(t)[:, None]
     d = X[1:] - X[:-1]
     idx = np.arange(T)
     if V is None:
         vel = np.zeros_like(X)
         vel[1:] = d / dt                                  # the chord of the segment arriving at each point
-        acc = np.zeros_like(X)
-        acc[1:] = np.diff(vel, axis=0) / dt               # the robot starts at rest
-        return np.abs(d), (vel, idx, t), (acc, idx, t)
+        acc = np.zeros((T + 1, k))
+        acc[1:T] = np.diff(vel, axis=0) / dt              # the robot starts at rest
+        acc[T] = -vel[-1] / dt[-1]                        # ... and stops after the last point
+        acc_idx = np.concatenate([idx, [T - 1]])
+        acc_t = np.concatenate([t, [t[-1]]])
+        return np.abs(d), (vel, idx, t), (acc, acc_idx, acc_t), none
     c, v0, v1 = d / dt, V[:-1], V[1:]
     alpha, beta = -6 * c + 3 * v0 + 3 * v1, 6 * c - 4 * v0 - 2 * v1   # v(s) = alpha s² + beta s + v0
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -195,7 +214,30 @@ def followed_motion(t: np.ndarray, X: np.ndarray, V: np.ndarray | None):
     vsigned = np.where(np.abs(v_star) >= np.maximum(np.abs(v0), np.abs(v1)), v_star,
                        np.where(np.abs(v0) >= np.abs(v1), v0, v1))
     seg = idx[:-1]
-    return vmax * dt, (vsigned, seg, t[:-1]), (amax, seg, t[:-1])
+    # the position extrema inside each segment: the roots of v(s) in (0, 1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        disc = beta * beta - 4 * alpha * v0
+        sq = np.sqrt(np.maximum(disc, 0.0))
+        quad = alpha != 0
+        r1 = np.where(quad, (-beta - sq) / (2 * alpha), np.where(beta != 0, -v0 / beta, -1.0))
+        r2 = np.where(quad, (-beta + sq) / (2 * alpha), -1.0)
+        r1 = np.where(quad & (disc < 0), -1.0, r1)
+        r2 = np.where(quad & (disc < 0), -1.0, r2)
+    pos, pidx, ptime = [], [], []
+    for r in (r1, r2):
+        ok = np.isfinite(r) & (r > 0) & (r < 1)
+        rows = np.nonzero(ok.any(axis=1))[0]
+        if rows.size == 0:
+            continue
+        rs = np.where(ok[rows], r[rows], 0.0)                 # s = 0: the segment's first point, already checked
+        P = hermite(X[rows], V[rows], X[rows + 1], V[rows + 1], dt[rows], rs)
+        pos.append(P)
+        pidx.append(rows)
+        ptime.append(t[rows] + rs.max(axis=1) * dt[rows, 0])
+    between = (np.vstack(pos), np.concatenate(pidx), np.concatenate(ptime)) if pos else none
+    acc = np.vstack([amax, -V[-1:] / dt[-1]])               # the stop after the last point
+    return (vmax * dt, (vsigned, seg, t[:-1]),
+            (acc, np.concatenate([seg, [T - 1]]), np.concatenate([t[:-1], [t[-1]]])), between)
 
 
 @dataclass
@@ -362,26 +404,32 @@ class Gate:
 
     # ---- the check ----
     def check(self, names: list[str], t: np.ndarray, X: np.ndarray, velocities=None, accelerations=None,
-              obstacles: list | None = None) -> dict:
+              obstacles: list | None = None, start_velocity: np.ndarray | None = None) -> dict:
         """Check a trajectory: names (k joints), t (T,) [s], X (T, k) positions; returns a CheckReport.
 
         ``velocities`` (T, k), when given, are what the robot is sent: the motion between points
-        is then the cubic Hermite curve (module docstring). ``accelerations`` are only compared
-        with the recomputed ones. Checks of one robot take turns (its pinocchio data and
-        collision pools are shared)."""
+        is then the cubic Hermite curve (module docstring). The robot leaves the first point with
+        the velocity it really has, ``start_velocity`` (k,) (default: at rest), whatever the
+        plan's first velocity says: that is the curve of the first segment the follower takes
+        and the one checked. ``accelerations`` are only compared with the recomputed ones.
+        Checks of one robot take turns (its pinocchio data and collision pools are shared)."""
         with self._lock:
-            return self._check(names, t, X, velocities, accelerations, obstacles)
+            return self._check(names, t, X, velocities, accelerations, obstacles, start_velocity)
 
-    def _check(self, names, t, X, velocities, accelerations, obstacles) -> dict:
+    def _check(self, names, t, X, velocities, accelerations, obstacles, start_velocity=None) -> dict:
         t0 = time.perf_counter()
         r = self.robot
         joints = r.columns(names)
         if not (np.isfinite(X).all() and np.isfinite(t).all()):
             raise BadRequest("trajectory: positions and times must be finite")
         X = r.unwrap(names, X)
-        S, vel, acc = followed_motion(t, X, velocities)
-        violations, n_viol = self.limits(joints, names, t, X, vel, acc)
-        mismatch, n_mis = self.mismatches(joints, names, t, X, velocities, accelerations)
+        supplied = velocities
+        if velocities is not None and len(velocities):
+            velocities = np.array(velocities, dtype=float, copy=True)
+            velocities[0] = 0.0 if start_velocity is None else start_velocity
+        S, vel, acc, between = followed_motion(t, X, velocities)
+        violations, n_viol = self.limits(joints, names, t, X, vel, acc, between)
+        mismatch, n_mis = self.mismatches(joints, names, t, X, supplied, accelerations)
         violations += mismatch[: max(0, MAX_REPORTED - len(violations))]
         n_viol += n_mis
         s = self.setup(list(obstacles or []))
@@ -440,6 +488,78 @@ class Gate:
             "seconds": time.perf_counter() - t0,
         }
 
+    def tube(self, names: list[str], t: np.ndarray, X: np.ndarray, velocities=None, obstacles: list | None = None,
+             extras=TUBE_LEVELS) -> dict:
+        """How far the measured robot may be from a trajectory that passed :meth:`check` and still keep
+        ``margin / 2`` from everything: the executed-motion guarantee.
+
+        The followed curve is sampled densely (adjacent samples at most margin/4 of relative motion
+        apart for every pair) and each sample is tested at a uniform margin of margin/2 + e for each
+        e of (0, *extras) in turn; ``extra[i]`` is the largest it passed (0 for every sample of a
+        certified path: its clearance is ≥ margin/2). A configuration q is certified by sample i when,
+        for every group g of collision pairs, Σ_j L_jg |q_j − x_ij| ≤ extra[i] (for pairs the
+        trajectory never moves, ``static_allow``: their distance at the first point − margin/2): each
+        pair then moves relative to itself by at most that much, so its clearance stays ≥ margin/2.
+        A robot exactly on the curve is within margin/8 of a sample. Returns ``{t (N,), X (N, k),
+        groups (k, G), extra (N,), static (G,), static_allow (G,), half_margin}``."""
+        with self._lock:
+            r = self.robot
+            X = r.unwrap(names, np.asarray(X, dtype=float))
+            t = np.asarray(t, dtype=float)
+            V = None if velocities is None else np.asarray(velocities, dtype=float)
+            S = followed_motion(t, X, V)[0]
+            s = self.setup(list(obstacles or []))
+            m = self.margin
+            cols = [r.joints.index(j) for j in r.columns(names)]
+            groups = s.groups[cols]
+            if X.shape[0] < 2:
+                td, Xd = t.copy(), X.copy()
+                static = np.ones(groups.shape[1], dtype=bool)
+            else:
+                bound = S @ groups
+                static = bound.max(axis=0) == 0
+                step = m / 4
+                n_sub = np.maximum(np.ceil(bound.max(axis=1) / step), 1)
+                if n_sub.sum() > MAX_TUBE:
+                    n_sub = np.maximum(np.ceil(n_sub * MAX_TUBE / n_sub.sum()), 1)
+                n_sub = n_sub.astype(np.int64)
+                seg = np.repeat(np.arange(len(n_sub)), n_sub)
+                lam = np.arange(int(n_sub.sum())) - np.repeat(np.cumsum(n_sub) - n_sub, n_sub)
+                lam = lam / np.repeat(n_sub, n_sub)
+                dt = (t[seg + 1] - t[seg])[:, None]
+                if V is None:
+                    Xd = X[seg] + lam[:, None] * (X[seg + 1] - X[seg])
+                else:
+                    V0 = V.copy()
+                    V0[0] = 0.0
+                    Xd = hermite(X[seg], V0[seg], X[seg + 1], V0[seg + 1], dt, lam[:, None])
+                td = np.concatenate([t[seg] + lam * dt[:, 0], t[-1:]])
+                Xd = np.vstack([Xd, X[-1:]])
+            Q = np.ascontiguousarray(r.to_q(names, Xd).T)
+            # pairs the trajectory never moves: their own distance, once (what the deviation may use of it)
+            static_allow = np.full(groups.shape[1], np.inf)
+            pairs = np.nonzero(static[s.pair_group])[0]
+            if pairs.size:
+                pin.updateGeometryPlacements(r.model, r.data, s.geom, s.gdata, Q[:, 0])
+                for k in pairs.tolist():
+                    dist = pin.computeDistance(s.geom, s.gdata, k).min_distance
+                    g = s.pair_group[k]
+                    static_allow[g] = min(static_allow[g], max(dist - 0.5 * m, 0.0))
+            self._set_active(s, ~static[s.pair_group])
+            extra = np.zeros(Xd.shape[0])
+            pending = np.arange(Xd.shape[0])
+            for e in (0.0, *extras):
+                if pending.size == 0:
+                    break
+                self._set_margins(s, np.full(len(s.pair_group), 0.5 * m + e))
+                hit = self._collide(s, Q[:, pending])
+                ok = np.ones(pending.size, dtype=bool)
+                ok[hit] = False
+                extra[pending[ok]] = e
+                pending = pending[ok]
+            return {"t": td, "X": Xd, "groups": groups, "extra": extra, "static": static,
+                    "static_allow": np.where(static, static_allow, 0.0), "half_margin": 0.5 * m}
+
     def substeps(self, t, X, V, bound, segs):
         """Sub-steps of segments ``segs`` on the followed curve, adjacent samples ≤ margin of relative motion apart."""
         if segs.size == 0:
@@ -471,10 +591,12 @@ class Gate:
                 out.append((s.names[cp.first], s.names[cp.second], [float(x) for x in point]))
         return out
 
-    def limits(self, joints, names, t, X, vel, acc):
+    def limits(self, joints, names, t, X, vel, acc, between=None):
         """Every position/velocity/acceleration limit violation of the followed motion (at most MAX_REPORTED listed).
 
-        ``vel`` and ``acc`` are (values, index, time) from :func:`followed_motion`."""
+        ``vel``, ``acc`` and ``between`` (the positions reached between points) are (values, index, time)
+        from :func:`followed_motion`; a position limit crossed between points is reported with
+        ``between: true`` at the index of the segment's first point."""
         eps = 1e-9
         out, count = [], 0
         lo = np.array([j.lower for j in joints])
@@ -482,22 +604,35 @@ class Gate:
         vmax = np.array([j.velocity for j in joints])
         amax = np.array([j.acceleration for j in joints])
         idx = np.arange(len(t))
-        checks = [("position", (X, idx, t), lambda v: (v < lo - eps) | (v > hi + eps),
-                   lambda v, c: lo[c] if v < lo[c] else hi[c]),
+        pos_bad = lambda v: (v < lo - eps) | (v > hi + eps)  # noqa: E731
+        pos_limit = lambda v, c: lo[c] if v < lo[c] else hi[c]  # noqa: E731
+        checks = [("position", (X, idx, t), pos_bad, pos_limit),
                   ("velocity", vel, lambda v: np.abs(v) > vmax * (1 + 1e-6) + eps, lambda v, c: vmax[c])]
         if np.isfinite(amax).any():
             checks.append(("acceleration", acc, lambda v: np.abs(v) > amax * (1 + 1e-6) + eps, lambda v, c: amax[c]))
+        if between is not None and len(between[0]):
+            checks.append(("between", between, pos_bad, pos_limit))
         for kind, (values, index, times), bad, limit in checks:
             mask = bad(values)
             count += int(mask.sum())
             for i, c in np.argwhere(mask)[: max(0, MAX_REPORTED - len(out))]:
                 v = float(values[i, c])
-                out.append({"index": int(index[i]), "time": float(times[i]), "joint": names[c], "kind": kind,
-                            "value": v, "limit": float(limit(v, c))})
+                item = {"index": int(index[i]), "time": float(times[i]), "joint": names[c], "kind": kind,
+                        "value": v, "limit": float(limit(v, c))}
+                if kind == "between":
+                    item.update(kind="position", between=True)
+                out.append(item)
         return out, count
 
     def mismatches(self, joints, names, t, X, V, A):
-        """Supplied velocities / accelerations that disagree with the ones recomputed from positions and times."""
+        """Supplied velocities / accelerations that disagree with the motion the positions and times describe.
+
+        Velocities are judged against physics, not against a finite difference: over a segment of
+        length Δt the mean velocity is its chord, and a motion within the acceleration limit a
+        differs from its mean by at most a·Δt/2 anywhere on it. So a supplied velocity consistent
+        with the positions lies within a·Δt/2 of the chords on both sides of its point (plus the
+        tolerance) — an exact velocity always does, however coarse the time step. For a joint
+        without an acceleration limit the recomputed ``np.gradient`` is the reference."""
         out, count = [], 0
         if len(t) < 2 or (V is None and A is None):
             return out, count
@@ -506,7 +641,7 @@ class Gate:
         alim = np.array([j.acceleration for j in joints])
         pairs = []
         if V is not None:
-            pairs.append(("velocity_mismatch", V, V_ref, vlim, V_TOL))
+            pairs.append(("velocity_mismatch", V, self._consistent_velocity(t, X, V, V_ref, alim), vlim, V_TOL))
         if A is not None:
             base = V if V is not None else V_ref
             A_ref = np.gradient(base, t, axis=0) if len(t) > 2 else np.zeros_like(X)
@@ -526,6 +661,21 @@ class Gate:
                             "value": float(err[i, c]), "limit": float(tol[c]),
                             "supplied": float(given[i, c]), "expected": float(ref[i, c])})
         return out, count
+
+    @staticmethod
+    def _consistent_velocity(t, X, V, V_ref, alim):
+        """The velocity nearest the supplied one that a motion within the acceleration limits through these
+        positions can have at each point (``V_ref`` for joints without a limit)."""
+        dt = np.diff(t)[:, None]
+        chord = (X[1:] - X[:-1]) / dt
+        a = np.where(np.isfinite(alim), alim, 0.0)[None, :]
+        lo = np.full(X.shape, -np.inf)
+        hi = np.full(X.shape, np.inf)
+        lo[1:], hi[1:] = chord - a * dt / 2, chord + a * dt / 2               # the segment arriving
+        lo[:-1] = np.maximum(lo[:-1], chord - a * dt / 2)                      # the segment leaving
+        hi[:-1] = np.minimum(hi[:-1], chord + a * dt / 2)
+        nearest = np.where(lo <= hi, np.clip(V, lo, hi), 0.5 * (lo + hi))
+        return np.where(np.isfinite(alim)[None, :], nearest, V_ref)
 
 
 def self_collision_matrix(robot, margin: float = DEFAULT_MARGIN, samples: int = 1000, seed: int = 0) -> list:
@@ -570,6 +720,111 @@ def self_collision_matrix(robot, margin: float = DEFAULT_MARGIN, samples: int = 
         elif hits[k] >= 0.95 * samples:
             disabled[k] = "always"
     return [[names[pairs[k][0]], names[pairs[k][1]], why] for k, why in sorted(disabled.items())]
+
+
+def verify_disabled_pairs(robot, samples: int = 2000, seed: int = 0, srdf_reasons: dict | None = None,
+                          margin: float = DEFAULT_MARGIN) -> list:
+    """Self-collision pairs that are disabled (by an SRDF or a computed matrix) checked, not trusted.
+
+    Over ``samples`` random configurations within the limits (seeded: the same every run), with
+    the geometry the gate uses (``robot.geom``: convex hulls for URDF robots) and no margin,
+    every disabled pair is classified:
+
+    * ``adjacent`` — parent and child links, or links fixed to the same joint: they touch by design;
+    * ``never`` — collides in none of the samples;
+    * ``always`` — collides in ≥ 95 % of them (a model whose hulls overlap for good; it cannot be checked);
+    * ``default`` — collides in the default configuration at the gate's ``margin`` (so the robot could
+      not start: e.g. gripper fingers that close on each other);
+    * ``hull_only`` — the hulls collide in some samples but the robot's meshes never do
+      (``robot.mesh_geometry()``, when the robot offers it): the meshes are apart, the hulls
+      too coarse to check the pair without refusing good motions;
+    * ``enabled`` — anything else really collides (the meshes confirm it where there are
+      meshes): the pair is turned back on and the gate checks it from now on.
+
+    Returns ``[[a, b, reason, hits], ...]`` for every pair that was disabled (geometry names;
+    ``srdf_reasons`` {frozenset(link names): reason} adds what the SRDF said, as ``reason (srdf: X)``).
+    """
+    m, gm = robot.model, robot.geom
+    full = gm.copy()
+    full.addAllCollisionPairs()
+    active = {(cp.first, cp.second) for cp in gm.collisionPairs} | {(cp.second, cp.first) for cp in gm.collisionPairs}
+    pairs = [(cp.first, cp.second) for cp in full.collisionPairs]
+    cand = [k for k, p in enumerate(pairs) if p not in active]
+    if not cand:
+        return []
+    names = [g.name for g in full.geometryObjects]
+    test = full.copy()
+    test.removeAllCollisionPairs()
+    for k in cand:
+        test.addCollisionPair(pin.CollisionPair(*pairs[k]))
+    gd = pin.GeometryData(test)
+    for req in gd.collisionRequests:
+        req.security_margin = 0.0
+    data = m.createData()
+    lo = np.where(np.isfinite(m.lowerPositionLimit), m.lowerPositionLimit, -np.pi)
+    hi = np.where(np.isfinite(m.upperPositionLimit), m.upperPositionLimit, np.pi)
+    rng = np.random.default_rng(seed)
+    hits = np.zeros(len(cand), dtype=np.int64)
+    hit_qs: dict[int, list] = {}
+    for _ in range(samples):
+        q = pin.normalize(m, lo + rng.random(m.nq) * (hi - lo))
+        pin.computeCollisions(m, data, test, gd, q, False)
+        col = np.fromiter((r.isCollision() for r in gd.collisionResults), dtype=bool, count=len(cand))
+        hits += col
+        for i in np.nonzero(col)[0][:]:
+            if len(hit_qs.setdefault(int(i), [])) < 50:
+                hit_qs[int(i)].append(q)
+    for req in gd.collisionRequests:
+        req.security_margin = margin
+    pin.computeCollisions(m, data, test, gd, robot.q_default, False)
+    at_default = np.fromiter((r.isCollision() for r in gd.collisionResults), dtype=bool, count=len(cand))
+    mesh = robot.mesh_geometry() if hasattr(robot, "mesh_geometry") else None
+    out = []
+    for i, k in enumerate(cand):
+        a, b = pairs[k]
+        ja, jb = full.geometryObjects[a].parentJoint, full.geometryObjects[b].parentJoint
+        if ja == jb or m.parents[ja] == jb or m.parents[jb] == ja:
+            why = "adjacent"
+        elif hits[i] == 0:
+            why = "never"
+        elif hits[i] >= 0.95 * samples:
+            why = "always"
+        elif at_default[i]:
+            why = "default"
+        elif mesh is not None and not _meshes_collide(m, mesh, names[a], names[b], hit_qs.get(i, [])):
+            why = "hull_only"
+        else:
+            why = "enabled"
+        if srdf_reasons is not None:
+            la, lb = (m.frames[full.geometryObjects[x].parentFrame].name for x in (a, b))
+            said = srdf_reasons.get(frozenset((la, lb)))
+            if said:
+                why = f"{why} (srdf: {said})"
+        out.append([names[a], names[b], why, int(hits[i])])
+    return out
+
+
+def _meshes_collide(model, mesh_geom, a: str, b: str, configs: list) -> bool:
+    """Whether geometries a and b of a mesh collision model touch in any of ``configs``."""
+    if not (mesh_geom.existGeometryName(a) and mesh_geom.existGeometryName(b)) or not configs:
+        return True                  # no meshes to tell: trust the hulls (conservative)
+    g = mesh_geom.copy()
+    g.removeAllCollisionPairs()
+    g.addCollisionPair(pin.CollisionPair(g.getGeometryId(a), g.getGeometryId(b)))
+    gd = pin.GeometryData(g)
+    gd.collisionRequests[0].security_margin = 0.0
+    data = model.createData()
+    return any(pin.computeCollisions(model, data, g, gd, q, True) for q in configs)
+
+
+def enable_pairs(robot, verified: list) -> None:
+    """Turn the pairs :func:`verify_disabled_pairs` found colliding back on in the robot's collision model."""
+    gm = robot.geom
+    for a, b, why, _ in verified:
+        if why.startswith("enabled") and gm.existGeometryName(a) and gm.existGeometryName(b):
+            cp = pin.CollisionPair(gm.getGeometryId(a), gm.getGeometryId(b))
+            if not gm.existCollisionPair(cp):
+                gm.addCollisionPair(cp)
 
 
 def disable_pairs(robot, disabled: list) -> None:

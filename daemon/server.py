@@ -232,9 +232,10 @@ class Daemon:
         version, scene = self.scene.for_robot(robot)
         return version, self.robots.config_obstacles(robot) + scene
 
-    def check_trajectory(self, robot: str, names, t, X, V=None, A=None, obstacles=None) -> dict:
-        """The gate's report against the config's obstacles, the current scene and ``obstacles``;
-        it names the scene version and every obstacle used."""
+    def gate_obstacles(self, robot: str, obstacles=None) -> tuple[int, list]:
+        """The scene version and what the gate checks ``robot`` against besides the config's obstacles:
+        the current scene and ``obstacles`` (an obstacle given twice counts once; a different one under a
+        scene obstacle's name is refused)."""
         version, scene = self.scene.for_robot(robot)
         extra, seen = [], {o.get("name") for o in scene}
         for ob in obstacles or []:
@@ -244,7 +245,13 @@ class Daemon:
                 raise BadRequest(f"obstacles: {ob.get('name')!r} is already the name of a scene obstacle")
             seen.add(ob.get("name") if isinstance(ob, dict) else None)
             extra.append(ob)
-        report = self.robots.gate(robot).check(names, t, X, V, A, obstacles=scene + extra)
+        return version, scene + extra
+
+    def check_trajectory(self, robot: str, names, t, X, V=None, A=None, obstacles=None, start_velocity=None) -> dict:
+        """The gate's report against the config's obstacles, the current scene and ``obstacles``;
+        it names the scene version and every obstacle used."""
+        version, used = self.gate_obstacles(robot, obstacles)
+        report = self.robots.gate(robot).check(names, t, X, V, A, obstacles=used, start_velocity=start_velocity)
         report["scene_version"] = version
         return report
 

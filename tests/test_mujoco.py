@@ -40,7 +40,8 @@ def test_mujoco_tracks_a_gated_plan_within_a_centiradian(physics):
     ex = c.call("execute", {"plan": {"robot": "panda", "joint_names": PANDA, "t": t, "positions": X},
                             "target": "panda"})
     assert ex["check"]["ok"]
-    assert progress.final(30)["state"] == "done"
+    final = progress.final(30)
+    assert final["state"] == "done", final
     time.sleep(0.1)
     with log.lock:
         states = list(log.states)
@@ -81,6 +82,87 @@ def test_a_plan_into_an_obstacle_makes_contact_and_the_contact_is_reported(physi
     hit = sim.rollout(names, t, full, obstacles=[ball])
     touching = [k for k in hit["contacts"] if k["obstacle"]]
     assert touching and {touching[0]["a"], touching[0]["b"]} & {"ball"}
-    assert max(k["force"] for k in touching) > 1.0 and 0.2 < touching[0]["t"] < 0.8
+    assert max(k["force"] for k in touching) > 1.0 and 0.1 < touching[0]["t"] < 0.8
     assert np.abs(hit["positions"][:, :7] - X).max() > 0.02         # the ball held the arm back
     assert not any(k["obstacle"] for k in sim.contacts())          # the running robot's world has no ball
+
+
+def test_the_controller_holds_any_free_configuration_at_rest(physics):
+    """Computed torque at the robot's own inertia: 20 random in-limit configurations (free of self-collision under
+    the pairs the gate checks) held for 2 s drift less than 5 mrad. The PD tuned at the default pose let 20 of 60
+    such configurations drift by up to 0.34 rad (python -m benches --only hold)."""
+    from benches.hold import free_configurations, hold_drift
+    d, _ = physics
+    sim = d.simulators["panda"]
+    drift = hold_drift(sim.world, free_configurations(d.robots.get("panda"), 20, seed=3))
+    assert drift.max() < 0.005, drift
+
+
+def geom_clearance(world, robot_geoms, obstacle_geom, states, names):
+    """The smallest MuJoCo distance [m] between the robot's collision geoms and an obstacle over ``states``
+    (MuJoCo's own geometry: the URDF's meshes, not the gate's hulls), with ``mj_geomDistance``."""
+    import mujoco
+    m = world.model
+    data = mujoco.MjData(m)
+    best = np.inf
+    for q in states:
+        data.qpos[:] = world.full_q(q)
+        mujoco.mj_kinematics(m, data)
+        for g in robot_geoms:
+            best = min(best, mujoco.mj_geomDistance(m, data, g, obstacle_geom, 0.2, None))
+    return best
+
+
+def test_a_campaign_of_gated_plans_near_obstacles_never_comes_closer_than_half_the_margin(physics):
+    """50 random gate-ok reaches on the MuJoCo panda, each past a ball placed as near the hand's path as the gate
+    certifies (to 8 mm); every joint state the simulator published is judged by MuJoCo's geom distances."""
+    from plugins.simulators.mujoco_sim import World
+    d, c = physics
+    sim = d.simulators["panda"]
+    panda = d.robots.get("panda")
+    rng = np.random.default_rng(7)
+    margin = d.robots.gate("panda").margin
+    worst, outcomes = np.inf, []
+    log, ends = StateLog(c), []
+    c.bus.subscribe("motiond/executions/*", lambda p, key: ends.append(msgpack.unpackb(p)))
+    for k in range(50):
+        start = DEFAULT + rng.uniform(-0.4, 0.4, 7) * [1, 0.5, 1, 0.5, 1, 0.5, 1]
+        goal = start + rng.uniform(-0.6, 0.6, 7) * [1, 0.5, 1, 0.5, 1, 0.5, 1]
+        t, X, V = quintic(start, goal, 0.8, 41)
+        plan = {"joint_names": PANDA, "t": t, "positions": X, "velocities": V}
+        if not c.call("check", {"robot": "panda", "trajectory": plan})["ok"]:
+            continue
+        P = ee(panda, PANDA, X, frame="panda_hand")
+        side = np.cross(P[-1] - P[0], [0, 0, 1.0])
+        if np.linalg.norm(side) < 1e-6:
+            continue
+        side /= np.linalg.norm(side)
+        gap, ok = 0.05, False
+        while gap < 0.3 and not ok:
+            ball = sphere("ball", P[20] + gap * side, 0.04)
+            ok = c.call("check", {"robot": "panda", "trajectory": plan, "obstacles": [ball]})["ok"]
+            gap += 0.008
+        if not ok:
+            continue
+        sim.set_state(PANDA, list(start))
+        time.sleep(0.15)
+        c.call("scene/set", {"obstacles": [ball]})
+        log.clear()
+        eid = c.call("execute", {"plan": plan, "target": "panda"})["execution"]
+        deadline = time.time() + 20
+        while not any(e["execution"] == eid and e["state"] in ("done", "aborted") for e in ends):
+            assert time.time() < deadline, "the execution did not end"
+            time.sleep(0.02)
+        outcomes.append(next(e for e in ends if e["execution"] == eid and e["state"] in ("done", "aborted")))
+        time.sleep(0.05)
+        with log.lock:
+            states = [q for _, q in log.states]
+        world = World(panda, [ball], sim.opts)
+        ob = next(g for g in range(world.model.ngeom) if world.model.geom(g).name == "obstacle:ball")
+        robot_geoms = [g for g in range(world.model.ngeom) if g != ob and world.model.geom_contype[g]]
+        worst = min(worst, geom_clearance(world, robot_geoms, ob, states, PANDA))
+        assert worst >= margin / 2, (k, worst)
+        c.call("scene/set", {"obstacles": []})
+    c.call("scene/set", {"obstacles": []})
+    done = [o for o in outcomes if o["state"] == "done"]
+    assert len(outcomes) >= 30 and len(done) >= 0.8 * len(outcomes), [o.get("reason") for o in outcomes]

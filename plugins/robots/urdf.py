@@ -70,6 +70,23 @@ class UrdfRobot(Robot):
         if default:
             self.q_default = self.to_q(list(default), np.array([list(default.values())], dtype=float))[0]
 
+    def mesh_geometry(self):
+        """The collision model with the URDF's meshes as they are (not their hulls): used once, to tell a
+        self-collision of the hulls from one of the meshes (``daemon.safety.verify_disabled_pairs``)."""
+        if not self.convex:
+            return self.geom
+        _, geom = pin.buildModelsFromUrdf(str(self.urdf), package_dirs=self.package_dirs, mimic=True,
+                                          geometry_types=pin.GeometryType.COLLISION)
+        return geom
+
+    def srdf_reasons(self) -> dict:
+        """{frozenset((link_a, link_b)): reason} of the SRDF's disabled pairs ({} without an SRDF)."""
+        if not self.has_srdf:
+            return {}
+        found = re.findall(r'<disable_collisions\s+link1="([^"]+)"\s+link2="([^"]+)"(?:\s+reason="([^"]*)")?',
+                           self.srdf.read_text())
+        return {frozenset((a, b)): r or "unspecified" for a, b, r in found}
+
     def fingerprint(self) -> str:
         h = hashlib.sha256(self.urdf.read_bytes())
         if self.has_srdf:

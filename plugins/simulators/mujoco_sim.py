@@ -9,23 +9,27 @@ joints become joint equality constraints. The scene's obstacles (the config's
 with the robot's state kept.
 
 Control: one torque motor per interface joint, limited by the URDF's effort limit, driven
-by a joint-space PD on the reference the executor's command points define (the same
-interpolation contract as the ``kinematic`` simulator: ``daemon.simulator.Follower``),
-with velocity feed-forward and gravity compensation (MuJoCo's ``gravcomp``, counted in the
-actuator force and so in the published ``efforts`` and their limits):
+by computed torque on the reference the executor's command points define (the same
+interpolation contract as the ``kinematic`` simulator: ``daemon.simulator.Follower``), with
+gravity compensation (MuJoCo's ``gravcomp``, counted in the actuator force and so in the
+published ``efforts`` and their limits):
 
-    τ = kp (q_ref − q) + kd (v_ref − v) + g(q),   clipped to ±effort
+    τ = M(q) (a_ref + kp (q_ref − q) + kd (v_ref − v)) + c(q, v) + b v + g(q),   clipped to ±effort
 
-Gains default to a ``bandwidth`` (Hz) and ``damping_ratio`` per joint from the joint-space
-inertia at the default configuration (``kp = M_jj ω²``, ``kd = 2 ζ M_jj ω``); ``kp`` and
-``kd`` tables override them joint by joint. Options, in ``[plugins.simulators.mujoco]``:
+M(q) is the joint-space inertia *where the robot is* (MuJoCo's ``qM`` of the step), c the
+Coriolis and centrifugal forces, b the joint damping, a_ref the reference's acceleration
+(limited to the joint's acceleration limit). So the error dynamics are the same second-order
+system in every configuration — a PD tuned at one pose was unstable at others (its kd / M
+grew past what an explicit 1 ms step can integrate where M is small) — with ``kp = ω²``,
+``kd = 2 ζ ω`` from a ``bandwidth`` (Hz) and ``damping_ratio``; ``kp`` [1/s²] and ``kd`` [1/s]
+tables override them joint by joint. Options, in ``[plugins.simulators.mujoco]``:
 
     timestep = 0.001          # [s]: the physics (and control) step, 1 kHz
     bandwidth = 8.0           # [Hz]
     damping_ratio = 1.0
     joint_damping = 0.5       # [N·m·s/rad] for joints whose URDF gives none
-    kp = { panda_joint1 = 900.0 }
-    kd = { panda_joint1 = 60.0 }
+    kp = { panda_joint1 = 2500.0 }
+    kd = { panda_joint1 = 100.0 }
 
 ``rollout(...)`` runs a plan faster than real time in a private copy of the world (no
 topics) and returns the measured trajectory, the contacts and the efforts: what
@@ -178,22 +182,22 @@ class World:
         return m.body(m.geom_bodyid[g]).name
 
     def _gains(self, opts: dict):
-        m = self.model
-        d = self.mj.MjData(m)
-        d.qpos[:] = self.full_q(self.robot.default_values())
-        self.mj.mj_forward(m, d)
-        M = np.zeros((m.nv, m.nv))
-        self.mj.mj_fullM(m, d, M)
-        inertia = np.maximum(np.diag(M)[self.dadr], 1e-4)
+        """Per-unit-inertia gains (the inertia is applied where the robot is, every step)."""
         w = 2 * math.pi * float(opts["bandwidth"])
-        kp = inertia * w * w
-        kd = 2 * float(opts["damping_ratio"]) * inertia * w
+        kp = np.full(len(self.names), w * w)
+        kd = np.full(len(self.names), 2 * float(opts["damping_ratio"]) * w)
         for table, arr in (("kp", kp), ("kd", kd)):
             unknown = sorted(set(opts[table]) - set(self.names))
             if unknown:
                 raise BadRequest(f"plugins.simulators.mujoco.{table}: no joint(s) {unknown} on {self.robot.name!r}")
             for n, v in opts[table].items():
                 arr[self.names.index(n)] = float(v)
+        m = self.model
+        self._M = np.zeros((m.nv, m.nv))
+        self._ix = np.ix_(self.dadr, self.dadr)
+        self.damping = np.asarray(m.dof_damping[self.dadr], dtype=float).copy()
+        amax = np.array([j.acceleration for j in self.robot.joints])
+        self.amax = np.where(np.isfinite(amax), amax, 50.0)
         return kp, kd
 
     def full_q(self, values: np.ndarray) -> np.ndarray:
@@ -217,9 +221,23 @@ class World:
         self.mj.mj_forward(self.model, d)
         return d
 
-    def control_step(self, d, q_ref: np.ndarray, v_ref: np.ndarray) -> None:
+    def reference_step(self, d, follower, q_ref, v_ref, h):
+        """One step along the follower's reference: the feedback acts on the reference *at the state's time*
+        (q_ref, v_ref), the feed-forward is the reference's acceleration over the step; returns the next
+        reference. (Feedback on the reference one step ahead left a constant lag of v·h, 1–2 mrad.)"""
+        q_next, v_next = follower.advance(h)
+        self.control_step(d, q_ref, v_ref, (v_next - v_ref) / h)
+        return q_next.copy(), v_next.copy()
+
+    def control_step(self, d, q_ref: np.ndarray, v_ref: np.ndarray, a_ref: np.ndarray | None = None) -> None:
+        """One physics step under computed torque toward (q_ref, v_ref, a_ref) (module docstring)."""
         q, v = d.qpos[self.qadr], d.qvel[self.dadr]
-        d.ctrl[self.act] = np.clip(self.kp * (q_ref - q) + self.kd * (v_ref - v), self.lo, self.hi)
+        acc = self.kp * (q_ref - q) + self.kd * (v_ref - v)
+        if a_ref is not None:
+            acc += np.clip(a_ref, -self.amax, self.amax)
+        self.mj.mj_fullM(self.model, d, self._M)
+        tau = self._M[self._ix] @ acc + (d.qfrc_bias - d.qfrc_gravcomp)[self.dadr] + self.damping * v
+        d.ctrl[self.act] = np.clip(tau, self.lo, self.hi)
         self.mj.mj_step(self.model, d)
 
     def contacts(self, d) -> list[dict]:
@@ -252,13 +270,13 @@ class World:
         times = list(np.asarray(t, float)) + ([float(t[-1]) + settle] if settle > 0 else [])
         P, Vm, E = (np.empty((len(times), len(self.names))) for _ in range(3))
         contacts, now = [], float(t[0])
+        q_ref, v_ref = np.array(start, dtype=float), np.zeros(len(self.names))
         for i, ti in enumerate(times):
             if i < len(t):
                 f.command({"execution": "rollout", "t": float(t[i]), "names": self.names, "positions": X[i],
                            "velocities": None if V is None else V[i]})
             while now < ti - 1e-12:
-                q_ref, v_ref = f.advance(dt)
-                self.control_step(d, q_ref, v_ref)
+                q_ref, v_ref = self.reference_step(d, f, q_ref, v_ref, dt)
                 now += dt
             P[i], Vm[i], E[i] = self.state(d)
             for c in self.contacts(d):
@@ -278,6 +296,7 @@ class MujocoSimulator(Simulator):
         self.data = self.world.new_data(self.robot.default_values())
         self.follower = Follower(self.names, self.robot.default_values(),
                                  np.array([j.velocity for j in self.robot.joints]))
+        self._ref = (self.follower.q.copy(), np.zeros(len(self.names)))     # the reference at the state's time
         self._worlds: dict = {}
         self._world_lock = threading.Lock()
         context.on_scene_change(self._scene_changed)
@@ -287,14 +306,14 @@ class MujocoSimulator(Simulator):
         if msg.get("stop"):
             q, _, _ = self.world.state(self.data)
             self.follower.hold(self.names, list(q))
+            self._ref = (self.follower.q.copy(), np.zeros(len(self.names)))
             return
         self.follower.command(msg)
 
     def step(self, dt: float) -> None:
         h = self.world.model.opt.timestep
         for _ in range(max(1, int(round(dt / h)))):
-            q_ref, v_ref = self.follower.advance(h)
-            self.world.control_step(self.data, q_ref, v_ref)
+            self._ref = self.world.reference_step(self.data, self.follower, *self._ref, h)
 
     def joint_state(self) -> dict:
         q, v, e = self.world.state(self.data)
@@ -307,6 +326,7 @@ class MujocoSimulator(Simulator):
                 q[self.names.index(n)] = float(p)
             self.data = self.world.new_data(q)
             self.follower.hold(self.names, list(q))
+            self._ref = (self.follower.q.copy(), np.zeros(len(self.names)))
 
     def contacts(self) -> list[dict]:
         with self.lock:

@@ -1,0 +1,290 @@
+"""Safe as executed, not only as planned: the motion the robot really follows is the one that is checked.
+
+Each test here was a finding of an outside review (issue 21): limits crossed between points, start and end
+velocities assumed, exact velocities refused, disabled self-collision pairs that collide, a race between
+``scene/add`` and ``execute``, tracking bounded in joint space only, and ``done`` without arrival."""
+
+import numpy as np
+import pytest
+
+from daemon.safety import Gate
+from plugins.robots import preset_factory
+
+DEFAULT = np.array([0, -0.785398, 0, -2.35619, 0, 1.5707, 0.785398])
+
+
+@pytest.fixture(scope="module")
+def panda():
+    return preset_factory("panda")("panda", {})
+
+
+@pytest.fixture(scope="module")
+def gate(panda):
+    return Gate(panda)
+
+
+def arm(panda):
+    return panda.joint_names[:7]
+
+
+# ---- limits between points ----
+
+@pytest.mark.parametrize("dt", [0.5, 1.0])
+def test_a_hermite_segment_that_overshoots_a_position_limit_between_points_fails(panda, gate, dt):
+    hi = panda.by_name["panda_joint1"].upper
+    t = np.array([0.0, dt, 2 * dt])
+    X = np.tile(DEFAULT, (3, 1))
+    X[:, 0] = [hi - 0.2, hi - 1e-3, hi - 0.2]          # every point inside the limit ...
+    V = np.zeros_like(X)
+    V[1, 0] = 0.15                                      # ... the curve through them is not
+    s = np.linspace(0, 1, 2001)
+    # the second segment leaves the point near the limit still moving up
+    peak = max((2 * s**3 - 3 * s**2 + 1) * X[1, 0] + (s**3 - 2 * s**2 + s) * dt * V[1, 0]
+               + (-2 * s**3 + 3 * s**2) * X[2, 0])
+    assert peak > hi                                    # the followed motion really crosses it
+    rep = gate.check(arm(panda), t, X, V)
+    assert not rep["ok"] and rep["first_failure"]["kind"] == "position"
+    v = rep["limit_violations"][0]
+    assert v["between"] and v["joint"] == "panda_joint1" and v["index"] == 1
+    assert v["value"] == pytest.approx(peak, abs=1e-6) and v["limit"] == pytest.approx(hi)
+
+
+# ---- start and end velocities ----
+
+def test_a_plan_that_starts_and_ends_moving_fails_its_acceleration_limits(panda, gate):
+    t = np.linspace(0, 1, 41)
+    X = np.tile(DEFAULT, (41, 1))
+    X[:, 0] = 2 * t - 1.0
+    V = np.zeros_like(X)
+    V[:, 0] = 2.0                                       # consistent with the positions, but from rest ...
+    rep = gate.check(arm(panda), t, X, V)
+    kinds = {(v["kind"], v["index"]) for v in rep["limit_violations"]}
+    assert not rep["ok"] and ("acceleration", 0) in kinds and ("acceleration", 40) in kinds   # ... and to rest
+    # the robot really moving at the plan's start velocity: the start is fine, the end is not
+    rep = gate.check(arm(panda), t, X, V, start_velocity=V[0])
+    assert {v["index"] for v in rep["limit_violations"]} == {40}
+
+
+def test_a_linear_plan_that_ends_at_full_speed_fails(panda, gate):
+    # eases in within the limits, then ends at 1.5 rad/s: the robot would have to stop instantly
+    t = np.linspace(0, 2, 201)
+    v = np.minimum(t, 1.5)
+    X = np.tile(DEFAULT, (201, 1))
+    X[:, 0] = -1.5 + np.concatenate([[0], np.cumsum(0.5 * (v[1:] + v[:-1]) * np.diff(t))])
+    rep = gate.check(arm(panda), t, X)
+    assert not rep["ok"]
+    assert [(v["kind"], v["index"]) for v in rep["limit_violations"]] == [("acceleration", 200)]
+    # the same motion ending at rest passes
+    v = np.minimum(np.minimum(t, 1.5), 2 - t)
+    X[:, 0] = -1.5 + np.concatenate([[0], np.cumsum(0.5 * (v[1:] + v[:-1]) * np.diff(t))])
+    assert gate.check(arm(panda), t, X)["ok"]
+
+
+# ---- velocity consistency judged against physics, not np.gradient ----
+
+@pytest.mark.parametrize("dt", [0.1, 0.2, 0.3])
+def test_exact_velocities_at_a_coarse_time_step_are_not_refused(panda, gate, dt):
+    t = np.arange(0, 3 + 1e-9, dt)
+    w = 2 * np.pi / 3
+    X = np.tile(DEFAULT, (len(t), 1))
+    V = np.zeros_like(X)
+    X[:, 0], V[:, 0] = 0.6 * np.sin(w * t / 2) ** 2, 0.6 * w / 2 * np.sin(w * t)
+    X[:, 1], V[:, 1] = DEFAULT[1] + 0.4 * np.sin(w * t) ** 2, 0.4 * w * np.sin(2 * w * t)
+    rep = gate.check(arm(panda), t, X, V)
+    assert rep["ok"], rep["limit_violations"][:3]
+    # a lie is still caught: 1 rad/s more than joint 2 really moves, where its limit of 7.5 rad/s² allows
+    # at most 7.5 · dt / 2 (+ the tolerance) of difference from the chords
+    lie = V.copy()
+    lie[:, 1] += 1.0 + 7.5 * dt / 2
+    rep = gate.check(arm(panda), t, X, lie)
+    assert any(v["kind"] == "velocity_mismatch" and v["joint"] == "panda_joint2" for v in rep["limit_violations"])
+
+
+# ---- self-collision pairs verified, not trusted ----
+
+def mesh_collision(panda, a_link, b_link, seed=1, tries=4000):
+    """A configuration in which the two links' *meshes* collide, found with a model of our own (pinocchio's
+    URDF parser on the meshes, not the gate's hulls or pairs)."""
+    import pinocchio as pin
+    model, geom = pin.buildModelsFromUrdf(str(panda.urdf), package_dirs=panda.package_dirs, mimic=True,
+                                          geometry_types=pin.GeometryType.COLLISION)
+    ids = [next(i for i, g in enumerate(geom.geometryObjects) if model.frames[g.parentFrame].name == link)
+           for link in (a_link, b_link)]
+    geom.addCollisionPair(pin.CollisionPair(*ids))
+    gd, data = pin.GeometryData(geom), model.createData()
+    rng = np.random.default_rng(seed)
+    lo, hi = model.lowerPositionLimit, model.upperPositionLimit
+    for _ in range(tries):
+        q = lo + rng.random(model.nq) * (hi - lo)
+        if pin.computeCollisions(model, data, geom, gd, q, True):
+            return q
+    raise AssertionError(f"no configuration with {a_link}–{b_link} in collision")
+
+
+@pytest.mark.parametrize("a_link,b_link", [("panda_link5", "panda_hand"), ("panda_link5", "panda_link7")])
+def test_srdf_default_pairs_that_really_collide_are_checked(daemon, client, a_link, b_link):
+    robot = daemon.robots.get("panda")
+    desc = client.call("robots/panda/describe", {})
+    verdicts = {frozenset((p["a"].rsplit("_", 1)[0], p["b"].rsplit("_", 1)[0])): p for p in desc["self_collision"]}
+    v = verdicts[frozenset((a_link, b_link))]
+    assert v["reason"] == "enabled (srdf: Default)" and v["hits"] > 50
+    assert verdicts[frozenset(("panda_link4", "panda_link5"))]["reason"].startswith("adjacent")
+    q = mesh_collision(robot, a_link, b_link)
+    x = robot.from_q(q[None, :], robot.joint_names[:7])[0]
+    t = np.array([0.0, 0.5])
+    rep = client.call("check", {"robot": "panda", "trajectory": {"joint_names": robot.joint_names[:7], "t": t,
+                                                                  "positions": np.stack([x, x])}})
+    assert not rep["ok"]
+    hit = {(c["a"].rsplit("_", 1)[0], c["b"].rsplit("_", 1)[0]) for c in rep["collisions"]}
+    assert (a_link, b_link) in hit or (b_link, a_link) in hit
+
+
+# ---- over Zenoh, on the kinematic simulator, judged on the states it published ----
+
+from tests.test_record_execute import sim  # noqa: E402,F401 - a daemon with a simulated panda at 100 Hz
+from tests.test_safe_execution import PANDA, Progress, StateLog, ee, put, quintic, sphere  # noqa: E402
+import threading  # noqa: E402
+import time  # noqa: E402
+
+import msgpack  # noqa: E402
+
+from daemon.client import RemoteError  # noqa: E402
+
+
+def on_path_distance(Q, X, n=40):
+    """Largest distance [rad] of the measured configurations Q from the densely sampled linear path through X."""
+    s = np.linspace(0, 1, n)[:, None, None]
+    dense = (X[:-1][None] * (1 - s) + X[1:][None] * s).reshape(-1, X.shape[1])
+    return max(np.abs(dense - q).max(axis=1).min() for q in Q)
+
+
+def test_an_obstacle_added_while_execute_is_checking_is_never_driven_into(sim):
+    d, c = sim
+    panda = d.robots.get("panda")
+    t, X, V = quintic(DEFAULT, DEFAULT + [0.8, 0, 0, 0, 0, 0, 0], 1.0, 51)
+    ball = sphere("ball", ee(panda, PANDA, X[30])[0], 0.05)
+    put(d, DEFAULT)
+    original, added = d.check_trajectory, threading.Event()
+
+    def racing(*a, **kw):                   # a second client's scene/add lands while execute is being checked
+        report = original(*a, **kw)
+        if not added.is_set():
+            added.set()
+            d.scene.add([ball])
+        return report
+    d.check_trajectory = racing
+    log = StateLog(c)
+    with pytest.raises(RemoteError) as e:
+        c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V}, "target": "panda"})
+    assert added.is_set() and e.value.code == "unsafe"
+    assert "after the scene changed while it was being checked" in e.value.message
+    assert e.value.payload["report"]["first_failure"]["kind"] == "collision"
+    time.sleep(0.4)
+    hits, n = log.colliding(d, "panda")                 # the scene now holds the ball
+    assert n > 20 and hits == 0
+    assert np.abs(d.simulators["panda"].state()["positions"][:7] - DEFAULT).max() < 1e-9
+
+
+def test_a_robot_that_is_still_moving_is_not_started(sim):
+    d, c = sim
+    simulator = d.simulators["panda"]
+    put(d, DEFAULT)
+    real = simulator.joint_state
+
+    def coasting():                          # a robot still moving at 0.15 rad/s (after a cancel, say)
+        s = dict(real())
+        s["velocities"] = np.where(np.arange(len(s["velocities"])) == 1, 0.15, 0.0)
+        return s
+    simulator.joint_state = coasting
+    time.sleep(0.15)
+    t, X, V = quintic(DEFAULT, DEFAULT + [0.3, 0, 0, 0, 0, 0, 0], 1.0, 51)
+    with pytest.raises(RemoteError) as e:
+        c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V}, "target": "panda"})
+    assert e.value.code == "unsafe" and e.value.payload["reason"] == "moving" and "panda_joint2" in e.value.message
+    simulator.joint_state = real
+    time.sleep(0.15)
+    ex = c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V}, "target": "panda"})
+    assert ex["check"]["start"]["speed"] == 0.0
+
+
+def drifting(simulator, offset):
+    """Make the simulator report its joints ``offset`` away from where it really is, from a call on."""
+    real = simulator.joint_state
+    on = threading.Event()
+
+    def reported():
+        s = dict(real())
+        if on.is_set():
+            s["positions"] = np.asarray(s["positions"], float) + offset
+        return s
+    simulator.joint_state = reported
+    return on, real
+
+
+@pytest.mark.parametrize("near", [True, False])
+def test_tracking_is_bounded_by_the_clearance_and_done_needs_arrival(sim, near):
+    d, c = sim
+    panda = d.robots.get("panda")
+    simulator = d.simulators["panda"]
+    put(d, DEFAULT)
+    t, X, V = quintic(DEFAULT, DEFAULT + [0.8, 0, 0, 0, 0, 0, 0], 1.5, 76)
+    if near:       # a ball beside the hand's path at its middle, as near as the gate certifies (to 8 mm)
+        P = ee(panda, PANDA, X, frame="panda_hand")
+        out = np.cross(P[45] - P[30], [0, 0, 1.0])
+        out /= np.linalg.norm(out)
+        gap = 0.03
+        ball = sphere("ball", P[38] + gap * out, 0.05)
+        while not c.call("check", {"robot": "panda", "obstacles": [ball], "trajectory": {
+                "joint_names": PANDA, "t": t, "positions": X, "velocities": V}})["ok"]:
+            gap += 0.008
+            ball = sphere("ball", P[38] + gap * out, 0.05)
+        c.call("scene/add", {"obstacles": [ball]})
+    offset = np.zeros(len(simulator.joint_state()["names"]))
+    offset[1] = 0.03                  # across the path (joint 2; joint 1 moves along it): inside the old 0.1 rad
+    on, real = drifting(simulator, offset)
+    progress = Progress(c)
+    c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V}, "target": "panda"})
+    time.sleep(0.2)
+    on.set()
+    final = progress.final(20)
+    simulator.joint_state = real
+    assert final["state"] == "aborted"
+    if near:
+        assert "left the certified tube" in final["reason"], final["reason"]
+    else:                                                # in free space the tube is wide: it runs to the end,
+        assert final["reason"].startswith("did not arrive"), final["reason"]   # but 'done' needs arrival
+
+
+def test_a_scene_change_stops_the_robot_along_its_path_within_its_limits(sim):
+    d, c = sim
+    panda = d.robots.get("panda")
+    put(d, DEFAULT)
+    goal = DEFAULT + [1.4, 0, 0, 0, 0, 0, 0]
+    t, X, V = quintic(DEFAULT, goal, 1.5, 151)                # joint 1 at up to 1.75 rad/s
+    log, progress, sent = StateLog(c), Progress(c), []
+    c.bus.subscribe("motiond/robots/panda/command", lambda p, k: sent.append(msgpack.unpackb(p)))
+    c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V}, "target": "panda"})
+    time.sleep(0.6)
+    block = sphere("block", ee(panda, PANDA, X[-1])[0], 0.04)   # at the end of the path, beyond the stop
+    n0 = len(sent)
+    c.call("scene/add", {"obstacles": [block]})
+    final = progress.final(10)
+    assert final["state"] == "aborted" and "stopping along the path" in final["reason"]
+    assert "within the stopping distance" not in final["reason"], final["reason"]
+    time.sleep(0.3)
+    with log.lock:
+        Q = np.array([q[:7] for _, q in log.states])
+    assert log.colliding(d, "panda", [])[0] == 0
+    assert on_path_distance(Q, X) < 1e-3                        # it stopped on the path it was checked on
+    rest = Q[-1]
+    assert 0.4 < rest[0] - DEFAULT[0] < 0.9                      # ... past where it was, short of the block
+    # what it was sent from the scene change on: points on the path, slowing down within the acceleration limit
+    brake = [m for m in sent[n0 - 2:] if not m.get("stop")]
+    assert sent[-1].get("stop") and len(brake) > 5
+    tb = np.array([m["t"] for m in brake])
+    qb = np.array([m["positions"][0] for m in brake])
+    vb = np.array([m["velocities"][0] for m in brake])
+    assert vb[0] > 1.0 and abs(vb[-1]) < 1e-9                    # from full speed to rest ...
+    a = np.abs(np.diff(vb) / np.diff(tb))
+    assert a.max() < 1.01 * panda.by_name["panda_joint1"].acceleration, a.max()    # ... within the limit
+    assert 0.08 < tb[-1] - tb[1] < 0.5 and on_path_distance(np.array([m["positions"][:7] for m in brake]), X, 400) < 1e-4
