@@ -166,3 +166,22 @@ def test_a_campaign_of_gated_plans_near_obstacles_never_comes_closer_than_half_t
     c.call("scene/set", {"obstacles": []})
     done = [o for o in outcomes if o["state"] == "done"]
     assert len(outcomes) >= 30 and len(done) >= 0.8 * len(outcomes), [o.get("reason") for o in outcomes]
+
+
+def test_a_rollout_finds_contacts_between_the_points(physics):
+    """Refinement learns from rollouts: a contact on the motion between two command points counts, not only
+    one that lasts until the next point's time."""
+    d, _ = physics
+    sim = d.simulators["panda"]
+    panda = d.robots.get("panda")
+    t, X, _ = quintic(DEFAULT, GOAL, 1.0, 6)                       # points 0.2 s apart
+    dense_t, dense, _ = quintic(DEFAULT, GOAL, 1.0, 201)
+    P = ee(panda, PANDA, dense, frame="panda_hand_tcp")
+    ball = sphere("pebble", P[70], 0.02)                           # the tcp passes it at t = 0.35 s
+    names = panda.joint_names
+    full = np.tile(panda.default_values(), (len(t), 1))
+    full[:, :7] = X
+    out = sim.rollout(names, t, full, obstacles=[ball])
+    hit = [k for k in out["contacts"] if k["obstacle"]]
+    assert hit and all(0.05 < k["t"] < 0.8 for k in hit), hit
+    assert not any(abs(k["t"] - round(k["t"] / 0.2) * 0.2) < 1e-9 for k in hit)   # found between the points

@@ -261,7 +261,8 @@ class World:
                 settle: float = 0.0) -> dict:
         """Follow the command points (t (N,), X (N, k) of all interface joints, V optional) from ``start``
         (default X[0]) at rest, faster than real time; the state at every point's time (and ``settle`` s
-        after the last), every contact (deduplicated per pair and point), the effort."""
+        after the last), every contact of any physics step (the strongest per pair and segment, ``index`` the
+        point the segment leads to, ``t`` when it was strongest), the effort."""
         dt = self.model.opt.timestep
         start = X[0] if start is None else start
         d = self.new_data(start)
@@ -269,7 +270,8 @@ class World:
         f = Follower(self.names, start, vmax)
         times = list(np.asarray(t, float)) + ([float(t[-1]) + settle] if settle > 0 else [])
         P, Vm, E = (np.empty((len(times), len(self.names))) for _ in range(3))
-        contacts, now = [], float(t[0])
+        touched: dict = {}             # (a, b, point index) -> the deepest contact of that pair on that segment
+        now = float(t[0])
         q_ref, v_ref = np.array(start, dtype=float), np.zeros(len(self.names))
         for i, ti in enumerate(times):
             if i < len(t):
@@ -278,9 +280,13 @@ class World:
             while now < ti - 1e-12:
                 q_ref, v_ref = self.reference_step(d, f, q_ref, v_ref, dt)
                 now += dt
+                if d.ncon:             # every physics step, not only at the points: contacts between them count
+                    for c in self.contacts(d):
+                        key = (c["a"], c["b"], i)
+                        if key not in touched or c["force"] > touched[key]["force"]:
+                            touched[key] = {"t": now, "index": i, **c}
             P[i], Vm[i], E[i] = self.state(d)
-            for c in self.contacts(d):
-                contacts.append({"t": float(ti), "index": i, **c})
+        contacts = sorted(touched.values(), key=lambda c: c["t"])
         return {"t": np.array(times), "positions": P, "velocities": Vm, "efforts": E, "contacts": contacts}
 
 
