@@ -10,8 +10,14 @@ Before streaming, the executor
    with the measured state: farther than ``execution.start_tolerance`` (0.01 rad) is
    refused, or with ``approach: true`` a quintic approach segment from the measured
    state is prepended (at ``execution.approach_speed`` × the velocity limits);
-4. checks the whole trajectory — exactly what will be sent — against the scene, the
-   config's obstacles, the plan's and the request's obstacles.
+4. refuses a robot still moving faster than ``execution.start_velocity`` (``moving``);
+5. checks the whole trajectory — exactly what will be sent, from the measured velocity —
+   against the scene, the config's obstacles, the plan's and the request's obstacles; the
+   execution is registered for scene changes before that check is final, and a scene
+   change that landed during the check is checked again before it starts (one scene
+   version per execution, no window);
+6. brackets the clearance along the followed curve (``Gate.tube``): how far the measured
+   state may be from it and still keep margin/2 from everything.
 
 Points go out on ``<ns>/robots/<robot>/command`` as ``{execution, index, t, names,
 positions, velocities?, interpolation}`` with every joint of the robot. A follower
@@ -20,13 +26,16 @@ moves between consecutive points along a straight line in joint space
 positions and velocities (``"hermite"``): the curve the gate checked.
 
 While streaming the executor watches the robot: joint states older than
-``execution.stale_after`` (0.1 s), or a measured position farther than
-``execution.tracking_tolerance`` (0.1 rad) from what was commanded over the last
-``execution.tracking_lag`` (0.2 s), sends ``{stop: true}`` and ends the execution
-``aborted`` with the reason. So does a scene change whose obstacles the remaining path
-would hit, a cancel, stopping the daemon, and an error in the execution thread.
-Progress goes out on ``<ns>/executions/<id>``: ``running`` (with the index reached),
-then ``done`` or ``aborted`` (with ``reason``).
+``execution.stale_after`` (0.1 s; the oldest joint counts), a measured position farther
+than ``execution.tracking_tolerance`` (0.1 rad) from what was commanded over the last
+``execution.tracking_lag`` (0.2 s), or a measured state outside the certified tube stops
+the robot and ends the execution ``aborted`` with the reason. So does a scene change
+whose obstacles the remaining path would hit, a cancel, stopping the daemon, and an
+error in the execution thread. Stopping brakes along the path (:meth:`Executor._brake`:
+the rest of the path re-timed within the acceleration limits, then ``{stop: true}``).
+``done`` needs arrival within ``execution.arrival_tolerance``. Progress goes out on
+``<ns>/executions/<id>``: ``running`` (with the index reached), then ``done`` or
+``aborted`` (with ``reason``).
 """
 
 from __future__ import annotations
@@ -252,9 +261,9 @@ class Executor:
             tf, Xf, Vf, Af, n_approach = self._approach(robot, q, tf, Xf, Vf, Af)
 
         obstacles = plan_obstacles + list(msg.get("obstacles") or [])
-        report = self._checked(target, full, tf, Xf, Vf, Af, obstacles, qd)
-        report["start"] = {"age": float(age), "distance": float(dist.max()), "approach": int(n_approach),
-                           "speed": float(moving.max(initial=0.0))}
+        start = {"age": float(age), "distance": float(dist.max()), "approach": int(n_approach),
+                 "speed": float(moving.max(initial=0.0))}
+        report = self._checked(target, full, tf, Xf, Vf, Af, obstacles, qd, start)
         continuous = np.array([j.kind == "continuous" for j in robot.joints])
         amax = np.array([j.acceleration for j in robot.joints])
         ex = Execution(new_id("e"), target, full, tf, Xf, Vf, continuous, obstacles, amax=amax)
@@ -269,8 +278,7 @@ class Executor:
             # one scene version per execution: a change that landed while it was being checked (and so before
             # it was registered for scene changes) is checked now; later ones reach on_scene_change
             while report["scene_version"] != self.d.scene.version:
-                report = {**self._checked(target, full, tf, Xf, Vf, Af, obstacles, qd, again=report["scene_version"]),
-                          "start": report["start"]}
+                report = self._checked(target, full, tf, Xf, Vf, Af, obstacles, qd, start, again=report["scene_version"])
             ex.tube = self.d.robots.gate(target).tube(full, tf, Xf, Vf, self.d.gate_obstacles(target, obstacles)[1])
             if ex.cancel.is_set():
                 raise Unsafe(f"plan: {ex.reason}", report=report)
@@ -285,9 +293,11 @@ class Executor:
         return {"execution": ex.id, "state": "running", "points": int(len(tf)), "duration": float(tf[-1]),
                 "check": report}
 
-    def _checked(self, target, names, t, X, V, A, obstacles, qd, again: int | None = None) -> dict:
-        """The gate's report, raising Unsafe when it fails (``again``: the scene version a first check used)."""
+    def _checked(self, target, names, t, X, V, A, obstacles, qd, start: dict, again: int | None = None) -> dict:
+        """The gate's report with the measured ``start``, raising Unsafe when it fails (``again``: the scene version
+        a first check used)."""
         report = self.d.check_trajectory(target, names, t, X, V, A, obstacles, start_velocity=qd)
+        report["start"] = start
         if not report["ok"]:
             ff = report["first_failure"]
             why = "" if again is None else (f" after the scene changed while it was being checked (version {again} → "
@@ -408,11 +418,12 @@ class Executor:
             if delay > 0:
                 time.sleep(delay)
             point = {"execution": ex.id, "index": i, "t": float(ex.t[i]) + float(tau), "names": ex.names,
-                     "positions": X[k].tolist(), "interpolation": interpolation}
+                     "positions": X[k].tolist(), "interpolation": interpolation, "stopping": True}
             if ex.V is not None:
                 point["velocities"] = V[k].tolist()
             self.d.bus.publish(key, codec.pack(point))
-        time.sleep(max(0.0, float(taus[-1]) - (time.monotonic() - t0)))
+        # the robot reaches the last point one step after it is sent; then one more joint state shows it at rest
+        time.sleep(max(0.0, float(taus[-1]) + h + 0.03 - (time.monotonic() - t0)))
         ex.stop_info = {"from": p0, "to": float(p[-1]), "seconds": float(T), "deceleration": float(r)}
 
     def _run(self, ex: Execution) -> None:

@@ -253,9 +253,25 @@ class Viewer:
 class Preparer:
     """Child side: turns daemon events into logging frames (FK for paths, joint columns, insides)."""
 
-    def __init__(self, robots, host, viz_dir: Path):
-        self.robots, self.host, self.viz_dir = robots, host, viz_dir
+    def __init__(self, robots, host, viz_dir: Path, loader=None):
+        self._robots, self._host, self.viz_dir = robots, host, viz_dir
+        self._loader = loader             # () -> (robots, host): the plugins load on the first frame needing them
         self._robots_sent: set = set()
+
+    def _load(self) -> None:
+        if self._loader is not None:
+            loader, self._loader = self._loader, None
+            self._robots, self._host = loader()
+
+    @property
+    def robots(self):
+        self._load()
+        return self._robots
+
+    @property
+    def host(self):
+        self._load()
+        return self._host
 
     def _robot(self, name: str | None):
         """The robot (or None for abstract DoFs); its URDF frame goes out the first time."""
@@ -573,17 +589,21 @@ EVENTS = ("demo", "plan", "model", "execution", "executed", "scene", "refine", "
 
 
 def make_preparer(opts: dict) -> Preparer:
-    """The child's own plugin host and robots (FK only: no store, no self-collision matrix)."""
-    from .config import Config
-    from .plugins import PluginHost
-    from .robots import RobotManager
-    host = PluginHost()
-    try:
-        host.load_entry_points()
-    except Exception:  # noqa: BLE001 - without plugins the robots are not drawn; the rest is
-        log.exception("viewer: plugins did not load")
-    cfg = Config(data_dir=Path(opts["data_dir"]), robots=dict(opts.get("robots") or {}), margin=opts.get("margin", 0.01))
-    return Preparer(RobotManager(host, cfg, None), host, Path(opts["data_dir"]) / "viz")
+    """The child's own plugin host and robots (FK only: no store, no self-collision matrix), loaded when a frame
+    first needs them: a daemon stopped right after it started does not wait for the plugins to load here."""
+    def load():
+        from .config import Config
+        from .plugins import PluginHost
+        from .robots import RobotManager
+        host = PluginHost()
+        try:
+            host.load_entry_points()
+        except Exception:  # noqa: BLE001 - without plugins the robots are not drawn; the rest is
+            log.exception("viewer: plugins did not load")
+        cfg = Config(data_dir=Path(opts["data_dir"]), robots=dict(opts.get("robots") or {}),
+                     margin=opts.get("margin", 0.01))
+        return RobotManager(host, cfg, None), host
+    return Preparer(None, None, Path(opts["data_dir"]) / "viz", loader=load)
 
 
 def worker(stdin=None, stdout=None) -> None:

@@ -342,8 +342,11 @@ def test_an_obstacle_added_on_the_remaining_path_stops_the_robot_within_100_ms(s
     d, c = sim
     panda = d.robots.get("panda")
     stops = []
-    c.bus.subscribe("motiond/robots/panda/command",
-                    lambda p, k: stops.append(time.perf_counter()) if msgpack.unpackb(p).get("stop") else None)
+    def on(p, k):                      # the stop begins with the first braking point (then {stop: true})
+        m = msgpack.unpackb(p)
+        if m.get("stop") or m.get("stopping"):
+            stops.append(time.perf_counter())
+    c.bus.subscribe("motiond/robots/panda/command", on)
     plan, X = slow_sweep(d)
     put(d, DEFAULT)
     progress = Progress(c)
