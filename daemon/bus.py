@@ -213,13 +213,15 @@ class Bus:
             except Exception:  # noqa: BLE001 - already gone
                 pass
 
-    def subscribe(self, key: str, callback: Callable[[bytes, str], None]):
+    def subscribe(self, key: str, callback: Callable[[bytes, str], None], remote_only: bool = False):
+        """``callback(payload, key)`` per sample; ``remote_only``: not the samples this session publishes."""
         def on_sample(sample):
             try:
                 callback(sample.payload.to_bytes(), str(sample.key_expr))
             except Exception:  # noqa: BLE001
                 log.error("error in subscriber %s:\n%s", key, traceback.format_exc())
-        sub = self.session.declare_subscriber(key, on_sample)
+        sub = (self.session.declare_subscriber(key, on_sample, allowed_origin=zenoh.Locality.REMOTE) if remote_only
+               else self.session.declare_subscriber(key, on_sample))
         self._entities.append(sub)
         return sub
 

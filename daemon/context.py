@@ -7,6 +7,14 @@ builds its keys, logs under its own name, and looks up robots — nothing else.
     ctx.publish(ctx.keys.joint_states("panda"), {"t": time.time(), "names": [...], "positions": [...]})
     sub = ctx.subscribe(ctx.keys.command("panda"), lambda msg, key: ...)
     ctx.unsubscribe(sub)
+
+Two keys are special, so that a robot simulated inside the daemon can neither be moved nor
+misreported by another client on the bus: joint states a plugin publishes for a robot are
+handed to the executor in-process (and published for everyone else to see), and the
+executor then takes that robot's state *only* from there — joint states other sessions
+publish on its key are counted as ``foreign`` (``info.joint_state_sources``) and ignored;
+a subscription to exactly a robot's ``command`` key receives the executor's command points
+in-process, never what other sessions put on that key.
 """
 
 from __future__ import annotations
@@ -58,12 +66,35 @@ class PluginContext:
 
     # ---- bus ----
     def publish(self, key: str, msg: dict) -> None:
-        """Publish a dict (numpy arrays become typed arrays) on ``key``."""
+        """Publish a dict (numpy arrays become typed arrays) on ``key`` (a robot's joint states: also to the
+        executor, in-process — the module docstring)."""
+        robot = self._robot_of(key, "joint_states")
+        if robot is not None:
+            self._d.executor.states.feed(robot, msg)
         self._d.bus.publish(key, codec.pack(msg))
+
+    def _robot_of(self, key: str, kind: str) -> str | None:
+        """The robot whose exact ``<ns>/robots/<robot>/<kind>`` key this is, or None."""
+        prefix = f"{self.keys.ns}/robots/"
+        if key.startswith(prefix) and key.endswith("/" + kind):
+            robot = key[len(prefix):-len(kind) - 1]
+            if robot in self._d.robots.names():
+                return robot
+        return None
 
     def subscribe(self, key: str, callback: Callable[[dict, str], None]):
         """Call ``callback(msg, key)`` for every message on ``key`` (wildcards allowed). A payload that is
         too large or not msgpack is logged and dropped; an exception in ``callback`` is logged."""
+        robot = self._robot_of(key, "command")
+        if robot is not None:             # the executor's points, in-process: nobody else can command it
+            def local(msg: dict, k: str) -> None:
+                try:
+                    callback(msg, k)
+                except Exception:  # noqa: BLE001
+                    self.log.exception("plugin %r: command subscriber of %s failed", self.plugin, k)
+            self._d.local_commands.setdefault(robot, []).append(local)
+            return ("local", robot, local)
+
         def on_sample(payload: bytes, k: str) -> None:
             try:
                 msg = codec.unpack(payload, self.max_payload)
@@ -77,6 +108,11 @@ class PluginContext:
         return self._d.bus.subscribe(key, on_sample)
 
     def unsubscribe(self, sub) -> None:
+        if isinstance(sub, tuple) and sub[:1] == ("local",):
+            listeners = self._d.local_commands.get(sub[1], [])
+            if sub[2] in listeners:
+                listeners.remove(sub[2])
+            return
         self._d.bus.unsubscribe(sub)
 
     def forget(self, key: str) -> None:

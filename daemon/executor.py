@@ -101,15 +101,47 @@ class JointStates:
         self._lock = threading.Lock()
         self.bad = 0
         self.received = 0
-        self.sub = bus.subscribe(keys.joint_states("*"), self._on)
+        self.local: set[str] = set()           # robots whose state comes in-process (a simulator of this daemon)
+        self.foreign: dict[str, int] = {}      # joint states other sessions published for a local robot
+        self.sub = bus.subscribe(keys.joint_states("*"), self._on, remote_only=True)
+
+    def feed(self, robot: str, msg: dict) -> None:
+        """A joint state from this daemon's own simulator of ``robot``: from now on the only source of its state."""
+        self.local.add(robot)
+        self._take(robot, msg)
+
+    def sources(self) -> list[dict]:
+        """Where each robot's state comes from, and how many foreign messages were ignored."""
+        with self._lock:
+            robots = sorted(set(self._latest) | self.local | set(self.foreign))
+            return [{"robot": r, "source": "simulator" if r in self.local else "bus",
+                     "foreign": int(self.foreign.get(r, 0))} for r in robots]
 
     def _on(self, payload: bytes, key: str) -> None:
         robot = self.keys.chunk(key, 1)
         if robot not in self.known:
             return
+        if robot in self.local:                # simulated here: a state from the bus is somebody else's
+            with self._lock:
+                self.foreign[robot] = self.foreign.get(robot, 0) + 1
+                first = self.foreign[robot] == 1
+            if first:
+                log.warning("joint states for %r from another session on %s are ignored: its state comes from this "
+                            "daemon's simulator (counted in info.joint_state_sources)", robot, key)
+            return
         try:
             msg = codec.unpack(payload, self.max_payload)
+        except Exception:  # noqa: BLE001 - a bad message is counted, never trusted
+            self.bad += 1
+            return
+        self._take(robot, msg)
+
+    def _take(self, robot: str, msg) -> None:
+        try:
             names, pos, vel = msg.get("names"), msg.get("positions"), msg.get("velocities")
+            pos = pos.tolist() if isinstance(pos, np.ndarray) else pos
+            vel = vel.tolist() if isinstance(vel, np.ndarray) else vel
+            names = list(names) if isinstance(names, tuple) else names
             if not (isinstance(names, list) and isinstance(pos, list) and len(names) == len(pos)
                     and all(isinstance(n, str) for n in names)):
                 raise ValueError("names/positions")
@@ -345,7 +377,15 @@ class Executor:
             if ex.index >= 0 and ex.index < len(ex.t) - 1:
                 self._brake(ex, key)
         finally:
-            self.d.bus.publish(key, codec.pack({"execution": ex.id, "stop": True}))
+            self._command(ex.robot, {"execution": ex.id, "stop": True})
+
+    def _command(self, robot: str, msg: dict) -> None:
+        """A command point (or stop) to the robot: on its ``command`` topic for a bridge and for observers, and
+        in-process to this daemon's simulator of it (which follows nothing else: daemon/context.py)."""
+        key = self.d.keys.command(robot)
+        self.d.bus.publish(key, codec.pack(msg))
+        for listener in list(self.d.local_commands.get(robot, ())):
+            listener(msg, key)
 
     def stopping(self, ex: Execution, p0: float):
         """The stop along the path from plan time ``p0`` at full speed: the time-scaling ṗ = 1 − r·τ, with r
@@ -421,7 +461,7 @@ class Executor:
                      "positions": X[k].tolist(), "interpolation": interpolation, "stopping": True}
             if ex.V is not None:
                 point["velocities"] = V[k].tolist()
-            self.d.bus.publish(key, codec.pack(point))
+            self._command(ex.robot, point)
         # the robot reaches the last point one step after it is sent; then one more joint state shows it at rest
         time.sleep(max(0.0, float(taus[-1]) + h + 0.03 - (time.monotonic() - t0)))
         ex.stop_info = {"from": p0, "to": float(p[-1]), "seconds": float(T), "deceleration": float(r)}
@@ -466,7 +506,7 @@ class Executor:
                          "positions": ex.X[i].tolist(), "interpolation": interpolation}
                 if ex.V is not None:
                     point["velocities"] = ex.V[i].tolist()
-                self.d.bus.publish(key, codec.pack(point))
+                self._command(ex.robot, point)
                 ex.index = i
                 i += 1
                 if time.monotonic() - last_progress > PROGRESS_S:

@@ -128,7 +128,11 @@ class Session:
                 raise BadRequest(f"request.{key}: not allowed here (refinement plans every candidate itself; "
                                  "a motion library's label goes at the top level)")
         self.request = dict(request)
-        self.obstacles = list(msg.get("obstacles") or [])
+        req_obstacles = self.request.pop("obstacles", None)
+        if req_obstacles is not None and not isinstance(req_obstacles, list):
+            raise BadRequest("request.obstacles: expected a list of obstacles")
+        # a plan request's obstacles are part of what every candidate is checked against, as at the top level
+        self.obstacles = list(msg.get("obstacles") or []) + list(req_obstacles or [])
         self.plugin_rewards = {n: self.d.host.get("rewards", n) for n in self.d.host.names("rewards")}
         self.terms = check_terms(msg.get("rewards"), self.plugin_rewards)
         self.temperature = float(_num(msg, "temperature", 1.0, 1e-9, 1e9))

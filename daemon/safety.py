@@ -85,6 +85,7 @@ from .errors import BadRequest
 DEFAULT_MARGIN = 0.01       # [m]
 MARGIN_STEP = 0.0005        # level-1 margins are rounded up to this [m]
 MAX_VERTICES = 10_000       # vertices of one mesh obstacle
+MIN_THICKNESS = 1e-4        # [m] RMS thickness of a mesh obstacle's vertices across their flattest direction
 MAX_EXTENT = 1000.0         # [m] obstacle sizes and positions (coal's bounding volumes overflow far beyond)
 V_TOL = (0.1, 0.05)         # supplied velocity may differ from the recomputed one by 10 % of the limit + 0.05 rad/s
 A_TOL = (0.25, 0.5)         # supplied acceleration: 25 % of the limit + 0.5 rad/s²
@@ -92,6 +93,7 @@ MAX_CONFIGS = 2_000_000     # configurations one check may test
 MAX_REPORTED = 200          # collisions / violations listed in one report (counts are exact)
 TUBE_LEVELS = (0.00125, 0.0025, 0.005, 0.01, 0.02, 0.04, 0.08, 0.16)   # [m] clearance levels of the executed tube
 MAX_TUBE = 200_000          # samples of one executed-motion tube
+OBSTACLE_PREFIX = "obstacle:"  # obstacles' geometry names in the gate's model (reports show the bare name)
 MAX_DIAGNOSED = 20          # colliding configurations re-run pair by pair to name the geometries
 
 
@@ -129,8 +131,12 @@ def obstacle_geometry(ob: dict, i: int, robot=None, field: str | None = None):
             raise BadRequest(f"{field}.vertices: a vertex is more than {MAX_EXTENT:g} m from the origin")
         if not 4 <= len(V) <= MAX_VERTICES:
             raise BadRequest(f"{field}.vertices: a mesh takes 4 to {MAX_VERTICES} vertices, got {len(V)}")
-        if np.linalg.matrix_rank(V - V.mean(axis=0), tol=1e-9) < 3:
-            raise BadRequest(f"{field}.vertices: the vertices are flat (coplanar); a mesh obstacle needs a volume")
+        sv = np.linalg.svd(V - V.mean(axis=0), compute_uv=False)
+        if sv.size < 3 or sv[2] < MIN_THICKNESS * math.sqrt(len(V)) or sv[2] < 1e-6 * sv[0]:
+            # nearly coplanar (e.g. one vertex 1e-8 m off a plane) crashed the hull code: refused here
+            raise BadRequest(f"{field}.vertices: the vertices are flat (coplanar to within "
+                             f"{(sv[2] / math.sqrt(len(V)) if sv.size > 2 else 0.0):.2g} m); a mesh obstacle needs a "
+                             f"volume at least {MIN_THICKNESS * 1000:g} mm thick and not 10⁶ times thinner than wide")
         pts = coal.StdVec_Vec3s()
         for v in V:
             pts.append(v)
@@ -317,11 +323,15 @@ class Gate:
         gm = r.geom.copy()
         n_robot = len(gm.geometryObjects)
         all_obs = self.persistent + list(obstacles)
+        shown = [g.name for g in gm.geometryObjects]
         for i, ob in enumerate(all_obs):
             name, geom, M = obstacle_geometry(ob, i - len(self.persistent) if i >= len(self.persistent) else i, r)
-            if gm.existGeometryName(name):
-                raise BadRequest(f"obstacles[{i}].name: {name!r} is already the name of a geometry")
-            oid = gm.addGeometryObject(pin.GeometryObject(name, 0, 0, M, geom))
+            # obstacles live in a namespace of their own: a scene obstacle named like one of the robot's
+            # geometries (panda_link0_0) can neither replace nor block it
+            if gm.existGeometryName(OBSTACLE_PREFIX + name):
+                raise BadRequest(f"obstacles[{i}].name: {name!r} is already the name of an obstacle")
+            oid = gm.addGeometryObject(pin.GeometryObject(OBSTACLE_PREFIX + name, 0, 0, M, geom))
+            shown.append(name)
             for g in range(n_robot):
                 if gm.geometryObjects[g].parentJoint != 0:
                     gm.addCollisionPair(pin.CollisionPair(g, oid))
@@ -333,7 +343,7 @@ class Gate:
             for req in gd.collisionRequests:
                 req.security_margin = self.margin
         groups, pair_group = self._groups(gm, n_robot)
-        s = Setup(gm, gdata, pool, groups, pair_group, [g.name for g in gm.geometryObjects])
+        s = Setup(gm, gdata, pool, groups, pair_group, shown)
         self._setups[key] = s
         while len(self._setups) > 8:
             self._setups.popitem(last=False)

@@ -110,6 +110,7 @@ class Daemon:
         self.bus = Bus.for_daemon(self.cfg)
         self.recorder = Recorder(self)
         self.recorder.start()          # recovers recordings a crash left open
+        self.local_commands: dict = {}       # robot -> in-process command listeners (its simulator)
         self.executor = Executor(self)
         self.scene.listeners += [self._scene_changed, self.executor.on_scene_change]
         self.viz.scene(self.scene.get(), self.robots.names())

@@ -138,7 +138,8 @@ class Services:
                 "namespace": self.d.cfg.namespace,
                 "robots": self.d.robots.names(),
                 **{k: self.host.names(k) for k in ("inputs", "learners", "simulators", "rewards")},
-                "failed": [f"{f['name']}: {f['error']}" for f in self.host.failed]}
+                "failed": [f"{f['name']}: {f['error']}" for f in self.host.failed],
+                "joint_state_sources": self.d.executor.states.sources()}
 
     def demos_add(self, msg):
         demo = Demo.from_wire(msg)

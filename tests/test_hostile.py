@@ -1,0 +1,132 @@
+"""Hostile or careless clients on the bus (issue 23): spoofed robot state, geometry that crashed the daemon, obstacles
+refinement ignored, scene names that bricked a robot, and single requests with unbounded cost. Each test was a finding."""
+
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from daemon.client import RemoteError
+from tests.test_record_execute import sim  # noqa: F401 - a daemon with a simulated panda at 100 Hz
+from tests.test_safe_execution import DEFAULT, PANDA, Progress, ee, put, quintic, sphere
+
+
+# ---- whose joint states count ----
+
+def test_spoofed_joint_states_do_not_start_or_steer_an_execution(sim):
+    d, c = sim
+    put(d, DEFAULT)
+    start = DEFAULT.copy()
+    start[0] += 0.6                         # where the spoofer claims the robot is
+    t, X, V = quintic(start, start + [0.3, 0, 0, 0, 0, 0, 0], 1.0, 51)
+    names = d.simulators["panda"].joint_state()["names"]
+    spoof = np.asarray(d.simulators["panda"].joint_state()["positions"], float)
+    spoof[:7] = start
+    done = threading.Event()
+
+    def flood():                            # a client floods the robot's state key with the plan's start, 1 kHz
+        while not done.is_set():
+            c.bus.publish("motiond/robots/panda/joint_states",
+                          msgpack.packb({"t": time.time(), "names": names, "positions": spoof.tolist()}))
+            time.sleep(0.001)
+    spoofer = threading.Thread(target=flood, daemon=True)
+    spoofer.start()
+    try:
+        time.sleep(0.3)
+        for _ in range(3):
+            with pytest.raises(RemoteError) as e:
+                c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V},
+                                   "target": "panda"})
+            assert e.value.code == "unsafe" and e.value.payload["reason"] == "start_mismatch"
+            assert "0.6" in e.value.message                 # measured where it really is
+    finally:
+        done.set()
+        spoofer.join()
+    info = c.call("info", {})
+    foreign = {r["robot"]: r for r in info["joint_state_sources"]}["panda"]
+    assert foreign["source"] == "simulator" and foreign["foreign"] > 50
+    assert np.abs(d.simulators["panda"].state()["positions"][:7] - DEFAULT).max() < 1e-9
+
+
+def test_commands_on_the_bus_do_not_move_a_simulated_robot(sim):
+    d, c = sim
+    put(d, DEFAULT)
+    for key in ("motiond/robots/panda/command", "motiond/robots/**", "motiond/**"):
+        c.bus.publish(key, msgpack.packb({"names": ["panda_joint1"], "positions": [DEFAULT[0] + 0.3]}))
+    time.sleep(0.3)
+    assert np.abs(d.simulators["panda"].state()["positions"][:7] - DEFAULT).max() < 1e-9
+    # the executor's own commands still move it
+    t, X, V = quintic(DEFAULT, DEFAULT + [0.2, 0, 0, 0, 0, 0, 0], 0.5, 26)
+    progress = Progress(c)
+    c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V}, "target": "panda"})
+    assert progress.final(10)["state"] == "done"
+    assert abs(d.simulators["panda"].state()["positions"][0] - X[-1, 0]) < 0.011
+
+
+# ---- geometry that cannot crash the process ----
+
+def test_a_nearly_flat_mesh_is_refused_not_a_crash():
+    """Coplanar vertices but one, 1e-8 m off the plane, made coal's hull segfault the daemon. Run in a child process
+    so that a crash fails this test instead of ending the test run."""
+    code = textwrap.dedent('''
+        import numpy as np
+        from daemon.errors import BadRequest
+        from daemon.safety import obstacle_geometry
+        rng = np.random.default_rng(0)
+        V = np.c_[rng.random((40, 2)), np.zeros(40)]
+        V[7, 2] = 1e-8
+        try:
+            obstacle_geometry({"name": "sheet", "shape": "mesh", "vertices": V.tolist(),
+                               "pose": {"position": [0.5, 0, 0.3]}}, 0)
+            print("accepted")
+        except BadRequest as e:
+            print("refused:", e.message)
+    ''')
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, (out.returncode, out.stderr[-500:])
+    assert out.stdout.startswith("refused: obstacles[0].vertices") and "flat" in out.stdout, out.stdout
+
+
+# ---- refinement checks the client's obstacles ----
+
+def test_refine_checks_the_request_obstacles(sim):
+    d, c = sim
+    panda = d.robots.get("panda")
+    t, X, _ = quintic(DEFAULT, DEFAULT + [0.6, 0.3, 0, 0.3, 0, 0, 0], 1.0, 51)
+    demo = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": X})["id"]
+    model = c.call("learn", {"learner": "dmp", "demos": [demo], "params": {"n_bases": 10}})["model"]["id"]
+    plan = c.call("plan", {"model": model})
+    from daemon.codec import as_array
+    P = ee(panda, PANDA, as_array(plan["positions"], "p"))
+    ball = sphere("ball", P[len(P) // 2], 0.05)
+    first = c.call("refine/start", {"model": model, "rollouts": 4, "seed": 1, "request": {"obstacles": [ball]},
+                                    "rewards": [{"term": "jerk"}]})
+    cands = first["candidates"]
+    assert cands and not any(k["safe"] for k in cands)
+    assert all("ball" in k["check"]["obstacles"] for k in cands if k.get("check"))
+    c.call("refine/tell", {"session": first["session"], "returns": [0.0] * len(cands)})
+    c.call("refine/stop", {"session": first["session"]})
+
+
+# ---- names in their own namespace ----
+
+def test_a_scene_obstacle_named_like_a_robot_geometry_does_not_brick_the_robot(sim):
+    d, c = sim
+    put(d, DEFAULT)
+    far = {"name": "panda_link0_0", "shape": "box", "size": [0.1, 0.1, 0.1],
+           "pose": {"position": [5.0, 5.0, 5.0], "orientation": [0, 0, 0, 1]}}
+    c.call("scene/add", {"obstacles": [far]})
+    t, X, V = quintic(DEFAULT, DEFAULT + [0.2, 0, 0, 0, 0, 0, 0], 0.5, 26)
+    traj = {"joint_names": PANDA, "t": t, "positions": X, "velocities": V}
+    rep = c.call("check", {"robot": "panda", "trajectory": traj})
+    assert rep["ok"] and "panda_link0_0" in rep["obstacles"]
+    near = dict(far, name="panda_hand_0", pose={"position": ee(d.robots.get("panda"), PANDA, X[-1])[0].tolist(),
+                                                 "orientation": [0, 0, 0, 1]})
+    rep = c.call("check", {"robot": "panda", "trajectory": traj, "obstacles": [near]})
+    assert not rep["ok"] and any("panda_hand_0" in (x["a"], x["b"]) for x in rep["collisions"])
+    c.call("scene/remove", {"names": ["panda_link0_0"]})
