@@ -54,6 +54,7 @@ from .errors import BadRequest, Conflict, NotFound, Unsafe
 from .store import new_id
 
 log = logging.getLogger("motiond.executor")
+MAX_STATE_JOINTS = 256  # joint names of one joint-state message (more: the message is refused and counted)
 PROGRESS_S = 0.1
 WATCH_S = 0.01          # the watch runs at least every 10 ms while streaming
 KEEP_FINISHED = 64      # finished executions kept for cancel / status queries
@@ -143,7 +144,7 @@ class JointStates:
             vel = vel.tolist() if isinstance(vel, np.ndarray) else vel
             names = list(names) if isinstance(names, tuple) else names
             if not (isinstance(names, list) and isinstance(pos, list) and len(names) == len(pos)
-                    and all(isinstance(n, str) for n in names)):
+                    and len(names) <= MAX_STATE_JOINTS and all(isinstance(n, str) for n in names)):
                 raise ValueError("names/positions")
             if not (isinstance(vel, list) and len(vel) == len(names)):
                 vel = [math.nan] * len(names)
@@ -157,7 +158,10 @@ class JointStates:
             return
         with self._lock:
             self.received += 1
-            self._latest.setdefault(robot, {}).update(values)
+            joints = self._latest.setdefault(robot, {})
+            if len(joints) + len(values) > MAX_STATE_JOINTS:      # a flood of new names cannot grow the table
+                values = {n: v for n, v in values.items() if n in joints}
+            joints.update(values)
 
     def latest(self, robot: str, names: list[str]) -> tuple[np.ndarray | None, float]:
         """Measured values of ``names`` (NaN for joints never measured) and the age [s] of the oldest measured

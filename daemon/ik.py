@@ -101,14 +101,17 @@ class IkSolver:
             return True
         return not pin.computeCollisions(self.model, self.data, self.robot.geom, self.gdata, q, True)
 
-    def solve(self, positions: np.ndarray, orientations: np.ndarray, seed: np.ndarray | None = None):
+    def solve(self, positions: np.ndarray, orientations: np.ndarray, seed: np.ndarray | None = None,
+              restart_budget: int | None = None):
         """Poses (T, 3) + quaternions (T, 4) → joint values (T, k) of ``joint_names``, success (T,),
-        position residual (T,) [m], orientation residual (T,) [rad]."""
+        position residual (T,) [m], orientation residual (T,) [rad]. ``restart_budget`` bounds the random
+        restarts of the whole call (an unreachable pose otherwise costs ``restarts`` cold descents)."""
         with self._lock:
-            return self._solve(positions, orientations, seed)
+            return self._solve(positions, orientations, seed, restart_budget)
 
-    def _solve(self, positions, orientations, seed):
+    def _solve(self, positions, orientations, seed, budget=None):
         T = positions.shape[0]
+        self.restarts_used = 0
         R = quat_xyzw_to_matrix(orientations)
         q = self.robot.q_default.copy() if seed is None else seed.copy()
         Q = np.empty((T, self.model.nq))
@@ -120,8 +123,10 @@ class IkSolver:
             qi, err, good = self._descend(M, q)
             good = good and self._free(qi)
             tries = 0
-            while not good and tries < self.restarts:
+            while not good and tries < self.restarts and (budget is None or budget > 0):
                 tries += 1
+                self.restarts_used += 1
+                budget = None if budget is None else budget - 1
                 qi2, err2, good2 = self._descend(M, self._random())
                 good2 = good2 and self._free(qi2)
                 if good2 or np.linalg.norm(err2) < np.linalg.norm(err):

@@ -158,10 +158,19 @@ class Recorder:
             if len(samples) < 2:
                 raise BadRequest(f"session: recording {s.id} holds {len(samples)} sample(s); a demo needs at least 2 "
                                  f"(is anything publishing on {s.meta['topic']}?)")
-            demo_id = self._save(s.input, samples, s.meta, opts)
+            refused = None
+            try:
+                demo_id = self._save(s.input, samples, s.meta, opts)
+            except BadRequest as e:
+                # what could not be smoothed is never thrown away: the raw samples become the demo, and why is said
+                refused = e.message
+                demo_id = self._save(s.input, samples, {**s.meta, "smoothing_refused": refused},
+                                     smoothing.options("none"))
         finally:
             self.d.store.end_recording(s.id)
         summary = {**self.d.store.demo_summary(demo_id), "received": s.received, "rejected": s.rejected}
+        if refused:
+            summary["smoothing_refused"] = refused
         if s.last_error:
             summary["last_rejection"] = s.last_error
         self.d.emit("recording_stopped", session=s.id, demo=demo_id)

@@ -24,6 +24,9 @@ from .learning import Demo, PlanRequest
 ACTIVE = "active_model"
 
 
+MAX_IK_POSES = 2000         # poses of one ik request
+IK_RESTART_BUDGET = 300     # random restarts of one ik request (a restart is one cold descent, ~5 ms)
+
 class Services:
     #: service key (relative to the namespace) -> (request schema, reply schema, method name)
     TABLE = {
@@ -405,6 +408,8 @@ class Services:
         else:
             P = as_array(poses.get("positions"), "poses.positions", ndim=2, cols=3)
             O = as_array(poses.get("orientations"), "poses.orientations", ndim=2, rows=P.shape[0], cols=4)
+        if P.shape[0] > MAX_IK_POSES:
+            raise BadRequest(f"poses: {P.shape[0]} poses; one ik request solves at most {MAX_IK_POSES} (send them in parts)")
         n = np.linalg.norm(O, axis=1)
         if (np.abs(n - 1) > 1e-3).any():
             i = int(np.argmax(np.abs(n - 1) > 1e-3))
@@ -414,7 +419,8 @@ class Services:
         if msg.get("seed") is not None:
             seed_x = as_array(msg["seed"], "seed", ndim=1, cols=len(solver.joint_names))
             seed = solver.robot.to_q(solver.joint_names, seed_x[None, :])[0]
-        X, ok, pos_err, rot_err = solver.solve(P, O, seed)
+        # the random restarts of one request are bounded: unreachable poses cannot buy hours of a worker
+        X, ok, pos_err, rot_err = solver.solve(P, O, seed, restart_budget=IK_RESTART_BUDGET)
         return {"robot": msg["robot"], "frame": solver.frame, "joint_names": solver.joint_names, "positions": X,
                 "success": ok.tolist(), "position_error": pos_err, "orientation_error": rot_err,
                 "solved": int(ok.sum())}

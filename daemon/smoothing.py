@@ -23,6 +23,9 @@ from scipy.signal import butter, sosfiltfilt
 from .errors import BadRequest
 
 METHODS = ("none", "resample", "spline", "lowpass")
+MAX_SAMPLES = 200_000       # samples one smoothing may produce (a plan's cap, too)
+MIN_DT = 1e-6               # [s] the finest output step
+
 DEFAULTS = {"method": "spline", "dt": 0.02, "keep_every": None, "cutoff": 5.0, "order": 4,
             "trim": True, "still": 0.02}
 
@@ -43,6 +46,8 @@ def options(raw: dict | str | None) -> dict:
     for k in ("dt", "cutoff", "still"):
         if not isinstance(o[k], (int, float)) or isinstance(o[k], bool) or not math.isfinite(o[k]) or o[k] <= 0:
             raise BadRequest(f"smoothing.{k}: expected a positive number")
+    if o["dt"] < MIN_DT:
+        raise BadRequest(f"smoothing.dt: {o['dt']:.3g} s is below the finest output step, {MIN_DT:g} s")
     if o["keep_every"] is not None and (not isinstance(o["keep_every"], int) or isinstance(o["keep_every"], bool)
                                         or not 1 <= o["keep_every"] <= 100_000):
         raise BadRequest("smoothing.keep_every: expected a positive integer")
@@ -75,6 +80,10 @@ def smooth(t: np.ndarray, y: np.ndarray, opts: dict) -> tuple[np.ndarray, np.nda
         report["samples_out"] = int(len(t))
         return t, y, report
     dt = float(opts["dt"])
+    n_out = (t[-1] - t[0]) / dt + 1
+    if n_out > MAX_SAMPLES:
+        raise BadRequest(f"smoothing.dt: {dt:.3g} s over {t[-1] - t[0]:.4g} s makes {n_out:.3g} samples; at most "
+                         f"{MAX_SAMPLES} (use a larger dt)")
     tu = t[0] + np.arange(int(np.floor((t[-1] - t[0]) / dt + 1e-9)) + 1) * dt
     if tu[-1] < t[-1] - 1e-9:
         tu = np.append(tu, t[-1])

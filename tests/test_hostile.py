@@ -130,3 +130,48 @@ def test_a_scene_obstacle_named_like_a_robot_geometry_does_not_brick_the_robot(s
     rep = c.call("check", {"robot": "panda", "trajectory": traj, "obstacles": [near]})
     assert not rep["ok"] and any("panda_hand_0" in (x["a"], x["b"]) for x in rep["collisions"])
     c.call("scene/remove", {"names": ["panda_link0_0"]})
+
+
+# ---- bounded work ----
+
+def test_smoothing_that_would_make_millions_of_samples_is_refused_and_loses_nothing(sim):
+    d, c = sim
+    put(d, DEFAULT)
+    session = c.call("record/start", {"robot": "panda", "input": "joint"})["session"]
+    time.sleep(0.6)
+    with pytest.raises(RemoteError) as e:                    # 1 ns: refused before the session is touched
+        c.call("record/stop", {"session": session, "smoothing": {"method": "resample", "dt": 1e-9}})
+    assert e.value.code == "bad_request" and e.value.message.startswith("smoothing.dt")
+    # 2 µs over ~0.6 s would be ~300,000 samples: the raw recording is kept as the demo, and the reply says why
+    out = c.call("record/stop", {"session": session, "smoothing": {"method": "resample", "dt": 2e-6,
+                                                                   "trim": False}})["demo"]
+    assert out["smoothing_refused"].startswith("smoothing.dt") and "at most 200000" in out["smoothing_refused"]
+    demo = c.call("demos/get", {"id": out["id"]})
+    assert 20 < demo["positions"]["shape"][0] < 200          # the raw 100 Hz samples
+
+
+def test_joint_states_with_many_new_names_cannot_grow_the_daemon(sim):
+    d, c = sim
+    names = [f"j{i}" for i in range(100_000)]
+    for k in range(3):
+        c.bus.publish("motiond/robots/ur5/joint_states", msgpack.packb({"names": names[k::3][:30_000],
+                                                                       "positions": [0.0] * 30_000}))
+    for k in range(20):
+        c.bus.publish("motiond/robots/ur5/joint_states", msgpack.packb({"names": names[k * 200:(k + 1) * 200],
+                                                                       "positions": [0.0] * 200}))
+    time.sleep(0.5)
+    table = d.executor.states._latest.get("ur5", {})
+    assert len(table) <= 256 and d.executor.states.bad >= 3
+
+
+def test_ik_of_unreachable_poses_is_bounded(sim):
+    d, c = sim
+    far = {"positions": [[3.0, 0.0, 0.5]] * 40, "orientations": [[0, 0, 0, 1.0]] * 40}
+    out = c.call("ik", {"robot": "panda", "poses": far}, timeout=120)
+    assert out["solved"] == 0
+    # 40 unreachable poses × 30 restarts each: 1200 cold descents (~12 s); the request's budget is 300
+    assert d.robots.ik("panda", None).restarts_used == 300
+    with pytest.raises(RemoteError) as e:
+        c.call("ik", {"robot": "panda", "poses": {"positions": [[0.3, 0, 0.5]] * 2001,
+                                                  "orientations": [[0, 0, 0, 1.0]] * 2001}})
+    assert e.value.code == "bad_request" and e.value.message.startswith("poses:")

@@ -49,7 +49,9 @@ def test_record_from_the_simulators_joint_states(sim):
     assert schemas.errors("RecordStartReply", s) == []
     time.sleep(0.2)
     target = (DEFAULT + 0.3).tolist()
-    c.bus.publish("motiond/robots/panda/command", codec.pack({"names": PANDA, "positions": target}))
+    # someone moves the arm (a bus command no longer reaches a simulated robot: the executor's points come
+    # in-process, tests/test_hostile.py), here through the simulator itself
+    d.simulators["panda"]._on_command({"names": PANDA, "positions": target}, "hand")
     time.sleep(1.0)
     r = c.call("record/stop", {"session": s["session"], "smoothing": "none"})
     assert schemas.errors("RecordStopReply", r) == []
