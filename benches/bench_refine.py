@@ -33,16 +33,11 @@ D = 6
 
 
 def load_demos(path: Path = DATA, label: str = "via") -> list[Demo]:
-    """The 3-D end-effector paths of one EPFL file (two files store no dt: about 0.01 s, says SOURCE.md)."""
-    import scipy.io as sio
-    m = sio.loadmat(str(path))
-    dt = float(m["dt"][0, 0]) if "dt" in m else 0.01
-    out = []
-    for i in range(m["data"].shape[0]):
-        x = m["data"][i, 0][:3].T
-        out.append(Demo(t=np.arange(len(x)) * dt, positions=x, joint_names=["x", "y", "z"], label=label,
-                        id=f"epfl-{path.stem}-{i}"))
-    return out
+    """The 3-D end-effector paths of one EPFL file with their real times (``benches.data``: recording holes get
+    their real duration, never a one-step jump)."""
+    from benches.data import epfl_file
+    return [Demo(t=t, positions=P, joint_names=["x", "y", "z"], label=label, id=f"epfl-{path.stem}-{i}")
+            for i, (t, P, _) in enumerate(epfl_file(path))]
 
 
 def task(demo: Demo):

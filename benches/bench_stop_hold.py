@@ -102,7 +102,7 @@ def stop_rows() -> list[dict]:
             time.sleep(duration / 2 - 0.02)
             t_add = time.monotonic()
             c.call("scene/add", {"obstacles": [{"name": "late", "shape": "sphere", "size": [0.04],
-                                                "pose": {"position": tcp.tolist()}}]})
+                                                "pose": {"position": tcp.tolist(), "orientation": [0, 0, 0, 1]}}]})
             time.sleep(1.0)
             with lock:
                 after = [(ts, q, v) for ts, q, v in states if ts >= t_add]

@@ -1,6 +1,7 @@
 """Quaternion maps, the Cartesian DMP (positions + unit quaternions), on real EPFL demos and over Zenoh."""
 
 import glob
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -106,25 +107,10 @@ def test_reproduces_than_movement_primitives_at_least_as_well():
 
 
 def epfl_demos():
-    """The EPFL LASA 3-D kinesthetic demos, with time stamps rebuilt across recording holes.
-
-    Most recordings skip samples here and there (a 1-step jump of up to ~10 cm); the stored
-    velocities say how long each hole lasted, so the hole gets its real duration.
-    """
-    import scipy.io as sio
+    """The EPFL LASA 3-D kinesthetic demos, with time stamps rebuilt across recording holes (benches.data)."""
+    from benches.data import epfl_file
     folder = need_shared("epfl_kuka_3d_kinesthetic")
-    out = []
-    for f in sorted(glob.glob(str(folder / "*.mat"))):
-        m = sio.loadmat(f)
-        dt = float(m["dt"].item()) if "dt" in m else 0.01
-        for cell in m["data"]:
-            P, V = cell[0][:3].T, cell[0][3:].T
-            step = np.linalg.norm(np.diff(P, axis=0), axis=1)
-            speed = 0.5 * (np.linalg.norm(V[1:], axis=1) + np.linalg.norm(V[:-1], axis=1))
-            hole = step > 5 * np.median(step)
-            dts = np.where(hole, np.maximum(step / np.maximum(speed, 1e-9), dt), dt)
-            out.append((np.concatenate([[0.0], np.cumsum(dts)]), P))
-    return out
+    return [(t, P) for f in sorted(glob.glob(str(folder / "*.mat"))) for t, P, _ in epfl_file(Path(f))]
 
 
 def test_epfl_demos_reproduce_within_2mm_and_1deg():
