@@ -89,8 +89,8 @@ def test_a_plan_into_an_obstacle_makes_contact_and_the_contact_is_reported(physi
 
 def test_the_controller_holds_any_free_configuration_at_rest(physics):
     """Computed torque at the robot's own inertia: 20 random in-limit configurations (free of self-collision under
-    the pairs the gate checks) held for 2 s drift less than 5 mrad. The PD tuned at the default pose let 20 of 60
-    such configurations drift by up to 0.34 rad (python -m benches --only hold)."""
+    the pairs the gate checks) held for 2 s drift less than 5 mrad. The PD tuned at the default pose let 97 of 300
+    such configurations drift past 5 mrad, up to 0.12 rad (python -m benches --only stop_hold)."""
     from benches.hold import free_configurations, hold_drift
     d, _ = physics
     sim = d.simulators["panda"]
