@@ -108,6 +108,7 @@ class Daemon:
         self.services = Services(self)
         self.viz = Viewer(self.cfg, self.robots)
         self.bus = Bus.for_daemon(self.cfg)
+        self._one_per_namespace()
         self.recorder = Recorder(self)
         self.recorder.start()          # recovers recordings a crash left open
         self.local_commands: dict = {}       # robot -> in-process command listeners (its simulator)
@@ -139,6 +140,23 @@ class Daemon:
         log.info("motiond %r serving on %s (namespace %r, data %s)", self.cfg.name,
                  ", ".join(self.bus.locators()) or "(no endpoint)", self.cfg.namespace, self.cfg.data_dir)
         return self
+
+    def _one_per_namespace(self) -> None:
+        """Refuse to serve a namespace another daemon already serves (its liveliness token ``<ns>/alive/<name>``,
+        seen across every connected machine): two daemons in one namespace would both run every execute."""
+        # a daemon that connects somewhere (or has its own Zenoh config) waits for the tokens of what it reached;
+        # one that only listens has nobody connected yet at this point: one look is enough
+        wait = 1.0 if (self.cfg.connect or self.cfg.zenoh_config) else 0.0
+        deadline = time.monotonic() + wait
+        while True:
+            held = self.bus.alive(self.keys.alive("*"), timeout=1.0)
+            if held or time.monotonic() >= deadline:
+                break
+            time.sleep(0.1)
+        if held:
+            who = ", ".join(sorted(k.rsplit("/", 1)[-1] for k in held))
+            raise StartError(f"namespace {self.cfg.namespace!r} is already served by daemon {who} ({held[0]}); stop it, "
+                             "or start this one with another --namespace")
 
     def _handler(self, name, req_schema, reply_schema, method, with_key=False):
         max_size = self.cfg.max_payload

@@ -129,3 +129,15 @@ def test_a_daemon_killed_with_sigkill_leaves_the_fleet_within_the_lease(lab):
     assert gone < 8.0, f"listed {gone:.1f} s after kill -9"
     assert wait_until(lambda: any(e.get("event") == "daemon_left" and e.get("daemon") == "b" for e in left), 5.0)
     c.bus.unsubscribe(sub)
+
+
+def test_a_second_daemon_in_a_namespace_is_refused_and_names_the_first(lab, tmp_path):
+    """Two daemons in one namespace both ran every execute and stored every demo; the second one now refuses to
+    start, across the router, naming the daemon that holds the namespace (its liveliness token)."""
+    c, procs, ep = lab
+    out = subprocess.run([sys.executable, "-m", "daemon", "run", "--mode", "client", "--connect", ep, "--namespace",
+                          NAMESPACES["a"], "--name", "intruder", "--data-dir", str(tmp_path / "intruder")],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2, (out.returncode, out.stderr[-800:])
+    assert "already served by daemon a" in out.stderr and "Traceback" not in out.stderr
+    assert {d["name"] for d in fleet(c)} >= {"a", "c"} and "intruder" not in {d["name"] for d in fleet(c)}
