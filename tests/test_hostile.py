@@ -175,3 +175,48 @@ def test_ik_of_unreachable_poses_is_bounded(sim):
         c.call("ik", {"robot": "panda", "poses": {"positions": [[0.3, 0, 0.5]] * 2001,
                                                   "orientations": [[0, 0, 0, 1.0]] * 2001}})
     assert e.value.code == "bad_request" and e.value.message.startswith("poses:")
+
+
+def test_one_joints_publisher_cannot_keep_a_dead_bridges_robot_fresh(sim):
+    """A bridged robot (ur5: no simulator here): its bridge dies mid-execution, and another node keeps publishing
+    one joint (and empty messages) at 50 Hz. Every commanded joint must be fresh, so the execution stops as stale."""
+    d, c = sim
+    ur5 = d.robots.get("ur5")
+    names = ur5.joint_names
+    q = {"v": ur5.default_values().tolist()}
+    alive = threading.Event()
+    alive.set()
+
+    def on_command(p, k):
+        m = msgpack.unpackb(p)
+        if "positions" in m:
+            q["v"] = list(m["positions"])
+    c.bus.subscribe("motiond/robots/ur5/command", on_command)
+    stop = threading.Event()
+
+    def bridge():                           # an echo bridge at 100 Hz, until it dies
+        while not stop.is_set():
+            if alive.is_set():
+                c.bus.publish("motiond/robots/ur5/joint_states",
+                              msgpack.packb({"t": time.time(), "names": names, "positions": q["v"]}))
+            else:                           # ... and somebody else's node, publishing one joint or nothing
+                c.bus.publish("motiond/robots/ur5/joint_states",
+                              msgpack.packb({"t": time.time(), "names": names[:1], "positions": q["v"][:1]}))
+                c.bus.publish("motiond/robots/ur5/joint_states",
+                              msgpack.packb({"t": time.time(), "names": [], "positions": []}))
+            time.sleep(0.01 if alive.is_set() else 0.02)
+    th = threading.Thread(target=bridge, daemon=True)
+    th.start()
+    try:
+        time.sleep(0.3)
+        q0 = np.array(q["v"])
+        t, X, V = quintic(q0, q0 + np.r_[0.4, np.zeros(len(names) - 1)], 1.5, 76)
+        progress = Progress(c)
+        c.call("execute", {"plan": {"joint_names": names, "t": t, "positions": X, "velocities": V}, "target": "ur5"})
+        time.sleep(0.4)
+        alive.clear()                       # the bridge dies
+        final = progress.final(10)
+        assert final["state"] == "aborted" and "went stale" in final["reason"], final
+    finally:
+        stop.set()
+        th.join()
