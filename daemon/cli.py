@@ -64,6 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
     router.add_argument("--listen", action="append", metavar="ENDPOINT", help=f"default {DEFAULT_ENDPOINT}")
     router.add_argument("--connect", action="append", metavar="ENDPOINT", help="other routers to join")
     router.add_argument("--zenoh-config", help="a Zenoh json5 file (TLS, users, access control); endpoints override it")
+    router.add_argument("--open", action="store_true",
+                        help="listen beyond loopback without users or an ACL (anyone who reaches it may call every "
+                             "daemon behind it)")
 
     pl = sub.add_parser("plugins", help="list the plugins that load and what they register")
     pl.add_argument("--json", action="store_true")
@@ -194,6 +197,11 @@ def cmd_router(args) -> int:
     import threading
     from .bus import open_router, router_config
     listen = args.listen or [DEFAULT_ENDPOINT]
+    exposed = [e for e in listen if not _loopback(e)]
+    if exposed and args.zenoh_config is None and not args.open:
+        raise StartError(f"router: listening on {', '.join(exposed)} without users or an access-control list lets "
+                         "anyone who reaches this machine call every daemon behind it; give --zenoh-config with users "
+                         "and an ACL (docs/recipes/), listen on loopback only, or pass --open to do it anyway")
     session = open_router(router_config(listen, args.connect or [], args.zenoh_config))
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *a: stop.set())
@@ -205,6 +213,18 @@ def cmd_router(args) -> int:
     session.close()
     sys.stdout.flush()
     os._exit(0)
+
+
+def _loopback(endpoint: str) -> bool:
+    """Whether a Zenoh endpoint (``tcp/127.0.0.1:7447``, ``tcp/[::1]:7447``, ``tcp/localhost:7447``) is loopback only."""
+    import ipaddress
+    host = endpoint.split("/", 1)[-1].rsplit(":", 1)[0].strip("[]").split("#")[0]
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 def _client(args, namespace: str | None = None):

@@ -141,3 +141,13 @@ def test_a_second_daemon_in_a_namespace_is_refused_and_names_the_first(lab, tmp_
     assert out.returncode == 2, (out.returncode, out.stderr[-800:])
     assert "already served by daemon a" in out.stderr and "Traceback" not in out.stderr
     assert {d["name"] for d in fleet(c)} >= {"a", "c"} and "intruder" not in {d["name"] for d in fleet(c)}
+
+
+def test_the_router_is_not_an_open_door_by_default(tmp_path):
+    """`motiond router --listen tcp/0.0.0.0:P` let any anonymous client call every daemon behind it; now it refuses
+    without users or an ACL unless told --open (loopback stays fine: tests/the fixture above)."""
+    ep = f"tcp/0.0.0.0:{endpoint().rsplit(':', 1)[1]}"
+    out = subprocess.run([sys.executable, "-m", "daemon", "router", "--listen", ep], capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 2 and "without users or an access-control list" in out.stderr, out.stderr[-500:]
+    assert "--open" in out.stderr and "Traceback" not in out.stderr
