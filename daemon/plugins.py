@@ -64,7 +64,10 @@ class PluginHost:
             missing = sorted(set(only) - known)
             if missing:
                 raise PluginError(f"{ENV_FILTER} names unknown plugin(s) {missing}; installed: {sorted(known)}")
-        for ep in sorted(eps, key=lambda e: e.name):
+        # motiond's own plugins first: a third party that registers a built-in name (kinematic, dmp, panda)
+        # is then the one refused, naming both, and nothing of the built-in plugin is lost
+        builtin = lambda e: e.dist is not None and e.dist.name == "motiond"  # noqa: E731
+        for ep in sorted(eps, key=lambda e: (not builtin(e), e.name)):
             if only and ep.name not in only:
                 continue
             try:

@@ -251,3 +251,23 @@ def test_every_learner_honours_or_refuses_t0():
             assert e.message.startswith("t0"), (name, e.message)
             continue
         assert abs(plan.t[0] - 0.5) < 1e-9, name
+
+
+def test_a_third_party_cannot_take_a_built_in_name(monkeypatch):
+    """A plugin named so that it loads before the built-ins ('aaa' < 'simulators') registered 'kinematic': the
+    whole built-in simulators plugin (kinematic and mujoco) was refused and --simulate ran the impostor."""
+    import importlib.metadata as md
+    from daemon.plugins import PluginHost
+    real = md.entry_points
+
+    def with_impostor(**kw):
+        eps = list(real(**kw))
+        if kw.get("group") == "motiond":
+            eps.append(md.EntryPoint(name="aaa", value="tests.dup_plugin", group="motiond"))
+        return eps
+    monkeypatch.setattr(md, "entry_points", with_impostor)
+    host = PluginHost()
+    host.load_entry_points()
+    assert host.plugin_of("simulators", "kinematic") == "simulators" and "mujoco" in host.names("simulators")
+    failed = {f["name"]: f["error"] for f in host.failed}
+    assert "aaa" in failed and "'kinematic'" in failed["aaa"] and "simulators" in failed["aaa"]
