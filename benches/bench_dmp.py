@@ -27,7 +27,10 @@ def rows() -> list[dict]:
     learner = DmpLearner()
     params = {"n_bases": n_bases}
     model, _ = learner.fit([demo], params)
-    ours_fit = best_of(lambda: fit_weights(t, y, model.params))
+    # what `learn` runs: the learner's fit (checks, regression choice, the fit report), not fit_weights alone;
+    # the anchor constructs its DMP and imitates, the same job on the same data
+    ours_fit = best_of(lambda: learner.fit([demo], params))
+    ours_weights = best_of(lambda: fit_weights(t, y, model.params))
 
     def mp_fit():
         dmp = DMP(n_dims=7, execution_time=1.0, dt=0.001, n_weights_per_dim=n_bases, int_dt=0.001)
@@ -35,7 +38,8 @@ def rows() -> list[dict]:
         return dmp
     mp = mp_fit()
     anchor_fit = best_of(mp_fit)
-    out = [row("dmp_fit_7dof_1000x50", ours_fit, "movement_primitives DMP.imitate", anchor_fit)]
+    out = [row("dmp_fit_7dof_1000x50", ours_fit, "movement_primitives DMP() + imitate", anchor_fit,
+               note="DmpLearner.fit, what learn runs", fit_weights_alone_ms=ours_weights * 1e3)]
 
     req = PlanRequest(dt=0.001)
     plan = model.plan(req)

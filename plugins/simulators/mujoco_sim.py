@@ -193,8 +193,10 @@ class World:
             for n, v in opts[table].items():
                 arr[self.names.index(n)] = float(v)
         m = self.model
-        self._M = np.zeros((m.nv, m.nv))
-        self._ix = np.ix_(self.dadr, self.dadr)
+        self._vec, self._res = np.zeros(m.nv), np.zeros(m.nv)
+        as_slice = lambda idx: slice(int(idx[0]), int(idx[-1]) + 1) if len(idx) and np.array_equal(  # noqa: E731
+            idx, np.arange(idx[0], idx[0] + len(idx))) else idx
+        self._qi, self._di, self._ai = as_slice(self.qadr), as_slice(self.dadr), as_slice(self.act)
         self.damping = np.asarray(m.dof_damping[self.dadr], dtype=float).copy()
         amax = np.array([j.acceleration for j in self.robot.joints])
         self.amax = np.where(np.isfinite(amax), amax, 50.0)
@@ -230,14 +232,19 @@ class World:
         return q_next.copy(), v_next.copy()
 
     def control_step(self, d, q_ref: np.ndarray, v_ref: np.ndarray, a_ref: np.ndarray | None = None) -> None:
-        """One physics step under computed torque toward (q_ref, v_ref, a_ref) (module docstring)."""
-        q, v = d.qpos[self.qadr], d.qvel[self.dadr]
+        """One physics step under computed torque toward (q_ref, v_ref, a_ref) (module docstring).
+        ~25 µs of Python around MuJoCo's step: index maps are slices where they can be, no np.clip."""
+        qi, di = self._qi, self._di
+        q, v = d.qpos[qi], d.qvel[di]
         acc = self.kp * (q_ref - q) + self.kd * (v_ref - v)
         if a_ref is not None:
-            acc += np.clip(a_ref, -self.amax, self.amax)
-        self.mj.mj_fullM(self.model, d, self._M)
-        tau = self._M[self._ix] @ acc + (d.qfrc_bias - d.qfrc_gravcomp)[self.dadr] + self.damping * v
-        d.ctrl[self.act] = np.clip(tau, self.lo, self.hi)
+            acc += np.minimum(np.maximum(a_ref, -self.amax), self.amax)
+        vec, res = self._vec, self._res
+        vec[di] = acc
+        self.mj.mj_mulM(self.model, d, res, vec)            # M(q) · acc, without forming M
+        # + Coriolis and centrifugal forces and the joint damping (gravity is compensated by gravcomp)
+        tau = res[di] + d.qfrc_bias[di] - d.qfrc_gravcomp[di] + self.damping * v
+        d.ctrl[self._ai] = np.minimum(np.maximum(tau, self.lo), self.hi)
         self.mj.mj_step(self.model, d)
 
     def contacts(self, d) -> list[dict]:
