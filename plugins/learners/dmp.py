@@ -269,8 +269,10 @@ class DmpModel(Model):
 
     # ---- the primitive ----
     def forcing(self, s: np.ndarray) -> np.ndarray:
-        """The learned forcing term f(s), shape (len(s), n)."""
-        return design(s, self.centres, self.widths) @ self.weights
+        """The learned forcing term f(s), shape (len(s), n): each sample's few nonzero bases (``banded``) times
+        their weights, gathered directly (building a sparse matrix for one product cost more than the product)."""
+        idx, psi = banded(s, self.centres, self.widths)
+        return np.einsum("tw,twn->tn", psi, self.weights[idx])
 
     def drive(self, s: np.ndarray, y0: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """G(s) of the formulation for a movement from y0 (its origin) to goal, shape (len(s), n)."""
