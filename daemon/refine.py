@@ -32,6 +32,8 @@ from .rewards import Rollout, check_terms, cost, obstacle_shapes
 MAX_EPISODES = 5000
 MAX_ROLLOUTS = 64
 MAX_SESSIONS = 16
+SESSION_IDLE_S = 600.0          # an ask/tell session nobody told or stopped for this long is closed
+MAX_CANDIDATE_VALUES = 2_000_000  # plan values (points × joints × rollouts) one reply of candidates may hold
 
 
 def power_update(theta: np.ndarray, samples: np.ndarray, returns: np.ndarray, n_best: int) -> np.ndarray:
@@ -161,9 +163,14 @@ class Session:
         if self.first["plan"] is None:
             raise BadRequest(f"model: the movement to refine does not plan: {self.first['why']}")
         self.reference = self.first["plan"]["positions"]
+        values = int(np.size(self.reference)) * self.power.rollouts
+        if values > MAX_CANDIDATE_VALUES:
+            raise BadRequest(f"rollouts: {self.power.rollouts} candidates of {len(self.reference)} points × "
+                             f"{self.reference.shape[1]} joints are {values} values per reply; at most "
+                             f"{MAX_CANDIDATE_VALUES} (fewer rollouts, a larger request.dt or a shorter duration)")
         self.candidates: list[dict] = []
         self.unsafe = 0
-        self.created = time.time()
+        self.created = self.used = time.monotonic()
 
     def _simulator(self, kind):
         if kind == "kinematic" or self.robot is None:

@@ -99,6 +99,7 @@ MAX_DIAGNOSED = 20          # colliding configurations re-run pair by pair to na
 
 # ---- obstacles ----
 
+OBSTACLE_FIELDS = ("name", "shape", "size", "pose", "frame", "vertices", "robot")
 SHAPES = {"box": 3, "sphere": 1, "cylinder": 2, "halfspace": 0, "mesh": 0}
 
 
@@ -111,6 +112,14 @@ def obstacle_geometry(ob: dict, i: int, robot=None, field: str | None = None):
     field = field or f"obstacles[{i}]"
     if not isinstance(ob, dict):
         raise BadRequest(f"{field}: expected an obstacle {{name, shape, size, pose}}")
+    from .schemas import unknown_field
+    for key in ob:
+        if key not in OBSTACLE_FIELDS:
+            raise unknown_field(str(key), OBSTACLE_FIELDS, f"{field}.")
+    if isinstance(ob.get("pose"), dict):
+        for key in ob["pose"]:
+            if key not in ("position", "orientation"):
+                raise unknown_field(str(key), ("position", "orientation"), f"{field}.pose.")
     shape = ob.get("shape")
     if shape not in SHAPES:
         raise BadRequest(f"{field}.shape: {shape!r} is not one of {sorted(SHAPES)}")

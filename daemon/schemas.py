@@ -58,8 +58,43 @@ def _where(err) -> str:
     return path or "payload"
 
 
+@lru_cache(maxsize=None)
+def known_fields(name: str) -> frozenset:
+    """The top-level fields schema ``name`` defines (its ``properties``, and those of every schema it composes
+    with ``allOf`` / ``$ref``)."""
+    docs, _ = _load()
+    by_id = {d.get("$id", f"{k}.json"): k for k, d in docs.items()}
+    out: set = set()
+
+    def visit(node, seen):
+        if not isinstance(node, dict):
+            return
+        out.update(node.get("properties", {}))
+        ref = node.get("$ref")
+        if isinstance(ref, str) and ref.split("#")[0] in by_id and ref not in seen:
+            visit(docs[by_id[ref.split("#")[0]]], seen | {ref})
+        for part in node.get("allOf", []):
+            visit(part, seen)
+    visit(docs[name], frozenset())
+    return frozenset(out)
+
+
+def unknown_field(field: str, known, where: str = "") -> BadRequest:
+    """``unknown field 'activte' — did you mean 'activate'?``, naming the place and the nearest known field."""
+    import difflib
+    near = difflib.get_close_matches(field, sorted(known), n=1, cutoff=0.6)
+    hint = f" — did you mean {near[0]!r}?" if near else f"; known: {sorted(known)}"
+    return BadRequest(f"{where}{field}: unknown field{hint}")
+
+
 def check(name: str, msg: dict) -> None:
-    """Raise BadRequest naming the first bad field of ``msg`` against schema ``name``."""
+    """Raise BadRequest naming the first bad field of ``msg`` against schema ``name``: a field the schema does
+    not define (a misspelling is never ignored quietly), then the schema's own rules."""
+    if isinstance(msg, dict):
+        known = known_fields(name)
+        for field in msg:
+            if field not in known:
+                raise unknown_field(str(field), known)
     err = jsonschema.exceptions.best_match(validator(name).iter_errors(msg))
     if err is not None:
         if err.validator == "required":

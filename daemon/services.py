@@ -497,23 +497,35 @@ class Services:
                         best_return=session.power.best()[1], iteration_returns=session.power.returns[-len(cands):])
         return self._refined(session, msg, initial, stopped)
 
+    def _expire_sessions(self) -> None:
+        """Close the ask/tell sessions nobody used for ``refine.SESSION_IDLE_S`` (caller holds the lock)."""
+        from . import refine
+        now = time.monotonic()
+        for sid in [k for k, v in self._refining.items() if now - v.used > refine.SESSION_IDLE_S]:
+            del self._refining[sid]
+
     def refine_start(self, msg):
         from .refine import MAX_SESSIONS, Session
         from .store import new_id
         session = Session(self, msg)
         session.id = new_id("r")
         with self._lock:
+            self._expire_sessions()
             self._refining[session.id] = session
             while len(self._refining) > MAX_SESSIONS:
                 self._refining.popitem(last=False)
         return self._candidates(session)
 
     def _session(self, sid: str):
+        from . import refine
         with self._lock:
+            self._expire_sessions()
             session = self._refining.get(sid)
+            if session is not None:
+                session.used = time.monotonic()
         if session is None:
-            raise NotFound(f"session: no refinement session {sid!r} (finished, or one of the oldest of "
-                           "more than 16 open sessions)")
+            raise NotFound(f"session: no refinement session {sid!r} (finished, idle for more than "
+                           f"{refine.SESSION_IDLE_S:.0f} s, or one of the oldest of more than 16 open sessions)")
         return session
 
     def refine_tell(self, msg):

@@ -220,3 +220,43 @@ def test_one_joints_publisher_cannot_keep_a_dead_bridges_robot_fresh(sim):
     finally:
         stop.set()
         th.join()
+
+
+# ---- strict requests (issue 24) ----
+
+@pytest.mark.parametrize("service,req,field,near", [
+    ("plan", {"goal_tolerence": 0.01}, "goal_tolerence", "goal_tolerance"),
+    ("learn", {"learner": "dmp", "demos": ["d-00000000"], "activte": False}, "activte", "activate"),
+    ("check", {"robot": "panda", "trajectory": {"joint_names": ["panda_joint1"], "t": [0.0], "positions": [[0.0]]},
+               "chek": True}, "chek", None),
+    ("check", {"robot": "panda", "trajectory": {"joint_names": ["panda_joint1"], "t": [0.0], "positions": [[0.0]]},
+               "obstacles": [{"name": "b", "shape": "sphere", "size": [0.1], "fram": "world",
+                              "pose": {"position": [1, 1, 1], "orientation": [0, 0, 0, 1]}}]},
+     "obstacles[0].fram", "frame"),
+])
+def test_a_misspelled_field_is_refused_naming_it_and_the_nearest_known_one(sim, service, req, field, near):
+    d, c = sim
+    with pytest.raises(RemoteError) as e:
+        c.call(service, req)
+    assert e.value.code == "bad_request" and e.value.message.startswith(f"{field}: unknown field"), e.value.message
+    if near:
+        assert f"did you mean {near!r}" in e.value.message
+
+
+def test_refinement_sessions_are_bounded_in_size_and_expire(sim, monkeypatch):
+    d, c = sim
+    t, X, _ = quintic(DEFAULT, DEFAULT + [0.3, 0, 0, 0, 0, 0, 0], 1.0, 51)
+    demo = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": X})["id"]
+    model = c.call("learn", {"learner": "dmp", "demos": [demo], "params": {"n_bases": 10}})["model"]["id"]
+    task = {"model": model, "rewards": [{"term": "jerk"}]}
+    # 64 candidates of a 60 s plan at 1 ms were a 161 MB reply each
+    with pytest.raises(RemoteError) as e:
+        c.call("refine/start", {**task, "rollouts": 64, "request": {"duration": 60.0, "dt": 0.001}}, timeout=60)
+    assert e.value.code == "bad_request" and e.value.message.startswith("rollouts:")
+    import daemon.refine as refine
+    monkeypatch.setattr(refine, "SESSION_IDLE_S", 0.5)
+    sid = c.call("refine/start", {**task, "rollouts": 2})["session"]
+    time.sleep(0.8)                          # nobody told it anything: it is closed, its memory released
+    with pytest.raises(RemoteError) as e:
+        c.call("refine/tell", {"session": sid, "returns": [1.0, 1.0]})
+    assert e.value.code == "not_found" and "idle" in e.value.message
