@@ -260,3 +260,21 @@ def test_refinement_sessions_are_bounded_in_size_and_expire(sim, monkeypatch):
     with pytest.raises(RemoteError) as e:
         c.call("refine/tell", {"session": sid, "returns": [1.0, 1.0]})
     assert e.value.code == "not_found" and "idle" in e.value.message
+
+
+def test_poisoned_samples_cannot_destroy_or_shrink_a_recording(sim):
+    """One sample with duplicate names, one with only unknown names (both stamped earliest) made record/stop answer
+    bad_request and delete the recording; one naming only joint 1 shrank the demo to one joint."""
+    d, c = sim
+    put(d, DEFAULT)
+    session = c.call("record/start", {"robot": "panda", "input": "joint"})["session"]
+    time.sleep(0.3)
+    early = time.time() - 100
+    for names in (["panda_joint1", "panda_joint1"], ["nobody"], ["panda_joint1"]):
+        c.bus.publish("motiond/robots/panda/joint_states",
+                      msgpack.packb({"t": early, "names": names, "positions": [0.0] * len(names)}))
+    time.sleep(0.3)
+    out = c.call("record/stop", {"session": session, "smoothing": "none"})["demo"]
+    assert out["rejected"] == 2
+    demo = c.call("demos/get", {"id": out["id"]})
+    assert demo["joint_names"][:7] == PANDA and len(demo["joint_names"]) == 8

@@ -25,7 +25,8 @@ class JointInput(Input):
 
     def __init__(self, context, robot: str, request: dict):
         self.context, self.robot = context, robot
-        self.known = set(context.robot(robot).joint_names)
+        self.order = list(context.robot(robot).joint_names)
+        self.known = set(self.order)
 
     def topic(self) -> str:
         return self.context.keys.joint_states(self.robot)
@@ -34,6 +35,10 @@ class JointInput(Input):
         names = msg.get("names")
         if not isinstance(names, list) or not names:
             raise BadRequest("names: required")
+        if not all(isinstance(n, str) for n in names) or len(set(names)) != len(names):
+            raise BadRequest("names: expected distinct joint names")
+        if not any(n in self.known for n in names):
+            raise BadRequest(f"names: no joint of robot {self.robot!r}")
         p = as_array(msg.get("positions"), "positions", ndim=1, cols=len(names))
         t = msg.get("t")
         if not isinstance(t, (int, float)):
@@ -41,7 +46,13 @@ class JointInput(Input):
         return {"t": float(t), "names": names, "p": p.tolist()}
 
     def build(self, samples: list, meta: dict) -> dict:
-        names = [n for n in samples[0]["names"] if n in self.known]
+        # the demo's joints: the robot's joints that most samples carry (in the robot's order), not the first
+        # sample's — one stray sample naming a single joint cannot shrink the demo to that joint
+        count: dict = {}
+        for s in samples:
+            for n in s["names"]:
+                count[n] = count.get(n, 0) + 1
+        names = [n for n in self.order if count.get(n, 0) > len(samples) / 2]
         if not names:
             raise BadRequest(f"joint_states: no joint of robot {self.robot!r} in the recorded names")
         cols = {}
