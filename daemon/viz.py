@@ -466,12 +466,13 @@ class Logger:
         elif opts["mode"] == "connect":
             self.rec.connect_grpc(opts["url"])
         self.trees: dict = {}
+        self.shapes: set = set()          # entity paths of logged shapes (what a clear clears)
         self.recognitions: dict = {}      # recognitions logged per model: the step on the recognition timeline
 
     def robot(self, m):
         tree = self.rr.urdf.UrdfTree.from_file_path(m["urdf"], entity_path_prefix="robots",
                                                     frame_prefix=f"{m['name']}/")
-        tree.log_urdf_to_recording(self.rec)
+        (tree.log_to_recording if hasattr(tree, "log_to_recording") else tree.log_urdf_to_recording)(self.rec)
         self.trees[m["name"]] = tree
 
     def animate(self, m):
@@ -526,9 +527,14 @@ class Logger:
             V = np.asarray(m["vertices"], float)
             arch = rr.Mesh3D(vertex_positions=V, triangle_indices=ConvexHull(V).simplices, albedo_factor=color)
         self.rec.log(m["path"], arch, static=True)
+        self.shapes.add(m["path"])
 
     def clear(self, m):
-        self.rec.log(m["path"], self.rr.Clear(recursive=True), static=True)
+        """Clear every shape logged under ``path`` — each entity flat (rerun deprecated recursive clears)."""
+        prefix = m["path"].rstrip("/") + "/"
+        for path in sorted(p for p in self.shapes if p == m["path"] or p.startswith(prefix)):
+            self.rec.log(path, self.rr.Clear(recursive=False), static=True)
+            self.shapes.discard(path)
 
     def text(self, m):
         rr = self.rr
