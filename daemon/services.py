@@ -8,6 +8,7 @@ replies against the second before sending.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections import OrderedDict
@@ -26,6 +27,32 @@ ACTIVE = "active_model"
 
 MAX_IK_POSES = 2000         # poses of one ik request
 IK_RESTART_BUDGET = 300     # random restarts of one ik request (a restart is one cold descent, ~5 ms)
+
+def _non_finite(value, path: str) -> str | None:
+    """The path of the first NaN or infinite number inside ``value`` (dicts, lists, arrays), or None."""
+    if isinstance(value, float):
+        return None if math.isfinite(value) else path
+    if isinstance(value, np.ndarray):
+        if value.dtype.kind in "fc" and not np.all(np.isfinite(value)):
+            return path
+        if value.dtype == object:
+            for i, v in enumerate(value.ravel()):
+                found = _non_finite(v, f"{path}[{i}]")
+                if found:
+                    return found
+        return None
+    if isinstance(value, dict):
+        for k, v in value.items():
+            found = _non_finite(v, f"{path}.{k}")
+            if found:
+                return found
+    elif isinstance(value, (list, tuple)):
+        for i, v in enumerate(value):
+            found = _non_finite(v, f"{path}[{i}]")
+            if found:
+                return found
+    return None
+
 
 class Services:
     #: service key (relative to the namespace) -> (request schema, reply schema, method name)
@@ -226,6 +253,7 @@ class Services:
                              f"({type(e).__name__}: {str(e)[:200]})") from None
         if list(model.joint_names) != list(src["joint_names"]):
             raise BadRequest(f"model.joint_names: {src['joint_names']} do not match the data's {model.joint_names}")
+        self._imported_model_plans(model, src["learner"])
         if (model.robot or None) != robot:
             raise BadRequest(f"model.robot: {robot!r} does not match the data's {model.robot!r}")
         summary = {"learner": src["learner"], "version": model.version, "robot": model.robot, "space": model.space,
@@ -241,6 +269,34 @@ class Services:
         self.d.emit("model_imported", id=model_id, source=summary["imported"])
         full, _ = self.store.get_model(model_id)
         return {"model": self._summary(full)}
+
+    def _imported_model_plans(self, model, learner: str) -> None:
+        """An imported model is held to what a learned one is: distinct joints, finite numbers everywhere in its
+        data, a finite positive duration, and a default plan (and, if refinable, its parameters) that come out
+        right. Crafted data otherwise failed later, as ``internal`` replies of plan and refine/start."""
+        names = list(model.joint_names)
+        if not names or len(set(names)) != len(names) or not all(isinstance(n, str) for n in names):
+            raise BadRequest(f"data.joint_names: expected distinct joint names, got {names}")
+        bad = _non_finite(model.to_data(), "data")
+        if bad:
+            raise BadRequest(f"{bad}: not a finite number")
+        try:
+            duration = float(model.duration)
+            if not (math.isfinite(duration) and duration > 0):
+                raise BadRequest(f"data: the model's duration is {duration}")
+            result = model.plan(PlanRequest.from_wire({}))
+            self._check_result(result, model, learner)
+            if hasattr(model, "parameters"):
+                theta, scale = model.parameters({})
+                if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(scale))):
+                    raise BadRequest("data: the model's parameters are not finite")
+        except BadRequest as e:
+            if e.message.startswith(("label", "goal", "start", "observed")):
+                return          # the model needs a request field to plan: not a defect of the data
+            raise BadRequest(f"data: the imported {learner} model does not plan: {e.message}") from None
+        except Exception as e:  # noqa: BLE001 - crafted data the learner's code trips over: refused, not internal
+            raise BadRequest(f"data: the imported {learner} model does not plan "
+                             f"({type(e).__name__}: {str(e)[:200]})") from None
 
     def models_activate(self, msg):
         summary, _ = self.store.get_model(msg["id"])

@@ -278,3 +278,50 @@ def test_poisoned_samples_cannot_destroy_or_shrink_a_recording(sim):
     assert out["rejected"] == 2
     demo = c.call("demos/get", {"id": out["id"]})
     assert demo["joint_names"][:7] == PANDA and len(demo["joint_names"]) == 8
+
+
+# ---- imported models validated whole ----
+
+def mutations(data: dict):
+    """Crafted variants of a DMP's exported data, of the kinds that reached plan and refine/start as internal
+    replies: duplicate joints, wrong lengths, extra columns, 3-D arrays, NaN/inf/zero scalars."""
+    from daemon.codec import decode_arrays
+    d = decode_arrays(data)
+    n = len(d["joint_names"])
+    yield "duplicate joint_names", {**d, "joint_names": [d["joint_names"][0]] * n}
+    for key in ("y0", "goal"):
+        yield f"empty {key}", {**d, key: np.zeros(0)}
+        yield f"{key} with an extra value", {**d, key: np.r_[d[key], 0.0]}
+    yield "3-D weights", {**d, "weights": np.asarray(d["weights"])[None]}
+    for key in ("tau", "K", "alpha_s"):
+        for bad in (float("nan"), float("inf"), 0.0, -1.0, 1e308):
+            yield f"{key} = {bad}", {**d, key: bad}
+    yield "weights with a NaN", {**d, "weights": np.where(np.arange(np.size(d["weights"])).reshape(
+        np.shape(d["weights"])) == 3, np.nan, d["weights"])}
+
+
+def test_crafted_imported_models_are_refused_or_plan_never_internal(sim):
+    d, c = sim
+    t, X, _ = quintic(DEFAULT, DEFAULT + [0.3, 0.2, 0, 0.2, 0, 0, 0], 1.0, 51)
+    demo = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": X})["id"]
+    model = c.call("learn", {"learner": "dmp", "demos": [demo], "params": {"n_bases": 8}})["model"]["id"]
+    exported = c.call("models/get", {"id": model})
+    summary = {k: v for k, v in exported.items() if k != "data"}
+    outcomes = {}
+    for what, data in mutations(exported["data"]):
+        try:
+            put = c.call("models/put", {"model": summary, "data": data})
+        except RemoteError as e:
+            assert e.code == "bad_request", (what, e.code, e.message)
+            outcomes[what] = "refused"
+            continue
+        mid = put["model"]["id"]
+        for service, req in (("plan", {"model": mid}),
+                             ("refine/start", {"model": mid, "rollouts": 2, "rewards": [{"term": "jerk"}]})):
+            try:
+                c.call(service, req)
+            except RemoteError as e:
+                assert e.code != "internal", (what, service, e.message)
+        outcomes[what] = "accepted"
+    assert outcomes["duplicate joint_names"] == "refused" and outcomes["tau = nan"] == "refused"
+    assert list(outcomes.values()).count("refused") >= 15, outcomes
