@@ -313,3 +313,23 @@ def test_the_guides_refinable_learner_is_refined(tmp_path):
             c.call("refine", {"model": model["id"], "episodes": 5, "label": "a",
                               "rewards": [{"term": "goal", "point": target.tolist()}]})
         assert e.value.code == "bad_request" and e.value.message.startswith("label:"), e.value.message
+
+
+def test_power_beats_random_search_with_the_same_budget(lab, monkeypatch):
+    """The update is what learns: with PoWER's update replaced by none (pure random search around θ₀, best of
+    the same 100 episodes) the via point is missed about twice as far. (The older tests here pass either way.)"""
+    import daemon.refine as refine
+    d, c, task, _ = lab
+    k = None
+
+    def miss(model_id):
+        nonlocal k
+        plan = codec.decode_arrays(c.call("plan", {"model": model_id}))
+        k = len(plan["t"]) // 2 if k is None else k
+        return float(np.linalg.norm(plan["positions"][k] - task["rewards"][0]["point"]))
+    seeds = range(4)
+    power = [miss(c.call("refine", {**task, "episodes": 100, "seed": s})["model"]["id"]) for s in seeds]
+    monkeypatch.setattr(refine, "power_update", lambda theta, samples, returns, n_best: np.array(theta, float))
+    random = [miss(c.call("refine", {**task, "episodes": 100, "seed": s})["model"]["id"]) for s in seeds]
+    assert np.median(power) < 0.7 * np.median(random), (power, random)
+    assert max(power) < 0.013 < max(random), (power, random)
