@@ -419,7 +419,29 @@ def cmd_client(args) -> int:
         print(json.dumps(_jsonable(reply), indent=2))
     else:
         print(_summarise(service, reply))
+    check = reply.get("check") if isinstance(reply, dict) else None
+    if isinstance(check, dict) and not check.get("ok", True):
+        print(f"motiond: unsafe: {first_failure(check)}", file=sys.stderr)
+        return EXIT_UNSAFE
     return 0
+
+
+EXIT_UNSAFE = 4      # exit codes: 0 ok, 1 the daemon refused the request, 2 bad input here, 3 no daemon, 4 unsafe
+
+
+def first_failure(check: dict) -> str:
+    """The gate's first failure in one line: ``panda_hand_0 hits box1 at t = 0.950 s`` or a joint's limit."""
+    ff = check.get("first_failure") or {}
+    for c in check.get("collisions") or []:
+        if c.get("index") == ff.get("index") or ff.get("kind") == "collision":
+            where = " (between points)" if c.get("between") else ""
+            return f"{c['a']} hits {c['b']} at t = {float(c['time']):.3f} s{where}"
+    for v in check.get("limit_violations") or []:
+        if v.get("kind") == ff.get("kind") and v.get("index") == ff.get("index"):
+            where = " between points" if v.get("between") else ""
+            return (f"{v['joint']} {v['kind']} {float(v['value']):.4g} beyond its limit {float(v['limit']):.4g} "
+                    f"at t = {float(v.get('time', 0.0)):.3f} s{where}")
+    return f"{ff.get('kind', 'failure')} at index {ff.get('index')}"
 
 
 def _request(args) -> tuple[str, dict]:

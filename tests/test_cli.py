@@ -151,3 +151,16 @@ def test_out_writes_the_name_given_and_an_unknown_suffix_is_refused(tmp_path):
 def test_no_daemon_gives_a_hint_without_a_rust_path():
     out = run("info", "--connect", endpoint(), "--timeout", "3")
     assert out.returncode != 0 and ".rs" not in out.stderr and "Traceback" not in out.stderr, out.stderr
+
+
+def test_an_unsafe_plan_says_why_and_exits_non_zero(daemon, client):
+    """`motiond plan` into an obstacle printed UNSAFE and exited 0; the reason showed only with --json."""
+    from tests.test_safe_execution import DEFAULT, PANDA, ee, quintic, sphere
+    panda = daemon.robots.get("panda")
+    t, X, _ = quintic(DEFAULT, DEFAULT + [0.6, 0.3, 0, 0.3, 0, 0, 0], 1.0, 51)
+    demo = client.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": X})["id"]
+    client.call("learn", {"learner": "dmp", "demos": [demo]})
+    client.call("scene/add", {"obstacles": [sphere("box1", ee(panda, PANDA, X[25])[0], 0.06)]})
+    out = run("plan", "--connect", daemon.cfg.listen[0])
+    assert out.returncode == 4, (out.returncode, out.stdout, out.stderr)
+    assert "UNSAFE" in out.stdout and "motiond: unsafe: " in out.stderr and "hits box1 at t = " in out.stderr
