@@ -96,6 +96,11 @@ def key_matches(declared: str, key: str) -> bool:
     return len(want) == len(got) and all(w == g or (w == "*" and valid_name(g)) for w, g in zip(want, got))
 
 
+def _json_encoding(query) -> bool:
+    """Whether a query says it is JSON (``application/json``, ``text/json``)."""
+    return str(query.encoding).startswith(("application/json", "text/json"))
+
+
 class Bus:
     def __init__(self, conf: "zenoh.Config", workers: int = 4, light_workers: int = 2):
         try:
@@ -141,24 +146,24 @@ class Bus:
 
         def on_query(query):
             concrete = str(query.key_expr)
+            as_json = _json_encoding(query)            # every refusal in the request's own encoding
             if not key_matches(key, concrete):
                 with query:
-                    query.reply_err(codec.pack({"code": "bad_request", "message":
-                                                f"key: {concrete[:200]!r} is not the exact key of a service; services "
-                                                f"answer only their exact key (this one: {key})"}), encoding=MSGPACK)
+                    Bus._reply_err(query, codec.pack({"code": "bad_request", "message":
+                                   f"key: {concrete[:200]!r} is not the exact key of a service; services "
+                                   f"answer only their exact key (this one: {key})"}), as_json)
                 return
             size = len(query.payload) if query.payload is not None else 0
             if size > self.max_payload:       # refused before the payload is copied out of zenoh
                 with query:
-                    query.reply_err(codec.pack({"code": "too_large", "message": f"payload is {size} bytes, the limit "
-                                                f"is {self.max_payload} (config max_payload)"}), encoding=MSGPACK)
+                    Bus._reply_err(query, codec.pack({"code": "too_large", "message": f"payload is {size} bytes, the "
+                                   f"limit is {self.max_payload} (config max_payload)"}), as_json)
                 return
             try:
                 pool.submit(self._answer, query, handler)
             except RuntimeError:  # pool shut down: we are stopping
                 with query:
-                    query.reply_err(codec.pack({"code": "internal", "message": "daemon is stopping"}),
-                                    encoding=MSGPACK)
+                    Bus._reply_err(query, codec.pack({"code": "internal", "message": "daemon is stopping"}), as_json)
         self._entities.append(self.session.declare_queryable(key, on_query))
 
     @staticmethod
@@ -171,7 +176,7 @@ class Bus:
             as_json = False
             try:
                 payload = query.payload.to_bytes() if query.payload is not None else b""
-                as_json = str(query.encoding).startswith(("application/json", "text/json")) or payload[:1] == b"{"
+                as_json = _json_encoding(query) or payload.lstrip()[:1] == b"{"
                 if as_json:
                     payload = codec.json_to_msgpack(payload)
                 out = handler(payload, key)

@@ -241,3 +241,27 @@ def test_a_learner_reply_is_checked_at_the_door(daemon, client):
         assert "learner 'sloppy'" in e.value.message and "(5, 2)" in e.value.message
     finally:
         daemon.host.unregister_plugin("sloppy_plugin")
+
+
+def test_json_clients_get_every_refusal_in_json(daemon):
+    """A wildcard refusal and too_large went back as msgpack to a JSON request; a JSON body with leading whitespace
+    and no encoding was parsed as msgpack."""
+    import json
+    import zenoh
+    from daemon.bus import Bus
+    bus = Bus.for_client(daemon.cfg.listen)
+    try:
+        replies = list(bus.session.get("motiond/demos/*", payload=b'{}', encoding=zenoh.Encoding("application/json"),
+                                       timeout=5))
+        assert replies and all(r.err is not None for r in replies)
+        for r in replies:
+            assert json.loads(r.err.payload.to_bytes())["code"] == "bad_request"
+        big = b'{"x": "' + b"a" * (daemon.cfg.max_payload + 10) + b'"}'
+        r = next(iter(bus.session.get("motiond/info", payload=big, encoding=zenoh.Encoding("application/json"),
+                                      timeout=10)))
+        assert json.loads(r.err.payload.to_bytes())["code"] == "too_large"
+        r = next(iter(bus.session.get("motiond/info", payload=b'  \n {}', timeout=5)))
+        assert r.ok is not None, __import__("msgpack").unpackb(r.err.payload.to_bytes())
+        assert json.loads(r.ok.payload.to_bytes())["protocol"] == 1
+    finally:
+        bus.close()
