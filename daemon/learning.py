@@ -59,7 +59,7 @@ class Demo:
         steps = np.diff(t)
         if (steps <= 0).any():
             i = int(np.argmax(steps <= 0)) + 1
-            raise BadRequest(f"t: time must be strictly increasing; t[{i}] = {t[i]!r} follows t[{i - 1}] = {t[i - 1]!r}")
+            raise BadRequest(f"t: time must be strictly increasing; t[{i}] = {float(t[i]):.9g} follows t[{i - 1}] = {float(t[i - 1]):.9g}")
         T = t.shape[0]
         demo = cls(t=t, positions=np.zeros((T, 0)), space=space, robot=msg.get("robot"),
                    label=msg.get("label"), incomplete=bool(msg.get("incomplete", False)),

@@ -89,7 +89,7 @@ class Scene:
             have = {o["name"]: i for i, o in enumerate(self._obstacles)}
             clash = [o["name"] for o in new if o["name"] in have]
             if clash and not replace:
-                raise Conflict(f"obstacles: {clash} already in the scene; remove them first or send replace: true")
+                raise Conflict(f"obstacles: {clash} already in the scene; remove them first, or send replace: true (motiond scene add --replace)")
             if len(self._obstacles) + len(new) - len(clash) > MAX_OBSTACLES:
                 raise BadRequest(f"obstacles: the scene holds at most {MAX_OBSTACLES} obstacles")
             for o in new:

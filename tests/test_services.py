@@ -265,3 +265,11 @@ def test_json_clients_get_every_refusal_in_json(daemon):
         assert json.loads(r.ok.payload.to_bytes())["protocol"] == 1
     finally:
         bus.close()
+
+
+def test_a_time_stamp_out_of_order_is_said_in_plain_numbers(client):
+    """The message showed numpy reprs: 't[2] = np.float64(0.01) follows …'."""
+    from daemon.client import RemoteError
+    with pytest.raises(RemoteError) as e:
+        client.call("demos/add", {"joint_names": ["a"], "t": [0.0, 0.01, 0.01], "positions": [[0.0], [1.0], [2.0]]})
+    assert e.value.message == "t: time must be strictly increasing; t[2] = 0.01 follows t[1] = 0.01", e.value.message
