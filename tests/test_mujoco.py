@@ -114,8 +114,8 @@ def geom_clearance(world, robot_geoms, obstacle_geom, states, names):
 
 
 def test_a_campaign_of_gated_plans_near_obstacles_never_comes_closer_than_half_the_margin(physics):
-    """50 random gate-ok reaches on the MuJoCo panda, each past a ball placed as near the hand's path as the gate
-    certifies (to 8 mm); every joint state the simulator published is judged by MuJoCo's geom distances."""
+    """50 random gate-ok reaches executed on the MuJoCo panda, each past a ball placed as near the hand's path as the
+    gate certifies (to 8 mm); every joint state the simulator published is judged by MuJoCo's geom distances."""
     from plugins.simulators.mujoco_sim import World
     d, c = physics
     sim = d.simulators["panda"]
@@ -125,7 +125,9 @@ def test_a_campaign_of_gated_plans_near_obstacles_never_comes_closer_than_half_t
     worst, outcomes = np.inf, []
     log, ends = StateLog(c), []
     c.bus.subscribe("motiond/executions/*", lambda p, key: ends.append(msgpack.unpackb(p)))
-    for k in range(50):
+    for k in range(200):
+        if len(outcomes) >= 50:
+            break
         start = DEFAULT + rng.uniform(-0.4, 0.4, 7) * [1, 0.5, 1, 0.5, 1, 0.5, 1]
         goal = start + rng.uniform(-0.6, 0.6, 7) * [1, 0.5, 1, 0.5, 1, 0.5, 1]
         t, X, V = quintic(start, goal, 0.8, 41)
@@ -165,7 +167,8 @@ def test_a_campaign_of_gated_plans_near_obstacles_never_comes_closer_than_half_t
         c.call("scene/set", {"obstacles": []})
     c.call("scene/set", {"obstacles": []})
     done = [o for o in outcomes if o["state"] == "done"]
-    assert len(outcomes) >= 30 and len(done) >= 0.8 * len(outcomes), [o.get("reason") for o in outcomes]
+    assert len(outcomes) == 50 and len(done) >= 0.8 * len(outcomes), [o.get("reason") for o in outcomes]
+    print(f"campaign: {len(outcomes)} executed, {len(done)} done, closest published state {worst * 1000:.2f} mm")
 
 
 def test_a_rollout_finds_contacts_between_the_points(physics):
