@@ -513,8 +513,8 @@ class Gate:
         ``margin / 2`` from everything: the executed-motion guarantee.
 
         The followed curve is sampled densely (adjacent samples at most margin/4 of relative motion
-        apart for every pair) and each sample is tested at a uniform margin of margin/2 + e for each
-        e of (0, *extras) in turn; ``extra[i]`` is the largest it passed (0 for every sample of a
+        apart for every pair) and each sample is tested at a uniform margin of margin/2 + e, from the
+        largest e of (0, *extras) down (one pass in free space); ``extra[i]`` is the largest it passed (0 for every sample of a
         certified path: its clearance is ≥ margin/2). A configuration q is certified by sample i when,
         for every group g of collision pairs, Σ_j L_jg |q_j − x_ij| ≤ extra[i] (for pairs the
         trajectory never moves, ``static_allow``: their distance at the first point − margin/2): each
@@ -567,7 +567,9 @@ class Gate:
             self._set_active(s, ~static[s.pair_group])
             extra = np.zeros(Xd.shape[0])
             pending = np.arange(Xd.shape[0])
-            for e in (0.0, *extras):
+            # from the widest level down: in free space one pass certifies every sample at the top level,
+            # and only the samples that fail a level are tested at the next one
+            for e in sorted((0.0, *extras), reverse=True):
                 if pending.size == 0:
                     break
                 self._set_margins(s, np.full(len(s.pair_group), 0.5 * m + e))
@@ -575,7 +577,7 @@ class Gate:
                 ok = np.ones(pending.size, dtype=bool)
                 ok[hit] = False
                 extra[pending[ok]] = e
-                pending = pending[ok]
+                pending = pending[~ok]
             return {"t": td, "X": Xd, "groups": groups, "extra": extra, "static": static,
                     "static_allow": np.where(static, static_allow, 0.0), "half_margin": 0.5 * m}
 
