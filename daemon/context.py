@@ -90,8 +90,9 @@ class PluginContext:
             def local(msg: dict, k: str) -> None:
                 try:
                     callback(msg, k)
-                except Exception:  # noqa: BLE001
-                    self.log.exception("plugin %r: command subscriber of %s failed", self.plugin, k)
+                except Exception as e:      # the executor aborts the execution, once, naming the plugin
+                    raise RuntimeError(f"plugin {self.plugin!r} failed on a command point: "
+                                       f"{type(e).__name__}: {e}") from e
             self._d.local_commands.setdefault(robot, []).append(local)
             return ("local", robot, local)
 

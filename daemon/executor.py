@@ -250,6 +250,10 @@ class Executor:
         A = as_array(plan["accelerations"], "plan.accelerations", ndim=2, rows=len(t), cols=len(names)) \
             if plan.get("accelerations") is not None else None
 
+        sim = self.d.simulators.get(target)
+        if sim is not None and getattr(sim, "failed", None):
+            raise Unsafe(f"target: the {getattr(sim, 'name', 'simulator')} simulator of {target!r} failed and stopped "
+                         f"({sim.failed}); restart the daemon", reason="simulator_failed")
         # the measured state
         full = robot.joint_names
         q, qd, age = self.states.measured(target, full)

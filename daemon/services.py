@@ -168,7 +168,9 @@ class Services:
                 "namespace": self.d.cfg.namespace,
                 "robots": self.d.robots.names(),
                 **{k: self.host.names(k) for k in ("inputs", "learners", "simulators", "rewards")},
-                "failed": [f"{f['name']}: {f['error']}" for f in self.host.failed],
+                "failed": [f"{f['name']}: {f['error']}" for f in self.host.failed]
+                + [f"simulator {getattr(sim, 'name', '?')} of {robot}: {sim.failed}"
+                   for robot, sim in self.d.simulators.items() if getattr(sim, "failed", None)],
                 "joint_state_sources": self.d.executor.states.sources()}
 
     def demos_add(self, msg):

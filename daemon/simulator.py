@@ -133,6 +133,7 @@ class Simulator:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"sim-{robot}", daemon=True)
         self._sub = None
+        self.failed: str | None = None     # why the loop stopped, if a step raised (info, execute say so)
 
     # ---- what a subclass writes ----
     def command(self, msg: dict) -> None:
@@ -178,9 +179,14 @@ class Simulator:
         key = self.context.keys.joint_states(self.robot_name)
         next_t = time.monotonic()
         while not self._stop.is_set():
-            with self.lock:
-                self.step(dt)
-                s = self.joint_state()
+            try:
+                with self.lock:
+                    self.step(dt)
+                    s = self.joint_state()
+            except Exception as e:  # noqa: BLE001 - a simulator that fails is marked failed, once, by name
+                self.failed = f"{type(e).__name__}: {e}"
+                self.context.log.exception("simulator %r of robot %r failed and stopped", self.name, self.robot_name)
+                return
             msg = {"t": time.time(), **{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in s.items()}}
             try:
                 self.context.publish(key, msg)

@@ -271,3 +271,57 @@ def test_a_third_party_cannot_take_a_built_in_name(monkeypatch):
     assert host.plugin_of("simulators", "kinematic") == "simulators" and "mujoco" in host.names("simulators")
     failed = {f["name"]: f["error"] for f in host.failed}
     assert "aaa" in failed and "'kinematic'" in failed["aaa"] and "simulators" in failed["aaa"]
+
+
+def test_a_simulator_that_fails_is_marked_failed_and_executions_say_why(daemon, client):
+    """A simulator whose step raised died with a raw thread traceback, stayed listed, and executions were refused as
+    'stale_state 22.63 s old'; one whose command raised flooded the log with a traceback per point."""
+    import time
+    from daemon.client import RemoteError
+    from daemon.plugins import Entry
+    from plugins.simulators import KinematicSimulator
+    from tests.test_safe_execution import DEFAULT, PANDA, quintic
+
+    class Stumbles(KinematicSimulator):
+        name = "stumbles"
+        steps = 0
+
+        def step(self, dt):
+            Stumbles.steps += 1
+            if Stumbles.steps > 20:
+                raise ValueError("the physics blew up")
+            super().step(dt)
+    daemon.host.registry["simulators"]["stumbles"] = Entry(Stumbles, "tests")
+    daemon.start_simulator("panda", "stumbles")
+    time.sleep(0.6)
+    info = client.call("info", {})
+    assert any("simulator stumbles of panda: ValueError: the physics blew up" in f for f in info["failed"]), info
+    t, X, V = quintic(DEFAULT, DEFAULT + [0.2, 0, 0, 0, 0, 0, 0], 0.5, 26)
+    with pytest.raises(RemoteError) as e:
+        client.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V},
+                                "target": "panda"})
+    assert e.value.payload["reason"] == "simulator_failed" and "the physics blew up" in e.value.message
+
+
+def test_a_simulator_whose_command_raises_aborts_the_execution_once(daemon, client):
+    import time
+    from daemon.plugins import Entry
+    from plugins.simulators import KinematicSimulator
+    from tests.test_safe_execution import DEFAULT, PANDA, Progress, quintic
+
+    class Refuses(KinematicSimulator):
+        name = "refuses"
+
+        def command(self, msg):
+            if msg.get("index", 0) >= 5:
+                raise ValueError("no thanks")
+            super().command(msg)
+    daemon.host.registry["simulators"]["refuses"] = Entry(Refuses, "tests")
+    daemon.start_simulator("panda", "refuses")
+    daemon.simulators["panda"].set_state(PANDA, list(DEFAULT))
+    time.sleep(0.2)
+    t, X, V = quintic(DEFAULT, DEFAULT + [0.2, 0, 0, 0, 0, 0, 0], 0.5, 26)
+    progress = Progress(client)
+    client.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V}, "target": "panda"})
+    final = progress.final(10)
+    assert final["state"] == "aborted" and "failed on a command point: ValueError: no thanks" in final["reason"], final
