@@ -360,6 +360,9 @@ class Services:
             cols = [demo.joint_names.index(n) for n in names]
             msg = {**msg, "observed": {"t": demo.t, "positions": demo.positions[:, cols]}}
         req = PlanRequest.from_wire(msg)
+        if (msg.get("start") is None and msg.get("observed") is None and model.space == "joint"
+                and model.robot is not None and getattr(model, "start_shifted", False)):
+            req = PlanRequest.from_wire({**msg, "start": self._measured_start(model)})
         if msg.get("coupling") and model.space == "joint" and model.robot is not None:
             frame = msg["coupling"].get("frame") if isinstance(msg["coupling"], dict) else None
             req.kinematics = self.d.robots.get(model.robot).point_kinematics(list(model.joint_names), frame)
@@ -389,6 +392,16 @@ class Services:
         self.d.viz.plan(plan_id, plan)
         self.d.emit("planned", id=plan_id, model=summary["id"], ok=None if report is None else report["ok"])
         return {**plan, "id": plan_id}
+
+    def _measured_start(self, model) -> list:
+        """Where the model's robot is (its measured joints): the start of a start-shifted movement (a motion
+        library's) when the request gives none — never all zeros (the panda's joint 4 is not allowed at 0)."""
+        names = list(model.joint_names)
+        q, age = self.d.executor.states.latest(model.robot, names)
+        if q is None or not np.all(np.isfinite(q)) or age > 1.0:
+            raise BadRequest(f"start: a {model.learner} movement is relative to where it starts and robot "
+                             f"{model.robot!r} has no recent joint state; give start (its joints {names})")
+        return q.tolist()
 
     def _check_result(self, result, model, learner: str) -> None:
         """The host checks every learner's PlanResult at the door, always: shapes, columns = joint names, finite.

@@ -3,6 +3,7 @@
 import numpy as np
 
 from tests.conftest import need_shared
+from tests.test_record_execute import sim  # noqa: F401 - a daemon with a simulated panda at 100 Hz
 
 
 def test_the_epfl_loader_gives_recording_holes_their_real_duration():
@@ -22,3 +23,22 @@ def test_the_epfl_loader_gives_recording_holes_their_real_duration():
             assert speed.max() <= 2.0 * np.linalg.norm(V, axis=1).max() + 1e-6, (f.stem, speed.max())
             n += 1
     assert n == 86
+
+
+def test_a_library_plan_without_start_starts_where_the_robot_is(sim):
+    """A motion library's movements are start-shifted: a plan without start began at all zeros (the panda's joint 4
+    may not be 0) and failed the gate. It now starts at the robot's measured joints; with no state it says so."""
+    from tests.test_safe_execution import DEFAULT, PANDA, put, quintic
+    d, c = sim
+    put(d, DEFAULT)
+    ids = []
+    for k in range(4):
+        t, X, _ = quintic(DEFAULT, DEFAULT + np.array([0.3, 0.1, 0, 0.2, 0, 0, 0]) * (1 + 0.1 * k), 1.0, 51)
+        ids.append(c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": X,
+                                        "label": "reach" if k < 2 else "other"})["id"])
+    c.call("learn", {"learner": "motion_library", "demos": ids, "params": {"d": 2, "samples": 20}})
+    plan = c.call("plan", {"label": "reach"})
+    from daemon.codec import as_array
+    q = as_array(plan["positions"], "p")
+    measured = d.simulators["panda"].state()["positions"][:7]
+    assert np.abs(q[0] - measured).max() < 1e-6 and plan["check"]["ok"], plan["check"].get("first_failure")

@@ -253,6 +253,7 @@ def kernel_scale_of(P: np.ndarray) -> float:
 
 
 class MotionLibrary(Model):
+    start_shifted = True    # movements are relative to their start: a plan without start starts where the robot is
     learner = "motion_library"
     version = 1
 
