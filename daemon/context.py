@@ -41,6 +41,7 @@ class PluginContext:
         self.log = logging.getLogger(f"motiond.plugin.{plugin}")
         self.max_payload: int = daemon.cfg.max_payload
         self.config: dict = dict(daemon.cfg.plugins.get(plugin, {}))
+        self._robots: frozenset | None = None     # robot names, for the in-process keys (looked up once)
 
     # ---- robots ----
     def robot(self, name: str, field: str = "robot"):
@@ -78,7 +79,9 @@ class PluginContext:
         prefix = f"{self.keys.ns}/robots/"
         if key.startswith(prefix) and key.endswith("/" + kind):
             robot = key[len(prefix):-len(kind) - 1]
-            if robot in self._d.robots.names():
+            if self._robots is None:          # the configured and registered robots: fixed once the daemon runs
+                self._robots = frozenset(self._d.robots.names())
+            if robot in self._robots:
                 return robot
         return None
 

@@ -51,6 +51,7 @@ import numpy as np
 from . import codec
 from .codec import as_array
 from .errors import BadRequest, Conflict, NotFound, Unsafe
+from .safety import hermite
 from .store import new_id
 
 log = logging.getLogger("motiond.executor")
@@ -428,10 +429,9 @@ class Executor:
         if ex.V is None:
             return X0 + s * (X1 - X0), (X1 - X0) / dt
         V0, V1 = ex.V[i], ex.V[i + 1]
-        s2, s3 = s * s, s * s * s
-        X = (2 * s3 - 3 * s2 + 1) * X0 + (s3 - 2 * s2 + s) * dt * V0 + (-2 * s3 + 3 * s2) * X1 + (s3 - s2) * dt * V1
-        dX = ((6 * s2 - 6 * s) * X0 + (3 * s2 - 4 * s + 1) * dt * V0 + (-6 * s2 + 6 * s) * X1 + (3 * s2 - 2 * s) * dt * V1)
-        return X, dX / dt
+        s2 = s * s                      # positions: the gate's own curve; velocities: its derivative / Δt
+        dX = (6 * s2 - 6 * s) * (X0 - X1) + (3 * s2 - 4 * s + 1) * dt * V0 + (3 * s2 - 2 * s) * dt * V1
+        return hermite(X0, V0, X1, V1, dt, s), dX / dt
 
     def _brake(self, ex: Execution, key: str) -> None:
         """Stream the rest of the path slowed down to rest: command points on the same path (sampled from the

@@ -188,6 +188,20 @@ def hermite(X0, V0, X1, V1, dt, s):
             + (s3 - s2) * dt * V1)
 
 
+def curve_samples(t, X, V, segs, counts, first: int):
+    """Points on the followed curve: ``counts[i]`` of segment ``segs[i]`` at s = k / (counts[i] + first) — ``first = 1``:
+    strictly inside the segment (k = 1 … n), ``first = 0``: from its start (k = 0 … n−1).
+    Returns (positions (N, k), segment of each (N,), s of each (N,))."""
+    counts = np.asarray(counts, dtype=np.int64)
+    seg_of = np.repeat(segs, counts)
+    k = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts) + first
+    lam = k / np.repeat(counts + first, counts)
+    if V is None:
+        return X[seg_of] + lam[:, None] * (X[seg_of + 1] - X[seg_of]), seg_of, lam
+    dt = (t[seg_of + 1] - t[seg_of])[:, None]
+    return hermite(X[seg_of], V[seg_of], X[seg_of + 1], V[seg_of + 1], dt, lam[:, None]), seg_of, lam
+
+
 def followed_motion(t: np.ndarray, X: np.ndarray, V: np.ndarray | None):
     """What the robot follows between points (module docstring, "The interpolation contract").
 
@@ -541,18 +555,11 @@ class Gate:
                 n_sub = np.maximum(np.ceil(bound.max(axis=1) / step), 1)
                 if n_sub.sum() > MAX_TUBE:
                     n_sub = np.maximum(np.ceil(n_sub * MAX_TUBE / n_sub.sum()), 1)
-                n_sub = n_sub.astype(np.int64)
-                seg = np.repeat(np.arange(len(n_sub)), n_sub)
-                lam = np.arange(int(n_sub.sum())) - np.repeat(np.cumsum(n_sub) - n_sub, n_sub)
-                lam = lam / np.repeat(n_sub, n_sub)
-                dt = (t[seg + 1] - t[seg])[:, None]
-                if V is None:
-                    Xd = X[seg] + lam[:, None] * (X[seg + 1] - X[seg])
-                else:
-                    V0 = V.copy()
-                    V0[0] = 0.0
-                    Xd = hermite(X[seg], V0[seg], X[seg + 1], V0[seg + 1], dt, lam[:, None])
-                td = np.concatenate([t[seg] + lam * dt[:, 0], t[-1:]])
+                if V is not None:             # the robot leaves the first point at rest (as check() has it)
+                    V = V.copy()
+                    V[0] = 0.0
+                Xd, seg, lam = curve_samples(t, X, V, np.arange(len(n_sub)), n_sub, first=0)
+                td = np.concatenate([t[seg] + lam * (t[seg + 1] - t[seg]), t[-1:]])
                 Xd = np.vstack([Xd, X[-1:]])
             Q = np.ascontiguousarray(r.to_q(names, Xd).T)
             # pairs the trajectory never moves: their own distance, once (what the deviation may use of it)
@@ -589,15 +596,7 @@ class Gate:
         if not np.isfinite(need).all() or need.sum() > MAX_CONFIGS:
             raise BadRequest(f"trajectory: checking it needs {need.sum():.3g} configurations (limit {MAX_CONFIGS}); "
                              "the motion between points is too large — use a finer time step")
-        extra = need.astype(np.int64)
-        seg_of = np.repeat(segs, extra)
-        starts = np.cumsum(extra) - extra
-        k = np.arange(int(extra.sum())) - np.repeat(starts, extra) + 1
-        lam = k / np.repeat(extra + 1, extra)
-        if V is None:
-            return X[seg_of] + lam[:, None] * (X[seg_of + 1] - X[seg_of]), seg_of, lam
-        dt = (t[seg_of + 1] - t[seg_of])[:, None]
-        return hermite(X[seg_of], V[seg_of], X[seg_of + 1], V[seg_of + 1], dt, lam[:, None]), seg_of, lam
+        return curve_samples(t, X, V, segs, need.astype(np.int64), first=1)
 
     def pairs_in_collision(self, q: np.ndarray, s: Setup) -> list[tuple[str, str, list[float]]]:
         """The colliding pairs at q, each with the contact point [m, base frame]: the midpoint of the two
