@@ -52,9 +52,11 @@ def client_config_from(path, connect: list[str]) -> "zenoh.Config":
 
 
 def router_config(listen: list[str], connect: list[str] = (), path=None) -> "zenoh.Config":
-    """A plain Zenoh router (``motiond router``): explicit endpoints, no scouting, unless a file says more."""
+    """A plain Zenoh router (``motiond router``): explicit endpoints, no scouting, unless a file says more.
+    A file's ``mode`` is overridden: the ACL recipe of docs/recipes/ serves a peer daemon and a router alike."""
     if path is not None:
         conf = zenoh.Config.from_file(str(path))
+        conf.insert_json5("mode", '"router"')
         if listen:
             conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
         if connect:

@@ -58,6 +58,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="start a simulated ROBOT (repeatable); KIND is the simulator (default kinematic)")
     run.add_argument("--mode", choices=["peer", "client", "router"],
                      help="Zenoh mode (default peer; client: reach the others through a router, --connect it)")
+    run.add_argument("--zenoh-config", help="a Zenoh json5 file (users, TLS, access control: docs/recipes/); "
+                                            "--listen/--connect override its endpoints")
     run.add_argument("-v", "--verbose", action="store_true")
 
     router = sub.add_parser("router", help="host a plain Zenoh router for daemons and clients on other machines")
@@ -165,7 +167,8 @@ def cmd_run(args) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     overrides = {"listen": args.listen, "connect": args.connect, "data_dir": args.data_dir,
-                 "namespace": args.namespace, "name": args.name, "simulate": args.simulate, "mode": args.mode}
+                 "namespace": args.namespace, "name": args.name, "simulate": args.simulate, "mode": args.mode,
+                 "zenoh_config": args.zenoh_config}
     cfg = Config.load(args.config, **overrides)
     daemon = Daemon(cfg)
     stopping = {"n": 0}
