@@ -79,6 +79,11 @@ def check_values(obj, field: str = "payload") -> None:
                 raise BadRequest(f"{where}: nested deeper than {MAX_DEPTH} levels")
             for i, x in enumerate(v):
                 stack.append((x, f"{where}[{i}]", depth + 1))
+        elif not (v is None or isinstance(v, (int, bytes, bytearray))):     # bool is an int
+            # msgpack extension types (a Timestamp, ExtType): no field of the protocol is one, and a JSON
+            # client could never be sent it back
+            raise BadRequest(f"{where}: a msgpack {type(v).__name__} is not part of the protocol "
+                             "(numbers, strings, bin, arrays and maps are)")
 
 
 def unpack(data: bytes, max_size: int, check: bool = True) -> dict:
@@ -170,10 +175,41 @@ def json_to_msgpack(data: bytes) -> bytes:
     if not data.strip():
         return b""
     try:
-        obj = json.loads(data, parse_constant=lambda c: float(c))   # NaN/Infinity are refused later, by path
+        # NaN/Infinity and integers beyond 64 bits (msgpack has none) become floats, refused or range-checked
+        # later by the field's path like any other number
+        obj = json.loads(data, parse_constant=lambda c: float(c),
+                         parse_int=lambda s: int(s) if len(s.lstrip("-")) < 19 else float(s))
     except (ValueError, UnicodeDecodeError) as e:
         raise BadRequest(f"payload: not valid JSON ({e})") from None
-    return msgpack.packb(obj, use_bin_type=True)
+    except RecursionError:
+        raise BadRequest(f"payload: nested deeper than {MAX_DEPTH} levels") from None
+    try:
+        return msgpack.packb(obj, use_bin_type=True)
+    except UnicodeEncodeError:      # a lone UTF-16 surrogate (\\ud800): valid JSON text, not a Unicode string
+        raise BadRequest(f"{_surrogate(obj)}: a string holds a lone UTF-16 surrogate (not valid Unicode)") from None
+
+
+def _surrogate(obj, where: str = "payload") -> str:
+    """The path of the first key or string in ``obj`` that UTF-8 cannot encode."""
+    stack = [(obj, where)]
+    while stack:
+        v, at = stack.pop()
+        if isinstance(v, str):
+            try:
+                v.encode()
+            except UnicodeEncodeError:
+                return at
+        elif isinstance(v, dict):
+            for k, x in v.items():
+                name = f"{at}.{k}" if at != "payload" else str(k)
+                try:
+                    str(k).encode()
+                except UnicodeEncodeError:
+                    return name.encode("utf-8", "backslashreplace").decode()
+                stack.append((x, name))
+        elif isinstance(v, list):
+            stack.extend((x, f"{at}[{i}]") for i, x in enumerate(v))
+    return where
 
 
 def _plain(v):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 from functools import lru_cache
 from pathlib import Path
@@ -95,7 +96,9 @@ def check(name: str, msg: dict) -> None:
         for field in msg:
             if field not in known:
                 raise unknown_field(str(field), known)
-    err = jsonschema.exceptions.best_match(validator(name).iter_errors(msg))
+    # the first few errors only: iter_errors is lazy, so a wrong item stops the walk at once instead of
+    # validating a million more (schemas list maxItems before items, so an over-long list fails first)
+    err = jsonschema.exceptions.best_match(itertools.islice(validator(name).iter_errors(msg), 8))
     if err is not None:
         if err.validator == "required":
             missing = err.message.split("'")[1] if "'" in err.message else err.message
@@ -103,6 +106,8 @@ def check(name: str, msg: dict) -> None:
                              if _where(err) != "payload" else f"{missing}: missing required field")
         if err.validator == "additionalProperties":
             raise BadRequest(f"{_where(err)}: {err.message}")
+        if err.validator == "maxItems" and isinstance(err.instance, list):
+            raise BadRequest(f"{_where(err)}: {len(err.instance)} items, at most {err.validator_value}")
         raise BadRequest(f"{_where(err)}: {_short(err.message)}")
 
 

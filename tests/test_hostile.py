@@ -325,3 +325,42 @@ def test_crafted_imported_models_are_refused_or_plan_never_internal(sim):
         outcomes[what] = "accepted"
     assert outcomes["duplicate joint_names"] == "refused" and outcomes["tau = nan"] == "refused"
     assert list(outcomes.values()).count("refused") >= 15, outcomes
+
+
+# ---- JSON edge cases and the validator's cost (issue 27) ----
+
+def _json(c, service, text):
+    replies = c.bus.get("motiond/" + service, text.encode(), timeout=30, json=True)
+    assert len(replies) == 1
+    ok, payload = replies[0]
+    import json
+    return ok, json.loads(payload)
+
+
+@pytest.mark.parametrize("service, text, field", [
+    ("plans/list", '{"limit": 123456789012345678901234567890}', "limit"),   # beyond 64 bits: was OverflowError
+    ("demos/list", '{"label": "\\ud800"}', "label"),                         # a lone surrogate: UnicodeEncodeError
+    ("demos/list", '{"label": ' + "[" * 1500 + "]" * 1500 + "}", "payload"),  # deep nesting: RecursionError
+])
+def test_json_edge_cases_are_bad_requests_naming_the_field(sim, service, text, field):
+    d, c = sim
+    ok, reply = _json(c, service, text)
+    assert not ok and reply["code"] == "bad_request" and reply["message"].startswith(field), reply
+
+
+def test_a_msgpack_extension_type_is_refused_naming_the_field(sim):
+    d, c = sim
+    demo = {"joint_names": ["a"], "t": [0.0, 1.0], "positions": [[0.0], [1.0]], "meta": {"when": msgpack.Timestamp(1, 0)}}
+    with pytest.raises(RemoteError, match=r"^bad_request: meta.when: a msgpack Timestamp"):
+        c.call("demos/add", demo)        # stored, it was a demo no JSON client could ever be sent
+
+
+def test_validation_stops_at_the_first_wrong_item(sim):
+    """A 1 MB plan request of a million wrong via points cost 37 s of schema validation (every item checked, and
+    SIGTERM waited for it); the first wrong item, or the list's length, ends it."""
+    d, c = sim
+    for via in ([0] * 1_000_000, [{"t": 0.5, "positions": "x"}] * 200_000):
+        t0 = time.monotonic()
+        with pytest.raises(RemoteError, match=r"^bad_request: via_points"):
+            c.call("plan", {"model": "m-none", "via_points": via}, timeout=60)
+        assert time.monotonic() - t0 < 10
