@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import logging
 import threading
+import time
 import traceback
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable
@@ -165,7 +166,7 @@ class Bus:
                 pool.submit(self._answer, query, handler)
             except RuntimeError:  # pool shut down: we are stopping
                 with query:
-                    Bus._reply_err(query, codec.pack({"code": "internal", "message": "daemon is stopping"}), as_json)
+                    Bus._reply_err(query, codec.pack({"code": "conflict", "message": "daemon is stopping"}), as_json)
         self._entities.append(self.session.declare_queryable(key, on_query))
 
     @staticmethod
@@ -271,7 +272,7 @@ class Bus:
         return out
 
     # ---- shutdown ----
-    def close(self) -> None:
+    def close(self, drain: float = 0.5) -> None:
         """Undeclare everything and close the session (else the interpreter hangs at exit)."""
         if self._closed:
             return
@@ -281,8 +282,14 @@ class Bus:
                 ent.undeclare()
             except Exception:  # noqa: BLE001 - already gone
                 pass
-        self._pool.shutdown(wait=True, cancel_futures=False)  # answers in flight still go out
-        self._light.shutdown(wait=True, cancel_futures=False)
+        # answers in flight still go out, for at most ``drain`` seconds: queued work is cancelled, and long work
+        # (a refine checks the daemon's stop flag) ends early, so a stop never waits for a request to finish
+        deadline = time.monotonic() + drain
+        for pool in (self._pool, self._light):
+            pool.shutdown(wait=False, cancel_futures=True)
+        for pool in (self._pool, self._light):
+            for th in list(getattr(pool, "_threads", ())):
+                th.join(timeout=max(0.0, deadline - time.monotonic()))
         for pub in self._publishers.values():
             try:
                 pub.undeclare()

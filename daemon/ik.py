@@ -13,6 +13,8 @@ import threading
 import numpy as np
 import pinocchio as pin
 
+from .errors import Conflict
+
 
 def quat_xyzw_to_matrix(q: np.ndarray) -> np.ndarray:
     """Unit quaternions [x, y, z, w] (T, 4) → rotation matrices (T, 3, 3)."""
@@ -102,14 +104,15 @@ class IkSolver:
         return not pin.computeCollisions(self.model, self.data, self.robot.geom, self.gdata, q, True)
 
     def solve(self, positions: np.ndarray, orientations: np.ndarray, seed: np.ndarray | None = None,
-              restart_budget: int | None = None):
+              restart_budget: int | None = None, stop=None):
         """Poses (T, 3) + quaternions (T, 4) → joint values (T, k) of ``joint_names``, success (T,),
         position residual (T,) [m], orientation residual (T,) [rad]. ``restart_budget`` bounds the random
-        restarts of the whole call (an unreachable pose otherwise costs ``restarts`` cold descents)."""
+        restarts of the whole call (an unreachable pose otherwise costs ``restarts`` cold descents);
+        ``stop()`` true ends the call early with Conflict (the daemon is stopping)."""
         with self._lock:
-            return self._solve(positions, orientations, seed, restart_budget)
+            return self._solve(positions, orientations, seed, restart_budget, stop)
 
-    def _solve(self, positions, orientations, seed, budget=None):
+    def _solve(self, positions, orientations, seed, budget=None, stop=None):
         T = positions.shape[0]
         self.restarts_used = 0
         R = quat_xyzw_to_matrix(orientations)
@@ -119,6 +122,8 @@ class IkSolver:
         pos_res = np.empty(T)
         rot_res = np.empty(T)
         for i in range(T):
+            if stop is not None and stop():
+                raise Conflict("daemon is stopping")
             M = pin.SE3(R[i], positions[i])
             qi, err, good = self._descend(M, q)
             good = good and self._free(qi)

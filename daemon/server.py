@@ -175,26 +175,35 @@ class Daemon:
         return handle
 
     # ---- serve ----
-    def serve_forever(self, poll: float = 0.2) -> None:
+    def serve_forever(self, poll: float = 0.05) -> None:
         while not self._stop.wait(poll):
             pass
 
     def request_stop(self) -> None:
         self._stop.set()
 
+    def stopping(self) -> bool:
+        """Whether a stop was asked for (long work checks it and ends early)."""
+        return self._stop.is_set()
+
     # ---- shutdown ----
     def stop(self) -> None:
         if not self.started:
             return
         self.started = False
+        self._stop.set()
         self.host.call("daemon_stopping", self.context)
         self.executor.stop_all()       # the robots stop first
         self.recorder.close()
         for sim in self.simulators.values():
             sim.stop()
         self.emit("stopped", name=self.cfg.name)
+        # the rerun child finishes its recording while the bus drains the answers in flight: a stop takes the
+        # longer of the two (well under a second), not their sum
+        viz = threading.Thread(target=self.viz.close, name="motiond-viz-close")
+        viz.start()
         self.bus.close()
-        self.viz.close()
+        viz.join()
         self.store.close()
         if self._lock_file is not None:
             self._lock_file.release()

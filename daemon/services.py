@@ -491,7 +491,7 @@ class Services:
             seed_x = as_array(msg["seed"], "seed", ndim=1, cols=len(solver.joint_names))
             seed = solver.robot.to_q(solver.joint_names, seed_x[None, :])[0]
         # the random restarts of one request are bounded: unreachable poses cannot buy hours of a worker
-        X, ok, pos_err, rot_err = solver.solve(P, O, seed, restart_budget=IK_RESTART_BUDGET)
+        X, ok, pos_err, rot_err = solver.solve(P, O, seed, restart_budget=IK_RESTART_BUDGET, stop=self.d.stopping)
         return {"robot": msg["robot"], "frame": solver.frame, "joint_names": solver.joint_names, "positions": X,
                 "success": ok.tolist(), "position_error": pos_err, "orientation_error": rot_err,
                 "solved": int(ok.sum())}
@@ -561,6 +561,9 @@ class Services:
         while session.episodes < episodes:
             if time.monotonic() > deadline:
                 stopped = "max_seconds"
+                break
+            if self.d.stopping():          # SIGTERM: answer with what was learned, never hold the stop up
+                stopped = "daemon_stopping"
                 break
             cands = session.ask()
             session.tell([session.evaluate(c)[0] for c in cands])

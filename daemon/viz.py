@@ -40,6 +40,7 @@ from __future__ import annotations
 import logging
 import os
 import queue
+import signal
 import struct
 import subprocess
 import sys
@@ -164,22 +165,38 @@ class Viewer:
         except queue.Full:
             log.warning("rerun queue full: dropping a log call")
 
-    def flush(self, timeout: float = 10.0) -> None:
-        """Wait until everything submitted so far is logged and written (tests, the demo)."""
+    def flush(self, timeout: float = 10.0) -> bool:
+        """Wait until everything submitted so far is logged and written (tests, the demo); False on timeout."""
         if not self.on:
-            return
+            return True
         with self._ack_lock:
             self._n += 1
             n, ev = self._n, threading.Event()
             self._acks[n] = ev
         self._q.put(lambda: [["flush", n]])
-        ev.wait(timeout)
+        return ev.wait(timeout)
 
     def close(self) -> None:
         if self._proc is None:
             return
         if self.on:
-            self.flush()
+            # what is queued is logged if the child keeps up; on a stop under load the backlog is dropped
+            # after half a second (counted in the log) so the recording still closes cleanly and at once:
+            # SIGUSR1 tells the child to read past the frames it has not logged yet, up to the close
+            if not self.flush(timeout=0.5):
+                try:
+                    self._proc.send_signal(signal.SIGUSR1)
+                except (OSError, ValueError):
+                    pass
+            dropped = 0
+            while True:
+                try:
+                    self._q.get_nowait()
+                    dropped += 1
+                except queue.Empty:
+                    break
+            if dropped:
+                log.warning("rerun: %d queued log call(s) dropped at stop", dropped)
             self._q.put(None)
             self._thread.join(timeout=10)
             self._send(["close"])
@@ -617,12 +634,14 @@ def worker(stdin=None, stdout=None) -> None:
 
     SIGINT and SIGTERM are ignored: a terminal's Ctrl-C and systemd's stop reach the whole process group,
     and the daemon closes this process itself after flushing (else frames are lost and the file has no footer)."""
-    import signal
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    hurry = []                   # SIGUSR1: the daemon is stopping and will not wait for the backlog
+    signal.signal(signal.SIGUSR1, lambda *a: hurry.append(True))
     stdin = stdin or sys.stdin.buffer
     stdout = stdout or sys.stdout
     logger = preparer = None
+    skipped = 0
     while True:
         head = stdin.read(FRAME.size)
         if len(head) < FRAME.size:
@@ -640,11 +659,15 @@ def worker(stdin=None, stdout=None) -> None:
                     logger.rec.flush()
                 stdout.write(f"{payload}\n")
                 stdout.flush()
+            elif hurry and kind in EVENTS:
+                skipped += 1
             elif logger is not None and kind in EVENTS:
                 for sub, m in getattr(preparer, kind)(payload):
                     getattr(logger, sub)(m)
         except Exception:  # noqa: BLE001 - one bad frame never ends the recording
             log.exception("rerun logging failed on a %s frame", kind)
+    if skipped:
+        log.warning("rerun: %d frame(s) not logged: the daemon stopped before they were", skipped)
     if logger is not None:
         logger.rec.flush()
         logger.rec.disconnect()          # the file sink is dropped: its footer is written

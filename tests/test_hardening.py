@@ -544,3 +544,48 @@ def test_zenoh_cli_drives_the_daemon_in_json(ctx, tmp_path):
     assert json.loads(out.stdout)["positions"] == [[0.0], [1.0], [2.0]]
     out = cli("plan", '{"dt": "fast"}')                 # the error reply is JSON too, naming the field
     assert '"code": "bad_request"' in out.stderr and "dt:" in out.stderr
+
+
+def test_sigterm_stops_the_daemon_within_2_s_while_heavy_requests_run(tmp_path):
+    """SIGTERM did not stop a daemon validating a huge request for 120 s; whatever runs (an ik of unreachable
+    poses, a long refine, a plan), the daemon is gone within 2 s and says nothing of a traceback."""
+    import os
+    import signal
+    import threading
+    from daemon.client import Client, NoReply, RemoteError
+    from tests.conftest import client_when_up
+    from tests.test_safe_execution import DEFAULT, PANDA, quintic
+    ep = endpoint()
+    proc = subprocess.Popen([sys.executable, "-m", "daemon", "run", "--listen", ep, "--data-dir", str(tmp_path),
+                             "--simulate", "panda"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        with client_when_up(ep) as c:
+            t, X, _ = quintic(DEFAULT, DEFAULT + np.array([0.3, 0.2, 0, 0.2, 0, 0, 0]), 2.0, 201)
+            demo = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": X})["id"]
+            model = c.call("learn", {"learner": "dmp", "demos": [demo]})["model"]["id"]
+        heavy = [("ik", {"robot": "panda", "poses": [{"position": [3.0, 0, 0], "orientation": [0, 0, 0, 1]}] * 1000}),
+                 ("refine", {"model": model, "rewards": [{"term": "effort"}], "episodes": 5000, "max_seconds": 60}),
+                 ("refine", {"model": model, "rewards": [{"term": "effort"}], "episodes": 5000, "max_seconds": 60})]
+
+        def call(service, req):
+            try:
+                with Client([ep], timeout=60) as cc:
+                    cc.call(service, req)
+            except (NoReply, RemoteError):
+                pass
+        threads = [threading.Thread(target=call, args=h, daemon=True) for h in heavy]
+        for th in threads:
+            th.start()
+        time.sleep(2.0)
+        t0 = time.perf_counter()
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(timeout=60)
+        took = time.perf_counter() - t0
+        err = proc.stderr.read()
+        print(f"stopped in {took:.2f} s under load")
+        assert took < 2.0, f"stopping took {took:.1f} s"
+        assert "Traceback" not in err, err
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
