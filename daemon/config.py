@@ -16,6 +16,8 @@
     [plans]                       # retention: named (plan {name}) and executed plans are kept for good
     keep = 1000                   # the newest other plans kept
     max_age_days = 7
+    named_max = 1000              # named plans kept at most; a plan {name} beyond is refused (too_large)
+    named_max_mb = 512            # and their stored size at most
 
     [execution]                   # see daemon/executor.py
     max_state_age = 0.5           # [s] refuse to start on an older joint state
@@ -128,9 +130,10 @@ class Config:
             raise ConfigError("plugins: expected tables [plugins.<plugin name>] of that plugin's options")
         if not isinstance(self.obstacles, list) or not all(isinstance(v, dict) for v in self.obstacles):
             raise ConfigError("obstacles: expected an array of tables [[obstacles]]")
-        if not isinstance(self.plans, dict) or set(self.plans) - {"keep", "max_age_days"} or not all(
+        if not isinstance(self.plans, dict) or set(self.plans) - {"keep", "max_age_days", "named_max", "named_max_mb"} or not all(
                 isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 for v in self.plans.values()):
-            raise ConfigError("plans: expected {keep = <count>, max_age_days = <days>} with positive numbers")
+            raise ConfigError("plans: expected {keep = <count>, max_age_days = <days>, named_max = <count>, "
+                              "named_max_mb = <MB>} with positive numbers")
         from .executor import execution_options
         try:
             execution_options(self.execution if isinstance(self.execution, dict) else {"?": self.execution})

@@ -19,7 +19,7 @@ from . import PROTOCOL, __version__
 import numpy as np
 
 from .codec import as_array
-from .errors import BadRequest, Internal, MotiondError, NotFound
+from .errors import BadRequest, Internal, MotiondError, NotFound, TooLarge
 from .learning import Demo, PlanRequest
 
 ACTIVE = "active_model"
@@ -385,6 +385,8 @@ class Services:
         if msg.get("name") is not None:
             record["name"] = msg["name"]
         retention = self.d.cfg.plans
+        if msg.get("name") is not None:
+            self._named_quota(retention)
         plan_id = self.store.add_plan(summary["id"], lambda pid: {**record, "id": pid}, name=msg.get("name"),
                                       ok=None if report is None else bool(report["ok"]),
                                       keep=int(retention.get("keep", 1000)),
@@ -570,6 +572,15 @@ class Services:
             self.d.emit("refine_progress", model=session.parent["id"], episodes=session.episodes,
                         best_return=session.power.best()[1], iteration_returns=session.power.returns[-len(cands):])
         return self._refined(session, msg, initial, stopped)
+
+    def _named_quota(self, retention: dict) -> None:
+        """Named plans are kept for good: refuse one more past ``[plans] named_max`` / ``named_max_mb``."""
+        count, size = self.store.named_plans()
+        most, most_mb = int(retention.get("named_max", 1000)), float(retention.get("named_max_mb", 512))
+        if count >= most or size >= most_mb * 1e6:
+            raise TooLarge(f"name: {count} named plans ({size / 1e6:.0f} MB) are kept, the quota is {most} "
+                           f"({most_mb:.0f} MB; config [plans] named_max, named_max_mb): plans/delete some, or plan "
+                           "without a name")
 
     def _expire_sessions(self) -> None:
         """Close the ask/tell sessions nobody used for ``refine.SESSION_IDLE_S`` (caller holds the lock)."""

@@ -246,6 +246,11 @@ class Store:
                              (time.time() - max_age, keep))
             return rid
 
+    def named_plans(self) -> tuple[int, int]:
+        """(count, stored bytes) of the named plans (what the ``[plans] named_max*`` quota counts)."""
+        rows = self._exec("SELECT COUNT(*), COALESCE(SUM(LENGTH(data)), 0) FROM plans WHERE name IS NOT NULL")
+        return int(rows[0][0]), int(rows[0][1])
+
     def keep_plan(self, plan_id: str) -> None:
         """An executed plan is kept whatever the retention policy says."""
         self._exec("UPDATE plans SET kept = 1 WHERE id = ?", (plan_id,))

@@ -364,3 +364,24 @@ def test_validation_stops_at_the_first_wrong_item(sim):
         with pytest.raises(RemoteError, match=r"^bad_request: via_points"):
             c.call("plan", {"model": "m-none", "via_points": via}, timeout=60)
         assert time.monotonic() - t0 < 10
+
+
+def test_named_plans_count_against_a_quota(tmp_path):
+    """Named plans are kept for good; a viewer may plan: past ``[plans] named_max`` a named plan is refused
+    (too_large, naming the field and the way out) and an unnamed one still works."""
+    from daemon.client import Client
+    from tests.conftest import start_daemon
+    d, ep = start_daemon(tmp_path / "data", plans={"named_max": 3})
+    try:
+        with Client([ep], timeout=20) as c:
+            t, X, _ = quintic(DEFAULT, DEFAULT + np.array([0.3, 0.2, 0, 0.2, 0, 0, 0]), 1.0, 51)
+            demo = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": X})["id"]
+            model = c.call("learn", {"learner": "dmp", "demos": [demo]})["model"]["id"]
+            kept = [c.call("plan", {"model": model, "name": f"keep-{i}"})["id"] for i in range(3)]
+            with pytest.raises(RemoteError, match=r"^too_large: name: 3 named plans .* quota is 3"):
+                c.call("plan", {"model": model, "name": "one-too-many"})
+            assert c.call("plan", {"model": model})["id"]                  # unnamed plans are pruned, not counted
+            c.call("plans/delete", {"id": kept[0]})
+            assert c.call("plan", {"model": model, "name": "one-too-many"})["id"]
+    finally:
+        d.stop()
