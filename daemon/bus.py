@@ -221,15 +221,24 @@ class Bus:
             except Exception:  # noqa: BLE001 - already gone
                 pass
 
-    def subscribe(self, key: str, callback: Callable[[bytes, str], None], remote_only: bool = False):
-        """``callback(payload, key)`` per sample; ``remote_only``: not the samples this session publishes."""
+    def subscribe(self, key: str, callback: Callable[[bytes, str], None], remote_only: bool = False,
+                  direct: bool = False):
+        """``callback(payload, key)`` per sample; ``remote_only``: not the samples this session publishes;
+        ``direct``: run a short callback in Zenoh's receiving thread (a Python callback otherwise costs a thread
+        per subscription: 1,000 recordings were 1,000 threads)."""
         def on_sample(sample):
             try:
                 callback(sample.payload.to_bytes(), str(sample.key_expr))
             except Exception:  # noqa: BLE001
                 log.error("error in subscriber %s:\n%s", key, traceback.format_exc())
-        sub = (self.session.declare_subscriber(key, on_sample, allowed_origin=zenoh.Locality.REMOTE) if remote_only
-               else self.session.declare_subscriber(key, on_sample))
+        handler = on_sample
+        if direct:
+            try:
+                handler = zenoh.handlers.Callback(on_sample, indirect=False)
+            except (AttributeError, TypeError):     # a binding without the (unstable) option: a thread it is
+                handler = on_sample
+        sub = (self.session.declare_subscriber(key, handler, allowed_origin=zenoh.Locality.REMOTE) if remote_only
+               else self.session.declare_subscriber(key, handler))
         self._entities.append(sub)
         return sub
 

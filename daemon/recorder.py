@@ -14,11 +14,14 @@ from . import codec, smoothing
 from .codec import as_array
 from .errors import BadRequest, Conflict, Internal, NotFound
 from .learning import Demo
-from .store import new_id
+from .store import new_secret, public
 
 log = logging.getLogger("motiond.recorder")
 FLUSH_S = 0.05
 
+
+#: open recording sessions at most (each holds a subscription and a buffer until record/stop or cancel)
+MAX_RECORDINGS = 64
 
 class Session:
     def __init__(self, sid: str, robot: str, input_name: str, inp, meta: dict):
@@ -106,10 +109,13 @@ class Recorder:
         inp = self._input(msg["input"], robot, msg)
         topic = inp.topic()
         with self._lock:
+            if len(self.sessions) >= MAX_RECORDINGS:
+                raise Conflict(f"input: {len(self.sessions)} recordings are open, the most this daemon keeps; "
+                               "record/stop or record/cancel one first")
             for s in self.sessions.values():
                 if s.robot == robot and s.input.topic() == topic:
-                    raise Conflict(f"robot: {robot!r} is already being recorded from {topic} (session {s.id})")
-            sid = new_id("r")
+                    raise Conflict(f"robot: {robot!r} is already being recorded from {topic} (session {public(s.id)}…)")
+            sid = new_secret("r")
             meta = {"robot": robot, "input": msg["input"], "label": msg.get("label"), "topic": topic,
                     "request": {k: msg[k] for k in ("source", "frame") if msg.get(k) is not None},
                     "started": time.time()}
@@ -130,13 +136,13 @@ class Recorder:
                 s.buffer.append(sample)
                 s.received += 1
         try:
-            s.sub = self.d.bus.subscribe(topic, on_sample)
+            s.sub = self.d.bus.subscribe(topic, on_sample, direct=True)      # no thread per recording
         except Exception:
             with self._lock:                      # no half-started session is left behind
                 self.sessions.pop(sid, None)
             self.d.store.end_recording(sid)
             raise
-        self.d.emit("recording_started", session=sid, robot=robot, input=msg["input"], topic=topic)
+        self.d.emit("recording_started", session=public(sid), robot=robot, input=msg["input"], topic=topic)
         return {"session": sid, "topic": topic}
 
     def _take(self, sid: str) -> Session:
@@ -156,7 +162,7 @@ class Recorder:
         try:
             samples = self.d.store.recording_samples(s.id)
             if len(samples) < 2:
-                raise BadRequest(f"session: recording {s.id} holds {len(samples)} sample(s); a demo needs at least 2 "
+                raise BadRequest(f"session: recording {public(s.id)}… holds {len(samples)} sample(s); a demo needs at least 2 "
                                  f"(is anything publishing on {s.meta['topic']}?)")
             refused = None
             try:
@@ -173,13 +179,13 @@ class Recorder:
             summary["smoothing_refused"] = refused
         if s.last_error:
             summary["last_rejection"] = s.last_error
-        self.d.emit("recording_stopped", session=s.id, demo=demo_id)
+        self.d.emit("recording_stopped", session=public(s.id), demo=demo_id)
         return {"demo": summary}
 
     def record_cancel(self, msg: dict) -> dict:
         s = self._take(msg["session"])
         self.d.store.end_recording(s.id)
-        self.d.emit("recording_cancelled", session=s.id)
+        self.d.emit("recording_cancelled", session=public(s.id))
         return {"session": s.id, "cancelled": True, "samples": s.received}
 
     @staticmethod

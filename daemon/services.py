@@ -19,8 +19,9 @@ from . import PROTOCOL, __version__
 import numpy as np
 
 from .codec import as_array
-from .errors import BadRequest, Internal, MotiondError, NotFound, TooLarge
+from .errors import BadRequest, Conflict, Internal, MotiondError, NotFound, TooLarge
 from .learning import Demo, PlanRequest
+from .store import public
 
 ACTIVE = "active_model"
 
@@ -590,15 +591,22 @@ class Services:
             del self._refining[sid]
 
     def refine_start(self, msg):
-        from .refine import MAX_SESSIONS, Session
-        from .store import new_id
-        session = Session(self, msg)
-        session.id = new_id("r")
+        from .refine import MAX_SESSIONS, SESSION_IDLE_S, Session
+        from .store import new_secret
         with self._lock:
             self._expire_sessions()
+            if len(self._refining) >= MAX_SESSIONS:     # refused, never another client's session evicted
+                idle = time.monotonic() - min(v.used for v in self._refining.values())
+                raise Conflict(f"session: {len(self._refining)} refinement sessions are open, the most this daemon "
+                               f"keeps; refine/stop one, or wait (the longest idle, {idle:.0f} s, closes at "
+                               f"{SESSION_IDLE_S:.0f} s)")
+        session = Session(self, msg)
+        session.id = new_secret("r")          # the opener's capability: events carry only public(id)
+        with self._lock:
+            if len(self._refining) >= MAX_SESSIONS:
+                raise Conflict(f"session: {len(self._refining)} refinement sessions are open, the most this daemon "
+                               "keeps; refine/stop one first")
             self._refining[session.id] = session
-            while len(self._refining) > MAX_SESSIONS:
-                self._refining.popitem(last=False)
         return self._candidates(session)
 
     def _session(self, sid: str):
@@ -609,15 +617,15 @@ class Services:
             if session is not None:
                 session.used = time.monotonic()
         if session is None:
-            raise NotFound(f"session: no refinement session {sid!r} (finished, idle for more than "
-                           f"{refine.SESSION_IDLE_S:.0f} s, or one of the oldest of more than 16 open sessions)")
+            raise NotFound(f"session: no refinement session {public(sid)!r}… (finished, or idle for more than "
+                           f"{refine.SESSION_IDLE_S:.0f} s)")
         return session
 
     def refine_tell(self, msg):
         session = self._session(msg["session"])
         with session.lock:
             session.tell(msg["returns"])
-            self.d.emit("refine_progress", session=session.id, episodes=session.episodes,
+            self.d.emit("refine_progress", session=public(session.id), episodes=session.episodes,
                         best_return=session.power.best()[1])
             return self._candidates(session)
 

@@ -60,6 +60,17 @@ def new_id(prefix: str) -> str:
     return prefix + "-" + "".join(secrets.choice(_ALPHABET) for _ in range(8))
 
 
+def new_secret(prefix: str) -> str:
+    """A session id that is its owner's capability: 24 more characters (~124 bits) after what :func:`public`
+    shows. Only the client that opened the session is told it; events and messages name ``public(id)``."""
+    return new_id(prefix) + "".join(secrets.choice(_ALPHABET) for _ in range(24))
+
+
+def public(session_id: str) -> str:
+    """The part of a session id that events may carry (its first 10 characters: ``r-3fk2m9qa``)."""
+    return session_id[:10]
+
+
 _pack = pack
 
 

@@ -385,3 +385,44 @@ def test_named_plans_count_against_a_quota(tmp_path):
             assert c.call("plan", {"model": model, "name": "one-too-many"})["id"]
     finally:
         d.stop()
+
+
+def test_sessions_belong_to_whoever_opened_them(sim, monkeypatch):
+    """Any client could evict another's refinement session by opening 16 more, and tell/stop it with the id the
+    events broadcast; every recording cost a thread (1,000 recordings: 1,048 threads, then `internal`)."""
+    import daemon.recorder as recorder
+    import daemon.refine as refine
+    d, c = sim
+    events = []
+    c.bus.subscribe("motiond/events", lambda b, k: events.append(msgpack.unpackb(b)))
+    t, X, _ = quintic(DEFAULT, DEFAULT + [0.3, 0, 0, 0, 0, 0, 0], 1.0, 51)
+    demo = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": X})["id"]
+    model = c.call("learn", {"learner": "dmp", "demos": [demo], "params": {"n_bases": 10}})["model"]["id"]
+    task = {"model": model, "rewards": [{"term": "jerk"}], "rollouts": 2}
+    monkeypatch.setattr(refine, "MAX_SESSIONS", 3)
+    mine = c.call("refine/start", task)["session"]
+    others = [c.call("refine/start", task)["session"] for _ in range(2)]
+    with pytest.raises(RemoteError, match=r"^conflict: session: 3 refinement sessions are open"):
+        c.call("refine/start", task)                      # refused: nobody's session is evicted
+    assert c.call("refine/tell", {"session": mine, "returns": [1.0, 2.0]})["session"] == mine
+    time.sleep(0.3)
+    said = {e.get("session") for e in events if e.get("session")}
+    assert said and all(len(s) == 10 for s in said) and mine not in said   # events name a public prefix only
+    with pytest.raises(RemoteError) as e:                  # which is not the session
+        c.call("refine/stop", {"session": mine[:10]})
+    assert e.value.code == "not_found"
+    assert len(mine) >= 32                                 # ~124 secret bits: not guessable
+    for sid in others:
+        c.call("refine/tell", {"session": sid, "returns": [1.0, 2.0]})
+    for sid in [mine] + others:
+        c.call("refine/stop", {"session": sid})
+    # recordings: no thread each, and a cap with a clear refusal
+    monkeypatch.setattr(recorder, "MAX_RECORDINGS", 40)
+    threads = threading.active_count()
+    opened = [c.call("record/start", {"robot": "panda", "input": "pose", "source": f"s{i}"})["session"]
+              for i in range(40)]
+    assert threading.active_count() - threads < 5
+    with pytest.raises(RemoteError, match=r"^conflict: input: 40 recordings are open"):
+        c.call("record/start", {"robot": "panda", "input": "pose", "source": "one-more"})
+    for sid in opened:
+        c.call("record/cancel", {"session": sid})
