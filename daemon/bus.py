@@ -99,6 +99,20 @@ def key_matches(declared: str, key: str) -> bool:
     return len(want) == len(got) and all(w == g or (w == "*" and valid_name(g)) for w, g in zip(want, got))
 
 
+#: a query without ``?timeout=`` is taken to wait Zenoh's default query timeout (10 s)
+DEFAULT_QUERY_TIMEOUT = 10.0
+
+
+def _client_timeout(query) -> float:
+    """How long the querier waits: its selector's ``timeout`` parameter [s] (0.05 … 3600), else Zenoh's default."""
+    try:
+        value = query.parameters.get("timeout")
+        t = float(value) if value is not None else DEFAULT_QUERY_TIMEOUT
+    except (TypeError, ValueError, AttributeError):
+        return DEFAULT_QUERY_TIMEOUT
+    return min(max(t, 0.05), 3600.0) if t == t else DEFAULT_QUERY_TIMEOUT
+
+
 def _json_encoding(query) -> bool:
     """Whether a query says it is JSON (``application/json``, ``text/json``)."""
     return str(query.encoding).startswith(("application/json", "text/json"))
@@ -162,21 +176,31 @@ class Bus:
                     Bus._reply_err(query, codec.pack({"code": "too_large", "message": f"payload is {size} bytes, the "
                                    f"limit is {self.max_payload} (config max_payload)"}), as_json)
                 return
+            deadline = time.monotonic() + _client_timeout(query)
             try:
-                pool.submit(self._answer, query, handler)
+                pool.submit(self._answer, query, handler, deadline)
             except RuntimeError:  # pool shut down: we are stopping
                 with query:
                     Bus._reply_err(query, codec.pack({"code": "conflict", "message": "daemon is stopping"}), as_json)
         self._entities.append(self.session.declare_queryable(key, on_query))
 
     @staticmethod
-    def _answer(query, handler: Handler) -> None:
+    def _answer(query, handler: Handler, deadline: float = float("inf")) -> None:
         """Run the handler and reply. A request sent with encoding ``application/json`` (or whose payload is a
         JSON object) is answered in JSON, typed arrays as nested lists: curl-like tools and languages without
-        msgpack work too."""
+        msgpack work too. A request whose client has given up (its deadline passed while it queued) is not
+        started: an execute nobody waits for must not move the robot."""
         with query:
             key = str(query.key_expr)
             as_json = False
+            late = time.monotonic() - deadline
+            if late > 0:
+                log.warning("%s not started: its client's timeout passed %.1f s ago while it queued", key, late)
+                Bus._reply_err(query, codec.pack({"code": "conflict", "message": (
+                    f"not started: the request queued past its client's timeout ({late:.1f} s ago; the daemon was "
+                    "busy); send it again, or with a longer timeout (selector parameter ?timeout=<s>)")}),
+                    _json_encoding(query))
+                return
             try:
                 payload = query.payload.to_bytes() if query.payload is not None else b""
                 as_json = _json_encoding(query) or payload.lstrip()[:1] == b"{"
@@ -271,9 +295,11 @@ class Bus:
 
     # ---- querying ----
     def get(self, key: str, payload: bytes = b"", timeout: float = 10.0, json: bool = False) -> list[tuple[bool, bytes]]:
-        """Query ``key``; a list of ``(ok, payload)`` (empty when nobody serves the key)."""
+        """Query ``key``; a list of ``(ok, payload)`` (empty when nobody serves the key). The selector carries
+        ``?timeout=<s>``: the daemon does not start work this call has stopped waiting for."""
         out = []
-        for r in self.session.get(key, payload=payload, encoding=JSON if json else MSGPACK, timeout=timeout):
+        selector = zenoh.Selector(key, f"timeout={timeout:g}")
+        for r in self.session.get(selector, payload=payload, encoding=JSON if json else MSGPACK, timeout=timeout):
             if r.ok is not None:
                 out.append((True, r.ok.payload.to_bytes()))
             else:

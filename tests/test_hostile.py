@@ -426,3 +426,32 @@ def test_sessions_belong_to_whoever_opened_them(sim, monkeypatch):
         c.call("record/start", {"robot": "panda", "input": "pose", "source": "one-more"})
     for sid in opened:
         c.call("record/cancel", {"session": sid})
+
+
+def test_an_execute_whose_client_gave_up_is_not_started(tmp_path):
+    """All heavy workers busy: an execute whose client had timed out still started 23.7 s after it was sent.
+    The client's timeout travels in the selector (``?timeout=``); work queued past it is not started."""
+    from daemon.client import Client, NoReply
+    from tests.conftest import start_daemon
+    d, ep = start_daemon(tmp_path / "data", workers=1, simulate=["panda"])
+    try:
+        with Client([ep], timeout=30) as c:
+            put(d, DEFAULT)
+            t, X, _ = quintic(DEFAULT, DEFAULT + np.array([0.3, 0.2, 0, 0.2, 0, 0, 0]), 1.0, 51)
+            demo = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": X})["id"]
+            model = c.call("learn", {"learner": "dmp", "demos": [demo]})["model"]["id"]
+            busy = threading.Thread(target=lambda: c.call("refine", {
+                "model": model, "rewards": [{"term": "effort"}], "episodes": 5000, "max_seconds": 3}), daemon=True)
+            busy.start()
+            time.sleep(0.5)
+            before = np.array(d.simulators["panda"].joint_state()["positions"][:7])
+            with pytest.raises(NoReply):
+                c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X}, "target": "panda"},
+                       timeout=1.0)
+            busy.join(30)
+            time.sleep(1.5)                   # it would have run by now
+            after = np.array(d.simulators["panda"].joint_state()["positions"][:7])
+            assert np.abs(after - before).max() < 1e-6, "an execute nobody waited for moved the robot"
+            assert c.call("info")["protocol"] == 1
+    finally:
+        d.stop()
