@@ -22,6 +22,10 @@ FLUSH_S = 0.05
 
 #: open recording sessions at most (each holds a subscription and a buffer until record/stop or cancel)
 MAX_RECORDINGS = 64
+#: a recording that received nothing for this long is ended: kept as an incomplete demo if it holds
+#: samples (event ``recording_expired``), else dropped
+RECORDING_IDLE_S = 3600.0
+
 
 class Session:
     def __init__(self, sid: str, robot: str, input_name: str, inp, meta: dict):
@@ -35,6 +39,7 @@ class Session:
         self.flush_lock = threading.Lock()   # one flush at a time: a swap and its write are one step
         self.closed = False
         self.sub = None
+        self.last = time.monotonic()         # of the last sample (or the start): idle recordings expire
 
 
 class Recorder:
@@ -58,11 +63,33 @@ class Recorder:
     # ---- persistence ----
     def _flush_loop(self) -> None:
         while not self._stop.wait(FLUSH_S):
+            now = time.monotonic()
             for s in list(self.sessions.values()):
                 try:
                     self._flush(s)
+                    if now - s.last > RECORDING_IDLE_S:
+                        self._expire(s.id)
                 except Exception:  # noqa: BLE001 - keep recording the others
-                    log.exception("flushing recording %s", s.id)
+                    log.exception("flushing recording %s", public(s.id))
+
+    def _expire(self, sid: str) -> None:
+        """End a recording nobody fed for RECORDING_IDLE_S: what it holds becomes an incomplete demo."""
+        try:
+            s = self._take(sid)
+        except NotFound:
+            return                           # stopped meanwhile
+        demo_id = None
+        try:
+            samples = self.d.store.recording_samples(s.id)
+            if len(samples) >= 2:
+                demo_id = self._save(s.input, samples, s.meta, smoothing.options("none"), incomplete=True)
+        except BadRequest:                   # fewer than 2 usable samples: nothing a demo could be made of
+            pass
+        finally:
+            self.d.store.end_recording(s.id)
+        log.warning("recording %s… idle for %.0f s: ended (%s)", public(s.id), RECORDING_IDLE_S,
+                    f"kept as incomplete demo {demo_id}" if demo_id else "it held no demo")
+        self.d.emit("recording_expired", session=public(s.id), demo=demo_id)
 
     def _flush(self, s: Session) -> None:
         with s.flush_lock:
@@ -135,6 +162,7 @@ class Recorder:
             with s.lock:
                 s.buffer.append(sample)
                 s.received += 1
+                s.last = time.monotonic()
         try:
             s.sub = self.d.bus.subscribe(topic, on_sample, direct=True)      # no thread per recording
         except Exception:

@@ -455,3 +455,27 @@ def test_an_execute_whose_client_gave_up_is_not_started(tmp_path):
             assert c.call("info")["protocol"] == 1
     finally:
         d.stop()
+
+
+def test_an_idle_recording_expires_and_keeps_what_it_holds(sim, monkeypatch):
+    """A recording nobody stops held its subscription and buffer for good; idle past RECORDING_IDLE_S it ends,
+    and what it received becomes an incomplete demo (never lost)."""
+    import daemon.recorder as recorder
+    d, c = sim
+    events = []
+    c.bus.subscribe("motiond/events", lambda b, k: events.append(msgpack.unpackb(b)))
+    monkeypatch.setattr(recorder, "RECORDING_IDLE_S", 0.6)
+    session = c.call("record/start", {"robot": "panda", "input": "pose", "source": "pen"})["session"]
+    for i in range(5):
+        c.bus.publish("motiond/inputs/pen/pose", msgpack.packb({"t": time.time(), "position": [0.4, 0.1 * i, 0.4],
+                                                                "orientation": [1.0, 0.0, 0.0, 0.0]}))
+        time.sleep(0.02)
+    deadline = time.time() + 5
+    while time.time() < deadline and not any(e.get("event") == "recording_expired" for e in events):
+        time.sleep(0.1)
+    expired = [e for e in events if e.get("event") == "recording_expired"]
+    assert expired and expired[0]["session"] == session[:10]
+    with pytest.raises(RemoteError) as e:
+        c.call("record/stop", {"session": session})
+    assert e.value.code == "not_found"
+    assert expired[0]["demo"] and c.call("demos/get", {"id": expired[0]["demo"]})["incomplete"]
