@@ -87,6 +87,41 @@ def new_recording(data_dir: Path, keep: int = 10) -> Path:
     return path
 
 
+#: a plan is drawn with at most this many points (plus those its check names): a 600,000-point plan grew the
+#: recording by 30 MB; the stored plan keeps every point
+MAX_VIEW_POINTS = 4000
+#: collisions and limit violations drawn per check
+MAX_VIEW_FINDINGS = 200
+
+
+def thin_plan(view: dict) -> dict:
+    """``view`` with evenly spaced points, always keeping the last one and every point its check's drawn
+    findings name (their ``index`` renumbered into the thinned plan)."""
+    t = np.asarray(view["t"], dtype=float)
+    check = view.get("check")
+    if check is not None:
+        check = {**check, "collisions": list(check.get("collisions") or [])[:MAX_VIEW_FINDINGS],
+                 "limit_violations": list(check.get("limit_violations") or [])[:MAX_VIEW_FINDINGS]}
+    if len(t) <= MAX_VIEW_POINTS:
+        return {**view, "check": check} if check is not None else view
+    stride = -(-len(t) // MAX_VIEW_POINTS)
+    named = [f["index"] for k in ("collisions", "limit_violations") for f in (check or {}).get(k, [])
+             if isinstance(f.get("index"), int) and 0 <= f["index"] < len(t)]
+    keep = np.unique(np.r_[np.arange(0, len(t), stride), len(t) - 1, np.asarray(named, dtype=int)])
+    out = {**view, "t": t[keep], "positions": np.asarray(view["positions"])[keep]}
+    if view.get("std") is not None and np.ndim(view["std"]) == 2:
+        out["std"] = np.asarray(view["std"])[keep]
+    if view.get("poses") is not None:
+        out["poses"] = {"positions": np.asarray(view["poses"]["positions"])[keep]}
+    if check is not None:
+        def renumber(f):
+            return {**f, "index": int(np.searchsorted(keep, f["index"]))} if isinstance(f.get("index"), int) else f
+        check["collisions"] = [renumber(f) for f in check["collisions"]]
+        check["limit_violations"] = [renumber(f) for f in check["limit_violations"]]
+        out["check"] = check
+    return out
+
+
 class Viewer:
     """Daemon side: turns demos, plans, checks, models and executions into logging frames."""
 
@@ -222,7 +257,7 @@ class Viewer:
         view = {k: plan[k] for k in keep if plan.get(k) is not None}
         if plan.get("poses") is not None:
             view["poses"] = {"positions": plan["poses"]["positions"]}
-        self._event("plan", {"id": plan_id, "plan": view})
+        self._event("plan", {"id": plan_id, "plan": thin_plan(view)})
 
     def model(self, model_id: str, model, demo) -> None:
         """A model's insides, computed in the child from the model's plain data."""

@@ -175,3 +175,21 @@ def test_the_daemon_outlives_its_logging_process(tmp_path):
             d.viz.flush(timeout=1)          # returns at once: logging is off now
     finally:
         d.stop()
+
+
+def test_a_huge_plan_is_drawn_thinned_with_every_finding_it_names():
+    """A 600,000-point plan grew the rerun recording by 30 MB; it is drawn with ≤ 4,000 points and the points its
+    check names, renumbered so each finding still marks the same configuration."""
+    from daemon.viz import MAX_VIEW_POINTS, thin_plan
+    T = 600_000
+    t = np.arange(T) * 1e-3
+    X = np.stack([np.sin(t), np.cos(t)], axis=1)
+    check = {"ok": False, "collisions": [{"index": 123_457, "time": t[123_457], "a": "x", "b": "y"}],
+             "limit_violations": [{"index": 599_998, "joint": "j1", "kind": "position", "value": 1.0, "limit": 0.9}]}
+    view = thin_plan({"t": t, "joint_names": ["j0", "j1"], "positions": X, "check": check})
+    assert len(view["t"]) <= MAX_VIEW_POINTS + 3 and view["t"][-1] == t[-1]
+    for f, orig in ((view["check"]["collisions"][0], 123_457), (view["check"]["limit_violations"][0], 599_998)):
+        assert view["t"][f["index"]] == t[orig] and np.array_equal(view["positions"][f["index"]], X[orig])
+    many = thin_plan({"t": t[:10], "joint_names": ["j0", "j1"], "positions": X[:10],
+                      "check": {"ok": False, "collisions": [{"index": 1}] * 5000, "limit_violations": []}})
+    assert len(many["check"]["collisions"]) == 200
