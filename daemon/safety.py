@@ -103,6 +103,28 @@ OBSTACLE_FIELDS = ("name", "shape", "size", "pose", "frame", "vertices", "robot"
 SHAPES = {"box": 3, "sphere": 1, "cylinder": 2, "halfspace": 0, "mesh": 0}
 
 
+def convex_hull(V: np.ndarray, field: str = "vertices"):
+    """The convex hull of points ``V`` (n, 3) as a coal.Convex. scipy's Qhull builds it (it raises on
+    degenerate input where coal's own hull code crashed the process on a nearly flat mesh); coal gets the
+    hull's vertices and triangles only."""
+    from scipy.spatial import ConvexHull, QhullError
+    try:
+        hull = ConvexHull(V)
+    except (QhullError, ValueError) as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise BadRequest(f"{field}: no convex hull ({first[:120]})") from None
+    used = hull.vertices
+    index = np.full(len(V), -1)
+    index[used] = np.arange(len(used))
+    pts = coal.StdVec_Vec3s()
+    for v in V[used]:
+        pts.append(np.asarray(v, dtype=float))
+    tris = coal.StdVec_Triangle()
+    for a, b, c in index[hull.simplices]:
+        tris.append(coal.Triangle(int(a), int(b), int(c)))
+    return coal.Convex(pts, tris)
+
+
 def obstacle_geometry(ob: dict, i: int, robot=None, field: str | None = None):
     """A wire obstacle → (name, coal geometry, SE3 placement in the base frame); raises BadRequest naming the field.
 
@@ -146,10 +168,7 @@ def obstacle_geometry(ob: dict, i: int, robot=None, field: str | None = None):
             raise BadRequest(f"{field}.vertices: the vertices are flat (coplanar to within "
                              f"{(sv[2] / math.sqrt(len(V)) if sv.size > 2 else 0.0):.2g} m); a mesh obstacle needs a "
                              f"volume at least {MIN_THICKNESS * 1000:g} mm thick and not 10⁶ times thinner than wide")
-        pts = coal.StdVec_Vec3s()
-        for v in V:
-            pts.append(v)
-        geom = coal.Convex.convexHull(pts, False, None)
+        geom = convex_hull(V, f"{field}.vertices")
     else:
         geom = coal.Halfspace(np.array([0.0, 0.0, 1.0]), 0.0)   # solid below local z = 0
     pose = ob.get("pose") or {}

@@ -92,6 +92,43 @@ def test_a_nearly_flat_mesh_is_refused_not_a_crash():
     assert out.stdout.startswith("refused: obstacles[0].vertices") and "flat" in out.stdout, out.stdout
 
 
+
+def test_no_mesh_can_crash_the_hull_code():
+    """Degenerate meshes of every kind the thickness check lets through or refuses (collinear, duplicated,
+    nearly flat at every scale, needles, huge and tiny) are each built or refused, never a crash: the hull is
+    scipy's Qhull (it raises), not coal's (it segfaulted). A child process so a crash fails only this test."""
+    code = textwrap.dedent('''
+        import numpy as np
+        from daemon.errors import BadRequest
+        from daemon.safety import obstacle_geometry
+        rng = np.random.default_rng(1)
+        meshes = []
+        for scale in (1e-3, 1.0, 100.0):
+            for off in (0.0, 1e-12, 1e-8, 1e-5, 1e-4, 3e-4, 1e-2):
+                V = np.c_[rng.random((30, 2)) * scale, np.zeros(30)]
+                V[rng.integers(30), 2] = off
+                meshes.append(V)
+                meshes.append(np.repeat(V[:4], 5, axis=0) + off)            # duplicates
+        meshes.append(np.outer(np.linspace(0, 1, 20), [1.0, 2.0, 3.0]))     # collinear
+        meshes.append(np.zeros((10, 3)))                                    # one point
+        meshes.append(np.c_[rng.random((50, 1)), 1e-3 * rng.random((50, 2))])  # a needle
+        meshes.append(rng.normal(size=(5000, 3)) * 50.0)                    # big and many
+        for _ in range(100):                                                # random small clouds
+            meshes.append(rng.normal(size=(rng.integers(4, 9), 3)) * 10.0 ** rng.uniform(-4, 1))
+        built = refused = 0
+        for V in meshes:
+            try:
+                obstacle_geometry({"name": "m", "shape": "mesh", "vertices": V.tolist()}, 0)
+                built += 1
+            except BadRequest:
+                refused += 1
+        print(built, refused)
+    ''')
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, (out.returncode, out.stderr[-500:])
+    built, refused = map(int, out.stdout.split())
+    assert built > 50 and refused > 10
+
 # ---- refinement checks the client's obstacles ----
 
 def test_refine_checks_the_request_obstacles(sim):
