@@ -119,7 +119,8 @@ def _json_encoding(query) -> bool:
 
 
 class Bus:
-    def __init__(self, conf: "zenoh.Config", workers: int = 4, light_workers: int = 2):
+    def __init__(self, conf: "zenoh.Config", workers: int = 4, light_workers: int = 2, long_workers: int = 2,
+                 long_queue: int = 8):
         try:
             self._listen = json.loads(conf.get_json("listen/endpoints") or "[]")
         except Exception:  # noqa: BLE001 - a config without listen endpoints
@@ -135,6 +136,11 @@ class Bus:
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="motiond-svc")
         # cheap services (info, list, get, describe, cancel) have threads of their own: heavy plans never queue them
         self._light = ThreadPoolExecutor(max_workers=light_workers, thread_name_prefix="motiond-light")
+        # long work (refine, learn, ik, recognize, smoothing a recording) has its own few threads and a bounded
+        # queue: four refines cannot hold every worker, so plan, check, scene and execute keep being answered
+        self._long = ThreadPoolExecutor(max_workers=long_workers, thread_name_prefix="motiond-long")
+        self._long_slots = threading.BoundedSemaphore(long_workers + long_queue)
+        self._long_limit = long_workers + long_queue
         self._entities: list = []
         self._publishers: dict[str, object] = {}
         self._lock = threading.Lock()
@@ -154,12 +160,12 @@ class Bus:
     # ---- serving ----
     max_payload: int = 64 * 1024 * 1024
 
-    def serve(self, key: str, handler: Handler, light: bool = False) -> None:
+    def serve(self, key: str, handler: Handler, light: bool = False, long: bool = False) -> None:
         """Declare a queryable on ``key``; ``handler(payload, key) -> reply bytes``.
 
         Only a query on exactly ``key`` runs the handler: a wildcard query (``motiond/**``) reaches every
         queryable it intersects, with the same payload, and gets a ``bad_request`` from each instead."""
-        pool = self._light if light else self._pool
+        pool = self._light if light else self._long if long else self._pool
 
         def on_query(query):
             concrete = str(query.key_expr)
@@ -177,9 +183,19 @@ class Bus:
                                    f"limit is {self.max_payload} (config max_payload)"}), as_json)
                 return
             deadline = time.monotonic() + _client_timeout(query)
+            if long and not self._long_slots.acquire(blocking=False):
+                with query:
+                    Bus._reply_err(query, codec.pack({"code": "conflict", "message": (
+                        f"busy: {self._long_limit} long requests (refine, learn, ik, recognize, record/stop) are "
+                        "running or queued; try again when one has finished")}), as_json)
+                return
             try:
-                pool.submit(self._answer, query, handler, deadline)
+                fut = pool.submit(self._answer, query, handler, deadline)
+                if long:
+                    fut.add_done_callback(lambda _f: self._long_slots.release())
             except RuntimeError:  # pool shut down: we are stopping
+                if long:
+                    self._long_slots.release()
                 with query:
                     Bus._reply_err(query, codec.pack({"code": "conflict", "message": "daemon is stopping"}), as_json)
         self._entities.append(self.session.declare_queryable(key, on_query))
@@ -320,9 +336,9 @@ class Bus:
         # answers in flight still go out, for at most ``drain`` seconds: queued work is cancelled, and long work
         # (a refine checks the daemon's stop flag) ends early, so a stop never waits for a request to finish
         deadline = time.monotonic() + drain
-        for pool in (self._pool, self._light):
+        for pool in (self._pool, self._light, self._long):
             pool.shutdown(wait=False, cancel_futures=True)
-        for pool in (self._pool, self._light):
+        for pool in (self._pool, self._light, self._long):
             for th in list(getattr(pool, "_threads", ())):
                 th.join(timeout=max(0.0, deadline - time.monotonic()))
         for pub in self._publishers.values():

@@ -118,7 +118,8 @@ class Daemon:
         light = self.services.LIGHT
         for name, (req_schema, reply_schema, method) in self.services.TABLE.items():
             self.bus.serve(self.keys.service(name), self._handler(name, req_schema, reply_schema,
-                                                                  getattr(self.services, method)), light=name in light)
+                                                                  getattr(self.services, method)), light=name in light,
+                           long=name in self.services.LONG)
         for pattern, (req_schema, reply_schema, method) in self.services.PATTERNS.items():
             self.bus.serve(self.keys.service(pattern), self._handler(pattern, req_schema, reply_schema,
                                                                      getattr(self.services, method), with_key=True),

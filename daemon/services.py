@@ -101,6 +101,10 @@ class Services:
              "plans/list", "plans/get",
              "robots/*/describe", "executions/*/cancel"}
 
+    #: long services: a pool of their own with a bounded queue (a full queue answers conflict "busy")
+    LONG = {"refine", "refine/start", "refine/tell", "refine/stop", "learn", "ik", "recognize", "record/stop",
+            "models/update"}
+
     def __init__(self, daemon):
         self.d = daemon
         self.store = daemon.store

@@ -477,8 +477,11 @@ def test_an_execute_whose_client_gave_up_is_not_started(tmp_path):
             t, X, _ = quintic(DEFAULT, DEFAULT + np.array([0.3, 0.2, 0, 0.2, 0, 0, 0]), 1.0, 51)
             demo = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": X})["id"]
             model = c.call("learn", {"learner": "dmp", "demos": [demo]})["model"]["id"]
-            busy = threading.Thread(target=lambda: c.call("refine", {
-                "model": model, "rewards": [{"term": "effort"}], "episodes": 5000, "max_seconds": 3}), daemon=True)
+            tb = np.linspace(0.0, 300.0, 300_001)             # a 300,001-point check holds the one worker for seconds
+            Xb = DEFAULT + 0.2 * np.sin(tb[:, None] / 50.0) * np.ones(7)
+            busy = threading.Thread(target=lambda: c.call("check", {
+                "robot": "panda", "trajectory": {"joint_names": PANDA, "t": tb, "positions": Xb}}, timeout=60),
+                daemon=True)
             busy.start()
             time.sleep(0.5)
             before = np.array(d.simulators["panda"].joint_state()["positions"][:7])
@@ -516,3 +519,40 @@ def test_an_idle_recording_expires_and_keeps_what_it_holds(sim, monkeypatch):
         c.call("record/stop", {"session": session})
     assert e.value.code == "not_found"
     assert expired[0]["demo"] and c.call("demos/get", {"id": expired[0]["demo"]})["incomplete"]
+
+
+def test_long_requests_cannot_starve_plan_scene_and_execute(sim):
+    """Four refines (episodes 5000) made plan, scene/add and execute time out for 10 s: long work has its own
+    threads and a bounded queue, and what does not fit is refused at once (conflict busy), never queued for
+    minutes."""
+    d, c = sim
+    from daemon.client import Client
+    t, X, _ = quintic(DEFAULT, DEFAULT + np.array([0.3, 0.2, 0, 0.2, 0, 0, 0]), 1.0, 51)
+    demo = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": X})["id"]
+    model = c.call("learn", {"learner": "dmp", "demos": [demo]})["model"]["id"]
+    ep = d.cfg.listen
+    outcomes = []
+
+    def refine():
+        try:
+            with Client(ep, timeout=60) as cc:
+                outcomes.append(cc.call("refine", {"model": model, "rewards": [{"term": "effort"}],
+                                                   "episodes": 5000, "max_seconds": 2})["stopped"])
+        except RemoteError as e:
+            outcomes.append(e.code)
+    refines = [threading.Thread(target=refine, daemon=True) for _ in range(12)]
+    for th in refines:
+        th.start()
+    time.sleep(1.0)
+    took = {}
+    for service, req in (("plan", {"model": model}), ("scene/add", {"obstacles": [sphere("far", [5, 5, 5], 0.01)]}),
+                         ("check", {"robot": "panda", "trajectory": {"joint_names": PANDA, "t": t, "positions": X}}),
+                         ("scene/remove", {"names": ["far"]})):
+        t0 = time.monotonic()
+        c.call(service, req, timeout=10)
+        took[service] = time.monotonic() - t0
+    assert max(took.values()) < 3.0, took                 # answered while the long pool is full
+    for th in refines:
+        th.join(60)
+    assert outcomes.count("conflict") == 2, outcomes      # 2 running + 8 queued; the 11th and 12th refused at once
+    assert set(outcomes) <= {"max_seconds", "conflict", "episodes"}
