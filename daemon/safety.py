@@ -73,7 +73,7 @@ import math
 import threading
 import time
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import coal
 import numpy as np
@@ -94,6 +94,7 @@ MAX_REPORTED = 200          # collisions / violations listed in one report (coun
 TUBE_LEVELS = (0.00125, 0.0025, 0.005, 0.01, 0.02, 0.04, 0.08, 0.16)   # [m] clearance levels of the executed tube
 MAX_TUBE = 200_000          # samples of one executed-motion tube
 OBSTACLE_PREFIX = "obstacle:"  # obstacles' geometry names in the gate's model (reports show the bare name)
+MAX_BUILT = 4096            # distinct obstacles' geometries kept built, per robot
 MAX_DIAGNOSED = 20          # colliding configurations re-run pair by pair to name the geometries
 
 
@@ -300,6 +301,36 @@ class Setup:
     active: np.ndarray | None = None   # pairs currently active in the pool
     static_gdata: object = None        # pin.GeometryData with only the static pairs active (at the margin)
     static_mask: np.ndarray | None = None
+    listed: list = field(default_factory=list)   # every obstacle checked, in order (those out of reach: no pairs)
+
+
+def world_reach(robot) -> float:
+    """A bound on how far from the base frame's origin any point of the robot's moving geometries gets, in any
+    configuration (the sum of joint offsets along each chain, prismatic travel, the geometry's own offset and
+    radius); inf when a joint can carry it anywhere (a free-flyer, planar or unbounded prismatic joint)."""
+    m = robot.model
+    best = 0.0
+    for g in robot.geom.geometryObjects:
+        if g.parentJoint == 0:
+            continue
+        g.geometry.computeLocalAABB()
+        reach = (np.linalg.norm(g.placement.translation) + np.linalg.norm(g.geometry.aabb_center)
+                 + g.geometry.aabb_radius)
+        k = g.parentJoint
+        while k > 0:
+            jm = m.joints[k]
+            kind = jm.shortname()
+            if "FreeFlyer" in kind or "Planar" in kind:
+                return math.inf
+            if "Prismatic" in kind:
+                lo, hi = m.lowerPositionLimit[jm.idx_q], m.upperPositionLimit[jm.idx_q]
+                if not (math.isfinite(lo) and math.isfinite(hi)):
+                    return math.inf
+                reach += max(abs(lo), abs(hi))
+            reach += np.linalg.norm(m.jointPlacements[k].translation)
+            k = m.parents[k]
+        best = max(best, reach)
+    return best
 
 
 def lever_arms(robot) -> tuple[np.ndarray, np.ndarray]:
@@ -353,7 +384,32 @@ class Gate:
         self.threads = threads
         self.persistent = list(obstacles or [])
         self._setups: OrderedDict = OrderedDict()
+        self._built: OrderedDict = OrderedDict()     # one obstacle's bytes -> (name, geometry, placement)
         self._lock = threading.Lock()
+        self.reach = world_reach(robot)
+
+    def _obstacle(self, ob, i: int):
+        """``obstacle_geometry``, built once per distinct obstacle (a scene of 1,000 boxes plus one request
+        obstacle builds one geometry, not 1,001)."""
+        key = pack(ob)
+        hit = self._built.get(key)
+        if hit is None:
+            hit = self._built[key] = obstacle_geometry(ob, i, self.robot)
+            while len(self._built) > MAX_BUILT:
+                self._built.popitem(last=False)
+        else:
+            self._built.move_to_end(key)
+        return hit
+
+    def _far(self, geom, M) -> bool:
+        """Whether an obstacle lies beyond every moving geometry's reach, by more than the widest clearance the
+        gate or the tube ever asks about: it can never be within any margin, so it gets no collision pairs."""
+        if isinstance(geom, coal.Halfspace):
+            return False
+        geom.computeLocalAABB()
+        centre = M.act(np.asarray(geom.aabb_center, dtype=float))
+        slack = max(TUBE_LEVELS) + 2 * self.margin
+        return bool(np.linalg.norm(centre) - geom.aabb_radius > self.reach + slack)
 
     def setup(self, obstacles: list) -> Setup:
         # the whole obstacle list, exactly: repr() would abbreviate a large vertex array with "..."
@@ -366,17 +422,29 @@ class Gate:
         n_robot = len(gm.geometryObjects)
         all_obs = self.persistent + list(obstacles)
         shown = [g.name for g in gm.geometryObjects]
+        moving = np.array([g.parentJoint != 0 for g in gm.geometryObjects], dtype=bool)
+        seen, added, listed = set(), [], []
         for i, ob in enumerate(all_obs):
-            name, geom, M = obstacle_geometry(ob, i - len(self.persistent) if i >= len(self.persistent) else i, r)
+            name, geom, M = self._obstacle(ob, i - len(self.persistent) if i >= len(self.persistent) else i)
             # obstacles live in a namespace of their own: a scene obstacle named like one of the robot's
             # geometries (panda_link0_0) can neither replace nor block it
-            if gm.existGeometryName(OBSTACLE_PREFIX + name):
+            if name in seen:
                 raise BadRequest(f"obstacles[{i}].name: {name!r} is already the name of an obstacle")
-            oid = gm.addGeometryObject(pin.GeometryObject(OBSTACLE_PREFIX + name, 0, 0, M, geom))
-            shown.append(name)
-            for g in range(n_robot):
-                if gm.geometryObjects[g].parentJoint != 0:
-                    gm.addCollisionPair(pin.CollisionPair(g, oid))
+            seen.add(name)
+            listed.append(name)
+            if self._far(geom, M):
+                continue                  # out of reach: reported as checked, costs no pair
+            shown.append(name)            # by geometry index: diagnoses name pairs with it
+            added.append(gm.addGeometryObject(pin.GeometryObject(OBSTACLE_PREFIX + name, 0, 0, M, geom), r.model))
+        if added:
+            # every moving robot geometry against every obstacle, the robot's own pairs as they were: one
+            # boolean map (addCollisionPair one by one was quadratic: 1.4 s for 1,000 boxes)
+            n = len(gm.geometryObjects)
+            pairs = np.zeros((n, n), dtype=bool)
+            for cp in gm.collisionPairs:
+                pairs[min(cp.first, cp.second), max(cp.first, cp.second)] = True
+            pairs[np.ix_(np.nonzero(moving)[0], np.asarray(added))] = True
+            gm.setCollisionPairs(pairs, True)
         gdata = pin.GeometryData(gm)
         for req in gdata.collisionRequests:
             req.security_margin = self.margin
@@ -385,27 +453,36 @@ class Gate:
             for req in gd.collisionRequests:
                 req.security_margin = self.margin
         groups, pair_group = self._groups(gm, n_robot)
-        s = Setup(gm, gdata, pool, groups, pair_group, shown)
+        s = Setup(gm, gdata, pool, groups, pair_group, shown, listed=listed)
         self._setups[key] = s
         while len(self._setups) > 8:
             self._setups.popitem(last=False)
         return s
 
     def _groups(self, gm, n_robot: int) -> np.ndarray:
-        """Lever arms of relative motion per (joint of a, joint of b) group of collision pairs."""
-        L = np.zeros((self.lever.shape[0], len(gm.geometryObjects)))
+        """Lever arms of relative motion per (joint of a, joint of b, with an obstacle) group of collision
+        pairs: (n_joints, n_groups) and each pair's group (vectorised over pairs)."""
+        n_geom = len(gm.geometryObjects)
+        L = np.zeros((self.lever.shape[0], n_geom))
         L[:, :n_robot] = self.lever
         anc = np.zeros(L.shape, dtype=bool)
         anc[:, :n_robot] = self.ancestor
-        cols, index, pair_group = {}, {}, []
-        for cp in gm.collisionPairs:
-            a, b = cp.first, cp.second
-            key = (gm.geometryObjects[a].parentJoint, gm.geometryObjects[b].parentJoint, a >= n_robot or b >= n_robot)
-            lev = (L[:, a] + L[:, b]) * ~(anc[:, a] & anc[:, b])   # a common tree ancestor moves both rigidly
-            cols[key] = np.maximum(cols[key], lev) if key in cols else lev
-            pair_group.append(index.setdefault(key, len(index)))
-        groups = np.stack(list(cols.values()), axis=1) if cols else np.zeros((L.shape[0], 1))
-        return groups, np.array(pair_group, dtype=np.intp)
+        if len(gm.collisionPairs) == 0:
+            return np.zeros((L.shape[0], 1)), np.zeros(0, dtype=np.intp)
+        ab = np.array([(cp.first, cp.second) for cp in gm.collisionPairs], dtype=np.intp)
+        a, b = ab[:, 0], ab[:, 1]
+        parent = np.array([g.parentJoint for g in gm.geometryObjects], dtype=np.intp)
+        keys = np.stack([parent[a], parent[b], (a >= n_robot) | (b >= n_robot)], axis=1)
+        _, first, pair_group = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+        # groups numbered in order of first appearance, as the pairs list them
+        order = np.argsort(first)
+        rank = np.empty_like(order)
+        rank[order] = np.arange(len(order))
+        pair_group = rank[pair_group.ravel()]
+        lev = (L[:, a] + L[:, b]) * ~(anc[:, a] & anc[:, b])    # a common tree ancestor moves both rigidly
+        groups = np.zeros((L.shape[0], len(order)))
+        np.maximum.at(groups.T, pair_group, lev.T)
+        return groups, pair_group.astype(np.intp)
 
     def _set_margins(self, s: Setup, margins: np.ndarray) -> None:
         """Per-pair security margins in every pool geometry data (only the pairs whose margin changed)."""
@@ -534,7 +611,7 @@ class Gate:
             "checked": n_checked,
             "margin": self.margin,
             "interpolation": "linear" if velocities is None else "hermite",
-            "obstacles": s.names[n_robot:],
+            "obstacles": list(s.listed),
             "guarantee": "clearance >= margin at checked configurations, >= margin/2 between them "
                          "(on the interpolation the robot follows)",
             "seconds": time.perf_counter() - t0,

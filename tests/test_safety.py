@@ -264,3 +264,33 @@ def test_a_dmp_plan_that_starts_with_an_acceleration_jump_passes(robots):
     lying[25] += 20.0                                                 # an interior lie is still caught
     report = Gate(panda).check(names, plan.t, plan.positions, plan.velocities, lying)
     assert report["first_failure"]["kind"] == "acceleration_mismatch"
+
+
+def test_a_thousand_scene_boxes_cost_only_what_is_new_and_what_is_in_reach(panda):
+    """1,000 scene boxes made the first plan take 2.1 s and every check with one new request obstacle ~1 s (the
+    gate rebuilt all of them): each obstacle is built once, and those beyond every moving geometry's reach
+    (by more than the widest clearance asked) get no collision pairs — they are still listed as checked."""
+    import time
+    from daemon.safety import world_reach
+    reach = world_reach(panda.robot)
+    assert 0.8 < reach < 2.5                             # the panda's arm: about a metre, bounded
+    rng = np.random.default_rng(3)
+    far = [{"name": f"far{i}", "shape": "box", "size": [0.05, 0.05, 0.05],
+            "pose": {"position": (rng.choice([-1, 1], 3) * (reach + 0.5 + rng.random(3))).tolist(),
+                     "orientation": [0, 0, 0, 1]}} for i in range(1000)]
+    q0 = panda.robot.default_values(PANDA)
+    q1 = q0.copy()
+    q1[0] = 1.5
+    t, X = seg(q0, q1, n=30)
+    crate = {"name": "crate", "shape": "box", "size": [0.2, 0.2, 0.4],
+             "pose": {"position": [0.25, 0.35, 0.4], "orientation": [0, 0, 0, 1]}}
+    rep = panda.check(PANDA, t, X, obstacles=far)
+    assert rep["ok"] and len(rep["obstacles"]) == 1000
+    t0 = time.perf_counter()
+    rep = panda.check(PANDA, t, X, obstacles=far + [crate])          # one new obstacle
+    took = time.perf_counter() - t0
+    assert not rep["ok"] and {c["b"] for c in rep["collisions"]} | {c["a"] for c in rep["collisions"]} >= {"crate"}
+    assert len(rep["obstacles"]) == 1001
+    assert took < 0.5, f"a check with one new obstacle next to 1,000 far ones took {took:.2f} s"
+    setup = panda.setup(far + [crate])
+    assert len(setup.geom.geometryObjects) < len(panda.robot.geom.geometryObjects) + 5   # the far ones: no pairs
