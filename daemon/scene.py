@@ -23,7 +23,6 @@ import threading
 from .errors import BadRequest, Conflict, NotFound
 from .safety import base_frame_placement, obstacle_geometry
 
-KEY = "scene"
 MAX_OBSTACLES = 1000
 
 
@@ -31,9 +30,8 @@ class Scene:
     def __init__(self, store, robots):
         self.store, self.robots = store, robots
         self._lock = threading.Lock()
-        saved = store.get_setting(KEY) or {"version": 0, "obstacles": []}
-        self.version: int = int(saved["version"])
-        self._obstacles: list[dict] = list(saved["obstacles"])
+        self.version, self._obstacles = store.scene_load()
+        self._pos = {o["name"]: i for i, o in enumerate(self._obstacles)}   # stored row order
         self.listeners: list = []          # f(version, changed names) after every change
 
     # ---- reading ----
@@ -80,7 +78,7 @@ class Scene:
         with self._lock:
             changed = sorted({o["name"] for o in self._obstacles} | {o["name"] for o in new})
             self._obstacles = new
-            reply = self._commit(changed)
+            reply = self._commit(changed, upsert=new, clear=True)
         return self._notify(reply)
 
     def add(self, obstacles: list, replace: bool = False) -> dict:
@@ -97,7 +95,7 @@ class Scene:
                     self._obstacles[have[o["name"]]] = o
                 else:
                     self._obstacles.append(o)
-            reply = self._commit([o["name"] for o in new])
+            reply = self._commit([o["name"] for o in new], upsert=new)
         return self._notify(reply)
 
     def remove(self, names: list) -> dict:
@@ -109,13 +107,23 @@ class Scene:
             if missing:
                 raise NotFound(f"names: no obstacle(s) {missing} in the scene; it holds {sorted(have)}")
             self._obstacles = [o for o in self._obstacles if o["name"] not in set(names)]
-            reply = self._commit(list(names))
+            reply = self._commit(list(names), delete=list(names))
         return self._notify(reply)
 
-    def _commit(self, changed: list[str]) -> dict:
-        """Persist and bump the version (the caller holds the lock)."""
+    def _commit(self, changed: list[str], upsert: list = (), delete: list = (), clear: bool = False) -> dict:
+        """Persist what changed (only that: one row per obstacle) and bump the version (the caller holds the
+        lock)."""
+        if clear:
+            self._pos = {}
+        for n in delete:
+            self._pos.pop(n, None)
+        rows = []
+        for o in upsert:
+            if o["name"] not in self._pos:
+                self._pos[o["name"]] = max(self._pos.values(), default=-1) + 1
+            rows.append((self._pos[o["name"]], o))
+        self.store.scene_write(self.version + 1, rows, list(delete), clear=clear)
         self.version += 1
-        self.store.set_setting(KEY, {"version": self.version, "obstacles": self._obstacles})
         return {"version": self.version, "obstacles": [o["name"] for o in self._obstacles], "changed": changed}
 
     def _notify(self, reply: dict) -> dict:

@@ -41,7 +41,7 @@ CREATE TABLE IF NOT EXISTS cache (key TEXT PRIMARY KEY, value BLOB);
 """
 
 TABLES = {"d": "demos", "m": "models", "p": "plans"}
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 #: version -> SQL that takes a store from version - 1 to it (version 1: the tables above)
 MIGRATIONS: dict[int, str] = {
     # plans are kept by a retention policy: named and executed plans are kept for good
@@ -49,6 +49,8 @@ MIGRATIONS: dict[int, str] = {
           ALTER TABLE plans ADD COLUMN name TEXT;
           ALTER TABLE plans ADD COLUMN ok INTEGER;
           CREATE INDEX IF NOT EXISTS plans_created ON plans(created);""",
+    # the scene one row per obstacle: a scene/add writes what it adds, not the whole scene again
+    3: """CREATE TABLE IF NOT EXISTS scene (name TEXT PRIMARY KEY, pos INTEGER NOT NULL, data BLOB NOT NULL);""",
 }
 
 
@@ -305,6 +307,36 @@ class Store:
 
     def cache_put(self, key: str, value) -> None:
         self._exec("INSERT OR REPLACE INTO cache VALUES (?, ?)", (key, _pack(value)))
+
+    # ---- the scene (one row per obstacle, its version in settings) ----
+    def scene_load(self) -> tuple[int, list[dict]]:
+        """(version, obstacles in order). A store from before schema 3 kept the scene in one setting: it is
+        moved into rows here, once."""
+        old = self.get_setting("scene")
+        if old is not None:
+            self.scene_write(int(old["version"]), list(enumerate(old["obstacles"])), [], clear=True)
+            self._exec("DELETE FROM settings WHERE key = 'scene'")
+        version = self.get_setting("scene_version", 0)
+        rows = self._exec("SELECT data FROM scene ORDER BY pos")
+        return int(version), [_unpack(r[0]) for r in rows]
+
+    def scene_write(self, version: int, upsert: list[tuple[int, dict]], delete: list[str],
+                    clear: bool = False) -> None:
+        """One transaction: ``clear`` the scene, delete ``delete`` (names), write ``upsert`` (position,
+        obstacle) and the version."""
+        with self._lock:
+            self._db.execute("BEGIN")
+            try:
+                if clear:
+                    self._db.execute("DELETE FROM scene")
+                self._db.executemany("DELETE FROM scene WHERE name = ?", [(n,) for n in delete])
+                self._db.executemany("INSERT OR REPLACE INTO scene VALUES (?,?,?)",
+                                     [(o["name"], int(pos), _pack(o)) for pos, o in upsert])
+                self._db.execute("INSERT OR REPLACE INTO settings VALUES (?, ?)", ("scene_version", _pack(version)))
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
 
     # ---- recordings (samples written as they arrive) ----
     def start_recording(self, session: str, meta: dict) -> None:

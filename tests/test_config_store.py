@@ -47,3 +47,48 @@ def test_store_is_one_wal_file_with_short_ids(tmp_path):
         s.get_demo("d-nope")
     with pytest.raises(NotFound):
         s.delete("zzz")
+
+
+def test_the_scene_is_stored_one_row_per_obstacle_and_an_old_scene_is_moved(tmp_path):
+    """Each scene/add rewrote the whole scene (60 meshes of 10,000 vertices: 21 -> 271 ms per add); now it writes
+    the rows it changes. A store of schema 2 (the scene in one setting) is moved into rows, order kept."""
+    import time
+    import numpy as np
+    from daemon.store import Store
+    from tests.conftest import start_daemon
+    from daemon.client import Client
+    s = Store(tmp_path / "old")
+    s.set_setting("scene", {"version": 7, "obstacles": [
+        {"name": n, "shape": "sphere", "size": [0.05], "pose": {"position": [3.0, i, 0.0], "orientation": [0, 0, 0, 1]}}
+        for i, n in enumerate(["z", "a", "m"])]})
+    s.close()
+    import sqlite3
+    with sqlite3.connect(tmp_path / "old" / "motiond.db") as db:      # as a schema-2 store left it
+        db.execute("DROP TABLE scene")
+        db.execute("PRAGMA user_version = 2")
+    d, ep = start_daemon(tmp_path / "old")
+    try:
+        with Client([ep], timeout=20) as c:
+            scene = c.call("scene/get")
+            assert scene["version"] == 7 and [o["name"] for o in scene["obstacles"]] == ["z", "a", "m"]
+            rng = np.random.default_rng(0)
+            took = []
+            for i in range(30):
+                V = rng.normal(size=(10_000, 3)) * 0.05 + [3.0, 0.2 * i, 0.0]
+                t0 = time.perf_counter()
+                c.call("scene/add", {"obstacles": [{"name": f"mesh{i}", "shape": "mesh", "vertices": V}]})
+                took.append(time.perf_counter() - t0)
+            assert np.median(took[-5:]) < 3 * np.median(took[:5]), took     # no growth with the scene's size
+            c.call("scene/remove", {"names": ["a"]})
+            c.call("scene/add", {"obstacles": [dict(scene["obstacles"][0], size=[0.1])], "replace": True})
+    finally:
+        d.stop()
+    d, ep = start_daemon(tmp_path / "old")               # what was written is what comes back
+    try:
+        with Client([ep], timeout=20) as c:
+            scene = c.call("scene/get")
+            names = [o["name"] for o in scene["obstacles"]]
+            assert names[:2] == ["z", "m"] and names[2:] == [f"mesh{i}" for i in range(30)]
+            assert scene["obstacles"][0]["size"] == [0.1] and scene["version"] == 7 + 30 + 2
+    finally:
+        d.stop()
