@@ -1,0 +1,113 @@
+"""Executions that never starve: command period and joint-state staleness of a running execution, idle and
+while heavy requests run (4 refines and an ``ik`` of 1,000 unreachable poses), in one daemon, one run.
+
+    python -m benches --only starvation
+
+The daemon runs in this process with its simulated panda at 100 Hz (the simulator feeds the executor
+in-process; its command points come back in-process too), so every command point and every joint state the
+executor takes is time-stamped where it happens. The anchor is the same 6 s execution with nothing else
+running; the row's ratio is idle p99 / loaded p99 of the command period (1.0: the load costs nothing). Also
+reported: the worst period, the oldest joint state the executor saw at a command point, how each execution
+ended (an abort as stale would be the daemon's own latency), and how many refines were answered at once
+with ``conflict`` busy or ran.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import threading
+import time
+
+import numpy as np
+
+from benches.common import loopback_endpoint, row
+from daemon.client import Client, RemoteError
+from daemon.config import Config
+from daemon.server import Daemon
+
+PANDA = [f"panda_joint{i}" for i in range(1, 8)]
+DEFAULT = np.array([0, -0.785398, 0, -2.35619, 0, 1.5707, 0.785398])
+
+
+def _plan(duration: float = 6.0, n: int = 601):
+    t = np.linspace(0.0, duration, n)
+    s = t / duration
+    mj = 10 * s**3 - 15 * s**4 + 6 * s**5
+    X = DEFAULT + np.outer(mj, [0.4, 0.2, 0.0, 0.2, 0.0, 0.0, 0.0])
+    return {"joint_names": PANDA, "t": t, "positions": X}
+
+
+def _watch(d, c, plan) -> dict:
+    """Execute ``plan`` and time-stamp its command points and the executor's joint-state age at each."""
+    stamps, ages = [], []
+
+    def on_command(msg, key):
+        if "positions" in msg:
+            stamps.append(time.perf_counter())
+            _, age = d.executor.states.latest("panda", PANDA)
+            ages.append(age)
+    d.local_commands.setdefault("panda", []).append(on_command)
+    done = threading.Event()
+    final = {}
+
+    def on_progress(b, k):
+        from daemon import codec
+        m = codec.unpack(b, 1 << 30, check=False)
+        if m.get("state") in ("done", "aborted"):
+            final.update(m)
+            done.set()
+    try:
+        d.simulators["panda"].set_state(PANDA, list(DEFAULT))
+        time.sleep(0.3)
+        reply = c.call("execute", {"plan": plan, "target": "panda"})
+        sub = c.bus.subscribe(f"motiond/executions/{reply['execution']}", on_progress)
+        done.wait(60)
+        c.bus.unsubscribe(sub)
+    finally:
+        d.local_commands["panda"].remove(on_command)
+    periods = np.diff(stamps) * 1e3
+    return {"p50": float(np.median(periods)), "p99": float(np.percentile(periods, 99)),
+            "max": float(periods.max()), "age_max": float(np.max(ages) * 1e3) if ages else float("nan"),
+            "state": final.get("state", "no end"), "reason": final.get("reason", "")}
+
+
+def rows() -> list[dict]:
+    ep = loopback_endpoint()
+    data = tempfile.mkdtemp(prefix="motiond-bench-starve-")
+    cfg = Config.load(None, listen=[ep], data_dir=data, simulate=["panda"], sim_rate=100.0, rerun={"mode": "off"})
+    d = Daemon(cfg).start()
+    try:
+        with Client([ep], timeout=120) as c:
+            plan = _plan()
+            idle = _watch(d, c, plan)
+            demo = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": plan["t"],
+                                        "positions": plan["positions"]})["id"]
+            model = c.call("learn", {"learner": "dmp", "demos": [demo]})["model"]["id"]
+            outcomes = []
+
+            def heavy(service, req):
+                try:
+                    with Client([ep], timeout=120) as cc:
+                        r = cc.call(service, req)
+                        outcomes.append(r.get("stopped", service))
+                except RemoteError as e:
+                    outcomes.append(e.code)
+            load = [("refine", {"model": model, "rewards": [{"term": "effort"}], "episodes": 5000,
+                                "max_seconds": 8})] * 4
+            load.append(("ik", {"robot": "panda",
+                                "poses": [{"position": [3.0, 0.0, 0.0], "orientation": [0, 0, 0, 1]}] * 1000}))
+            threads = [threading.Thread(target=heavy, args=h, daemon=True) for h in load]
+            for th in threads:
+                th.start()
+            time.sleep(1.0)
+            loaded = _watch(d, c, plan)
+            for th in threads:
+                th.join(120)
+    finally:
+        d.stop()
+    return [row("execution under load: command p99", loaded["p99"] / 1e3,
+                "the same execution, idle (p99)", idle["p99"] / 1e3,
+                idle_p50_ms=idle["p50"], loaded_p50_ms=loaded["p50"], loaded_max_ms=loaded["max"],
+                idle_max_ms=idle["max"], state_age_max_ms=loaded["age_max"], idle_state_age_max_ms=idle["age_max"],
+                idle_end=idle["state"], loaded_end=f"{loaded['state']} {loaded['reason']}".strip(),
+                heavy=",".join(sorted(map(str, outcomes))))]
