@@ -56,6 +56,8 @@ from .store import new_id
 
 log = logging.getLogger("motiond.executor")
 MAX_STATE_JOINTS = 256  # joint names of one joint-state message (more: the message is refused and counted)
+JUMP_SLACK = 0.02       # [rad | m] a bridged robot's joint may move 2 × its velocity limit × Δt plus this between
+CONFLICT_WINDOW = 2.0   # [s] states that jumped this recently (two publishers?) refuse and stop executions
 PROGRESS_S = 0.1
 WATCH_S = 0.01          # the watch runs at least every 10 ms while streaming
 KEEP_FINISHED = 64      # finished executions kept for cancel / status queries
@@ -97,8 +99,14 @@ class JointStates:
     arm's state fresh. Updating costs a msgpack decode and a dict update per message
     (a 1 kHz stream per robot is fine)."""
 
-    def __init__(self, bus, keys, known: list[str], max_payload: int):
+    def __init__(self, bus, keys, known: list[str], max_payload: int, limits_of=None):
         self.keys, self.known, self.max_payload = keys, set(known), max_payload
+        # robot -> joint -> (velocity limit, continuous): what a bridged robot's consecutive states may differ by,
+        # looked up (limits_of(robot)) at its first state
+        self.limits: dict = {}
+        self._limits_of = limits_of
+        self.conflicts: dict[str, int] = {}    # states of a bridged robot that jumped beyond what it can move
+        self.conflict_at: dict[str, float] = {}
         self._latest: dict[str, dict[str, tuple[float, float, float]]] = {}   # robot -> joint -> (q, v, at)
         self._lock = threading.Lock()
         self.bad = 0
@@ -117,7 +125,35 @@ class JointStates:
         with self._lock:
             robots = sorted(set(self._latest) | self.local | set(self.foreign))
             return [{"robot": r, "source": "simulator" if r in self.local else "bus",
-                     "foreign": int(self.foreign.get(r, 0))} for r in robots]
+                     "foreign": int(self.foreign.get(r, 0)), "conflicts": int(self.conflicts.get(r, 0))}
+                    for r in robots]
+
+    def conflict(self, robot: str, since: float | None = None) -> str | None:
+        """Why ``robot``'s bridged state cannot be trusted now (its states jumped within CONFLICT_WINDOW, or
+        since ``since``), or None."""
+        with self._lock:
+            at = self.conflict_at.get(robot)
+        if at is None or (since is not None and at < since) or time.monotonic() - at > CONFLICT_WINDOW:
+            return None
+        return (f"joint states of {robot!r} jumped further than the robot can move between two messages "
+                f"({self.conflicts.get(robot, 0)} times; two publishers on {self.keys.joint_states(robot)}?)")
+
+    def _jumped(self, robot: str, joints: dict, values: dict) -> bool:
+        """Whether a bridged robot's new state is further from its last than its velocity limits allow."""
+        lim = self.limits.get(robot, {})
+        if not lim:
+            return False
+        for n, (q, _, at) in values.items():
+            old = joints.get(n)
+            if old is None or n not in lim:
+                continue
+            vmax, continuous = lim[n]
+            d = q - old[0]
+            if continuous:
+                d = (d + math.pi) % (2 * math.pi) - math.pi
+            if abs(d) > 2 * vmax * (at - old[2]) + JUMP_SLACK:
+                return True
+        return False
 
     def _on(self, payload: bytes, key: str) -> None:
         robot = self.keys.chunk(key, 1)
@@ -157,9 +193,17 @@ class JointStates:
         except Exception:  # noqa: BLE001 - a bad message is counted, never trusted
             self.bad += 1
             return
+        if robot not in self.local and robot not in self.limits and self._limits_of is not None:
+            self.limits[robot] = self._limits_of(robot)
         with self._lock:
             self.received += 1
             joints = self._latest.setdefault(robot, {})
+            if robot not in self.local and self._jumped(robot, joints, values):
+                self.conflicts[robot] = self.conflicts.get(robot, 0) + 1
+                self.conflict_at[robot] = now
+                if self.conflicts[robot] in (1, 10, 100, 1000):
+                    log.warning("joint states of %r jumped beyond its velocity limits (%d times): two publishers on "
+                                "its key? executions on it are refused and stopped", robot, self.conflicts[robot])
             if len(joints) + len(values) > MAX_STATE_JOINTS:      # a flood of new names cannot grow the table
                 values = {n: v for n, v in values.items() if n in joints}
             joints.update(values)
@@ -212,7 +256,16 @@ class Executor:
         self.opts = execution_options(daemon.cfg.execution)
         self.executions: OrderedDict[str, Execution] = OrderedDict()
         self._lock = threading.Lock()
-        self.states = JointStates(daemon.bus, daemon.keys, daemon.robots.names(), daemon.cfg.max_payload)
+        self.states = JointStates(daemon.bus, daemon.keys, daemon.robots.names(), daemon.cfg.max_payload,
+                                  limits_of=self._limits)
+
+    def _limits(self, name: str) -> dict:
+        """joint -> (velocity limit, continuous) of robot ``name``'s joints with a finite velocity limit."""
+        try:
+            robot = self.d.robots.get(name)
+        except Exception:  # noqa: BLE001 - a robot that cannot load is refused where it is used
+            return {}
+        return {j.name: (j.velocity, j.kind == "continuous") for j in robot.joints if math.isfinite(j.velocity)}
 
     # ---- the request ----
     def execute(self, msg: dict) -> dict:
@@ -265,6 +318,9 @@ class Executor:
         if age > self.opts["max_state_age"]:
             raise Unsafe(f"target: the latest joint state of {target!r} is {age:.2f} s old "
                          f"(limit execution.max_state_age = {self.opts['max_state_age']} s)", reason="stale_state")
+        why = self.states.conflict(target)
+        if why is not None:
+            raise Unsafe(f"target: {why}", reason="conflicting_states")
         cols = [full.index(n) for n in names]
         unknown = [n for n, v in zip(full, q) if math.isnan(v) and n not in names]
         if unknown:
@@ -560,6 +616,9 @@ class Executor:
         if q is None or age > self.opts["stale_after"]:
             return (f"joint states of {ex.robot!r} went stale: the last one is {age * 1000:.0f} ms old "
                     f"(execution.stale_after = {self.opts['stale_after'] * 1000:.0f} ms)")
+        why = self.states.conflict(ex.robot, since=ex.started)
+        if why is not None:
+            return why
         # a follower is one segment behind the last point sent, plus its lag: the commanded points from the
         # one before the point current at (now - lag) up to the last one sent
         hi_i = max(ex.index, 0)

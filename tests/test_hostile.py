@@ -259,6 +259,64 @@ def test_one_joints_publisher_cannot_keep_a_dead_bridges_robot_fresh(sim):
         th.join()
 
 
+
+@pytest.mark.parametrize("spoof", ["none", "before", "during"])
+def test_a_second_publisher_on_a_bridged_robots_state_is_detected(sim, spoof):
+    """A bridged robot (ur5) and a second session publishing on its state key the plan's start, 0.6 rad away:
+    its states jump between the two further than the robot can move, so execute is refused (conflicting_states)
+    or the running execution stops; the honest bridge alone (0.1 mrad noise) runs to done."""
+    d, c = sim
+    ur5 = d.robots.get("ur5")
+    names = ur5.joint_names
+    q = {"v": ur5.default_values().tolist()}
+    rng = np.random.default_rng(0)
+
+    def on_command(p, k):
+        m = msgpack.unpackb(p)
+        if "positions" in m:
+            q["v"] = list(m["positions"])
+    c.bus.subscribe("motiond/robots/ur5/command", on_command)
+    stop, spoofing = threading.Event(), threading.Event()
+    if spoof == "before":
+        spoofing.set()
+    claim = (np.array(q["v"]) + np.r_[0.6, np.zeros(len(names) - 1)]).tolist()
+
+    def publish():
+        while not stop.is_set():
+            noisy = (np.array(q["v"]) + rng.normal(0, 1e-4, len(names))).tolist()
+            c.bus.publish("motiond/robots/ur5/joint_states",
+                          msgpack.packb({"t": time.time(), "names": names, "positions": noisy}))
+            if spoofing.is_set():
+                c.bus.publish("motiond/robots/ur5/joint_states",
+                              msgpack.packb({"t": time.time(), "names": names, "positions": claim}))
+            time.sleep(0.01)
+    th = threading.Thread(target=publish, daemon=True)
+    th.start()
+    try:
+        time.sleep(0.4)
+        q0 = np.array(ur5.default_values())
+        t, X, V = quintic(q0, q0 + np.r_[0.4, np.zeros(len(names) - 1)], 1.5, 76)
+        plan = {"joint_names": names, "t": t, "positions": X, "velocities": V}
+        if spoof == "before":
+            with pytest.raises(RemoteError) as e:
+                c.call("execute", {"plan": plan, "target": "ur5"})
+            assert e.value.code == "unsafe" and "jumped" in e.value.message, e.value.message
+            src = {s["robot"]: s for s in c.call("info")["joint_state_sources"]}
+            assert src["ur5"]["conflicts"] > 0
+            return
+        progress = Progress(c)
+        c.call("execute", {"plan": plan, "target": "ur5"})
+        if spoof == "during":
+            time.sleep(0.4)
+            spoofing.set()
+            final = progress.final(10)
+            assert final["state"] == "aborted" and "jumped" in final["reason"], final
+        else:
+            assert progress.final(10)["state"] == "done"
+    finally:
+        stop.set()
+        th.join()
+
 # ---- strict requests (issue 24) ----
 
 @pytest.mark.parametrize("service,req,field,near", [
