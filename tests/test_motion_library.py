@@ -335,3 +335,39 @@ def test_independent_is_built_from_each_dofs_own_normalised_forces():
         b = blocks.recognize(d, 1.0, None, "eigenforces")
         assert a["scores"] != b["scores"]                       # two different architectures, both available
     assert np.mean([seed.recognize(d, 1.0, None, "eigenforces")["label"] == d.label for d in test]) >= 0.8
+
+
+def test_a_library_of_noisy_demos_with_a_gap_plans_within_the_demos_speed():
+    """8 demos with 1 mrad of sensor noise at 100 Hz (and one with a 0.3 s recording gap): the forces came from
+    an interpolating quintic, so noise went into second derivatives and every plan ran 3-5x too fast. Plans
+    stay within 1.5x the demos' peak speed, as they do from the clean demos, and the fit reports how far its
+    estimate is from the samples."""
+    from daemon.learning import Demo, PlanRequest
+    from plugins.learners.motion_library import MotionLibraryLearner
+    rng = np.random.default_rng(0)
+    q0 = np.array([0, -0.785398, 0, -2.35619, 0, 1.5707, 0.785398])
+    names = [f"panda_joint{i}" for i in range(1, 8)]
+    clean, noisy, peak = [], [], 0.0
+    for k in range(8):
+        dur = 2.0 + 0.2 * k
+        t = np.arange(0, dur, 0.01)
+        s = t / dur
+        mj = 10 * s**3 - 15 * s**4 + 6 * s**5
+        X = q0 + np.outer(mj, np.array([0.4, 0.2, 0.1, 0.3, 0.1, 0.2, 0.1]) * (1 + 0.1 * k)) \
+            + 0.05 * np.sin(np.pi * s)[:, None] * (-1) ** np.arange(7)
+        peak = max(peak, np.abs(np.gradient(X, t, axis=0)).max())
+        keep = np.ones(len(t), bool)
+        if k == 2:
+            keep[80:110] = False                     # a 0.3 s hole in the recording, real times kept
+        for out, Xk in ((clean, X), (noisy, X + rng.normal(0, 1e-3, X.shape))):
+            out.append(Demo.from_wire({"robot": "panda", "joint_names": names, "t": t[keep],
+                                       "positions": Xk[keep], "label": "reach"}))
+    for demos in (clean, noisy):
+        model, report = MotionLibraryLearner().fit(demos, {})
+        for d in demos:
+            res = model.plan(PlanRequest.from_wire({"start": d.positions[0].tolist(), "goal": d.positions[-1].tolist()}))
+            speed = np.abs(np.gradient(np.asarray(res.positions), np.asarray(res.t), axis=0)).max()
+            assert speed <= 1.5 * peak, f"plan at {speed:.2f} rad/s, the demos peak at {peak:.2f}"
+        est = report["estimate"]
+        assert est["residual_max"] < (0.003 if demos is noisy else 1e-3)
+    assert 0.0005 < np.mean(report["estimate"]["residual_rms"]) < 0.0015     # the noise it smoothed away: ~1 mrad

@@ -65,6 +65,7 @@ from __future__ import annotations
 
 import math
 import time
+from functools import lru_cache
 
 import numpy as np
 from scipy.interpolate import make_interp_spline
@@ -100,23 +101,162 @@ SCALE_SHARE = 0.2  # a DoF is rescaled by its own goal offset (eq. 3.13) only wh
 
 # ---------------------------------------------------------------- forcing terms
 
-def resample(t: np.ndarray, y: np.ndarray, u_end: float, rows: int):
+#: demos with at least this many samples are smoothed; fewer are interpolated
+SMOOTH_MIN_SAMPLES = 12
+#: the smoothing fit's interior knots: one per this many samples, the best of these by generalised
+#: cross-validation (dense for clean demos, sparse for noisy ones), at most KNOTS_PER_ROW × the grid's rows
+SAMPLES_PER_KNOT = (3, 6, 12)
+KNOTS_PER_ROW = 0.5
+
+
+def _lsq(u: np.ndarray, y: np.ndarray, n_int: int, k: int = 5):
+    """A least-squares spline of degree k with n_int interior knots at sample quantiles, or None."""
+    from scipy.interpolate import make_lsq_spline
+    knots = _knots(u, n_int, k)
+    try:
+        return make_lsq_spline(u, y, knots, k=k)
+    except (ValueError, np.linalg.LinAlgError):      # knots the samples cannot support
+        return None
+
+
+class Columns:
+    """One curve per column, each a column of one of a few splines (what :func:`curve` chose per DoF)."""
+
+    def __init__(self, picks: list):
+        self.picks = picks                           # [(spline, column)] per output column
+
+    def __call__(self, x):
+        return np.stack([sp(x)[..., c] for sp, c in self.picks], axis=-1)
+
+    def derivative(self, n: int = 1) -> "Columns":
+        return Columns([(sp.derivative(n), c) for sp, c in self.picks])
+
+
+def _knots(u: np.ndarray, n_int: int, k: int = 5) -> np.ndarray:
+    inner = np.quantile(u, np.linspace(0.0, 1.0, n_int + 2)[1:-1])
+    return np.r_[[u[0]] * (k + 1), inner, [u[-1]] * (k + 1)]
+
+
+@lru_cache(maxsize=64)
+def _uniform_operators(m: int, n_int: int, rows: int, u_end: float):
+    """For m uniformly spaced samples on [0, u_end]: the least-squares fit (coefficients = W @ y), the design
+    matrix B at the samples, and the evaluations of the curve and its first two derivatives at ``rows``
+    grid points — the fit and the resampling become four matrix products (most demos are sampled
+    uniformly)."""
+    from scipy.interpolate import BSpline
+    u = np.linspace(0.0, u_end, m)
+    knots = _knots(u, n_int)
+    nc = len(knots) - 6
+    B = BSpline.design_matrix(u, knots, 5).toarray()
+    W = np.linalg.pinv(B)
+    I = BSpline(knots, np.eye(nc), 5)
+    uu = np.linspace(0.0, u_end, rows)
+    return W, B, I(uu), I.derivative(1)(uu), I.derivative(2)(uu)
+
+
+def _candidates(m: int, rows: int) -> list[int]:
+    out = []
+    for per in SAMPLES_PER_KNOT:
+        n_int = min(m // per, int(KNOTS_PER_ROW * rows))
+        if n_int >= 2 and n_int not in out:
+            out.append(n_int)
+    return out
+
+
+def _gcv(rss: np.ndarray, m: int, n_int: int) -> np.ndarray:
+    return rss / m / max(1.0 - (n_int + 6) / m, 1e-3) ** 2
+
+
+def curve(u: np.ndarray, y: np.ndarray, rows: int):
+    """A smooth curve through samples ``y`` (m, n) at increasing ``u``, and its RMS distance from them per DoF.
+
+    A least-squares quintic spline with knots at sample quantiles, their number chosen per DoF by generalised
+    cross-validation out of SAMPLES_PER_KNOT (dense for a clean DoF, sparse for a noisy one; at most
+    KNOTS_PER_ROW × ``rows``, the resolution it is sampled at); a quintic (cubic, linear) interpolant when
+    there are few samples."""
+    m = len(u)
+    fits = []
+    if m >= SMOOTH_MIN_SAMPLES:
+        for n_int in _candidates(m, rows):
+            sp = _lsq(u, y, n_int)
+            if sp is not None:
+                rss = np.sum((sp(u) - y) ** 2, axis=0)
+                fits.append((sp, n_int, _gcv(rss, m, n_int), rss))
+    if not fits:
+        k = 5 if m >= 6 else (3 if m >= 4 else 1)
+        return make_interp_spline(u, y, k=k), np.zeros(y.shape[1])
+    best = np.argmin(np.stack([f[2] for f in fits]), axis=0)           # per DoF
+    picks = [(fits[b][0], j) for j, b in enumerate(best)]
+    residual = np.sqrt(np.array([fits[b][3][j] for j, b in enumerate(best)]) / m)
+    return Columns(picks), residual
+
+
+def _uniform_resample(u: np.ndarray, y: np.ndarray, u_end: float, rows: int):
+    """:func:`curve` + sampling for uniformly spaced samples, by cached operators; None if not uniform."""
+    m = len(u)
+    if m < SMOOTH_MIN_SAMPLES or m > 20_000:
+        return None
+    du = np.diff(u)
+    if np.ptp(du) > 1e-9 * max(u_end, 1e-12):
+        return None
+    cands = _candidates(m, rows)
+    if not cands:
+        return None
+    outs = []
+    for n_int in cands:
+        W, B, E0, E1, E2 = _uniform_operators(m, n_int, rows, float(u_end))
+        c = W @ y
+        rss = np.sum((B @ c - y) ** 2, axis=0)
+        outs.append((c, E0, E1, E2, _gcv(rss, m, n_int), rss))
+    best = np.argmin(np.stack([o[4] for o in outs]), axis=0)
+    Y, Yd, Ydd = (np.empty((rows, y.shape[1])) for _ in range(3))
+    residual = np.empty(y.shape[1])
+    for b in np.unique(best):
+        cols = best == b
+        c, E0, E1, E2, _, rss = outs[b]
+        Y[:, cols], Yd[:, cols], Ydd[:, cols] = E0 @ c[:, cols], E1 @ c[:, cols], E2 @ c[:, cols]
+        residual[cols] = np.sqrt(rss[cols] / m)
+    return Y, Yd, Ydd, residual
+
+
+def resample(t: np.ndarray, y: np.ndarray, u_end: float, rows: int, report: dict | None = None):
     """y, ẏ, ÿ on ``rows`` points of normalised time [0, u_end] (the samples span [0, u_end]).
 
-    Quintic spline through the samples (cubic/linear when there are few); derivatives are
-    with respect to normalised time u.
+    The samples' own times are used (gaps are spanned, never turned into jumps) and sensor noise is averaged
+    before it is differentiated twice (1 mrad at 100 Hz through an interpolating quintic made every library
+    plan 3-5x too fast), while a clean demo keeps its detail: :func:`curve`. Derivatives are with respect to
+    normalised time u. ``report`` gets the RMS distance of the estimate from the samples (``residual``, per
+    DoF).
     """
+    u = (t - t[0]) / (t[-1] - t[0]) * u_end
+    fast = _uniform_resample(u, y, u_end, rows)
+    if fast is not None:
+        if report is not None:
+            report["residual"] = fast[3]
+        return fast[:3]
+    uu = np.linspace(0.0, u_end, rows)
+    sp, residual = curve(u, y, rows)
+    if report is not None:
+        report["residual"] = residual
+    if isinstance(sp, Columns) or getattr(sp, "k", 1) > 1:
+        return sp(uu), sp.derivative(1)(uu), sp.derivative(2)(uu)
+    return sp(uu), sp.derivative(1)(uu), np.zeros((rows, y.shape[1]))
+
+
+def grid_positions(t: np.ndarray, y: np.ndarray, u_end: float, rows: int, T: int) -> np.ndarray:
+    """The samples' positions on the library's grid rows u = r/(T−1), r < rows, from an interpolant through
+    them: positions keep their measurement noise, as an observed movement has it (the library's position
+    statistics and the movements it recognises see the same kind of data)."""
     m = len(t)
     u = (t - t[0]) / (t[-1] - t[0]) * u_end
-    k = 5 if m >= 6 else (3 if m >= 4 else 1)
-    sp = make_interp_spline(u, y, k=k)
-    uu = np.linspace(0.0, u_end, rows)
-    return sp(uu), sp.derivative(1)(uu), sp.derivative(2)(uu) if k > 1 else np.zeros((rows, y.shape[1]))
+    sp = make_interp_spline(u, y, k=5 if m >= 6 else (3 if m >= 4 else 1))
+    return sp(np.arange(rows) / (T - 1))
 
 
-def forcing_term(t: np.ndarray, y: np.ndarray, T: int, K: float) -> tuple[np.ndarray, np.ndarray]:
+def forcing_term(t: np.ndarray, y: np.ndarray, T: int, K: float,
+                 report: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Forcing term of a whole demo (eq. 3.7 in normalised time), shape (T, n); and y on the grid."""
-    Y, Yd, Ydd = resample(t, y, 1.0, T)
+    Y, Yd, Ydd = resample(t, y, 1.0, T, report)
     return Ydd + 2.0 * math.sqrt(K) * Yd - K * (Y[-1] - Y), Y
 
 
@@ -532,10 +672,7 @@ class MotionLibrary(Model):
         rows = int(math.floor(fraction * (self.T - 1) + 1e-9)) + 1
         if rows < 3:
             raise BadRequest(f"fraction: {fraction} covers fewer than 3 of the library's {self.T} samples")
-        m = len(demo.t)
-        u = (demo.t - demo.t[0]) / (demo.t[-1] - demo.t[0]) * fraction
-        sp = make_interp_spline(u, demo.positions, k=5 if m >= 6 else (3 if m >= 4 else 1))
-        Y = sp(np.arange(rows) / (self.T - 1))
+        Y = grid_positions(demo.t, demo.positions, fraction, rows, self.T)
         return flat(Y[1:] - Y[0]), rows, Y[0]
 
     def recognize_per_dof(self, demo: Demo, fraction: float, d: int) -> list[dict]:
@@ -857,6 +994,7 @@ class MotionLibraryLearner(Learner):
         dof_norms = np.empty((len(demos), len(joint_names)))
         norms = np.empty(len(demos))
         offsets = np.empty((len(demos), len(joint_names)))
+        residuals = np.empty((len(demos), len(joint_names)))   # RMS distance of the smoothed estimate from the samples
         for i, demo in enumerate(demos):
             if demo.space != "joint":
                 raise BadRequest(f"demos[{i}]: demo {demo.id} is in {demo.space!r} space; the motion library "
@@ -866,7 +1004,10 @@ class MotionLibraryLearner(Learner):
                                  f"the library has {joint_names}")
             if len(demo.t) < MIN_SAMPLES:
                 raise BadRequest(f"demos[{i}]: demo {demo.id} has {len(demo.t)} samples; at least {MIN_SAMPLES}")
-            f, Y = forcing_term(demo.t, demo.positions, T, K)
+            est: dict = {}
+            f, _ = forcing_term(demo.t, demo.positions, T, K, est)
+            residuals[i] = est["residual"]
+            Y = grid_positions(demo.t, demo.positions, 1.0, T, T)
             P[i] = flat(Y - Y[0])
             v = flat(f)
             norms[i] = np.linalg.norm(v)
@@ -877,6 +1018,7 @@ class MotionLibraryLearner(Learner):
             dof_norms[i] = per
             G[i] = flat(f / np.maximum(per, 1e-12))
             offsets[i] = Y[-1] - Y[0]
+        self.residuals = residuals
         return F, norms, offsets, np.array([d.duration for d in demos]), P, (G, dof_norms)
 
     def fit(self, demos, params):
@@ -928,9 +1070,14 @@ class MotionLibraryLearner(Learner):
             R = F - model.mean
             E = R - (R @ B) @ B.T
             errs[str(d)] = float(np.sqrt((E ** 2).sum(axis=1)).mean())
+        res = getattr(self, "residuals", None)
+        estimate = None if res is None else {
+            "method": "least-squares quintic spline on the demos' own time stamps",
+            "residual_rms": [float(x) for x in np.sqrt(np.mean(res ** 2, axis=1))],
+            "residual_max": float(res.max()) if res.size else 0.0}
         return {"demos": model.N, "labels": model.labels, "samples": model.T, "d": model.d,
                 "architecture": model.architecture, "libraries": model.spectrum(), "reconstruction": errs,
-                "seconds": seconds}
+                "estimate": estimate, "seconds": seconds}
 
     def load(self, data):
         return from_data(MotionLibrary, data, self.name)
