@@ -248,6 +248,11 @@ def test_a_dmp_arrives_at_its_goal_at_its_duration():
     k = int(round(model.tau / 0.01))
     assert np.abs(on_time.positions[k] - goal).max() < 1e-9 * amp and np.abs(on_time.velocities[k]).max() < 1e-9
     assert on_time.stop_reason == "duration" and on_time.t[-1] == pytest.approx(model.tau)
+    # ... and with its acceleration at zero: it lands with continuous acceleration (it was 0.62 rad/s² at τ,
+    # then rest: a step), and the jerk of the landing stays that of the movement
+    assert np.abs(on_time.accelerations[k]).max() < 1e-9
+    jerk = np.abs(np.diff(on_time.accelerations, axis=0)).max(axis=1) / 0.01
+    assert jerk[int(0.75 * k):].max() < 2 * jerk[:int(0.7 * k)].max()
     assert np.abs(late.positions[k] - goal).max() > 1e-3 * amp and late.t[-1] > model.tau + 0.5
     # start ≈ goal (a gesture): no collapse, the shape is kept and it still ends on time
     wave = wave_demo()
@@ -255,3 +260,23 @@ def test_a_dmp_arrives_at_its_goal_at_its_duration():
     w = wmodel.plan(PlanRequest.from_wire({"dt": 0.01}))
     assert np.ptp(w.positions, 0).min() > 0.5 * np.ptp(wave["positions"], 0).min()
     assert np.abs(w.positions[-1] - wave["positions"][-1]).max() < 1e-9
+
+
+@pytest.mark.parametrize("cut", [25, 50])
+def test_a_demo_that_starts_moving_is_reproduced_on_time_as_well_as_asymptotically(cut):
+    """A 7-joint reach recorded already moving (up to 0.24 rad/s at t = 0), planned with its own start and goal
+    from rest: on-time arrival must reproduce it as well as the plain spring does (< 2 % of each joint's range
+    RMS), and land at rest with zero acceleration."""
+    msg = reach_demo(T=500, duration=2.5, n=7)
+    t, X = msg["t"][cut:] - msg["t"][cut], msg["positions"][cut:]
+    assert np.abs(np.gradient(X, t, axis=0)[0]).max() > 0.09
+    model, _ = fit({**msg, "t": t, "positions": X})
+    span = np.ptp(X, axis=0)
+    errs = {}
+    for arrival in ("on_time", "asymptotic"):
+        p = model.plan(PlanRequest.from_wire({"start": X[0].tolist(), "goal": X[-1].tolist(), "arrival": arrival}))
+        ref = np.stack([np.interp(p.t, t, X[:, j]) for j in range(7)], axis=1)
+        errs[arrival] = float(np.sqrt(np.mean(((p.positions - ref) / span) ** 2)))
+        if arrival == "on_time":
+            assert np.abs(p.accelerations[-1]).max() < 1e-9 and np.abs(p.velocities[-1]).max() < 1e-9
+    assert errs["on_time"] < 0.02 and errs["on_time"] < errs["asymptotic"] + 0.005, errs

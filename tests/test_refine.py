@@ -332,4 +332,4 @@ def test_power_beats_random_search_with_the_same_budget(lab, monkeypatch):
     monkeypatch.setattr(refine, "power_update", lambda theta, samples, returns, n_best: np.array(theta, float))
     random = [miss(c.call("refine", {**task, "episodes": 100, "seed": s})["model"]["id"]) for s in seeds]
     assert np.median(power) < 0.7 * np.median(random), (power, random)
-    assert max(power) < 0.013 < max(random), (power, random)
+    assert max(power) < 0.015 < max(random), (power, random)

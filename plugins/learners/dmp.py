@@ -361,29 +361,38 @@ class DmpModel(Model):
                           stop_reason=stop, goal_error=goal_error)
 
 
+#: the share of the movement (from t0 to τ) over which on-time arrival corrects the spring's leftover
+ARRIVAL_WINDOW = 0.3
+
+
 def arrive_on_time(t, y, v, a, goal, t0: float, duration: float):
-    """The DMP's path plus the quartic q that takes its remaining position and velocity error at ``duration``
-    to zero: q(t0) = q'(t0) = q''(t0) = 0, q(τ) = g − y(τ), q'(τ) = −ẏ(τ); after τ the plan rests on the goal.
-    The spring, and the Pastor form's start ≈ goal robustness, are unchanged: the correction is only the
-    spring's leftover transient at τ (about 1 % of the amplitude for a new goal), spread over the movement.
+    """The DMP's path plus the quintic q that takes its remaining position, velocity and acceleration at
+    ``duration`` to the goal at rest: q = q' = q'' = 0 where it begins, q(τ) = g − y(τ), q'(τ) = −ẏ(τ),
+    q''(τ) = −ÿ(τ). It acts over the last ARRIVAL_WINDOW of the movement only (of [0, τ], or from t0 when a
+    replan starts later), so the rest is the DMP's own path, and the plan lands with continuous acceleration (it ended with |ÿ| of ~0.7 rad/s² at τ, then rest).
+    The spring, and the Pastor form's start ≈ goal robustness, are unchanged.
     """
-    k = int(np.searchsorted(t, duration - 1e-9))
-    if k >= len(t) or t[k] - t0 <= 0:
+    k = int(np.argmin(np.abs(t - duration)))      # the point the plan ends on (as settle() rounds it)
+    if t[k] - t0 <= 0:
         return y, v, a
-    T = t[k] - t0
-    e0, e1 = goal - y[k], -v[k] * T
-    c4 = e1 - 3 * e0                      # q(s) = c3 s³ + c4 s⁴, s = (t − t0)/T: q(1) = e0, q'(1) = e1
-    c3 = e0 - c4
-    s = (t[:k + 1] - t0) / T                     # the rollout's fresh arrays are corrected in place
-    S = np.empty((len(s), 4))                    # s, s², s³, s⁴: each correction is one small product
-    S[:, 0] = s
-    np.multiply(s, s, out=S[:, 1])
-    np.multiply(S[:, 1], s, out=S[:, 2])
-    np.multiply(S[:, 2], s, out=S[:, 3])
-    C = np.stack([c3, c4])
-    y[:k + 1] += S[:, 2:4] @ C
-    v[:k + 1] += S[:, 1:3] @ (C * np.array([[3.0], [4.0]]) / T)
-    a[:k + 1] += S[:, 0:2] @ (C * np.array([[6.0], [12.0]]) / T**2)
+    # the window is a share of the whole movement (it began at time 0): a replan from t0 before it corrects
+    # exactly as the original plan did, so the remainder is the same path
+    tw = max(t[k] * (1.0 - ARRIVAL_WINDOW), t0)
+    w = int(np.searchsorted(t, tw - 1e-9))
+    W = t[k] - t[w]
+    if W <= 0:
+        return y, v, a
+    e0, e1, e2 = goal - y[k], -v[k] * W, -a[k] * W * W
+    # q(σ) = c3 σ³ + c4 σ⁴ + c5 σ⁵ on σ = (t − t_w)/W: q(1) = e0, q'(1) = e1, q''(1) = e2
+    c5 = (e2 - 6 * e1 + 12 * e0) / 2
+    c4 = e1 - 3 * e0 - 2 * c5
+    c3 = e0 - c4 - c5
+    sg = (t[w:k + 1] - t[w]) / W                 # the rollout's fresh arrays are corrected in place
+    S = np.stack([sg, sg**2, sg**3, sg**4, sg**5], axis=1)
+    C = np.stack([c3, c4, c5])
+    y[w:k + 1] += S[:, 2:5] @ C
+    v[w:k + 1] += S[:, 1:4] @ (C * np.array([[3.0], [4.0], [5.0]]) / W)
+    a[w:k + 1] += S[:, 0:3] @ (C * np.array([[6.0], [12.0], [20.0]]) / W**2)
     y[k + 1:], v[k + 1:], a[k + 1:] = goal, 0.0, 0.0
     return y, v, a
 
