@@ -144,7 +144,7 @@ class Recorder:
                     raise Conflict(f"robot: {robot!r} is already being recorded from {topic} (session {public(s.id)}…)")
             sid = new_secret("r")
             meta = {"robot": robot, "input": msg["input"], "label": msg.get("label"), "topic": topic,
-                    "request": {k: msg[k] for k in ("source", "frame") if msg.get(k) is not None},
+                    "request": {k: msg[k] for k in ("source", "frame", "joints") if msg.get(k) is not None},
                     "started": time.time()}
             s = Session(sid, robot, msg["input"], inp, meta)
             self.d.store.start_recording(sid, meta)

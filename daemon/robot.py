@@ -294,4 +294,5 @@ class Robot:
                                for a, b, why, hits in getattr(self, "self_collision", [])],
             "urdf": str(self.urdf) if self.urdf is not None else None,
             "srdf": str(self.srdf) if getattr(self, "srdf", None) and self.has_srdf else None,
+            "groups": dict(getattr(self, "groups", {}) or {}),
         }

@@ -1,6 +1,7 @@
 """Record → learn → plan → execute over Zenoh, with the kinematic simulator."""
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -230,3 +231,29 @@ def test_kill_9_mid_recording_loses_at_most_100_ms(tmp_path):
     finally:
         d.stop()
 
+
+
+def test_record_a_joint_group_and_plan_it(sim):
+    """A recorded panda demo carried the finger joint into every model and goal. record/start takes ``joints``:
+    a group of the robot's SRDF (robots/<r>/describe lists them) or a list of names; the demo holds exactly
+    those, and its model plans and executes the arm with the finger where it is."""
+    d, c = sim
+    groups = c.call("robots/panda/describe")["groups"]
+    assert groups["arm"] == PANDA and groups["hand"] == ["panda_finger_joint1"]
+    for bad, field in (("legs", "joints: 'legs' is not a group"), (["panda_joint1", "elbow"], "joints: ['elbow']")):
+        with pytest.raises(RemoteError, match=r"^bad_request: " + re.escape(field)):
+            c.call("record/start", {"robot": "panda", "input": "joint", "joints": bad})
+    with pytest.raises(RemoteError, match=r"^bad_request: joints: the pose input"):
+        c.call("record/start", {"robot": "panda", "input": "pose", "joints": "arm"})
+    s = c.call("record/start", {"robot": "panda", "input": "joint", "joints": "arm"})
+    time.sleep(0.2)
+    target = (DEFAULT + 0.2).tolist()
+    d.simulators["panda"]._on_command({"names": PANDA, "positions": target}, "hand")
+    time.sleep(1.0)
+    r = c.call("record/stop", {"session": s["session"], "smoothing": "none"})
+    demo = c.call("demos/get", {"id": r["demo"]["id"]})
+    assert demo["joint_names"] == PANDA                       # not the finger
+    model = c.call("learn", {"learner": "dmp", "demos": [demo["id"]]})["model"]
+    assert model["joint_names"] == PANDA
+    plan = c.call("plan", {"model": model["id"], "start": target, "goal": DEFAULT.tolist(), "duration": 6.0})
+    assert plan["check"]["ok"] and plan["joint_names"] == PANDA

@@ -25,8 +25,28 @@ class JointInput(Input):
 
     def __init__(self, context, robot: str, request: dict):
         self.context, self.robot = context, robot
-        self.order = list(context.robot(robot).joint_names)
+        r = context.robot(robot)
+        self.order = list(r.joint_names)
         self.known = set(self.order)
+        self.only = self._joints(r, request.get("joints"))   # a subset to record (a group), or None: all
+
+    @staticmethod
+    def _joints(r, joints):
+        """``joints`` (a group name or a list of joint names) as joint names in the robot's order, or None."""
+        if joints is None:
+            return None
+        groups = dict(getattr(r, "groups", {}) or {})
+        if isinstance(joints, str):
+            if joints not in groups:
+                raise BadRequest(f"joints: {joints!r} is not a group of robot {r.name!r}; its groups: "
+                                 f"{sorted(groups) or 'none'} (or give a list of joint names)")
+            joints = groups[joints]
+        unknown = [j for j in joints if j not in r.joint_names]
+        if unknown:
+            raise BadRequest(f"joints: {unknown} are not joints of robot {r.name!r} ({r.joint_names})")
+        if len(set(joints)) != len(joints):
+            raise BadRequest("joints: a joint is named twice")
+        return [j for j in r.joint_names if j in set(joints)]
 
     def topic(self) -> str:
         return self.context.keys.joint_states(self.robot)
@@ -53,6 +73,11 @@ class JointInput(Input):
             for n in s["names"]:
                 count[n] = count.get(n, 0) + 1
         names = [n for n in self.order if count.get(n, 0) > len(samples) / 2]
+        if self.only is not None:
+            missing = [n for n in self.only if n not in names]
+            if missing:
+                raise BadRequest(f"joints: {missing} are not in most of the recorded joint states")
+            names = list(self.only)
         if not names:
             raise BadRequest(f"joint_states: no joint of robot {self.robot!r} in the recorded names")
         cols = {}
@@ -73,6 +98,9 @@ class PoseInput(Input):
 
     def __init__(self, context, robot: str, request: dict):
         self.context, self.robot = context, robot
+        if request.get("joints") is not None:
+            raise BadRequest("joints: the pose input records the joints its IK moves (the robot's); joints is for "
+                             "the joint input")
         self.source = request.get("source") or "teleop"
         self.frame = request.get("frame")
         self.solver = context.ik(robot, self.frame)   # raises BadRequest for an unknown frame

@@ -69,6 +69,8 @@ class UrdfRobot(Robot):
                          description=description, urdf=urdf, package_dirs=dirs, has_srdf=has_srdf)
         if default:
             self.q_default = self.to_q(list(default), np.array([list(default.values())], dtype=float))[0]
+        self.groups = {g: [j for j in names if j in self.joint_names]
+                       for g, names in srdf_groups(srdf_text).items()} if has_srdf else {}
 
     def mesh_geometry(self):
         """The collision model with the URDF's meshes as they are (not their hulls): used once, to tell a
@@ -93,3 +95,29 @@ class UrdfRobot(Robot):
             h.update(self.srdf.read_bytes())
         h.update(b"convex" if self.convex else b"mesh")
         return h.hexdigest()[:16]
+
+
+def srdf_groups(text: str) -> dict[str, list[str]]:
+    """An SRDF's planning groups as joint names, nested groups expanded (``arm_and_hand`` = arm + hand)."""
+    import xml.etree.ElementTree as ET
+    try:
+        root = ET.fromstring(text)
+    except ET.ParseError:
+        return {}
+    raw = {g.get("name"): g for g in root.findall("group") if g.get("name")}
+    out: dict[str, list[str]] = {}
+
+    def expand(name: str, seen: frozenset) -> list[str]:
+        if name in out:
+            return out[name]
+        joints: list[str] = []
+        for child in raw[name]:
+            if child.tag == "joint" and child.get("name"):
+                joints.append(child.get("name"))
+            elif child.tag == "group" and child.get("name") in raw and child.get("name") not in seen:
+                joints += expand(child.get("name"), seen | {name})
+        out[name] = list(dict.fromkeys(joints))
+        return out[name]
+    for g in raw:
+        expand(g, frozenset())
+    return {g: j for g, j in out.items() if j}
