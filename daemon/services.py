@@ -203,8 +203,28 @@ class Services:
         self._delete(msg["id"], "demo")
         return {"id": msg["id"]}
 
+    def _demo_of_plan(self, plan_id: str) -> str:
+        """A stored plan as a demo (its times, positions, joints and robot; meta.from_plan names it): a motion
+        library's movement — recognised, completed or planned for a new goal — becomes a DMP to execute and
+        refine like any other (seed 000 §3.2, with the DMP's own number of bases)."""
+        if not isinstance(plan_id, str) or not plan_id.startswith("p-"):
+            raise BadRequest(f"plan: {plan_id!r} is not a plan id")
+        plan = self.store.get_plan(plan_id)            # NotFound names it
+        wire = {"robot": plan.get("robot"), "joint_names": plan["joint_names"], "t": plan["t"],
+                "positions": plan["positions"], "label": plan.get("name") or f"from plan {plan_id}",
+                "meta": {"from_plan": plan_id, "model": plan.get("model")}}
+        if plan.get("space", "joint") != "joint":
+            raise BadRequest(f"plan: plan {plan_id} is in {plan.get('space')!r} space; learn joint-space plans")
+        return self.demos_add(wire)["id"]
+
     def learn(self, msg):
         learner = self.learner(msg["learner"])
+        if msg.get("plan") is not None:
+            if msg.get("demos"):
+                raise BadRequest("plan: give demos or a plan, not both")
+            msg = {**msg, "demos": [self._demo_of_plan(msg["plan"])]}
+        if msg.get("demos") is None:
+            raise BadRequest("demos: missing required field (the demos to learn from, or a plan)")
         ids = msg["demos"]
         if len(ids) < learner.min_demos or (learner.max_demos is not None and len(ids) > learner.max_demos):
             want = (f"exactly {learner.min_demos}" if learner.min_demos == learner.max_demos

@@ -371,3 +371,31 @@ def test_a_library_of_noisy_demos_with_a_gap_plans_within_the_demos_speed():
         est = report["estimate"]
         assert est["residual_max"] < (0.003 if demos is noisy else 1e-3)
     assert 0.0005 < np.mean(report["estimate"]["residual_rms"]) < 0.0015     # the noise it smoothed away: ~1 mrad
+
+
+def test_a_library_movement_exported_as_a_dmp_plans_and_refines_like_one(client):
+    """Seed 000 §3.2: a library movement (here planned for a new goal) becomes a DMP with the chosen number of
+    bases — learn {learner: dmp, plan} — which reproduces it, keeps its lineage and refines like any DMP."""
+    ids = [client.call("demos/add", wire(d))["id"] for d in demos_of(4, seed=3)]
+    lib = client.call("learn", {"learner": "motion_library", "demos": ids})["model"]["id"]
+    label = demos_of(1, seed=3)[0].label
+    goal = (demos_of(1, seed=3)[0].positions[-1] + 0.1).tolist()
+    plan = client.call("plan", {"model": lib, "label": label, "goal": goal, "dt": 0.01})
+    out = client.call("learn", {"learner": "dmp", "plan": plan["id"], "params": {"n_bases": 40}})
+    model = out["model"]
+    assert model["learner"] == "dmp" and model["params"]["n_bases"] == 40
+    demo = client.call("demos/get", {"id": model["demos"][0]})
+    assert demo["meta"]["from_plan"] == plan["id"] and demo["meta"]["model"] == lib
+    X = as_array(plan["positions"], "p", ndim=2)
+    again = client.call("plan", {"model": model["id"], "dt": 0.01})
+    Y = as_array(again["positions"], "p", ndim=2)
+    n = min(len(X), len(Y))
+    assert np.abs(Y[:n] - X[:n]).max() < 0.02 * np.ptp(X, axis=0).max()
+    refined = client.call("refine", {"model": model["id"], "rewards": [{"term": "jerk"}], "episodes": 10,
+                                     "rollouts": 5})
+    assert refined["model"]["parent"] == model["id"] and refined["episodes"] == 10
+    with pytest.raises(RemoteError, match=r"^bad_request: plan: give demos or a plan"):
+        client.call("learn", {"learner": "dmp", "plan": plan["id"], "demos": ids[:1]})
+    with pytest.raises(RemoteError) as e:
+        client.call("learn", {"learner": "dmp", "plan": "p-nothere0"})
+    assert e.value.code == "not_found"
