@@ -179,7 +179,8 @@ def obstacle_geometry(ob: dict, i: int, robot=None, field: str | None = None):
     if np.abs(p).max() > MAX_EXTENT:
         raise BadRequest(f"{field}.pose.position: more than {MAX_EXTENT:g} m from the origin")
     q = as_array(pose.get("orientation", [0, 0, 0, 1]), f"{field}.pose.orientation", ndim=1, cols=4)
-    nq = np.linalg.norm(q)
+    with np.errstate(over="ignore"):          # 1e308 components: an inf norm, refused below (no warning)
+        nq = np.linalg.norm(q)
     if abs(nq - 1) > 1e-3:
         raise BadRequest(f"{field}.pose.orientation: norm {nq:.6g}; expected a unit quaternion [x, y, z, w]")
     M = pin.SE3(pin.Quaternion(q[3], q[0], q[1], q[2]).normalized().matrix(), p)

@@ -508,7 +508,8 @@ class Services:
             O = as_array(poses.get("orientations"), "poses.orientations", ndim=2, rows=P.shape[0], cols=4)
         if P.shape[0] > MAX_IK_POSES:
             raise BadRequest(f"poses: {P.shape[0]} poses; one ik request solves at most {MAX_IK_POSES} (send them in parts)")
-        n = np.linalg.norm(O, axis=1)
+        with np.errstate(over="ignore"):      # 1e308 components: an inf norm, refused below (no warning)
+            n = np.linalg.norm(O, axis=1)
         if (np.abs(n - 1) > 1e-3).any():
             i = int(np.argmax(np.abs(n - 1) > 1e-3))
             raise BadRequest(f"poses: orientation {i} has norm {n[i]:.6g}; expected unit quaternions [x, y, z, w]")
