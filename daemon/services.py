@@ -690,7 +690,7 @@ class Services:
         self.d.emit("model_refined", id=model_id, parent=parent["id"], best_return=best)
         targets = [(f"{t['term']} {i}", t["point"]) for i, t in enumerate(session.terms)
                    if t["term"] in ("via", "goal") and isinstance(t.get("point"), list) and len(t["point"]) == 3]
-        self.d.viz.refine(session.id or model_id, np.array(session.power.returns), targets)
+        self.d.viz.refine(public(session.id) if session.id else model_id, np.array(session.power.returns), targets)
         if final["plan"] is not None:        # the refined movement, drawn beside the plans (and the demo)
             self.d.viz.plan(f"{model_id}-refined", {**final["plan"], "robot": model.robot})
         full, _ = self.store.get_model(model_id)
