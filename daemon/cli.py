@@ -162,14 +162,35 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
 
+def _ports_free(endpoints) -> None:
+    """Refuse at once (before the heavy imports) a ``tcp/host:port`` listen endpoint another process holds."""
+    import socket
+    for ep in endpoints or []:
+        if not isinstance(ep, str) or not ep.startswith("tcp/"):
+            continue
+        host, _, port = ep[4:].split("#")[0].rpartition(":")
+        try:
+            family = socket.AF_INET6 if ":" in host.strip("[]") else socket.AF_INET
+            with socket.socket(family, socket.SOCK_STREAM) as s:
+                s.bind((host.strip("[]"), int(port)))
+        except OSError as e:
+            if e.errno in (98, 48, 10048):       # EADDRINUSE (Linux, macOS, Windows)
+                raise StartError(f"listen: {ep} is already in use (another motiond, or another program, listens "
+                                 "there); stop it or pass another --listen") from None
+        except ValueError:
+            continue                            # not host:port; zenoh says what is wrong with it
+
+
 def cmd_run(args) -> int:
-    from .server import Daemon
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     overrides = {"listen": args.listen, "connect": args.connect, "data_dir": args.data_dir,
                  "namespace": args.namespace, "name": args.name, "simulate": args.simulate, "mode": args.mode,
                  "zenoh_config": args.zenoh_config}
     cfg = Config.load(args.config, **overrides)
+    if cfg.zenoh_config is None:
+        _ports_free(cfg.listen if cfg.listen is not None else ([] if cfg.mode == "client" else [DEFAULT_ENDPOINT]))
+    from .server import Daemon
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     daemon = Daemon(cfg)
     stopping = {"n": 0}
 

@@ -209,8 +209,12 @@ def test_two_daemons_on_one_data_directory_and_a_port_in_use_are_one_line(tmp_pa
         out = run_daemon("--listen", endpoint(), "--data-dir", str(tmp_path / "data"))
         assert out.returncode == 2 and "in use by another motiond" in out.stderr, out.stderr
         assert "Traceback" not in out.stderr and len(out.stderr.strip().splitlines()) == 1
+        t0 = time.monotonic()
         out = run_daemon("--listen", ep, "--data-dir", str(tmp_path / "other"))
-        assert out.returncode == 2 and "zenoh could not open a session" in out.stderr, out.stderr
+        took = time.monotonic() - t0
+        # said before the heavy imports (it took 3.4 s, a zenoh session later): within a second and a half
+        assert out.returncode == 2 and f"listen: {ep} is already in use" in out.stderr, out.stderr
+        assert took < 1.5, f"a port in use took {took:.2f} s to report"
         assert "Traceback" not in out.stderr and ".rs:" not in out.stderr
         assert len(list((tmp_path / "data" / "recordings").glob("*.rrd"))) == 1     # the other left no recording
     finally:
