@@ -18,7 +18,6 @@ import math
 
 import numpy as np
 from scipy.interpolate import make_interp_spline
-from scipy.signal import butter, sosfiltfilt
 
 from .errors import BadRequest
 
@@ -100,6 +99,7 @@ def smooth(t: np.ndarray, y: np.ndarray, opts: dict) -> tuple[np.ndarray, np.nda
         if opts["cutoff"] >= fs / 2:
             raise BadRequest(f"smoothing.cutoff: {opts['cutoff']} Hz is not below the Nyquist rate {fs / 2} Hz")
         yu = make_interp_spline(t, y, k=1)(tu)
+        from scipy.signal import butter, sosfiltfilt   # here: scipy.signal costs ~0.9 s to import
         sos = butter(opts["order"], opts["cutoff"], fs=fs, output="sos")
         padlen = min(3 * (2 * len(sos) + 1), len(tu) - 1)
         out = sosfiltfilt(sos, yu, axis=0, padlen=padlen)

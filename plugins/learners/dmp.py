@@ -44,7 +44,6 @@ import math
 import numpy as np
 from scipy import sparse
 from scipy.linalg import expm
-from scipy.signal import lfilter
 
 from daemon import hookimpl
 from daemon.errors import BadRequest
@@ -181,6 +180,7 @@ def spring_response(e0: np.ndarray, v0: np.ndarray, u: np.ndarray, omega: float,
     num[n:] = c1
     num[n:, 1:] += phi[1, 0] * c0[:, :-1] - phi[0, 0] * c1[:, :-1]
     a = [1.0, -(phi[0, 0] + phi[1, 1]), phi[0, 0] * phi[1, 1] - phi[0, 1] * phi[1, 0]]
+    from scipy.signal import lfilter          # here: scipy.signal costs ~0.9 s to import (motiond plugins)
     x = lfilter([1.0], a, num, axis=-1)
     ev = np.empty((N, 2 * n))
     ev[0, :n], ev[0, n:] = e0, v0
