@@ -32,6 +32,7 @@ from .rewards import Rollout, check_terms, cost, obstacle_shapes
 MAX_EPISODES = 5000
 MAX_ROLLOUTS = 64
 MAX_SESSIONS = 16
+BACKOFF = (0.5, 0.25, 0.1)    # a refused candidate is tried again this far along its exploration step
 SESSION_IDLE_S = 600.0          # an ask/tell session nobody told or stopped for this long is closed
 MAX_CANDIDATE_VALUES = 2_000_000  # plan values (points × joints × rollouts) one reply of candidates may hold
 
@@ -170,6 +171,7 @@ class Session:
                              f"{MAX_CANDIDATE_VALUES} (fewer rollouts, a larger request.dt or a shorter duration)")
         self.candidates: list[dict] = []
         self.unsafe = 0
+        self.backed_off = 0                  # candidates the gate refused that ran with a shorter exploration step
         self.created = self.used = time.monotonic()
 
     def _simulator(self, kind):
@@ -250,8 +252,26 @@ class Session:
     # ---- ask / tell ----
     def ask(self) -> list[dict]:
         if not self.candidates:
-            self.candidates = [self.candidate(theta) for theta in self.power.ask()]
+            thetas = self.power.ask()
+            self.candidates = [self._within_limits(thetas, i) for i in range(len(thetas))]
         return self.candidates
+
+    def _within_limits(self, thetas: np.ndarray, i: int) -> dict:
+        """Candidate i, or — when the gate refuses it — the same exploration direction at BACKOFF of its size
+        (exploration shaped by what the robot can do: a step too fast for its limits or into an obstacle is
+        tried shorter, not thrown away). The θ actually planned is what PoWER is told about."""
+        cand = self.candidate(thetas[i])
+        mean = self.power.theta
+        for shrink in BACKOFF:
+            if cand["safe"]:
+                break
+            theta = mean + shrink * (thetas[i] - mean)
+            shorter = self.candidate(theta)
+            if shorter["safe"]:
+                thetas[i] = theta
+                self.backed_off += 1
+                cand = shorter
+        return cand
 
     def tell(self, returns) -> None:
         R = np.asarray(returns, dtype=float)

@@ -696,4 +696,4 @@ class Services:
         full, _ = self.store.get_model(model_id)
         return {"model": self._summary(full), "parent": parent["id"], "returns": list(session.power.returns),
                 "best_return": float(best), "initial_return": initial, "episodes": session.episodes,
-                "unsafe": session.unsafe, "costs": parts, "stopped": stopped}
+                "unsafe": session.unsafe, "backed_off": session.backed_off, "costs": parts, "stopped": stopped}

@@ -126,12 +126,18 @@ def test_unsafe_candidates_get_the_worst_return_and_are_never_rolled_out(lab, mo
         rolled.append(cand["safe"])
         return real(self, cand)
     monkeypatch.setattr(refine.Session, "rollout", spy)
-    r = c.call("refine", {"model": model["id"], "obstacles": [ball], "episodes": 40, "rollouts": 10,
-                          "exploration": 0.1, "seed": 3, "rewards": [{"term": "demo", "tolerance": 0.1}]})
+    task = {"model": model["id"], "obstacles": [ball], "episodes": 40, "rollouts": 10,
+            "exploration": 0.1, "seed": 3, "rewards": [{"term": "demo", "tolerance": 0.1}]}
+    monkeypatch.setattr(refine, "BACKOFF", ())               # refused candidates are not tried shorter
+    r = c.call("refine", task)
     assert r["initial_return"] > 0, r
-    assert r["unsafe"] > 0 and r["returns"].count(0.0) >= r["unsafe"]
+    assert r["unsafe"] > 0 and r["returns"].count(0.0) >= r["unsafe"] and r["backed_off"] == 0
     assert rolled and all(rolled)                            # only safe candidates were rolled out
     assert len(rolled) == 40 - r["unsafe"] + 2               # + the initial and the final evaluation
+    # exploration within the robot's limits: the refused ones run at a shorter step instead, ≤ 5 % stay unsafe
+    monkeypatch.setattr(refine, "BACKOFF", (0.5, 0.25, 0.1))
+    shaped = c.call("refine", task)
+    assert shaped["backed_off"] > 0 and shaped["unsafe"] <= 0.05 * 40 < r["unsafe"], (shaped, r["unsafe"])
 
 
 def test_a_motion_library_is_refined_in_its_first_eigenforces(lab):
