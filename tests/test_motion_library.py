@@ -399,3 +399,26 @@ def test_a_library_movement_exported_as_a_dmp_plans_and_refines_like_one(client)
     with pytest.raises(RemoteError) as e:
         client.call("learn", {"learner": "dmp", "plan": "p-nothere0"})
     assert e.value.code == "not_found"
+
+
+def test_recognition_holds_on_splits_nobody_tuned_on():
+    """The recogniser's constants were chosen on the split demos[:600] / [600:]. On three random splits of the
+    UCI characters (seeds 11-13, never used while tuning), with margin: the kernel recogniser stays above 95 %
+    whole and 93 % half-observed (measured 98.2-99.8 % / 95.8-98.2 %), beats nearest neighbour over all the
+    training demos on average, and beats the seed's eigenforce recogniser on half movements by 5 points."""
+    need_shared("uci_character_trajectories/characters_dev.npz")
+    from benches.bench_library import head, load_characters, nn_accuracy
+    demos = load_characters()
+    mine, theirs = [], []
+    for seed in (11, 12, 13):
+        perm = np.random.default_rng(seed).permutation(len(demos))
+        train, test = perm[:600], perm[600:]
+        model, _ = MotionLibraryLearner().fit([demos[i] for i in train], {})
+        probe = [demos[i] for i in test]
+        full = np.mean([model.recognize(d)["label"] == d.label for d in probe])
+        half = np.mean([model.recognize(head(d, 0.5), 0.5)["label"] == d.label for d in probe])
+        eig = np.mean([model.recognize(head(d, 0.5), 0.5, None, "eigenforces")["label"] == d.label for d in probe])
+        assert full >= 0.95 and half >= 0.93 and half >= eig + 0.05, (seed, full, half, eig)
+        mine.append((full, half))
+        theirs.append(tuple(nn_accuracy(demos, train, test, f) for f in (1.0, 0.5)))
+    assert (np.mean(mine, axis=0) >= np.mean(theirs, axis=0)).all(), (mine, theirs)
