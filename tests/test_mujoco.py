@@ -18,6 +18,9 @@ GOAL = DEFAULT + np.array([0.5, -0.3, 0.4, 0.4, 0.3, -0.3, 0.5])
 
 @pytest.fixture(scope="module")
 def physics(tmp_path_factory):
+    import gc
+    gc.collect()         # the test process's garbage from earlier modules (1,000-demo libraries) is not the
+    #                      daemon's: a full collection in the middle of a watched execution stalls its threads
     d, ep = start_daemon(tmp_path_factory.mktemp("mj") / "data", simulate=["panda:mujoco"], sim_rate=100.0)
     c = Client([ep], timeout=30)
     try:
@@ -41,7 +44,7 @@ def test_mujoco_tracks_a_gated_plan_within_a_centiradian(physics):
                             "target": "panda"})
     assert ex["check"]["ok"]
     final = progress.final(30)
-    assert final["state"] == "done", final
+    assert final["state"] == "done", final.get("reason")
     time.sleep(0.1)
     with log.lock:
         states = list(log.states)
