@@ -385,17 +385,18 @@ class Gate:
         self.threads = threads
         self.persistent = list(obstacles or [])
         self._setups: OrderedDict = OrderedDict()
-        self._built: OrderedDict = OrderedDict()     # one obstacle's bytes -> (name, geometry, placement)
+        self._built: OrderedDict = OrderedDict()     # one obstacle's bytes -> (name, geometry, placement, far)
         self._lock = threading.Lock()
         self.reach = world_reach(robot)
 
     def _obstacle(self, ob, i: int):
-        """``obstacle_geometry``, built once per distinct obstacle (a scene of 1,000 boxes plus one request
-        obstacle builds one geometry, not 1,001)."""
+        """``obstacle_geometry`` and whether it is out of reach (:meth:`_far`), both worked out once per
+        distinct obstacle (a scene of 1,000 boxes plus one request obstacle builds one geometry, not 1,001)."""
         key = pack(ob)
         hit = self._built.get(key)
         if hit is None:
-            hit = self._built[key] = obstacle_geometry(ob, i, self.robot)
+            name, geom, M = obstacle_geometry(ob, i, self.robot)
+            hit = self._built[key] = (name, geom, M, self._far(geom, M))
             while len(self._built) > MAX_BUILT:
                 self._built.popitem(last=False)
         else:
@@ -426,14 +427,14 @@ class Gate:
         moving = np.array([g.parentJoint != 0 for g in gm.geometryObjects], dtype=bool)
         seen, added, listed = set(), [], []
         for i, ob in enumerate(all_obs):
-            name, geom, M = self._obstacle(ob, i - len(self.persistent) if i >= len(self.persistent) else i)
+            name, geom, M, far = self._obstacle(ob, i - len(self.persistent) if i >= len(self.persistent) else i)
             # obstacles live in a namespace of their own: a scene obstacle named like one of the robot's
             # geometries (panda_link0_0) can neither replace nor block it
             if name in seen:
                 raise BadRequest(f"obstacles[{i}].name: {name!r} is already the name of an obstacle")
             seen.add(name)
             listed.append(name)
-            if self._far(geom, M):
+            if far:
                 continue                  # out of reach: reported as checked, costs no pair
             shown.append(name)            # by geometry index: diagnoses name pairs with it
             added.append(gm.addGeometryObject(pin.GeometryObject(OBSTACLE_PREFIX + name, 0, 0, M, geom), r.model))

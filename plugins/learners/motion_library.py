@@ -163,8 +163,13 @@ def _candidates(m: int, rows: int) -> list[int]:
     return out
 
 
-def _gcv(rss: np.ndarray, m: int, n_int: int) -> np.ndarray:
-    return rss / m / max(1.0 - (n_int + 6) / m, 1e-3) ** 2
+def _pick(fits: list, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per DoF, the fit (n_int, rss per DoF) of least generalised cross-validation score, and its RMS
+    residual."""
+    gcv = np.stack([rss / m / max(1.0 - (n_int + 6) / m, 1e-3) ** 2 for n_int, rss in fits])
+    best = np.argmin(gcv, axis=0)
+    rss = np.stack([r for _, r in fits])[best, np.arange(gcv.shape[1])]
+    return best, np.sqrt(rss / m)
 
 
 def curve(u: np.ndarray, y: np.ndarray, rows: int):
@@ -175,20 +180,18 @@ def curve(u: np.ndarray, y: np.ndarray, rows: int):
     KNOTS_PER_ROW × ``rows``, the resolution it is sampled at); a quintic (cubic, linear) interpolant when
     there are few samples."""
     m = len(u)
-    fits = []
+    splines, fits = [], []
     if m >= SMOOTH_MIN_SAMPLES:
         for n_int in _candidates(m, rows):
             sp = _lsq(u, y, n_int)
             if sp is not None:
-                rss = np.sum((sp(u) - y) ** 2, axis=0)
-                fits.append((sp, n_int, _gcv(rss, m, n_int), rss))
+                splines.append(sp)
+                fits.append((n_int, np.sum((sp(u) - y) ** 2, axis=0)))
     if not fits:
         k = 5 if m >= 6 else (3 if m >= 4 else 1)
         return make_interp_spline(u, y, k=k), np.zeros(y.shape[1])
-    best = np.argmin(np.stack([f[2] for f in fits]), axis=0)           # per DoF
-    picks = [(fits[b][0], j) for j, b in enumerate(best)]
-    residual = np.sqrt(np.array([fits[b][3][j] for j, b in enumerate(best)]) / m)
-    return Columns(picks), residual
+    best, residual = _pick(fits, m)
+    return Columns([(splines[b], j) for j, b in enumerate(best)]), residual
 
 
 def _uniform_resample(u: np.ndarray, y: np.ndarray, u_end: float, rows: int):
@@ -202,20 +205,18 @@ def _uniform_resample(u: np.ndarray, y: np.ndarray, u_end: float, rows: int):
     cands = _candidates(m, rows)
     if not cands:
         return None
-    outs = []
+    outs, fits = [], []
     for n_int in cands:
         W, B, E0, E1, E2 = _uniform_operators(m, n_int, rows, float(u_end))
         c = W @ y
-        rss = np.sum((B @ c - y) ** 2, axis=0)
-        outs.append((c, E0, E1, E2, _gcv(rss, m, n_int), rss))
-    best = np.argmin(np.stack([o[4] for o in outs]), axis=0)
+        outs.append((c, E0, E1, E2))
+        fits.append((n_int, np.sum((B @ c - y) ** 2, axis=0)))
+    best, residual = _pick(fits, m)
     Y, Yd, Ydd = (np.empty((rows, y.shape[1])) for _ in range(3))
-    residual = np.empty(y.shape[1])
     for b in np.unique(best):
         cols = best == b
-        c, E0, E1, E2, _, rss = outs[b]
+        c, E0, E1, E2 = outs[b]
         Y[:, cols], Yd[:, cols], Ydd[:, cols] = E0 @ c[:, cols], E1 @ c[:, cols], E2 @ c[:, cols]
-        residual[cols] = np.sqrt(rss[cols] / m)
     return Y, Yd, Ydd, residual
 
 
@@ -985,9 +986,9 @@ class MotionLibraryLearner(Learner):
     min_demos = 1
     max_demos = None
 
-    def forces(self, demos: list[Demo], joint_names: list[str], T: int, K: float):
+    def forces(self, demos: list[Demo], joint_names: list[str], T: int, K: float, report: dict | None = None):
         """Normalised forces (N, T·n), norms, goal offsets (N, n), durations and start-shifted positions
-        (N, T·n); validates each demo."""
+        (N, T·n); validates each demo. ``report`` gets the estimate's residuals (N, n) as ``residual``."""
         F = np.empty((len(demos), T * len(joint_names)))
         P = np.empty_like(F)             # the start-shifted positions on the same grid
         G = np.empty_like(F)             # each DoF's force normalised by its own norm (the seed's independent)
@@ -1018,7 +1019,8 @@ class MotionLibraryLearner(Learner):
             dof_norms[i] = per
             G[i] = flat(f / np.maximum(per, 1e-12))
             offsets[i] = Y[-1] - Y[0]
-        self.residuals = residuals
+        if report is not None:
+            report["residual"] = residuals
         return F, norms, offsets, np.array([d.duration for d in demos]), P, (G, dof_norms)
 
     def fit(self, demos, params):
@@ -1037,7 +1039,8 @@ class MotionLibraryLearner(Learner):
             raise BadRequest(f"params.d: {p['d']} eigenforces, but a library of {n} DoFs × {p['samples']} samples "
                              f"has {p['samples'] * n}")
         t0 = time.perf_counter()
-        F, norms, offsets, durations, P, per_dof = self.forces(demos, joint_names, p["samples"], p["K"])
+        est: dict = {}
+        F, norms, offsets, durations, P, per_dof = self.forces(demos, joint_names, p["samples"], p["K"], est)
         T = p["samples"]
         empty = dict(N=0, mean=np.zeros(T * n), scatter=np.zeros((T * n, T * n)), within=np.zeros((T * n, T * n)),
                      labels=[], label_count=np.zeros(0), label_mean=np.zeros((0, T * n)), label_norm=np.zeros(0),
@@ -1053,16 +1056,17 @@ class MotionLibraryLearner(Learner):
         model = MotionLibrary(joint_names=joint_names, robot=demos[0].robot, T=T, K=p["K"], d=p["d"],
                               architecture=p["architecture"], groups=p["groups"] or {}, params=p, **empty)
         add_forces(model, F, norms, offsets, durations, [d.label for d in demos], P, per_dof)
-        return model, self.report(model, F, time.perf_counter() - t0)
+        return model, self.report(model, F, time.perf_counter() - t0, est["residual"])
 
     def update(self, model: MotionLibrary, demos: list[Demo]) -> dict:
         """Add demos to a library in place (eq. 3.14/3.15); returns the fit report."""
         t0 = time.perf_counter()
-        F, norms, offsets, durations, P, per_dof = self.forces(demos, model.joint_names, model.T, model.K)
+        est: dict = {}
+        F, norms, offsets, durations, P, per_dof = self.forces(demos, model.joint_names, model.T, model.K, est)
         add_forces(model, F, norms, offsets, durations, [d.label for d in demos], P, per_dof)
-        return self.report(model, F, time.perf_counter() - t0)
+        return self.report(model, F, time.perf_counter() - t0, est["residual"])
 
-    def report(self, model: MotionLibrary, F: np.ndarray, seconds: float) -> dict:
+    def report(self, model: MotionLibrary, F: np.ndarray, seconds: float, res: np.ndarray) -> dict:
         """Size, spectrum, and the relative reconstruction error of the new demos against d."""
         errs = {}
         for d in sorted({1, 2, 5, 10, model.d, 20, 50} & set(range(1, model.T * model.n + 1))):
@@ -1070,8 +1074,7 @@ class MotionLibraryLearner(Learner):
             R = F - model.mean
             E = R - (R @ B) @ B.T
             errs[str(d)] = float(np.sqrt((E ** 2).sum(axis=1)).mean())
-        res = getattr(self, "residuals", None)
-        estimate = None if res is None else {
+        estimate = {
             "method": "least-squares quintic spline on the demos' own time stamps",
             "residual_rms": [float(x) for x in np.sqrt(np.mean(res ** 2, axis=1))],
             "residual_max": float(res.max()) if res.size else 0.0}
