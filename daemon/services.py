@@ -213,8 +213,6 @@ class Services:
         wire = {"robot": plan.get("robot"), "joint_names": plan["joint_names"], "t": plan["t"],
                 "positions": plan["positions"], "label": plan.get("name") or f"from plan {plan_id}",
                 "meta": {"from_plan": plan_id, "model": plan.get("model")}}
-        if plan.get("space", "joint") != "joint":
-            raise BadRequest(f"plan: plan {plan_id} is in {plan.get('space')!r} space; learn joint-space plans")
         return self.demos_add(wire)["id"]
 
     def learn(self, msg):
@@ -616,23 +614,27 @@ class Services:
             del self._refining[sid]
 
     def refine_start(self, msg):
-        from .refine import MAX_SESSIONS, SESSION_IDLE_S, Session
+        from .refine import Session
         from .store import new_secret
         with self._lock:
             self._expire_sessions()
-            if len(self._refining) >= MAX_SESSIONS:     # refused, never another client's session evicted
-                idle = time.monotonic() - min(v.used for v in self._refining.values())
-                raise Conflict(f"session: {len(self._refining)} refinement sessions are open, the most this daemon "
-                               f"keeps; refine/stop one, or wait (the longest idle, {idle:.0f} s, closes at "
-                               f"{SESSION_IDLE_S:.0f} s)")
-        session = Session(self, msg)
+            self._room_for_a_session()
+        session = Session(self, msg)            # built outside the lock (it plans); the room checked again
         session.id = new_secret("r")          # the opener's capability: events carry only public(id)
         with self._lock:
-            if len(self._refining) >= MAX_SESSIONS:
-                raise Conflict(f"session: {len(self._refining)} refinement sessions are open, the most this daemon "
-                               "keeps; refine/stop one first")
+            self._room_for_a_session()
             self._refining[session.id] = session
         return self._candidates(session)
+
+    def _room_for_a_session(self) -> None:
+        """Refuse a new refinement session when the table is full: never evict another client's (caller holds
+        the lock)."""
+        from .refine import MAX_SESSIONS, SESSION_IDLE_S
+        if len(self._refining) >= MAX_SESSIONS:
+            idle = time.monotonic() - min(v.used for v in self._refining.values())
+            raise Conflict(f"session: {len(self._refining)} refinement sessions are open, the most this daemon "
+                           f"keeps; refine/stop one, or wait (the longest idle, {idle:.0f} s, closes at "
+                           f"{SESSION_IDLE_S:.0f} s)")
 
     def _session(self, sid: str):
         from . import refine
