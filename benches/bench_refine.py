@@ -1,15 +1,17 @@
 """Refinement (``python -m benches --only refine``): does exploring in the first eigenforces find new
-motions faster (seed 000's claim)? PoWER on a motion library's first d eigenforce weights vs PoWER on the
-raw DMP weights vs CMA-ES (``cma``) on the raw DMP weights; same task, same seeds, one run.
+motions faster (seed 000's claim)? PoWER on a motion library's first d eigenforce weights (a library of
+the 21 demos of one task, and one of all 86 EPFL demos of 7 tasks) vs PoWER on the raw DMP weights vs
+separable CMA-ES (``cma``, 10 per generation) on the raw DMP weights; same task, same seeds, one run.
 
 Task (the EPFL kinesthetic via-point demonstrations, 3-D end-effector paths of a KUKA LWR, as an
-abstract 3-DoF movement rolled out kinematically): the library is built from all 21 demos of
-``3D_viapoint_1``; the movement to refine is demo 0, imitated by a DMP and, in the library, by its own
-first d eigenforce weights. The refined movement must pass a new via point 5 cm off demo 0 at mid
+abstract 3-DoF movement rolled out kinematically, loaded with their real times by ``benches.data``):
+the movement to refine is demo 0 of ``3D_viapoint_1``, imitated by a DMP and, in each library, by its
+own first d eigenforce weights. The refined movement must pass a new via point 5 cm off demo 0 at mid
 time and keep 3 cm clearance from a sphere next to its path, staying near the demo. Reported: the
-episodes each method needs to reach 95 % of the best return found in that seed (by any method),
-median over 10 seeds. Also: a panda reach past an obstacle with low effort, rolled out in MuJoCo,
-and MuJoCo's real-time factor for the panda at a 1 kHz control rate.
+episodes each method needs to reach 95 % of the best return found in that seed (by any method), and
+to reach a return of 0.5 (a bar that does not depend on which methods are compared), median over 10
+seeds. Also: a panda reach past a ball with low effort refined through the service in MuJoCo (the
+summed cost reached, episodes per second) and MuJoCo's real-time factor at a 1 kHz control rate.
 """
 
 from __future__ import annotations
@@ -93,9 +95,12 @@ def run_power(ev: Evaluator, theta0, scale, seed: int, exploration: float) -> li
 
 
 def run_cma(ev: Evaluator, theta0, scale, seed: int, exploration: float) -> list[float]:
+    """Separable CMA-ES (diagonal covariance: 339 weights are too many for a full one in 200 episodes), 10
+    candidates per generation, σ = exploration × the same per-parameter scale PoWER explores with."""
     import cma
     es = cma.CMAEvolutionStrategy(np.zeros_like(theta0), exploration,
-                                  {"seed": seed + 1, "verbose": -9, "CMA_stds": scale, "maxfevals": EPISODES})
+                                  {"seed": seed + 1, "verbose": -9, "CMA_stds": scale, "maxfevals": EPISODES,
+                                   "CMA_diagonal": True, "popsize": 10})
     returns = []
     while len(returns) < EPISODES and not es.stop():
         xs = es.ask()
@@ -111,10 +116,17 @@ def to_reach(returns, target: float) -> int:
     return int(hit[0]) + 1 if hit.size else EPISODES + 1
 
 
+def all_epfl_demos() -> list[Demo]:
+    """Every EPFL demo (7 tasks, 86 demos), labelled by its file: what seed 000 means by a library."""
+    from benches.data import epfl_files
+    return [d for path in epfl_files() for d in load_demos(path, label=path.stem)]
+
+
 def via_point_rows(family: bool = False) -> list[dict]:
     from plugins.learners.dmp import DmpLearner
     from plugins.learners.motion_library import MotionLibraryLearner
     demos = load_demos()
+    everything = all_epfl_demos()
     demo = demos[0]
     if family:
         terms, obstacles, offset = family_task(demo, demos)
@@ -124,13 +136,17 @@ def via_point_rows(family: bool = False) -> list[dict]:
         tag = "new via 5 cm + clearance"
     dmp, _ = DmpLearner().fit([demo], {})
     lib, _ = MotionLibraryLearner().fit(demos, {"d": D})
+    big, _ = MotionLibraryLearner().fit(everything, {"d": D})
     request = {"start": demo.positions[0].tolist(), "goal": demo.positions[-1].tolist(), "duration": demo.duration,
                "dt": 0.02}
     reference = dmp.plan(PlanRequest.from_wire(dict(request))).positions
     th_dmp, sc_dmp = dmp.parameters({})
     th_lib, sc_lib = lib.parameters({"d": D, "demo": demo})
+    th_big, sc_big = big.parameters({"d": D, "demo": demo})
     methods = {      # name: (model, θ₀, scale, algorithm, the explorations tried)
-        f"PoWER, first {D} eigenforces": (lib, th_lib, sc_lib, run_power, (0.1, 0.3, 1.0)),
+        f"PoWER, first {D} eigenforces (21 demos, 1 task)": (lib, th_lib, sc_lib, run_power, (0.1, 0.3, 1.0)),
+        f"PoWER, first {D} eigenforces ({len(everything)} demos, 7 tasks)": (big, th_big, sc_big, run_power,
+                                                                            (0.1, 0.3, 1.0)),
         f"PoWER, DMP weights ({th_dmp.size})": (dmp, th_dmp, sc_dmp, run_power, (0.03, 0.1, 0.3)),
         f"CMA-ES, DMP weights ({th_dmp.size})": (dmp, th_dmp, sc_dmp, run_cma, (0.03, 0.1, 0.3)),
     }
@@ -152,8 +168,10 @@ def via_point_rows(family: bool = False) -> list[dict]:
         score, ex, curves, secs = chosen[name]
         reach = [to_reach(c, target[i]) for i, c in enumerate(curves)]
         per = secs / (SEEDS * EPISODES)
+        half = [to_reach(c, 0.5) for c in curves]
         rows.append(row(f"refine {tag}: {name}", per, f"episodes to 95 % of the best return (median of {SEEDS} seeds)",
                         per, episodes_median=float(np.median(reach)), episodes_each=",".join(map(str, reach)),
+                        to_half_median=float(np.median(half)), to_half_each=",".join(map(str, half)),
                         exploration=ex, best_return_median=score,
                         initial_return=Evaluator(model, request, terms, obstacles, reference)(th)))
     return rows
@@ -179,54 +197,62 @@ def mujoco_rows() -> list[dict]:
         world.rollout(t, X)
     wall = (time.perf_counter() - t0) / n
     out = [row("mujoco: panda 2 s rollout at 1 kHz", wall, "real time (2 s)", 2.0, real_time_factor=2.0 / wall)]
-    out.append(mujoco_refine_row(panda, world, t, X))
+    out.extend(refine_service_rows())
     return out
 
 
-def mujoco_refine_row(panda, world, t, X) -> dict:
-    """The panda reaches past a ball with low effort, rolled out in MuJoCo: PoWER on the DMP's weights."""
-    from daemon.safety import Gate
-    from plugins.learners.dmp import DmpLearner
-    names = panda.joint_names[:7]
-    demo = Demo(t=t, positions=X[:, :7], joint_names=names, robot="panda")
-    dmp, _ = DmpLearner().fit([demo], {"n_bases": 10})
-    P = panda.fk(panda.to_q(names, X[:, :7]), "panda_link7")[0]
-    ball = {"name": "ball", "shape": "sphere", "size": [0.05],
-            "pose": {"position": (P[100] + [0.0, 0.0, 0.15]).tolist(), "orientation": [0, 0, 0, 1]}}
-    from plugins.simulators.mujoco_sim import World, options
-    world = World(panda, [ball], options({}))
-    gate = Gate(panda, margin=0.01)
-    terms = [{"term": "effort", "scale": 20.0}, {"term": "clearance", "frame": "panda_link7", "distance": 0.2,
-                                                  "tolerance": 0.02},
-             {"term": "demo", "tolerance": 0.05, "weight": 0.5}]
-    request = {"dt": 0.01}
-    ref = dmp.plan(PlanRequest.from_wire(dict(request))).positions
-    full_default = panda.default_values()
-    unsafe = [0]
+def mujoco_task(c):
+    """The panda reaches past a ball with low effort, rolled out in MuJoCo (the bench's task): a 2 s DMP reach
+    whose hand passes 15 cm under a 5 cm ball, asked to keep 20 cm from it, near the demo, with low torques
+    (weighed so the summed cost is ~900: its return exp(−cost) is 0.0 in floating point)."""
+    from benches.common import PANDA_ARM, PANDA_DEFAULT
+    from plugins.robots import preset_factory
+    t = np.linspace(0, 2.0, 201)
+    s = t / t[-1]
+    X = np.array(PANDA_DEFAULT) + np.outer(10 * s**3 - 15 * s**4 + 6 * s**5, [0.5, -0.3, 0.4, 0.4, 0.3, -0.3, 0.5])
+    panda = preset_factory("panda")("panda", {})
+    hand = panda.fk(panda.to_q(PANDA_ARM, X), "panda_link7")[0]
+    did = c.call("demos/add", {"robot": "panda", "joint_names": PANDA_ARM, "t": t, "positions": X})["id"]
+    model = c.call("learn", {"learner": "dmp", "demos": [did], "params": {"n_bases": 10}})["model"]
+    return {"model": model["id"], "simulator": "mujoco", "rollouts": 5, "exploration": 0.2, "seed": 0,
+            "request": {"dt": 0.01}, "obstacles": [{"name": "ball", "shape": "sphere", "size": [0.05],
+                           "pose": {"position": (hand[100] + [0, 0, 0.15]).tolist(), "orientation": [0, 0, 0, 1]}}],
+            "rewards": [{"term": "effort", "scale": 20.0, "weight": 30.0},
+                        {"term": "clearance", "frame": "panda_link7", "distance": 0.2, "tolerance": 0.02,
+                         "weight": 30.0},
+                        {"term": "demo", "tolerance": 0.05, "weight": 15.0},
+                        {"term": "contact", "weight": 300.0}]}
 
-    def ev(theta):
-        res = dmp.with_parameters(theta).plan(PlanRequest.from_wire(dict(request)))
-        if not gate.check(names, res.t, res.positions, res.velocities, res.accelerations, obstacles=[ball])["ok"]:
-            unsafe[0] += 1
-            return 0.0
-        full = np.tile(full_default, (len(res.t), 1))
-        full[:, :7] = res.positions
-        V = np.zeros_like(full)
-        V[:, :7] = res.velocities
-        out = world.rollout(res.t, full, V)
-        r = Rollout(t=out["t"], joint_names=names, positions=out["positions"][:, :7],
-                    velocities=out["velocities"][:, :7], efforts=out["efforts"], contacts=out["contacts"], plan={},
-                    obstacles=[ball], reference=ref, robot=panda)
-        return math.exp(-cost(terms, r, {})[0])
-    th, sc = dmp.parameters({})
-    initial = ev(th)
-    t0 = time.perf_counter()
-    p = Power(th, sc, exploration=0.05, rollouts=5, n_best=10, seed=0)
-    while len(p.returns) < 50:
-        p.tell([ev(c) for c in p.ask()])
-    per = (time.perf_counter() - t0) / 50
-    return row("refine in mujoco: panda past a ball, low effort", per, "seconds per episode (gate + 2 s rollout)", per,
-               initial_return=initial, best_return=max(p.returns), episodes=50, unsafe=unsafe[0])
+
+
+def refine_service_rows(episodes: int = 100) -> list[dict]:
+    """The MuJoCo task through the service (``refine`` over Zenoh, gate and back-off included): the summed cost
+    reached in ``episodes`` with the normalised weights and with PoWER's own, and episodes per second rolled
+    out in MuJoCo and kinematically."""
+    import tempfile
+
+    from benches.common import loopback_endpoint
+    from daemon.client import Client
+    from daemon.config import Config
+    from daemon.server import Daemon
+    ep = loopback_endpoint()
+    cfg = Config.load(None, listen=[ep], data_dir=tempfile.mkdtemp(prefix="motiond-bench-refine-"),
+                      rerun={"mode": "off"})
+    out = []
+    with Daemon(cfg) as d, Client([ep], timeout=600) as c:  # noqa: F841 - the daemon serves the client
+        task = mujoco_task(c)
+        for weighting, simulator in (("normalized", "mujoco"), ("returns", "mujoco"), ("normalized", "kinematic")):
+            t0 = time.perf_counter()
+            r = c.call("refine", {**task, "episodes": episodes, "weighting": weighting, "simulator": simulator})
+            wall = time.perf_counter() - t0
+            out.append(row(f"refine in {simulator}: panda past a ball, low effort, weighting {weighting}",
+                           wall / episodes, "seconds per episode (plan + gate + rollout)", wall / episodes,
+                           episodes=r["episodes"], episodes_per_s=r["episodes"] / wall,
+                           initial_cost=r["initial_cost"], best_cost=r["best_cost"],
+                           cost_ratio=r["best_cost"] / r["initial_cost"], unsafe=r["unsafe"],
+                           backed_off=r["backed_off"],
+                           costs=",".join(f"{k}={v:.3g}" for k, v in r["costs"].items())))
+    return out
 
 
 def rows() -> list[dict]:

@@ -604,8 +604,10 @@ def _summarise(service: str, r: dict) -> str:
                    and m["fit"].get("labels") else "") + (" (active)" if m.get("active") else ""))
     if service == "refine":
         m = r["model"]
-        return (f"refined {m['id']} from {r['parent']}: return {r['initial_return']:.3g} → {r['best_return']:.3g} "
-                f"in {r['episodes']} episodes ({r['unsafe']} unsafe candidates never run; stopped: {r['stopped']})"
+        cost = (f" (cost {r['initial_cost']:.4g} → {r['best_cost']:.4g})"
+                if r.get("initial_cost") is not None and r.get("best_cost") is not None else "")
+        return (f"refined {m['id']} from {r['parent']}: return {r['initial_return']:.3g} → {r['best_return']:.3g}"
+                f"{cost} in {r['episodes']} episodes ({r['unsafe']} unsafe candidates never run; stopped: {r['stopped']})"
                 + (" (active)" if m.get("active") else ""))
     if service.startswith("scene/"):
         return f"scene version {r['version']}: {', '.join(r['obstacles']) or '(empty)'} (changed: {', '.join(r['changed'])})"

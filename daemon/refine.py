@@ -5,9 +5,15 @@ A model that can be refined offers ``parameters(options) -> (θ₀, scale)`` and
 ``motion_library`` the first ``d`` eigenforce weights of a movement (seed 000's claim:
 exploring there "accelerates the discovery of new motions"). Each iteration PoWER draws
 ``rollouts`` candidates ``θ + ε``, ``ε ~ N(0, diag(σ²))`` with ``σ = exploration · scale``,
-and moves to the return-weighted mean of the best ``n_best`` episodes so far:
+and moves to the weighted mean of the best ``n_best`` episodes so far:
 
-    θ ← θ + Σᵢ (θᵢ − θ) Rᵢ / Σᵢ Rᵢ          (Rᵢ ≥ 0; importance sampling over the best episodes)
+    θ ← θ + Σᵢ (θᵢ − θ) wᵢ / Σᵢ wᵢ          (importance sampling over the best episodes)
+
+``weighting: returns`` is PoWER's own, wᵢ = Rᵢ. The default, ``normalized``, weighs by the returns'
+logarithms rescaled over the episodes weighted (PI²'s normalisation, Theodorou et al. 2010):
+wᵢ = exp(−h (cᵢ − c_min) / (c_max − c_min)), cᵢ = −log Rᵢ, h = 10. Its update does not depend on the
+cost's scale: with ``exp(−cost)`` returns of 1e-14 (an effort term in newton-metres) the plain
+weights are 1e-14 apart from each other and the update follows noise.
 
 Every candidate is planned, checked at the door and passed through the safety gate
 first; an unsafe one gets R = 0 and is never rolled out. A safe one is rolled out in a
@@ -37,11 +43,33 @@ SESSION_IDLE_S = 600.0          # an ask/tell session nobody told or stopped for
 MAX_CANDIDATE_VALUES = 2_000_000  # plan values (points × joints × rollouts) one reply of candidates may hold
 
 
-def power_update(theta: np.ndarray, samples: np.ndarray, returns: np.ndarray, n_best: int) -> np.ndarray:
-    """PoWER's update: θ + Σ (θᵢ − θ) Rᵢ / Σ Rᵢ over the ``n_best`` episodes of highest return."""
+ELITENESS = 10.0                # h of the normalised weights: the worst of the n_best gets e^-10 of the best's
+
+
+def normalized_weights(log_returns: np.ndarray) -> np.ndarray:
+    """exp(−h (c − c_min) / (c_max − c_min)) with c = −log R over the episodes given (−inf: R = 0 → 0)."""
+    s = np.asarray(log_returns, dtype=float)
+    w = np.zeros(s.shape)
+    ok = np.isfinite(s)
+    if not ok.any():
+        return w
+    hi, lo = s[ok].max(), s[ok].min()
+    w[ok] = np.exp(-ELITENESS * (hi - s[ok]) / (hi - lo)) if hi > lo else 1.0
+    return w
+
+
+def power_update(theta: np.ndarray, samples: np.ndarray, returns: np.ndarray, n_best: int,
+                 log_returns: np.ndarray | None = None) -> np.ndarray:
+    """PoWER's update: θ + Σ (θᵢ − θ) wᵢ / Σ wᵢ over the ``n_best`` episodes of highest return; wᵢ = Rᵢ, or
+    with ``log_returns`` (log Rᵢ, which do not underflow) the normalised weights of those."""
     returns = np.asarray(returns, dtype=float)
-    order = np.argsort(-returns, kind="stable")[:n_best]
-    R = returns[order]
+    if log_returns is None:
+        order = np.argsort(-returns, kind="stable")[:n_best]
+        R = returns[order]
+    else:
+        log_returns = np.asarray(log_returns, dtype=float)
+        order = np.argsort(-log_returns, kind="stable")[:n_best]
+        R = normalized_weights(log_returns[order])
     if not R.sum() > 0:
         return np.array(theta, dtype=float, copy=True)
     return theta + (R[:, None] * (np.asarray(samples)[order] - theta)).sum(axis=0) / R.sum()
@@ -51,13 +79,17 @@ class Power:
     """PoWER as ask/tell: ``ask()`` → candidates (rollouts, P); ``tell(returns)``."""
 
     def __init__(self, theta0, scale, exploration: float = 0.1, rollouts: int = 5, n_best: int = 10,
-                 decay: float = 1.0, seed: int = 0):
+                 decay: float = 1.0, seed: int = 0, weighting: str = "normalized"):
+        if weighting not in ("normalized", "returns"):
+            raise BadRequest(f"weighting: expected 'normalized' or 'returns', got {weighting!r}")
+        self.weighting = weighting
         self.theta = np.array(theta0, dtype=float)
         self.sigma = exploration * np.asarray(scale, dtype=float)
         self.rollouts, self.n_best, self.decay = rollouts, n_best, decay
         self.rng = np.random.default_rng(seed)
         self.samples: list[np.ndarray] = []
         self.returns: list[float] = []
+        self.log_returns: list[float] = []   # log R, from the cost itself where the daemon rolled out (no underflow)
         self.pending: np.ndarray | None = None
 
     def ask(self) -> np.ndarray:
@@ -66,7 +98,8 @@ class Power:
             self.pending = self.theta + eps
         return self.pending
 
-    def tell(self, returns) -> None:
+    def tell(self, returns, log_returns=None) -> None:
+        """The candidates' returns (≥ 0); ``log_returns`` their logarithms where known exactly (−cost/T)."""
         if self.pending is None:
             raise BadRequest("returns: no candidates are waiting for returns (ask first)")
         R = np.asarray(returns, dtype=float)
@@ -74,16 +107,21 @@ class Power:
             raise BadRequest(f"returns: expected {len(self.pending)} returns, one per candidate, got {R.shape}")
         if not np.all(np.isfinite(R)) or (R < 0).any():
             raise BadRequest("returns: expected finite returns ≥ 0 (PoWER weights episodes by their return)")
+        if log_returns is None:
+            with np.errstate(divide="ignore"):
+                log_returns = np.log(R)
         self.samples.extend(self.pending)
         self.returns.extend(R.tolist())
+        self.log_returns.extend(np.asarray(log_returns, dtype=float).tolist())
         self.pending = None
-        self.theta = power_update(self.theta, np.array(self.samples), np.array(self.returns), self.n_best)
+        self.theta = power_update(self.theta, np.array(self.samples), np.array(self.returns), self.n_best,
+                                  np.array(self.log_returns) if self.weighting == "normalized" else None)
         self.sigma = self.sigma * self.decay
 
     def best(self) -> tuple[np.ndarray, float]:
         if not self.returns:
             return self.theta, math.nan
-        i = int(np.argmax(self.returns))
+        i = int(np.argmax(self.log_returns))       # ties of underflowed returns told apart
         return self.samples[i], self.returns[i]
 
 
@@ -148,7 +186,8 @@ class Session:
                            rollouts=int(_num(msg, "rollouts", 5, 1, MAX_ROLLOUTS, True)),
                            n_best=int(_num(msg, "n_best", 10, 1, 10_000, True)),
                            decay=float(_num(msg, "decay", 1.0, 0.5, 1.0)),
-                           seed=int(_num(msg, "seed", 0, 0, 2**32 - 1, True)))
+                           seed=int(_num(msg, "seed", 0, 0, 2**32 - 1, True)),
+                           weighting=msg.get("weighting", "normalized"))
         self.simulator = msg.get("simulator", "kinematic")
         self.sim = self._simulator(self.simulator)
         self.demos = {}
@@ -242,12 +281,18 @@ class Session:
             self._shapes = (version, obstacle_shapes(obstacles, self.robot))
         return obstacles, self._shapes[1]
 
-    def evaluate(self, cand: dict) -> tuple[float, dict]:
-        """The return of a safe candidate (its rollout's cost), or 0 for an unsafe one (never rolled out)."""
+    def evaluate(self, cand: dict) -> tuple[float, dict, float]:
+        """(return, each term's cost, log return = −cost / temperature) of a safe candidate (its rollout's cost),
+        or (0, why, −inf) for an unsafe one (never rolled out)."""
         if not cand["safe"]:
-            return 0.0, {"unsafe": cand["why"]}
+            return 0.0, {"unsafe": cand["why"]}, -math.inf
         c, parts = cost(self.terms, self.rollout(cand), self.plugin_rewards)
-        return math.exp(-c / self.temperature), parts
+        return math.exp(-c / self.temperature), parts, -c / self.temperature
+
+    def run(self, cands: list[dict]) -> None:
+        """Evaluate the candidates here and learn from them (the built-in loop)."""
+        evals = [self.evaluate(c) for c in cands]
+        self.tell([e[0] for e in evals], [e[2] for e in evals])
 
     # ---- ask / tell ----
     def ask(self) -> list[dict]:
@@ -273,12 +318,12 @@ class Session:
                 cand = shorter
         return cand
 
-    def tell(self, returns) -> None:
+    def tell(self, returns, log_returns=None) -> None:
         R = np.asarray(returns, dtype=float)
         if R.shape == (len(self.candidates),):          # an unsafe candidate's return is 0 whatever is told
             R = np.where([c["safe"] for c in self.candidates], R, 0.0)
+        self.power.tell(R, log_returns)
         self.unsafe += sum(not c["safe"] for c in self.candidates)
-        self.power.tell(R)
         self.candidates = []
 
     @property

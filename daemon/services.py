@@ -582,7 +582,7 @@ class Services:
         session = Session(self, msg)
         episodes = int(msg.get("episodes", 100))
         deadline = time.monotonic() + float(msg.get("max_seconds", 300.0))
-        initial, _ = session.evaluate(session.first)
+        initial, _, initial_log = session.evaluate(session.first)
         stopped = "episodes"
         while session.episodes < episodes:
             if time.monotonic() > deadline:
@@ -592,10 +592,10 @@ class Services:
                 stopped = "daemon_stopping"
                 break
             cands = session.ask()
-            session.tell([session.evaluate(c)[0] for c in cands])
+            session.run(cands)
             self.d.emit("refine_progress", model=session.parent["id"], episodes=session.episodes,
                         best_return=session.power.best()[1], iteration_returns=session.power.returns[-len(cands):])
-        return self._refined(session, msg, initial, stopped)
+        return self._refined(session, msg, (initial, initial_log), stopped)
 
     def _named_quota(self, retention: dict) -> None:
         """Named plans are kept for good: refuse one more past ``[plans] named_max`` / ``named_max_mb``."""
@@ -661,7 +661,7 @@ class Services:
         with session.lock:
             with self._lock:
                 self._refining.pop(session.id, None)
-            return self._refined(session, msg, None, "stop")
+            return self._refined(session, msg, (None, None), "stop")
 
     def _candidates(self, session) -> dict:
         candidates = session.ask()
@@ -671,16 +671,23 @@ class Services:
                 "candidates": [{"index": i, "safe": c["safe"], "why": c["why"], "plan": c["plan"],
                                 "check": c["check"]} for i, c in enumerate(candidates)]}
 
-    def _refined(self, session, msg, initial, stopped: str) -> dict:
+    def _refined(self, session, msg, initial: tuple, stopped: str) -> dict:
+        """The refined model from the best episode; ``initial`` = (return, log return) of the movement refined
+        (None, None in ask/tell, where the client evaluated)."""
+        initial, initial_log = initial
         theta, best = session.power.best()
         if best != best:
             raise BadRequest("session: no episode was evaluated; tell returns first")
-        if initial is not None and initial >= best:       # nothing explored did better: the movement stays
-            theta, best = session.theta0, initial
+        best_log = max(session.power.log_returns)
+        if initial is not None and initial_log >= best_log:      # nothing explored did better: the movement stays
+            theta, best, best_log = session.theta0, initial, initial_log
         final = session.candidate(theta)
         model = final.get("model") or session.model.with_parameters(theta)
         parent = session.parent
-        _, parts = session.evaluate(final) if initial is not None else (None, {})
+        _, parts, _ = session.evaluate(final) if initial is not None else (None, {}, None)
+        T = session.temperature
+        costs = {"initial_cost": None if initial_log is None else -T * initial_log,
+                 "best_cost": -T * best_log if initial is not None and math.isfinite(best_log) else None}
         summary = {"learner": parent["learner"], "version": model.version, "robot": model.robot,
                    "space": model.space, "joint_names": list(model.joint_names), "demos": list(parent.get("demos", [])),
                    "params": getattr(model, "params", {}), "duration": float(model.duration),
@@ -698,4 +705,5 @@ class Services:
         full, _ = self.store.get_model(model_id)
         return {"model": self._summary(full), "parent": parent["id"], "returns": list(session.power.returns),
                 "best_return": float(best), "initial_return": initial, "episodes": session.episodes,
-                "unsafe": session.unsafe, "backed_off": session.backed_off, "costs": parts, "stopped": stopped}
+                "unsafe": session.unsafe, "backed_off": session.backed_off, "costs": parts, "stopped": stopped,
+                **costs}

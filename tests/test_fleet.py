@@ -106,12 +106,29 @@ def test_a_library_updated_on_b_from_as_export_equals_a_batch_build(lab):
     put = c.call("models/put", {"model": exported["model"], "data": exported["data"]}, namespace=b)["model"]
     updated = c.call("models/update", {"id": put["id"], "demos": on_b}, namespace=b)["model"]
     all_on_a = on_a + [c.call("demos/add", d, namespace=a)["id"] for d in demos[5:]]
-    batch = c.call("learn", {"learner": "motion_library", "demos": all_on_a}, namespace=a)["model"]
+    # the recogniser's kernel length scale is fixed by the first fit (5 demos) and kept by every update: the batch
+    # build it equals is the one at that scale (its own default, from 8 demos, is another feature map)
+    scale = codec.decode_arrays(exported["data"])["kern"]["scale"]
+    batch = c.call("learn", {"learner": "motion_library", "demos": all_on_a, "params": {"kernel_scale": scale}},
+                   namespace=a)["model"]
     x = codec.decode_arrays(c.call("models/get", {"id": updated["id"]}, namespace=b)["data"])
     y = codec.decode_arrays(c.call("models/get", {"id": batch["id"]}, namespace=a)["data"])
     assert x["N"] == y["N"] == 8 and sorted(x["labels"]) == sorted(y["labels"])
-    for key in ("mean", "scatter", "within"):
+    order = [x["labels"].index(label) for label in y["labels"]]          # labels in the order each first saw
+    for key in ("mean", "scatter", "within", "norm_mean", "duration_mean", "pos_mean", "pos_within"):
         assert np.allclose(x[key], y[key], rtol=1e-9, atol=1e-12), key
+    for key in ("label_count", "label_mean", "label_norm", "label_offset", "label_duration"):
+        assert np.allclose(np.asarray(x[key])[order], y[key], rtol=1e-9, atol=1e-12), key
+    for key in ("scale", "mean", "within"):                              # every statistic the recogniser uses
+        assert np.allclose(np.asarray(x["kern"][key])[order] if key == "mean" else x["kern"][key], y["kern"][key],
+                           rtol=1e-9, atol=1e-12), f"kern.{key}"
+    for d in demos[:2]:          # and so the same answer and distances
+        q = {"demo": {"t": d["t"], "joint_names": d["joint_names"], "positions": d["positions"]}}
+        ra = c.call("recognize", {**q, "model": batch["id"]}, namespace=a)
+        rb = c.call("recognize", {**q, "model": updated["id"]}, namespace=b)
+        assert ra["label"] == rb["label"], (ra, rb)
+        sa, sb = ({e["label"]: e["distance"] for e in r["scores"]} for r in (ra, rb))
+        assert sa.keys() == sb.keys() and all(np.isclose(sa[k], sb[k], rtol=1e-6) for k in sa), (sa, sb)
 
 
 def test_a_daemon_killed_with_sigkill_leaves_the_fleet_within_the_lease(lab):

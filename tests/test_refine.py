@@ -22,11 +22,31 @@ def test_power_update_equals_the_hand_computed_one():
     # all three: the zero-return episode adds nothing
     assert np.allclose(power_update(theta, samples, returns, n_best=3), [1 + 2 / 3, -1 + 1 / 3])
     assert np.allclose(power_update(theta, samples, np.zeros(3), n_best=3), theta)   # nothing to learn from
-    p = Power(theta, [1.0, 1.0], exploration=0.5, rollouts=3, n_best=2, seed=0)
+    p = Power(theta, [1.0, 1.0], exploration=0.5, rollouts=3, n_best=2, seed=0, weighting="returns")
     cands = p.ask()
     assert cands.shape == (3, 2) and np.array_equal(p.ask(), cands)     # asked twice: the same candidates
     p.tell([0.5, 0.25, 0.0])
     assert np.allclose(p.theta, power_update(theta, cands, np.array([0.5, 0.25, 0.0]), 2))
+
+
+def test_normalized_weights_are_the_hand_computed_ones_and_ignore_the_cost_scale():
+    theta = np.array([1.0, -1.0])
+    samples = np.array([[2.0, -1.0], [1.0, 0.0], [0.0, -3.0]])
+    # costs 1, 2, 3 (log returns −1, −2, −3), the best two: weights 1 and e^-10
+    w = np.exp(-10.0)
+    expect = theta + (np.array([1.0, 0.0]) + w * np.array([0.0, 1.0])) / (1 + w)
+    log_r = np.array([-1.0, -2.0, -3.0])
+    assert np.allclose(power_update(theta, samples, np.exp(log_r), 2, log_r), expect)
+    # the same costs in other units (× 1e3): returns all underflow to 0, the update is the same
+    assert np.allclose(power_update(theta, samples, np.exp(1e3 * log_r), 2, 1e3 * log_r), expect)
+    assert np.allclose(power_update(theta, samples, np.exp(1e3 * log_r), 2), theta)      # PoWER's own: stuck
+    # an unsafe episode (R = 0, log R = −inf) weighs nothing; all equal: the plain mean of the best
+    assert np.allclose(power_update(theta, samples, np.zeros(3), 3, np.array([-1.0, -1.0, -np.inf])),
+                       theta + (np.array([1.0, 0.0]) + np.array([0.0, 1.0])) / 2)
+    p = Power(theta, [1.0, 1.0], exploration=0.5, rollouts=3, n_best=2, seed=0)   # the default
+    cands = p.ask()
+    p.tell(np.exp(1e3 * log_r), 1e3 * log_r)
+    assert np.allclose(p.theta, cands[0] + (cands[1] - cands[0]) * w / (1 + w))
 
 
 @pytest.fixture(scope="module")
@@ -162,17 +182,20 @@ def test_a_motion_library_is_refined_in_its_first_eigenforces(lab):
     assert c.call("recognize", {"model": r["model"]["id"], "demo": ids[0]})["label"] == "reach"   # still a library
 
 
-def test_refinement_rolls_out_in_mujoco(lab, tmp_path):
+def test_refinement_in_mujoco_halves_the_summed_cost_in_100_episodes(lab):
+    """Returns exp(−cost) of this task are ~1e-13 (PoWER's own weights then differ by 1e-13 and it followed
+    noise: 5.4e-14 → 3.6e-13 in 50 episodes); here they are all 0.0 and ``weighting: returns`` ends at 762 of
+    916. The normalised weights do not depend on the cost's scale: 916 → 237. With the update replaced by none
+    (random search around θ₀, the same 100 episodes) the best cost went 916 → 762 too."""
     pytest.importorskip("mujoco")
-    from tests.test_safe_execution import DEFAULT, PANDA, quintic
     d, c, _, _ = lab
-    t, X, _ = quintic(DEFAULT, DEFAULT + np.array([0.4, 0.2, 0, 0.3, 0, 0, 0]), 1.0, 51)
-    did = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": X})["id"]
-    model = c.call("learn", {"learner": "dmp", "demos": [did], "params": {"n_bases": 8}})["model"]
-    r = c.call("refine", {"model": model["id"], "simulator": "mujoco", "episodes": 10, "rollouts": 5, "seed": 0,
-                          "rewards": [{"term": "effort", "scale": 20.0}, {"term": "demo", "tolerance": 0.05}]})
-    assert r["episodes"] == 10 and r["best_return"] >= max(r["returns"]) > 0
-    assert r["costs"]["0:effort"] > 0                         # MuJoCo measured efforts (kinematic gives 0)
+    from benches.bench_refine import mujoco_task
+    r = c.call("refine", {**mujoco_task(c), "episodes": 100}, timeout=300)
+    print({k: r[k] for k in ("initial_cost", "best_cost", "costs", "unsafe", "backed_off")})
+    assert r["episodes"] == 100 and r["costs"]["0:effort"] > 0        # MuJoCo measured efforts (kinematic: 0)
+    assert r["best_cost"] <= 0.5 * r["initial_cost"], r
+    assert r["costs"]["3:contact"] == 0                                  # never bought by touching the ball
+    assert r["unsafe"] <= 5, r                                            # ≤ 5 % of the candidates refused
 
 
 @contextlib.contextmanager
@@ -335,7 +358,8 @@ def test_power_beats_random_search_with_the_same_budget(lab, monkeypatch):
         return float(np.linalg.norm(plan["positions"][k] - task["rewards"][0]["point"]))
     seeds = range(4)
     power = [miss(c.call("refine", {**task, "episodes": 100, "seed": s})["model"]["id"]) for s in seeds]
-    monkeypatch.setattr(refine, "power_update", lambda theta, samples, returns, n_best: np.array(theta, float))
+    monkeypatch.setattr(refine, "power_update", lambda theta, *_: np.array(theta, float))
     random = [miss(c.call("refine", {**task, "episodes": 100, "seed": s})["model"]["id"]) for s in seeds]
+    print("miss, PoWER:", power, "random search:", random)
     assert np.median(power) < 0.7 * np.median(random), (power, random)
     assert max(power) < 0.015 < max(random), (power, random)
