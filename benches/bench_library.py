@@ -16,7 +16,8 @@ import numpy as np
 
 from benches.common import row
 from daemon.learning import Demo
-from plugins.learners.motion_library import MotionLibraryLearner, resample
+from plugins.learners.library_forces import resample
+from plugins.learners.motion_library import MotionLibraryLearner
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "uci_character_trajectories" / "characters_dev.npz"
 DT = 0.005

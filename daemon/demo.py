@@ -139,7 +139,7 @@ def main(simulator: str = "kinematic") -> int:
         Xp = arr(plan["positions"])
         tcp = hand.fk(hand.to_q(names, Xp[mid:mid + 1]), hand.end_effector)[0][0]
         refined = c.call("refine", {"model": learned["model"]["id"], "simulator": simulator, "episodes": 300, "rollouts": 10,
-                                    "exploration": 0.1, "seed": 0,
+                                    "exploration": 0.03, "seed": 0,
                                     "request": {"start": here.tolist(), "goal": goal.tolist()},
                                     "rewards": [{"term": "via", "frame": hand.end_effector, "t": float(arr(plan["t"])[mid]),
                                                  "point": (tcp + [0, 0, 0.04]).tolist()},

@@ -7,8 +7,9 @@ from daemon.client import RemoteError
 from daemon.codec import as_array
 from daemon.errors import BadRequest
 from daemon.learning import Demo, PlanRequest
-from plugins.learners.motion_library import (MotionLibraryLearner, batch_stats, flat, forcing_term, merge,
-                                             update_one)
+from plugins.learners.library_forces import flat, forcing_term
+from plugins.learners.library_stats import batch_stats, merge, update_one
+from plugins.learners.motion_library import MotionLibraryLearner
 from tests.conftest import need_shared, wave_demo
 
 SHAPES = ("line", "o", "s")
