@@ -79,7 +79,9 @@ def test_refinement_raises_the_return_on_a_via_point_task_and_is_deterministic(l
     plan = codec.decode_arrays(c.call("plan", {"model": a["model"]["id"]}))
     k = len(plan["t"]) // 2
     miss = np.linalg.norm(plan["positions"][k] - task["rewards"][0]["point"])
-    assert miss < 0.02, miss                                   # from 5 cm to under 2 cm in 100 episodes
+    # from 5 cm to 1.0 cm in 100 episodes; with the update replaced by none (random search around θ₀, the same
+    # episodes) 1.7 cm and a best return of 0.054 (here 0.23)
+    assert miss < 0.013 and a["best_return"] > 0.12, (miss, a["best_return"])
     other = c.call("refine", {**task, "episodes": 100, "seed": 8})
     assert other["returns"] != a["returns"]
 
@@ -176,7 +178,7 @@ def test_a_motion_library_is_refined_in_its_first_eigenforces(lab):
     r = c.call("refine", {"model": lib["id"], "label": "reach", "d": 3, "request": {"start": [0, 0, 0]},
                           "episodes": 100, "exploration": 0.5, "seed": 1,
                           "rewards": [{"term": "via", "t": float(base["t"][k]), "point": via}]})
-    assert r["best_return"] > 10 * r["initial_return"]
+    assert r["best_return"] > 1e-3, r["best_return"]      # 5e-13 → 0.07; random search around θ₀: 9e-8
     data = codec.decode_arrays(c.call("models/get", {"id": r["model"]["id"]})["data"])
     assert data["refined"]["d"] == 3 and data["refined"]["weights"].shape == (3,) and data["refined"]["label"] == "reach"
     assert c.call("recognize", {"model": r["model"]["id"], "demo": ids[0]})["label"] == "reach"   # still a library
@@ -243,7 +245,8 @@ def test_a_reward_term_comes_in_as_a_plugin(tmp_path):
         model = c.call("learn", {"learner": "dmp", "demos": [did], "params": {"n_bases": 10}})["model"]
         r = c.call("refine", {"model": model["id"], "episodes": 50, "exploration": 0.3, "seed": 2,
                               "rewards": [{"term": "low_end", "scale": 0.1}]})
-        assert r["best_return"] > r["initial_return"] and "0:low_end" in r["costs"]
+        # 1e-9 → 9e-3 in 50 episodes; random search around θ₀: 3e-7
+        assert r["best_return"] > 1e-3 > 1e3 * r["initial_return"] and "0:low_end" in r["costs"], r
         with pytest.raises(RemoteError) as e:
             c.call("refine", {"model": model["id"], "episodes": 5, "rewards": [{"term": "broken"}]})
         assert e.value.code == "bad_request" and "rewards[0]" in e.value.message and "broken" in e.value.message
@@ -282,7 +285,8 @@ def test_a_cartesian_dmp_of_a_robot_is_refined_through_ik(lab):
     via = (P[25] + [0.0, 0.0, 0.02]).tolist()
     r = c.call("refine", {"model": model["id"], "episodes": 30, "exploration": 0.05, "seed": 1,
                           "rewards": [{"term": "via", "frame": "panda_hand_tcp", "t": 1.0, "point": via}]})
-    assert r["episodes"] == 30 and r["best_return"] > r["initial_return"] > 0
+    # 0.018 → 0.032 in 30 episodes; random search around θ₀: 0.023
+    assert r["episodes"] == 30 and r["best_return"] > 1.5 * r["initial_return"] > 0, r
     plan = c.call("plan", {"model": r["model"]["id"]})
     assert plan["check"]["ok"] and plan["joint_names"][:7] == PANDA
 
