@@ -69,6 +69,7 @@ def fuzzed(tmp_path_factory):
     c = Client([ep], timeout=30)
     ids = seed(c, library_demos=2, label="keep")
     plan = c.call("plan", {})["id"]
+    SENT["rss0"] = rss_mb()
     try:
         yield d, c, {"demo": ids["demo"], "model": ids["model"], "plan": plan, "library": ids["library"],
                      "stroke": ids["strokes"][2]}
@@ -77,8 +78,18 @@ def fuzzed(tmp_path_factory):
         d.stop()
 
 
+SENT = {"requests": 0, "rss0": 0.0}
+
+
+def rss_mb() -> float:
+    """This process's resident memory [MB] (the daemon runs in it)."""
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("VmRSS")) / 1024
+
+
 def send(c, service, msg):
     """One request; returns the error code or None. A missing reply or an ``internal`` one fails."""
+    SENT["requests"] += 1
     try:
         payload = msgpack.packb(msg, use_bin_type=True)
     except (OverflowError, TypeError, ValueError):
@@ -180,7 +191,15 @@ def test_field_mutations_get_bad_request_not_internal(fuzzed, service):
 
 
 def test_after_fuzzing_the_daemon_answers_and_kept_its_data(fuzzed):
+    """… and its memory stayed flat: at most 100 MB more after the run (issue 24: 526 → 782 MB over 21,000
+    requests). ``MOTIOND_FUZZ_EXAMPLES=300`` is the long run."""
     d, c, ids = fuzzed
+    import gc
+    gc.collect()
+    grown = rss_mb() - SENT["rss0"]
+    store = sum(f.stat().st_size for f in d.store.path.parent.glob("motiond.db*")) / 1e6
+    print(f"fuzz: {SENT['requests']} requests, RSS grew {grown:.0f} MB, the store is {store:.0f} MB")
+    assert grown <= 100, (SENT, grown)
     assert c.call("info")["protocol"] == 1
     assert c.call("demos/get", {"id": ids["demo"]})["label"] == "keep"
     assert c.call("models/get", {"id": ids["model"]})["model"]["id"] == ids["model"]
