@@ -117,6 +117,11 @@ def is_typed_array(v) -> bool:
     return isinstance(v, dict) and "dtype" in v and "shape" in v and "data" in v
 
 
+#: the largest magnitude any number in an array field may have (Unix times are 1.8e9; squares of 1e12 stay far
+#: from float64's overflow, values of 1e300 made the learners' integration return NaN)
+MAX_MAGNITUDE = 1e12
+
+
 def as_array(value, field: str, *, ndim: int | None = None, cols: int | None = None,
              rows: int | None = None, finite: bool = True, dtype=np.float64) -> np.ndarray:
     """Turn a request field (nested lists or a typed array) into a numpy array.
@@ -155,6 +160,10 @@ def as_array(value, field: str, *, ndim: int | None = None, cols: int | None = N
     if finite and arr.dtype.kind == "f" and not np.isfinite(arr).all():
         bad = np.argwhere(~np.isfinite(arr))[0].tolist()
         raise BadRequest(f"{field}: holds NaN or inf (first at index {bad})")
+    if finite and arr.size and float(np.abs(arr).max()) > MAX_MAGNITUDE:
+        bad = np.argwhere(np.abs(arr) > MAX_MAGNITUDE)[0].tolist()
+        raise BadRequest(f"{field}: values beyond ±{MAX_MAGNITUDE:.0e} (first at index {bad}: {arr[tuple(bad)]:.3g}); "
+                         "no position, time or velocity is that large, and integrating one overflows")
     return arr
 
 

@@ -312,12 +312,16 @@ class Executor:
         full = robot.joint_names
         q, qd, age = self.states.measured(target, full)
         key = self.d.keys.joint_states(target)
+        dropped = getattr(sim, "malformed", 0) if sim is not None else 0
+        garbage = (f"; its {getattr(sim, 'name', 'simulator')} simulator gave {dropped} malformed joint states "
+                   "(dropped; see the daemon log)") if dropped else ""
         if q is None:
-            raise Unsafe(f"target: no joint states from robot {target!r} on {key}; is its simulator or bridge running?",
-                         reason="no_state")
+            raise Unsafe(f"target: no joint states from robot {target!r} on {key}"
+                         + (garbage or "; is its simulator or bridge running?"), reason="no_state")
         if age > self.opts["max_state_age"]:
             raise Unsafe(f"target: the latest joint state of {target!r} is {age:.2f} s old "
-                         f"(limit execution.max_state_age = {self.opts['max_state_age']} s)", reason="stale_state")
+                         f"(limit execution.max_state_age = {self.opts['max_state_age']} s){garbage}",
+                         reason="stale_state")
         why = self.states.conflict(target)
         if why is not None:
             raise Unsafe(f"target: {why}", reason="conflicting_states")

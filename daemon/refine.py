@@ -232,6 +232,11 @@ class Session:
         try:
             with self.services.blame(self.parent["learner"], "plan"):
                 result = model.plan(req)
+            if not all(np.all(np.isfinite(getattr(result, f, np.nan)))
+                       for f in ("t", "positions", "velocities", "accelerations")):
+                # exploration, not the learner: weights far enough out overflow the integration
+                return {"theta": theta, "plan": None, "safe": False, "check": None,
+                        "why": "the candidate's plan is not finite (exploration too wide?)"}
             self.services._check_result(result, model, self.parent["learner"])
         except BadRequest as e:
             return {"theta": theta, "plan": None, "safe": False, "why": e.message, "check": None}

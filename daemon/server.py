@@ -221,6 +221,9 @@ class Daemon:
         if cls is None:
             raise BadRequest(f"simulate: unknown simulator {kind!r}; registered: {self.host.names('simulators')}")
         sim = cls(self.context(self.host.plugin_of("simulators", kind)), robot, rate=self.cfg.sim_rate)
+        old = self.simulators.get(robot)
+        if old is not None:          # one simulator per robot: the one replaced stops publishing first
+            old.stop()
         sim.start()
         self.simulators[robot] = sim
         return sim

@@ -126,8 +126,7 @@ class Services:
         except MotiondError:
             raise
         except Exception as e:  # noqa: BLE001 - anything else is the plugin's bug
-            entry = self.host.registry["learners"].get(learner)
-            plugin = entry.plugin if entry is not None else "?"
+            plugin = self.plugin_of(learner)
             logging.getLogger("motiond.services").exception("learner %r (plugin %r) failed in %s", learner, plugin, what)
             raise Internal(f"learner {learner!r} (plugin {plugin!r}) failed in {what}: {type(e).__name__}: {e}") from e
 
@@ -230,13 +229,17 @@ class Services:
             raise BadRequest(f"demos: learner {msg['learner']!r} needs {want} demo(s), got {len(ids)}")
         demos = [self.demo(i) for i in ids]
         with self.blame(msg["learner"], "fit"):
-            model, fit = learner.fit(demos, dict(msg.get("params") or {}))
-        summary = {"learner": msg["learner"], "version": model.version, "robot": model.robot,
-                   "space": model.space, "joint_names": list(model.joint_names), "demos": list(ids),
-                   "params": getattr(model, "params", {}), "duration": float(model.duration), "fit": fit}
+            out = learner.fit(demos, dict(msg.get("params") or {}))
+            if not (isinstance(out, tuple) and len(out) == 2):
+                raise TypeError(f"fit must return (model, fit report), got {type(out).__name__}")
+            model, fit = out
+            summary = {"learner": msg["learner"], "version": model.version, "robot": model.robot,
+                       "space": model.space, "joint_names": list(model.joint_names), "demos": list(ids),
+                       "params": getattr(model, "params", {}), "duration": float(model.duration), "fit": fit}
+            data = model.to_data()
         if msg.get("label") is not None:
             summary["label"] = msg["label"]
-        model_id = self.store.add_model(msg["learner"], model.robot, summary, model.to_data())
+        model_id = self._store_model(msg["learner"], model, summary, data)
         if msg.get("activate", True):
             self.store.set_setting(ACTIVE, model_id)
         self.d.viz.model(model_id, model, demos[0])
@@ -310,7 +313,7 @@ class Services:
             if not (math.isfinite(duration) and duration > 0):
                 raise BadRequest(f"data: the model's duration is {duration}")
             result = model.plan(PlanRequest.from_wire({}))
-            self._check_result(result, model, learner)
+            self._check_result(result, model, learner, client_data=True)
             if hasattr(model, "parameters"):
                 theta, scale = model.parameters({})
                 if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(scale))):
@@ -428,23 +431,65 @@ class Services:
                              f"{model.robot!r} has no recent joint state; give start (its joints {names})")
         return q.tolist()
 
-    def _check_result(self, result, model, learner: str) -> None:
-        """The host checks every learner's PlanResult at the door, always: shapes, columns = joint names, finite.
-        A wrong shape is the plugin's bug (internal, naming it); non-finite values come from extreme requests."""
+    def _store_model(self, learner: str, model, summary: dict, data: dict) -> str:
+        """Store a learner's model; what msgpack cannot encode (its fit report or ``to_data``) is the plugin's
+        fault and is named so."""
+        try:
+            return self.store.add_model(learner, model.robot, summary, data)
+        except (TypeError, ValueError, OverflowError) as e:
+            logging.getLogger("motiond.services").exception("learner %r (plugin %r): its model cannot be stored",
+                                                            learner, self.plugin_of(learner))
+            raise Internal(f"learner {learner!r} (plugin {self.plugin_of(learner)!r}): its fit report or to_data() "
+                           f"holds what msgpack cannot encode: {type(e).__name__}: {e}") from e
+
+    def plugin_of(self, learner: str) -> str:
+        entry = self.host.registry["learners"].get(learner)
+        return entry.plugin if entry is not None else "?"
+
+    STOP_REASONS = ("duration", "goal_reached", "max_duration")
+
+    def _check_result(self, result, model, learner: str, client_data: bool = False) -> None:
+        """The host checks every learner's PlanResult at the door, always, against the Plan schema's contract: a
+        PlanResult; t, positions, velocities, accelerations of the right shapes (columns = joint names) and finite;
+        reached_goal a bool, stop_reason one of STOP_REASONS, goal_error a finite number ≥ 0. What is wrong is the
+        plugin's fault (``internal``, naming the learner and its plugin) — or, for a model a client imported
+        (``client_data``), that data's (``bad_request``)."""
+        from .learning import PlanResult
+
+        def fault(what: str):
+            if client_data:
+                return BadRequest(f"data: the imported {learner} model's default plan is wrong: {what}")
+            logging.getLogger("motiond.services").error("learner %r (plugin %r) broke the plan contract: %s",
+                                                        learner, self.plugin_of(learner), what)
+            return Internal(f"learner {learner!r} (plugin {self.plugin_of(learner)!r}) broke the plan contract: "
+                            f"{what}")
+        if not isinstance(result, PlanResult):
+            raise fault(f"plan() returned {type(result).__name__}, not a daemon.learning.PlanResult")
         t = np.asarray(result.t) if result.t is not None else None
         n = len(model.joint_names)
         if t is None or t.ndim != 1 or len(t) < 1:
-            raise Internal(f"learner {learner!r}: plan t must be a 1-D array of times, got {getattr(t, 'shape', None)}")
+            raise fault(f"t must be a 1-D array of times, got shape {getattr(t, 'shape', None)}")
+        extra = result.extra if isinstance(result.extra, dict) else None
+        if extra is None:
+            raise fault(f"extra must be a dict, got {type(result.extra).__name__}")
         for name in ("positions", "velocities", "accelerations"):
             value = getattr(result, name)
             shape = getattr(value, "shape", None)
-            if value is None or shape != (len(t), n if "poses" not in result.extra else shape[1] if shape else n):
-                raise Internal(f"learner {learner!r}: plan {name} has shape {shape}; the contract is "
-                               f"({len(t)}, {n}) = (len(t), len(joint_names))")
+            if value is None or shape != (len(t), n if "poses" not in extra else shape[1] if shape else n):
+                raise fault(f"{name} has shape {shape}; the contract is ({len(t)}, {n}) = (len(t), len(joint_names))")
         for name in ("t", "positions", "velocities", "accelerations"):
-            if not np.all(np.isfinite(getattr(result, name))):
-                raise BadRequest(f"plan: the {learner} model gave {name} that are not finite numbers "
-                                 "(start, goal or duration far out of range?)")
+            value = getattr(result, name)
+            if not np.issubdtype(np.asarray(value).dtype, np.number) or not np.all(np.isfinite(value)):
+                raise fault(f"{name} are not finite numbers")
+        if not isinstance(result.reached_goal, (bool, np.bool_)):
+            raise fault(f"reached_goal must be a bool, got {result.reached_goal!r}")
+        if result.stop_reason not in self.STOP_REASONS:
+            raise fault(f"stop_reason must be one of {list(self.STOP_REASONS)}, got {result.stop_reason!r}")
+        ge = result.goal_error
+        if isinstance(ge, (bool, np.bool_)) or not isinstance(ge, (int, float, np.integer, np.floating)) \
+                or not (math.isfinite(ge) and ge >= 0):
+            raise fault(f"goal_error must be a finite number ≥ 0, got {ge!r}")
+        result.reached_goal, result.goal_error = bool(result.reached_goal), float(ge)
 
     def _pose_plan(self, model, plan: dict, result, msg) -> list[int]:
         """A pose-space plan: joint path through warm-started IK when the model has a robot.

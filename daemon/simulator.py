@@ -23,6 +23,7 @@ robot's name, then calls ``start()``; ``stop()`` at shutdown. In between a simul
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 
@@ -114,6 +115,30 @@ class Follower:
         return self.q, self.v
 
 
+def malformed_state(s) -> str | None:
+    """Why a simulator's ``joint_state()`` cannot be published, or None: a dict with ``names`` (strings) and
+    ``positions`` / ``velocities`` (``efforts`` optional) of finite numbers, one per name."""
+    if not isinstance(s, dict):
+        return f"expected a dict, got {type(s).__name__}"
+    names = s.get("names")
+    if not isinstance(names, (list, tuple)) or not names or not all(isinstance(n, str) for n in names):
+        return "names: expected a non-empty list of joint names"
+    for field in ("positions", "velocities", "efforts"):
+        if field not in s or (field == "efforts" and s[field] is None):
+            if field == "efforts":
+                continue
+            return f"{field}: missing"
+        try:
+            v = np.asarray(s[field], dtype=float)
+        except (TypeError, ValueError):
+            return f"{field}: not numbers"
+        if v.shape != (len(names),):
+            return f"{field}: {v.shape[0] if v.ndim == 1 else v.shape} values for {len(names)} names"
+        if not np.all(np.isfinite(v)):
+            return f"{field}: not finite"
+    return None
+
+
 class Simulator:
     """Base class: a thread that calls ``step(dt)`` at ``rate`` Hz and publishes ``joint_state()``.
 
@@ -134,6 +159,8 @@ class Simulator:
         self._thread = threading.Thread(target=self._run, name=f"sim-{robot}", daemon=True)
         self._sub = None
         self.failed: str | None = None     # why the loop stopped, if a step raised (info, execute say so)
+        self.malformed = 0                 # joint states dropped because they were not {names, positions, velocities}
+        self._warned = -math.inf
 
     # ---- what a subclass writes ----
     def command(self, msg: dict) -> None:
@@ -187,9 +214,20 @@ class Simulator:
                 self.failed = f"{type(e).__name__}: {e}"
                 self.context.log.exception("simulator %r of robot %r failed and stopped", self.name, self.robot_name)
                 return
-            msg = {"t": time.time(), **{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in s.items()}}
+            why = malformed_state(s)
+            if why is not None:              # dropped, never published as-is: a rate-limited warning names it
+                self.malformed += 1
+                now = time.monotonic()
+                if now - self._warned > 10.0:
+                    self._warned = now
+                    self.context.log.warning("simulator %r of robot %r gave a malformed joint state (%s); dropped "
+                                             "(%d so far)", self.name, self.robot_name, why, self.malformed)
+                msg = None
+            else:
+                msg = {"t": time.time(), **{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in s.items()}}
             try:
-                self.context.publish(key, msg)
+                if msg is not None:
+                    self.context.publish(key, msg)
             except Exception:  # noqa: BLE001 - the bus is closing
                 return
             next_t += dt

@@ -72,6 +72,17 @@ def test_non_finite_numbers_are_refused_naming_the_field(ctx, field, value):
     assert got == "bad_request" and message.startswith(field) and "finite" in message
 
 
+@pytest.mark.parametrize("field", ["goal", "start"])
+def test_numbers_too_large_to_integrate_are_refused_naming_the_field(ctx, field):
+    """A goal of 1e300 made the DMP's integration return NaN, which the daemon blamed on no one in particular
+    ("start, goal or duration far out of range?"); a learner's NaN plan is now the learner's fault, and what can
+    only overflow is refused at the door."""
+    d, c, ep, ids = ctx
+    got, message = code(c, "plan", {"model": ids["model"], field: [1e300] * 7})
+    assert got == "bad_request" and message.startswith(f"{field}: values beyond ±1e+12"), message
+    assert code(c, "plan", {"model": ids["model"], field: [1e11] * 7, "check": False}) == (None, None)
+
+
 def test_integers_are_integers_and_d_is_bounded(ctx):
     d, c, ep, ids = ctx
     for value in (1.0, 1.5, math.nan, True):

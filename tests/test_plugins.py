@@ -227,6 +227,24 @@ def test_the_docs_stand_alone():
         assert (root / "docs" / name).exists()
 
 
+def test_every_api_the_guides_examples_use_is_documented():
+    """check_params, context.config, obstacles/on_scene_change/forget, Rollout.joint_names,
+    frame_positions(frame, field) and daemon.simulator.Follower were used by the guide's examples and
+    documented nowhere."""
+    import re
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    guide = (root / "docs" / "plugins.md").read_text()
+    body, reference = guide[:guide.index("## Reference")], guide[guide.index("## Reference"):]
+    texts = [body] + [p.read_text() for p in (root / "examples").rglob("*.py")]
+    used = {m for m in ("check_params", "config", "obstacles", "on_scene_change", "forget", "Follower",
+                        "frame_positions") if any(re.search(rf"\b{m}\b", t) for t in texts)}
+    assert {"check_params", "Follower", "frame_positions"} <= used, used
+    for name in used | {"check_params(params, spec, learner)", "PluginContext.config", "joint_names",
+                        "frame_positions(frame, field)", "daemon.simulator.Follower"}:
+        assert name in reference, name
+
+
 def test_every_learner_honours_or_refuses_t0():
     """Found: motion_library silently ignored t0. Each registered learner either starts its plan at t0 or
     refuses the request naming t0."""
@@ -325,3 +343,134 @@ def test_a_simulator_whose_command_raises_aborts_the_execution_once(daemon, clie
     client.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V}, "target": "panda"})
     final = progress.final(10)
     assert final["state"] == "aborted" and "failed on a command point: ValueError: no thanks" in final["reason"], final
+
+
+def test_a_simulator_that_publishes_garbage_states_has_them_dropped_and_named(daemon, client, caplog):
+    """Garbage joint states were published as they were and an execution said only 'no joint states'."""
+    import logging
+    import time
+
+    import numpy as np
+    from daemon.client import RemoteError
+    from daemon.plugins import Entry
+    from plugins.simulators import KinematicSimulator
+    from tests.test_safe_execution import DEFAULT, PANDA, quintic
+
+    class Garbage(KinematicSimulator):
+        name = "garbage"
+
+        def joint_state(self):
+            s = super().joint_state()
+            return {**s, "positions": [math.nan] * len(s["names"])}
+    import math
+    heard = []
+    sub = client.bus.subscribe(daemon.keys.joint_states("panda"), lambda p, k: heard.append(p))
+    daemon.host.registry["simulators"]["garbage"] = Entry(Garbage, "tests")
+    try:
+        with caplog.at_level(logging.WARNING):
+            daemon.start_simulator("panda", "garbage")
+            time.sleep(0.3)
+            heard.clear()
+            time.sleep(0.7)
+            t, X, V = quintic(np.array(DEFAULT), np.array(DEFAULT) + [0.2, 0, 0, 0, 0, 0, 0], 0.5, 26)
+            with pytest.raises(RemoteError) as e:
+                client.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V},
+                                        "target": "panda"})
+        assert heard == []                                             # nothing of it reached the bus
+        assert "malformed joint states" in e.value.message and "garbage" in e.value.message, e.value.message
+        warned = [r for r in caplog.records if "malformed joint state" in r.getMessage()]
+        assert len(warned) == 1 and "positions: not finite" in warned[0].getMessage()    # once, rate-limited
+        assert daemon.simulators["panda"].malformed > 10
+    finally:
+        client.bus.unsubscribe(sub)
+        daemon.start_simulator("panda", "kinematic")
+
+
+def broken_learner_daemon(tmp_path, mode_of):
+    """A daemon whose plugin 'liars' registers learner 'liar': fit → a model whose plan() answers
+    ``mode_of[params['mode']]()`` (a PlanResult with one thing wrong, or not a PlanResult)."""
+    import numpy as np
+    from daemon.config import Config
+    from daemon.learning import Learner, Model
+    from daemon.plugins import PluginHost
+    from daemon.server import Daemon
+    from tests.conftest import endpoint
+
+    class LiarModel(Model):
+        learner, joint_names, duration = "liar", ["a"], 1.0
+
+        def __init__(self, mode):
+            self.mode = mode
+
+        def plan(self, req):
+            return mode_of[self.mode]()
+
+        def to_data(self):
+            return {"mode": self.mode} if self.mode != "unencodable" else {"mode": object()}
+
+    class Liar(Learner):
+        name = "liar"
+
+        def fit(self, demos, params):
+            if params["mode"] == "fit_string":
+                return "a model"
+            return LiarModel(params["mode"]), {}
+
+        def load(self, data):
+            return LiarModel(data["mode"])
+    mod = types.ModuleType("liars")
+
+    @hookimpl
+    def register_learners(register):
+        register(Liar, name="liar")
+    mod.register_learners = register_learners
+    host = PluginHost()
+    host.load_entry_points()
+    host.register_plugin(mod, "liars")
+    ep = endpoint()
+    d = Daemon(Config.load(None, listen=[ep], data_dir=str(tmp_path / "data"), rerun={"mode": "off"}),
+               host=host).start()
+    return d, ep, np
+
+
+def test_a_learners_plan_is_held_to_the_plan_contract_and_faults_name_the_plugin(tmp_path):
+    """reached_goal "yes", stop_reason 42, goal_error "bad" reached the client with check.ok true; a NaN plan was
+    blamed on the client (bad_request); None, a dict, fit returning a string and an unencodable to_data ended in
+    AttributeError/TypeError without the plugin's name."""
+    import numpy as np
+    from daemon.client import Client, RemoteError
+    from daemon.learning import PlanResult
+
+    def result(**change):
+        t = np.linspace(0, 1, 5)
+        X = np.zeros((5, 1))
+        base = dict(t=t, positions=X, velocities=X, accelerations=X, reached_goal=True, stop_reason="duration",
+                    goal_error=0.0)
+        return lambda: PlanResult(**{**base, **change})
+    modes = {"good": result(), "yes": result(reached_goal="yes"), "42": result(stop_reason=42),
+             "bad": result(goal_error="bad"), "nan": result(positions=np.full((5, 1), np.nan)),
+             "none": lambda: None, "dict": lambda: {"t": [0.0]}, "unencodable": result()}
+    d, ep, _ = broken_learner_daemon(tmp_path, modes)
+    try:
+        with Client([ep], timeout=20) as c:
+            demo = c.call("demos/add", {"joint_names": ["a"], "t": [0.0, 1.0, 2.0], "positions": [[0.0], [1.0], [2.0]]})
+            good = c.call("learn", {"learner": "liar", "demos": [demo["id"]], "params": {"mode": "good"}})
+            assert c.call("plan", {"model": good["model"]["id"]})["reached_goal"] is True
+            expect = {"yes": "reached_goal must be a bool", "42": "stop_reason must be one of",
+                      "bad": "goal_error must be a finite number", "nan": "positions are not finite",
+                      "none": "returned NoneType, not a daemon.learning.PlanResult", "dict": "returned dict"}
+            for mode, words in expect.items():
+                m = c.call("learn", {"learner": "liar", "demos": [demo["id"]], "params": {"mode": mode}})["model"]
+                with pytest.raises(RemoteError) as e:
+                    c.call("plan", {"model": m["id"]})
+                assert e.value.code == "internal" and "learner 'liar' (plugin 'liars')" in e.value.message, mode
+                assert words in e.value.message, (mode, e.value.message)
+            for mode, words in (("fit_string", "failed in fit: TypeError: fit must return (model, fit report)"),
+                                ("unencodable", "to_data() holds what msgpack cannot encode")):
+                with pytest.raises(RemoteError) as e:
+                    c.call("learn", {"learner": "liar", "demos": [demo["id"]], "params": {"mode": mode}})
+                assert e.value.code == "internal" and "learner 'liar' (plugin 'liars')" in e.value.message, mode
+                assert words in e.value.message, (mode, e.value.message)
+            assert c.call("info")["protocol"] == 1
+    finally:
+        d.stop()
