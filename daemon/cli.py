@@ -81,10 +81,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     def client(name, **kw):
         c = sub.add_parser(name, **kw)
-        c.add_argument("--connect", default=DEFAULT_ENDPOINT, metavar="ENDPOINT", help="the daemon's endpoint")
-        c.add_argument("--namespace", default="motiond")
+        c.add_argument("--connect", default=os.environ.get("MOTIOND_CONNECT", DEFAULT_ENDPOINT), metavar="ENDPOINT",
+                       help="the daemon's endpoint (default $MOTIOND_CONNECT, else %(default)s)")
+        c.add_argument("--namespace", default=os.environ.get("MOTIOND_NAMESPACE", "motiond"),
+                       help="the daemon's namespace (default $MOTIOND_NAMESPACE, else motiond)")
         c.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for the reply")
         c.add_argument("--json", action="store_true", help="print the reply as JSON")
+        c.add_argument("-q", "--quiet", action="store_true",
+                       help="print only what the call made or names (an id), for shell scripts: id=$(motiond ... -q)")
         c.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh json5 file: user/password, TLS certificates")
         return c
 
@@ -100,9 +104,12 @@ def build_parser() -> argparse.ArgumentParser:
     learn.add_argument("demos", nargs="+")
     learn.add_argument("--learner", default="dmp")
     learn.add_argument("--param", action="append", type=_param, default=[], metavar="NAME=VALUE")
-    models = client("models", help="list, get, delete, activate, update (motion library) or copy models")
-    models.add_argument("action", choices=["list", "get", "delete", "activate", "update", "copy"])
-    models.add_argument("id", nargs="?")
+    models = client("models", help="list, get, delete, activate, update (motion library), copy or put (import "
+                                   "a file models get --out wrote) models")
+    models.add_argument("action", choices=["list", "get", "delete", "activate", "update", "copy", "put"])
+    models.add_argument("id", nargs="?", help="a model id (put: the file)")
+    models.add_argument("--out", help="get: write the model to FILE (.mpk: msgpack, binary and compact; .json)")
+    models.add_argument("--activate", action="store_true", help="put: make the imported model the active one")
     models.add_argument("demos", nargs="*", help="update: the demos to add")
     models.add_argument("--from", dest="from_ns", metavar="NS", help="copy: the namespace to export from")
     models.add_argument("--to", dest="to_ns", metavar="NS", help="copy: the namespace to import into")
@@ -126,6 +133,35 @@ def build_parser() -> argparse.ArgumentParser:
     refine.add_argument("--episodes", type=int)
     refine.add_argument("--seed", type=int)
     refine.add_argument("--activate", action="store_true", help="make the refined model the active one")
+    execute = client("execute", help="execute a plan (an id, or a .npz/.csv/.json file) on a robot and follow it; "
+                                     "Ctrl-C cancels it")
+    execute.add_argument("plan", help="a plan id, or FILE (.npz/.csv: t and one column per joint; .json: a plan)")
+    execute.add_argument("--target", help="the robot (default: the plan's robot)")
+    execute.add_argument("--approach", action="store_true",
+                         help="start with a checked approach from where the robot is, if it is not at the start")
+    execute.add_argument("--no-wait", action="store_true", help="return once it starts (print its id)")
+    record = client("record", help="record a demonstration: start (prints the session), stop SESSION, cancel SESSION")
+    record.add_argument("action", choices=["start", "stop", "cancel"])
+    record.add_argument("session", nargs="?", help="stop/cancel: the session record start printed")
+    record.add_argument("--robot")
+    record.add_argument("--input", default="joint", help="joint (default) | pose | a plugin's")
+    record.add_argument("--label")
+    record.add_argument("--source", help="pose: the device (default teleop)")
+    record.add_argument("--frame", help="pose: the robot frame the device drives")
+    record.add_argument("--joints", help="joint: a group of the robot (robots describe lists them) or J1,J2,...")
+    record.add_argument("--smoothing", help="stop: a JSON smoothing spec, e.g. '{\"method\": \"savgol\"}'")
+    check = client("check", help="check a trajectory FILE (.npz/.csv/.json) against a robot's limits and the scene")
+    check.add_argument("file")
+    check.add_argument("--robot", required=True)
+    check.add_argument("--obstacles", help="a .json file of extra obstacles")
+    plans = client("plans", help="list, get or delete stored plans")
+    plans.add_argument("action", choices=["list", "get", "delete"])
+    plans.add_argument("id", nargs="?")
+    plans.add_argument("--model", help="list: only this model's")
+    plans.add_argument("--out", help="get: write the plan to FILE (.npz, .csv or .json)")
+    robots = client("robots", help="describe a robot: joints, limits, frames, groups, collision pairs")
+    robots.add_argument("action", choices=["describe"])
+    robots.add_argument("robot")
     plan = client("plan", help="plan the active (or given) model to a goal")
     plan.add_argument("--model")
     plan.add_argument("--start", type=_floats)
@@ -156,6 +192,8 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_fleet(args)
         if args.cmd == "models" and args.action == "copy":
             return cmd_models_copy(args)
+        if args.cmd == "execute":
+            return cmd_execute(args)
         return cmd_client(args)
     except (ConfigError, PluginError, StartError) as e:
         print(f"motiond: {e}", file=sys.stderr)
@@ -425,8 +463,9 @@ def read_demo_file(path: str, time_column: str | None = None, dt: float | None =
 
 def cmd_client(args) -> int:
     out = getattr(args, "out", None)
-    if out and Path(out).suffix.lower() not in (".npz", ".csv", ".json"):
-        print(f"motiond: --out {out}: unknown format {Path(out).suffix or '(no suffix)'}; use .npz, .csv or .json",
+    formats = (".mpk", ".json") if args.cmd == "models" else (".npz", ".csv", ".json")
+    if out and Path(out).suffix.lower() not in formats:
+        print(f"motiond: --out {out}: unknown format {Path(out).suffix or '(no suffix)'}; use {', '.join(formats)}",
               file=sys.stderr)
         return 2
     service, request = _request(args)          # a bad file is reported before anything connects
@@ -438,19 +477,162 @@ def cmd_client(args) -> int:
     if code:
         return code
     if getattr(args, "out", None):
-        _write_plan(reply, args.out)
+        if service == "models/get":
+            _write_model(reply, args.out)
+        else:
+            _write_plan(reply, args.out)
     if args.json:
         print(json.dumps(_jsonable(reply), indent=2))
+    elif getattr(args, "quiet", False) and _ident(reply) is not None:
+        print(_ident(reply))
     else:
         print(_summarise(service, reply))
     check = reply.get("check") if isinstance(reply, dict) else None
+    if service == "check":
+        check = reply
     if isinstance(check, dict) and not check.get("ok", True):
         print(f"motiond: unsafe: {first_failure(check)}", file=sys.stderr)
         return EXIT_UNSAFE
     return 0
 
 
-EXIT_UNSAFE = 4      # exit codes: 0 ok, 1 the daemon refused the request, 2 bad input here, 3 no daemon, 4 unsafe
+EXIT_UNSAFE = 4      # exit codes: 0 ok, 1 the daemon refused the request, 2 bad input here, 3 no daemon, 4 unsafe,
+EXIT_ABORTED = 5     # 5 an execution ended aborted (or was cancelled by Ctrl-C)
+
+
+def _ident(reply):
+    """What a reply made or names, for ``-q``: a recording session, a demo, a model, a plan, an execution."""
+    if not isinstance(reply, dict):
+        return None
+    for key in ("session", "demo", "execution"):
+        if isinstance(reply.get(key), str):
+            return reply[key]
+    for key in ("model", "demo"):
+        if isinstance(reply.get(key), dict) and "id" in reply[key]:
+            return reply[key]["id"]
+    return reply.get("id") if isinstance(reply.get("id"), str) else None
+
+
+def read_plan_file(path: str) -> dict:
+    """A trajectory {joint_names, t, positions, velocities?} from .json (a plan as `plan --out` or `--json` wrote
+    it, or {joint_names, t, positions}) or .npz/.csv (t and one column per joint, as `plan --out` writes)."""
+    p = Path(path)
+    if p.suffix.lower() == ".json":
+        try:
+            plan = json.loads(p.read_text())
+        except FileNotFoundError:
+            raise SystemExit(f"motiond: {p}: no such file") from None
+        except json.JSONDecodeError as e:
+            raise SystemExit(f"motiond: {p}: not JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
+        if not isinstance(plan, dict) or not all(k in plan for k in ("joint_names", "t", "positions")):
+            raise SystemExit(f"motiond: {p}: a plan needs joint_names, t and positions")
+        return {k: plan[k] for k in ("joint_names", "t", "positions", "velocities", "accelerations")
+                if plan.get(k) is not None}
+    if p.suffix.lower() == ".npz" and p.exists():
+        with np.load(p, allow_pickle=False) as z:
+            if "velocities" in z and "joint_names" in z:
+                return {"joint_names": [str(x) for x in z["joint_names"]], "t": z["t"].astype(float),
+                        "positions": z["positions"].astype(float), "velocities": z["velocities"].astype(float)}
+    demo = read_demo_file(path)
+    return {"joint_names": demo["joint_names"], "t": demo["t"], "positions": demo["positions"]}
+
+
+def _write_model(reply: dict, out: str) -> None:
+    """``models get --out``: .mpk (msgpack, arrays as typed arrays: compact, exact) or .json (arrays as lists).
+    ``models put FILE`` reads either back."""
+    from .codec import pack
+    if Path(out).suffix.lower() == ".mpk":
+        Path(out).write_bytes(pack(reply))
+    elif Path(out).suffix.lower() == ".json":
+        Path(out).write_text(json.dumps(_jsonable(reply)))
+    else:
+        raise SystemExit(f"motiond: --out {out}: a model is written as .mpk (msgpack) or .json")
+
+
+def read_model_file(path: str) -> dict:
+    p = Path(path)
+    if not p.exists():
+        raise SystemExit(f"motiond: {p}: no such file")
+    if p.suffix.lower() == ".mpk":
+        from .codec import unpack
+        try:
+            out = unpack(p.read_bytes(), 1 << 31)
+        except Exception as e:  # noqa: BLE001 - not msgpack
+            raise SystemExit(f"motiond: {p}: not a model file models get --out wrote ({e})") from None
+    else:
+        try:
+            out = json.loads(p.read_text())
+        except json.JSONDecodeError as e:
+            raise SystemExit(f"motiond: {p}: not JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
+    if not isinstance(out, dict) or "model" not in out or "data" not in out:
+        raise SystemExit(f"motiond: {p}: a model file holds {{model, data}} (what models get --out writes)")
+    return {"model": out["model"], "data": out["data"]}
+
+
+def cmd_execute(args) -> int:
+    """Execute a plan and follow its progress on <ns>/executions/<id> until it ends; Ctrl-C cancels it."""
+    import threading
+    from .codec import unpack
+    plan = args.plan if not Path(args.plan).suffix or not Path(args.plan).exists() else read_plan_file(args.plan)
+    if isinstance(plan, str) and Path(plan).suffix.lower() in (".json", ".npz", ".csv"):
+        raise SystemExit(f"motiond: {plan}: no such file")
+    states, ended = [], threading.Event()
+
+    def on_progress(payload, key):
+        try:
+            m = unpack(payload, 1 << 20)
+        except Exception:  # noqa: BLE001 - not ours
+            return
+        states.append(m)
+        if m.get("state") in ("done", "aborted"):
+            ended.set()
+
+    def run(c):
+        target = args.target
+        if target is None and isinstance(plan, str):
+            target = c.call("plans/get", {"id": plan}).get("robot")
+        if target is None:
+            raise SystemExit("motiond: execute: give --target ROBOT (the plan names no robot)")
+        c.bus.subscribe(f"{args.namespace}/executions/*", on_progress)
+        req = {"plan": plan, "target": target, **({"approach": True} if args.approach else {})}
+        return c.call("execute", req)
+    from .client import NoReply, RemoteError
+    try:
+        c = _client(args)
+    except Exception as e:  # noqa: BLE001 - no router / daemon reachable
+        print(f"motiond: {e}", file=sys.stderr)
+        return 3
+    with c:
+        reply, code = _guarded(lambda: run(c))
+        if code:
+            return code
+        eid = reply["execution"]
+        if args.json and args.no_wait:
+            print(json.dumps(_jsonable(reply), indent=2))
+            return 0
+        if not args.json:
+            print(eid if args.quiet else f"executing {eid} on {args.target or 'the plan robot'}: {reply.get('points')} "
+                                         f"points over {float(reply.get('duration', 0.0)):.2f} s", flush=True)
+        if args.no_wait:
+            return 0
+        try:
+            while not ended.wait(0.2):
+                if any(m.get("execution") == eid and m.get("state") in ("done", "aborted") for m in states):
+                    break
+        except KeyboardInterrupt:
+            try:
+                c.call(f"executions/{eid}/cancel", {})
+            except (RemoteError, NoReply) as e:
+                print(f"motiond: cancel: {e}", file=sys.stderr)
+            ended.wait(5.0)
+            print(f"motiond: cancelled {eid}", file=sys.stderr)
+            return EXIT_ABORTED
+        final = [m for m in states if m.get("execution") == eid][-1]
+        if args.json:
+            print(json.dumps(_jsonable(final), indent=2))
+        elif not args.quiet:
+            print(f"{eid}: {final['state']}" + (f" ({final['reason']})" if final.get("reason") else ""))
+        return 0 if final["state"] == "done" else EXIT_ABORTED
 
 
 def first_failure(check: dict) -> str:
@@ -490,6 +672,10 @@ def _request(args) -> tuple[str, dict]:
     if args.cmd == "models":
         if args.action == "list":
             return "models/list", {}
+        if args.action == "put":
+            if not args.id:
+                raise SystemExit("motiond models put FILE (a file models get ID --out FILE wrote)")
+            return "models/put", {**read_model_file(args.id), **({"activate": True} if args.activate else {})}
         if not args.id:
             raise SystemExit(f"motiond models {args.action} ID")
         if args.action == "update":
@@ -497,6 +683,39 @@ def _request(args) -> tuple[str, dict]:
                 raise SystemExit("motiond models update ID DEMO [DEMO ...]")
             return "models/update", {"id": args.id, "demos": args.demos}
         return f"models/{args.action}", {"id": args.id}
+    if args.cmd == "record":
+        if args.action == "start":
+            req = {k: v for k, v in (("robot", args.robot), ("input", args.input), ("label", args.label),
+                                     ("source", args.source), ("frame", args.frame)) if v is not None}
+            if args.joints:
+                req["joints"] = args.joints.split(",") if "," in args.joints else args.joints
+            return "record/start", req
+        if not args.session:
+            raise SystemExit(f"motiond record {args.action} SESSION (the id record start printed)")
+        req = {"session": args.session}
+        if args.action == "stop" and args.smoothing:
+            try:
+                req["smoothing"] = json.loads(args.smoothing)
+            except json.JSONDecodeError as e:
+                raise SystemExit(f"motiond: --smoothing: not JSON ({e.msg})") from None
+        return f"record/{args.action}", req
+    if args.cmd == "check":
+        req = {"robot": args.robot, "trajectory": read_plan_file(args.file)}
+        if args.obstacles:
+            try:
+                obs = json.loads(Path(args.obstacles).read_text())
+            except (FileNotFoundError, json.JSONDecodeError) as e:
+                raise SystemExit(f"motiond: {args.obstacles}: {e}") from None
+            req["obstacles"] = obs.get("obstacles") if isinstance(obs, dict) else obs
+        return "check", req
+    if args.cmd == "plans":
+        if args.action == "list":
+            return "plans/list", {"model": args.model} if args.model else {}
+        if not args.id:
+            raise SystemExit(f"motiond plans {args.action} ID")
+        return f"plans/{args.action}", {"id": args.id}
+    if args.cmd == "robots":
+        return f"robots/{args.robot}/describe", {}
     if args.cmd == "recognize":
         return "recognize", {k: v for k, v in (("demo", args.demo), ("model", args.model),
                                                ("fraction", args.fraction), ("d", args.d),
@@ -611,10 +830,36 @@ def _summarise(service: str, r: dict) -> str:
                 + (" (active)" if m.get("active") else ""))
     if service.startswith("scene/"):
         return f"scene version {r['version']}: {', '.join(r['obstacles']) or '(empty)'} (changed: {', '.join(r['changed'])})"
+    if service == "record/start":
+        return f"recording {r['session']} (record stop {r['session']} to keep it, record cancel to drop it)"
+    if service == "record/stop":
+        d = r["demo"]
+        return (f"demo {d['id']}: {d.get('samples')} samples over {float(d.get('duration', 0)):.2f} s of "
+                f"{len(d.get('joint_names') or [])} joints" if isinstance(d, dict) else f"demo {d}")
+    if service == "check":
+        return "safe" if r["ok"] else f"UNSAFE: {first_failure(r)}"
+    if service == "plans/list":
+        lines = [f"{p['id']}  {p.get('model') or '-':<12} {p.get('name') or '':<12} "
+                 f"{'unchecked' if p.get('ok') is None else 'safe' if p['ok'] else 'UNSAFE'}" for p in r["plans"]]
+        return "\n".join(lines) or "(no plans)"
+    if service.startswith("robots/"):
+        lim, vel = r.get("position_limits") or {}, r.get("velocity_limits") or []
+
+        def num(x):
+            return "-" if x is None else f"{float(x):.3g}"
+        lines = [f"{r.get('name', service.split('/')[1])}: {len(r['joint_names'])} joints, end effector "
+                 f"{r.get('end_effector')}"]
+        for i, j in enumerate(r["joint_names"]):
+            lo, hi = (lim.get(k) or [None] * len(r["joint_names"]) for k in ("lower", "upper"))
+            lines.append(f"  {j:<24} [{num(lo[i])}, {num(hi[i])}]  velocity {num(vel[i] if i < len(vel) else None)}")
+        if r.get("groups"):
+            lines.append("groups: " + "; ".join(f"{g}: {', '.join(js)}" for g, js in r["groups"].items()))
+        return "\n".join(lines)
     if service == "plan":
         t, q = r["t"], r["positions"]
         check = r.get("check")
-        verdict = "not checked" if check is None else ("safe" if check["ok"] else "UNSAFE")
+        verdict = (f"not checked: {r.get('unchecked') or 'no robot'}" if check is None
+                   else ("safe" if check["ok"] else "UNSAFE"))
         return (f"plan {r['id']}: {len(t)} points over {t[-1] - t[0]:.2f} s, {q.shape[1]} joints; "
                 f"stop: {r['stop_reason']}, reached goal: {r['reached_goal']} (error {r['goal_error']:.3g}); {verdict}")
     if "id" in r and len(r) == 1:

@@ -95,6 +95,7 @@ TUBE_LEVELS = (0.00125, 0.0025, 0.005, 0.01, 0.02, 0.04, 0.08, 0.16)   # [m] cle
 MAX_TUBE = 200_000          # samples of one executed-motion tube
 OBSTACLE_PREFIX = "obstacle:"  # obstacles' geometry names in the gate's model (reports show the bare name)
 MAX_BUILT = 4096            # distinct obstacles' geometries kept built, per robot
+MAX_BUILT_BYTES = 4_000_000  # and their descriptions' bytes (vertices), per robot
 MAX_DIAGNOSED = 20          # colliding configurations re-run pair by pair to name the geometries
 
 
@@ -386,6 +387,7 @@ class Gate:
         self.persistent = list(obstacles or [])
         self._setups: OrderedDict = OrderedDict()
         self._built: OrderedDict = OrderedDict()     # one obstacle's bytes -> (name, geometry, placement, far)
+        self._built_bytes = 0
         self._lock = threading.Lock()
         self.reach = world_reach(robot)
 
@@ -397,8 +399,12 @@ class Gate:
         if hit is None:
             name, geom, M = obstacle_geometry(ob, i, self.robot)
             hit = self._built[key] = (name, geom, M, self._far(geom, M))
-            while len(self._built) > MAX_BUILT:
-                self._built.popitem(last=False)
+            self._built_bytes += len(key)
+            # bounded by count and by size (a mesh's hull costs about what its vertices do): a stream of distinct
+            # request obstacles cannot grow the daemon (the fuzz run grew 43 MB on check alone)
+            while len(self._built) > MAX_BUILT or (self._built_bytes > MAX_BUILT_BYTES and len(self._built) > 1):
+                old, _ = self._built.popitem(last=False)
+                self._built_bytes -= len(old)
         else:
             self._built.move_to_end(key)
         return hit

@@ -177,13 +177,21 @@ class Services:
                    for robot, sim in self.d.simulators.items() if getattr(sim, "failed", None)],
                 "joint_state_sources": self.d.executor.states.sources()}
 
+    def robots_with_joints(self, names) -> list[str]:
+        """The configured robots that have every one of these joints."""
+        return [r for r in self.d.robots.names() if set(names) <= set(self.d.robots.get(r).joint_names)]
+
     def demos_add(self, msg):
         demo = Demo.from_wire(msg)
+        if demo.robot is None and demo.space == "joint":
+            matches = self.robots_with_joints(demo.joint_names)
+            if len(matches) == 1:        # its joints are one robot's: it is that robot's demo (and gets gated)
+                demo.robot = matches[0]
         self.d.validate_demo(demo)
         demo_id = self.store.add_demo(demo.summary(), demo.to_wire())
         self.d.viz.demo(demo_id, demo.to_wire())
         self.d.emit("demo_added", id=demo_id, label=demo.label, robot=demo.robot)
-        return {"id": demo_id}
+        return {"id": demo_id, **({"robot": demo.robot} if demo.robot is not None and msg.get("robot") is None else {})}
 
     def demos_list(self, msg):
         return {"demos": self.store.list_demos(robot=msg.get("robot"), label=msg.get("label"))}
@@ -406,6 +414,13 @@ class Services:
             report["ok"] = False
         if report is not None:
             plan["check"] = report
+        elif not msg.get("check", True):
+            plan["unchecked"] = "check: false was asked"
+        else:
+            matches = self.robots_with_joints(plan["joint_names"]) if model.space == "joint" else []
+            plan["unchecked"] = (f"the model has no robot (its demos named none; joints {plan['joint_names'][:8]} "
+                                 f"match {len(matches)} configured robot(s){': ' + ', '.join(matches) if matches else ''}"
+                                 "); plan with robot: NAME, or add the demos with robot, to check it")
         # the plan remembers what it was checked against; execute re-checks with it and refuses a failed check
         record = {**plan, "obstacles": list(msg.get("obstacles") or [])}
         if msg.get("name") is not None:

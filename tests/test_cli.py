@@ -164,3 +164,88 @@ def test_an_unsafe_plan_says_why_and_exits_non_zero(daemon, client):
     out = run("plan", "--connect", daemon.cfg.listen[0])
     assert out.returncode == 4, (out.returncode, out.stdout, out.stderr)
     assert "UNSAFE" in out.stdout and "motiond: unsafe: " in out.stderr and "hits box1 at t = " in out.stderr
+
+
+def test_the_readmes_shell_walkthrough_runs_as_written(tmp_path):
+    """record → learn → plan → check → execute → refine from a shell, the README's block exactly as written (a
+    daemon with a simulated panda on a free port; MOTIOND_CONNECT points the commands at it)."""
+    import re
+    from pathlib import Path
+    from tests.conftest import client_when_up
+    root = Path(__file__).resolve().parents[1]
+    readme = (root / "README.md").read_text()
+    block = re.search(r"\*\*Teach and repeat from a shell\.\*\*.*?```sh\n(.*?)```", readme, re.S).group(1)
+    ep = endpoint()
+    proc = subprocess.Popen([sys.executable, "-m", "daemon", "run", "--listen", ep, "--data-dir",
+                             str(tmp_path / "data"), "--simulate", "panda"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        client_when_up(ep).close()
+        bindir = Path(sys.executable).parent
+        env = {**os.environ, "MOTIOND_CONNECT": ep, "PATH": f"{bindir}{os.pathsep}{os.environ['PATH']}"}
+        shutil_out = tmp_path / "plan.json"
+        out = subprocess.run(["bash", "-euo", "pipefail", "-c", block], cwd=root, env=env, capture_output=True,
+                             text=True, timeout=300)
+        assert out.returncode == 0, out.stdout + out.stderr
+        text = out.stdout
+        assert re.search(r"e-\w+: done", text), text                         # both executions ran to done
+        assert len(re.findall(r"e-\w+: done", text)) == 2, text
+        assert "safe" in text and "refined m-" in text, text
+        with Client([ep], timeout=10) as c:
+            demos = c.call("demos/list")["demos"]
+            assert len(demos) == 1 and demos[0]["label"] == "reach" and demos[0]["robot"] == "panda"
+            demo = c.call("demos/get", {"id": demos[0]["id"]})
+            assert demo["joint_names"] == [f"panda_joint{i}" for i in range(1, 8)]   # the arm group, no finger
+        assert (root / "plan.json").exists() or shutil_out.exists()
+    finally:
+        (Path(__file__).resolve().parents[1] / "plan.json").unlink(missing_ok=True)
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=20)
+
+
+def test_every_service_has_a_command(daemon, client, tmp_path):
+    """No CLI for record, check, plans, robots describe or models put; `models get` wrote a file no command imported;
+    a CSV demo added without --robot was never gated and its plan said only 'not checked'."""
+    from tests.test_safe_execution import DEFAULT, PANDA, quintic
+    ep = ["--connect", daemon.cfg.listen[0]]
+    t, X, _ = quintic(DEFAULT, DEFAULT + [0.3, 0.1, 0, 0.2, 0, 0, 0], 1.0, 51)
+    csv = tmp_path / "reach.csv"
+    np.savetxt(csv, np.column_stack([t, X]), delimiter=",", header=",".join(["t", *PANDA]), comments="")
+    out = run("demos", "add", str(csv), *ep, "--json")
+    assert out.returncode == 0 and '"robot": "panda"' in out.stdout, out.stdout + out.stderr   # its joints: panda's
+    demo = client.call("demos/list", {"robot": "panda"})["demos"][-1]["id"]
+    model = run("learn", demo, "-q", *ep).stdout.strip()
+    assert model.startswith("m-")
+    planned = run("plan", "--model", model, "-q", *ep)
+    assert planned.returncode == 0 and planned.stdout.strip().startswith("p-"), planned.stderr
+    pid = planned.stdout.strip()
+    listed = run("plans", "list", "--model", model, *ep)
+    assert pid in listed.stdout and "safe" in listed.stdout, listed.stdout
+    assert run("plans", "get", pid, "--out", str(tmp_path / "p.npz"), *ep).returncode == 0
+    checked = run("check", str(tmp_path / "p.npz"), "--robot", "panda", *ep)
+    assert checked.returncode == 0 and checked.stdout.strip() == "safe", checked.stdout + checked.stderr
+    bad = tmp_path / "bad.csv"
+    Y = X.copy()
+    Y[:, 3] = 0.5                                    # panda joint 4 must stay below −0.07
+    np.savetxt(bad, np.column_stack([t, Y]), delimiter=",", header=",".join(["t", *PANDA]), comments="")
+    refused = run("check", str(bad), "--robot", "panda", *ep)
+    assert refused.returncode == 4 and "panda_joint4" in refused.stderr, refused.stdout + refused.stderr
+    described = run("robots", "describe", "panda", *ep)
+    assert described.returncode == 0 and "panda_joint4" in described.stdout and "groups:" in described.stdout
+    # a model out to a binary file and back in
+    f = tmp_path / "m.mpk"
+    assert run("models", "get", model, "--out", str(f), *ep).returncode == 0 and f.stat().st_size > 0
+    put = run("models", "put", str(f), "-q", *ep)
+    assert put.returncode == 0 and put.stdout.strip().startswith("m-") and put.stdout.strip() != model, put.stderr
+    # a recording started and cancelled
+    rec = run("record", "start", "--robot", "panda", "-q", *ep).stdout.strip()
+    assert rec.startswith("r-"), rec
+    cancelled = run("record", "cancel", rec, *ep)
+    assert cancelled.returncode == 0, cancelled.stderr
+    # a demo whose joints are no robot's: the plan says why it was not checked
+    client.call("demos/add", {"joint_names": ["a", "b"], "t": [0.0, 0.5, 1.0], "positions": [[0, 0], [1, 1], [2, 2]]})
+    other = client.call("demos/list")["demos"][-1]["id"]
+    client.call("learn", {"learner": "dmp", "demos": [other]})
+    loose = run("plan", *ep)
+    assert "not checked: the model has no robot" in loose.stdout and "match 0 configured robot" in loose.stdout, \
+        loose.stdout
