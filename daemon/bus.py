@@ -143,6 +143,7 @@ class Bus:
         self._long_limit = long_workers + long_queue
         self._entities: list = []
         self._publishers: dict[str, object] = {}
+        self.mirror: Callable[[str], str | None] | None = None   # key -> its JSON copy's key, or None
         self._lock = threading.Lock()
         self._closed = False
 
@@ -250,9 +251,22 @@ class Bus:
             if pub is None:
                 pub = self._publishers[key] = self.session.declare_publisher(key, encoding=MSGPACK)
         pub.put(payload)
+        json_key = self.mirror(key) if self.mirror is not None else None
+        if json_key is not None:             # the topic's JSON copy, for clients without msgpack (config json_topics)
+            with self._lock:
+                jpub = self._publishers.get(json_key)
+                if jpub is None:
+                    jpub = self._publishers[json_key] = self.session.declare_publisher(json_key, encoding=JSON)
+            jpub.put(codec.msgpack_to_json(payload))
 
     def forget(self, key: str) -> None:
-        """Undeclare the publisher of ``key`` (keys used once, e.g. an execution's progress)."""
+        """Undeclare the publisher of ``key`` (keys used once, e.g. an execution's progress) and of its JSON copy."""
+        json_key = self.mirror(key) if self.mirror is not None else None
+        if json_key is not None:
+            self.forget_one(json_key)
+        self.forget_one(key)
+
+    def forget_one(self, key: str) -> None:
         with self._lock:
             pub = self._publishers.pop(key, None)
         if pub is not None:

@@ -77,6 +77,7 @@ class Config:
     plugins: dict = field(default_factory=dict)   # [plugins.<plugin name>]: each plugin's own table (context.config)
     margin: float = 0.01          # safety gate security margin [m]
     check_replies: bool = False  # validate every reply against schemas/ (tests turn it on)
+    json_topics: list = field(default_factory=list)  # topics also published in JSON under <ns>/json/...
 
     @classmethod
     def load(cls, path: str | os.PathLike | None = None, **overrides) -> "Config":
@@ -118,6 +119,9 @@ class Config:
                 setattr(self, key, [v])
             elif not isinstance(v, list) or not all(isinstance(x, str) for x in v):
                 raise ConfigError(f"{key}: expected a list of strings")
+        topics = ("events", "executions", "joint_states")
+        if not isinstance(self.json_topics, list) or not all(t in topics for t in self.json_topics):
+            raise ConfigError(f"json_topics: expected a list of {list(topics)}, got {self.json_topics!r}")
         if not isinstance(self.max_payload, int) or self.max_payload < 1024:
             raise ConfigError("max_payload: expected an integer number of bytes ≥ 1024")
         if not isinstance(self.workers, int) or not 1 <= self.workers <= 64:

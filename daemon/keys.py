@@ -59,6 +59,23 @@ class Keys:
     def alive(self, name: str = "*") -> str:
         return f"{self.ns}/alive/{name}"
 
+    def json_mirror(self, topics):
+        """``key -> <ns>/json/<rest of key>`` for the daemon's topics named in ``topics`` (events, executions,
+        joint_states), else None: where the JSON copy of a msgpack topic goes."""
+        ns = self.ns + "/"
+        events, executions = "events" in topics, "executions" in topics
+        states = "joint_states" in topics
+
+        def mirror(key: str):
+            if not key.startswith(ns):
+                return None
+            rest = key[len(ns):]
+            if (events and rest == "events") or (executions and rest.startswith("executions/")) or \
+                    (states and rest.startswith("robots/") and rest.endswith("/joint_states")):
+                return ns + "json/" + rest
+            return None
+        return mirror
+
     def execution(self, eid: str) -> str:
         return f"{self.ns}/executions/{eid}"
 

@@ -164,7 +164,8 @@ class Session:
         request = msg.get("request") or {}
         if not isinstance(request, dict):
             raise BadRequest("request: expected a plan request {start?, goal?, duration?, dt?}")
-        for key in ("model", "check", "coupling", "observed", "weights", "name", "label", "robot", "via_points"):
+        for key in ("model", "check", "coupling", "observed", "weights", "name", "label", "robot", "via_points",
+                    "fields"):
             if key in request:
                 raise BadRequest(f"request.{key}: not allowed here (refinement plans every candidate itself; "
                                  "a motion library's label goes at the top level)")

@@ -118,3 +118,39 @@ def errors(name: str, msg) -> list[str]:
 
 def _short(text: str) -> str:
     return text if len(text) < 200 else text[:200] + "…"
+
+
+def reply_fields(reply_schema: str, fields) -> list[tuple[str, ...]] | None:
+    """A request's ``fields`` (the reply's top-level fields to send, ``check.ok``-style paths one level down)
+    checked against the reply's schema; None when the request has none. ``id`` is always sent."""
+    if fields is None:
+        return None
+    docs, _ = _load()
+    top = docs[reply_schema].get("properties", {})
+    out = [("id",)]
+    for i, f in enumerate(fields):
+        head, _, sub = f.partition(".")
+        if head not in top:
+            raise BadRequest(f"fields[{i}]: {head!r} is not a field of {reply_schema}; known: {sorted(top)}")
+        if sub:
+            ref = top[head].get("$ref", "")
+            inner = docs[ref.removesuffix(".json")].get("properties", {}) if ref.endswith(".json") else {}
+            if sub not in inner:
+                raise BadRequest(f"fields[{i}]: {sub!r} is not a field of {head}; known: {sorted(inner)}")
+        out.append((head, sub) if sub else (head,))
+    return out
+
+
+def select(reply: dict, fields: list[tuple[str, ...]]) -> dict:
+    """The reply with only ``fields`` (paths from :func:`reply_fields`)."""
+    out: dict = {}
+    for path in fields:
+        if path[0] not in reply:
+            continue
+        if len(path) == 1:
+            out[path[0]] = reply[path[0]]
+        elif isinstance(reply[path[0]], dict) and path[1] in reply[path[0]]:
+            sub = out.setdefault(path[0], {})
+            if isinstance(sub, dict):
+                sub[path[1]] = reply[path[0]][path[1]]
+    return out

@@ -108,6 +108,8 @@ class Daemon:
         self.services = Services(self)
         self.viz = Viewer(self.cfg, self.robots)
         self.bus = Bus.for_daemon(self.cfg)
+        if self.cfg.json_topics:
+            self.bus.mirror = self.keys.json_mirror(self.cfg.json_topics)
         self._one_per_namespace()
         self.recorder = Recorder(self)
         self.recorder.start()          # recovers recordings a crash left open
@@ -163,15 +165,22 @@ class Daemon:
         max_size = self.cfg.max_payload
         check_replies = self.cfg.check_replies
 
+        selectable = name in ("plan", "plans/get")
+
         def handle(payload: bytes, key: str) -> bytes:
             msg = codec.unpack(payload, max_size)
             schemas.check(req_schema, msg)
+            if not selectable and isinstance(msg, dict) and "fields" in msg:
+                raise BadRequest(f"fields: {name} sends its whole reply (plan and plans/get select fields)")
+            fields = schemas.reply_fields(reply_schema, msg.get("fields")) if selectable else None
             reply = method(msg, key) if with_key else method(msg)
             out = codec.pack(reply)
             if check_replies:
                 problems = schemas.errors(reply_schema, codec.unpack(out, 1 << 40))
                 if problems:
                     raise Internal(f"reply of {name} does not conform to {reply_schema}: {problems[:3]}")
+            if fields is not None:          # a constrained client asked for part of the reply (docs/constrained-clients.md)
+                out = codec.pack(schemas.select(reply, fields))
             return out
         return handle
 

@@ -178,8 +178,11 @@ class Services:
                 "joint_state_sources": self.d.executor.states.sources()}
 
     def robots_with_joints(self, names) -> list[str]:
-        """The configured robots that have every one of these joints."""
-        return [r for r in self.d.robots.names() if set(names) <= set(self.d.robots.get(r).joint_names)]
+        """The robots this daemon is set up with (``[robots.*]`` in its config, or simulated) that have every one
+        of these joints. (Presets nobody configured are not loaded for this: loading one costs seconds.)"""
+        mine = sorted(set(self.d.cfg.robots) | {s.split(":", 1)[0] for s in self.d.cfg.simulate}
+                      | set(self.d.simulators))
+        return [r for r in mine if set(names) <= set(self.d.robots.get(r).joint_names)]
 
     def demos_add(self, msg):
         demo = Demo.from_wire(msg)
@@ -419,7 +422,7 @@ class Services:
         else:
             matches = self.robots_with_joints(plan["joint_names"]) if model.space == "joint" else []
             plan["unchecked"] = (f"the model has no robot (its demos named none; joints {plan['joint_names'][:8]} "
-                                 f"match {len(matches)} configured robot(s){': ' + ', '.join(matches) if matches else ''}"
+                                 f"match {len(matches)} of the robots it is set up with{': ' + ', '.join(matches) if matches else ''}"
                                  "); plan with robot: NAME, or add the demos with robot, to check it")
         # the plan remembers what it was checked against; execute re-checks with it and refuses a failed check
         record = {**plan, "obstacles": list(msg.get("obstacles") or [])}

@@ -203,9 +203,20 @@ def test_the_readmes_shell_walkthrough_runs_as_written(tmp_path):
         proc.wait(timeout=20)
 
 
-def test_every_service_has_a_command(daemon, client, tmp_path):
+def test_every_service_has_a_command(tmp_path):
     """No CLI for record, check, plans, robots describe or models put; `models get` wrote a file no command imported;
     a CSV demo added without --robot was never gated and its plan said only 'not checked'."""
+    from tests.conftest import start_daemon
+    daemon, address = start_daemon(tmp_path / "data", simulate=["panda"])
+    client = Client([address], timeout=30)
+    try:
+        _every_service(daemon, client, tmp_path)
+    finally:
+        client.close()
+        daemon.stop()
+
+
+def _every_service(daemon, client, tmp_path):
     from tests.test_safe_execution import DEFAULT, PANDA, quintic
     ep = ["--connect", daemon.cfg.listen[0]]
     t, X, _ = quintic(DEFAULT, DEFAULT + [0.3, 0.1, 0, 0.2, 0, 0, 0], 1.0, 51)
@@ -247,5 +258,5 @@ def test_every_service_has_a_command(daemon, client, tmp_path):
     other = client.call("demos/list")["demos"][-1]["id"]
     client.call("learn", {"learner": "dmp", "demos": [other]})
     loose = run("plan", *ep)
-    assert "not checked: the model has no robot" in loose.stdout and "match 0 configured robot" in loose.stdout, \
+    assert "not checked: the model has no robot" in loose.stdout and "match 0 of the robots" in loose.stdout, \
         loose.stdout

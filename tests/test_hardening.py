@@ -561,6 +561,63 @@ def test_zenoh_cli_drives_the_daemon_in_json(ctx, tmp_path):
     assert '"code": "bad_request"' in out.stderr and "dt:" in out.stderr
 
 
+def test_a_json_only_client_follows_events_executions_and_joint_states(tmp_path):
+    """Every topic was msgpack only: a JSON-only client (zenoh-pico without a msgpack library) could call the
+    services but not follow an execution. With ``json_topics`` the daemon publishes a JSON copy under
+    ``<ns>/json/...``; it is off by default (nothing under json/ without it)."""
+    import zenoh
+    from tests.test_safe_execution import DEFAULT, PANDA, quintic
+    d, ep = start_daemon(tmp_path / "data", simulate=["panda"], json_topics=["events", "executions", "joint_states"])
+    try:
+        with Client([ep], timeout=20) as c:
+            got = []
+            c.bus.session.declare_subscriber("motiond/json/**", lambda s: got.append(
+                (str(s.key_expr), str(s.encoding), json.loads(s.payload.to_bytes()))))
+            time.sleep(0.3)
+            t, X, V = quintic(np.array(DEFAULT), np.array(DEFAULT) + [0.2, 0, 0, 0, 0, 0, 0], 0.5, 26)
+            eid = c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V},
+                                     "target": "panda"})["execution"]
+            deadline = time.time() + 10
+            while time.time() < deadline and not any(k.endswith(eid) and m.get("state") == "done" for k, _, m in got):
+                time.sleep(0.1)
+            assert all(enc.startswith("application/json") for _, enc, _ in got)
+            progress = [m for k, _, m in got if k == f"motiond/json/executions/{eid}"]
+            assert progress and progress[-1]["state"] == "done", progress[-3:]
+            states = [m for k, _, m in got if k == "motiond/json/robots/panda/joint_states"]
+            assert states and len(states[-1]["positions"]) == len(states[-1]["names"]) >= 7
+            assert isinstance(states[-1]["positions"][0], float)
+            assert any(k == "motiond/json/events" for k, _, _ in got)
+    finally:
+        d.stop()
+    d, ep = start_daemon(tmp_path / "data2", simulate=["panda"])
+    try:
+        with Client([ep], timeout=20) as c:
+            got = []
+            c.bus.session.declare_subscriber("motiond/json/**", lambda s: got.append(str(s.key_expr)))
+            time.sleep(0.5)
+            c.call("info")
+            assert got == []
+    finally:
+        d.stop()
+
+
+def test_a_constrained_client_asks_for_a_small_reply(ctx):
+    """zenoh-pico's default build drops replies over its batch size silently (every plan reply); nothing let a
+    client ask for less. ``fields`` keeps only the reply fields named (and id)."""
+    d, c, ep, ids = ctx
+    full = msgpack.packb(c.call("plan", {"model": ids["model"]}), use_bin_type=True)
+    small = c.call("plan", {"model": ids["model"], "fields": ["check.ok", "check.first_failure", "reached_goal"]})
+    assert set(small) == {"id", "check", "reached_goal"} and set(small["check"]) <= {"ok", "first_failure"}
+    assert small["check"]["ok"] is True and len(msgpack.packb(small, use_bin_type=True)) < 200 < len(full)
+    again = c.call("plans/get", {"id": small["id"], "fields": ["t"]})       # the whole plan stays stored
+    assert set(again) == {"id", "t"}
+    for bad, words in ((["chek.ok"], "fields[0]: 'chek'"), (["check.okay"], "fields[0]: 'okay' is not a field of check")):
+        got, message = code(c, "plan", {"model": ids["model"], "fields": bad})
+        assert got == "bad_request" and message.startswith(words), message
+    got, message = code(c, "demos/get", {"id": ids["demo"], "fields": ["t"]})
+    assert got == "bad_request" and message.startswith("fields:"), message
+
+
 def test_sigterm_stops_the_daemon_within_2_s_while_heavy_requests_run(tmp_path):
     """SIGTERM did not stop a daemon validating a huge request for 120 s; whatever runs (an ik of unreachable
     poses, a long refine, a plan), the daemon is gone within 2 s and says nothing of a traceback."""
