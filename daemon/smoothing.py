@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.interpolate import make_interp_spline
+from .lazy_scipy import make_interp_spline
 
 from .errors import BadRequest
 

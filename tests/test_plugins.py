@@ -474,3 +474,13 @@ def test_a_learners_plan_is_held_to_the_plan_contract_and_faults_name_the_plugin
             assert c.call("info")["protocol"] == 1
     finally:
         d.stop()
+
+
+def test_motiond_plugins_loads_every_plugin_without_scipy():
+    """`motiond plugins` took 6–12 s, then 1.26 s; what it must import (every plugin, numpy, pinocchio, coal) is
+    well under a second on this machine — scipy, ~0.3 s more, is imported where it computes, not at load."""
+    code = ("import sys; from daemon.cli import main; rc = main(['plugins']); "
+            "assert 'scipy' not in sys.modules, sorted(m for m in sys.modules if m.startswith('scipy'))[:5]; "
+            "print('ok', rc)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and "ok 0" in out.stdout, out.stdout + out.stderr

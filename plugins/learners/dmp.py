@@ -42,8 +42,6 @@ import functools
 import math
 
 import numpy as np
-from scipy import sparse
-from scipy.linalg import expm
 
 from daemon import hookimpl
 from daemon.errors import BadRequest
@@ -129,6 +127,7 @@ def design(s: np.ndarray, c: np.ndarray, h: np.ndarray):
     """The features as a sparse CSR matrix (len(s), n_bases): 2·BAND+1 nonzeros per row."""
     idx, psi = banded(s, c, h)
     T, W = idx.shape
+    from scipy import sparse              # imported where used: `motiond plugins` and `info` start fast
     return sparse.csr_matrix((psi.ravel(), np.ascontiguousarray(idx).ravel(), np.arange(0, T * W + 1, W)),
                              shape=(T, len(c)))
 
@@ -154,6 +153,7 @@ def spring_discretisation(omega: float, h: float):
     M[1, 1] = -2.0 * omega
     M[1, 2] = 1.0
     M[2, 3] = 1.0 / h
+    from scipy.linalg import expm
     E = expm(M * h)
     phi, g0, g1 = E[:2, :2], E[:2, 2], E[:2, 3]
     return phi, g0 - g1, g1

@@ -8,7 +8,6 @@ import math
 from functools import lru_cache
 
 import numpy as np
-from scipy.interpolate import make_interp_spline
 
 MIN_SAMPLES = 4
 
@@ -103,6 +102,7 @@ def curve(u: np.ndarray, y: np.ndarray, rows: int):
                 fits.append((n_int, np.sum((sp(u) - y) ** 2, axis=0)))
     if not fits:
         k = 5 if m >= 6 else (3 if m >= 4 else 1)
+        from scipy.interpolate import make_interp_spline
         return make_interp_spline(u, y, k=k), np.zeros(y.shape[1])
     best, residual = _pick(fits, m)
     return Columns([(splines[b], j) for j, b in enumerate(best)]), residual
@@ -164,6 +164,7 @@ def grid_positions(t: np.ndarray, y: np.ndarray, u_end: float, rows: int, T: int
     statistics and the movements it recognises see the same kind of data)."""
     m = len(t)
     u = (t - t[0]) / (t[-1] - t[0]) * u_end
+    from scipy.interpolate import make_interp_spline
     sp = make_interp_spline(u, y, k=5 if m >= 6 else (3 if m >= 4 else 1))
     return sp(np.arange(rows) / (T - 1))
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
+from daemon.lazy_scipy import cho_factor, cho_solve
 
 from daemon.errors import BadRequest
 from daemon.learning import Demo

@@ -7,7 +7,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.linalg import cho_solve
+from daemon.lazy_scipy import cho_solve
 
 if TYPE_CHECKING:
     from .motion_library import MotionLibrary

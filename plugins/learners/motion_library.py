@@ -67,7 +67,7 @@ import math
 import time
 
 import numpy as np
-from scipy.linalg import eigh
+from daemon.lazy_scipy import eigh
 
 from daemon import hookimpl
 from daemon.codec import as_array
