@@ -396,6 +396,9 @@ class Services:
                 raise BadRequest(f"observed: demo {msg['observed']} has joints {demo.joint_names}; the model's are {names}")
             cols = [demo.joint_names.index(n) for n in names]
             msg = {**msg, "observed": {"t": demo.t, "positions": demo.positions[:, cols]}}
+        for key in ("cycles", "amplitude"):
+            if key in msg and not getattr(model, "rhythmic", False):
+                raise BadRequest(f"{key}: only rhythmic models take it (this is a {summary['learner']} model)")
         req = PlanRequest.from_wire(msg)
         if (msg.get("start") is None and msg.get("observed") is None and model.space == "joint"
                 and model.robot is not None and getattr(model, "start_shifted", False)):
