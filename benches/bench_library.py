@@ -131,13 +131,46 @@ def rows() -> list[dict]:
         f"{len(demos)} × {n_dim} values = {8 * len(demos) * n_dim / 1e6:.1f} MB and grows with every demo")
     say(f"    build (1000 demos): {build * 1e3:.0f} ms (target < 1000); update: {per_update * 1e3:.1f} ms per demo")
     epfl_rows()
+    clustering = clustering_row(demos)
     d0 = model.d
     return [row("library_build_1000_demos", build, "target 1 s", 1.0,
                 accuracy_full=float(np.mean(kern[1.0])), accuracy_half=float(np.mean(kern[0.5])),
                 positions_full=float(np.mean(lda[1.0])), positions_half=float(np.mean(lda[0.5])),
                 eigenforces_full=float(np.mean(acc[(d0, 1.0)])), eigenforces_half=float(np.mean(acc[(d0, 0.5)])),
                 nn_baseline_full=nn[1.0], nn_baseline_half=nn[0.5], d=d0),
-            row("library_update_one_demo", per_update, "rebuild from 1000 demos", build)]
+            row("library_update_one_demo", per_update, "rebuild from 1000 demos", build), clustering]
+
+
+def clustering_row(demos) -> dict:
+    """A library that finds its own labels: ``learn {params: {clusters: 20}}`` on the 1000 UCI characters with
+    their labels hidden, its purity against them next to k-means (the same seeding and restarts) on the
+    start-shifted positions resampled to the library's grid — the same run."""
+    from scipy.cluster.vq import kmeans2
+
+    from plugins.learners.motion_library import CLUSTER_RESTARTS
+    truth = np.array([d.label for d in demos])
+    k = len(set(truth))
+    t0 = time.perf_counter()
+    # with clusters the demos' labels are not used; the fit report scores the clusters against them
+    model, fit = MotionLibraryLearner().fit(demos, {"clusters": k})
+    ours = time.perf_counter() - t0
+    labels = model.labels
+    P = np.stack([(lambda Y: (Y - Y[0]).T.ravel())(resample(d.t, d.positions, 1.0, 100)[0]) for d in demos])
+    t0 = time.perf_counter()
+    best = None
+    for seed in range(CLUSTER_RESTARTS):
+        centres, a = kmeans2(P, k, minit="++", seed=seed)
+        inertia = float(((P - centres[a]) ** 2).sum())
+        if best is None or inertia < best[0]:
+            best = (inertia, a)
+    theirs = time.perf_counter() - t0
+    hit = sum(int(np.unique(truth[best[1] == c], return_counts=True)[1].max()) for c in set(best[1].tolist()))
+    purity_pos = hit / len(demos)
+    say(f"    clustering without labels (k = {k}, {len(labels)} clusters found): purity {100 * fit['clustering']['purity']:.1f} % "
+        f"in the first {fit['clustering']['d']} eigenforce weights vs {100 * purity_pos:.1f} % k-means on positions")
+    return row("library clustering, 1000 UCI characters, labels hidden", ours,
+               "k-means on resampled positions (clustering alone; motiond builds the whole library)",
+               theirs, purity=fit["clustering"]["purity"], purity_kmeans_positions=purity_pos, clusters=k)
 
 
 def epfl_rows() -> None:

@@ -7,7 +7,7 @@ from daemon.client import RemoteError
 from daemon.codec import as_array
 from daemon.errors import BadRequest
 from daemon.learning import Demo, PlanRequest
-from plugins.learners.library_forces import flat, forcing_term
+from plugins.learners.library_forces import flat, forcing_term, resample
 from plugins.learners.library_stats import batch_stats, merge, update_one
 from plugins.learners.motion_library import MotionLibraryLearner
 from tests.conftest import need_shared, wave_demo
@@ -423,3 +423,50 @@ def test_recognition_holds_on_splits_nobody_tuned_on():
         mine.append((full, half))
         theirs.append(tuple(nn_accuracy(demos, train, test, f) for f in (1.0, 0.5)))
     assert (np.mean(mine, axis=0) >= np.mean(theirs, axis=0)).all(), (mine, theirs)
+
+
+def test_a_library_finds_its_own_labels_over_zenoh(client):
+    """Unlabelled demos of three shapes, clustered in the eigenforce weights (params.clusters): every cluster is
+    one shape, recognize answers with the cluster, and a new unlabelled demo joins the cluster of its shape."""
+    rng = np.random.default_rng(5)
+    t = np.linspace(0, 1, 60)
+    shapes = [np.stack([t, np.sin(np.pi * t)], 1), np.stack([t, np.sin(2 * np.pi * t)], 1),
+              np.stack([np.sin(np.pi * t), t ** 2], 1)]
+    ids, truth = [], []
+    for k in range(15):
+        s = k % 3
+        X = shapes[s] * (1 + 0.1 * rng.standard_normal()) + 0.005 * rng.standard_normal((60, 2))
+        ids.append(client.call("demos/add", {"joint_names": ["x", "y"], "t": t, "positions": X})["id"])
+        truth.append(s)
+    lib = client.call("learn", {"learner": "motion_library", "demos": ids, "params": {"clusters": 3, "d": 5}})
+    assert lib["model"]["fit"]["labels"] == ["cluster-0", "cluster-1", "cluster-2"]
+    assert lib["fit"]["clustering"]["sizes"] == [5, 5, 5]
+    got = [client.call("recognize", {"model": lib["model"]["id"], "demo": i})["label"] for i in ids]
+    assert len(set(got)) == 3 and all(len({g for g, s in zip(got, truth) if s == k}) == 1 for k in range(3)), got
+    new = client.call("demos/add", {"joint_names": ["x", "y"], "t": t, "positions": shapes[1] * 1.05})["id"]
+    client.call("models/update", {"id": lib["model"]["id"], "demos": [new]})
+    lab = client.call("recognize", {"model": lib["model"]["id"], "demo": new})["label"]
+    assert lab == got[1]                                     # the cluster of the second shape
+    with pytest.raises(RemoteError) as e:
+        client.call("learn", {"learner": "motion_library", "demos": ids[:2], "params": {"clusters": 3}})
+    assert e.value.code == "bad_request" and e.value.message.startswith("params.clusters"), e.value.message
+
+
+def test_clustering_uci_characters_is_as_pure_as_k_means_on_positions():
+    """Seed 000 §3.4 says the library clusters movements: with the labels hidden, k-means in the first d = 30
+    eigenforce weights is about as pure as k-means (the same seeding and restarts) on the resampled positions —
+    not better: 78.2 vs 73.7 % on all 1000 characters, 79.2 / 77.3 / 77.8 vs 79.5 / 80.3 / 77.0 % on three
+    subsets of 600 (here the first 600). A random assignment would be ~12 %."""
+    need_shared("uci_character_trajectories/characters_dev.npz")
+    from benches.bench_library import load_characters
+    from plugins.learners.motion_library import CLUSTER_RESTARTS
+    from scipy.cluster.vq import kmeans2
+    demos = load_characters()[:600]
+    truth = np.array([d.label for d in demos])
+    k = len(set(truth))
+    _, fit = MotionLibraryLearner().fit(demos, {"clusters": k})
+    P = np.stack([(lambda Y: (Y - Y[0]).T.ravel())(resample(d.t, d.positions, 1.0, 100)[0]) for d in demos])
+    best = min((kmeans2(P, k, minit="++", seed=s) for s in range(CLUSTER_RESTARTS)),
+               key=lambda ca: float(((P - ca[0][ca[1]]) ** 2).sum()))
+    pos = sum(int(np.unique(truth[best[1] == c], return_counts=True)[1].max()) for c in set(best[1].tolist())) / 600
+    assert fit["clustering"]["purity"] > pos - 0.03 and fit["clustering"]["purity"] > 0.7, (fit["clustering"], pos)

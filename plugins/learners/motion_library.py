@@ -91,6 +91,11 @@ PARAMS = {
     "kernel_features": (int, 1000, lambda v: 0 <= v <= 2000,
                         "random Fourier features of the default recogniser, 0 to 2000 (0: none, LDA on positions; "
                         "the D × D statistics are 8·D² bytes)"),
+    "clusters": (int, None, lambda v: 2 <= v <= 200,
+                 "learn without labels: the demos are clustered into this many movements by k-means on their first d "
+                 "eigenforce weights (seed 000 §3.4: the library 'clusters movements'); the labels become cluster-0, "
+                 "cluster-1, ... by size, and a demo's own label is not used (the fit report gives the purity "
+                 "against it)"),
     "kernel_scale": (float, None, lambda v: math.isfinite(v) and v > 0,
                      "length scale of the recogniser's kernel on whole movements, in position units (default: "
                      "0.6 × the RMS distance between the first fit's demos, then kept by every update)"),
@@ -385,6 +390,42 @@ class MotionLibrary(Recognition, Generation, Model):
         return out
 
 
+CLUSTER_RESTARTS = 10
+
+
+def cluster_labels(F: np.ndarray, k: int, d: int, truth: list) -> tuple[list[str], dict]:
+    """Labels for unlabelled demos: k-means (k-means++ seeding, the best of CLUSTER_RESTARTS seeded runs by
+    inertia) on the demos' first d eigenforce weights w = Vᵀ(f − μ) of their own library, clusters named
+    ``cluster-<i>`` by decreasing size. The report: each cluster's size, and the purity against ``truth`` (the
+    demos' own labels, which the clustering does not see) where every demo has one."""
+    from scipy.cluster.vq import kmeans2
+    if k > len(F):
+        raise BadRequest(f"params.clusters: {k} clusters of {len(F)} demos")
+    R = F - F.mean(axis=0)
+    U, S, _ = np.linalg.svd(R, full_matrices=False)
+    W = U[:, :d] * S[:d]
+    best = None
+    for seed in range(CLUSTER_RESTARTS):
+        centres, assign = kmeans2(W, k, minit="++", seed=seed)
+        inertia = float(((W - centres[assign]) ** 2).sum())
+        if best is None or inertia < best[0]:
+            best = (inertia, assign)
+    assign = best[1]
+    order = np.argsort(-np.bincount(assign, minlength=k), kind="stable")
+    rank = np.empty(k, dtype=int)
+    rank[order] = np.arange(k)
+    labels = [f"cluster-{rank[a]}" for a in assign]
+    report = {"clusters": k, "d": int(W.shape[1]), "sizes": np.bincount(rank[assign], minlength=k).tolist(),
+              "inertia": best[0]}
+    if all(t is not None for t in truth):
+        hit = 0
+        for c in set(labels):
+            _, counts = np.unique([t for t, lab in zip(truth, labels) if lab == c], return_counts=True)
+            hit += int(counts.max())
+        report["purity"] = hit / len(labels)
+    return labels, report
+
+
 class MotionLibraryLearner(Learner):
     name = "motion_library"
     space = "joint"
@@ -460,15 +501,24 @@ class MotionLibraryLearner(Learner):
             empty["kern"] = {"scale": p["kernel_scale"], "mean": np.zeros((0, D)), "within": np.zeros((D, D))}
         model = MotionLibrary(joint_names=joint_names, robot=demos[0].robot, T=T, K=p["K"], d=p["d"],
                               architecture=p["architecture"], groups=p["groups"] or {}, params=p, **empty)
-        add_forces(model, F, norms, offsets, durations, [d.label for d in demos], P, per_dof)
-        return model, self.report(model, F, time.perf_counter() - t0, est["residual"])
+        labels, clustering = [d.label for d in demos], None
+        if p["clusters"]:
+            labels, clustering = cluster_labels(F, p["clusters"], p["d"], [d.label for d in demos])
+        add_forces(model, F, norms, offsets, durations, labels, P, per_dof)
+        report = self.report(model, F, time.perf_counter() - t0, est["residual"])
+        if clustering is not None:
+            report["clustering"] = clustering
+        return model, report
 
     def update(self, model: MotionLibrary, demos: list[Demo]) -> dict:
         """Add demos to a library in place (eq. 3.14/3.15); returns the fit report."""
         t0 = time.perf_counter()
         est: dict = {}
         F, norms, offsets, durations, P, per_dof = self.forces(demos, model.joint_names, model.T, model.K, est)
-        add_forces(model, F, norms, offsets, durations, [d.label for d in demos], P, per_dof)
+        labels = [d.label for d in demos]
+        if model.params.get("clusters"):        # a clustered library: a new demo joins the cluster it is recognised as
+            labels = [model.recognize(d)["label"] for d in demos]
+        add_forces(model, F, norms, offsets, durations, labels, P, per_dof)
         return self.report(model, F, time.perf_counter() - t0, est["residual"])
 
     def report(self, model: MotionLibrary, F: np.ndarray, seconds: float, res: np.ndarray) -> dict:
