@@ -17,7 +17,8 @@ import sys  # noqa: E402
 MODULES = ["benches.bench_dmp", "benches.bench_gate", "benches.bench_recorder", "benches.bench_viz",
            "benches.bench_library", "benches.bench_execution", "benches.bench_load", "benches.bench_refine",
            "benches.bench_fleet", "benches.bench_stop_hold", "benches.bench_starvation",
-           "benches.bench_latency", "benches.bench_rhythmic"]
+           "benches.bench_latency", "benches.bench_rhythmic",
+           "benches.bench_retarget"]
 
 
 def main() -> int:

@@ -52,6 +52,7 @@ from . import codec
 from .codec import as_array
 from .errors import BadRequest, Conflict, NotFound, Unsafe
 from .safety import hermite
+from .learning import PlanRequest
 from .store import new_id
 
 log = logging.getLogger("motiond.executor")
@@ -59,6 +60,7 @@ MAX_STATE_JOINTS = 256  # joint names of one joint-state message (more: the mess
 JUMP_SLACK = 0.02       # [rad | m] a bridged robot's joint may move 2 × its velocity limit × Δt plus this between
 CONFLICT_WINDOW = 2.0   # [s] states that jumped this recently (two publishers?) refuse and stop executions
 PROGRESS_S = 0.1
+RETARGET_CHECK_S = 0.04  # a first retarget's lead for planning, checking and certifying its remainder
 WATCH_S = 0.01          # the watch runs at least every 10 ms while streaming
 KEEP_FINISHED = 64      # finished executions kept for cancel / status queries
 MAX_DURATION = 3600.0   # [s] of one execution
@@ -243,6 +245,9 @@ class Execution:
         self.index = -1                       # last point sent
         self.thread = None
         self.stopped = False
+        self.lock = threading.Lock()          # guards (t, X, V, tube) against a retarget swapping them
+        self.source: dict | None = None       # the stored plan's model and timing (what a retarget replans)
+        self.retargets = 0
 
     def abort(self, reason: str) -> None:
         if self.reason is None:
@@ -256,6 +261,7 @@ class Executor:
         self.opts = execution_options(daemon.cfg.execution)
         self.executions: OrderedDict[str, Execution] = OrderedDict()
         self._lock = threading.Lock()
+        self._retarget_cost = RETARGET_CHECK_S
         self.states = JointStates(daemon.bus, daemon.keys, daemon.robots.names(), daemon.cfg.max_payload,
                                   limits_of=self._limits)
 
@@ -368,6 +374,12 @@ class Executor:
         continuous = np.array([j.kind == "continuous" for j in robot.joints])
         amax = np.array([j.acceleration for j in robot.joints])
         ex = Execution(new_id("e"), target, full, tf, Xf, Vf, continuous, obstacles, amax=amax)
+        if isinstance(msg["plan"], str) and plan.get("model") and len(t) > 1:
+            # a stored plan of a model: a retarget replans its remainder from the model's phase
+            ex.source = {"plan": msg["plan"], "model": plan["model"], "names": list(names), "cols": cols,
+                         "t0": float(t[0]),
+                         "dt": float(t[1] - t[0]), "duration": float(t[-1]), "origin": X[0].tolist(),
+                         "first": int(n_approach)}
         with self._lock:
             for e in self.executions.values():
                 if e.robot == target and e.state == "running":
@@ -566,16 +578,17 @@ class Executor:
         interpolation = "linear" if ex.V is None else "hermite"
         start = ex.started = time.monotonic()
         last_progress = start
-        i, T = 0, len(ex.t)
-        while i < T and not ex.cancel.is_set():
+        i = 0
+        while i < len(ex.t) and not ex.cancel.is_set():
             now = time.monotonic() - start
             if now >= ex.t[i]:
-                point = {"execution": ex.id, "index": i, "t": float(ex.t[i]), "names": ex.names,
-                         "positions": ex.X[i].tolist(), "interpolation": interpolation}
-                if ex.V is not None:
-                    point["velocities"] = ex.V[i].tolist()
+                with ex.lock:                     # a retarget swaps the points after the switch point atomically
+                    point = {"execution": ex.id, "index": i, "t": float(ex.t[i]), "names": ex.names,
+                             "positions": ex.X[i].tolist(), "interpolation": interpolation}
+                    if ex.V is not None:
+                        point["velocities"] = ex.V[i].tolist()
+                    ex.index = i
                 self._command(ex.robot, point)
-                ex.index = i
                 i += 1
                 if time.monotonic() - last_progress > PROGRESS_S:
                     last_progress = time.monotonic()
@@ -587,6 +600,7 @@ class Executor:
             if reason is not None:
                 ex.abort(reason)
         # the last point is sent; the robot still moves along the last segment: watch it arrive
+        T = len(ex.t)
         settle = (float(ex.t[-1] - ex.t[-2]) if T > 1 else 0.0) + 2 * self.opts["tracking_lag"] + 0.5
         deadline = time.monotonic() + settle
         tol = self.opts["arrival_tolerance"]
@@ -625,10 +639,12 @@ class Executor:
             return why
         # a follower is one segment behind the last point sent, plus its lag: the commanded points from the
         # one before the point current at (now - lag) up to the last one sent
+        with ex.lock:
+            t_all, X_all, tube = ex.t, ex.X, ex.tube
         hi_i = max(ex.index, 0)
-        lo_i = max(0, int(np.searchsorted(ex.t, now - self.opts["tracking_lag"], side="right")) - 2)
+        lo_i = max(0, int(np.searchsorted(t_all, now - self.opts["tracking_lag"], side="right")) - 2)
         lo_i = min(lo_i, hi_i)
-        window = ex.X[lo_i:hi_i + 1]
+        window = X_all[lo_i:hi_i + 1]
         lo, hi = window.min(axis=0), window.max(axis=0)
         q = self._near(ex, q, 0.5 * (lo + hi))     # a bridge may report continuous joints wrapped
         q = np.where(np.isnan(q), 0.5 * (lo + hi), q)
@@ -637,15 +653,15 @@ class Executor:
             j = int(np.argmax(err))
             return (f"tracking error: joint {ex.names[j]!r} is {err[j]:.3g} from the commanded motion "
                     f"(execution.tracking_tolerance = {self.opts['tracking_tolerance']})")
-        return self._outside_tube(ex, q, lo_i, hi_i)
+        return self._outside_tube(tube, t_all, q, lo_i, hi_i)
 
-    def _outside_tube(self, ex: Execution, q: np.ndarray, lo_i: int, hi_i: int) -> str | None:
+    @staticmethod
+    def _outside_tube(tube, t_all, q: np.ndarray, lo_i: int, hi_i: int) -> str | None:
         """Why the measured state may be closer than margin/2 to something, or None: it must be certified by
         at least one sample of the followed curve between the window's points (``Gate.tube``)."""
-        tube = ex.tube
         if tube is None:
             return None
-        a, b = np.searchsorted(tube["t"], [ex.t[lo_i], ex.t[hi_i]])
+        a, b = np.searchsorted(tube["t"], [t_all[lo_i], t_all[hi_i]])
         b = max(b + 1, a + 1)
         moved = np.abs(q[None, :] - tube["X"][a:b]) @ tube["groups"]         # (w, G) relative motion bounds
         allow = np.where(tube["static"][None, :], tube["static_allow"][None, :], tube["extra"][a:b, None])
@@ -693,6 +709,106 @@ class Executor:
         done = [k for k, e in self.executions.items() if e.state != "running"]
         for k in done[: max(0, len(done) - KEEP_FINISHED)]:
             del self.executions[k]
+
+    # ---- a new goal while it runs ----
+    def retarget(self, msg: dict, key: str) -> dict:
+        """``executions/<id>/retarget {goal, stop_if_refused?}``: the running DMP continues from its phase toward
+        ``goal``. The remainder from a switch point two command periods (plus the check's time) ahead is planned
+        from the planned state there (position and velocity continuous), the whole new path is checked by the
+        gate against the scene, the limits and between its points, its tube is built, and it is swapped in
+        before the streamer reaches the switch point; a remainder the gate refuses leaves the old one running
+        (or stops it, with ``stop_if_refused``)."""
+        t_req = time.monotonic()
+        eid = self.d.keys.chunk(key, 1)
+        ex = self.executions.get(eid)
+        if ex is None:
+            raise NotFound(f"execution {eid!r} does not exist (or finished long ago)")
+        if ex.state != "running" or ex.cancel.is_set():
+            state = "stopping" if ex.state == "running" else ex.state
+            raise Conflict(f"execution {eid!r} is {state}" + (f" ({ex.reason})" if ex.reason else "")
+                           + "; only a running execution can be retargeted")
+        src = ex.source
+        if src is None:
+            raise BadRequest("execution: its plan was sent inline; a retarget replans a stored plan of a model "
+                             "(execute {plan: <plan id>})")
+        model, summary = self.d.services.model(src["model"])
+        if not getattr(model, "retargetable", False):
+            raise BadRequest(f"execution: a {summary['learner']} model cannot continue from its phase toward a new "
+                             "goal (dmp models can)")
+        goal = as_array(msg.get("goal"), "goal", ndim=1, cols=len(src["names"]))
+        robot = self.d.robots.get(ex.robot)
+        # the switch point: two command periods ahead, plus what planning, checking and certifying the remainder
+        # took the last time (a fresh daemon assumes RETARGET_CHECK_S)
+        lead = 2 * src["dt"] + 1.25 * self._retarget_cost
+        for _attempt in range(3):
+            t_work = time.monotonic()
+            now = time.monotonic() - ex.started
+            with ex.lock:
+                t_all, X_all, V_all = ex.t, ex.X, ex.V
+            k = max(int(np.searchsorted(t_all, now + lead)), src["first"], max(ex.index, 0) + 1)
+            if k >= len(t_all) - 1:
+                raise Conflict("goal: the movement ends before a new remainder could start; plan a new movement")
+            cols = src["cols"]
+            tau_k = src["t0"] + float(t_all[k] - t_all[src["first"]])
+            if tau_k >= src["duration"] - src["dt"] / 2:
+                raise Conflict("goal: the movement is past its duration (arriving); plan a new movement")
+            req = PlanRequest.from_wire({"goal": goal.tolist(), "start": X_all[k, cols].tolist(), "dt": src["dt"],
+                                         "start_velocity": (V_all[k, cols] if V_all is not None
+                                                            else np.zeros(len(cols))).tolist(),
+                                         "t0": tau_k, "duration": src["duration"], "origin": src["origin"]})
+            with self.d.services.blame(summary["learner"], "plan"):
+                result = model.plan(req)
+            self.d.services._check_result(result, model, summary["learner"])
+            n = len(result.t)
+            Xr = np.tile(X_all[k], (n, 1))
+            Xr[:, cols] = result.positions
+            Vr = np.zeros_like(Xr)
+            Vr[:, cols] = result.velocities
+            t_new = np.concatenate([t_all[:k], t_all[k] + (result.t - result.t[0])])
+            X_new = np.vstack([X_all[:k], Xr])
+            V_new = np.vstack([V_all[:k] if V_all is not None else np.zeros((k, Xr.shape[1])), Vr])
+            X_new = robot.unwrap(ex.names, X_new, near=X_all[k])
+            j0 = max(ex.index, 0)
+            obstacles = ex.obstacles
+            # from the last point sent on: velocity and acceleration limits between the points come from the
+            # interpolation the robot follows (Hermite with these velocities), as for any checked plan
+            report = self.d.check_trajectory(ex.robot, ex.names, t_new[j0:] - t_new[j0], X_new[j0:], V_new[j0:],
+                                             None, obstacles, start_velocity=V_new[j0])
+            if not report["ok"]:
+                ff = report["first_failure"]
+                why = f"{ff['kind']} at t = {float(t_new[j0] + ff['time']):.3f} s of the execution"
+                if msg.get("stop_if_refused", False):
+                    ex.abort(f"retarget refused by the safety gate ({why}); stop_if_refused")
+                self.d.emit("execution_retarget_refused", execution=ex.id, robot=ex.robot, why=why)
+                return {"execution": ex.id, "switched": False, "why": f"refused by the safety gate: {why}",
+                        "check": report, "state": "aborting" if msg.get("stop_if_refused", False) else "running"}
+            # certified from where the watch may still look (the tracking lag back from the last point sent) on;
+            # the executed past needs no tube
+            s0 = max(0, int(np.searchsorted(t_new, t_new[j0] - self.opts["tracking_lag"])) - 3)
+            tube = self.d.robots.gate(ex.robot).tube(ex.names, t_new[s0:], X_new[s0:], V_new[s0:],
+                                                     self.d.gate_obstacles(ex.robot, obstacles)[1])
+            work = time.monotonic() - t_work
+            self._retarget_cost = 0.5 * self._retarget_cost + 0.5 * work
+            with ex.lock:
+                if ex.index < k and ex.state == "running":
+                    ex.t, ex.X, ex.V, ex.tube = t_new, X_new, V_new, tube
+                    ex.retargets += 1
+                    swapped = True
+                else:
+                    swapped = False
+            if swapped:
+                latency = float(ex.started + t_new[k] - t_req)
+                self.d.emit("execution_retargeted", execution=ex.id, robot=ex.robot, index=k, t=float(t_new[k]),
+                            goal=goal.tolist())
+                self.d.viz.retarget(ex.id, ex.robot, ex.names, t_all, X_all, t_new, X_new, k)
+                return {"execution": ex.id, "switched": True, "index": int(k), "t": float(t_new[k]),
+                        "latency": latency, "work": work, "points": int(len(t_new)), "duration": float(t_new[-1]),
+                        "check": report, "state": "running"}
+            if ex.state != "running":
+                raise Conflict(f"execution {eid!r} ended while the new remainder was checked")
+            lead *= 2                 # the check took longer than the lead: switch later
+        raise Conflict("goal: the streamer passed the switch point three times while the remainder was checked; "
+                       "send the goal again")
 
     def cancel(self, msg: dict, key: str) -> dict:
         eid = self.d.keys.chunk(key, 1)

@@ -94,6 +94,7 @@ class Services:
     PATTERNS = {
         "robots/*/describe": ("Empty", "RobotDescription", "describe"),
         "executions/*/cancel": ("Empty", "CancelReply", "cancel_execution"),
+        "executions/*/retarget": ("RetargetRequest", "RetargetReply", "retarget_execution"),
     }
 
     #: cheap services, served by threads of their own so heavy requests never queue them
@@ -625,6 +626,9 @@ class Services:
 
     def cancel_execution(self, msg, key):
         return self.d.executor.cancel(msg, key)
+
+    def retarget_execution(self, msg, key):
+        return self.d.executor.retarget(msg, key)
 
     # ---- refinement (daemon/refine.py) ----
     def rollout_simulator(self, kind: str, robot: str):

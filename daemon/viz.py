@@ -278,6 +278,12 @@ class Viewer:
         self._event("executed", {"execution": execution, "robot": robot, "names": list(names),
                                  "times": np.asarray(times, float), "X": np.asarray(X, float)})
 
+    def retarget(self, execution: str, robot: str, names: list, t_old, X_old, t_new, X_new, k: int) -> None:
+        """A goal switch during an execution: the remainder it had and the one it has from the switch point
+        (end-effector paths under executions/<id>/retarget/<n>/old and /new)."""
+        self._event("retarget", {"execution": execution, "robot": robot, "names": list(names), "k": int(k),
+                                 "old": np.asarray(X_old[k:], float), "new": np.asarray(X_new[k:], float)})
+
     def refine(self, session: str, returns, targets=None) -> None:
         """The return of every episode of a refinement, under refine/<session>/return, and the 3-D points its
         reward asked for (via points, goals) under refine/<session>/targets."""
@@ -309,6 +315,7 @@ class Preparer:
         self._robots, self._host, self.viz_dir = robots, host, viz_dir
         self._loader = loader             # () -> (robots, host): the plugins load on the first frame needing them
         self._robots_sent: set = set()
+        self.retargets: dict = {}         # goal switches drawn per execution
 
     def _load(self) -> None:
         if self._loader is not None:
@@ -501,6 +508,15 @@ class Preparer:
         if robot is None:
             return frames
         return frames + [self._animate(robot, "wall_time", m["times"], m["names"], m["X"])]
+
+    def retarget(self, m: dict) -> list:
+        robot, frames = self._robot(m["robot"])
+        if robot is None:
+            return frames
+        n = self.retargets[m["execution"]] = self.retargets.get(m["execution"], 0) + 1
+        prefix = f"executions/{m['execution']}/retarget/{n}"
+        return frames + [self._ee_path(f"{prefix}/old", robot, m["names"], m["old"]),
+                         self._ee_path(f"{prefix}/new", robot, m["names"], m["new"])]
 
 
 

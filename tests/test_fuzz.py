@@ -46,7 +46,8 @@ def inline(schema, docs, depth=0):
 
 DOCS = {name: json.loads((schemas.SCHEMA_DIR / f"{name}.json").read_text()) for name in schemas.names()}
 SERVICES = {**Services.TABLE, "robots/panda/describe": Services.PATTERNS["robots/*/describe"],
-            "executions/e-00000000/cancel": Services.PATTERNS["executions/*/cancel"]}
+            "executions/e-00000000/cancel": Services.PATTERNS["executions/*/cancel"],
+            "executions/e-00000000/retarget": Services.PATTERNS["executions/*/retarget"]}
 
 BAD_STRINGS = ["", "#", "a?b", "a//b", "**", "*", "$x", "a" * 70_000, "\x00", "é" * 300]
 BAD_NUMBERS = [math.nan, math.inf, -math.inf, 1e300, -1e300, 5e-324, 2**63, -(2**63), 1.5, -1]

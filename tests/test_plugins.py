@@ -259,9 +259,13 @@ def test_every_learner_honours_or_refuses_t0():
                   label="reach") for k in range(3)]
     pose = Demo(t=msg["t"], positions=msg["positions"], space="pose", frame="tool",
                 orientations=np.tile([0.0, 0.0, 0.0, 1.0], (len(msg["t"]), 1)))
+    tw = np.linspace(0, 3.0, 300)
+    wave = Demo(t=tw, positions=np.stack([np.sin(2 * np.pi * tw), np.cos(2 * np.pi * tw)], 1), joint_names=["a", "b"])
     for name in host.names("learners"):
         learner = host.get("learners", name)()
         demos = [pose] if learner.space == "pose" else joint[: max(learner.min_demos, 1 if learner.max_demos == 1 else 3)]
+        if name == "rhythmic_dmp":
+            demos = [wave]                                   # a periodic movement: three periods
         model, _ = learner.fit(demos, {})
         try:
             plan = model.plan(PlanRequest.from_wire({"t0": 0.5}))

@@ -224,6 +224,7 @@ def start_velocity(t: np.ndarray, y: np.ndarray) -> np.ndarray:
 class DmpModel(Model):
     learner = "dmp"
     version = 1
+    retargetable = True          # continues from its phase and state toward a new goal (executions/<id>/retarget)
 
     def __init__(self, *, joint_names, robot, tau, y0, goal, weights, centres, widths, K, alpha_s,
                  formulation, scale_eps, params):

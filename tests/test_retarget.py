@@ -1,0 +1,150 @@
+"""A goal that moves while the robot runs: executions/<id>/retarget on a simulated panda executing a DMP reach.
+
+The running DMP continues from its phase and its planned state at a switch point two command periods ahead
+(position and velocity continuous), the new remainder is checked by the gate like any plan, and swapped in
+before the streamer reaches that point; one the gate refuses leaves the old motion running."""
+
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from daemon.client import Client, RemoteError
+from tests.conftest import start_daemon
+from tests.test_safe_execution import DEFAULT, PANDA, quintic, sphere
+
+
+@pytest.fixture(scope="module")
+def cell(tmp_path_factory):
+    d, ep = start_daemon(tmp_path_factory.mktemp("retarget") / "data", simulate=["panda"], sim_rate=100.0)
+    c = Client([ep], timeout=30)
+    t, X, _ = quintic(DEFAULT, DEFAULT + np.array([0.5, 0.3, 0, 0.3, 0, 0, 0]), 3.0, 151)
+    did = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": X})["id"]
+    model = c.call("learn", {"learner": "dmp", "demos": [did]})["model"]["id"]
+    try:
+        yield d, c, model
+    finally:
+        c.close()
+        d.stop()
+
+
+class States:
+    def __init__(self, c):
+        self.rows, self.progress, self.lock = [], [], threading.Lock()
+        c.bus.subscribe("motiond/robots/panda/joint_states", self._state)
+        c.bus.subscribe("motiond/executions/*", lambda p, k: self.progress.append(msgpack.unpackb(p)))
+        self.commands = []
+        c.bus.subscribe("motiond/robots/panda/command", lambda p, k: self.commands.append(msgpack.unpackb(p)))
+
+    def _state(self, payload, key):
+        m = msgpack.unpackb(payload)
+        idx = [m["names"].index(n) for n in PANDA]
+        with self.lock:
+            self.rows.append((m["t"], np.array(m["positions"])[idx], np.array(m["velocities"])[idx]))
+
+    def final(self, eid, timeout=15):
+        deadline = time.time() + timeout
+        while time.time() < deadline:
+            done = [p for p in self.progress if p.get("execution") == eid and p["state"] in ("done", "aborted")]
+            if done:
+                return done[-1]
+            time.sleep(0.05)
+        raise AssertionError(f"{eid} did not end")
+
+
+def at_rest(d):
+    d.simulators["panda"].set_state(PANDA, list(DEFAULT))
+    time.sleep(0.3)
+
+
+def test_the_goal_moves_three_times_and_the_arm_arrives_at_the_last(cell):
+    d, c, model = cell
+    at_rest(d)
+    states = States(c)
+    plan = c.call("plan", {"model": model, "dt": 0.01})
+    assert plan["check"]["ok"]
+    ex = c.call("execute", {"plan": plan["id"], "target": "panda"})["execution"]
+    goals = [DEFAULT + np.array([0.45, 0.25, 0.1, 0.25, 0, 0, 0]), DEFAULT + np.array([0.6, 0.2, 0.1, 0.35, 0.1, 0, 0]),
+             DEFAULT + np.array([0.4, 0.35, -0.1, 0.3, 0, 0.1, 0])]
+    replies = []
+    for g in goals:
+        time.sleep(0.6)
+        replies.append(c.call(f"executions/{ex}/retarget", {"goal": g.tolist()}))
+    assert all(r["switched"] for r in replies), replies
+    # the first new command point runs two command periods plus the check's time after the request
+    assert all(r["latency"] <= 2 * 0.01 + 0.2 for r in replies), [r["latency"] for r in replies]
+    final = states.final(ex)
+    assert final["state"] == "done", final
+    time.sleep(0.2)
+    with states.lock:
+        ts = np.array([r[0] for r in states.rows])
+        Q = np.array([r[1] for r in states.rows])
+        V = np.array([r[2] for r in states.rows])
+    assert np.abs(Q[-1] - goals[-1]).max() < 0.01                       # arrived at the last goal
+    panda = d.robots.get("panda")
+    vmax = np.array([j.velocity for j in panda.joints][:7])
+    amax = np.array([j.acceleration for j in panda.joints][:7])
+    dt = np.diff(ts)[:, None]
+    ok = dt[:, 0] > 1e-4
+    assert (np.abs(np.diff(Q, axis=0))[ok] <= 1.05 * vmax * dt[ok] + 1e-4).all()   # the arm never jumped
+    # what the robot was told, point by point (the kinematic simulator's own velocities stall when a point
+    # arrives late, retarget or not): positions and velocities continuous across the three switches, within
+    # the velocity and acceleration limits
+    pts = [m for m in states.commands if m.get("execution") == ex and "positions" in m]
+    assert [m["index"] for m in pts] == list(range(len(pts)))            # every point once, in order
+    tc = np.array([m["t"] for m in pts])
+    Pc = np.array([m["positions"] for m in pts])[:, :7]
+    Vc = np.array([m["velocities"] for m in pts])[:, :7]
+    h = np.diff(tc)[:, None]
+    assert (np.abs(np.diff(Pc, axis=0)) <= 1.05 * vmax * h).all() and (np.abs(Vc) <= vmax).all()
+    assert (np.abs(np.diff(Vc, axis=0)) <= amax * h).all(), (np.abs(np.diff(Vc, axis=0)) / h).max(axis=0)
+    switch = [r["index"] for r in replies]
+    assert all(np.abs(Vc[k] - Vc[k - 1]).max() <= amax.max() * 0.01 for k in switch)
+
+
+def test_a_retarget_into_an_obstacle_is_refused_and_the_old_motion_goes_on(cell):
+    d, c, model = cell
+    at_rest(d)
+    states = States(c)
+    panda = d.robots.get("panda")
+    bad = DEFAULT + np.array([1.4, 0.3, 0, 0.3, 0, 0, 0])
+    probe = c.call("plan", {"model": model, "goal": bad.tolist(), "dt": 0.01, "check": False})
+    X = np.array(probe["positions"]) if not isinstance(probe["positions"], dict) else None
+    if X is None:
+        from daemon.codec import decode_arrays
+        X = decode_arrays(probe["positions"])
+    hand = panda.fk(panda.to_q(PANDA, X[-1:]), "panda_hand")[0][0]
+    plan = c.call("plan", {"model": model, "dt": 0.01})
+    ex = c.call("execute", {"plan": plan["id"], "target": "panda"})["execution"]
+    time.sleep(0.5)
+    c.call("scene/add", {"obstacles": [sphere("in_the_way", hand, 0.05)]})
+    try:
+        assert not [p for p in states.progress if p.get("execution") == ex and p["state"] == "aborted"]
+        r = c.call(f"executions/{ex}/retarget", {"goal": bad.tolist()})
+        assert r["switched"] is False and "refused by the safety gate" in r["why"] and not r["check"]["ok"], r
+        assert states.final(ex)["state"] == "done"                      # the old motion, safe, to its end
+    finally:
+        c.call("scene/remove", {"names": ["in_the_way"]})
+
+
+def test_what_cannot_be_retargeted_says_why(cell):
+    d, c, model = cell
+    at_rest(d)
+    t, X, V = quintic(DEFAULT, DEFAULT + np.array([0.1, 0, 0, 0, 0, 0, 0]), 1.0, 51)
+    ex = c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V},
+                            "target": "panda"})["execution"]
+    with pytest.raises(RemoteError) as e:
+        c.call(f"executions/{ex}/retarget", {"goal": DEFAULT.tolist()})
+    assert e.value.code == "bad_request" and "inline" in e.value.message
+    with pytest.raises(RemoteError) as e:
+        c.call("executions/e-nothere/retarget", {"goal": DEFAULT.tolist()})
+    assert e.value.code == "not_found"
+    time.sleep(1.5)
+    plan = c.call("plan", {"model": model, "dt": 0.01})
+    ex = c.call("execute", {"plan": plan["id"], "target": "panda", "approach": True})["execution"]
+    with pytest.raises(RemoteError) as e:
+        c.call(f"executions/{ex}/retarget", {"goal": [0.1, 0.2]})
+    assert e.value.code == "bad_request" and e.value.message.startswith("goal"), e.value.message
+    c.call(f"executions/{ex}/cancel", {})
