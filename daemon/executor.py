@@ -403,6 +403,8 @@ class Executor:
             self.d.store.keep_plan(msg["plan"])          # executed plans outlive the retention policy
         ex.thread = threading.Thread(target=self._run, args=(ex,), name=f"exec-{ex.id}", daemon=True)
         ex.thread.start()
+        if ex.source is not None:
+            self._follow_goals(ex)
         return {"execution": ex.id, "state": "running", "points": int(len(tf)), "duration": float(tf[-1]),
                 "check": report}
 
@@ -809,6 +811,45 @@ class Executor:
             lead *= 2                 # the check took longer than the lead: switch later
         raise Conflict("goal: the streamer passed the switch point three times while the remainder was checked; "
                        "send the goal again")
+
+    def _follow_goals(self, ex: Execution) -> None:
+        """``<ns>/executions/<id>/goal`` (a topic, ``{goal}``, e.g. a tracked target at up to 50 Hz): each new goal
+        retargets the execution; goals that arrive while one is being switched to are coalesced (the latest
+        wins). Refusals and errors are events (``execution_retarget_refused``), never a stop."""
+        key = self.d.keys.execution(ex.id) + "/goal"
+        latest: dict = {}
+        wake = threading.Event()
+
+        def on_goal(payload: bytes, k: str) -> None:
+            try:
+                msg = codec.unpack(payload, 1 << 16)
+            except Exception:  # noqa: BLE001 - not a goal message
+                return
+            if isinstance(msg, dict) and "goal" in msg:
+                latest["msg"] = msg
+                wake.set()
+        sub = self.d.bus.subscribe(key, on_goal, direct=True)
+
+        def follow() -> None:
+            try:
+                while ex.state == "running" and not ex.cancel.is_set():
+                    if not wake.wait(0.05):
+                        continue
+                    wake.clear()
+                    msg = latest.pop("msg", None)
+                    if msg is None:
+                        continue
+                    try:
+                        self.retarget({"goal": msg["goal"]}, self.d.keys.execution(ex.id) + "/retarget")
+                    except Exception as e:  # noqa: BLE001 - a bad goal on a topic: said, the motion goes on
+                        self.d.emit("execution_retarget_refused", execution=ex.id, robot=ex.robot,
+                                    why=f"{type(e).__name__}: {getattr(e, 'message', e)}")
+            finally:
+                try:
+                    self.d.bus.unsubscribe(sub)
+                except Exception:  # noqa: BLE001 - the bus is closing
+                    pass
+        threading.Thread(target=follow, name=f"goals-{ex.id}", daemon=True).start()
 
     def cancel(self, msg: dict, key: str) -> dict:
         eid = self.d.keys.chunk(key, 1)

@@ -148,3 +148,27 @@ def test_what_cannot_be_retargeted_says_why(cell):
         c.call(f"executions/{ex}/retarget", {"goal": [0.1, 0.2]})
     assert e.value.code == "bad_request" and e.value.message.startswith("goal"), e.value.message
     c.call(f"executions/{ex}/cancel", {})
+
+
+def test_a_goal_streamed_at_50_hz_is_followed(cell):
+    """executions/<id>/goal, a topic: a client streams a moving target; the arm ends at the last goal sent."""
+    d, c, model = cell
+    at_rest(d)
+    states = States(c)
+    events = []
+    c.bus.subscribe("motiond/events", lambda p, k: events.append(msgpack.unpackb(p)))
+    plan = c.call("plan", {"model": model, "dt": 0.01})
+    ex = c.call("execute", {"plan": plan["id"], "target": "panda"})["execution"]
+    base = DEFAULT + np.array([0.5, 0.3, 0, 0.3, 0, 0, 0])
+    time.sleep(0.3)
+    for i in range(50):                                       # 1 s at 50 Hz: the target drifts by 0.1 rad
+        goal = base + np.array([0.1 * i / 49, -0.05 * i / 49, 0, 0, 0, 0, 0])
+        c.bus.publish(f"motiond/executions/{ex}/goal", msgpack.packb({"goal": goal.tolist()}))
+        time.sleep(0.02)
+    assert states.final(ex)["state"] == "done"
+    time.sleep(0.2)
+    with states.lock:
+        q = states.rows[-1][1]
+    assert np.abs(q - goal).max() < 0.01, q - goal
+    switched = [e for e in events if e.get("event") == "execution_retargeted" and e.get("execution") == ex]
+    assert 5 <= len(switched) <= 50, len(switched)            # coalesced: at most one per goal, many switches
