@@ -470,3 +470,27 @@ def test_clustering_uci_characters_is_as_pure_as_k_means_on_positions():
                key=lambda ca: float(((P - ca[0][ca[1]]) ** 2).sum()))
     pos = sum(int(np.unique(truth[best[1] == c], return_counts=True)[1].max()) for c in set(best[1].tolist())) / 600
     assert fit["clustering"]["purity"] > pos - 0.03 and fit["clustering"]["purity"] > 0.7, (fit["clustering"], pos)
+
+
+def test_a_library_is_stored_with_its_symmetric_statistics_halved_and_old_data_still_reads():
+    """A 7-DoF library was 21 MB in the store: its scatters are symmetric, and now stored as upper triangles
+    (data version 2, exact); version-1 data (full matrices) still loads."""
+    from daemon.codec import pack
+    from tests.conftest import reach_demo
+    rng = np.random.default_rng(0)
+    demos = []
+    for i in range(6):
+        d = reach_demo(n=7)
+        demos.append(Demo(t=d["t"], positions=d["positions"] * (1 + 0.1 * rng.standard_normal(7)),
+                          joint_names=d["joint_names"], label="ab"[i % 2]))
+    learner = MotionLibraryLearner()
+    model, _ = learner.fit(demos, {})
+    full, packed = len(pack(model.full_data())), len(pack(model.to_data()))
+    assert packed < 0.55 * full, (packed, full)                 # 20.9 MB → 10.5 MB at 7 DoFs
+    back = learner.load(model.to_data())
+    for name in ("scatter", "within", "pos_within"):
+        assert np.array_equal(getattr(back, name), getattr(model, name)), name
+    assert np.array_equal(back.kern["within"], model.kern["within"]) and np.array_equal(back.dof["within"],
+                                                                                          model.dof["within"])
+    old = learner.load({**model.full_data(), "version": 1})
+    assert np.array_equal(old.scatter, model.scatter) and old.recognize(demos[0])["label"] == "a"

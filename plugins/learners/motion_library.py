@@ -102,10 +102,70 @@ PARAMS = {
 }
 
 
+#: the statistics that are symmetric matrices: stored as their upper triangles (data version 2), half the bytes
+SYMMETRIC = (("scatter",), ("within",), ("pos_within",), ("kern", "within"), ("dof", "scatter"), ("dof", "within"))
+
+
+def _triangle(A: np.ndarray) -> np.ndarray:
+    """The upper triangles (row-major, diagonal included) of a symmetric matrix or a stack of them."""
+    A = np.asarray(A, float)
+    m = A.shape[-1]
+    i, j = np.triu_indices(m)
+    return A[..., i, j]
+
+
+def _square(v: np.ndarray, stack: int | None = None, field: str = "data") -> np.ndarray:
+    """The symmetric matrix (or a stack of ``stack`` of them) of :func:`_triangle`'s output."""
+    v = np.asarray(v, float)
+    per = v.size // (stack or 1)
+    m = (math.isqrt(8 * per + 1) - 1) // 2
+    if m * (m + 1) // 2 != per or per * (stack or 1) != v.size:
+        raise BadRequest(f"model: {field} has {v.size} values, not the upper triangle of a symmetric matrix "
+                         "(data version 2 stores them so)")
+    i, j = np.triu_indices(m)
+    out = np.zeros(((stack or 1), m, m))
+    flat = v.reshape(stack or 1, per)
+    out[:, i, j] = flat
+    out[:, j, i] = flat
+    return out if stack else out[0]
+
+
+def pack_symmetric(data: dict) -> dict:
+    """Model data with its symmetric statistics as upper triangles (what is stored and exported)."""
+    out = {**data, "version": 2}
+    for path in SYMMETRIC:
+        holder = out
+        for key in path[:-1]:
+            if holder.get(key) is None:
+                holder = None
+                break
+            holder[key] = dict(holder[key])
+            holder = holder[key]
+        if holder is not None and holder.get(path[-1]) is not None:
+            holder[path[-1]] = _triangle(holder[path[-1]])
+    return out
+
+
+def unpack_symmetric(data: dict, n: int) -> dict:
+    """Inverse of :func:`pack_symmetric` (``n``: the library's DoFs, for the per-DoF stacks)."""
+    out = dict(data)
+    for path in SYMMETRIC:
+        holder = out
+        for key in path[:-1]:
+            if holder.get(key) is None:
+                holder = None
+                break
+            holder[key] = dict(holder[key])
+            holder = holder[key]
+        if holder is not None and holder.get(path[-1]) is not None:
+            holder[path[-1]] = _square(holder[path[-1]], n if path[0] == "dof" else None, ".".join(path))
+    return out
+
+
 class MotionLibrary(Recognition, Generation, Model):
     start_shifted = True    # movements are relative to their start: a plan without start starts where the robot is
     learner = "motion_library"
-    version = 1
+    version = 2             # 2: symmetric statistics stored as triangles (1: full matrices, still read)
 
     def __init__(self, *, joint_names, robot=None, T, K, d, architecture, groups, N, mean, scatter, within,
                  labels, label_count, label_mean, label_norm, label_offset, label_duration, norm_mean,
@@ -182,6 +242,10 @@ class MotionLibrary(Recognition, Generation, Model):
 
     # ---- plain data ----
     def to_data(self) -> dict:
+        return pack_symmetric(self.full_data())
+
+    def full_data(self) -> dict:
+        """The plain data with every matrix whole (what :meth:`to_data` packs)."""
         return {"version": self.version, "joint_names": self.joint_names, "robot": self.robot, "T": self.T,
                 "K": self.K, "d": self.d, "architecture": self.architecture, "groups": self.groups, "N": self.N,
                 "mean": self.mean, "scatter": self.scatter, "within": self.within, "labels": self.labels,
@@ -253,7 +317,7 @@ class MotionLibrary(Recognition, Generation, Model):
 
     def with_parameters(self, theta: np.ndarray) -> "MotionLibrary":
         """The same library (statistics untouched: it still recognises and updates) planning ``theta``."""
-        data = self.to_data()
+        data = self.full_data()
         data.pop("version")
         data["refined"] = {**getattr(self, "_refining", {"d": self.d, "norm": self.norm_mean, "residual": None,
                                                           "duration": self.duration_mean, "label": None}),
@@ -286,7 +350,7 @@ class MotionLibrary(Recognition, Generation, Model):
                     raise BadRequest(f"groups.{g}: expected a list of DoF names out of {self.joint_names}")
                 if len(set(names)) != len(names):
                     raise BadRequest(f"groups.{g}: a DoF is named twice")
-        data = self.to_data()
+        data = self.full_data()
         data.pop("version")
         data.update(architecture=architecture, groups=groups or {})
         other = MotionLibrary(**data)
@@ -538,6 +602,12 @@ class MotionLibraryLearner(Learner):
                 "estimate": estimate, "seconds": seconds}
 
     def load(self, data):
+        data = dict(data)
+        version = data.get("version", 1)
+        if version == 2:
+            data = unpack_symmetric(data, len(data.get("joint_names") or []))
+        elif version == 1:                   # full matrices: read as they are
+            data["version"] = 2
         return from_data(MotionLibrary, data, self.name)
 
 
