@@ -49,6 +49,36 @@ def scene_of(n: int, seed: int = 0) -> list[dict]:
     return out
 
 
+def like_for_like(gate, r, names, t, X) -> dict:
+    """The gate as ``check`` calls it, on a fresh trajectory each call (a new small offset: nothing of the last
+    call's margins is reused), against the naive loop on the gate's *own* geometry — its convex hulls, its
+    pairs, its 1 cm margin on every request — one ``computeCollisions`` per point, one thread. The naive loop
+    checks the points only; the gate also certifies the motion between them."""
+    rng = np.random.default_rng(0)
+    geom = r.geom.copy()
+    gdata = pin.GeometryData(geom)
+    for req in gdata.collisionRequests:
+        req.security_margin = gate.margin
+    data = r.model.createData()
+    offsets = iter(rng.uniform(-0.01, 0.01, (10_000, X.shape[1])))
+
+    def fresh():
+        return X + next(offsets)
+    gate.check(names, t, fresh())
+
+    def ours_once():
+        gate.check(names, t, fresh())
+    ours = best_of(ours_once, repeat=5)
+
+    def naive():
+        for q in r.to_q(names, fresh()):
+            pin.computeCollisions(r.model, data, geom, gdata, q, False)
+    anchor = best_of(naive, repeat=3)
+    return row(f"gate_600pt_{r.name}_same_hulls", ours, "naive per-point computeCollisions, the gate's hulls + margin",
+               anchor, pairs=len(geom.collisionPairs), fresh_trajectory=True,
+               target=5.0 if r.name == "panda" else 30.0)
+
+
 def rows() -> list[dict]:
     host = PluginHost()
     host.load_entry_points()
@@ -80,6 +110,7 @@ def rows() -> list[dict]:
         out.append(row(f"gate_600pt_{name}", ours, "naive per-point pin.computeCollisions (meshes)", anchor,
                        checked=rep["checked"], ok=rep["ok"], pairs=len(r.geom.collisionPairs),
                        between_points="guaranteed (margin 1 cm)", reem_s=4.2))
+        out.append(like_for_like(gate, r, names, t, X))
 
     # the panda gesture against a 20-obstacle scene (spheres and boxes around the workspace, none hit)
     gate = robots.gate("panda")
