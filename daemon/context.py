@@ -48,6 +48,11 @@ class PluginContext:
         """The :class:`daemon.robot.Robot` called ``name`` (``BadRequest`` naming ``field`` if unknown)."""
         return self._d.robots.get(name, field)
 
+    def robot_config(self, name: str) -> dict:
+        """The daemon config's ``[robots.<name>]`` table (empty for a preset used as it is): what builds the
+        same robot in another process (a simulator's rollout workers)."""
+        return dict(self._d.cfg.robots.get(name, {}))
+
     def robot_names(self) -> list[str]:
         return self._d.robots.names()
 

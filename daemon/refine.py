@@ -256,7 +256,19 @@ class Session:
         why = None if safe else f"unsafe: {report['first_failure']}"
         return {"theta": theta, "plan": plan, "safe": safe, "why": why, "check": report, "model": model}
 
-    def rollout(self, cand: dict) -> Rollout:
+    def _job(self, cand: dict) -> dict:
+        """A candidate as a simulator rollout of all the robot's joints (the others held at their defaults)."""
+        plan = cand["plan"]
+        t, X, V = plan["t"], plan["positions"], plan["velocities"]
+        all_names = self.robot.joint_names
+        full = np.tile(self.robot.default_values(), (len(t), 1))
+        fullV = np.zeros_like(full)
+        cols = [all_names.index(n) for n in self.names]
+        full[:, cols], fullV[:, cols] = X, V
+        return {"t": t, "X": full, "V": fullV}
+
+    def rollout(self, cand: dict, out: dict | None = None) -> Rollout:
+        """The candidate's rollout (``out``: the simulator's, when it already ran, e.g. in a batch)."""
         plan = cand["plan"]
         t, X, V = plan["t"], plan["positions"], plan["velocities"]
         obstacles, shapes = self._obstacles()
@@ -265,11 +277,10 @@ class Session:
                            contacts=[], plan=plan, obstacles=obstacles, reference=self.reference, robot=self.robot,
                            demos=self.demos, shapes=shapes)
         all_names = self.robot.joint_names
-        full = np.tile(self.robot.default_values(), (len(t), 1))
-        fullV = np.zeros_like(full)
+        if out is None:
+            job = self._job(cand)
+            out = self.sim.rollout(all_names, job["t"], job["X"], job["V"], obstacles=self.obstacles or None)
         cols = [all_names.index(n) for n in self.names]
-        full[:, cols], fullV[:, cols] = X, V
-        out = self.sim.rollout(all_names, t, full, fullV, obstacles=self.obstacles or None)
         P = np.asarray(out["positions"])[:, cols]
         Vm = np.asarray(out["velocities"])[:, cols]
         return Rollout(t=np.asarray(out["t"]), joint_names=self.names, positions=P, velocities=Vm,
@@ -287,17 +298,24 @@ class Session:
             self._shapes = (version, obstacle_shapes(obstacles, self.robot))
         return obstacles, self._shapes[1]
 
-    def evaluate(self, cand: dict) -> tuple[float, dict, float]:
+    def evaluate(self, cand: dict, out: dict | None = None) -> tuple[float, dict, float]:
         """(return, each term's cost, log return = −cost / temperature) of a safe candidate (its rollout's cost),
         or (0, why, −inf) for an unsafe one (never rolled out)."""
         if not cand["safe"]:
             return 0.0, {"unsafe": cand["why"]}, -math.inf
-        c, parts = cost(self.terms, self.rollout(cand), self.plugin_rewards)
+        c, parts = cost(self.terms, self.rollout(cand, out), self.plugin_rewards)
         return math.exp(-c / self.temperature), parts, -c / self.temperature
 
     def run(self, cands: list[dict]) -> None:
-        """Evaluate the candidates here and learn from them (the built-in loop)."""
-        evals = [self.evaluate(c) for c in cands]
+        """Evaluate the candidates here and learn from them (the built-in loop). A simulator that rolls out a
+        batch side by side (MuJoCo's worker processes) gets the safe ones at once."""
+        outs: dict = {}
+        safe = [i for i, c in enumerate(cands) if c["safe"]]
+        if self.sim is not None and hasattr(self.sim, "rollout_many") and len(safe) > 1:
+            batch = self.sim.rollout_many(self.robot.joint_names, [self._job(cands[i]) for i in safe],
+                                          obstacles=self.obstacles or None)
+            outs = dict(zip(safe, batch))
+        evals = [self.evaluate(c, outs.get(i)) for i, c in enumerate(cands)]
         self.tell([e[0] for e in evals], [e[2] for e in evals])
 
     # ---- ask / tell ----

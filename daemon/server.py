@@ -207,6 +207,9 @@ class Daemon:
         self.recorder.close()
         for sim in self.simulators.values():
             sim.stop()
+        for sim in list(self.services._rollout_sims.values()):      # rollout-only simulators: their workers
+            if hasattr(sim, "close_workers"):
+                sim.close_workers()
         self.emit("stopped", name=self.cfg.name)
         # the rerun child finishes its recording while the bus drains the answers in flight: a stop takes the
         # longer of the two (well under a second), not their sum

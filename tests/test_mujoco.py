@@ -191,3 +191,34 @@ def test_a_rollout_finds_contacts_between_the_points(physics):
     hit = [k for k in out["contacts"] if k["obstacle"]]
     assert hit and all(0.05 < k["t"] < 0.8 for k in hit), hit
     assert not any(abs(k["t"] - round(k["t"] / 0.2) * 0.2) < 1e-9 for k in hit)   # found between the points
+
+
+def test_a_batch_of_rollouts_runs_on_worker_processes_and_equals_the_in_process_ones(tmp_path):
+    """Refinement's rollouts ran one after the other (the controller loop holds the GIL: two threads measured
+    1.0×); a batch now runs on worker processes (msgpack frames, no pickle), with the same results to the bit."""
+    pytest.importorskip("mujoco")
+    from tests.conftest import start_daemon
+    d, _ = start_daemon(tmp_path / "data")
+    try:
+        sim = d.services.rollout_simulator("mujoco", "panda")
+        q0 = sim.robot.default_values()
+        t = np.linspace(0, 1.0, 101)
+        s = t / t[-1]
+        jobs = [{"t": t, "X": q0 + (10 * s**3 - 15 * s**4 + 6 * s**5)[:, None]
+                 * (np.r_[0.4, -0.2, 0.3, 0.3, 0.2, -0.2, 0.4, 0.0] * (1 + 0.1 * k))} for k in range(4)]
+        batch = sim.rollout_many(sim.names, jobs)
+        pool = next(iter(sim._pools.values()))
+        assert pool.alive() == sim.ROLLOUT_WORKERS == 2                    # the batch ran on the workers
+        for job, out in zip(jobs, batch):
+            own = sim.rollout(sim.names, job["t"], job["X"])
+            assert np.array_equal(out["positions"], own["positions"]) and np.array_equal(out["efforts"],
+                                                                                          own["efforts"])
+        for p in pool.procs:                                     # workers that died: the pool is started again
+            p.kill()
+            p.wait()
+        again = sim.rollout_many(sim.names, jobs[:2])
+        assert np.array_equal(again[0]["positions"], batch[0]["positions"])
+        procs = next(iter(sim._pools.values())).procs
+    finally:
+        d.stop()
+    assert all(p.poll() is not None for p in procs)                   # the daemon's stop ends its workers

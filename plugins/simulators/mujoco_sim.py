@@ -41,6 +41,7 @@ from __future__ import annotations
 import hashlib
 import math
 import re
+import sys
 import threading
 from pathlib import Path
 
@@ -297,8 +298,62 @@ class World:
         return {"t": np.array(times), "positions": P, "velocities": Vm, "efforts": E, "contacts": contacts}
 
 
+class RolloutPool:
+    """Worker processes (``rollout_worker``) holding the same world: rollouts of one batch run side by side.
+    A worker that fails is dropped and its job rolled out in this process; nothing is lost."""
+
+    def __init__(self, robot: str, entry: dict, obstacles: list, opts: dict, workers: int):
+        import subprocess
+        from daemon.codec import pack
+        from plugins.simulators.rollout_worker import read_frame, write_frame
+        self._read, self._write = read_frame, write_frame
+        self.procs = []
+        init = pack({"robot": robot, "entry": entry, "obstacles": obstacles, "opts": opts})
+        for _ in range(workers):
+            p = subprocess.Popen([sys.executable, "-m", "plugins.simulators.rollout_worker"], stdin=subprocess.PIPE,
+                                 stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+            write_frame(p.stdin, init)
+            self.procs.append(p)
+        self.ready = [self._reply(p) is not None for p in self.procs]
+        self.locks = [threading.Lock() for _ in self.procs]
+
+    def _reply(self, p):
+        from daemon.codec import decode_arrays, unpack
+        frame = self._read(p.stdout)
+        return None if frame is None else decode_arrays(unpack(frame, 1 << 31))
+
+    def alive(self) -> int:
+        return sum(1 for p, ok in zip(self.procs, self.ready) if ok and p.poll() is None)
+
+    def run(self, i: int, job: dict):
+        """Job on worker i (blocking; the read releases the GIL), or None when that worker is gone."""
+        from daemon.codec import pack
+        p = self.procs[i]
+        with self.locks[i]:
+            if not self.ready[i] or p.poll() is not None:
+                return None
+            try:
+                self._write(p.stdin, pack(job))
+                out = self._reply(p)
+            except (BrokenPipeError, OSError, ValueError):
+                out = None
+            if out is None or "error" in out:
+                self.ready[i] = False
+                return None
+            return out
+
+    def close(self) -> None:
+        for p in self.procs:
+            try:
+                p.stdin.close()
+                p.wait(timeout=2)
+            except Exception:  # noqa: BLE001 - it is going anyway
+                p.kill()
+
+
 class MujocoSimulator(Simulator):
     name = "mujoco"
+    ROLLOUT_WORKERS = 2            # processes a batch of rollouts runs on (refinement); 0: in this process
 
     def __init__(self, context, robot: str, rate: float = 50.0):
         super().__init__(context, robot, rate)
@@ -376,3 +431,61 @@ class MujocoSimulator(Simulator):
         out = world.rollout(np.asarray(t, float), X, V, start, settle)
         out["names"] = self.names
         return out
+
+    def rollout_many(self, names: list[str], jobs: list[dict], obstacles: list | None = None) -> list[dict]:
+        """Several rollouts (``jobs``: {t, X, V?, start?, settle?}, joints in ``names`` order) side by side on
+        worker processes holding the same world; in this process when there are no workers or one fails."""
+        if len(jobs) < 2 or self.ROLLOUT_WORKERS < 1:
+            return [self.rollout(names, j["t"], j["X"], j.get("V"), j.get("start"), obstacles, j.get("settle", 0.0))
+                    for j in jobs]
+        cols = [names.index(n) for n in self.names] if list(names) != self.names else None
+        pool = self._pool(obstacles or [])
+        results: list = [None] * len(jobs)
+
+        def work(w: int):
+            for i in range(w, len(jobs), len(pool.procs)):
+                j = jobs[i]
+                X = np.asarray(j["X"], float)[:, cols] if cols else np.asarray(j["X"], float)
+                V = None if j.get("V") is None else (np.asarray(j["V"], float)[:, cols] if cols
+                                                     else np.asarray(j["V"], float))
+                results[i] = pool.run(w, {"t": np.asarray(j["t"], float), "X": X, "V": V, "start": j.get("start"),
+                                          "settle": float(j.get("settle", 0.0))})
+        threads = [threading.Thread(target=work, args=(w,), daemon=True) for w in range(len(pool.procs))]
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join()
+        out = []
+        for r, j in zip(results, jobs):
+            if r is None:          # that worker failed: this process rolls it out
+                r = self.rollout(names, j["t"], j["X"], j.get("V"), j.get("start"), obstacles, j.get("settle", 0.0))
+            else:
+                r["contacts"] = list(r.get("contacts") or [])
+                r["names"] = self.names
+            out.append(r)
+        return out
+
+    def close_workers(self) -> None:
+        """End the rollout worker processes (the daemon stops)."""
+        with self._world_lock:
+            pools = self.__dict__.pop("_pools", {})
+        for pool in pools.values():
+            pool.close()
+
+    def stop(self) -> None:
+        super().stop()
+        self.close_workers()
+
+    def _pool(self, obstacles: list) -> "RolloutPool":
+        """The worker pool for this scene + ``obstacles`` (built once per obstacle set, the last 2 kept)."""
+        _, scene = self.context.obstacles(self.robot_name)
+        key = hashlib.sha256(pack(scene + list(obstacles))).hexdigest()
+        with self._world_lock:
+            pools = self.__dict__.setdefault("_pools", {})
+            pool = pools.get(key)
+            if pool is None or pool.alive() == 0:
+                pool = pools[key] = RolloutPool(self.robot_name, self.context.robot_config(self.robot_name),
+                                                scene + list(obstacles), self.opts, self.ROLLOUT_WORKERS)
+                while len(pools) > 2:
+                    pools.pop(next(iter(pools))).close()
+            return pool
