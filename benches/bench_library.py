@@ -145,9 +145,7 @@ def clustering_row(demos) -> dict:
     """A library that finds its own labels: ``learn {params: {clusters: 20}}`` on the 1000 UCI characters with
     their labels hidden, its purity against them next to k-means (the same seeding and restarts) on the
     start-shifted positions resampled to the library's grid — the same run."""
-    from scipy.cluster.vq import kmeans2
-
-    from plugins.learners.motion_library import CLUSTER_RESTARTS
+    from plugins.learners.motion_library import best_kmeans, purity
     truth = np.array([d.label for d in demos])
     k = len(set(truth))
     t0 = time.perf_counter()
@@ -157,15 +155,9 @@ def clustering_row(demos) -> dict:
     labels = model.labels
     P = np.stack([(lambda Y: (Y - Y[0]).T.ravel())(resample(d.t, d.positions, 1.0, 100)[0]) for d in demos])
     t0 = time.perf_counter()
-    best = None
-    for seed in range(CLUSTER_RESTARTS):
-        centres, a = kmeans2(P, k, minit="++", seed=seed)
-        inertia = float(((P - centres[a]) ** 2).sum())
-        if best is None or inertia < best[0]:
-            best = (inertia, a)
+    _, assign = best_kmeans(P, k)
     theirs = time.perf_counter() - t0
-    hit = sum(int(np.unique(truth[best[1] == c], return_counts=True)[1].max()) for c in set(best[1].tolist()))
-    purity_pos = hit / len(demos)
+    purity_pos = purity(assign, truth)
     say(f"    clustering without labels (k = {k}, {len(labels)} clusters found): purity {100 * fit['clustering']['purity']:.1f} % "
         f"in the first {fit['clustering']['d']} eigenforce weights vs {100 * purity_pos:.1f} % k-means on positions")
     return row("library clustering, 1000 UCI characters, labels hidden", ours,

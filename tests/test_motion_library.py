@@ -459,16 +459,13 @@ def test_clustering_uci_characters_is_as_pure_as_k_means_on_positions():
     subsets of 600 (here the first 600). A random assignment would be ~12 %."""
     need_shared("uci_character_trajectories/characters_dev.npz")
     from benches.bench_library import load_characters
-    from plugins.learners.motion_library import CLUSTER_RESTARTS
-    from scipy.cluster.vq import kmeans2
+    from plugins.learners.motion_library import best_kmeans, purity
     demos = load_characters()[:600]
     truth = np.array([d.label for d in demos])
     k = len(set(truth))
     _, fit = MotionLibraryLearner().fit(demos, {"clusters": k})
     P = np.stack([(lambda Y: (Y - Y[0]).T.ravel())(resample(d.t, d.positions, 1.0, 100)[0]) for d in demos])
-    best = min((kmeans2(P, k, minit="++", seed=s) for s in range(CLUSTER_RESTARTS)),
-               key=lambda ca: float(((P - ca[0][ca[1]]) ** 2).sum()))
-    pos = sum(int(np.unique(truth[best[1] == c], return_counts=True)[1].max()) for c in set(best[1].tolist())) / 600
+    pos = purity(best_kmeans(P, k)[1], truth)
     assert fit["clustering"]["purity"] > pos - 0.03 and fit["clustering"]["purity"] > 0.7, (fit["clustering"], pos)
 
 

@@ -130,24 +130,8 @@ def _square(v: np.ndarray, stack: int | None = None, field: str = "data") -> np.
     return out if stack else out[0]
 
 
-def pack_symmetric(data: dict) -> dict:
-    """Model data with its symmetric statistics as upper triangles (what is stored and exported)."""
-    out = {**data, "version": 2}
-    for path in SYMMETRIC:
-        holder = out
-        for key in path[:-1]:
-            if holder.get(key) is None:
-                holder = None
-                break
-            holder[key] = dict(holder[key])
-            holder = holder[key]
-        if holder is not None and holder.get(path[-1]) is not None:
-            holder[path[-1]] = _triangle(holder[path[-1]])
-    return out
-
-
-def unpack_symmetric(data: dict, n: int) -> dict:
-    """Inverse of :func:`pack_symmetric` (``n``: the library's DoFs, for the per-DoF stacks)."""
+def _map_symmetric(data: dict, fn) -> dict:
+    """``data`` with ``fn(value, path)`` applied to each symmetric statistic it has (nested maps copied)."""
     out = dict(data)
     for path in SYMMETRIC:
         holder = out
@@ -158,8 +142,18 @@ def unpack_symmetric(data: dict, n: int) -> dict:
             holder[key] = dict(holder[key])
             holder = holder[key]
         if holder is not None and holder.get(path[-1]) is not None:
-            holder[path[-1]] = _square(holder[path[-1]], n if path[0] == "dof" else None, ".".join(path))
+            holder[path[-1]] = fn(holder[path[-1]], path)
     return out
+
+
+def pack_symmetric(data: dict) -> dict:
+    """Model data with its symmetric statistics as upper triangles (what is stored and exported)."""
+    return _map_symmetric({**data, "version": 2}, lambda v, path: _triangle(v))
+
+
+def unpack_symmetric(data: dict, n: int) -> dict:
+    """Inverse of :func:`pack_symmetric` (``n``: the library's DoFs, for the per-DoF stacks)."""
+    return _map_symmetric(data, lambda v, path: _square(v, n if path[0] == "dof" else None, ".".join(path)))
 
 
 class MotionLibrary(Recognition, Generation, Model):
@@ -457,23 +451,36 @@ class MotionLibrary(Recognition, Generation, Model):
 CLUSTER_RESTARTS = 10
 
 
+def best_kmeans(Z: np.ndarray, k: int) -> tuple[float, np.ndarray]:
+    """(inertia, assignment) of the best of CLUSTER_RESTARTS seeded k-means++ runs on the rows of Z."""
+    from scipy.cluster.vq import kmeans2
+    best = None
+    for seed in range(CLUSTER_RESTARTS):
+        centres, assign = kmeans2(Z, k, minit="++", seed=seed)
+        inertia = float(((Z - centres[assign]) ** 2).sum())
+        if best is None or inertia < best[0]:
+            best = (inertia, assign)
+    return best
+
+
+def purity(assign, truth) -> float:
+    """The share of items whose cluster's most common true label is theirs."""
+    assign, truth = np.asarray(assign), np.asarray(truth)
+    return sum(int(np.unique(truth[assign == c], return_counts=True)[1].max()) for c in set(assign.tolist())) \
+        / len(assign)
+
+
 def cluster_labels(F: np.ndarray, k: int, d: int, truth: list) -> tuple[list[str], dict]:
     """Labels for unlabelled demos: k-means (k-means++ seeding, the best of CLUSTER_RESTARTS seeded runs by
     inertia) on the demos' first d eigenforce weights w = Vᵀ(f − μ) of their own library, clusters named
     ``cluster-<i>`` by decreasing size. The report: each cluster's size, and the purity against ``truth`` (the
     demos' own labels, which the clustering does not see) where every demo has one."""
-    from scipy.cluster.vq import kmeans2
     if k > len(F):
         raise BadRequest(f"params.clusters: {k} clusters of {len(F)} demos")
     R = F - F.mean(axis=0)
     U, S, _ = np.linalg.svd(R, full_matrices=False)
     W = U[:, :d] * S[:d]
-    best = None
-    for seed in range(CLUSTER_RESTARTS):
-        centres, assign = kmeans2(W, k, minit="++", seed=seed)
-        inertia = float(((W - centres[assign]) ** 2).sum())
-        if best is None or inertia < best[0]:
-            best = (inertia, assign)
+    best = best_kmeans(W, k)
     assign = best[1]
     order = np.argsort(-np.bincount(assign, minlength=k), kind="stable")
     rank = np.empty(k, dtype=int)
@@ -482,11 +489,7 @@ def cluster_labels(F: np.ndarray, k: int, d: int, truth: list) -> tuple[list[str
     report = {"clusters": k, "d": int(W.shape[1]), "sizes": np.bincount(rank[assign], minlength=k).tolist(),
               "inertia": best[0]}
     if all(t is not None for t in truth):
-        hit = 0
-        for c in set(labels):
-            _, counts = np.unique([t for t, lab in zip(truth, labels) if lab == c], return_counts=True)
-            hit += int(counts.max())
-        report["purity"] = hit / len(labels)
+        report["purity"] = purity(labels, truth)
     return labels, report
 
 
