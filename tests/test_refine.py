@@ -144,9 +144,9 @@ def test_unsafe_candidates_get_the_worst_return_and_are_never_rolled_out(lab, mo
     rolled = []
     real = refine.Session.rollout
 
-    def spy(self, cand):
+    def spy(self, cand, out=None):
         rolled.append(cand["safe"])
-        return real(self, cand)
+        return real(self, cand, out)
     monkeypatch.setattr(refine.Session, "rollout", spy)
     task = {"model": model["id"], "obstacles": [ball], "episodes": 40, "rollouts": 10,
             "exploration": 0.1, "seed": 3, "rewards": [{"term": "demo", "tolerance": 0.1}]}
