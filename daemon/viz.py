@@ -659,7 +659,7 @@ class Logger:
         self.rec.log(f"executions/{m['execution']}/state", rr.TextLog(m["state"]))
 
 
-EVENTS = ("demo", "plan", "model", "execution", "executed", "scene", "refine", "recognition")
+EVENTS = ("demo", "plan", "model", "execution", "executed", "retarget", "scene", "refine", "recognition")
 
 
 def make_preparer(opts: dict) -> Preparer:

@@ -193,3 +193,29 @@ def test_a_huge_plan_is_drawn_thinned_with_every_finding_it_names():
     many = thin_plan({"t": t[:10], "joint_names": ["j0", "j1"], "positions": X[:10],
                       "check": {"ok": False, "collisions": [{"index": 1}] * 5000, "limit_violations": []}})
     assert len(many["check"]["collisions"]) == 200
+
+
+def test_a_goal_switch_is_drawn_old_and_new_remainders(tmp_path):
+    """executions/<id>/retarget: rerun shows each switch, the remainder the execution had and the one it has."""
+    from daemon.client import Client
+    from tests.conftest import start_daemon
+    d, ep = start_daemon(tmp_path / "data", simulate=["panda"], sim_rate=100.0, rerun={"mode": "save"})
+    try:
+        with Client([ep], timeout=30) as c:
+            t = np.linspace(0, 2.0, 101)
+            s = t / 2.0
+            q = DEFAULT + np.outer(10 * s**3 - 15 * s**4 + 6 * s**5, [0.4, 0.2, 0, 0.2, 0, 0, 0])
+            demo = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": q})["id"]
+            c.call("learn", {"learner": "dmp", "demos": [demo]})
+            plan = c.call("plan", {"dt": 0.01})
+            ex = c.call("execute", {"plan": plan["id"], "target": "panda"})["execution"]
+            time.sleep(0.5)
+            r = c.call(f"executions/{ex}/retarget", {"goal": (q[-1] + [0.1, -0.05, 0, 0, 0, 0, 0]).tolist()})
+            assert r["switched"], r
+            time.sleep(2.0)
+        d.viz.flush()
+    finally:
+        d.stop()
+    paths = set(RrdReader(str(tmp_path / "data" / "motiond.rrd")).store().schema().entity_paths())
+    assert {f"/executions/{ex}/retarget/1/old/ee_path", f"/executions/{ex}/retarget/1/new/ee_path"} <= paths, \
+        sorted(p for p in paths if "executions" in p)
