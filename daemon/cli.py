@@ -573,9 +573,8 @@ def cmd_execute(args) -> int:
     """Execute a plan and follow its progress on <ns>/executions/<id> until it ends; Ctrl-C cancels it."""
     import threading
     from .codec import unpack
-    plan = args.plan if not Path(args.plan).suffix or not Path(args.plan).exists() else read_plan_file(args.plan)
-    if isinstance(plan, str) and Path(plan).suffix.lower() in (".json", ".npz", ".csv"):
-        raise SystemExit(f"motiond: {plan}: no such file")
+    # a file (read here; a missing one is one line) or a stored plan's id
+    plan = read_plan_file(args.plan) if Path(args.plan).suffix.lower() in (".json", ".npz", ".csv") else args.plan
     states, ended = [], threading.Event()
 
     def on_progress(payload, key):

@@ -760,7 +760,7 @@ class Executor:
                                          "t0": tau_k, "duration": src["duration"], "origin": src["origin"]})
             with self.d.services.blame(summary["learner"], "plan"):
                 result = model.plan(req)
-            self.d.services._check_result(result, model, summary["learner"])
+            self.d.services.check_result(result, model, summary["learner"])
             n = len(result.t)
             Xr = np.tile(X_all[k], (n, 1))
             Xr[:, cols] = result.positions

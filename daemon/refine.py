@@ -238,7 +238,7 @@ class Session:
                 # exploration, not the learner: weights far enough out overflow the integration
                 return {"theta": theta, "plan": None, "safe": False, "check": None,
                         "why": "the candidate's plan is not finite (exploration too wide?)"}
-            self.services._check_result(result, model, self.parent["learner"])
+            self.services.check_result(result, model, self.parent["learner"])
         except BadRequest as e:
             return {"theta": theta, "plan": None, "safe": False, "why": e.message, "check": None}
         plan = {"joint_names": self.names, "t": result.t, "positions": result.positions,

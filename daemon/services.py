@@ -325,7 +325,7 @@ class Services:
             if not (math.isfinite(duration) and duration > 0):
                 raise BadRequest(f"data: the model's duration is {duration}")
             result = model.plan(PlanRequest.from_wire({}))
-            self._check_result(result, model, learner, client_data=True)
+            self.check_result(result, model, learner, client_data=True)
             if hasattr(model, "parameters"):
                 theta, scale = model.parameters({})
                 if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(scale))):
@@ -409,7 +409,7 @@ class Services:
             req.kinematics = self.d.robots.get(model.robot).point_kinematics(list(model.joint_names), frame)
         with self.blame(summary["learner"], "plan"):
             result = model.plan(req)
-        self._check_result(result, model, summary["learner"])
+        self.check_result(result, model, summary["learner"])
         plan = {"model": summary["id"], "robot": model.robot, "joint_names": list(model.joint_names),
                 "t": result.t, "positions": result.positions, "velocities": result.velocities,
                 "accelerations": result.accelerations, "reached_goal": result.reached_goal,
@@ -470,7 +470,7 @@ class Services:
 
     STOP_REASONS = ("duration", "goal_reached", "max_duration")
 
-    def _check_result(self, result, model, learner: str, client_data: bool = False) -> None:
+    def check_result(self, result, model, learner: str, client_data: bool = False) -> None:
         """The host checks every learner's PlanResult at the door, always, against the Plan schema's contract: a
         PlanResult; t, positions, velocities, accelerations of the right shapes (columns = joint names) and finite;
         reached_goal a bool, stop_reason one of STOP_REASONS, goal_error a finite number ≥ 0. What is wrong is the

@@ -10,6 +10,7 @@ from rerun.chunk import RrdReader
 
 from daemon.codec import as_array
 from tests.test_record_execute import DEFAULT, PANDA
+from tests.test_safe_execution import quintic
 
 
 def test_recording_holds_demos_plans_checks_and_executions(tmp_path):
@@ -202,9 +203,7 @@ def test_a_goal_switch_is_drawn_old_and_new_remainders(tmp_path):
     d, ep = start_daemon(tmp_path / "data", simulate=["panda"], sim_rate=100.0, rerun={"mode": "save"})
     try:
         with Client([ep], timeout=30) as c:
-            t = np.linspace(0, 2.0, 101)
-            s = t / 2.0
-            q = DEFAULT + np.outer(10 * s**3 - 15 * s**4 + 6 * s**5, [0.4, 0.2, 0, 0.2, 0, 0, 0])
+            t, q, _ = quintic(np.asarray(DEFAULT), np.asarray(DEFAULT) + [0.4, 0.2, 0, 0.2, 0, 0, 0], 2.0, 101)
             demo = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": q})["id"]
             c.call("learn", {"learner": "dmp", "demos": [demo]})
             plan = c.call("plan", {"dt": 0.01})

@@ -366,6 +366,7 @@ class MujocoSimulator(Simulator):
                                  np.array([j.velocity for j in self.robot.joints]))
         self._ref = (self.follower.q.copy(), np.zeros(len(self.names)))     # the reference at the state's time
         self._worlds: dict = {}
+        self._pools: dict = {}               # obstacle set -> RolloutPool (rollout_many), the last 2 kept
         self._world_lock = threading.Lock()
         context.on_scene_change(self._scene_changed)
 
@@ -468,7 +469,7 @@ class MujocoSimulator(Simulator):
     def close_workers(self) -> None:
         """End the rollout worker processes (the daemon stops)."""
         with self._world_lock:
-            pools = self.__dict__.pop("_pools", {})
+            pools, self._pools = self._pools, {}
         for pool in pools.values():
             pool.close()
 
@@ -481,7 +482,7 @@ class MujocoSimulator(Simulator):
         _, scene = self.context.obstacles(self.robot_name)
         key = hashlib.sha256(pack(scene + list(obstacles))).hexdigest()
         with self._world_lock:
-            pools = self.__dict__.setdefault("_pools", {})
+            pools = self._pools
             pool = pools.get(key)
             if pool is None or pool.alive() == 0:
                 pool = pools[key] = RolloutPool(self.robot_name, self.context.robot_config(self.robot_name),
