@@ -43,27 +43,40 @@ bounding radius (1 for a prismatic j; a mimic joint adds |scaling| × its lever 
 its master). Obstacles do not move. A configuration inside a segment at s is within
 S·s of the start and S·(1 − s) of the end, so within δ_ab/2 of the nearer end point.
 
-Two levels, both with coal's security margin (a pair counts as colliding when
+Three levels, all with coal's security margin (a pair counts as colliding when
 closer than its margin):
 
-1. every point is tested with each pair's margin inflated to
-   ``μ_ab = max(margin, (margin + D_ab)/2)``, D_ab the pair's largest δ over any
-   segment. A segment whose two end points pass is certified: clearance ≥ μ_ab ≥
-   margin at the points and ≥ μ_ab − D_ab/2 ≥ margin/2 in between.
+0. spans of segments are certified whole by one test inside each: the span [a, b]
+   is tested at a point c in it with each pair's margin inflated to ``m + R_ab``,
+   R_ab the cumulative δ of the segments from c back to a or on to b, whichever is
+   larger (every configuration on the curve in the span is within R_ab of c). A pass
+   certifies clearance ≥ margin on the whole span. Spans are cut coarse to fine where
+   the summed motion crosses multiples of 2ρ, ρ = 15 cm, 7.5 cm, … (the cuts nest, so
+   each level tests only the spans the last one left open) until they are two
+   segments long. Groups of pairs that are close all along (a wrist beside its
+   forearm) would fail every span for every pair: when the first level's middle span
+   fails pair by pair, those groups are split off and certified on their own spans
+   (their own, slower motion cut them; only their pairs active).
+1. the end points of the segments no span certified are tested with each pair's
+   margin inflated to ``μ_ab = max(margin, (margin + D_ab)/2)``, D_ab the pair's largest
+   δ over those segments. A segment whose two end points pass is certified:
+   clearance ≥ μ_ab ≥ margin at the points and ≥ μ_ab − D_ab/2 ≥ margin/2 in between.
 2. only the segments next to a point that failed level 1 are sub-sampled on the
    followed curve, with ``n = ceil(max δ / margin)`` sub-steps (adjacent samples ≤ margin
    of relative motion apart) and tested at ``margin``: again clearance ≥ margin/2 in between.
 
 Pairs that no joint of the trajectory moves relative to each other (δ = 0 on every
-segment) are tested once, at the first point, and left out of both levels.
+segment) are tested once, at the first point, and left out of the three levels.
 
 A passing report therefore guarantees clearance ≥ ``margin`` at every point and
-≥ ``margin / 2`` everywhere along the interpolated motion. In free space the
-whole trajectory is certified by level 1 alone (one test per point).
+≥ ``margin / 2`` everywhere along the interpolated motion. In free space level 0
+certifies most of a trajectory with a test per span, not per point (``checked``
+counts the configurations tested: the panda's 600-point gesture takes about 170).
 
 Collision tests run on pinocchio's broad-phase manager pool over the whole batch
-of configurations on all cores (``computeCollisionsInParallel``); only
-configurations found colliding are re-run pair by pair to name the geometries.
+of configurations on all cores (``computeCollisionsInParallel``; tests of a few
+pairs on its plain geometry pool); only configurations found colliding are re-run
+pair by pair to name the geometries.
 """
 
 from __future__ import annotations
@@ -96,6 +109,11 @@ MAX_TUBE = 200_000          # samples of one executed-motion tube
 OBSTACLE_PREFIX = "obstacle:"  # obstacles' geometry names in the gate's model (reports show the bare name)
 MAX_BUILT = 4096            # distinct obstacles' geometries kept built, per robot
 MAX_BUILT_BYTES = 4_000_000  # and their descriptions' bytes (vertices), per robot
+PROBE_PAIRS = 200          # level 0 probes pair by pair before its first test up to this many pairs (after, beyond)
+FEW_PAIRS = 8              # tests of at most this many active pairs skip the broad phase
+SPAN_REACH = 0.15          # [m] widest relative motion a span's centre test is tried for
+SPAN_FINEST = 0.002        # [m] the narrowest (spans shorter than SPAN_MIN segments end a class's descent first)
+SPAN_MIN = 2               # spans shorter than this (segments) are left to level 1
 MAX_DIAGNOSED = 20          # colliding configurations re-run pair by pair to name the geometries
 
 
@@ -303,6 +321,10 @@ class Setup:
     active: np.ndarray | None = None   # pairs currently active in the pool
     static_gdata: object = None        # pin.GeometryData with only the static pairs active (at the margin)
     static_mask: np.ndarray | None = None
+    pair_ab: np.ndarray | None = None            # (pairs, 2) geometry indices of each collision pair
+    probe_gdata: object = None                    # pin.GeometryData for level 0's pair-by-pair probe
+    plain_pool: object = None                     # pin.GeometryPool: tests of a few pairs (no broad phase)
+    applied: dict = field(default_factory=dict)   # id(pool) -> [margins, activations] set in its datas
     listed: list = field(default_factory=list)   # every obstacle checked, in order (those out of reach: no pairs)
 
 
@@ -493,17 +515,8 @@ class Gate:
         return groups, pair_group.astype(np.intp)
 
     def _set_margins(self, s: Setup, margins: np.ndarray) -> None:
-        """Per-pair security margins in every pool geometry data (only the pairs whose margin changed)."""
-        changed = np.arange(len(margins)) if s.margins is None else np.nonzero(s.margins != margins)[0]
-        if changed.size == 0:
-            return
-        values = margins[changed].tolist()
-        changed = changed.tolist()
-        for gd in s.pool.getGeometryDatas():
-            reqs = gd.collisionRequests
-            for k, mu in zip(changed, values):
-                reqs[k].security_margin = mu
-        s.margins = margins.copy()
+        """The per-pair security margins the next :meth:`_collide` tests with (set in a pool when it is used)."""
+        s.margins = np.asarray(margins, dtype=float)
 
     def _static_hits(self, s: Setup, static: np.ndarray, q: np.ndarray) -> bool:
         """Whether a static pair collides (at the margin) at configuration q: a geometry data of its own,
@@ -513,30 +526,48 @@ class Gate:
             for req in s.static_gdata.collisionRequests:
                 req.security_margin = self.margin
         if s.static_mask is None or not np.array_equal(s.static_mask, static):
-            for k, on in enumerate(static.tolist()):
-                (s.static_gdata.activateCollisionPair if on else s.static_gdata.deactivateCollisionPair)(k)
+            s.static_gdata.setActiveCollisionPairs(s.geom, self._table(s, static), True)
             s.static_mask = static.copy()
         r = self.robot
         return bool(pin.computeCollisions(r.model, r.data, s.geom, s.static_gdata, q, True))
 
+    def _table(self, s: Setup, per_pair: np.ndarray) -> np.ndarray:
+        """A geometry-by-geometry map with each collision pair's value at (first, second) (first < second)."""
+        if s.pair_ab is None:
+            s.pair_ab = np.array([(cp.first, cp.second) for cp in s.geom.collisionPairs], dtype=np.intp).reshape(-1, 2)
+        n = len(s.geom.geometryObjects)
+        table = np.zeros((n, n), dtype=per_pair.dtype)
+        table[s.pair_ab[:, 0], s.pair_ab[:, 1]] = per_pair
+        return table
+
     def _set_active(self, s: Setup, active: np.ndarray) -> None:
-        """Activate exactly the pairs in ``active`` in every pool geometry data."""
-        prev = s.active if s.active is not None else np.ones_like(active)
-        changed = np.nonzero(prev != active)[0].tolist()
-        if not changed:
-            s.active = active.copy()
-            return
-        on = active.tolist()
-        for gd in s.pool.getGeometryDatas():
-            for k in changed:
-                (gd.activateCollisionPair if on[k] else gd.deactivateCollisionPair)(k)
-        s.active = active.copy()
+        """The pairs the next :meth:`_collide` tests (activated in a pool when it is used)."""
+        s.active = np.asarray(active, dtype=bool)
 
     def _collide(self, s: Setup, Q: np.ndarray) -> np.ndarray:
-        """Indices of the columns of Q (nq, M) in collision under the pool's margins."""
+        """Indices of the columns of Q (nq, M) in collision, each pair at its margin (:meth:`_set_margins`),
+        the pairs of :meth:`_set_active` only. Many pairs: the broad-phase pool (its AABB tree skips the far
+        ones); a few (a group level 0 split off): the plain geometry pool, which tests only the active pairs
+        and does not update a tree of every geometry. A pool's margins and activations are set (one
+        pinocchio call per thread's data, from a geometry-by-geometry map) only when they changed."""
         if Q.shape[1] == 0:
             return np.zeros(0, dtype=np.intp)
-        res = pin.computeCollisionsInParallel(self.threads, s.pool, Q, True, False)
+        few = s.active is not None and int(s.active.sum()) <= FEW_PAIRS
+        if few and s.plain_pool is None:
+            s.plain_pool = pin.GeometryPool(self.robot.model, s.geom, self.threads)
+        pool = s.plain_pool if few else s.pool
+        applied = s.applied.setdefault(id(pool), [None, None])
+        if s.margins is not None and (applied[0] is None or not np.array_equal(applied[0], s.margins)):
+            table = self._table(s, s.margins)
+            for gd in pool.getGeometryDatas():
+                gd.setSecurityMargins(s.geom, table, True, True)
+            applied[0] = s.margins
+        if s.active is not None and (applied[1] is None or not np.array_equal(applied[1], s.active)):
+            table = self._table(s, s.active)
+            for gd in pool.getGeometryDatas():
+                gd.setActiveCollisionPairs(s.geom, table, True)
+            applied[1] = s.active
+        res = pin.computeCollisionsInParallel(self.threads, pool, Q, True, False)
         return np.nonzero(np.array(res, dtype=bool))[0]   # copied while `res` is alive
 
     # ---- the check ----
@@ -572,28 +603,36 @@ class Gate:
         s = self.setup(list(obstacles or []))
         T, m = X.shape[0], self.margin
         cols = [r.joints.index(j) for j in joints]
-        bound = S @ s.groups[cols]                                            # (T-1, groups): relative motion
-        worst = bound.max(axis=0) if T > 1 else np.ones(s.groups.shape[1])
+        G = s.groups[cols]                       # (k, groups): relative motion per unit joint motion
+        # a group's bound over segments is S @ G; it is zero everywhere exactly when S.max(0) @ G is
+        worst = S.max(axis=0) @ G if T > 1 else np.ones(G.shape[1])
         Q = np.ascontiguousarray(r.to_q(names, X).T)
         # pairs the trajectory never moves relative to each other: one test, at the first point
         static = worst[s.pair_group] == 0
         n_static = int(static.any())
         hits0 = np.zeros(int(n_static and self._static_hits(s, static, Q[:, 0])), dtype=np.intp)
         self._set_active(s, ~static)
-        # level 1: every point, each pair inflated by half its largest motion over any segment (rounded up to
-        # 0.5 mm: similar trajectories then share margins, and only changed ones are set in the pool)
-        inflated = np.ceil(np.maximum(m, 0.5 * (m + worst)) / MARGIN_STEP) * MARGIN_STEP
+        # level 0: spans of segments certified whole by a test at their centre (coarse to fine)
+        segs, n_spans = self._spans(s, Q, S, G, m, worst > 0)
+        self._set_active(s, ~static)
+        # level 1: the end points of the segments no span certified, each pair inflated by half its largest
+        # motion over those segments (rounded up to 0.5 mm: similar trajectories then share margins)
+        ends = np.unique(np.concatenate([segs, segs + 1])) if T > 1 else np.arange(T)
+        bound = S[segs] @ G                                                  # (segs, groups)
+        worst_left = bound.max(axis=0) if segs.size else np.zeros(G.shape[1])
+        inflated = np.ceil(np.maximum(m, 0.5 * (m + worst_left)) / MARGIN_STEP) * MARGIN_STEP
         self._set_margins(s, inflated[s.pair_group])
-        coarse = self._collide(s, Q)
+        coarse = ends[self._collide(s, Q[:, ends])]
         if coarse.size:
             self._set_margins(s, np.full(len(s.pair_group), m))
         hits_pt = coarse[self._collide(s, Q[:, coarse])] if coarse.size else coarse
         hits_pt = np.union1d(hits_pt, hits0)
-        # level 2: the segments next to a point that failed level 1 are sub-sampled at the margin
-        segs = np.unique(np.concatenate([coarse - 1, coarse]))
-        segs = segs[(segs >= 0) & (segs < T - 1)]
-        Xs, seg_of, lam = self.substeps(t, X, velocities, bound, segs)
+        # level 2: those segments next to a point that failed level 1 are sub-sampled at the margin
+        near = np.isin(segs, coarse) | np.isin(segs + 1, coarse)
+        Xs, seg_of, lam = self.substeps(t, X, velocities, bound[near], segs[near])
         Qs = np.ascontiguousarray(r.to_q(names, Xs).T) if len(Xs) else np.zeros((r.model.nq, 0))
+        if Qs.shape[1]:
+            self._set_margins(s, np.full(len(s.pair_group), m))
         hits_sub = self._collide(s, Qs)
         found = sorted([(float(t[i]), int(i), Q[:, i], False) for i in hits_pt] +
                        [(float(t[seg_of[h]] + lam[h] * (t[seg_of[h] + 1] - t[seg_of[h]])), int(seg_of[h]), Qs[:, h], True)
@@ -603,7 +642,7 @@ class Gate:
             for a, b, point in self.pairs_in_collision(q, s):
                 collisions.append({"index": index, "time": tt, "a": a, "b": b, "between": between, "point": point})
         n_hits = len(found)
-        n_checked = int(Q.shape[1] + coarse.size + Qs.shape[1] + n_static)
+        n_checked = int(n_spans + ends.size + coarse.size + Qs.shape[1] + n_static)
         failures = [(c["time"], c["index"], "collision") for c in collisions]
         failures += [(v["time"], v["index"], v["kind"]) for v in violations]
         first = min(failures) if failures else None
@@ -692,11 +731,136 @@ class Gate:
             return {"t": td, "X": Xd, "groups": groups, "extra": extra, "static": static,
                     "static_allow": np.where(static, static_allow, 0.0), "half_margin": 0.5 * m}
 
+    def _spans(self, s: Setup, Q: np.ndarray, S: np.ndarray, G: np.ndarray, m: float,
+               moving: np.ndarray) -> tuple[np.ndarray, int]:
+        """Level 0 (module docstring): certify spans of segments by one test inside each.
+
+        A span [a, b] of segments is tested at a point c inside it with each pair's margin inflated to m + R,
+        R the pair group's largest relative motion from c to anywhere on the followed curve in the span (the
+        cumulative segment bounds from c back to a and on to b; the largest over the spans tested together,
+        rounded up to MARGIN_STEP). A pass certifies clearance ≥ m on the whole curve of the span. Spans are
+        cut where the cumulative motion W (the largest group's, summed over segments) crosses a multiple of
+        2ρ, for ρ = SPAN_REACH, SPAN_REACH/2, … down to SPAN_FINEST: each ρ halves the last one's uncertified
+        spans (the cuts nest), so a test costs one configuration per span still open. Spans of fewer than
+        SPAN_MIN segments are left to level 1.
+
+        Groups that are close all along (a wrist next to its forearm) would fail every span for everyone: when
+        every span of a level fails, one of them is re-run pair by pair, and the groups colliding there are
+        split off and certified on their own spans (cut by their own, smaller motion) with only their pairs
+        active. ``moving`` are the groups to certify. Returns the segments no span certified (level 1 tests
+        them with every pair) and the number of configurations tested."""
+        T = Q.shape[1]
+        if T <= SPAN_MIN or not moving.any():
+            return np.arange(T - 1), 0
+        CS = np.vstack([np.zeros((1, S.shape[1])), np.cumsum(S, axis=0)])  # cumulative joint motion (T, k)
+        still = np.zeros(T - 1, dtype=bool)
+        jobs = [(moving, np.ones(T - 1, dtype=bool), SPAN_REACH)]
+        tested, probe = 0, True
+        while jobs:
+            cls, open_, rho = jobs.pop()
+            open_, n, split = self._span_pass(s, Q, CS, G, m, cls, open_, rho, probe)
+            tested += n
+            if split is not None:
+                probe = False
+                jobs.append(split)
+            still |= open_
+        return np.nonzero(still)[0], tested
+
+    def _span_pass(self, s: Setup, Q, CS, G, m: float, cls: np.ndarray, open_: np.ndarray, rho: float,
+                   probe: bool):
+        """The coarse-to-fine span tests of :meth:`_spans` for the groups ``cls`` (a mask) on the segments ``open_``,
+        from span reach ``rho`` down. With ``probe``, the first level's middle span is first tested pair by
+        pair: the groups failing there are split off. Returns the segments left open, the configurations
+        tested and, when groups were split off, (those groups, the segments open when they were, the reach
+        to start them at: where R, about 2ρ, fits in the clearance they had there)."""
+        T = Q.shape[1]
+        split, tested = None, 0
+        while rho >= SPAN_FINEST * (1 - 1e-9) and open_.any():
+            Gc = G[:, cls]
+            W = CS @ Gc.max(axis=1)       # bounds the motion of every group of the class: cuts spans
+            level = np.floor(W / (2 * rho))
+            cuts = np.flatnonzero(level[1:] != level[:-1]) + 1          # the first point past each multiple
+            lo = np.concatenate([[0], cuts])
+            hi = np.concatenate([cuts, [T - 1]])
+            keep = (hi - lo >= SPAN_MIN) & open_[np.minimum(lo, T - 2)]
+            lo, hi = lo[keep], hi[keep]
+            if lo.size == 0:
+                rho *= 0.5
+                continue
+            c = np.minimum(np.maximum(np.searchsorted(W, 0.5 * (W[lo] + W[hi])), lo + 1), hi - 1)
+            R = np.maximum((CS[c] - CS[lo]) @ Gc, (CS[hi] - CS[c]) @ Gc).max(axis=0)   # (groups of the class,)
+            mu = np.zeros(G.shape[1])
+            mu[cls] = np.ceil((m + R) / MARGIN_STEP) * MARGIN_STEP
+            self._set_active(s, cls[s.pair_group])
+            self._set_margins(s, mu[s.pair_group])
+            # the probe (module docstring): before the first test when it is cheap (few pairs), else only
+            # after a first level that mostly failed
+            done = False
+            if probe and cls.sum() > 1 and int(cls[s.pair_group].sum()) > PROBE_PAIRS:
+                passed = self._certify(s, Q, lo, hi, c, open_)
+                tested += lo.size
+                done, probe = True, 2 * passed < lo.size
+            if probe and cls.sum() > 1:
+                probe = False
+                gap = self._group_gaps(s, Q[:, c[lo.size // 2]])
+                tested += 1
+                # slow groups that fail anyway are close all along: they would drag the fast ones down to
+                # spans of their own scale (the fast ones that fail are resolved by the same halvings)
+                slow = mu - m < 0.5 * float((mu[cls] - m).max())
+                close = cls & np.isfinite(gap) & slow
+                if close.any() and (cls & ~close).any():
+                    split = (close, open_.copy(), max(0.5 * (float(gap[close].min()) - m), SPAN_FINEST))
+                    cls = cls & ~close
+                # the others that fail here start at the level where their motion fits the gap they had (R
+                # shrinks about in proportion to ρ): the levels above it would fail wholesale
+                hit = cls & np.isfinite(gap)
+                if hit.any():
+                    fits = float(np.min(np.maximum(gap[hit] - m, 0.0) / np.maximum(mu[hit] - m, 1e-12)))
+                    rho = max(rho * min(fits, 1.0), SPAN_FINEST)
+                if close.any() or hit.any():
+                    continue                  # this level again (or a finer one), as decided
+            probe = False
+            if not done:
+                self._certify(s, Q, lo, hi, c, open_)
+                tested += lo.size
+            rho *= 0.5
+        return open_, tested, split
+
+    def _certify(self, s: Setup, Q, lo, hi, c, open_) -> int:
+        """Test the spans [lo, hi] at their points c under the pool's margins; close (in ``open_``, in place)
+        the segments of those that pass. Returns how many passed."""
+        ok = np.ones(lo.size, dtype=bool)
+        ok[self._collide(s, np.ascontiguousarray(Q[:, c]))] = False
+        edge = np.zeros(Q.shape[1], dtype=np.int64)
+        edge[lo[ok]] += 1                     # spans do not overlap: each index once per array
+        edge[hi[ok]] -= 1
+        open_ &= np.cumsum(edge[:-1]) == 0
+        return int(ok.sum())
+
+    def _group_gaps(self, s: Setup, q: np.ndarray) -> np.ndarray:
+        """Each group's smallest distance at q among its pairs found colliding under the pool's current margins
+        and activations (inf for the groups with none), pair by pair on a geometry data of the gate's own."""
+        if s.probe_gdata is None:
+            s.probe_gdata = pin.GeometryData(s.geom)
+        gd = s.probe_gdata
+        gd.setSecurityMargins(s.geom, self._table(s, s.margins), True, True)
+        gd.setActiveCollisionPairs(s.geom, self._table(s, s.active), True)
+        r = self.robot
+        pin.computeCollisions(r.model, r.data, s.geom, gd, q, False)
+        res = gd.collisionResults
+        gap = np.full(s.groups.shape[1], np.inf)
+        for k in np.nonzero(s.active)[0].tolist():
+            if res[k].isCollision():
+                g = s.pair_group[k]
+                gap[g] = min(gap[g], pin.computeDistance(s.geom, gd, k).min_distance)
+        return gap
+
     def substeps(self, t, X, V, bound, segs):
-        """Sub-steps of segments ``segs`` on the followed curve, adjacent samples ≤ margin of relative motion apart."""
+        """Sub-steps of segments ``segs`` (their relative-motion bounds ``bound`` (segs, groups)) on the followed
+        curve, adjacent samples ≤ margin of relative motion apart."""
         if segs.size == 0:
             return np.zeros((0, X.shape[1])), np.zeros(0, dtype=np.intp), np.zeros(0)
-        need = np.maximum(np.ceil(bound[segs].max(axis=1) / self.margin) - 1, 0)      # float: no overflow
+        need = np.maximum(np.ceil(bound.max(axis=1) / self.margin) - 1, 0)      # float: no overflow
         if not np.isfinite(need).all() or need.sum() > MAX_CONFIGS:
             raise BadRequest(f"trajectory: checking it needs {need.sum():.3g} configurations (limit {MAX_CONFIGS}); "
                              "the motion between points is too large — use a finer time step")

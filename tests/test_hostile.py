@@ -535,11 +535,14 @@ def test_an_execute_whose_client_gave_up_is_not_started(tmp_path):
             t, X, _ = quintic(DEFAULT, DEFAULT + np.array([0.3, 0.2, 0, 0.2, 0, 0, 0]), 1.0, 51)
             demo = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": X})["id"]
             model = c.call("learn", {"learner": "dmp", "demos": [demo]})["model"]["id"]
-            tb = np.linspace(0.0, 300.0, 300_001)             # a 300,001-point check holds the one worker for seconds
+            # a 300,001-point check inside a ball holds the one worker for seconds: every point collides, so no
+            # span of points is certified at once and each is tested (in free space it would take 0.4 s)
+            tb = np.linspace(0.0, 300.0, 300_001)
             Xb = DEFAULT + 0.2 * np.sin(tb[:, None] / 50.0) * np.ones(7)
+            crate = sphere("crate", [0, 0, 0], 1.5)
             busy = threading.Thread(target=lambda: c.call("check", {
-                "robot": "panda", "trajectory": {"joint_names": PANDA, "t": tb, "positions": Xb}}, timeout=60),
-                daemon=True)
+                "robot": "panda", "trajectory": {"joint_names": PANDA, "t": tb, "positions": Xb},
+                "obstacles": [crate]}, timeout=60), daemon=True)
             busy.start()
             time.sleep(0.5)
             before = np.array(d.simulators["panda"].joint_state()["positions"][:7])

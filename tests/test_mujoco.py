@@ -118,14 +118,15 @@ def geom_clearance(world, robot_geoms, obstacle_geom, states, names):
 
 def test_a_campaign_of_gated_plans_near_obstacles_never_comes_closer_than_half_the_margin(physics):
     """50 random gate-ok reaches executed on the MuJoCo panda, each past a ball placed as near the hand's path as the
-    gate certifies (to 8 mm); every joint state the simulator published is judged by MuJoCo's geom distances."""
+    gate certifies (to 8 mm); every joint state the simulator published is judged by MuJoCo's geom distances (a
+    MuJoCo model of the test's own, from the URDF's meshes)."""
     from plugins.simulators.mujoco_sim import World
     d, c = physics
     sim = d.simulators["panda"]
     panda = d.robots.get("panda")
     rng = np.random.default_rng(7)
     margin = d.robots.gate("panda").margin
-    worst, outcomes = np.inf, []
+    worst, outcomes, world = np.inf, [], None
     log, ends = StateLog(c), []
     c.bus.subscribe("motiond/executions/*", lambda p, key: ends.append(msgpack.unpackb(p)))
     for k in range(200):
@@ -142,13 +143,20 @@ def test_a_campaign_of_gated_plans_near_obstacles_never_comes_closer_than_half_t
         if np.linalg.norm(side) < 1e-6:
             continue
         side /= np.linalg.norm(side)
-        gap, ok = 0.05, False
-        while gap < 0.3 and not ok:
-            ball = sphere("ball", P[20] + gap * side, 0.04)
-            ok = c.call("check", {"robot": "panda", "trajectory": plan, "obstacles": [ball]})["ok"]
-            gap += 0.008
-        if not ok:
+
+        def passes(gap):
+            return c.call("check", {"robot": "panda", "trajectory": plan,
+                                    "obstacles": [sphere("ball", P[20] + gap * side, 0.04)]})["ok"]
+        # the nearest passing gap in 5 cm .. 30 cm, to 8 mm, by bisection (the gate passes a ball farther out)
+        near, far = 0.05, 0.3
+        if passes(near):
+            far = near
+        elif not passes(far):
             continue
+        while far - near > 0.008:
+            mid = 0.5 * (near + far)
+            near, far = (near, mid) if passes(mid) else (mid, far)
+        ball = sphere("ball", P[20] + far * side, 0.04)
         sim.set_state(PANDA, list(start))
         time.sleep(0.15)
         c.call("scene/set", {"obstacles": [ball]})
@@ -162,9 +170,11 @@ def test_a_campaign_of_gated_plans_near_obstacles_never_comes_closer_than_half_t
         time.sleep(0.05)
         with log.lock:
             states = [q for _, q in log.states]
-        world = World(panda, [ball], sim.opts)
-        ob = next(g for g in range(world.model.ngeom) if world.model.geom(g).name == "obstacle:ball")
-        robot_geoms = [g for g in range(world.model.ngeom) if g != ob and world.model.geom_contype[g]]
+        if world is None:                      # the judge's own MuJoCo model, built once; the ball moves
+            world = World(panda, [ball], sim.opts)
+            ob = next(g for g in range(world.model.ngeom) if world.model.geom(g).name == "obstacle:ball")
+            robot_geoms = [g for g in range(world.model.ngeom) if g != ob and world.model.geom_contype[g]]
+        world.model.geom_pos[ob] = ball["pose"]["position"]
         worst = min(worst, geom_clearance(world, robot_geoms, ob, states, PANDA))
         assert worst >= margin / 2, (k, worst)
         c.call("scene/set", {"obstacles": []})

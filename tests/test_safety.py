@@ -75,7 +75,8 @@ def test_free_motion_passes(panda):
     t, X = seg(q0, q0 + 0.2, n=50)
     rep = panda.check(PANDA, t, X)
     assert rep["ok"], rep
-    assert rep["checked"] >= 50 and rep["margin"] == 0.01
+    # free space: spans of points are certified by a test inside each (level 0), far fewer than the 50 points
+    assert 1 <= rep["checked"] < 50 and rep["margin"] == 0.01
 
 
 def test_sweeping_joint1_through_a_box_is_refused_naming_the_box(panda):
@@ -93,6 +94,32 @@ def test_sweeping_joint1_through_a_box_is_refused_naming_the_box(panda):
     for c in rep["collisions"]:
         outside = np.maximum(np.abs(np.array(c["point"]) - [0.25, 0.35, 0.4]) - [0.1, 0.1, 0.2], 0.0)
         assert np.linalg.norm(outside) <= panda.margin + 1e-6, c
+
+
+def test_a_small_sphere_anywhere_along_a_sweep_is_caught(panda):
+    """A sweep certified span by span: a 2 cm ball on the hand's path, at a point or between two, wherever it is
+    (at a span's tested centre or far from it), fails the check there — on a fine 300-point sweep and on a coarse
+    21-point one (a span then reaches several cm from its centre). Testing the spans' centres at the bare margin,
+    without the span's motion added, passes the coarse ones."""
+    r = panda.robot
+    q0 = r.default_values(PANDA)
+    q1 = q0.copy()
+    q1[0] = q0[0] + 2.0
+    for n, where in ((300, (17.5, 37.5, 71.5, 150.5, 233.5, 290.5)), (21, tuple(range(2, 19)))):
+        t = np.linspace(0, 6.0, n)
+        x = t / 6.0
+        X = q0 + (3 * x ** 2 - 2 * x ** 3)[:, None] * (q1 - q0)     # from rest to rest
+        assert panda.check(PANDA, t, X)["ok"]
+        for k in where:
+            i = int(k)
+            at = X[i] + (k - i) * (X[i + 1] - X[i])
+            P, _ = r.fk(r.to_q(PANDA, at[None, :]))
+            ball = {"name": "ball", "shape": "sphere", "size": [0.02], "pose": {"position": P[0].tolist()}}
+            rep = panda.check(PANDA, t, X, obstacles=[ball])
+            assert not rep["ok"] and rep["first_failure"]["kind"] == "collision", (n, k)
+            hit = [c["time"] for c in rep["collisions"] if "ball" in (c["a"], c["b"])]
+            when = t[i] + (k - i) * (t[1] - t[0])
+            assert hit and min(abs(h - when) for h in hit) < 0.5, (n, k, hit)
 
 
 def test_thin_rod_between_two_free_samples_is_caught(panda):
@@ -175,6 +202,47 @@ def test_property_gate_never_passes_what_dense_sampling_shows_colliding(panda):
         for q in r.to_q(PANDA, dense):
             assert not pin.computeCollisions(r.model, r.data, s.geom, gd, q, True), f"trial {trial}"
     assert passes >= 5  # the property was exercised
+
+
+def test_property_span_certification_holds_on_long_motions_near_obstacles(panda):
+    """Level 0 certifies whole spans of points by one inflated test inside each: on long, curved motions past
+    obstacles (linear and Hermite), every pass is judged by sampling the followed curve densely with distances
+    on a geometry data of the test's own — clearance ≥ margin at the points and ≥ margin/2 in between."""
+    from daemon.safety import hermite
+    rng = np.random.default_rng(7)
+    r = panda.robot
+    q0 = r.default_values(PANDA)
+    m = panda.margin
+    passes = spans_used = 0
+    for trial in range(14):
+        obs = [{"name": f"s{k}", "shape": "sphere", "size": [float(rng.uniform(0.02, 0.08))],
+                "pose": {"position": [float(rng.uniform(-0.7, 0.7)), float(rng.uniform(-0.7, 0.7)),
+                                      float(rng.uniform(0.1, 1.1))]}} for k in range(4)]
+        T = 300                                  # 0.027 s apart, as plans are
+        t = np.linspace(0, 8.0, T)
+        w = 2 * np.pi * t[:, None] / 8.0        # from rest to rest, curved: two harmonics per joint
+        X = q0 + rng.uniform(-0.6, 0.6, 7) * (1 - np.cos(w)) / 2 + rng.uniform(-0.4, 0.4, 7) * np.sin(w) ** 2
+        V = np.gradient(X, t, axis=0) if trial % 2 else None
+        rep = panda.check(PANDA, t, X, velocities=V, obstacles=obs)
+        if not rep["ok"]:
+            continue
+        passes += 1
+        spans_used += rep["checked"] < T
+        s = panda.setup(obs)
+        gd = pin.GeometryData(s.geom)
+        lam = np.linspace(0, 1, 5)[:, None, None]
+        if V is None:
+            dense = X[:-1] + lam * (X[1:] - X[:-1])
+        else:
+            V0 = V.copy()
+            V0[0] = 0.0                          # the robot leaves the first point at rest
+            dense = hermite(X[:-1], V0[:-1], X[1:], V0[1:], np.diff(t)[:, None], lam)
+        for i, q in enumerate(r.to_q(PANDA, dense.reshape(-1, 7))):
+            pin.computeDistances(r.model, r.data, s.geom, gd, q)
+            d = min(res.min_distance for res in gd.distanceResults)
+            at_point = i // (T - 1) in (0, 4)
+            assert d >= (m if at_point else m / 2) - 1e-6, (trial, i, d)
+    assert passes >= 4 and spans_used >= 4      # the property was exercised, through level 0
 
 
 def test_ik_along_a_path_is_continuous_and_accurate(robots):
