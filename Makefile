@@ -20,8 +20,10 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/motiond demo
 
+# every core: tests use their own ports and data directories; a module's tests stay on one worker (its
+# daemon is started once). `.venv/bin/python -m pytest tests/x.py` runs one module alone.
 test: $(STAMP)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n auto --dist loadfile
 
 bench: $(STAMP)
 	$(BIN)/python -m benches

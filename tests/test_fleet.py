@@ -24,6 +24,17 @@ def start(args, tmp_path, name):
                             cwd=str(tmp_path))
 
 
+def listening(ep: str) -> bool:
+    """Whether something accepts TCP connections at a ``tcp/host:port`` endpoint."""
+    import socket
+    host, port = ep.removeprefix("tcp/").rsplit(":", 1)
+    try:
+        socket.create_connection((host, int(port)), 1).close()
+        return True
+    except OSError:
+        return False
+
+
 def wait_until(fn, timeout=30.0, step=0.2):
     deadline = time.time() + timeout
     while time.time() < deadline:
@@ -39,7 +50,8 @@ def lab(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("fleet")
     ep = endpoint()
     procs = {"router": start(["router", "--listen", ep], tmp, "router")}
-    time.sleep(0.5)
+    # the router listens once its interpreter is up (seconds on a loaded machine): wait for it, not a fixed time
+    assert wait_until(lambda: listening(ep), 30), "the router did not come up"
     for name, ns in NAMESPACES.items():
         extra = ["--simulate", "panda"] if name == "c" else []
         procs[name] = start(["run", "--mode", "client", "--connect", ep, "--namespace", ns, "--name", name,

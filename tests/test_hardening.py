@@ -191,10 +191,10 @@ def test_cheap_services_answer_while_heavy_ones_run(ctx):
                 h.call("plan", {"model": ids["model"], "coupling": {"substep": 1e-4}, "duration": 2.0, "check": False,
                                 "obstacles": [{"name": "b", "shape": "sphere", "size": [0.05],
                                                "pose": {"position": [0.5, 0, 0.5], "orientation": [0, 0, 0, 1]}}]})
-            except RemoteError as e:        # six at once on two cores may hit the 10 s bound: still bad_request
+            except RemoteError as e:        # four at once on two cores may hit the 10 s bound: still bad_request
                 assert e.code == "bad_request", e
             heavy_done.append(time.perf_counter())
-    threads = [threading.Thread(target=heavy) for _ in range(6)]
+    threads = [threading.Thread(target=heavy) for _ in range(d.cfg.workers)]   # every worker busy
     for th in threads:
         th.start()
     time.sleep(0.3)

@@ -25,6 +25,30 @@ def erd_share() -> Path:
     return Path(importlib.metadata.distribution("example-robot-data").locate_file("cmeel.prefix/share"))
 
 
+_MODELS: dict = {}     # (URDF bytes, package dirs, convex) -> (model, geometry, visual): parsed once per process
+_MAX_MODELS = 16
+
+
+def _models(urdf: Path, dirs: list[str], convex: bool):
+    """pinocchio's models of a URDF (collision meshes replaced by their convex hulls when ``convex``), parsed
+    and hulled once per process (daemons started one after another in one process — a test suite, a fleet —
+    took 0.8 s each for the panda): each robot gets copies of the models; the hulls, never changed after
+    they are built, are shared."""
+    key = (hashlib.sha256(urdf.read_bytes()).hexdigest(), tuple(dirs), bool(convex))
+    hit = _MODELS.get(key)
+    if hit is None:
+        model, geom, visual = pin.buildModelsFromUrdf(str(urdf), package_dirs=dirs, mimic=True)
+        for g in geom.geometryObjects:
+            if convex and isinstance(g.geometry, coal.BVHModelBase):
+                g.geometry.buildConvexHull(True, "Qt")
+                g.geometry = g.geometry.convex
+        while len(_MODELS) >= _MAX_MODELS:
+            _MODELS.pop(next(iter(_MODELS)))
+        hit = _MODELS[key] = (model, geom, visual)
+    model, geom, visual = hit
+    return model.copy(), geom.copy(), visual.copy()
+
+
 class UrdfRobot(Robot):
     """A robot from a URDF file (+ SRDF).
 
@@ -46,7 +70,7 @@ class UrdfRobot(Robot):
         dirs = [str(p) for p in package_dirs] or [str(erd_share())]
         if not urdf.exists():
             raise BadRequest(f"robot {name!r}: URDF {urdf} does not exist")
-        model, geom, self.visual = pin.buildModelsFromUrdf(str(urdf), package_dirs=dirs, mimic=True)
+        model, geom, self.visual = _models(urdf, dirs, convex)
         geom.addAllCollisionPairs()
         has_srdf = self.srdf is not None and self.srdf.exists()
         q_default = pin.neutral(model)
@@ -60,10 +84,6 @@ class UrdfRobot(Robot):
             ee = re.findall(r'end_effector name="[^"]+" parent_link="([^"]+)"', srdf_text)
             end_effector = ee[0] if ee else None
         self.convex = convex
-        for g in geom.geometryObjects:
-            if convex and isinstance(g.geometry, coal.BVHModelBase):
-                g.geometry.buildConvexHull(True, "Qt")
-                g.geometry = g.geometry.convex
         super().__init__(name, model, geom, q_default=q_default, end_effector=end_effector,
                          acceleration_limits=acceleration_limits, default_acceleration=default_acceleration,
                          description=description, urdf=urdf, package_dirs=dirs, has_srdf=has_srdf)
