@@ -46,12 +46,52 @@ def _is_integer(checker, instance) -> bool:
     return isinstance(instance, int) and not isinstance(instance, bool)
 
 
+_ANNOTATIONS = frozenset({"description", "title", "examples", "default", "$comment"})
+
+
+@lru_cache(maxsize=None)
+def inline(name: str) -> dict:
+    """Schema ``name`` with every ``$ref`` (also across files) replaced by what it points to: one
+    self-contained schema. The validator runs on it (resolving a reference at every use cost the
+    ``referencing`` library ~0.6 ms of a 601-point check's 1 ms validation) and the fuzz suite generates from
+    it. A reference beside other constraints becomes ``allOf`` of both (what JSON Schema 2020-12 means);
+    a reference that leads back into itself stays a ``$ref`` (the registry resolves it)."""
+    docs, _ = _load()
+
+    def walk(node, base: str, stack: frozenset):
+        if isinstance(node, list):
+            return [walk(v, base, stack) for v in node]
+        if not isinstance(node, dict):
+            return node
+        ref = node.get("$ref")
+        if isinstance(ref, str):
+            doc, _, pointer = ref.partition("#")
+            doc = doc.removesuffix(".json") if doc else base
+            key = (doc, pointer)
+            if doc not in docs:
+                return dict(node)              # not one of ours: left to the registry (which refuses it)
+            if key in stack:
+                return {**node, "$ref": f"{doc}.json#{pointer}"}
+            target = docs[doc]
+            for part in [p for p in pointer.split("/") if p]:
+                target = target[part]
+            out = walk(target, doc, stack | {key})
+            rest = {k: walk(v, base, stack) for k, v in node.items() if k != "$ref" and k not in _ANNOTATIONS}
+            return {"allOf": [out, rest]} if rest else out
+        return {k: walk(v, base, stack) for k, v in node.items() if k not in ("$defs", "$id")}
+
+    out = walk(docs[name], name, frozenset())
+    if "$schema" in docs[name]:
+        out["$schema"] = docs[name]["$schema"]
+    return out
+
+
 @lru_cache(maxsize=None)
 def validator(name: str):
     docs, registry = _load()
     base = jsonschema.validators.validator_for(docs[name])
     cls = jsonschema.validators.extend(base, type_checker=base.TYPE_CHECKER.redefine("integer", _is_integer))
-    return cls(docs[name], registry=registry)
+    return cls(inline(name), registry=registry)
 
 
 def _where(err) -> str:

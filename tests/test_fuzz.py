@@ -6,7 +6,6 @@ none may be ``internal``, and afterwards the daemon answers and the data it held
 """
 
 import copy
-import json
 import math
 import os
 
@@ -27,24 +26,6 @@ PANDA = [f"panda_joint{i}" for i in range(1, 8)]
 DEFAULT = [0, -0.785398, 0, -2.35619, 0, 1.5707, 0.785398]
 
 
-def inline(schema, docs, depth=0):
-    """The schema with every $ref (also across files) replaced by its target (hypothesis-jsonschema needs that)."""
-    if isinstance(schema, dict):
-        if "$ref" in schema:
-            ref = schema["$ref"]
-            doc, _, pointer = ref.partition("#")
-            target = docs[doc.removesuffix(".json")] if doc else docs["common"]
-            for part in [p for p in pointer.split("/") if p]:
-                target = target[part]
-            rest = {k: v for k, v in schema.items() if k != "$ref"}
-            return inline({**target, **rest}, docs, depth + 1) if depth < 8 else {}
-        return {k: inline(v, docs, depth) for k, v in schema.items() if k not in ("$schema", "$id", "$defs")}
-    if isinstance(schema, list):
-        return [inline(v, docs, depth) for v in schema]
-    return schema
-
-
-DOCS = {name: json.loads((schemas.SCHEMA_DIR / f"{name}.json").read_text()) for name in schemas.names()}
 SERVICES = {**Services.TABLE, "robots/panda/describe": Services.PATTERNS["robots/*/describe"],
             "executions/e-00000000/cancel": Services.PATTERNS["executions/*/cancel"],
             "executions/e-00000000/retarget": Services.PATTERNS["executions/*/retarget"]}
@@ -165,7 +146,7 @@ DESTRUCTIVE = {"demos/delete", "models/delete", "models/activate", "scene/set", 
 @pytest.mark.parametrize("service", sorted(SERVICES))
 def test_schema_instances_get_no_internal_reply(fuzzed, service):
     d, c, ids = fuzzed
-    schema = inline(DOCS[SERVICES[service][0]], DOCS)
+    schema = {k: v for k, v in schemas.inline(SERVICES[service][0]).items() if k != "$schema"}
 
     @settings(max_examples=EXAMPLES, deadline=None, database=None,
               suppress_health_check=list(HealthCheck))
