@@ -379,7 +379,13 @@ class Executor:
             ex.source = {"plan": msg["plan"], "model": plan["model"], "names": list(names), "cols": cols,
                          "t0": float(t[0]),
                          "dt": float(t[1] - t[0]), "duration": float(t[-1]), "origin": X[0].tolist(),
-                         "first": int(n_approach)}
+                         "first": int(n_approach), "space": "joint"}
+            if isinstance(plan.get("poses"), dict):
+                # a pose-space plan (cartesian_dmp): its DMP runs on the frame's pose; IK gave the joints
+                P0 = as_array(plan["poses"]["positions"], "poses.positions", ndim=2, cols=3)[0]
+                O0 = as_array(plan["poses"]["orientations"], "poses.orientations", ndim=2, cols=4)[0]
+                ex.source.update(space="pose", frame=plan["poses"]["frame"],
+                                 origin={"position": P0.tolist(), "orientation": O0.tolist()})
         with self._lock:
             for e in self.executions.values():
                 if e.robot == target and e.state == "running":
@@ -713,6 +719,21 @@ class Executor:
             del self.executions[k]
 
     # ---- a new goal while it runs ----
+    def _pose_joints(self, robot: str, src: dict, result, x_k: np.ndarray, v_k: np.ndarray):
+        """The joints of a pose-space remainder: warm-started IK along its poses from the joints at the switch
+        point (as a pose plan gets them), the first point exactly the switch point's position and velocity.
+        Returns (positions, velocities, indices of the poses out of reach)."""
+        poses = result.extra["poses"]
+        solver = self.d.robots.ik(robot, src["frame"])
+        seed = solver.robot.to_q(solver.joint_names, x_k[None, :])[0]
+        Xi, ok, _, _ = solver.solve(np.asarray(poses["positions"], dtype=float),
+                                    np.asarray(poses["orientations"], dtype=float), seed)
+        Xi[0] = x_k
+        t = result.t
+        Vi = np.gradient(Xi, t, axis=0) if len(t) > 2 else np.zeros_like(Xi)
+        Vi[0] = v_k
+        return Xi, Vi, np.nonzero(~ok)[0].tolist()
+
     def retarget(self, msg: dict, key: str) -> dict:
         """``executions/<id>/retarget {goal, stop_if_refused?}``: the running DMP continues from its phase toward
         ``goal``. The remainder from a switch point two command periods (plus the check's time) ahead is planned
@@ -736,8 +757,17 @@ class Executor:
         model, summary = self.d.services.model(src["model"])
         if not getattr(model, "retargetable", False):
             raise BadRequest(f"execution: a {summary['learner']} model cannot continue from its phase toward a new "
-                             "goal (dmp models can)")
-        goal = as_array(msg.get("goal"), "goal", ndim=1, cols=len(src["names"]))
+                             "goal (dmp and cartesian_dmp models can)")
+        pose = src.get("space") == "pose"
+        if pose:
+            goal = msg.get("goal")
+            if not isinstance(goal, dict) or not goal or set(goal) - {"position", "orientation"}:
+                raise BadRequest("goal: a cartesian_dmp execution takes a pose {position: [x, y, z], "
+                                 "orientation: [x, y, z, w]} (either part may be left out)")
+            goal = {k: as_array(v, f"goal.{k}", ndim=1, cols=3 if k == "position" else 4).tolist()
+                    for k, v in goal.items()}
+        else:
+            goal = as_array(msg.get("goal"), "goal", ndim=1, cols=len(src["names"]))
         robot = self.d.robots.get(ex.robot)
         # the switch point: two command periods ahead, plus what planning, checking and certifying the remainder
         # took the last time (a fresh daemon assumes RETARGET_CHECK_S)
@@ -754,18 +784,37 @@ class Executor:
             tau_k = src["t0"] + float(t_all[k] - t_all[src["first"]])
             if tau_k >= src["duration"] - src["dt"] / 2:
                 raise Conflict("goal: the movement is past its duration (arriving); plan a new movement")
-            req = PlanRequest.from_wire({"goal": goal.tolist(), "start": X_all[k, cols].tolist(), "dt": src["dt"],
-                                         "start_velocity": (V_all[k, cols] if V_all is not None
-                                                            else np.zeros(len(cols))).tolist(),
-                                         "t0": tau_k, "duration": src["duration"], "origin": src["origin"]})
+            v_k = V_all[k, cols] if V_all is not None else np.zeros(len(cols))
+            if pose:
+                # the pose DMP continues from the frame's planned pose and twist at the switch point
+                p_k, o_k, lin_k, ang_k = robot.frame_state(src["names"], X_all[k, cols], v_k, src["frame"])
+                start = {"position": p_k.tolist(), "orientation": o_k.tolist()}
+                start_velocity = [*lin_k.tolist(), *ang_k.tolist()]
+            else:
+                start, start_velocity = X_all[k, cols].tolist(), v_k.tolist()
+            req = PlanRequest.from_wire({"goal": goal if pose else goal.tolist(), "start": start, "dt": src["dt"],
+                                         "start_velocity": start_velocity, "t0": tau_k,
+                                         "duration": src["duration"], "origin": src["origin"]})
             with self.d.services.blame(summary["learner"], "plan"):
                 result = model.plan(req)
             self.d.services.check_result(result, model, summary["learner"])
             n = len(result.t)
             Xr = np.tile(X_all[k], (n, 1))
-            Xr[:, cols] = result.positions
             Vr = np.zeros_like(Xr)
-            Vr[:, cols] = result.velocities
+            if pose:
+                Xi, Vi, unreachable = self._pose_joints(ex.robot, src, result, X_all[k, cols], v_k)
+                if unreachable:
+                    why = (f"pose {unreachable[0]} of the new remainder (t = {float(t_all[k] + result.t[unreachable[0]] - result.t[0]):.3f} s "
+                           f"of the execution) is out of reach of {src['frame']!r}")
+                    if msg.get("stop_if_refused", False):
+                        ex.abort(f"retarget refused: {why}; stop_if_refused")
+                    self.d.emit("execution_retarget_refused", execution=ex.id, robot=ex.robot, why=why)
+                    return {"execution": ex.id, "switched": False, "why": f"refused: {why}",
+                            "state": "aborting" if msg.get("stop_if_refused", False) else "running"}
+                Xr[:, cols], Vr[:, cols] = Xi, Vi
+            else:
+                Xr[:, cols] = result.positions
+                Vr[:, cols] = result.velocities
             t_new = np.concatenate([t_all[:k], t_all[k] + (result.t - result.t[0])])
             X_new = np.vstack([X_all[:k], Xr])
             V_new = np.vstack([V_all[:k] if V_all is not None else np.zeros((k, Xr.shape[1])), Vr])
@@ -801,7 +850,7 @@ class Executor:
             if swapped:
                 latency = float(ex.started + t_new[k] - t_req)
                 self.d.emit("execution_retargeted", execution=ex.id, robot=ex.robot, index=k, t=float(t_new[k]),
-                            goal=goal.tolist())
+                            goal=goal if pose else goal.tolist())
                 self.d.viz.retarget(ex.id, ex.robot, ex.names, t_all, X_all, t_new, X_new, k)
                 return {"execution": ex.id, "switched": True, "index": int(k), "t": float(t_new[k]),
                         "latency": latency, "work": work, "points": int(len(t_new)), "duration": float(t_new[-1]),

@@ -260,6 +260,21 @@ class Robot:
             out.append(g)
         return out
 
+    def frame_state(self, names: list[str], x: np.ndarray, xd: np.ndarray, frame: str | None = None):
+        """A frame's pose and twist at joint values ``x`` and velocities ``xd`` of ``names``: position (3,),
+        quaternion [x, y, z, w] (4,), linear and angular velocity (3,) each, in the base frame. Its own
+        pinocchio data (safe beside other users)."""
+        from .ik import matrix_to_quat_xyzw
+        fid = self.frame_id(frame)
+        v_idx = np.array([j.idx_v for j in self.columns(names)])
+        data = self.model.createData()
+        q = self.to_q(names, np.asarray(x, dtype=float)[None, :])[0]
+        pin.framesForwardKinematics(self.model, data, q)
+        J = pin.computeFrameJacobian(self.model, data, q, fid, pin.LOCAL_WORLD_ALIGNED)[:, v_idx]
+        twist = J @ np.asarray(xd, dtype=float)
+        M = data.oMf[fid]
+        return (M.translation.copy(), matrix_to_quat_xyzw(M.rotation[None])[0], twist[:3].copy(), twist[3:].copy())
+
     def point_kinematics(self, names: list[str], frame: str | None = None):
         """``f(x, ẋ) -> (p, ṗ, J)`` for a frame's position: joint values of ``names`` in, J (3, len(names)).
 

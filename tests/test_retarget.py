@@ -104,6 +104,55 @@ def test_the_goal_moves_three_times_and_the_arm_arrives_at_the_last(cell):
     assert all(np.abs(Vc[k] - Vc[k - 1]).max() <= amax.max() * 0.01 for k in switch)
 
 
+def test_a_pose_goal_moves_twice_and_the_hand_arrives_at_the_last(cell):
+    """A cartesian_dmp reach (learned from the hand's poses along the joint demo) retargeted to two new pose goals
+    while it runs: the pose DMP continues from its phase and the hand's planned pose and twist at the switch
+    point, warm-started IK gives the joints; the hand arrives at the last goal, and what the robot is told stays
+    within its limits, continuous across the switches."""
+    from scipy.spatial.transform import Rotation
+    d, c, _ = cell
+    at_rest(d)
+    panda = d.robots.get("panda")
+    t, X, _ = quintic(DEFAULT, DEFAULT + np.array([0.5, 0.3, 0, 0.3, 0, 0, 0]), 4.0, 201)
+    P, R = panda.fk(panda.to_q(PANDA, X), "panda_hand_tcp")
+    O = Rotation.from_matrix(R).as_quat()
+    did = c.call("demos/add", {"robot": "panda", "space": "pose", "frame": "panda_hand_tcp", "t": t, "positions": P,
+                               "orientations": O})["id"]
+    model = c.call("learn", {"learner": "cartesian_dmp", "demos": [did]})["model"]["id"]
+    plan = c.call("plan", {"model": model, "dt": 0.02, "seed": DEFAULT.tolist()})
+    assert plan["check"]["ok"], [(v["value"], v["limit"]) for v in plan["check"]["limit_violations"][:3]]
+    states = States(c)
+    ex = c.call("execute", {"plan": plan["id"], "target": "panda"})["execution"]
+    goals = [P[-1] + [0.0, 0.05, 0.03], P[-1] + [0.03, -0.03, 0.05]]
+    replies = []
+    for g in goals:
+        time.sleep(0.8)
+        replies.append(c.call(f"executions/{ex}/retarget",
+                              {"goal": {"position": g.tolist(), "orientation": O[-1].tolist()}}))
+    assert all(r["switched"] for r in replies), replies
+    assert states.final(ex)["state"] == "done"
+    time.sleep(0.2)
+    with states.lock:
+        q_end = states.rows[-1][1]
+    hand, rot = panda.fk(panda.to_q(PANDA, q_end[None, :]), "panda_hand_tcp")
+    assert np.linalg.norm(hand[0] - goals[-1]) < 0.01, hand[0] - goals[-1]       # the hand at the last goal
+    assert (Rotation.from_matrix(rot[0]).inv() * Rotation.from_quat(O[-1])).magnitude() < 0.02
+    vmax = np.array([j.velocity for j in panda.joints][:7])
+    amax = np.array([j.acceleration for j in panda.joints][:7])
+    pts = [m for m in states.commands if m.get("execution") == ex and "positions" in m]
+    assert [m["index"] for m in pts] == list(range(len(pts)))
+    tc = np.array([m["t"] for m in pts])
+    Pc = np.array([m["positions"] for m in pts])[:, :7]
+    Vc = np.array([m["velocities"] for m in pts])[:, :7]
+    h = np.diff(tc)[:, None]
+    assert (np.abs(np.diff(Pc, axis=0)) <= 1.05 * vmax * h).all() and (np.abs(Vc) <= vmax).all()
+    assert (np.abs(np.diff(Vc, axis=0)) <= amax * h).all(), (np.abs(np.diff(Vc, axis=0)) / h).max(axis=0)
+    # a joint goal for a pose execution names the field
+    with pytest.raises(RemoteError) as e:
+        c.call(f"executions/{ex}/retarget", {"goal": DEFAULT.tolist()})
+    assert e.value.code in ("bad_request", "conflict")
+
+
 def test_a_retarget_into_an_obstacle_is_refused_and_the_old_motion_goes_on(cell):
     d, c, model = cell
     at_rest(d)

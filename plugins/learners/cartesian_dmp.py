@@ -62,6 +62,7 @@ class CartesianDmpModel(Model):
     learner = "cartesian_dmp"
     version = 1
     space = "pose"
+    retargetable = True          # continues from its phase and the frame's pose and twist toward a new pose goal
 
     def __init__(self, *, frame, robot, p0, q0, pg, qg, inner: dict, joint_names=None):
         self.frame = frame
