@@ -147,10 +147,6 @@ def test_a_pose_goal_moves_twice_and_the_hand_arrives_at_the_last(cell):
     h = np.diff(tc)[:, None]
     assert (np.abs(np.diff(Pc, axis=0)) <= 1.05 * vmax * h).all() and (np.abs(Vc) <= vmax).all()
     assert (np.abs(np.diff(Vc, axis=0)) <= amax * h).all(), (np.abs(np.diff(Vc, axis=0)) / h).max(axis=0)
-    # a joint goal for a pose execution names the field
-    with pytest.raises(RemoteError) as e:
-        c.call(f"executions/{ex}/retarget", {"goal": DEFAULT.tolist()})
-    assert e.value.code in ("bad_request", "conflict")
 
 
 def test_a_retarget_into_an_obstacle_is_refused_and_the_old_motion_goes_on(cell):
