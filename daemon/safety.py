@@ -671,8 +671,10 @@ class Gate:
 
         The followed curve is sampled densely (adjacent samples at most margin/4 of relative motion
         apart for every pair) and each sample is tested at a uniform margin of margin/2 + e, from the
-        largest e of (0, *extras) down (one pass in free space); ``extra[i]`` is the largest it passed (0 for every sample of a
-        certified path: its clearance is ≥ margin/2). A configuration q is certified by sample i when,
+        largest e of (0, *extras) down; at the largest, spans of samples are certified by one test inside
+        each (the check's level 0, the straight-line motion between neighbours bounding their relative
+        motion), so free space costs a test per span, not per sample. ``extra[i]`` is the largest e sample
+        i passed (0 for every sample of a certified path: its clearance is ≥ margin/2). A configuration q is certified by sample i when,
         for every group g of collision pairs, Σ_j L_jg |q_j − x_ij| ≤ extra[i] (for pairs the
         trajectory never moves, ``static_allow``: their distance at the first point − margin/2): each
         pair then moves relative to itself by at most that much, so its clearance stays ≥ margin/2.
@@ -714,25 +716,42 @@ class Gate:
                     dist = pin.computeDistance(s.geom, s.gdata, k).min_distance
                     g = s.pair_group[k]
                     static_allow[g] = min(static_allow[g], max(dist - 0.5 * m, 0.0))
+            N = Xd.shape[0]
+            extra = np.zeros(N)
+            pending = np.ones(N, dtype=bool)
+            Sd = np.abs(np.diff(Xd, axis=0))  # the straight-line motion between neighbours bounds theirs
+            # from the widest level down, span by span (the check's level 0 on the samples): a span that passes
+            # at margin/2 + e + R certifies all its samples at e with one test, so free space costs a test per
+            # span at the widest level; the samples no span certified are then tested one by one, from the
+            # widest level down
+            for e in sorted(extras, reverse=True):
+                if not pending.any() or N <= SPAN_MIN:
+                    break
+                between = pending[:-1] | pending[1:]   # spans may take in certified samples: they keep theirs
+                left, _ = self._spans(s, Q, Sd, groups, 0.5 * m + e, ~static, between)
+                closed = between.copy()
+                closed[left] = False
+                cert = np.zeros(N, dtype=bool)
+                cert[:-1] |= closed
+                cert[1:] |= closed
+                cert &= pending
+                extra[cert] = e
+                pending &= ~cert
             self._set_active(s, ~static[s.pair_group])
-            extra = np.zeros(Xd.shape[0])
-            pending = np.arange(Xd.shape[0])
-            # from the widest level down: in free space one pass certifies every sample at the top level,
-            # and only the samples that fail a level are tested at the next one
-            for e in sorted((0.0, *extras), reverse=True):
-                if pending.size == 0:
+            rest = np.nonzero(pending)[0]
+            for e in sorted(extras, reverse=True):
+                if rest.size == 0:
                     break
                 self._set_margins(s, np.full(len(s.pair_group), 0.5 * m + e))
-                hit = self._collide(s, Q[:, pending])
-                ok = np.ones(pending.size, dtype=bool)
-                ok[hit] = False
-                extra[pending[ok]] = e
-                pending = pending[~ok]
+                ok = np.ones(rest.size, dtype=bool)
+                ok[self._collide(s, Q[:, rest])] = False
+                extra[rest[ok]] = e
+                rest = rest[~ok]
             return {"t": td, "X": Xd, "groups": groups, "extra": extra, "static": static,
                     "static_allow": np.where(static, static_allow, 0.0), "half_margin": 0.5 * m}
 
     def _spans(self, s: Setup, Q: np.ndarray, S: np.ndarray, G: np.ndarray, m: float,
-               moving: np.ndarray) -> tuple[np.ndarray, int]:
+               moving: np.ndarray, open_: np.ndarray | None = None) -> tuple[np.ndarray, int]:
         """Level 0 (module docstring): certify spans of segments by one test inside each.
 
         A span [a, b] of segments is tested at a point c inside it with each pair's margin inflated to m + R,
@@ -747,14 +766,16 @@ class Gate:
         Groups that are close all along (a wrist next to its forearm) would fail every span for everyone: when
         every span of a level fails, one of them is re-run pair by pair, and the groups colliding there are
         split off and certified on their own spans (cut by their own, smaller motion) with only their pairs
-        active. ``moving`` are the groups to certify. Returns the segments no span certified (level 1 tests
-        them with every pair) and the number of configurations tested."""
+        active. ``moving`` are the groups to certify, ``open_`` (T-1,) the segments to (default: all). Returns
+        the segments no span certified (level 1 tests them with every pair) and the number of configurations
+        tested."""
         T = Q.shape[1]
+        start = np.ones(T - 1, dtype=bool) if open_ is None else open_.copy()
         if T <= SPAN_MIN or not moving.any():
-            return np.arange(T - 1), 0
+            return np.nonzero(start)[0], 0
         CS = np.vstack([np.zeros((1, S.shape[1])), np.cumsum(S, axis=0)])  # cumulative joint motion (T, k)
         still = np.zeros(T - 1, dtype=bool)
-        jobs = [(moving, np.ones(T - 1, dtype=bool), SPAN_REACH)]
+        jobs = [(moving, start, SPAN_REACH)]
         tested, probe = 0, True
         while jobs:
             cls, open_, rho = jobs.pop()
