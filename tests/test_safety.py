@@ -96,6 +96,76 @@ def test_sweeping_joint1_through_a_box_is_refused_naming_the_box(panda):
         assert np.linalg.norm(outside) <= panda.margin + 1e-6, c
 
 
+def test_property_a_deviation_the_tube_certifies_keeps_half_the_margin(panda):
+    """The executed-motion tube (certified span by span): every sample is clear by margin/2 + its ``extra``, and a
+    configuration within a sample's ``extra`` of it, in the tube's own lever-arm measure, keeps margin/2 from
+    everything — judged by distances on a geometry data of the test's own (a ball beside a sweep, and random
+    scenes), at the largest deviation the tube allows in random directions. Testing spans at their centre
+    without the span's motion gives samples more extra than they have."""
+    rng = np.random.default_rng(3)
+    r = panda.robot
+    q0 = r.default_values(PANDA)
+    m = panda.margin
+    judged = wide = 0
+
+    def ball_beside_a_sweep():
+        """A sweep of joint 1 with a ball beside the hand's path as near as the check passes (to 5 mm)."""
+        q1 = q0.copy()
+        q1[0] += 1.0
+        t = np.linspace(0, 3.0, 61)
+        x = t / 3.0
+        X = q0 + (3 * x ** 2 - 2 * x ** 3)[:, None] * (q1 - q0)
+        P, _ = r.fk(r.to_q(PANDA, X), "panda_hand")
+        side = np.cross(P[-1] - P[0], [0, 0, 1.0])
+        side /= np.linalg.norm(side)
+        near, far = 0.03, 0.3
+        while far - near > 0.005:
+            mid = 0.5 * (near + far)
+            ball = [{"name": "ball", "shape": "sphere", "size": [0.04], "pose": {"position": (P[23] + mid * side).tolist()}}]
+            near, far = (near, mid) if panda.check(PANDA, t, X, obstacles=ball)["ok"] else (mid, far)
+        return t, X, [{"name": "ball", "shape": "sphere", "size": [0.04], "pose": {"position": (P[23] + far * side).tolist()}}]
+
+    for trial in range(11):
+        if trial == 0:
+            t, X, obs = ball_beside_a_sweep()
+        else:
+            obs = [{"name": f"s{k}", "shape": "sphere", "size": [float(rng.uniform(0.02, 0.08))],
+                    "pose": {"position": [float(rng.uniform(-0.7, 0.7)), float(rng.uniform(-0.7, 0.7)),
+                                          float(rng.uniform(0.1, 1.1))]}} for k in range(3)]
+            t = np.linspace(0, 3.0, 151)
+            w = 2 * np.pi * t[:, None] / 3.0
+            X = q0 + rng.uniform(-0.5, 0.5, 7) * (1 - np.cos(w)) / 2
+        V = np.gradient(X, t, axis=0)
+        V[0] = V[-1] = 0.0
+        if not panda.check(PANDA, t, X, velocities=V, obstacles=obs)["ok"]:
+            assert trial > 0, "the sweep beside the ball passes the check"
+            continue
+        tube = panda.tube(PANDA, t, X, velocities=V, obstacles=obs)
+        s = panda.setup(obs)
+        gd = pin.GeometryData(s.geom)
+        G, extra, static = tube["groups"], tube["extra"], tube["static"]
+        # what extra means: every sample is clear of everything by margin/2 + its extra
+        for i, q in enumerate(r.to_q(PANDA, tube["X"])):
+            pin.computeDistances(r.model, r.data, s.geom, gd, q)
+            moving = [k for k, g in enumerate(s.pair_group) if not static[g]]
+            dist = min(gd.distanceResults[k].min_distance for k in moving)
+            assert dist >= m / 2 + extra[i] - 1e-6, (trial, i, extra[i], dist)
+        for i in (np.repeat(np.arange(len(extra)), 3) if trial == 0 else rng.choice(len(extra), 25, replace=False)):
+            d = rng.normal(size=7)
+            reach = np.abs(d) @ G                                        # per group, for a unit step along d
+            allow = np.where(static, tube["static_allow"], extra[i])
+            scale = np.min(np.where(reach > 0, allow / np.maximum(reach, 1e-12), np.inf))
+            if not np.isfinite(scale) or scale <= 0:
+                continue
+            q = r.to_q(PANDA, (tube["X"][i] + scale * d)[None, :])[0]
+            pin.computeDistances(r.model, r.data, s.geom, gd, q)
+            dist = min(res.min_distance for res in gd.distanceResults)
+            assert dist >= m / 2 - 1e-6, (trial, i, extra[i], dist)
+            judged += 1
+            wide += extra[i] >= 0.01
+    assert judged >= 50 and wide >= 20            # exercised, with tubes wider than the margin
+
+
 def test_a_small_sphere_anywhere_along_a_sweep_is_caught(panda):
     """A sweep certified span by span: a 2 cm ball on the hand's path, at a point or between two, wherever it is
     (at a span's tested centre or far from it), fails the check there — on a fine 300-point sweep and on a coarse
