@@ -723,7 +723,7 @@ class Gate:
             # from the widest level down, span by span (the check's level 0 on the samples): a span that passes
             # at margin/2 + e + R certifies all its samples at e with one test, so free space costs a test per
             # span at the widest level; the samples no span certified are then tested one by one, from the
-            # widest level down
+            # widest level down, and the others climb on their own (below)
             for e in sorted(extras, reverse=True):
                 if not pending.any() or N <= SPAN_MIN:
                     break
@@ -738,6 +738,19 @@ class Gate:
                 extra[cert] = e
                 pending &= ~cert
             self._set_active(s, ~static[s.pair_group])
+            # a span's R takes a little of its samples' clearance: each sample a span certified climbs on its
+            # own, one level up at a time until one fails — so every sample ends at the widest level it
+            # passes alone (what testing each sample at every level gave), at one or two tests per sample
+            climbing = ~pending
+            for e in sorted(extras):
+                cand = np.nonzero(climbing & (extra < e))[0]
+                if cand.size == 0:
+                    continue
+                self._set_margins(s, np.full(len(s.pair_group), 0.5 * m + e))
+                ok = np.ones(cand.size, dtype=bool)
+                ok[self._collide(s, Q[:, cand])] = False
+                extra[cand[ok]] = e
+                climbing[cand[~ok]] = False
             rest = np.nonzero(pending)[0]
             for e in sorted(extras, reverse=True):
                 if rest.size == 0:

@@ -102,6 +102,7 @@ def test_property_a_deviation_the_tube_certifies_keeps_half_the_margin(panda):
     everything — judged by distances on a geometry data of the test's own (a ball beside a sweep, and random
     scenes), at the largest deviation the tube allows in random directions. Testing spans at their centre
     without the span's motion gives samples more extra than they have."""
+    from daemon.safety import TUBE_LEVELS
     rng = np.random.default_rng(3)
     r = panda.robot
     q0 = r.default_values(PANDA)
@@ -144,12 +145,17 @@ def test_property_a_deviation_the_tube_certifies_keeps_half_the_margin(panda):
         s = panda.setup(obs)
         gd = pin.GeometryData(s.geom)
         G, extra, static = tube["groups"], tube["extra"], tube["static"]
-        # what extra means: every sample is clear of everything by margin/2 + its extra
+        # what extra means: every sample is clear of everything by margin/2 + its extra, and it is the widest
+        # level the sample passes (the next one up it does not: a tube narrower than it could be aborts good
+        # executions — the MuJoCo tracking tests left a tube the spans had narrowed)
+        levels = sorted(TUBE_LEVELS)
         for i, q in enumerate(r.to_q(PANDA, tube["X"])):
             pin.computeDistances(r.model, r.data, s.geom, gd, q)
             moving = [k for k, g in enumerate(s.pair_group) if not static[g]]
             dist = min(gd.distanceResults[k].min_distance for k in moving)
             assert dist >= m / 2 + extra[i] - 1e-6, (trial, i, extra[i], dist)
+            up = [e for e in levels if e > extra[i]]
+            assert not up or dist < m / 2 + up[0] + 1e-4, (trial, i, extra[i], dist)
         for i in (np.repeat(np.arange(len(extra)), 3) if trial == 0 else rng.choice(len(extra), 25, replace=False)):
             d = rng.normal(size=7)
             reach = np.abs(d) @ G                                        # per group, for a unit step along d
