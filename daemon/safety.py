@@ -746,18 +746,14 @@ class Gate:
                 cand = np.nonzero(climbing & (extra < e))[0]
                 if cand.size == 0:
                     continue
-                self._set_margins(s, np.full(len(s.pair_group), 0.5 * m + e))
-                ok = np.ones(cand.size, dtype=bool)
-                ok[self._collide(s, Q[:, cand])] = False
+                ok = self._free_at(s, Q, cand, 0.5 * m + e)
                 extra[cand[ok]] = e
                 climbing[cand[~ok]] = False
             rest = np.nonzero(pending)[0]
             for e in sorted(extras, reverse=True):
                 if rest.size == 0:
                     break
-                self._set_margins(s, np.full(len(s.pair_group), 0.5 * m + e))
-                ok = np.ones(rest.size, dtype=bool)
-                ok[self._collide(s, Q[:, rest])] = False
+                ok = self._free_at(s, Q, rest, 0.5 * m + e)
                 extra[rest[ok]] = e
                 rest = rest[~ok]
             return {"t": td, "X": Xd, "groups": groups, "extra": extra, "static": static,
@@ -888,6 +884,13 @@ class Gate:
                 g = s.pair_group[k]
                 gap[g] = min(gap[g], pin.computeDistance(s.geom, gd, k).min_distance)
         return gap
+
+    def _free_at(self, s: Setup, Q: np.ndarray, idx: np.ndarray, margin: float) -> np.ndarray:
+        """Whether each configuration ``Q[:, idx]`` is free at a uniform ``margin`` (the pool's active pairs)."""
+        self._set_margins(s, np.full(len(s.pair_group), margin))
+        ok = np.ones(idx.size, dtype=bool)
+        ok[self._collide(s, Q[:, idx])] = False
+        return ok
 
     def substeps(self, t, X, V, bound, segs):
         """Sub-steps of segments ``segs`` (their relative-motion bounds ``bound`` (segs, groups)) on the followed

@@ -54,6 +54,23 @@ class States:
         raise AssertionError(f"{eid} did not end")
 
 
+def commands_within_limits(states, ex, panda):
+    """What the robot was told for execution ``ex``, point by point: every point once and in order, positions
+    and velocities within the velocity and acceleration limits (continuous across switches). Returns the
+    commanded velocities (points, 7)."""
+    vmax = np.array([j.velocity for j in panda.joints][:7])
+    amax = np.array([j.acceleration for j in panda.joints][:7])
+    pts = [m for m in states.commands if m.get("execution") == ex and "positions" in m]
+    assert [m["index"] for m in pts] == list(range(len(pts)))            # every point once, in order
+    tc = np.array([m["t"] for m in pts])
+    Pc = np.array([m["positions"] for m in pts])[:, :7]
+    Vc = np.array([m["velocities"] for m in pts])[:, :7]
+    h = np.diff(tc)[:, None]
+    assert (np.abs(np.diff(Pc, axis=0)) <= 1.05 * vmax * h).all() and (np.abs(Vc) <= vmax).all()
+    assert (np.abs(np.diff(Vc, axis=0)) <= amax * h).all(), (np.abs(np.diff(Vc, axis=0)) / h).max(axis=0)
+    return Vc
+
+
 def at_rest(d):
     d.simulators["panda"].set_state(PANDA, list(DEFAULT))
     time.sleep(0.3)
@@ -92,14 +109,7 @@ def test_the_goal_moves_three_times_and_the_arm_arrives_at_the_last(cell):
     # what the robot was told, point by point (the kinematic simulator's own velocities stall when a point
     # arrives late, retarget or not): positions and velocities continuous across the three switches, within
     # the velocity and acceleration limits
-    pts = [m for m in states.commands if m.get("execution") == ex and "positions" in m]
-    assert [m["index"] for m in pts] == list(range(len(pts)))            # every point once, in order
-    tc = np.array([m["t"] for m in pts])
-    Pc = np.array([m["positions"] for m in pts])[:, :7]
-    Vc = np.array([m["velocities"] for m in pts])[:, :7]
-    h = np.diff(tc)[:, None]
-    assert (np.abs(np.diff(Pc, axis=0)) <= 1.05 * vmax * h).all() and (np.abs(Vc) <= vmax).all()
-    assert (np.abs(np.diff(Vc, axis=0)) <= amax * h).all(), (np.abs(np.diff(Vc, axis=0)) / h).max(axis=0)
+    Vc = commands_within_limits(states, ex, panda)
     switch = [r["index"] for r in replies]
     assert all(np.abs(Vc[k] - Vc[k - 1]).max() <= amax.max() * 0.01 for k in switch)
 
@@ -137,16 +147,7 @@ def test_a_pose_goal_moves_twice_and_the_hand_arrives_at_the_last(cell):
     hand, rot = panda.fk(panda.to_q(PANDA, q_end[None, :]), "panda_hand_tcp")
     assert np.linalg.norm(hand[0] - goals[-1]) < 0.01, hand[0] - goals[-1]       # the hand at the last goal
     assert (Rotation.from_matrix(rot[0]).inv() * Rotation.from_quat(O[-1])).magnitude() < 0.02
-    vmax = np.array([j.velocity for j in panda.joints][:7])
-    amax = np.array([j.acceleration for j in panda.joints][:7])
-    pts = [m for m in states.commands if m.get("execution") == ex and "positions" in m]
-    assert [m["index"] for m in pts] == list(range(len(pts)))
-    tc = np.array([m["t"] for m in pts])
-    Pc = np.array([m["positions"] for m in pts])[:, :7]
-    Vc = np.array([m["velocities"] for m in pts])[:, :7]
-    h = np.diff(tc)[:, None]
-    assert (np.abs(np.diff(Pc, axis=0)) <= 1.05 * vmax * h).all() and (np.abs(Vc) <= vmax).all()
-    assert (np.abs(np.diff(Vc, axis=0)) <= amax * h).all(), (np.abs(np.diff(Vc, axis=0)) / h).max(axis=0)
+    commands_within_limits(states, ex, panda)
 
 
 def test_a_retarget_into_an_obstacle_is_refused_and_the_old_motion_goes_on(cell):
