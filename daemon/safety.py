@@ -110,6 +110,7 @@ OBSTACLE_PREFIX = "obstacle:"  # obstacles' geometry names in the gate's model (
 MAX_BUILT = 4096            # distinct obstacles' geometries kept built, per robot
 MAX_BUILT_BYTES = 4_000_000  # and their descriptions' bytes (vertices), per robot
 PROBE_PAIRS = 200          # level 0 probes pair by pair before its first test up to this many pairs (after, beyond)
+PARALLEL_MIN = 32           # configurations from which a batch is tested on the pool's threads
 FEW_PAIRS = 8              # tests of at most this many active pairs skip the broad phase
 SPAN_REACH = 0.15          # [m] widest relative motion a span's centre test is tried for
 SPAN_FINEST = 0.002        # [m] the narrowest (spans shorter than SPAN_MIN segments end a class's descent first)
@@ -567,7 +568,9 @@ class Gate:
             for gd in pool.getGeometryDatas():
                 gd.setActiveCollisionPairs(s.geom, table, True)
             applied[1] = s.active
-        res = pin.computeCollisionsInParallel(self.threads, pool, Q, True, False)
+        # a short batch on one thread: a parallel region costs more than it saves below a few dozen configurations
+        threads = self.threads if Q.shape[1] >= PARALLEL_MIN else 1
+        res = pin.computeCollisionsInParallel(threads, pool, Q, True, False)
         return np.nonzero(np.array(res, dtype=bool))[0]   # copied while `res` is alive
 
     # ---- the check ----

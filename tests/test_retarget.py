@@ -30,13 +30,33 @@ def cell(tmp_path_factory):
         d.stop()
 
 
+OPEN: list = []          # every States of the running test: closed after it (autouse fixture below)
+
+
+@pytest.fixture(autouse=True)
+def _close_states():
+    """A test's subscriptions end with it: left open, every earlier test's 100 Hz joint-state and command
+    callbacks ran beside the next ones (four sets starved the simulated robot's states past the 100 ms
+    staleness bound while a goal streamed at 50 Hz)."""
+    yield
+    while OPEN:
+        OPEN.pop().close()
+
+
 class States:
     def __init__(self, c):
         self.rows, self.progress, self.lock = [], [], threading.Lock()
-        c.bus.subscribe("motiond/robots/panda/joint_states", self._state)
-        c.bus.subscribe("motiond/executions/*", lambda p, k: self.progress.append(msgpack.unpackb(p)))
+        self.bus = c.bus
+        self.subs = [c.bus.subscribe("motiond/robots/panda/joint_states", self._state),
+                     c.bus.subscribe("motiond/executions/*", lambda p, k: self.progress.append(msgpack.unpackb(p)))]
         self.commands = []
-        c.bus.subscribe("motiond/robots/panda/command", lambda p, k: self.commands.append(msgpack.unpackb(p)))
+        self.subs.append(c.bus.subscribe("motiond/robots/panda/command",
+                                         lambda p, k: self.commands.append(msgpack.unpackb(p))))
+        OPEN.append(self)
+
+    def close(self):
+        for sub in self.subs:
+            self.bus.unsubscribe(sub)
 
     def _state(self, payload, key):
         m = msgpack.unpackb(payload)
@@ -93,7 +113,7 @@ def test_the_goal_moves_three_times_and_the_arm_arrives_at_the_last(cell):
     # the first new command point runs two command periods plus the check's time after the request
     assert all(r["latency"] <= 2 * 0.01 + 0.2 for r in replies), [r["latency"] for r in replies]
     final = states.final(ex)
-    assert final["state"] == "done", final
+    assert final["state"] == "done", final.get("reason")
     time.sleep(0.2)
     with states.lock:
         ts = np.array([r[0] for r in states.rows])
@@ -211,7 +231,8 @@ def test_a_goal_streamed_at_50_hz_is_followed(cell):
         goal = base + np.array([0.1 * i / 49, -0.05 * i / 49, 0, 0, 0, 0, 0])
         c.bus.publish(f"motiond/executions/{ex}/goal", msgpack.packb({"goal": goal.tolist()}))
         time.sleep(0.02)
-    assert states.final(ex)["state"] == "done"
+    final = states.final(ex)
+    assert final["state"] == "done", final.get("reason")
     time.sleep(0.2)
     with states.lock:
         q = states.rows[-1][1]
