@@ -21,9 +21,12 @@ demo: $(STAMP)
 	$(BIN)/motiond demo
 
 # every core: tests use their own ports and data directories; a module's tests stay on one worker (its
-# daemon is started once). `.venv/bin/python -m pytest tests/x.py` runs one module alone.
+# daemon is started once). The real-time physics tests (marker realtime) run alone afterwards: beside another
+# worker's load the MuJoCo tracking error grew past the certified tube. `.venv/bin/python -m pytest tests/x.py`
+# runs one module alone.
 test: $(STAMP)
-	$(BIN)/python -m pytest -n auto --dist loadfile
+	$(BIN)/python -m pytest -n auto --dist loadfile -m "not realtime"
+	$(BIN)/python -m pytest -m realtime
 
 bench: $(STAMP)
 	$(BIN)/python -m benches

@@ -12,6 +12,7 @@ from tests.conftest import start_daemon
 from tests.test_safe_execution import DEFAULT, PANDA, Progress, StateLog, ee, quintic, sphere
 
 pytest.importorskip("mujoco")
+pytestmark = pytest.mark.realtime       # tracked in real time: make test runs this module alone
 
 GOAL = DEFAULT + np.array([0.5, -0.3, 0.4, 0.4, 0.3, -0.3, 0.5])
 
