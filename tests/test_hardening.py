@@ -580,8 +580,9 @@ def test_a_json_only_client_follows_events_executions_and_joint_states(tmp_path)
             t, X, V = quintic(np.array(DEFAULT), np.array(DEFAULT) + [0.2, 0, 0, 0, 0, 0, 0], 0.5, 26)
             eid = c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V},
                                      "target": "panda"})["execution"]
-            deadline = time.time() + 10
-            while time.time() < deadline and not any(k.endswith(eid) and m.get("state") == "done" for k, _, m in got):
+            deadline = time.time() + 10           # the progress and the events travel apart: wait for both
+            while time.time() < deadline and not (any(k.endswith(eid) and m.get("state") == "done" for k, _, m in got)
+                                                  and any(k == "motiond/json/events" for k, _, _ in got)):
                 time.sleep(0.1)
             assert all(enc.startswith("application/json") for _, enc, _ in got)
             progress = [m for k, _, m in got if k == f"motiond/json/executions/{eid}"]
