@@ -15,6 +15,8 @@ from daemon.client import Client, RemoteError
 from tests.conftest import start_daemon
 from tests.test_safe_execution import DEFAULT, PANDA, quintic, sphere
 
+pytestmark = pytest.mark.realtime       # latency and staleness bounds in real time: make test runs it alone
+
 
 @pytest.fixture(scope="module")
 def cell(tmp_path_factory):
