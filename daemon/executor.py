@@ -52,6 +52,7 @@ from . import codec
 from .codec import as_array
 from .errors import BadRequest, Conflict, NotFound, Unsafe
 from .safety import hermite
+from .ik import joint_path
 from .learning import PlanRequest
 from .store import new_id
 
@@ -719,6 +720,18 @@ class Executor:
             del self.executions[k]
 
     # ---- a new goal while it runs ----
+    def _refused(self, ex, msg: dict, said: str, why: str, reason: str, report: dict | None = None) -> dict:
+        """A retarget's remainder refused: the old motion goes on (or, with ``stop_if_refused``, stops with
+        ``reason``); an event and the reply say why."""
+        stop = bool(msg.get("stop_if_refused", False))
+        if stop:
+            ex.abort(f"{reason}; stop_if_refused")
+        self.d.emit("execution_retarget_refused", execution=ex.id, robot=ex.robot, why=why)
+        out = {"execution": ex.id, "switched": False, "why": said, "state": "aborting" if stop else "running"}
+        if report is not None:
+            out["check"] = report
+        return out
+
     def _pose_joints(self, robot: str, src: dict, result, x_k: np.ndarray, v_k: np.ndarray):
         """The joints of a pose-space remainder: warm-started IK along its poses from the joints at the switch
         point (as a pose plan gets them), the first point exactly the switch point's position and velocity.
@@ -726,12 +739,8 @@ class Executor:
         poses = result.extra["poses"]
         solver = self.d.robots.ik(robot, src["frame"])
         seed = solver.robot.to_q(solver.joint_names, x_k[None, :])[0]
-        Xi, ok, _, _ = solver.solve(np.asarray(poses["positions"], dtype=float),
-                                    np.asarray(poses["orientations"], dtype=float), seed)
-        Xi[0] = x_k
-        t = result.t
-        Vi = np.gradient(Xi, t, axis=0) if len(t) > 2 else np.zeros_like(Xi)
-        Vi[0] = v_k
+        Xi, Vi, ok = joint_path(solver, result.t, poses["positions"], poses["orientations"], seed)
+        Xi[0], Vi[0] = x_k, v_k
         return Xi, Vi, np.nonzero(~ok)[0].tolist()
 
     def retarget(self, msg: dict, key: str) -> dict:
@@ -806,11 +815,7 @@ class Executor:
                 if unreachable:
                     why = (f"pose {unreachable[0]} of the new remainder (t = {float(t_all[k] + result.t[unreachable[0]] - result.t[0]):.3f} s "
                            f"of the execution) is out of reach of {src['frame']!r}")
-                    if msg.get("stop_if_refused", False):
-                        ex.abort(f"retarget refused: {why}; stop_if_refused")
-                    self.d.emit("execution_retarget_refused", execution=ex.id, robot=ex.robot, why=why)
-                    return {"execution": ex.id, "switched": False, "why": f"refused: {why}",
-                            "state": "aborting" if msg.get("stop_if_refused", False) else "running"}
+                    return self._refused(ex, msg, f"refused: {why}", why, f"retarget refused: {why}")
                 Xr[:, cols], Vr[:, cols] = Xi, Vi
             else:
                 Xr[:, cols] = result.positions
@@ -828,11 +833,8 @@ class Executor:
             if not report["ok"]:
                 ff = report["first_failure"]
                 why = f"{ff['kind']} at t = {float(t_new[j0] + ff['time']):.3f} s of the execution"
-                if msg.get("stop_if_refused", False):
-                    ex.abort(f"retarget refused by the safety gate ({why}); stop_if_refused")
-                self.d.emit("execution_retarget_refused", execution=ex.id, robot=ex.robot, why=why)
-                return {"execution": ex.id, "switched": False, "why": f"refused by the safety gate: {why}",
-                        "check": report, "state": "aborting" if msg.get("stop_if_refused", False) else "running"}
+                return self._refused(ex, msg, f"refused by the safety gate: {why}", why,
+                                     f"retarget refused by the safety gate ({why})", report)
             # certified from where the watch may still look (the tracking lag back from the last point sent) on;
             # the executed past needs no tube
             s0 = max(0, int(np.searchsorted(t_new, t_new[j0] - self.opts["tracking_lag"])) - 3)

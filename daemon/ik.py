@@ -33,6 +33,14 @@ def matrix_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
     return out
 
 
+def joint_path(solver, t: np.ndarray, positions: np.ndarray, orientations: np.ndarray, seed=None):
+    """A pose path (T, 3) + (T, 4) at times t as joints of ``solver.joint_names``: warm-started IK along it
+    (seed: a configuration (nq,) or None), velocities by ``np.gradient``. Returns (X (T, k), V (T, k), reached (T,))."""
+    X, ok, _, _ = solver.solve(np.asarray(positions, dtype=float), np.asarray(orientations, dtype=float), seed)
+    V = np.gradient(X, t, axis=0) if len(t) > 2 else np.zeros_like(X)
+    return X, V, ok
+
+
 class IkSolver:
     """IK for one robot frame. ``solve(positions (T,3), orientations (T,4), seed?)``."""
 

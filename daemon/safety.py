@@ -318,8 +318,8 @@ class Setup:
     groups: np.ndarray    # (n_joints, n_groups) relative-motion lever arms
     pair_group: np.ndarray  # group index of each collision pair
     names: list
-    margins: np.ndarray | None = None  # security margins currently set in the pool
-    active: np.ndarray | None = None   # pairs currently active in the pool
+    margins: np.ndarray | None = None  # per-pair security margins the next _collide uses (set in a pool then)
+    active: np.ndarray | None = None   # pairs the next _collide tests (activated in a pool then)
     static_gdata: object = None        # pin.GeometryData with only the static pairs active (at the margin)
     static_mask: np.ndarray | None = None
     pair_ab: np.ndarray | None = None            # (pairs, 2) geometry indices of each collision pair
@@ -775,10 +775,11 @@ class Gate:
         spans (the cuts nest), so a test costs one configuration per span still open. Spans of fewer than
         SPAN_MIN segments are left to level 1.
 
-        Groups that are close all along (a wrist next to its forearm) would fail every span for everyone: when
-        every span of a level fails, one of them is re-run pair by pair, and the groups colliding there are
-        split off and certified on their own spans (cut by their own, smaller motion) with only their pairs
-        active. ``moving`` are the groups to certify, ``open_`` (T-1,) the segments to (default: all). Returns
+        Groups that are close all along (a wrist next to its forearm) would fail every span for everyone: the
+        first level's middle span is probed pair by pair (before its first test when there are few pairs,
+        else after a first level that mostly failed); the slow groups colliding there are split off and
+        certified on their own spans (cut by their own, smaller motion) with only their pairs active, and the
+        others start at the level their motion fits the gap they had. ``moving`` are the groups to certify, ``open_`` (T-1,) the segments to (default: all). Returns
         the segments no span certified (level 1 tests them with every pair) and the number of configurations
         tested."""
         T = Q.shape[1]

@@ -20,6 +20,7 @@ import numpy as np
 
 from .codec import as_array
 from .errors import BadRequest, Conflict, Internal, MotiondError, NotFound, TooLarge
+from .ik import joint_path
 from .learning import Demo, PlanRequest
 from .store import public
 
@@ -529,10 +530,9 @@ class Services:
         if msg.get("seed") is not None:
             seed_x = as_array(msg["seed"], "seed", ndim=1, cols=len(solver.joint_names))
             seed = solver.robot.to_q(solver.joint_names, seed_x[None, :])[0]
-        X, ok, _, _ = solver.solve(poses["positions"], poses["orientations"], seed)
-        poses["unreachable"] = np.nonzero(~ok)[0].tolist()      # also when the plan is not checked
         t = result.t
-        V = np.gradient(X, t, axis=0) if len(t) > 2 else np.zeros_like(X)
+        X, V, ok = joint_path(solver, t, poses["positions"], poses["orientations"], seed)
+        poses["unreachable"] = np.nonzero(~ok)[0].tolist()      # also when the plan is not checked
         plan.update(robot=robot, joint_names=list(solver.joint_names), positions=X, velocities=V,
                     accelerations=np.gradient(V, t, axis=0) if len(t) > 2 else np.zeros_like(X))
         return poses["unreachable"]
