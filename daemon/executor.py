@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import logging
 import math
+import queue
 import threading
 import time
 from collections import OrderedDict
@@ -51,7 +52,7 @@ import numpy as np
 from . import codec
 from .codec import as_array
 from .errors import BadRequest, Conflict, NotFound, Unsafe
-from .safety import hermite
+from .safety import TUBE_LEVELS, hermite
 from .ik import joint_path
 from .learning import PlanRequest
 from .store import new_id
@@ -62,6 +63,8 @@ JUMP_SLACK = 0.02       # [rad | m] a bridged robot's joint may move 2 × its ve
 CONFLICT_WINDOW = 2.0   # [s] states that jumped this recently (two publishers?) refuse and stop executions
 PROGRESS_S = 0.1
 RETARGET_CHECK_S = 0.04  # a first retarget's lead for planning, checking and certifying its remainder
+RETARGET_SLACK_S = 0.004  # the switch point is at least this much later than the expected work is done
+RETARGET_TUBE_S = 0.15  # [s] of a new remainder certified (tube) before the swap; the rest right after it
 WATCH_S = 0.01          # the watch runs at least every 10 ms while streaming
 KEEP_FINISHED = 64      # finished executions kept for cancel / status queries
 MAX_DURATION = 3600.0   # [s] of one execution
@@ -231,6 +234,16 @@ class JointStates:
         return q, v, (now - min(ats)) if ats else math.inf
 
 
+def splice(old: dict, new: dict) -> dict:
+    """A certified tube of ``old``'s samples before ``new``'s first one, then ``new``'s (a retarget's remainder
+    certified from its switch point's segment on; before that the path, and so the old certificate, is the same).
+    What the watch reads: t, X, groups, allow, half_margin."""
+    cut = int(np.searchsorted(old["t"], new["t"][0]))
+    return {"t": np.concatenate([old["t"][:cut], new["t"]]), "X": np.vstack([old["X"][:cut], new["X"]]),
+            "groups": new["groups"], "allow": np.vstack([old["allow"][:cut], new["allow"]]),
+            "extra": np.concatenate([old["extra"][:cut], new["extra"]]), "half_margin": new["half_margin"]}
+
+
 class Execution:
     def __init__(self, eid, robot, names, t, X, V, continuous, obstacles, tube=None, amax=None):
         self.id, self.robot, self.names, self.t, self.X, self.V = eid, robot, names, t, X, V
@@ -263,6 +276,8 @@ class Executor:
         self.executions: OrderedDict[str, Execution] = OrderedDict()
         self._lock = threading.Lock()
         self._retarget_cost = RETARGET_CHECK_S
+        self._tubes: queue.SimpleQueue = queue.SimpleQueue()   # swapped-in remainders whose tube is to finish
+        self._tube_thread: threading.Thread | None = None
         self.states = JointStates(daemon.bus, daemon.keys, daemon.robots.names(), daemon.cfg.max_payload,
                                   limits_of=self._limits)
 
@@ -670,10 +685,14 @@ class Executor:
         at least one sample of the followed curve between the window's points (``Gate.tube``)."""
         if tube is None:
             return None
+        if t_all[hi_i] > tube["t"][-1] + 1e-9:
+            # a retarget's remainder is certified RETARGET_TUBE_S ahead at first, the rest right after its swap
+            return (f"left the certified tube: it ends at t = {tube['t'][-1]:.3f} s and the last point sent is at "
+                    f"t = {t_all[hi_i]:.3f} s (the new remainder's tube was not finished in time)")
         a, b = np.searchsorted(tube["t"], [t_all[lo_i], t_all[hi_i]])
         b = max(b + 1, a + 1)
         moved = np.abs(q[None, :] - tube["X"][a:b]) @ tube["groups"]         # (w, G) relative motion bounds
-        allow = np.where(tube["static"][None, :], tube["static_allow"][None, :], tube["extra"][a:b, None])
+        allow = tube["allow"][a:b]
         slack = (allow - moved).min(axis=1)
         best = int(np.argmax(slack))
         if slack[best] >= 0:
@@ -745,11 +764,11 @@ class Executor:
 
     def retarget(self, msg: dict, key: str) -> dict:
         """``executions/<id>/retarget {goal, stop_if_refused?}``: the running DMP continues from its phase toward
-        ``goal``. The remainder from a switch point two command periods (plus the check's time) ahead is planned
+        ``goal``. The remainder from a switch point the daemon's expected work (plus a quarter) ahead is planned
         from the planned state there (position and velocity continuous), the whole new path is checked by the
-        gate against the scene, the limits and between its points, its tube is built, and it is swapped in
-        before the streamer reaches the switch point; a remainder the gate refuses leaves the old one running
-        (or stops it, with ``stop_if_refused``)."""
+        gate against the scene, the limits and between its points, its tube's first RETARGET_TUBE_S is built, and
+        it is swapped in before the streamer reaches the switch point (the rest of the tube right after); a
+        remainder the gate refuses leaves the old one running (or stops it, with ``stop_if_refused``)."""
         t_req = time.monotonic()
         eid = self.d.keys.chunk(key, 1)
         ex = self.executions.get(eid)
@@ -778,14 +797,14 @@ class Executor:
         else:
             goal = as_array(msg.get("goal"), "goal", ndim=1, cols=len(src["names"]))
         robot = self.d.robots.get(ex.robot)
-        # the switch point: two command periods ahead, plus what planning, checking and certifying the remainder
-        # took the last time (a fresh daemon assumes RETARGET_CHECK_S)
-        lead = 2 * src["dt"] + 1.25 * self._retarget_cost
+        # the switch point: the first command point after what planning, checking and certifying the remainder
+        # took the last time (a fresh daemon assumes RETARGET_CHECK_S), with a quarter of it (≥ 4 ms) to spare
+        lead = self._retarget_cost + max(0.25 * self._retarget_cost, RETARGET_SLACK_S)
         for _attempt in range(3):
             t_work = time.monotonic()
             now = time.monotonic() - ex.started
             with ex.lock:
-                t_all, X_all, V_all = ex.t, ex.X, ex.V
+                t_all, X_all, V_all, tube_all = ex.t, ex.X, ex.V, ex.tube
             k = max(int(np.searchsorted(t_all, now + lead)), src["first"], max(ex.index, 0) + 1)
             if k >= len(t_all) - 1:
                 raise Conflict("goal: the movement ends before a new remainder could start; plan a new movement")
@@ -836,20 +855,42 @@ class Executor:
                 return self._refused(ex, msg, f"refused by the safety gate: {why}", why,
                                      f"retarget refused by the safety gate ({why})", report)
             # certified from where the watch may still look (the tracking lag back from the last point sent) on;
-            # the executed past needs no tube
+            # the executed past needs no tube. Before the swap, from the switch point's segment to RETARGET_TUBE_S
+            # past it, the old tube's samples before it kept (the path is the same there); the rest right after
+            # the swap (_finish_tube), long before the streamer gets there
             s0 = max(0, int(np.searchsorted(t_new, t_new[j0] - self.opts["tracking_lag"])) - 3)
-            tube = self.d.robots.gate(ex.robot).tube(ex.names, t_new[s0:], X_new[s0:], V_new[s0:],
-                                                     self.d.gate_obstacles(ex.robot, obstacles)[1])
+            s1 = min(len(t_new), int(np.searchsorted(t_new, t_new[k] + RETARGET_TUBE_S)) + 2)
+            near = k - 1 if tube_all is not None and tube_all["t"][-1] >= t_all[k - 1] else s0
+            if near == s0:
+                levels, spans = TUBE_LEVELS, True
+            else:
+                # a short stretch that starts where the old path was certified: each sample on its own, from the
+                # widest level the old tube had around the switch point down (most pass at the first)
+                i = int(np.searchsorted(tube_all["t"], t_all[k]))
+                e_star = float(tube_all["extra"][max(i - 4, 0):i + 4].max(initial=0.0))
+                levels, spans = tuple(e for e in TUBE_LEVELS if e <= e_star) or TUBE_LEVELS[:1], False
+            tube = self.d.robots.gate(ex.robot).tube(ex.names, t_new[near:s1], X_new[near:s1], V_new[near:s1],
+                                                     self.d.gate_obstacles(ex.robot, obstacles)[1], levels,
+                                                     moving_start=near > 0, spans=spans)
             work = time.monotonic() - t_work
             self._retarget_cost = 0.5 * self._retarget_cost + 0.5 * work
             with ex.lock:
-                if ex.index < k and ex.state == "running":
+                # a scene change after the check would have been judged against the old remainder, and another
+                # retarget's swap meanwhile changed the path this one continues: plan and check again
+                fresh = report["scene_version"] == self.d.scene.version and ex.X is X_all
+                if fresh and near != s0:
+                    fresh = (ex.tube is not None and ex.tube["t"][-1] >= t_all[k - 1]
+                             and ex.tube["groups"].shape == tube["groups"].shape)
+                    tube = splice(ex.tube, tube) if fresh else tube
+                if ex.index < k and ex.state == "running" and fresh:
                     ex.t, ex.X, ex.V, ex.tube = t_new, X_new, V_new, tube
                     ex.retargets += 1
                     swapped = True
                 else:
                     swapped = False
             if swapped:
+                if s1 < len(t_new):
+                    self._later(ex, s0, report["scene_version"])
                 latency = float(ex.started + t_new[k] - t_req)
                 self.d.emit("execution_retargeted", execution=ex.id, robot=ex.robot, index=k, t=float(t_new[k]),
                             goal=goal if pose else goal.tolist())
@@ -859,9 +900,47 @@ class Executor:
                         "check": report, "state": "running"}
             if ex.state != "running":
                 raise Conflict(f"execution {eid!r} ended while the new remainder was checked")
-            lead *= 2                 # the check took longer than the lead: switch later
+            if fresh:
+                lead *= 2             # the check took longer than the lead: switch later
         raise Conflict("goal: the streamer passed the switch point three times while the remainder was checked; "
                        "send the goal again")
+
+    def _later(self, ex: Execution, s0: int, version: int) -> None:
+        """Finish a remainder's tube on the executor's tube thread (starting a thread on the reply path waits
+        for it to run: ~3 ms under load)."""
+        self._tubes.put((ex, s0, version))
+        with self._lock:
+            if self._tube_thread is None:
+                def work() -> None:
+                    while True:
+                        job = self._tubes.get()
+                        if job is None:
+                            return
+                        self._finish_tube(*job)
+                self._tube_thread = threading.Thread(target=work, name="motiond-tubes", daemon=True)
+                self._tube_thread.start()
+
+    def _finish_tube(self, ex: Execution, s0: int, version: int) -> None:
+        """The certified tube of a swapped-in remainder from sample ``s0`` to its end (the swap certified its
+        first RETARGET_TUBE_S). It replaces the partial one unless another retarget swapped again; a scene change
+        meanwhile certifies it again against the new scene. A failure stops the robot."""
+        X_mine = ex.X
+        try:
+            while ex.state == "running" and ex.X is X_mine:
+                t, X, V = ex.t[s0:], X_mine[s0:], None if ex.V is None else ex.V[s0:]
+                tube = self.d.robots.gate(ex.robot).tube(ex.names, t, X, V,
+                                                         self.d.gate_obstacles(ex.robot, ex.obstacles)[1],
+                                                         moving_start=s0 > 0)
+                with ex.lock:
+                    if ex.X is not X_mine:
+                        return
+                    if self.d.scene.version == version:
+                        ex.tube = tube
+                        return
+                version = self.d.scene.version
+        except Exception as e:  # noqa: BLE001 - when in doubt, stop
+            log.exception("the tube of %s's new remainder", ex.id)
+            ex.abort(f"the certified tube of the new remainder could not be built: {type(e).__name__}: {e}")
 
     def _follow_goals(self, ex: Execution) -> None:
         """``<ns>/executions/<id>/goal`` (a topic, ``{goal}``, e.g. a tracked target at up to 50 Hz): each new goal
@@ -915,6 +994,7 @@ class Executor:
 
     def stop_all(self) -> None:
         """Stop every robot first (SIGTERM during an execution)."""
+        self._tubes.put(None)
         for ex in list(self.executions.values()):
             if ex.state == "running":
                 ex.abort("the daemon is stopping")

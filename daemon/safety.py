@@ -668,7 +668,7 @@ class Gate:
         }
 
     def tube(self, names: list[str], t: np.ndarray, X: np.ndarray, velocities=None, obstacles: list | None = None,
-             extras=TUBE_LEVELS) -> dict:
+             extras=TUBE_LEVELS, moving_start: bool = False, spans: bool = True) -> dict:
         """How far the measured robot may be from a trajectory that passed :meth:`check` and still keep
         ``margin / 2`` from everything: the executed-motion guarantee.
 
@@ -681,8 +681,12 @@ class Gate:
         for every group g of collision pairs, Σ_j L_jg |q_j − x_ij| ≤ extra[i] (for pairs the
         trajectory never moves, ``static_allow``: their distance at the first point − margin/2): each
         pair then moves relative to itself by at most that much, so its clearance stays ≥ margin/2.
-        A robot exactly on the curve is within margin/8 of a sample. Returns ``{t (N,), X (N, k),
-        groups (k, G), extra (N,), static (G,), static_allow (G,), half_margin}``."""
+        A robot exactly on the curve is within margin/8 of a sample. ``moving_start``: the trajectory is the
+        rest of a running one (a retarget's remainder), so the robot leaves its first point at that point's
+        velocity, not at rest. ``spans=False`` tests every sample on its own from the widest level down (a few
+        batched calls when the levels are few: a short stretch, e.g. the first of a retarget's remainder). Returns ``{t (N,), X (N, k), groups (k, G), extra (N,), static (G,),
+        static_allow (G,), allow (N, G), half_margin}``, ``allow[i, g]`` what group g may move from sample i
+        (``static_allow[g]`` for a static group, else ``extra[i]``)."""
         with self._lock:
             r = self.robot
             X = r.unwrap(names, np.asarray(X, dtype=float))
@@ -703,7 +707,7 @@ class Gate:
                 n_sub = np.maximum(np.ceil(bound.max(axis=1) / step), 1)
                 if n_sub.sum() > MAX_TUBE:
                     n_sub = np.maximum(np.ceil(n_sub * MAX_TUBE / n_sub.sum()), 1)
-                if V is not None:             # the robot leaves the first point at rest (as check() has it)
+                if V is not None and not moving_start:  # the robot leaves the first point at rest (as check())
                     V = V.copy()
                     V[0] = 0.0
                 Xd, seg, lam = curve_samples(t, X, V, np.arange(len(n_sub)), n_sub, first=0)
@@ -728,7 +732,7 @@ class Gate:
             # span at the widest level; the samples no span certified are then tested one by one, from the
             # widest level down, and the others climb on their own (below)
             for e in sorted(extras, reverse=True):
-                if not pending.any() or N <= SPAN_MIN:
+                if not spans or not pending.any() or N <= SPAN_MIN:
                     break
                 between = pending[:-1] | pending[1:]   # spans may take in certified samples: they keep theirs
                 left, _ = self._spans(s, Q, Sd, groups, 0.5 * m + e, ~static, between)
@@ -759,8 +763,9 @@ class Gate:
                 ok = self._free_at(s, Q, rest, 0.5 * m + e)
                 extra[rest[ok]] = e
                 rest = rest[~ok]
-            return {"t": td, "X": Xd, "groups": groups, "extra": extra, "static": static,
-                    "static_allow": np.where(static, static_allow, 0.0), "half_margin": 0.5 * m}
+            static_allow = np.where(static, static_allow, 0.0)
+            return {"t": td, "X": Xd, "groups": groups, "extra": extra, "static": static, "static_allow": static_allow,
+                    "allow": np.where(static[None, :], static_allow[None, :], extra[:, None]), "half_margin": 0.5 * m}
 
     def _spans(self, s: Setup, Q: np.ndarray, S: np.ndarray, G: np.ndarray, m: float,
                moving: np.ndarray, open_: np.ndarray | None = None) -> tuple[np.ndarray, int]:

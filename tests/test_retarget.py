@@ -1,6 +1,6 @@
 """A goal that moves while the robot runs: executions/<id>/retarget on a simulated panda executing a DMP reach.
 
-The running DMP continues from its phase and its planned state at a switch point two command periods ahead
+The running DMP continues from its phase and its planned state at a switch point just after the daemon's work
 (position and velocity continuous), the new remainder is checked by the gate like any plan, and swapped in
 before the streamer reaches that point; one the gate refuses leaves the old motion running."""
 
@@ -112,7 +112,7 @@ def test_the_goal_moves_three_times_and_the_arm_arrives_at_the_last(cell):
         time.sleep(0.6)
         replies.append(c.call(f"executions/{ex}/retarget", {"goal": g.tolist()}))
     assert all(r["switched"] for r in replies), replies
-    # the first new command point runs two command periods plus the check's time after the request
+    # the first new command point runs about the daemon's work (+ a quarter, + up to a command period) after the request
     assert all(r["latency"] <= 2 * 0.01 + 0.2 for r in replies), [r["latency"] for r in replies]
     final = states.final(ex)
     assert final["state"] == "done", final.get("reason")
@@ -195,6 +195,59 @@ def test_a_retarget_into_an_obstacle_is_refused_and_the_old_motion_goes_on(cell)
         assert states.final(ex)["state"] == "done"                      # the old motion, safe, to its end
     finally:
         c.call("scene/remove", {"names": ["in_the_way"]})
+
+
+def test_an_obstacle_added_while_a_remainder_is_checked_is_judged_before_the_swap(cell, monkeypatch):
+    """The scene changes between the gate's check of a new remainder and its swap (the scene's own re-check then
+    judged the old remainder, still running): the retarget checks again against the new scene and refuses. Before,
+    the remainder checked against the old scene was swapped in, into the new obstacle."""
+    d, c, model = cell
+    at_rest(d)
+    states = States(c)
+    panda = d.robots.get("panda")
+    bad = DEFAULT + np.array([1.4, 0.3, 0, 0.3, 0, 0, 0])
+    probe = c.call("plan", {"model": model, "goal": bad.tolist(), "dt": 0.01, "check": False})
+    from daemon.codec import decode_arrays
+    X = probe["positions"] if isinstance(probe["positions"], list) else decode_arrays(probe["positions"])
+    hand = panda.fk(panda.to_q(PANDA, np.asarray(X)[-1:]), "panda_hand")[0][0]
+    real, armed = d.check_trajectory, threading.Event()
+
+    def check_then_the_scene_changes(*a, **kw):
+        report = real(*a, **kw)
+        if armed.is_set():
+            armed.clear()
+            d.scene.add([sphere("late", hand, 0.05)])          # lands after the check, before the swap
+        return report
+    monkeypatch.setattr(d, "check_trajectory", check_then_the_scene_changes)
+    plan = c.call("plan", {"model": model, "dt": 0.01})
+    ex = c.call("execute", {"plan": plan["id"], "target": "panda"})["execution"]
+    time.sleep(0.5)
+    try:
+        armed.set()
+        r = c.call(f"executions/{ex}/retarget", {"goal": bad.tolist()})
+        assert not armed.is_set()
+        assert r["switched"] is False and "refused by the safety gate" in r["why"], r
+        assert states.final(ex)["state"] == "done"                      # the old motion, safe, to its end
+    finally:
+        d.scene.remove(["late"])
+
+
+def test_a_new_remainder_is_certified_to_its_end_right_after_the_swap(cell):
+    """A switch certifies the first RETARGET_TUBE_S of the new remainder before the swap (the latency bound) and
+    the rest right after it: the execution's tube soon reaches its last point."""
+    d, c, model = cell
+    at_rest(d)
+    plan = c.call("plan", {"model": model, "dt": 0.01})
+    eid = c.call("execute", {"plan": plan["id"], "target": "panda"})["execution"]
+    time.sleep(0.4)
+    r = c.call(f"executions/{eid}/retarget", {"goal": (DEFAULT + np.array([0.45, 0.25, 0.1, 0.25, 0, 0, 0])).tolist()})
+    assert r["switched"], r
+    ex = d.executor.executions[eid]
+    deadline = time.time() + 1.0
+    while ex.tube["t"][-1] < ex.t[-1] and time.time() < deadline:
+        time.sleep(0.005)
+    assert ex.tube["t"][-1] == ex.t[-1] and ex.tube["X"].shape[0] > 50
+    assert States(c).final(eid)["state"] == "done"
 
 
 def test_what_cannot_be_retargeted_says_why(cell):
