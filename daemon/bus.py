@@ -18,7 +18,7 @@ from typing import Callable
 
 import zenoh
 
-from . import codec
+from . import codec, heap
 from .errors import Internal, MotiondError, StartError
 from .keys import valid_name
 
@@ -27,6 +27,7 @@ MSGPACK = zenoh.Encoding("application/msgpack")
 JSON = zenoh.Encoding("application/json")
 #: how long a peer that stopped answering (kill -9, a cable pulled) stays in the fleet [ms]; Zenoh's default is 10 s
 LEASE_MS = 3000
+TRIM_AFTER_S = 0.2    # a request that ran longer gives its freed heap back (daemon/heap.py)
 
 Handler = Callable[[bytes, str], bytes]
 
@@ -207,6 +208,15 @@ class Bus:
         JSON object) is answered in JSON, typed arrays as nested lists: curl-like tools and languages without
         msgpack work too. A request whose client has given up (its deadline passed while it queued) is not
         started: an execute nobody waits for must not move the robot."""
+        t0 = time.monotonic()
+        try:
+            Bus._answer_query(query, handler, deadline)
+        finally:
+            if time.monotonic() - t0 > TRIM_AFTER_S:      # a long request's temporaries: back to the system
+                heap.trim()
+
+    @staticmethod
+    def _answer_query(query, handler: Handler, deadline: float) -> None:
         with query:
             key = str(query.key_expr)
             as_json = False

@@ -12,7 +12,7 @@ import os
 import threading
 import time
 
-from . import codec, schemas
+from . import codec, heap, schemas
 from .bus import Bus
 from .config import Config
 from .context import PluginContext
@@ -95,6 +95,7 @@ class Daemon:
 
     def _start(self) -> "Daemon":
         pin_blas_threads()
+        heap.limit_arenas()
         if self.host is None:
             self.host = PluginHost()
             self.host.load_entry_points()

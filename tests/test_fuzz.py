@@ -8,6 +8,9 @@ none may be ``internal``, and afterwards the daemon answers and the data it held
 import copy
 import math
 import os
+import subprocess
+import sys
+from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -19,7 +22,7 @@ from hypothesis_jsonschema import from_schema
 from daemon import schemas
 from daemon.client import Client
 from daemon.services import Services
-from tests.conftest import seed, start_daemon
+from tests.conftest import client_when_up, endpoint, seed
 
 EXAMPLES = int(os.environ.get("MOTIOND_FUZZ_EXAMPLES", "25"))
 PANDA = [f"panda_joint{i}" for i in range(1, 8)]
@@ -45,27 +48,57 @@ BAD_ARRAYS = [
 BAD_VALUES = BAD_STRINGS + BAD_NUMBERS + BAD_ARRAYS + [None, True, {}, {"a": {"b": {}}}, [[]] * 5]
 
 
+# the daemon runs in a process of its own, so its memory is measured alone (hypothesis keeps what it generated)
+CHILD = """
+import signal, sys, threading
+from daemon.config import Config
+from daemon.server import Daemon
+cfg = Config.load(None, listen=[sys.argv[1]], data_dir=sys.argv[2], check_replies=True, rerun={"mode": "off"},
+                  simulate=["panda"], sim_rate=50.0)
+stop = threading.Event()
+signal.signal(signal.SIGTERM, lambda *a: stop.set())
+d = Daemon(cfg).start()
+stop.wait()
+d.stop()
+"""
+
+
 @pytest.fixture(scope="module")
 def fuzzed(tmp_path_factory):
-    d, ep = start_daemon(tmp_path_factory.mktemp("fuzz") / "data", simulate=["panda"], sim_rate=50.0)
-    c = Client([ep], timeout=30)
-    ids = seed(c, library_demos=2, label="keep")
-    plan = c.call("plan", {})["id"]
-    SENT["rss0"] = rss_mb()
+    data = tmp_path_factory.mktemp("fuzz") / "data"
+    ep = endpoint()
+    proc = subprocess.Popen([sys.executable, "-c", CHILD, ep, str(data)], cwd=Path(__file__).resolve().parents[1],
+                            env={**os.environ, "OPENBLAS_NUM_THREADS": "1"})
     try:
-        yield d, c, {"demo": ids["demo"], "model": ids["model"], "plan": plan, "library": ids["library"],
-                     "stroke": ids["strokes"][2]}
+        c = client_when_up(ep)
+        ids = seed(c, library_demos=2, label="keep")
+        plan = c.call("plan", {})["id"]
+        SENT["pid"], SENT["data"] = proc.pid, data
+        SENT["rss0"] = rss_mb()
+        try:
+            yield proc, c, {"demo": ids["demo"], "model": ids["model"], "plan": plan, "library": ids["library"],
+                            "stroke": ids["strokes"][2]}
+        finally:
+            c.close()
     finally:
-        c.close()
-        d.stop()
+        proc.terminate()
+        proc.wait(timeout=30)
 
 
 SENT = {"requests": 0, "rss0": 0.0}
 
 
+@pytest.fixture(autouse=True)
+def _rss_trace(request):
+    """``MOTIOND_FUZZ_RSS=1``: the daemon's RSS after each case (where memory grows)."""
+    yield
+    if os.environ.get("MOTIOND_FUZZ_RSS") and "pid" in SENT:
+        print(f"\nrss {rss_mb():.0f} MB after {request.node.name} ({SENT['requests']} requests)")
+
+
 def rss_mb() -> float:
-    """This process's resident memory [MB] (the daemon runs in it)."""
-    with open("/proc/self/status") as f:
+    """The daemon process's resident memory [MB]."""
+    with open(f"/proc/{SENT['pid']}/status") as f:
         return next(int(line.split()[1]) for line in f if line.startswith("VmRSS")) / 1024
 
 
@@ -145,7 +178,7 @@ DESTRUCTIVE = {"demos/delete", "models/delete", "models/activate", "scene/set", 
 
 @pytest.mark.parametrize("service", sorted(SERVICES))
 def test_schema_instances_get_no_internal_reply(fuzzed, service):
-    d, c, ids = fuzzed
+    _, c, ids = fuzzed
     schema = {k: v for k, v in schemas.inline(SERVICES[service][0]).items() if k != "$schema"}
 
     @settings(max_examples=EXAMPLES, deadline=None, database=None,
@@ -160,7 +193,7 @@ def test_schema_instances_get_no_internal_reply(fuzzed, service):
 
 @pytest.mark.parametrize("service", sorted(VALID))
 def test_field_mutations_get_bad_request_not_internal(fuzzed, service):
-    d, c, ids = fuzzed
+    _, c, ids = fuzzed
     base = VALID[service](ids)
     assert send(c, service, base) in (None, "conflict"), service        # the valid request works
     targets = [p for p in paths(base) if p]
@@ -175,11 +208,9 @@ def test_field_mutations_get_bad_request_not_internal(fuzzed, service):
 def test_after_fuzzing_the_daemon_answers_and_kept_its_data(fuzzed):
     """… and its memory stayed flat: at most 100 MB more after the run (issue 24: 526 → 782 MB over 21,000
     requests). ``MOTIOND_FUZZ_EXAMPLES=300`` is the long run."""
-    d, c, ids = fuzzed
-    import gc
-    gc.collect()
+    proc, c, ids = fuzzed
     grown = rss_mb() - SENT["rss0"]
-    store = sum(f.stat().st_size for f in d.store.path.parent.glob("motiond.db*")) / 1e6
+    store = sum(f.stat().st_size for f in SENT["data"].glob("motiond.db*")) / 1e6
     print(f"fuzz: {SENT['requests']} requests, RSS grew {grown:.0f} MB, the store is {store:.0f} MB")
     assert grown <= 100, (SENT, grown)
     assert c.call("info")["protocol"] == 1
