@@ -24,7 +24,7 @@ from daemon.client import Client
 from daemon.services import Services
 from tests.conftest import client_when_up, endpoint, seed
 
-EXAMPLES = int(os.environ.get("MOTIOND_FUZZ_EXAMPLES", "25"))
+EXAMPLES = int(os.environ.get("MOTIOND_FUZZ_EXAMPLES", "10"))   # make test; 300 is the long run
 PANDA = [f"panda_joint{i}" for i in range(1, 8)]
 DEFAULT = [0, -0.785398, 0, -2.35619, 0, 1.5707, 0.785398]
 

@@ -172,18 +172,22 @@ def test_a_pose_goal_moves_twice_and_the_hand_arrives_at_the_last(cell):
     commands_within_limits(states, ex, panda)
 
 
+def goal_and_its_hand(d, c, model):
+    """A goal away from the reach's, and where the hand ends when the DMP is planned to it (a ball there is in
+    the way of a retarget to it, not of the reach itself)."""
+    from daemon.codec import decode_arrays
+    panda = d.robots.get("panda")
+    bad = DEFAULT + np.array([1.4, 0.3, 0, 0.3, 0, 0, 0])
+    probe = c.call("plan", {"model": model, "goal": bad.tolist(), "dt": 0.01, "check": False})
+    X = probe["positions"] if isinstance(probe["positions"], list) else decode_arrays(probe["positions"])
+    return bad, panda.fk(panda.to_q(PANDA, np.asarray(X)[-1:]), "panda_hand")[0][0]
+
+
 def test_a_retarget_into_an_obstacle_is_refused_and_the_old_motion_goes_on(cell):
     d, c, model = cell
     at_rest(d)
     states = States(c)
-    panda = d.robots.get("panda")
-    bad = DEFAULT + np.array([1.4, 0.3, 0, 0.3, 0, 0, 0])
-    probe = c.call("plan", {"model": model, "goal": bad.tolist(), "dt": 0.01, "check": False})
-    X = np.array(probe["positions"]) if not isinstance(probe["positions"], dict) else None
-    if X is None:
-        from daemon.codec import decode_arrays
-        X = decode_arrays(probe["positions"])
-    hand = panda.fk(panda.to_q(PANDA, X[-1:]), "panda_hand")[0][0]
+    bad, hand = goal_and_its_hand(d, c, model)
     plan = c.call("plan", {"model": model, "dt": 0.01})
     ex = c.call("execute", {"plan": plan["id"], "target": "panda"})["execution"]
     time.sleep(0.5)
@@ -204,12 +208,7 @@ def test_an_obstacle_added_while_a_remainder_is_checked_is_judged_before_the_swa
     d, c, model = cell
     at_rest(d)
     states = States(c)
-    panda = d.robots.get("panda")
-    bad = DEFAULT + np.array([1.4, 0.3, 0, 0.3, 0, 0, 0])
-    probe = c.call("plan", {"model": model, "goal": bad.tolist(), "dt": 0.01, "check": False})
-    from daemon.codec import decode_arrays
-    X = probe["positions"] if isinstance(probe["positions"], list) else decode_arrays(probe["positions"])
-    hand = panda.fk(panda.to_q(PANDA, np.asarray(X)[-1:]), "panda_hand")[0][0]
+    bad, hand = goal_and_its_hand(d, c, model)
     real, armed = d.check_trajectory, threading.Event()
 
     def check_then_the_scene_changes(*a, **kw):

@@ -37,7 +37,7 @@ def test_recording_holds_demos_plans_checks_and_executions(tmp_path):
             time.sleep(ex["duration"] + 0.5)
             refined = c.call("refine", {"episodes": 10, "exploration": 0.05, "rewards": [
                 {"term": "via", "frame": "panda_hand_tcp", "t": 0.5, "point": [0.35, 0.05, 0.45]}]})
-        d.viz.flush()
+        assert d.viz.flush(timeout=120)   # under a loaded parallel run the child can lag by > 10 s
     finally:
         d.stop()
     rrd = tmp_path / "data" / "motiond.rrd"
@@ -107,7 +107,7 @@ def test_values_in_the_recording_match_what_was_served(tmp_path):
             pro_ids = [c.call("demos/add", {"t": x.t, "joint_names": x.joint_names, "positions": x.positions})["id"]
                        for x in skill(4)]
             pro = c.call("learn", {"learner": "promp", "demos": pro_ids})
-        d.viz.flush()
+        assert d.viz.flush(timeout=120)
     finally:
         d.stop()
     rrd = tmp_path / "data" / "motiond.rrd"
@@ -212,7 +212,7 @@ def test_a_goal_switch_is_drawn_old_and_new_remainders(tmp_path):
             r = c.call(f"executions/{ex}/retarget", {"goal": (q[-1] + [0.1, -0.05, 0, 0, 0, 0, 0]).tolist()})
             assert r["switched"], r
             time.sleep(2.0)
-        d.viz.flush()
+        assert d.viz.flush(timeout=120)
     finally:
         d.stop()
     paths = set(RrdReader(str(tmp_path / "data" / "motiond.rrd")).store().schema().entity_paths())
