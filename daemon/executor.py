@@ -924,10 +924,11 @@ class Executor:
         """The certified tube of a swapped-in remainder from sample ``s0`` to its end (the swap certified its
         first RETARGET_TUBE_S). It replaces the partial one unless another retarget swapped again; a scene change
         meanwhile certifies it again against the new scene. A failure stops the robot."""
-        X_mine = ex.X
+        with ex.lock:
+            t_mine, X_mine, V_mine = ex.t, ex.X, ex.V
         try:
             while ex.state == "running" and ex.X is X_mine:
-                t, X, V = ex.t[s0:], X_mine[s0:], None if ex.V is None else ex.V[s0:]
+                t, X, V = t_mine[s0:], X_mine[s0:], None if V_mine is None else V_mine[s0:]
                 tube = self.d.robots.gate(ex.robot).tube(ex.names, t, X, V,
                                                          self.d.gate_obstacles(ex.robot, ex.obstacles)[1],
                                                          moving_start=s0 > 0)
