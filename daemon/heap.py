@@ -28,7 +28,8 @@ LIBC = _libc()
 
 
 def limit_arenas(n: int = 2) -> None:
-    """At most ``n`` malloc arenas (call before the worker threads start)."""
+    """At most ``n`` malloc arenas (call before the worker threads start). Process-wide: a daemon embedded in
+    another program sets it for that program too."""
     if LIBC is not None:
         LIBC.mallopt(M_ARENA_MAX, n)
 

@@ -684,9 +684,10 @@ class Gate:
         A robot exactly on the curve is within margin/8 of a sample. ``moving_start``: the trajectory is the
         rest of a running one (a retarget's remainder), so the robot leaves its first point at that point's
         velocity, not at rest. ``spans=False`` tests every sample on its own from the widest level down (a few
-        batched calls when the levels are few: a short stretch, e.g. the first of a retarget's remainder). Returns ``{t (N,), X (N, k), groups (k, G), extra (N,), static (G,),
-        static_allow (G,), allow (N, G), half_margin}``, ``allow[i, g]`` what group g may move from sample i
-        (``static_allow[g]`` for a static group, else ``extra[i]``)."""
+        batched calls when the levels are few: a short stretch, e.g. the first of a retarget's remainder).
+        Returns ``{t (N,), X (N, k), groups (k, G), extra (N,), static (G,), static_allow (G,), allow (N, G),
+        half_margin}``, ``allow[i, g]`` what group g may move from sample i (``static_allow[g]`` for a static
+        group, else ``extra[i]``)."""
         with self._lock:
             r = self.robot
             X = r.unwrap(names, np.asarray(X, dtype=float))
