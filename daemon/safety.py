@@ -112,6 +112,7 @@ MAX_BUILT_BYTES = 4_000_000  # and their descriptions' bytes (vertices), per rob
 PROBE_PAIRS = 200          # level 0 probes pair by pair before its first test up to this many pairs (after, beyond)
 PARALLEL_MIN = 32           # configurations from which a batch is tested on the pool's threads
 FEW_PAIRS = 8              # tests of at most this many active pairs skip the broad phase
+PLAIN_PAIRS = 64           # ... and of at most this many at inflated margins (level 0), where it culls little
 SPAN_REACH = 0.15          # [m] widest relative motion a span's centre test is tried for
 SPAN_FINEST = 0.002        # [m] the narrowest (spans shorter than SPAN_MIN segments end a class's descent first)
 SPAN_MIN = 2               # spans shorter than this (segments) are left to level 1
@@ -322,10 +323,14 @@ class Setup:
     active: np.ndarray | None = None   # pairs the next _collide tests (activated in a pool then)
     static_gdata: object = None        # pin.GeometryData with only the static pairs active (at the margin)
     static_mask: np.ndarray | None = None
-    pair_ab: np.ndarray | None = None            # (pairs, 2) geometry indices of each collision pair
+    pair_flat: np.ndarray | None = None          # (pairs,) each collision pair's index in a flat geometry map
+    margins_key: bytes | None = None             # the bytes of ``margins`` (compared with a pool's)
+    active_key: bytes | None = None              # the bytes of ``active``
+    n_active: int = 0                            # pairs ``active``
+    wide: bool = False                           # some margin of ``margins`` is over twice the gate's
     probe_gdata: object = None                    # pin.GeometryData for level 0's pair-by-pair probe
     plain_pool: object = None                     # pin.GeometryPool: tests of a few pairs (no broad phase)
-    applied: dict = field(default_factory=dict)   # id(pool) -> [margins, activations] set in its datas
+    applied: dict = field(default_factory=dict)   # id(pool) -> [margins, activations set, its datas]
     listed: list = field(default_factory=list)   # every obstacle checked, in order (those out of reach: no pairs)
 
 
@@ -413,6 +418,7 @@ class Gate:
         self._built_bytes = 0
         self._lock = threading.Lock()
         self.reach = world_reach(robot)
+        self._limits: dict = {}                      # joint names -> their limits as arrays (_joint_limits)
 
     def _obstacle(self, ob, i: int):
         """``obstacle_geometry`` and whether it is out of reach (:meth:`_far`), both worked out once per
@@ -444,7 +450,7 @@ class Gate:
 
     def setup(self, obstacles: list) -> Setup:
         # the whole obstacle list, exactly: repr() would abbreviate a large vertex array with "..."
-        key = hashlib.sha256(pack(obstacles)).hexdigest()
+        key = hashlib.sha256(pack(obstacles)).hexdigest() if obstacles else ""
         if key in self._setups:
             self._setups.move_to_end(key)
             return self._setups[key]
@@ -518,6 +524,7 @@ class Gate:
     def _set_margins(self, s: Setup, margins: np.ndarray) -> None:
         """The per-pair security margins the next :meth:`_collide` tests with (set in a pool when it is used)."""
         s.margins = np.asarray(margins, dtype=float)
+        s.margins_key = None
 
     def _static_hits(self, s: Setup, static: np.ndarray, q: np.ndarray) -> bool:
         """Whether a static pair collides (at the margin) at configuration q: a geometry data of its own,
@@ -534,44 +541,55 @@ class Gate:
 
     def _table(self, s: Setup, per_pair: np.ndarray) -> np.ndarray:
         """A geometry-by-geometry map with each collision pair's value at (first, second) (first < second)."""
-        if s.pair_ab is None:
-            s.pair_ab = np.array([(cp.first, cp.second) for cp in s.geom.collisionPairs], dtype=np.intp).reshape(-1, 2)
+        if s.pair_flat is None:
+            ab = np.array([(cp.first, cp.second) for cp in s.geom.collisionPairs], dtype=np.intp).reshape(-1, 2)
+            s.pair_flat = ab[:, 0] * len(s.geom.geometryObjects) + ab[:, 1]
         n = len(s.geom.geometryObjects)
-        table = np.zeros((n, n), dtype=per_pair.dtype)
-        table[s.pair_ab[:, 0], s.pair_ab[:, 1]] = per_pair
-        return table
+        table = np.zeros(n * n, dtype=per_pair.dtype)
+        table[s.pair_flat] = per_pair
+        return table.reshape(n, n)
 
     def _set_active(self, s: Setup, active: np.ndarray) -> None:
         """The pairs the next :meth:`_collide` tests (activated in a pool when it is used)."""
         s.active = np.asarray(active, dtype=bool)
+        s.active_key = None
 
     def _collide(self, s: Setup, Q: np.ndarray) -> np.ndarray:
         """Indices of the columns of Q (nq, M) in collision, each pair at its margin (:meth:`_set_margins`),
-        the pairs of :meth:`_set_active` only. Many pairs: the broad-phase pool (its AABB tree skips the far
-        ones); a few (a group level 0 split off): the plain geometry pool, which tests only the active pairs
-        and does not update a tree of every geometry. A pool's margins and activations are set (one
-        pinocchio call per thread's data, from a geometry-by-geometry map) only when they changed."""
+        the pairs of :meth:`_set_active` only. The broad-phase pool (its AABB tree skips the far pairs) for
+        many pairs near the gate's margin; the plain geometry pool, which tests only the active pairs and
+        updates no tree of every geometry, for a few pairs, or for up to PLAIN_PAIRS at inflated margins
+        (level 0: the tree then culls next to nothing and costs its update). A pool's margins and activations
+        are set (one pinocchio call per thread's data, from a geometry-by-geometry map) only when they
+        changed (compared by their bytes)."""
         if Q.shape[1] == 0:
             return np.zeros(0, dtype=np.intp)
-        few = s.active is not None and int(s.active.sum()) <= FEW_PAIRS
-        if few and s.plain_pool is None:
+        if s.active_key is None and s.active is not None:
+            s.active_key = s.active.tobytes()
+            s.n_active = int(s.active.sum())
+        if s.margins_key is None and s.margins is not None:
+            s.margins_key = s.margins.tobytes()
+            s.wide = bool(s.margins.size) and float(s.margins.max()) > 2 * self.margin
+        n_active = s.n_active if s.active is not None else len(s.pair_group)
+        plain = n_active <= FEW_PAIRS or (n_active <= PLAIN_PAIRS and s.margins is not None and s.wide)
+        if plain and s.plain_pool is None:
             s.plain_pool = pin.GeometryPool(self.robot.model, s.geom, self.threads)
-        pool = s.plain_pool if few else s.pool
-        applied = s.applied.setdefault(id(pool), [None, None])
-        if s.margins is not None and (applied[0] is None or not np.array_equal(applied[0], s.margins)):
+        pool = s.plain_pool if plain else s.pool
+        applied = s.applied.setdefault(id(pool), [None, None, pool.getGeometryDatas()])
+        if s.margins is not None and applied[0] != s.margins_key:
             table = self._table(s, s.margins)
-            for gd in pool.getGeometryDatas():
+            for gd in applied[2]:
                 gd.setSecurityMargins(s.geom, table, True, True)
-            applied[0] = s.margins
-        if s.active is not None and (applied[1] is None or not np.array_equal(applied[1], s.active)):
+            applied[0] = s.margins_key
+        if s.active is not None and applied[1] != s.active_key:
             table = self._table(s, s.active)
-            for gd in pool.getGeometryDatas():
+            for gd in applied[2]:
                 gd.setActiveCollisionPairs(s.geom, table, True)
-            applied[1] = s.active
+            applied[1] = s.active_key
         # a short batch on one thread: a parallel region costs more than it saves below a few dozen configurations
         threads = self.threads if Q.shape[1] >= PARALLEL_MIN else 1
         res = pin.computeCollisionsInParallel(threads, pool, Q, True, False)
-        return np.nonzero(np.array(res, dtype=bool))[0]   # copied while `res` is alive
+        return np.flatnonzero(np.array(res, dtype=bool))   # copied while `res` is alive
 
     # ---- the check ----
     def check(self, names: list[str], t: np.ndarray, X: np.ndarray, velocities=None, accelerations=None,
@@ -618,25 +636,28 @@ class Gate:
         # level 0: spans of segments certified whole by a test at their centre (coarse to fine)
         segs, n_spans = self._spans(s, Q, S, G, m, worst > 0)
         self._set_active(s, ~static)
-        # level 1: the end points of the segments no span certified, each pair inflated by half its largest
-        # motion over those segments (rounded up to 0.5 mm: similar trajectories then share margins)
-        ends = np.unique(np.concatenate([segs, segs + 1])) if T > 1 else np.arange(T)
-        bound = S[segs] @ G                                                  # (segs, groups)
-        worst_left = bound.max(axis=0) if segs.size else np.zeros(G.shape[1])
-        inflated = np.ceil(np.maximum(m, 0.5 * (m + worst_left)) / MARGIN_STEP) * MARGIN_STEP
-        self._set_margins(s, inflated[s.pair_group])
-        coarse = ends[self._collide(s, Q[:, ends])]
-        if coarse.size:
-            self._set_margins(s, np.full(len(s.pair_group), m))
-        hits_pt = coarse[self._collide(s, Q[:, coarse])] if coarse.size else coarse
-        hits_pt = np.union1d(hits_pt, hits0)
-        # level 2: those segments next to a point that failed level 1 are sub-sampled at the margin
-        near = np.isin(segs, coarse) | np.isin(segs + 1, coarse)
-        Xs, seg_of, lam = self.substeps(t, X, velocities, bound[near], segs[near])
-        Qs = np.ascontiguousarray(r.to_q(names, Xs).T) if len(Xs) else np.zeros((r.model.nq, 0))
-        if Qs.shape[1]:
-            self._set_margins(s, np.full(len(s.pair_group), m))
-        hits_sub = self._collide(s, Qs)
+        ends = coarse = hits_sub = np.zeros(0, dtype=np.intp)
+        hits_pt, Qs, seg_of, lam = hits0, np.zeros((r.model.nq, 0)), None, None
+        if T == 1 or segs.size:          # (level 0 certified every segment: nothing left to test)
+            # level 1: the end points of the segments no span certified, each pair inflated by half its largest
+            # motion over those segments (rounded up to 0.5 mm: similar trajectories then share margins)
+            ends = np.unique(np.concatenate([segs, segs + 1])) if T > 1 else np.arange(T)
+            bound = S[segs] @ G                                                  # (segs, groups)
+            worst_left = bound.max(axis=0) if segs.size else np.zeros(G.shape[1])
+            inflated = np.ceil(np.maximum(m, 0.5 * (m + worst_left)) / MARGIN_STEP) * MARGIN_STEP
+            self._set_margins(s, inflated[s.pair_group])
+            coarse = ends[self._collide(s, Q[:, ends])]
+            if coarse.size:
+                self._set_margins(s, np.full(len(s.pair_group), m))
+            hits_pt = coarse[self._collide(s, Q[:, coarse])] if coarse.size else coarse
+            hits_pt = np.union1d(hits_pt, hits0)
+            # level 2: those segments next to a point that failed level 1 are sub-sampled at the margin
+            near = np.isin(segs, coarse) | np.isin(segs + 1, coarse)
+            Xs, seg_of, lam = self.substeps(t, X, velocities, bound[near], segs[near])
+            Qs = np.ascontiguousarray(r.to_q(names, Xs).T) if len(Xs) else np.zeros((r.model.nq, 0))
+            if Qs.shape[1]:
+                self._set_margins(s, np.full(len(s.pair_group), m))
+            hits_sub = self._collide(s, Qs)
         found = sorted([(float(t[i]), int(i), Q[:, i], False) for i in hits_pt] +
                        [(float(t[seg_of[h]] + lam[h] * (t[seg_of[h] + 1] - t[seg_of[h]])), int(seg_of[h]), Qs[:, h], True)
                         for h in hits_sub], key=lambda x: x[0])
@@ -814,10 +835,12 @@ class Gate:
         tested and, when groups were split off, (those groups, the segments open when they were, the reach
         to start them at: where R, about 2ρ, fits in the clearance they had there)."""
         T = Q.shape[1]
-        split, tested = None, 0
+        split, tested, W_of = None, 0, None
         while rho >= SPAN_FINEST * (1 - 1e-9) and open_.any():
-            Gc = G[:, cls]
-            W = CS @ Gc.max(axis=1)       # bounds the motion of every group of the class: cuts spans
+            if W_of is not cls:
+                Gc = G[:, cls]
+                W = CS @ Gc.max(axis=1)   # bounds the motion of every group of the class: cuts spans
+                W_of = cls
             level = np.floor(W / (2 * rho))
             cuts = np.flatnonzero(level[1:] != level[:-1]) + 1          # the first point past each multiple
             lo = np.concatenate([[0], cuts])
@@ -926,6 +949,18 @@ class Gate:
                 out.append((s.names[cp.first], s.names[cp.second], [float(x) for x in point]))
         return out
 
+    def _joint_limits(self, joints) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(lower, upper, velocity, acceleration) limits of ``joints``, as arrays (kept per joint list)."""
+        key = tuple(j.name for j in joints)
+        hit = self._limits.get(key)
+        if hit is None:
+            hit = tuple(np.array([getattr(j, a) for j in joints], dtype=float)
+                        for a in ("lower", "upper", "velocity", "acceleration"))
+            if len(self._limits) >= 64:
+                self._limits.clear()
+            self._limits[key] = hit
+        return hit
+
     def limits(self, joints, names, t, X, vel, acc, between=None):
         """Every position/velocity/acceleration limit violation of the followed motion (at most MAX_REPORTED listed).
 
@@ -934,10 +969,7 @@ class Gate:
         ``between: true`` at the index of the segment's first point."""
         eps = 1e-9
         out, count = [], 0
-        lo = np.array([j.lower for j in joints])
-        hi = np.array([j.upper for j in joints])
-        vmax = np.array([j.velocity for j in joints])
-        amax = np.array([j.acceleration for j in joints])
+        lo, hi, vmax, amax = self._joint_limits(joints)
         idx = np.arange(len(t))
         pos_bad = lambda v: (v < lo - eps) | (v > hi + eps)  # noqa: E731
         pos_limit = lambda v, c: lo[c] if v < lo[c] else hi[c]  # noqa: E731
@@ -949,6 +981,8 @@ class Gate:
             checks.append(("between", between, pos_bad, pos_limit))
         for kind, (values, index, times), bad, limit in checks:
             mask = bad(values)
+            if not mask.any():
+                continue
             count += int(mask.sum())
             for i, c in np.argwhere(mask)[: max(0, MAX_REPORTED - len(out))]:
                 v = float(values[i, c])
