@@ -837,33 +837,35 @@ class Gate:
         T = Q.shape[1]
         split, tested, W_of = None, 0, None
         while rho >= SPAN_FINEST * (1 - 1e-9) and open_.any():
-            if W_of is not cls:
+            if W_of is not cls:           # per class: its motion, cumulative, and its pairs
                 Gc = G[:, cls]
                 W = CS @ Gc.max(axis=1)   # bounds the motion of every group of the class: cuts spans
-                W_of = cls
-            level = np.floor(W / (2 * rho))
-            cuts = np.flatnonzero(level[1:] != level[:-1]) + 1          # the first point past each multiple
-            lo = np.concatenate([[0], cuts])
-            hi = np.concatenate([cuts, [T - 1]])
+                CG = CS @ Gc              # each group's cumulative motion (T, groups of the class)
+                W_of, n_cls, act = cls, int(cls.sum()), cls[s.pair_group]
+                self._set_active(s, act)
+            level = np.floor_divide(W, 2 * rho)
+            cuts = (level[1:] != level[:-1]).nonzero()[0] + 1          # the first point past each multiple
+            lo = np.concatenate(([0], cuts))
+            hi = np.concatenate((cuts, [T - 1]))
             keep = (hi - lo >= SPAN_MIN) & open_[np.minimum(lo, T - 2)]
             lo, hi = lo[keep], hi[keep]
             if lo.size == 0:
                 rho *= 0.5
                 continue
             c = np.minimum(np.maximum(np.searchsorted(W, 0.5 * (W[lo] + W[hi])), lo + 1), hi - 1)
-            R = np.maximum((CS[c] - CS[lo]) @ Gc, (CS[hi] - CS[c]) @ Gc).max(axis=0)   # (groups of the class,)
+            Cc = CG[c]
+            R = np.maximum(Cc - CG[lo], CG[hi] - Cc).max(axis=0)   # (groups of the class,)
             mu = np.zeros(G.shape[1])
             mu[cls] = np.ceil((m + R) / MARGIN_STEP) * MARGIN_STEP
-            self._set_active(s, cls[s.pair_group])
             self._set_margins(s, mu[s.pair_group])
             # the probe (module docstring): before the first test when it is cheap (few pairs), else only
             # after a first level that mostly failed
             done = False
-            if probe and cls.sum() > 1 and int(cls[s.pair_group].sum()) > PROBE_PAIRS:
+            if probe and n_cls > 1 and int(act.sum()) > PROBE_PAIRS:
                 passed = self._certify(s, Q, lo, hi, c, open_)
                 tested += lo.size
                 done, probe = True, 2 * passed < lo.size
-            if probe and cls.sum() > 1:
+            if probe and n_cls > 1:
                 probe = False
                 gap = self._group_gaps(s, Q[:, c[lo.size // 2]])
                 tested += 1
@@ -892,8 +894,11 @@ class Gate:
     def _certify(self, s: Setup, Q, lo, hi, c, open_) -> int:
         """Test the spans [lo, hi] at their points c under the pool's margins; close (in ``open_``, in place)
         the segments of those that pass. Returns how many passed."""
+        bad = self._collide(s, np.ascontiguousarray(Q[:, c]))
+        if bad.size == lo.size:
+            return 0
         ok = np.ones(lo.size, dtype=bool)
-        ok[self._collide(s, np.ascontiguousarray(Q[:, c]))] = False
+        ok[bad] = False
         edge = np.zeros(Q.shape[1], dtype=np.int64)
         edge[lo[ok]] += 1                     # spans do not overlap: each index once per array
         edge[hi[ok]] -= 1
