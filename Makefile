@@ -20,13 +20,16 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/motiond demo
 
-# every core: tests use their own ports and data directories; a module's tests stay on one worker (its
-# daemon is started once). The real-time physics tests (marker realtime) run alone afterwards: beside another
-# worker's load the MuJoCo tracking error grew past the certified tube. `.venv/bin/python -m pytest tests/x.py`
-# runs one module alone.
+# three workers on the two cores (many tests wait on a daemon or on real time): tests use their own ports and
+# data directories; a module's tests stay on one worker (its daemon is started once). The real-time physics
+# tests (marker realtime) run afterwards, beside the other tests' load the MuJoCo tracking error grew past the
+# certified tube: the MuJoCo groups (xdist_group, each a daemon and a simulator of its own, a third of a core
+# each) side by side, then the modules marked alone (the 50 Hz retarget stream) by themselves.
+# `.venv/bin/python -m pytest tests/x.py` runs one module alone.
 test: $(STAMP)
-	$(BIN)/python -m pytest -n auto --dist loadfile -m "not realtime"
-	$(BIN)/python -m pytest -m realtime
+	$(BIN)/python -m pytest -n 3 --dist loadfile -m "not realtime"
+	$(BIN)/python -m pytest -n 2 --dist loadgroup -m "realtime and not alone"
+	$(BIN)/python -m pytest -m alone
 
 bench: $(STAMP)
 	$(BIN)/python -m benches

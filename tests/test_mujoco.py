@@ -12,7 +12,9 @@ from tests.conftest import start_daemon
 from tests.test_safe_execution import DEFAULT, PANDA, Progress, StateLog, ee, quintic, sphere
 
 pytest.importorskip("mujoco")
-pytestmark = pytest.mark.realtime       # tracked in real time: make test runs this module alone
+# tracked in real time: make test runs this module after the others, in two groups side by side (each a daemon and
+# a MuJoCo simulator of its own; they use a third of a core each)
+pytestmark = [pytest.mark.realtime, pytest.mark.xdist_group("mujoco")]
 
 GOAL = DEFAULT + np.array([0.5, -0.3, 0.4, 0.4, 0.3, -0.3, 0.5])
 
@@ -117,21 +119,28 @@ def geom_clearance(world, robot_geoms, obstacle_geom, states, names):
     return best
 
 
-def test_a_campaign_of_gated_plans_near_obstacles_never_comes_closer_than_half_the_margin(physics):
-    """50 random gate-ok reaches executed on the MuJoCo panda, each past a ball placed as near the hand's path as the
-    gate certifies (to 8 mm); every joint state the simulator published is judged by MuJoCo's geom distances (a
-    MuJoCo model of the test's own, from the URDF's meshes)."""
+#: the campaign's two parts, 50 executions in all: each on a daemon and simulator of its own, so `make test` runs
+#: them side by side (the second is a group of its own for pytest-xdist's --dist loadgroup)
+CAMPAIGN = [pytest.param(7, 25, id="25_seed7"),
+            pytest.param(8, 25, id="25_seed8", marks=pytest.mark.xdist_group("mujoco_campaign"))]
+
+
+@pytest.mark.parametrize("seed, runs", CAMPAIGN)
+def test_a_campaign_of_gated_plans_near_obstacles_never_comes_closer_than_half_the_margin(physics, seed, runs):
+    """Random gate-ok reaches executed on the MuJoCo panda (50 over the two parts), each past a ball placed as near
+    the hand's path as the gate certifies (to 8 mm); every joint state the simulator published is judged by
+    MuJoCo's geom distances (a MuJoCo model of the test's own, from the URDF's meshes)."""
     from plugins.simulators.mujoco_sim import World
     d, c = physics
     sim = d.simulators["panda"]
     panda = d.robots.get("panda")
-    rng = np.random.default_rng(7)
+    rng = np.random.default_rng(seed)
     margin = d.robots.gate("panda").margin
     worst, outcomes, world = np.inf, [], None
     log, ends = StateLog(c), []
     c.bus.subscribe("motiond/executions/*", lambda p, key: ends.append(msgpack.unpackb(p)))
-    for k in range(200):
-        if len(outcomes) >= 50:
+    for k in range(8 * runs):
+        if len(outcomes) >= runs:
             break
         start = DEFAULT + rng.uniform(-0.4, 0.4, 7) * [1, 0.5, 1, 0.5, 1, 0.5, 1]
         goal = start + rng.uniform(-0.6, 0.6, 7) * [1, 0.5, 1, 0.5, 1, 0.5, 1]
@@ -181,7 +190,7 @@ def test_a_campaign_of_gated_plans_near_obstacles_never_comes_closer_than_half_t
         c.call("scene/set", {"obstacles": []})
     c.call("scene/set", {"obstacles": []})
     done = [o for o in outcomes if o["state"] == "done"]
-    assert len(outcomes) == 50 and len(done) >= 0.8 * len(outcomes), [o.get("reason") for o in outcomes]
+    assert len(outcomes) == runs and len(done) >= 0.8 * len(outcomes), [o.get("reason") for o in outcomes]
     print(f"campaign: {len(outcomes)} executed, {len(done)} done, closest published state {worst * 1000:.2f} mm")
 
 

@@ -15,7 +15,9 @@ from daemon.client import Client, RemoteError
 from tests.conftest import start_daemon
 from tests.test_safe_execution import DEFAULT, PANDA, quintic, sphere
 
-pytestmark = pytest.mark.realtime       # latency and staleness bounds in real time: make test runs it alone
+# latency and staleness bounds in real time (a 50 Hz goal stream): make test runs this module last, alone (beside
+# the MuJoCo campaign the simulated joint states went stale past the 100 ms bound)
+pytestmark = [pytest.mark.realtime, pytest.mark.alone]
 
 
 @pytest.fixture(scope="module")
