@@ -22,14 +22,14 @@ demo: $(STAMP)
 
 # three workers on the two cores (many tests wait on a daemon or on real time): tests use their own ports and
 # data directories; a module's tests stay on one worker (its daemon is started once). The real-time physics
-# tests (marker realtime) run afterwards, beside the other tests' load the MuJoCo tracking error grew past the
-# certified tube: the MuJoCo groups (xdist_group, each a daemon and a simulator of its own, a third of a core
-# each) side by side, then the modules marked alone (the 50 Hz retarget stream) by themselves.
-# `.venv/bin/python -m pytest tests/x.py` runs one module alone.
+# tests (tests/realtime/, marker realtime) run afterwards, as beside the other tests' load the MuJoCo tracking
+# error grew past the certified tube: the MuJoCo groups (xdist_group, each a daemon and a simulator of its own,
+# a third of a core each) side by side, then the modules marked alone (the 50 Hz retarget stream) by
+# themselves. `.venv/bin/python -m pytest tests/x.py` runs one module alone.
 test: $(STAMP)
-	$(BIN)/python -m pytest -n 3 --dist loadfile -m "not realtime"
-	$(BIN)/python -m pytest -n 2 --dist loadgroup -m "realtime and not alone"
-	$(BIN)/python -m pytest -m alone
+	$(BIN)/python -m pytest -n 3 --dist loadfile -m "not realtime" --ignore=tests/realtime
+	$(BIN)/python -m pytest -n 2 --dist loadgroup -m "not alone" tests/realtime
+	$(BIN)/python -m pytest -m alone tests/realtime
 
 bench: $(STAMP)
 	$(BIN)/python -m benches

@@ -98,3 +98,16 @@ def client_when_up(ep, namespace="motiond", timeout=30.0):
 
 
 from benches.common import seed  # noqa: E402,F401 - one seeding for tests and the load bench
+
+
+REALTIME = Path(__file__).resolve().parent / "realtime"
+
+
+def pytest_collection_modifyitems(config, items):
+    """The real-time tests live in tests/realtime/ (make test runs that folder by itself, after the others): a test
+    marked realtime elsewhere would run beside the parallel load, one there unmarked would run twice."""
+    for item in items:
+        inside = REALTIME in Path(str(item.path)).resolve().parents
+        if inside != (item.get_closest_marker("realtime") is not None):
+            raise pytest.UsageError(f"{item.nodeid}: real-time tests (marker realtime) belong in tests/realtime/, "
+                                    "and only they")

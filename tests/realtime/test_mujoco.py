@@ -121,8 +121,8 @@ def geom_clearance(world, robot_geoms, obstacle_geom, states, names):
 
 #: the campaign's two parts, 50 executions in all: each on a daemon and simulator of its own, so `make test` runs
 #: them side by side (the second is a group of its own for pytest-xdist's --dist loadgroup)
-CAMPAIGN = [pytest.param(7, 25, id="25_seed7"),
-            pytest.param(8, 25, id="25_seed8", marks=pytest.mark.xdist_group("mujoco_campaign"))]
+CAMPAIGN = [pytest.param(7, 21, id="21_seed7"),            # beside it on its worker: this module's other tests
+            pytest.param(8, 29, id="29_seed8", marks=pytest.mark.xdist_group("mujoco_campaign"))]
 
 
 @pytest.mark.parametrize("seed, runs", CAMPAIGN)
