@@ -128,14 +128,67 @@ def unknown_field(field: str, known, where: str = "") -> BadRequest:
     return BadRequest(f"{where}{field}: unknown field{hint}")
 
 
+#: skeletons of requests that passed (:func:`_skeleton`), per schema: a client sends the same structure again and
+#: again (the same robot and joints, new arrays), and its jsonschema walk was a quarter of a 601-point check's
+#: time outside the gate. Bounded: cleared when full.
+_PASSED: dict = {}
+MAX_PASSED = 1024
+SKELETON_NODES = 200        # requests with more values than this (nested lists of numbers) are walked each time
+SKELETON_BYTES = 8192       # and skeletons longer than this
+
+
+@lru_cache(maxsize=None)
+def _bytes_blind(name: str) -> bool:
+    """Whether schema ``name``'s verdict cannot depend on the content of a binary value: no JSON Schema literal
+    is binary, so only ``uniqueItems`` (comparing items with each other) could tell two of them apart."""
+    return "uniqueItems" not in json.dumps(inline(name))
+
+
+def _skeleton(msg):
+    """``msg`` with every binary value (typed arrays' ``data``) empty, packed: what the schema's verdict depends
+    on. None when it has more than SKELETON_NODES values."""
+    import msgpack
+    budget = [SKELETON_NODES]
+
+    def walk(x):
+        budget[0] -= 1
+        if budget[0] < 0:
+            raise OverflowError
+        if isinstance(x, dict):
+            return {k: walk(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [walk(v) for v in x]
+        if isinstance(x, (bytes, bytearray, memoryview)):
+            return b""
+        return x
+    try:
+        key = msgpack.packb(walk(msg), use_bin_type=True, strict_types=True)
+    except (OverflowError, TypeError, ValueError):
+        return None
+    return key if len(key) <= SKELETON_BYTES else None
+
+
 def check(name: str, msg: dict) -> None:
     """Raise BadRequest naming the first bad field of ``msg`` against schema ``name``: a field the schema does
-    not define (a misspelling is never ignored quietly), then the schema's own rules."""
+    not define (a misspelling is never ignored quietly), then the schema's own rules. A request whose skeleton
+    (:func:`_skeleton`: the same fields and values, binary data aside) passed before passes without the walk."""
     if isinstance(msg, dict):
         known = known_fields(name)
         for field in msg:
             if field not in known:
                 raise unknown_field(str(field), known)
+    key = _skeleton(msg) if _bytes_blind(name) else None
+    if key is not None and (name, key) in _PASSED:
+        return
+    _validate(name, msg)
+    if key is not None:
+        if len(_PASSED) >= MAX_PASSED:
+            _PASSED.clear()
+        _PASSED[(name, key)] = True
+
+
+def _validate(name: str, msg) -> None:
+    """The schema's rules (:func:`check`): BadRequest naming the first bad field."""
     # the first few errors only: iter_errors is lazy, so a wrong item stops the walk at once instead of
     # validating a million more (schemas list maxItems before items, so an over-long list fails first)
     err = jsonschema.exceptions.best_match(itertools.islice(validator(name).iter_errors(msg), 8))

@@ -46,3 +46,35 @@ def test_unpack_errors():
     with pytest.raises(TooLarge):
         codec.unpack(b"x" * 2000, 1024)
     assert codec.unpack(b"", 10) == {}
+
+
+def test_a_request_structure_that_passed_is_not_walked_again_and_a_changed_value_is(monkeypatch):
+    """schemas.check remembers the skeletons (binary data aside) of requests that passed: the same robot and joints
+    with new typed-array data skip the jsonschema walk; any other value, or a wrong one, is validated in full."""
+    from daemon import codec, schemas
+    from daemon.errors import BadRequest
+    walked = []
+    real = schemas._validate
+    monkeypatch.setattr(schemas, "_validate", lambda name, msg: (walked.append(name), real(name, msg)))
+    monkeypatch.setattr(schemas, "_PASSED", {})
+
+    def request(X, robot="panda", names=None):
+        names = names or [f"panda_joint{i}" for i in range(1, 8)]
+        return codec.unpack(codec.pack({"robot": robot, "trajectory": {
+            "joint_names": names, "t": np.linspace(0, 1, len(X)), "positions": X}}), 1 << 24)
+    X = np.zeros((50, 7))
+    schemas.check("CheckRequest", request(X))
+    schemas.check("CheckRequest", request(X + 0.1))             # new data, same structure: not walked
+    assert walked == ["CheckRequest"]
+    schemas.check("CheckRequest", request(X, robot="ur5"))       # another value: walked
+    assert len(walked) == 2
+    with pytest.raises(BadRequest, match="robot"):
+        schemas.check("CheckRequest", request(X, robot="a/b"))   # refused (key-unsafe), each time
+    with pytest.raises(BadRequest, match="robot"):
+        schemas.check("CheckRequest", request(X, robot="a/b"))
+    with pytest.raises(BadRequest, match="joint_names"):
+        schemas.check("CheckRequest", request(X, names=[1] * 7))
+    big = {"robot": "panda", "trajectory": {"joint_names": ["a"], "t": list(range(300)), "positions": [[0]] * 300}}
+    schemas.check("CheckRequest", big)
+    schemas.check("CheckRequest", big)                           # more values than a skeleton keeps: walked
+    assert walked.count("CheckRequest") == 7
