@@ -163,13 +163,23 @@ class Robot:
     def to_q(self, names: list[str], X: np.ndarray) -> np.ndarray:
         """Interface values X (T, k) of joints ``names`` → pinocchio configurations (T, nq);
         joints not named are at the default configuration."""
+        cache = self.__dict__.setdefault("_to_q", {})
+        key = tuple(names)
+        where = cache.get(key)
+        if where is None:           # (columns, their idx_q) of the plain joints and of the continuous ones
+            js = self.columns(names)
+            plain = [(c, j.idx_q) for c, j in enumerate(js) if j.kind != "continuous"]
+            turns = [(c, j.idx_q) for c, j in enumerate(js) if j.kind == "continuous"]
+            where = tuple(np.array([p[i] for p in part], dtype=np.intp) for part in (plain, turns) for i in (0, 1))
+            if len(cache) >= 64:
+                cache.clear()
+            cache[key] = where
+        pc, pq, cc, cq = where
         Q = np.tile(self.q_default, (X.shape[0], 1))
-        for c, j in enumerate(self.columns(names)):
-            if j.kind == "continuous":
-                Q[:, j.idx_q] = np.cos(X[:, c])
-                Q[:, j.idx_q + 1] = np.sin(X[:, c])
-            else:
-                Q[:, j.idx_q] = X[:, c]
+        Q[:, pq] = X[:, pc]
+        if cc.size:
+            Q[:, cq] = np.cos(X[:, cc])
+            Q[:, cq + 1] = np.sin(X[:, cc])
         return Q
 
     def from_q(self, Q: np.ndarray, names: list[str] | None = None) -> np.ndarray:

@@ -575,7 +575,9 @@ class Gate:
         if plain and s.plain_pool is None:
             s.plain_pool = pin.GeometryPool(self.robot.model, s.geom, self.threads)
         pool = s.plain_pool if plain else s.pool
-        applied = s.applied.setdefault(id(pool), [None, None, pool.getGeometryDatas()])
+        applied = s.applied.get(id(pool))
+        if applied is None:             # the thread datas as a list: a pinocchio vector is slow to iterate
+            applied = s.applied[id(pool)] = [None, None, list(pool.getGeometryDatas())]
         if s.margins is not None and applied[0] != s.margins_key:
             table = self._table(s, s.margins)
             for gd in applied[2]:
@@ -589,7 +591,7 @@ class Gate:
         # a short batch on one thread: a parallel region costs more than it saves below a few dozen configurations
         threads = self.threads if Q.shape[1] >= PARALLEL_MIN else 1
         res = pin.computeCollisionsInParallel(threads, pool, Q, True, False)
-        return np.flatnonzero(np.array(res, dtype=bool))   # copied while `res` is alive
+        return np.flatnonzero(res)      # indices (a new array) while `res` is alive
 
     # ---- the check ----
     def check(self, names: list[str], t: np.ndarray, X: np.ndarray, velocities=None, accelerations=None,
@@ -623,7 +625,7 @@ class Gate:
         n_viol += n_mis
         s = self.setup(list(obstacles or []))
         T, m = X.shape[0], self.margin
-        cols = [r.joints.index(j) for j in joints]
+        cols = self._cols(r, names, joints)
         G = s.groups[cols]                       # (k, groups): relative motion per unit joint motion
         # a group's bound over segments is S @ G; it is zero everywhere exactly when S.max(0) @ G is
         worst = S.max(axis=0) @ G if T > 1 else np.ones(G.shape[1])
@@ -843,7 +845,7 @@ class Gate:
                 CG = CS @ Gc              # each group's cumulative motion (T, groups of the class)
                 W_of, n_cls, act = cls, int(cls.sum()), cls[s.pair_group]
                 self._set_active(s, act)
-            level = np.floor_divide(W, 2 * rho)
+            level = np.floor(W * (0.5 / rho))
             cuts = (level[1:] != level[:-1]).nonzero()[0] + 1          # the first point past each multiple
             lo = np.concatenate(([0], cuts))
             hi = np.concatenate((cuts, [T - 1]))
@@ -953,6 +955,16 @@ class Gate:
                 point = 0.5 * (np.asarray(dr.getNearestPoint1()) + np.asarray(dr.getNearestPoint2()))
                 out.append((s.names[cp.first], s.names[cp.second], [float(x) for x in point]))
         return out
+
+    def _cols(self, r, names, joints) -> list[int]:
+        """The robot's joint indices of ``joints`` (the rows of its lever arms), kept per joint list."""
+        key = ("cols", tuple(names))
+        hit = self._limits.get(key)
+        if hit is None:
+            if len(self._limits) >= 64:
+                self._limits.clear()
+            hit = self._limits[key] = [r.joints.index(j) for j in joints]
+        return hit
 
     def _joint_limits(self, joints) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(lower, upper, velocity, acceleration) limits of ``joints``, as arrays (kept per joint list)."""
