@@ -261,14 +261,17 @@ def followed_motion(t: np.ndarray, X: np.ndarray, V: np.ndarray | None):
     if T < 2:
         z = np.zeros((0, k))
         return z, none, none, none
-    dt = np.diff(t)[:, None]
+    dt = (t[1:] - t[:-1])[:, None]
     d = X[1:] - X[:-1]
     idx = np.arange(T)
     if V is None:
-        vel = np.zeros_like(X)
-        vel[1:] = d / dt                                  # the chord of the segment arriving at each point
-        acc = np.zeros((T + 1, k))
-        acc[1:T] = np.diff(vel, axis=0) / dt              # the robot starts at rest
+        vel = np.empty_like(X)
+        vel[0] = 0.0
+        np.divide(d, dt, out=vel[1:])                     # the chord of the segment arriving at each point
+        acc = np.empty((T + 1, k))
+        acc[0] = 0.0
+        np.subtract(vel[1:], vel[:-1], out=acc[1:T])      # the robot starts at rest
+        acc[1:T] /= dt
         acc[T] = -vel[-1] / dt[-1]                        # ... and stops after the last point
         acc_idx = np.concatenate([idx, [T - 1]])
         acc_t = np.concatenate([t, [t[-1]]])
