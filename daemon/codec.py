@@ -157,13 +157,15 @@ def as_array(value, field: str, *, ndim: int | None = None, cols: int | None = N
         raise BadRequest(f"{field}: has {arr.shape[0]} values, expected {cols}")
     if rows is not None and arr.shape[0] != rows:
         raise BadRequest(f"{field}: has {arr.shape[0]} rows, expected {rows} (one per time step)")
-    if finite and arr.dtype.kind == "f" and not np.isfinite(arr).all():
-        bad = np.argwhere(~np.isfinite(arr))[0].tolist()
-        raise BadRequest(f"{field}: holds NaN or inf (first at index {bad})")
-    if finite and arr.size and float(np.abs(arr).max()) > MAX_MAGNITUDE:
-        bad = np.argwhere(np.abs(arr) > MAX_MAGNITUDE)[0].tolist()
-        raise BadRequest(f"{field}: values beyond ±{MAX_MAGNITUDE:.0e} (first at index {bad}: {arr[tuple(bad)]:.3g}); "
-                         "no position, time or velocity is that large, and integrating one overflows")
+    if finite and arr.size:
+        top = float(np.abs(arr).max())   # one pass when the values are fine: NaN or inf exactly when one is
+        if not top <= MAX_MAGNITUDE:
+            if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+                bad = np.argwhere(~np.isfinite(arr))[0].tolist()
+                raise BadRequest(f"{field}: holds NaN or inf (first at index {bad})")
+            bad = np.argwhere(np.abs(arr) > MAX_MAGNITUDE)[0].tolist()
+            raise BadRequest(f"{field}: values beyond ±{MAX_MAGNITUDE:.0e} (first at index {bad}: {arr[tuple(bad)]:.3g}); "
+                             "no position, time or velocity is that large, and integrating one overflows")
     return arr
 
 
