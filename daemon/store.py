@@ -9,6 +9,7 @@ strings with a kind prefix: ``d-3fk2m9qa`` (demo), ``m-…`` (model), ``p-…`` 
 from __future__ import annotations
 
 import json
+import math
 import secrets
 import sqlite3
 import threading
@@ -254,9 +255,12 @@ class Store:
             self._db.execute("INSERT INTO plans (id, created, model, data, kept, name, ok) VALUES (?,?,?,?,?,?,?)",
                              (rid, time.time(), model, _pack(data_fn(rid)), int(name is not None), name,
                               None if ok is None else int(ok)))
-            self._db.execute("DELETE FROM plans WHERE kept = 0 AND (created < ? OR id NOT IN "
-                             "(SELECT id FROM plans WHERE kept = 0 ORDER BY created DESC LIMIT ?))",
-                             (time.time() - max_age, keep))
+            # the newest ``keep`` unkept plans stay: the cut is the creation time of the keep-th newest, found on
+            # the creation index (a NOT IN over the newest ids built a 1,000-row table at every plan: 0.4 ms)
+            cut = self._db.execute("SELECT created FROM plans WHERE kept = 0 ORDER BY created DESC LIMIT 1 OFFSET ?",
+                                   (max(int(keep), 0) - 1,)).fetchall() if keep > 0 else [(math.inf,)]
+            oldest = max(time.time() - max_age, cut[0][0] if cut else -math.inf)
+            self._db.execute("DELETE FROM plans WHERE kept = 0 AND created < ?", (oldest,))
             return rid
 
     def named_plans(self) -> tuple[int, int]:
