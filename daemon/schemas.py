@@ -132,7 +132,7 @@ def unknown_field(field: str, known, where: str = "") -> BadRequest:
 #: again (the same robot and joints, new arrays), and its jsonschema walk was a quarter of a 601-point check's
 #: time outside the gate. Bounded: cleared when full.
 _PASSED: dict = {}
-MAX_PASSED = 1024
+MAX_PASSED = 256           # skeletons kept (each at most SKELETON_BYTES: 2 MB at the most)
 SKELETON_NODES = 200        # requests with more values than this (nested lists of numbers) are walked each time
 SKELETON_BYTES = 8192       # and skeletons longer than this
 
