@@ -8,6 +8,7 @@ from functools import lru_cache
 from pathlib import Path
 
 import jsonschema
+import msgpack
 from referencing import Registry, Resource
 
 from .errors import BadRequest
@@ -147,7 +148,6 @@ def _bytes_blind(name: str) -> bool:
 def _skeleton(msg):
     """``msg`` with every binary value (typed arrays' ``data``) empty, packed: what the schema's verdict depends
     on. None when it has more than SKELETON_NODES values."""
-    import msgpack
     budget = [SKELETON_NODES]
 
     def walk(x):
