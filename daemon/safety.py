@@ -421,7 +421,7 @@ class Gate:
         self._built_bytes = 0
         self._lock = threading.Lock()
         self.reach = world_reach(robot)
-        self._limits: dict = {}                      # joint names -> their limits as arrays (_joint_limits)
+        self._per_joints: dict = {}                  # joint names -> their indices and limits (_joint_arrays)
 
     def _obstacle(self, ob, i: int):
         """``obstacle_geometry`` and whether it is out of reach (:meth:`_far`), both worked out once per
@@ -628,7 +628,7 @@ class Gate:
         n_viol += n_mis
         s = self.setup(list(obstacles or []))
         T, m = X.shape[0], self.margin
-        cols = self._cols(r, names, joints)
+        cols = self._joint_arrays(joints)[0]
         G = s.groups[cols]                       # (k, groups): relative motion per unit joint motion
         # a group's bound over segments is S @ G; it is zero everywhere exactly when S.max(0) @ G is
         worst = S.max(axis=0) @ G if T > 1 else np.ones(G.shape[1])
@@ -722,7 +722,7 @@ class Gate:
             S = followed_motion(t, X, V)[0]
             s = self.setup(list(obstacles or []))
             m = self.margin
-            cols = [r.joints.index(j) for j in r.columns(names)]
+            cols = self._joint_arrays(r.columns(names))[0]
             groups = s.groups[cols]
             if X.shape[0] < 2:
                 td, Xd = t.copy(), X.copy()
@@ -959,26 +959,17 @@ class Gate:
                 out.append((s.names[cp.first], s.names[cp.second], [float(x) for x in point]))
         return out
 
-    def _cols(self, r, names, joints) -> list[int]:
-        """The robot's joint indices of ``joints`` (the rows of its lever arms), kept per joint list."""
-        key = ("cols", tuple(names))
-        hit = self._limits.get(key)
-        if hit is None:
-            if len(self._limits) >= 64:
-                self._limits.clear()
-            hit = self._limits[key] = [r.joints.index(j) for j in joints]
-        return hit
-
-    def _joint_limits(self, joints) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(lower, upper, velocity, acceleration) limits of ``joints``, as arrays (kept per joint list)."""
+    def _joint_arrays(self, joints) -> tuple[list[int], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Of ``joints``: the robot's joint indices (the rows of its lever arms) and the (lower, upper, velocity,
+        acceleration) limits as arrays, worked out once per joint list."""
         key = tuple(j.name for j in joints)
-        hit = self._limits.get(key)
+        hit = self._per_joints.get(key)
         if hit is None:
-            hit = tuple(np.array([getattr(j, a) for j in joints], dtype=float)
-                        for a in ("lower", "upper", "velocity", "acceleration"))
-            if len(self._limits) >= 64:
-                self._limits.clear()
-            self._limits[key] = hit
+            if len(self._per_joints) >= 64:
+                self._per_joints.clear()
+            hit = self._per_joints[key] = ([self.robot.joints.index(j) for j in joints],) + tuple(
+                np.array([getattr(j, a) for j in joints], dtype=float)
+                for a in ("lower", "upper", "velocity", "acceleration"))
         return hit
 
     def limits(self, joints, names, t, X, vel, acc, between=None):
@@ -989,7 +980,7 @@ class Gate:
         ``between: true`` at the index of the segment's first point."""
         eps = 1e-9
         out, count = [], 0
-        lo, hi, vmax, amax = self._joint_limits(joints)
+        _, lo, hi, vmax, amax = self._joint_arrays(joints)
         idx = np.arange(len(t))
         pos_bad = lambda v: (v < lo - eps) | (v > hi + eps)  # noqa: E731
         pos_limit = lambda v, c: lo[c] if v < lo[c] else hi[c]  # noqa: E731
@@ -1026,8 +1017,7 @@ class Gate:
         if len(t) < 2 or (V is None and A is None):
             return out, count
         V_ref = np.gradient(X, t, axis=0) if len(t) > 2 else np.tile((X[1] - X[0]) / (t[1] - t[0]), (2, 1))
-        vlim = np.array([j.velocity for j in joints])
-        alim = np.array([j.acceleration for j in joints])
+        _, _, _, vlim, alim = self._joint_arrays(joints)
         pairs = []
         if V is not None:
             pairs.append(("velocity_mismatch", V, self._consistent_velocity(t, X, V, V_ref, alim), vlim, V_TOL))
