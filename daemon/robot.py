@@ -129,6 +129,7 @@ class Robot:
             raise BadRequest(f"robot {name!r}: q_default has shape {self.q_default.shape}, expected ({model.nq},)")
         self.joints = joints_of(model, acceleration_limits, default_acceleration, name)
         self.by_name = {j.name: j for j in self.joints}
+        self._to_q: dict = {}         # joint names -> (columns, idx_q) of their plain and continuous joints (to_q)
         self.frames = [f.name for f in model.frames if f.type == pin.FrameType.BODY]
         self.end_effector = end_effector or model.frames[len(model.frames) - 1].name
         if not model.existFrame(self.end_effector):
@@ -163,7 +164,7 @@ class Robot:
     def to_q(self, names: list[str], X: np.ndarray) -> np.ndarray:
         """Interface values X (T, k) of joints ``names`` → pinocchio configurations (T, nq);
         joints not named are at the default configuration."""
-        cache = self.__dict__.setdefault("_to_q", {})
+        cache = self._to_q
         key = tuple(names)
         where = cache.get(key)
         if where is None:           # (columns, their idx_q) of the plain joints and of the continuous ones
