@@ -244,6 +244,21 @@ def curve_samples(t, X, V, segs, counts, first: int):
     return hermite(X[seg_of], V[seg_of], X[seg_of + 1], V[seg_of + 1], dt, lam[:, None]), seg_of, lam
 
 
+def time_gradient(f: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``np.gradient(f, t, axis=0)`` for f (T, k), T ≥ 3 — its non-uniform second-order formula inside and the
+    one-sided differences at the ends — without its generality's cost (65 → 38 µs for 601 × 7)."""
+    dx = np.diff(t)
+    dx1, dx2 = dx[:-1, None], dx[1:, None]
+    span = dx1 + dx2
+    out = np.empty(f.shape)
+    np.multiply(f[:-2], -dx2 / (dx1 * span), out=out[1:-1])
+    out[1:-1] += f[1:-1] * ((dx2 - dx1) / (dx1 * dx2))
+    out[1:-1] += f[2:] * (dx1 / (dx2 * span))
+    out[0] = (f[1] - f[0]) / dx[0]
+    out[-1] = (f[-1] - f[-2]) / dx[-1]
+    return out
+
+
 def followed_motion(t: np.ndarray, X: np.ndarray, V: np.ndarray | None):
     """What the robot follows between points (module docstring, "The interpolation contract").
 
@@ -277,37 +292,46 @@ def followed_motion(t: np.ndarray, X: np.ndarray, V: np.ndarray | None):
         acc_t = np.concatenate([t, [t[-1]]])
         return np.abs(d), (vel, idx, t), (acc, acc_idx, acc_t), none
     c, v0, v1 = d / dt, V[:-1], V[1:]
-    alpha, beta = -6 * c + 3 * v0 + 3 * v1, 6 * c - 4 * v0 - 2 * v1   # v(s) = alpha s² + beta s + v0
+    alpha = 3.0 * (v0 + v1) - 6.0 * c                  # v(s) = alpha s² + beta s + v0
+    beta = 6.0 * c - 4.0 * v0 - 2.0 * v1
     with np.errstate(divide="ignore", invalid="ignore"):
-        s_star = np.where(alpha != 0, -beta / (2 * alpha), -1.0)
-    inside = (s_star > 0) & (s_star < 1)
-    v_star = np.where(inside, alpha * s_star ** 2 + beta * s_star + v0, 0.0)
-    vmax = np.maximum(np.maximum(np.abs(v0), np.abs(v1)), np.abs(v_star))
+        s_star = beta / (-2.0 * alpha)                 # ±inf or NaN where alpha = 0: never inside
+        inside = (s_star > 0) & (s_star < 1)
+        v_star = np.where(inside, (alpha * s_star + beta) * s_star + v0, 0.0)
+    abs0, abs1, abs_star = np.abs(v0), np.abs(v1), np.abs(v_star)
+    ends = np.maximum(abs0, abs1)
+    vmax = np.maximum(ends, abs_star)
     a0, a1 = beta / dt, (2 * alpha + beta) / dt
     amax = np.where(np.abs(a0) >= np.abs(a1), a0, a1)
-    vsigned = np.where(np.abs(v_star) >= np.maximum(np.abs(v0), np.abs(v1)), v_star,
-                       np.where(np.abs(v0) >= np.abs(v1), v0, v1))
+    vsigned = np.where(abs_star >= ends, v_star, np.where(abs0 >= abs1, v0, v1))
     seg = idx[:-1]
-    # the position extrema inside each segment: the roots of v(s) in (0, 1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        disc = beta * beta - 4 * alpha * v0
-        sq = np.sqrt(np.maximum(disc, 0.0))
-        quad = alpha != 0
-        r1 = np.where(quad, (-beta - sq) / (2 * alpha), np.where(beta != 0, -v0 / beta, -1.0))
-        r2 = np.where(quad, (-beta + sq) / (2 * alpha), -1.0)
-        r1 = np.where(quad & (disc < 0), -1.0, r1)
-        r2 = np.where(quad & (disc < 0), -1.0, r2)
+    # the position extrema inside each segment: the roots of v(s) in (0, 1). One exists only where v changes
+    # sign, or where its extremum inside reaches zero from v0's or v1's side: the roots are solved on those
+    # segments' rows alone (most segments of a smooth plan have none)
+    maybe = (v0 * v1 < 0) | (inside & ((v_star * v0 <= 0) | (v_star * v1 <= 0)))
+    rows_c = np.flatnonzero(maybe.any(axis=1))
     pos, pidx, ptime = [], [], []
-    for r in (r1, r2):
-        ok = np.isfinite(r) & (r > 0) & (r < 1)
-        rows = np.nonzero(ok.any(axis=1))[0]
-        if rows.size == 0:
-            continue
-        rs = np.where(ok[rows], r[rows], 0.0)                 # s = 0: the segment's first point, already checked
-        P = hermite(X[rows], V[rows], X[rows + 1], V[rows + 1], dt[rows], rs)
-        pos.append(P)
-        pidx.append(rows)
-        ptime.append(t[rows] + rs.max(axis=1) * dt[rows, 0])
+    if rows_c.size:
+        al, be, w0 = alpha[rows_c], beta[rows_c], v0[rows_c]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            disc = be * be - 4 * al * w0
+            sq = np.sqrt(np.maximum(disc, 0.0))
+            quad = al != 0
+            r1 = np.where(quad, (-be - sq) / (2 * al), np.where(be != 0, -w0 / be, -1.0))
+            r2 = np.where(quad, (-be + sq) / (2 * al), -1.0)
+            r1 = np.where(quad & (disc < 0), -1.0, r1)
+            r2 = np.where(quad & (disc < 0), -1.0, r2)
+        for r in (r1, r2):
+            ok = np.isfinite(r) & (r > 0) & (r < 1)
+            sel = np.nonzero(ok.any(axis=1))[0]
+            if sel.size == 0:
+                continue
+            rows = rows_c[sel]
+            rs = np.where(ok[sel], r[sel], 0.0)               # s = 0: the segment's first point, already checked
+            P = hermite(X[rows], V[rows], X[rows + 1], V[rows + 1], dt[rows], rs)
+            pos.append(P)
+            pidx.append(rows)
+            ptime.append(t[rows] + rs.max(axis=1) * dt[rows, 0])
     between = (np.vstack(pos), np.concatenate(pidx), np.concatenate(ptime)) if pos else none
     acc = np.vstack([amax, -V[-1:] / dt[-1]])               # the stop after the last point
     return (vmax * dt, (vsigned, seg, t[:-1]),
@@ -1016,14 +1040,14 @@ class Gate:
         out, count = [], 0
         if len(t) < 2 or (V is None and A is None):
             return out, count
-        V_ref = np.gradient(X, t, axis=0) if len(t) > 2 else np.tile((X[1] - X[0]) / (t[1] - t[0]), (2, 1))
+        V_ref = time_gradient(X, t) if len(t) > 2 else np.tile((X[1] - X[0]) / (t[1] - t[0]), (2, 1))
         _, _, _, vlim, alim = self._joint_arrays(joints)
         pairs = []
         if V is not None:
             pairs.append(("velocity_mismatch", V, self._consistent_velocity(t, X, V, V_ref, alim), vlim, V_TOL))
         if A is not None:
             base = V if V is not None else V_ref
-            A_ref = np.gradient(base, t, axis=0) if len(t) > 2 else np.zeros_like(X)
+            A_ref = time_gradient(base, t) if len(t) > 2 else np.zeros_like(X)
             pairs.append(("acceleration_mismatch", A, A_ref, alim, A_TOL))
         for kind, given, ref, lim, (rel, absolute) in pairs:
             scale = np.where(np.isfinite(lim), lim, np.abs(ref).max(axis=0))

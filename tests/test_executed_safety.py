@@ -302,3 +302,46 @@ def test_a_tube_that_does_not_reach_the_last_point_sent_stops_the_robot():
     assert Executor._outside_tube(tube, t, np.zeros(2), 2, 5) is None
     why = Executor._outside_tube(tube, t, np.zeros(2), 4, 6)
     assert why is not None and "tube" in why and "ends at t = 0.500 s" in why, why
+
+
+def test_property_the_followed_motion_bounds_what_scipys_hermite_curve_does_between_points():
+    """``followed_motion``'s bounds judged by an interpolation we did not write: scipy's CubicHermiteSpline through
+    the same points and velocities, sampled densely in every segment. Its velocity never exceeds the per-segment
+    bound, and its positions never leave the range of the segment's end points and the extrema reported between
+    them (random segments, including resting joints, reversals and exactly linear ones)."""
+    from scipy.interpolate import CubicHermiteSpline
+
+    from daemon.safety import followed_motion
+    rng = np.random.default_rng(7)
+    s = np.linspace(0.0, 1.0, 401)
+    for trial in range(300):
+        T, k = int(rng.integers(2, 12)), int(rng.integers(1, 5))
+        t = np.cumsum(rng.uniform(0.005, 0.5, T))
+        X = rng.normal(size=(T, k))
+        V = rng.normal(size=(T, k)) * rng.choice([0.0, 0.1, 1.0, 10.0])
+        V[rng.random((T, k)) < 0.25] = 0.0
+        if trial % 4 == 0:                                  # an exactly linear joint: v0 = v1 = the chord
+            V[:, 0] = np.gradient(t * 0.3, t)
+            X[:, 0] = 0.3 * t
+        S, _, _, (between, seg_of, _) = followed_motion(t, X, V)
+        curve = CubicHermiteSpline(t, X, V, axis=0)
+        for i in range(T - 1):
+            tt = t[i] + s * (t[i + 1] - t[i])
+            P, dP = curve(tt), curve(tt, 1) * (t[i + 1] - t[i])             # dq/ds
+            assert (np.abs(dP) <= S[i] * (1 + 1e-9) + 1e-9).all(), (trial, i)
+            inside = between[seg_of == i]
+            lo = np.minimum(X[i], X[i + 1])
+            hi = np.maximum(X[i], X[i + 1])
+            if len(inside):
+                lo, hi = np.minimum(lo, inside.min(axis=0)), np.maximum(hi, inside.max(axis=0))
+            assert (P >= lo - 1e-9).all() and (P <= hi + 1e-9).all(), (trial, i)
+
+
+def test_the_gates_time_gradient_is_numpys():
+    """The reference the mismatch check compares supplied velocities and accelerations with is ``np.gradient``'s."""
+    from daemon.safety import time_gradient
+    rng = np.random.default_rng(3)
+    for T in (3, 4, 17, 601):
+        t = np.cumsum(rng.uniform(1e-3, 0.2, T))
+        f = rng.normal(size=(T, 7))
+        np.testing.assert_allclose(time_gradient(f, t), np.gradient(f, t, axis=0), rtol=1e-12, atol=1e-12)
