@@ -280,3 +280,21 @@ def test_a_demo_that_starts_moving_is_reproduced_on_time_as_well_as_asymptotical
         if arrival == "on_time":
             assert np.abs(p.accelerations[-1]).max() < 1e-9 and np.abs(p.velocities[-1]).max() < 1e-9
     assert errs["on_time"] < 0.02 and errs["on_time"] < errs["asymptotic"] + 0.005, errs
+
+
+@pytest.mark.parametrize("regression", ["ridge", "trajectory", "lwr"])
+@pytest.mark.parametrize("uniform", [True, False])
+def test_the_fit_report_reusing_the_fits_features_is_the_report_from_scratch(regression, uniform):
+    """The fit report's reproduction reuses the design matrix the regression built on the same grid; what it
+    reports is what evaluating the bases again gives (and a demo with uneven times keeps nothing)."""
+    from plugins.learners.dmp import DmpLearner, fit_report
+    t = np.linspace(0.0, 2.0, 400)
+    if not uniform:
+        t = t + np.r_[0.0, np.random.default_rng(0).uniform(-1e-3, 1e-3, 398), 0.0]
+    s = t / 2.0
+    y = np.stack([0.4 * (10 * s**3 - 15 * s**4 + 6 * s**5) + 0.1 * j * np.sin(3 * s) for j in range(3)], axis=1)
+    demo = Demo(t=t, positions=y, joint_names=["a", "b", "c"], id="d-1")
+    model, report = DmpLearner().fit([demo], {"regression": regression})
+    again = fit_report(model, demo)
+    for key in ("rmse", "max_error"):
+        np.testing.assert_allclose(report[key], again[key], rtol=1e-9, atol=1e-12)

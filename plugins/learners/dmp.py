@@ -275,9 +275,10 @@ class DmpModel(Model):
         idx, psi = banded(s, self.centres, self.widths)
         return np.einsum("tw,twn->tn", psi, self.weights[idx])
 
-    def drive(self, s: np.ndarray, y0: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        """G(s) of the formulation for a movement from y0 (its origin) to goal, shape (len(s), n)."""
-        f = self.forcing(s)
+    def drive(self, s: np.ndarray, y0: np.ndarray, goal: np.ndarray, f: np.ndarray | None = None) -> np.ndarray:
+        """G(s) of the formulation for a movement from y0 (its origin) to goal, shape (len(s), n); ``f`` is the
+        forcing term f(s) when the caller has it already."""
+        f = self.forcing(s) if f is None else f
         if self.formulation == "pastor2009":
             return self.K * (f - (goal - y0) * s[:, None])
         if self.formulation == "ijspeert2013":
@@ -306,11 +307,12 @@ class DmpModel(Model):
                 out["series"][f"forcing/{name}/target"] = np.interp(t, td, target[:, j])
         return out
 
-    def rollout(self, y0, goal, tau, dt, t_end, v0=None, t0=0.0, origin=None, coupled=None):
+    def rollout(self, y0, goal, tau, dt, t_end, v0=None, t0=0.0, origin=None, coupled=None, forcing=None):
         """Integrate from state (y0, v0) at time ``t0`` to ``t_end`` (s) in steps ``dt``; returns t, y, ẏ, ÿ.
 
         ``origin`` is where the movement started (default y0): replanning at t0 > 0 from the current
-        state keeps the drive of the original movement, so the remainder is the same path.
+        state keeps the drive of the original movement, so the remainder is the same path. ``forcing`` is
+        f(s) on this grid when the caller has it (the fit report: the fit's own features times the weights).
         """
         n_steps = int(round((t_end - t0) / dt))
         if n_steps < 1:
@@ -328,7 +330,7 @@ class DmpModel(Model):
             return coupling.integrate(drive, y0, v0, goal, self.K, tau, t0, dt, t_end, task, centres, radii, p)
         s = np.exp(-self.alpha_s * t / tau)
         omega = math.sqrt(self.K) / tau
-        u = self.drive(s, org, goal) / (tau * tau)
+        u = self.drive(s, org, goal, forcing) / (tau * tau)
         e, v, a = spring_response(y0 - goal, v0, u, omega, dt, tt)
         return t, e + goal, v, a
 
@@ -427,17 +429,20 @@ class DmpLearner(Learner):
         p, demo, t = one_demo(demos, params, self.name, "joint", "use cartesian_dmp for poses")
 
         def make(regression):
-            model = fitted(t, demo.positions, p, regression, demo.joint_names, demo.robot)
-            return model, {**fit_report(model, demo), "regression": regression}
+            kept = {}
+            model = fitted(t, demo.positions, p, regression, demo.joint_names, demo.robot, kept)
+            return model, {**fit_report(model, demo, kept.get("features")), "regression": regression}
         return auto_fit(make, p["regression"])
 
     def load(self, data):
         return from_data(DmpModel, data, self.name)
 
 
-def fitted(t: np.ndarray, y: np.ndarray, p: dict, regression: str, names: list[str], robot) -> DmpModel:
-    """A DmpModel fitted to y (T, n) at times t from 0, with ``regression`` (not "auto")."""
-    w, c, h = fit_weights(t, y, {**p, "regression": regression})
+def fitted(t: np.ndarray, y: np.ndarray, p: dict, regression: str, names: list[str], robot,
+           kept: dict | None = None) -> DmpModel:
+    """A DmpModel fitted to y (T, n) at times t from 0, with ``regression`` (not "auto"); ``kept`` as in
+    :func:`fit_weights`."""
+    w, c, h = fit_weights(t, y, {**p, "regression": regression}, kept)
     return DmpModel(joint_names=names, robot=robot, tau=float(t[-1]), y0=y[0].copy(), goal=y[-1].copy(), weights=w,
                     centres=c, widths=h, K=p["K"], alpha_s=p["alpha_s"], formulation=p["formulation"],
                     scale_eps=p["scale_eps"], params=p)
@@ -465,10 +470,13 @@ def auto_fit(make, regression: str):
     return (other, other_report) if relative_error(other_report) < relative_error(report) else (model, report)
 
 
-def fit_weights(t: np.ndarray, y: np.ndarray, p: dict):
+def fit_weights(t: np.ndarray, y: np.ndarray, p: dict, kept: dict | None = None):
     """Forcing-term weights (n_bases, n) for a demo y (T, n) at times t (T,) starting at 0.
 
-    Returns weights, basis centres and widths. ``p`` holds the checked learner params.
+    Returns weights, basis centres and widths. ``p`` holds the checked learner params. A ``kept`` dict receives
+    ``features``, the (T, n_bases) design matrix on the phase of the uniform grid ``arange(T) · τ/(T−1)`` when the
+    regression built one there (ridge on a uniformly sampled demo, trajectory always): the fit report's
+    reproduction runs on that grid and reuses it instead of evaluating the bases again.
     """
     tau = float(t[-1])
     n_bases, K, alpha_s = p["n_bases"], p["K"], p["alpha_s"]
@@ -485,20 +493,23 @@ def fit_weights(t: np.ndarray, y: np.ndarray, p: dict):
         spring += np.outer(s, goal - y0)        # target of f: spring/K + (g − y0) s
     target = spring
     if p["regression"] == "trajectory":
-        return fit_trajectory(t, y, start_velocity(t, y), p, c, h), c, h
+        return fit_trajectory(t, y, start_velocity(t, y), p, c, h, kept), c, h
     if p["regression"] == "lwr":
         # per basis i: w_i = Σ ψ_i s f / Σ ψ_i s² (Schaal & Atkeson; seed 002 eq. 8–9)
         psi = np.exp(-h * (s[:, None] - c) ** 2)
         w = (psi * s[:, None]).T @ target / ((psi * (s * s)[:, None]).sum(axis=0)[:, None] + 1e-300)
     else:
         X = features(s, c, h)                                          # (T, B) = s ψ/Σψ
+        if kept is not None and uniform_times(t):
+            kept["features"] = X
         A = X.T @ X
         A[np.diag_indices_from(A)] += p["ridge"] * np.trace(A) / n_bases
         w = np.linalg.solve(A, X.T @ target)
     return w, c, h
 
 
-def fit_trajectory(t: np.ndarray, y: np.ndarray, v0: np.ndarray, p: dict, c: np.ndarray, h: np.ndarray):
+def fit_trajectory(t: np.ndarray, y: np.ndarray, v0: np.ndarray, p: dict, c: np.ndarray, h: np.ndarray,
+                   kept: dict | None = None):
     """Weights that minimise the *position* error of the reproduction (not the forcing-term error).
 
     The rollout is affine in the weights (a linear spring driven by X w), so the reproduction
@@ -517,25 +528,35 @@ def fit_trajectory(t: np.ndarray, y: np.ndarray, v0: np.ndarray, p: dict, c: np.
     gain = K if p["formulation"] == "pastor2009" else 1.0
     y0, goal = y[0], y[-1]
     X = features(s, c, h)
+    if kept is not None:
+        kept["features"] = X
     R, _, _ = spring_response(np.zeros(X.shape[1]), np.zeros(X.shape[1]), X * (gain / tau ** 2), omega, dt, tt)
     u_free = (-K * (goal - y0) * s[:, None] if p["formulation"] == "pastor2009" else np.zeros_like(y)) / tau ** 2
     free, _, _ = spring_response(y0 - goal, v0, u_free, omega, dt, tt)
-    uniform = np.abs(np.diff(t) - dt).max() < 1e-9 * max(tau, 1.0)
-    ref = y if uniform else np.stack([np.interp(tt, t, y[:, j]) for j in range(y.shape[1])], axis=1)
+    ref = y if uniform_times(t) else np.stack([np.interp(tt, t, y[:, j]) for j in range(y.shape[1])], axis=1)
     target = ref - goal - free
     A = R.T @ R
     A[np.diag_indices_from(A)] += p["ridge"] * np.trace(A) / len(c)
     return np.linalg.solve(A, R.T @ target)
 
 
-def fit_report(model: DmpModel, demo) -> dict:
-    """Reproduction error of the model on its own demo: per-joint RMSE and max error."""
+def uniform_times(t: np.ndarray) -> bool:
+    """Whether times from 0 are the uniform grid ``arange(T) · t[-1]/(T−1)`` (to 1e-9 of the duration)."""
+    dt = float(t[-1]) / (len(t) - 1)
+    return bool(np.abs(np.diff(t) - dt).max() < 1e-9 * max(float(t[-1]), 1.0))
+
+
+def fit_report(model: DmpModel, demo, features: np.ndarray | None = None) -> dict:
+    """Reproduction error of the model on its own demo: per-joint RMSE and max error. ``features``: the fit's
+    design matrix on the reproduction's grid, when it kept one (``fit_weights``)."""
     t = demo.t - demo.t[0]
     T = len(t)
     dt = model.tau / (T - 1)
     v0 = start_velocity(t, demo.positions)   # reproduce from the demo's own start state
-    tt, y, _, _ = model.rollout(model.y0, model.goal, model.tau, dt, model.tau, v0=v0)
-    ref = np.stack([np.interp(tt, t, demo.positions[:, j]) for j in range(demo.n)], axis=1)
+    f = features @ model.weights if features is not None else None
+    tt, y, _, _ = model.rollout(model.y0, model.goal, model.tau, dt, model.tau, v0=v0, forcing=f)
+    ref = demo.positions if uniform_times(t) else np.stack([np.interp(tt, t, demo.positions[:, j])
+                                                            for j in range(demo.n)], axis=1)
     err = y - ref
     rng = np.ptp(demo.positions, axis=0)
     return {"rmse": np.sqrt((err ** 2).mean(axis=0)).tolist(), "max_error": np.abs(err).max(axis=0).tolist(),
