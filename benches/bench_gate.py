@@ -8,7 +8,7 @@ import tempfile
 import numpy as np
 import pinocchio as pin
 
-from benches.common import best_of, row
+from benches.common import best_of, best_of_interleaved, row
 from daemon.config import Config
 from daemon.plugins import PluginHost
 from daemon.robots import RobotManager
@@ -53,7 +53,7 @@ def like_for_like(gate, r, names, t, X) -> dict:
     """The gate as ``check`` calls it, on a fresh trajectory each call (a new small offset: nothing of the last
     call's margins is reused), against the naive loop on the gate's *own* geometry — its convex hulls, its
     pairs, its 1 cm margin on every request — one ``computeCollisions`` per point, one thread. The naive loop
-    checks the points only; the gate also certifies the motion between them."""
+    checks the points only; the gate also certifies the motion between them. The two take their rounds in turn."""
     rng = np.random.default_rng(0)
     geom = r.geom.copy()
     gdata = pin.GeometryData(geom)
@@ -66,15 +66,14 @@ def like_for_like(gate, r, names, t, X) -> dict:
         return X + next(offsets)
     gate.check(names, t, fresh())
 
-    def ours_once():
+    def ours():
         gate.check(names, t, fresh())
-    ours = best_of(ours_once, repeat=5)
 
     def naive():
         for q in r.to_q(names, fresh()):
             pin.computeCollisions(r.model, data, geom, gdata, q, False)
-    anchor = best_of(naive, repeat=3)
-    return row(f"gate_600pt_{r.name}_same_hulls", ours, "naive per-point computeCollisions, the gate's hulls + margin",
+    ours_s, anchor = best_of_interleaved([ours, naive], repeat=5)
+    return row(f"gate_600pt_{r.name}_same_hulls", ours_s, "naive per-point computeCollisions, the gate's hulls + margin",
                anchor, pairs=len(geom.collisionPairs), fresh_trajectory=True,
                target=5.0 if r.name == "panda" else 30.0)
 

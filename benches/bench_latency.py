@@ -7,7 +7,8 @@ functions the service calls, not changes to them): decode (msgpack), schema vali
 the gate, the store, the rerun hand-off, events, encode; what is left of the round trip is the transport
 (Zenoh both ways) and the rest. The anchor of the row is what issue 25 measures the service against: the
 gate's own time plus an ``info`` round trip (the transport and the door). Target: plan ≤ 1.2 × that,
-check ≤ 1.1 ×.
+check ≤ 1.1 ×. Every round plans to a goal of its own (the gate sees a fresh trajectory, as in the gate bench) and
+the three services take their turns within it.
 """
 
 from __future__ import annotations
@@ -87,19 +88,27 @@ def rows() -> list[dict]:
             parts.wrap(d, "emit", "events")
             mdl, _ = d.services.model(model)
             parts.wrap(mdl, "plan", "learner")
-            out = {}
-            for service, req in (("info", {}), ("plan", {"model": model, "dt": 0.01}), ("check", None)):
-                parts.per, parts.now = [], defaultdict(float)
-                for _ in range(ROUNDS):
-                    if service == "check":
-                        req = {"robot": "panda", "trajectory": {"joint_names": PANDA, "t": plan_t,
-                                                                "positions": plan_x}}
+            # each round: an info, a plan to a goal of its own (a fresh trajectory for the gate: nothing of the
+            # last round's margins or caches is reused), and a check of that plan — the three in turn, so a slow
+            # spell of the machine falls on the service and its anchor alike
+            per = {name: [] for name in ("info", "plan", "check")}
+            rng = np.random.default_rng(0)
+            goal = DEFAULT + np.array([0.6, 0.3, 0.2, 0.4, 0.2, 0.3, 0.2])
+            for _ in range(ROUNDS):
+                plan_req = {"model": model, "dt": 0.01, "goal": goal + rng.uniform(-0.02, 0.02, 7)}
+                for service in ("info", "plan", "check"):
+                    req = {} if service == "info" else plan_req if service == "plan" else {
+                        "robot": "panda", "trajectory": {"joint_names": PANDA, "t": plan_t, "positions": plan_x}}
+                    parts.now = defaultdict(float)
                     t0 = time.perf_counter()
                     reply = c.call(service, req)
-                    parts.next(time.perf_counter() - t0)
+                    per[service].append({**parts.now, "round trip": time.perf_counter() - t0})
                     if service == "plan":
                         plan_t = codec.as_array(reply["t"], "t", ndim=1)
                         plan_x = codec.as_array(reply["positions"], "positions", ndim=2)
+            out = {}
+            for service, rounds in per.items():
+                parts.per = rounds
                 out[service] = parts.p50()
     finally:
         d.stop()

@@ -21,6 +21,25 @@ def best_of(fn, repeat: int = 7, number: int | None = None, budget: float = 0.3)
     return best
 
 
+def best_of_interleaved(fns, repeat: int = 7, budget: float = 0.3) -> list[float]:
+    """Best per-call time in [s] of each of ``fns`` with their rounds taken in turn (a round of each, then the
+    next), so a slow spell of a shared machine falls on both columns of a ratio and not on one."""
+    numbers = []
+    for fn in fns:
+        t0 = time.perf_counter()
+        fn()
+        one = max(time.perf_counter() - t0, 1e-7)
+        numbers.append(max(1, min(1000, int(budget / repeat / one))))
+    best = [float("inf")] * len(fns)
+    for _ in range(repeat):
+        for i, (fn, number) in enumerate(zip(fns, numbers)):
+            t0 = time.perf_counter()
+            for _ in range(number):
+                fn()
+            best[i] = min(best[i], (time.perf_counter() - t0) / number)
+    return best
+
+
 def row(name: str, motiond_s: float, anchor: str, anchor_s: float, **extra) -> dict:
     return {"name": name, "motiond_s": motiond_s, "anchor": anchor, "anchor_s": anchor_s,
             "ratio": anchor_s / motiond_s if motiond_s > 0 else float("inf"), **extra}

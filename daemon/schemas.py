@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import reprlib
 from functools import lru_cache
 from pathlib import Path
 
@@ -87,11 +88,37 @@ def inline(name: str) -> dict:
     return out
 
 
+class _Brief(reprlib.Repr):
+    """The start of a value for an error text: a refused value is named, never written out whole."""
+
+    def __init__(self):
+        super().__init__()
+        self.maxlevel, self.maxlist, self.maxdict, self.maxstring, self.maxother = 2, 4, 4, 40, 40
+
+    def repr_bytes(self, x, level):
+        return f"<{len(x)} bytes>"
+
+    repr_bytearray = repr_memoryview = repr_bytes
+
+
+_brief = _Brief().repr
+
+
+def _type_keyword(validator, types, instance, schema):
+    """jsonschema's ``type`` with the refused value's repr cut short: an ``anyOf`` branch refusing a 601 × 7
+    nested list wrote all of it into an error text (3 ms) that nobody reads."""
+    types = [types] if isinstance(types, str) else types
+    if not any(validator.is_type(instance, t) for t in types):
+        yield jsonschema.exceptions.ValidationError(f"{_brief(instance)} is not of type "
+                                                    f"{', '.join(repr(t) for t in types)}")
+
+
 @lru_cache(maxsize=None)
 def validator(name: str):
     docs, registry = _load()
     base = jsonschema.validators.validator_for(docs[name])
-    cls = jsonschema.validators.extend(base, type_checker=base.TYPE_CHECKER.redefine("integer", _is_integer))
+    cls = jsonschema.validators.extend(base, validators={"type": _type_keyword},
+                                       type_checker=base.TYPE_CHECKER.redefine("integer", _is_integer))
     return cls(inline(name), registry=registry)
 
 

@@ -78,3 +78,29 @@ def test_a_request_structure_that_passed_is_not_walked_again_and_a_changed_value
     schemas.check("CheckRequest", big)
     schemas.check("CheckRequest", big)                           # more values than a skeleton keeps: walked
     assert walked.count("CheckRequest") == 7
+
+
+def test_nested_lists_are_validated_without_a_refused_typed_array_match(monkeypatch):
+    """A trajectory sent as nested lists (a C or JSON client) passes validation without any error being built on
+    the way: a refused anyOf branch had jsonschema write the whole list into an error text (3 ms for 601 × 7).
+    Where a branch is refused (execute's plan: an id or a trajectory), its text names the value briefly."""
+    import jsonschema
+
+    from daemon import schemas
+    built = []
+    real = jsonschema.exceptions.ValidationError.__init__
+
+    def counting(self, message, *a, **k):
+        built.append(len(message))
+        real(self, message, *a, **k)
+    monkeypatch.setattr(jsonschema.exceptions.ValidationError, "__init__", counting)
+    names = [f"panda_joint{i}" for i in range(1, 8)]
+    traj = {"joint_names": names, "t": np.linspace(0, 6, 601).tolist(), "positions": np.zeros((601, 7)).tolist()}
+    schemas.check("CheckRequest", {"robot": "panda", "trajectory": traj})
+    assert built == []
+    schemas.check("ExecuteRequest", {"target": "panda", "plan": traj})       # the id branch refuses it
+    assert built and max(built) < 200
+    with pytest.raises(BadRequest, match=r"trajectory.positions: 'x' is not of type"):
+        schemas.check("CheckRequest", {"robot": "panda", "trajectory": {**traj, "positions": "x"}})
+    with pytest.raises(BadRequest, match=r"^robot: \[0, 0, 0, 0, ...\] is not of type 'string'$"):
+        schemas.check("CheckRequest", {"robot": [0] * 100_000, "trajectory": traj})
