@@ -53,6 +53,14 @@ MIGRATIONS: dict[int, str] = {
     # the scene one row per obstacle: a scene/add writes what it adds, not the whole scene again
     3: """CREATE TABLE IF NOT EXISTS scene (name TEXT PRIMARY KEY, pos INTEGER NOT NULL, data BLOB NOT NULL);""",
 }
+#: indexes made when missing, after the migrations (not versioned: a store with them still opens in an older
+#: motiond, which keeps them up to date without knowing). A plan's row holds its ~100 KB trajectory before its
+#: ``kept`` and ``name`` columns, so a query reading those from the table walks every row's overflow pages:
+#: the retention cut (the keep-th newest unkept plan) cost 1.7 ms at 1,000 stored plans, on every plan.
+INDEXES = """
+CREATE INDEX IF NOT EXISTS plans_retention ON plans(kept, created);
+CREATE INDEX IF NOT EXISTS plans_named ON plans(name) WHERE name IS NOT NULL;
+"""
 
 
 class StoreDamaged(Exception):
@@ -156,6 +164,7 @@ class Store:
                                f"{SCHEMA_VERSION}: upgrade motiond")
         for v in range(version + 1, SCHEMA_VERSION + 1):
             self._db.executescript(MIGRATIONS[v])
+        self._db.executescript(INDEXES)
         self._db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
         self.version = SCHEMA_VERSION
 

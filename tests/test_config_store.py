@@ -92,3 +92,36 @@ def test_the_scene_is_stored_one_row_per_obstacle_and_an_old_scene_is_moved(tmp_
             assert scene["obstacles"][0]["size"] == [0.1] and scene["version"] == 7 + 30 + 2
     finally:
         d.stop()
+
+
+def test_what_a_plan_asks_of_the_store_reads_indexes_not_the_trajectories(tmp_path):
+    """A plan's row holds its trajectory (~100 KB) before its kept/name columns: a query that reads those from the
+    rows walks every stored trajectory's overflow pages (the retention cut cost 1.7 ms at 1,000 stored plans, on
+    every plan). Each statement storing a plan, its retention and the named-plan quota run on an index; an
+    older store gets the indexes when it opens."""
+    import numpy as np
+    st = Store(tmp_path)
+    rec = {"positions": np.zeros((601, 7))}
+    for _ in range(3):
+        st.add_plan("m-1", lambda pid: {**rec, "id": pid}, keep=2)
+    ran = []
+    st._db.set_trace_callback(ran.append)
+    st.add_plan("m-1", lambda pid: {**rec, "id": pid}, keep=2)
+    st.add_plan("m-1", lambda pid: {**rec, "id": pid}, name="kept-one", keep=2)
+    st.named_plans()
+    st._db.set_trace_callback(None)
+    queries = [q for q in ran if q.lstrip().upper().startswith(("SELECT", "DELETE")) and "plans" in q]
+    assert len(queries) >= 5
+    for q in queries:
+        args = tuple(0 for _ in range(q.count("?")))
+        plan = " ".join(r[3] for r in st._db.execute("EXPLAIN QUERY PLAN " + q, args).fetchall())
+        assert "SCAN plans" not in plan, (q, plan)
+    assert [r[0] for r in st._db.execute("SELECT COUNT(*) FROM plans WHERE kept = 0")] == [2]
+    st.close()
+    db = sqlite3.connect(tmp_path / "motiond.db")           # an older store: without the indexes
+    db.executescript("DROP INDEX plans_retention; DROP INDEX plans_named;")
+    db.close()
+    st = Store(tmp_path)
+    names = {r[0] for r in st._db.execute("SELECT name FROM sqlite_master WHERE type = 'index'")}
+    assert {"plans_retention", "plans_named"} <= names
+    st.close()
