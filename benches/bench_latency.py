@@ -8,7 +8,8 @@ the gate, the store, the rerun hand-off, events, encode; what is left of the rou
 (Zenoh both ways) and the rest. The anchor of the row is what issue 25 measures the service against: the
 gate's own time plus an ``info`` round trip (the transport and the door). Target: plan ≤ 1.2 × that,
 check ≤ 1.1 ×. Every round plans to a goal of its own (the gate sees a fresh trajectory, as in the gate bench) and
-the three services take their turns within it.
+the three services take their turns within it. The store holds as many plans as the daemon keeps (1,000 by
+default), as it does once the daemon has run a while.
 """
 
 from __future__ import annotations
@@ -77,6 +78,10 @@ def rows() -> list[dict]:
             for _ in range(5):                               # warm: the model cache, the gate's pools
                 c.call("plan", {"model": model, "dt": 0.01})
                 c.call("info")
+            # a daemon that has run a while: its store holds as many plans as it keeps (config [plans] keep)
+            record = d.store.get_plan(c.call("plans/list", {"limit": 1})["plans"][0]["id"])
+            for _ in range(int(cfg.plans.get("keep", 1000))):
+                d.store.add_plan(record["model"], lambda pid: {**record, "id": pid})
             parts = Parts()
             # the door (server.py binds codec/schemas at import: wrap them where the handler looks them up)
             parts.wrap(server.codec, "unpack", "decode")
