@@ -298,3 +298,20 @@ def test_the_fit_report_reusing_the_fits_features_is_the_report_from_scratch(reg
     again = fit_report(model, demo)
     for key in ("rmse", "max_error"):
         np.testing.assert_allclose(report[key], again[key], rtol=1e-9, atol=1e-12)
+
+
+def test_the_positions_only_spring_and_the_start_velocity_are_what_they_shortcut():
+    """The fit report's one-filter positions are spring_response's, and the demo's start velocity is the slope
+    np.polyfit's quadratic has at the first sample (times of any scale, uneven)."""
+    from plugins.learners.dmp import spring_positions, start_velocity
+    rng = np.random.default_rng(0)
+    for N in (2, 3, 7, 601):
+        u, e0, v0 = rng.normal(size=(N, 5)), rng.normal(size=5), rng.normal(size=5)
+        for omega, h in ((12.5, 0.001), (2.08, 0.01), (50.0, 0.02)):
+            e = spring_response(e0, v0, u, omega, h, np.arange(N) * h)[0]
+            np.testing.assert_allclose(spring_positions(e0, v0, u, omega, h), e, rtol=0, atol=1e-12 * np.abs(e).max())
+    for T, span in ((5, 3.0), (30, 1e-3), (1000, 3.0), (5000, 300.0)):
+        t = np.sort(rng.uniform(0, span, T))
+        y = rng.normal(size=(T, 4)) + np.outer(t - t[0], [1.0, 2.0, 3.0, 4.0])
+        m = min(T, max(5, min(T // 20, 50)))
+        np.testing.assert_allclose(start_velocity(t, y), np.polyfit(t[:m] - t[0], y[:m], 2)[1], rtol=1e-7, atol=1e-9)

@@ -190,6 +190,26 @@ def spring_response(e0: np.ndarray, v0: np.ndarray, u: np.ndarray, omega: float,
     return e, v, acc
 
 
+def spring_positions(e0: np.ndarray, v0: np.ndarray, u: np.ndarray, omega: float, h: float) -> np.ndarray:
+    """The positions e of :func:`spring_response` alone, by one filter: eliminating ė from the recurrence
+    (Cayley–Hamilton: Φ² = tr Φ · Φ − det Φ · I) leaves e_j = tr Φ e_{j−1} − det Φ e_{j−2} + Q₀ u_j
+    + (P₀ − φ₁₁Q₀ + φ₀₁Q₁) u_{j−1} + (φ₀₁P₁ − φ₁₁P₀) u_{j−2} for j ≥ 2, started from the exact e_0, e_1."""
+    phi, P, Q = spring_discretisation(omega, h)
+    N = u.shape[0]
+    e = np.empty(u.shape)
+    e[0] = e0
+    if N > 1:
+        e[1] = phi[0, 0] * e0 + phi[0, 1] * v0 + P[0] * u[0] + Q[0] * u[1]
+    if N > 2:
+        a1, a2 = -(phi[0, 0] + phi[1, 1]), phi[0, 0] * phi[1, 1] - phi[0, 1] * phi[1, 0]
+        b = (Q[0], P[0] - phi[1, 1] * Q[0] + phi[0, 1] * Q[1], phi[0, 1] * P[1] - phi[1, 1] * P[0])
+        # the filter's state (direct form II transposed) after inputs u_0, u_1 and outputs e_0, e_1
+        zi = np.stack([b[1] * u[1] + b[2] * u[0] - a1 * e[1] - a2 * e[0], b[2] * u[1] - a2 * e[1]])
+        from scipy.signal import lfilter
+        e[2:] = lfilter(b, (1.0, a1, a2), u[2:], axis=0, zi=zi)[0]
+    return e
+
+
 def derivatives(t: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Velocity and acceleration by second-order finite differences (non-uniform t allowed)."""
     step = (t[-1] - t[0]) / (len(t) - 1)
@@ -217,8 +237,13 @@ def start_velocity(t: np.ndarray, y: np.ndarray) -> np.ndarray:
     m = min(len(t), max(5, min(len(t) // 20, 50)))
     if m < 3:
         return (y[1] - y[0]) / (t[1] - t[0])
-    coef = np.polyfit(t[:m] - t[0], y[:m], 2)
-    return coef[1]
+    # the slope at t[0] of the least-squares quadratic (what np.polyfit(·, 2)[1] is), by its 3 × 3 normal
+    # equations in times scaled to [0, 1] (well conditioned whatever the sampling rate)
+    scale = float(t[m - 1] - t[0])
+    x = (t[:m] - t[0]) / scale
+    V = np.stack([np.ones(m), x, x * x], axis=1)
+    coef = np.linalg.solve(V.T @ V, V.T @ y[:m])
+    return coef[1] / scale
 
 
 class DmpModel(Model):
@@ -307,12 +332,14 @@ class DmpModel(Model):
                 out["series"][f"forcing/{name}/target"] = np.interp(t, td, target[:, j])
         return out
 
-    def rollout(self, y0, goal, tau, dt, t_end, v0=None, t0=0.0, origin=None, coupled=None, forcing=None):
+    def rollout(self, y0, goal, tau, dt, t_end, v0=None, t0=0.0, origin=None, coupled=None, forcing=None,
+                positions_only=False):
         """Integrate from state (y0, v0) at time ``t0`` to ``t_end`` (s) in steps ``dt``; returns t, y, ẏ, ÿ.
 
         ``origin`` is where the movement started (default y0): replanning at t0 > 0 from the current
         state keeps the drive of the original movement, so the remainder is the same path. ``forcing`` is
-        f(s) on this grid when the caller has it (the fit report: the fit's own features times the weights).
+        f(s) on this grid when the caller has it (the fit report: the fit's own features times the weights);
+        ``positions_only`` returns t, y, None, None (the fit report's reproduction needs no more).
         """
         n_steps = int(round((t_end - t0) / dt))
         if n_steps < 1:
@@ -331,6 +358,8 @@ class DmpModel(Model):
         s = np.exp(-self.alpha_s * t / tau)
         omega = math.sqrt(self.K) / tau
         u = self.drive(s, org, goal, forcing) / (tau * tau)
+        if positions_only and coupled is None:
+            return t, spring_positions(y0 - goal, v0, u, omega, dt) + goal, None, None
         e, v, a = spring_response(y0 - goal, v0, u, omega, dt, tt)
         return t, e + goal, v, a
 
@@ -503,7 +532,7 @@ def fit_weights(t: np.ndarray, y: np.ndarray, p: dict, kept: dict | None = None)
         if kept is not None and uniform_times(t):
             kept["features"] = X
         A = X.T @ X
-        A[np.diag_indices_from(A)] += p["ridge"] * np.trace(A) / n_bases
+        A.flat[::n_bases + 1] += p["ridge"] * A.trace() / n_bases
         w = np.linalg.solve(A, X.T @ target)
     return w, c, h
 
@@ -536,7 +565,7 @@ def fit_trajectory(t: np.ndarray, y: np.ndarray, v0: np.ndarray, p: dict, c: np.
     ref = y if uniform_times(t) else np.stack([np.interp(tt, t, y[:, j]) for j in range(y.shape[1])], axis=1)
     target = ref - goal - free
     A = R.T @ R
-    A[np.diag_indices_from(A)] += p["ridge"] * np.trace(A) / len(c)
+    A.flat[::len(c) + 1] += p["ridge"] * A.trace() / len(c)
     return np.linalg.solve(A, R.T @ target)
 
 
@@ -554,11 +583,11 @@ def fit_report(model: DmpModel, demo, features: np.ndarray | None = None) -> dic
     dt = model.tau / (T - 1)
     v0 = start_velocity(t, demo.positions)   # reproduce from the demo's own start state
     f = features @ model.weights if features is not None else None
-    tt, y, _, _ = model.rollout(model.y0, model.goal, model.tau, dt, model.tau, v0=v0, forcing=f)
+    tt, y, _, _ = model.rollout(model.y0, model.goal, model.tau, dt, model.tau, v0=v0, forcing=f, positions_only=True)
     ref = demo.positions if uniform_times(t) else np.stack([np.interp(tt, t, demo.positions[:, j])
                                                             for j in range(demo.n)], axis=1)
     err = y - ref
-    rng = np.ptp(demo.positions, axis=0)
+    rng = demo.positions.max(axis=0) - demo.positions.min(axis=0)
     return {"rmse": np.sqrt((err ** 2).mean(axis=0)).tolist(), "max_error": np.abs(err).max(axis=0).tolist(),
             "range": rng.tolist(), "n_bases": model.weights.shape[0], "samples": T}
 
