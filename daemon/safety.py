@@ -92,6 +92,7 @@ import coal
 import numpy as np
 import pinocchio as pin
 
+from . import tall
 from .codec import as_array, pack
 from .errors import BadRequest
 
@@ -309,7 +310,7 @@ def followed_motion(t: np.ndarray, X: np.ndarray, V: np.ndarray | None):
     # sign, or where its extremum inside reaches zero from v0's or v1's side: the roots are solved on those
     # segments' rows alone (most segments of a smooth plan have none)
     maybe = (v0 * v1 < 0) | (inside & ((v_star * v0 <= 0) | (v_star * v1 <= 0)))
-    rows_c = np.flatnonzero(maybe.any(axis=1))
+    rows_c = np.flatnonzero(tall.rows(np.any, maybe))
     pos, pidx, ptime = [], [], []
     if rows_c.size:
         al, be, w0 = alpha[rows_c], beta[rows_c], v0[rows_c]
@@ -655,7 +656,7 @@ class Gate:
         cols = self._joint_arrays(joints)[0]
         G = s.groups[cols]                       # (k, groups): relative motion per unit joint motion
         # a group's bound over segments is S @ G; it is zero everywhere exactly when S.max(0) @ G is
-        worst = S.max(axis=0) @ G if T > 1 else np.ones(G.shape[1])
+        worst = tall.columns(np.max, S) @ G if T > 1 else np.ones(G.shape[1])
         Q = np.ascontiguousarray(r.to_q(names, X).T)
         # pairs the trajectory never moves relative to each other: one test, at the first point
         static = worst[s.pair_group] == 0
@@ -1052,7 +1053,7 @@ class Gate:
             A_ref = time_gradient(base, t) if len(t) > 2 else np.zeros_like(X)
             pairs.append(("acceleration_mismatch", A, A_ref, alim, A_TOL))
         for kind, given, ref, lim, (rel, absolute) in pairs:
-            scale = np.where(np.isfinite(lim), lim, np.abs(ref).max(axis=0))
+            scale = np.where(np.isfinite(lim), lim, tall.columns(np.max, np.abs(ref)))
             tol = rel * scale + absolute
             err = np.abs(given - ref)
             mask = err > tol

@@ -104,3 +104,16 @@ def test_nested_lists_are_validated_without_a_refused_typed_array_match(monkeypa
         schemas.check("CheckRequest", {"robot": "panda", "trajectory": {**traj, "positions": "x"}})
     with pytest.raises(BadRequest, match=r"^robot: \[0, 0, 0, 0, ...\] is not of type 'string'$"):
         schemas.check("CheckRequest", {"robot": [0] * 100_000, "trajectory": traj})
+
+
+def test_the_tall_array_reductions_are_numpys():
+    """daemon.tall reduces tall, narrow arrays on their transposed copy (numpy's own loops there were 4× slower):
+    the same values as numpy's reductions, columns and rows, whatever the array's layout."""
+    from daemon import tall
+    rng = np.random.default_rng(2)
+    for A in (rng.normal(size=(601, 7)), rng.normal(size=(7, 601)).T, rng.normal(size=(3, 1)), rng.normal(size=(1000, 9))[::2]):
+        for reduce in (np.max, np.min):
+            np.testing.assert_array_equal(tall.columns(reduce, A), reduce(A, axis=0))
+            np.testing.assert_array_equal(tall.rows(reduce, A), reduce(A, axis=1))
+        np.testing.assert_allclose(tall.columns(np.mean, A), A.mean(axis=0), rtol=1e-12, atol=1e-15)
+        np.testing.assert_array_equal(tall.rows(np.any, A > 1.5), (A > 1.5).any(axis=1))
