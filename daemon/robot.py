@@ -164,10 +164,33 @@ class Robot:
     def to_q(self, names: list[str], X: np.ndarray) -> np.ndarray:
         """Interface values X (T, k) of joints ``names`` → pinocchio configurations (T, nq);
         joints not named are at the default configuration."""
+        pc, pq, cc, cq = self._q_columns(names)
+        Q = np.tile(self.q_default, (X.shape[0], 1))
+        Q[:, pq] = X[:, pc]
+        if cc.size:
+            Q[:, cq] = np.cos(X[:, cc])
+            Q[:, cq + 1] = np.sin(X[:, cc])
+        return Q
+
+    def to_q_columns(self, names: list[str], X: np.ndarray) -> np.ndarray:
+        """:meth:`to_q` as the columns of a C-ordered (nq, T) array, what pinocchio's batch calls take — built
+        row by row (a (T, nq) array's column assignments and its transposed copy cost 2.4× more)."""
+        pc, pq, cc, cq = self._q_columns(names)
+        Q = np.empty((len(self.q_default), X.shape[0]))
+        Q[:] = self.q_default[:, None]
+        XT = X.T
+        Q[pq] = XT[pc]
+        if cc.size:
+            Q[cq] = np.cos(XT[cc])
+            Q[cq + 1] = np.sin(XT[cc])
+        return Q
+
+    def _q_columns(self, names: list[str]):
+        """(columns, their idx_q) of the plain joints of ``names`` and of the continuous ones, once per list."""
         cache = self._to_q
         key = tuple(names)
         where = cache.get(key)
-        if where is None:           # (columns, their idx_q) of the plain joints and of the continuous ones
+        if where is None:
             js = self.columns(names)
             plain = [(c, j.idx_q) for c, j in enumerate(js) if j.kind != "continuous"]
             turns = [(c, j.idx_q) for c, j in enumerate(js) if j.kind == "continuous"]
@@ -175,13 +198,7 @@ class Robot:
             if len(cache) >= 64:
                 cache.clear()
             cache[key] = where
-        pc, pq, cc, cq = where
-        Q = np.tile(self.q_default, (X.shape[0], 1))
-        Q[:, pq] = X[:, pc]
-        if cc.size:
-            Q[:, cq] = np.cos(X[:, cc])
-            Q[:, cq + 1] = np.sin(X[:, cc])
-        return Q
+        return where
 
     def from_q(self, Q: np.ndarray, names: list[str] | None = None) -> np.ndarray:
         """Pinocchio configurations (T, nq) → interface values (T, k)."""

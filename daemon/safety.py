@@ -657,7 +657,7 @@ class Gate:
         G = s.groups[cols]                       # (k, groups): relative motion per unit joint motion
         # a group's bound over segments is S @ G; it is zero everywhere exactly when S.max(0) @ G is
         worst = tall.columns(np.max, S) @ G if T > 1 else np.ones(G.shape[1])
-        Q = np.ascontiguousarray(r.to_q(names, X).T)
+        Q = r.to_q_columns(names, X)
         # pairs the trajectory never moves relative to each other: one test, at the first point
         static = worst[s.pair_group] == 0
         n_static = int(static.any())
@@ -684,7 +684,7 @@ class Gate:
             # level 2: those segments next to a point that failed level 1 are sub-sampled at the margin
             near = np.isin(segs, coarse) | np.isin(segs + 1, coarse)
             Xs, seg_of, lam = self.substeps(t, X, velocities, bound[near], segs[near])
-            Qs = np.ascontiguousarray(r.to_q(names, Xs).T) if len(Xs) else np.zeros((r.model.nq, 0))
+            Qs = r.to_q_columns(names, Xs) if len(Xs) else np.zeros((r.model.nq, 0))
             if Qs.shape[1]:
                 self._set_margins(s, np.full(len(s.pair_group), m))
             hits_sub = self._collide(s, Qs)
@@ -765,7 +765,7 @@ class Gate:
                 Xd, seg, lam = curve_samples(t, X, V, np.arange(len(n_sub)), n_sub, first=0)
                 td = np.concatenate([t[seg] + lam * (t[seg + 1] - t[seg]), t[-1:]])
                 Xd = np.vstack([Xd, X[-1:]])
-            Q = np.ascontiguousarray(r.to_q(names, Xd).T)
+            Q = r.to_q_columns(names, Xd)
             # pairs the trajectory never moves: their own distance, once (what the deviation may use of it)
             static_allow = np.full(groups.shape[1], np.inf)
             pairs = np.nonzero(static[s.pair_group])[0]

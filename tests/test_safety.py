@@ -53,6 +53,8 @@ def test_continuous_joints_wrap_like_pin_difference(robots):
     wheel = tiago.by_name["wheel_left_joint"]
     assert d[0, 0] == pytest.approx(dv[wheel.idx_v]) and d[0, 0] == pytest.approx(2 * np.pi - 6.2)
     assert tiago.from_q(tiago.to_q(names, a), names) == pytest.approx(a)
+    X = np.random.default_rng(0).uniform(-3, 3, (50, 2))        # the gate's column form is the same
+    np.testing.assert_array_equal(tiago.to_q_columns(names, X), tiago.to_q(names, X).T)
 
 
 def test_tiago_self_collision_matrix_is_computed_once_and_cached(robots):
