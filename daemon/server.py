@@ -118,6 +118,14 @@ class Daemon:
         self.executor = Executor(self)
         self.scene.listeners += [self._scene_changed, self.executor.on_scene_change]
         self.viz.scene(self.scene.get(), self.robots.names())
+        self.simulators = {}
+        for spec in self.cfg.simulate:           # "panda" or "panda:kinematic"
+            robot, _, kind = spec.partition(":")
+            try:
+                self.start_simulator(robot, kind or "kinematic")
+            except BadRequest as e:
+                raise StartError(f"simulate {spec!r}: {e.message}") from None
+        # the services last: a request that arrives as soon as one is declared finds every part in place
         light = self.services.LIGHT
         for name, (req_schema, reply_schema, method) in self.services.TABLE.items():
             self.bus.serve(self.keys.service(name), self._handler(name, req_schema, reply_schema,
@@ -127,13 +135,6 @@ class Daemon:
             self.bus.serve(self.keys.service(pattern), self._handler(pattern, req_schema, reply_schema,
                                                                      getattr(self.services, method), with_key=True),
                            light=pattern in light)
-        self.simulators = {}
-        for spec in self.cfg.simulate:           # "panda" or "panda:kinematic"
-            robot, _, kind = spec.partition(":")
-            try:
-                self.start_simulator(robot, kind or "kinematic")
-            except BadRequest as e:
-                raise StartError(f"simulate {spec!r}: {e.message}") from None
         self.bus.token(self.keys.alive(self.cfg.name))
         # the fleet: one token per daemon under one prefix (motiond fleet lists them); others coming and going
         self.bus.token(fleet_key(self.cfg.name, self.cfg.namespace))

@@ -665,3 +665,43 @@ def test_sigterm_stops_the_daemon_within_2_s_while_heavy_requests_run(tmp_path):
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
+
+
+def test_a_client_asking_while_the_daemon_starts_gets_answers_or_nothing_never_internal(tmp_path):
+    """A client that polls a starting daemon (a bench, a supervisor) reached `info` while the other services
+    were still being declared: `internal: AttributeError: 'Daemon' object has no attribute 'simulators'`. The
+    daemon now has every part in place before it serves anything."""
+    import threading
+
+    from daemon.client import NoReply
+    from daemon.config import Config
+    from daemon.server import Daemon
+    ep = endpoint()
+    cfg = Config.load(None, listen=[ep], data_dir=str(tmp_path / "data"), rerun={"mode": "off"})
+    d = Daemon(cfg)
+    codes, stop = [], threading.Event()
+
+    def poll():
+        while not stop.is_set():
+            try:
+                with Client([ep], timeout=2) as c:
+                    while not stop.is_set():
+                        try:
+                            c.call("info", timeout=1)
+                            codes.append("ok")
+                        except RemoteError as e:
+                            codes.append(e.code)
+                        except NoReply:
+                            codes.append("none")
+            except NoReply:
+                time.sleep(0.001)
+    poller = threading.Thread(target=poll)
+    poller.start()
+    try:
+        d.start()
+        time.sleep(0.3)
+    finally:
+        stop.set()
+        poller.join(10)
+        d.stop()
+    assert "ok" in codes and "internal" not in codes, sorted(set(codes))
