@@ -140,6 +140,7 @@ class Viewer:
         self.path = new_recording(Path(cfg.data_dir), int(opts.get("keep", 10))) if self.mode == "save" else None
         self._proc = None
         self._acks: dict[int, threading.Event] = {}
+        self._ready = threading.Event()     # the child's signal handlers are in place (it said "ready")
         self._ack_lock = threading.Lock()
         self._n = 0
         if self.mode == "off":
@@ -172,6 +173,13 @@ class Viewer:
 
     def _read_acks(self) -> None:
         for line in self._proc.stdout:
+            if line.strip() == b"ready":
+                self._ready.set()
+                with self._ack_lock:
+                    waiting = bool(self._acks)
+                if waiting:                  # a flush asked for before the child could be told
+                    self._wake()
+                continue
             try:
                 n = int(line)
             except ValueError:
@@ -208,8 +216,18 @@ class Viewer:
             self._n += 1
             n, ev = self._n, threading.Event()
             self._acks[n] = ev
+        if self._ready.is_set():
+            self._wake()
         self._q.put(lambda: [["flush", n]])
         return ev.wait(timeout)
+
+    def _wake(self) -> None:
+        """Someone waits for the recording: the child leaves its idle priority (:func:`background`). Sent only
+        to a child that said it is ready (SIGUSR2 would end one whose handler is not installed yet)."""
+        try:
+            self._proc.send_signal(signal.SIGUSR2)
+        except (OSError, ValueError):
+            pass
 
     def close(self) -> None:
         if self._proc is None:
@@ -691,6 +709,10 @@ def worker(stdin=None, stdout=None) -> None:
     signal.signal(signal.SIGUSR1, lambda *a: hurry.append(True))
     stdin = stdin or sys.stdin.buffer
     stdout = stdout or sys.stdout
+    if signal.getsignal(signal.SIGUSR2) in (signal.SIG_DFL, None):     # (background() left it: nothing to undo)
+        signal.signal(signal.SIGUSR2, signal.SIG_IGN)
+    stdout.write("ready\n")              # the signal handlers are in place (the daemon may send SIGUSR2 now)
+    stdout.flush()
     logger = preparer = None
     skipped = 0
     while True:
@@ -767,10 +789,40 @@ def displayable_urdf(urdf: Path, out: Path, name: str | None = None) -> Path:
     return out
 
 
+def background() -> bool:
+    """This process's priority: on a busy machine the daemon's services go first and logging catches up when idle.
+
+    nice 10 always; and SCHED_IDLE (run only on a core nothing else wants) where this process may leave it again
+    (root, or RLIMIT_NICE allowing nice 10): nice 10 alone still took its share of a core — a plan's round trip
+    with rerun saving was 0.9–1.4 ms longer than without on 2 cores, with SCHED_IDLE 0.2–0.3 ms. SIGUSR2 (someone
+    waits for the recording: a flush, the stop; the daemon sends it once :func:`worker` has said it is ready)
+    returns every thread to the normal policy at nice 10. Returns whether SCHED_IDLE was taken."""
+    try:
+        os.nice(10)
+    except OSError:
+        return False
+    try:
+        import resource
+        reversible = os.geteuid() == 0 or resource.getrlimit(resource.RLIMIT_NICE)[0] >= 20 - os.nice(0)
+        if not (reversible and hasattr(os, "SCHED_IDLE")):
+            return False
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))      # the threads started later inherit it
+    except (ImportError, OSError):
+        return False
+    signal.signal(signal.SIGUSR2, lambda *a: _normal_policy())
+    return True
+
+
+def _normal_policy() -> None:
+    """Every thread of this process (rerun's encoder and writer too) back to SCHED_OTHER, nice 10 kept."""
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            os.sched_setscheduler(int(tid), os.SCHED_OTHER, os.sched_param(0))
+        except (OSError, ValueError):
+            pass
+
+
 if __name__ == "__main__":
     logging.basicConfig(level=logging.WARNING)
-    try:
-        os.nice(10)        # on a busy machine the daemon's services go first; logging catches up when idle
-    except OSError:
-        pass
+    background()
     worker()

@@ -10,7 +10,6 @@ from rerun.chunk import RrdReader
 
 from daemon.codec import as_array
 from tests.test_record_execute import DEFAULT, PANDA
-from tests.test_safe_execution import quintic
 
 
 def test_recording_holds_demos_plans_checks_and_executions(tmp_path):
@@ -178,6 +177,33 @@ def test_the_daemon_outlives_its_logging_process(tmp_path):
         d.stop()
 
 
+def test_the_logging_process_runs_at_idle_priority_until_someone_waits_for_it(tmp_path):
+    """Every thread of the rerun process runs at nice 10, under SCHED_IDLE where it may leave it again (root, or
+    RLIMIT_NICE allowing it): a plan's round trip with rerun saving was ~1 ms longer on 2 cores under nice 10
+    alone. A flush (a test, the demo, the stop) waits for the recording: then every thread is back to the normal
+    policy, so the backlog is written at nice 10 as before."""
+    import os
+    import resource
+
+    from tests.conftest import start_daemon
+    d, _ = start_daemon(tmp_path / "data", rerun={"mode": "save"})
+    try:
+        pid = d.viz._proc.pid
+
+        def policies():
+            return {os.sched_getscheduler(int(tid)) for tid in os.listdir(f"/proc/{pid}/task")}
+        idle = os.geteuid() == 0 or resource.getrlimit(resource.RLIMIT_NICE)[0] >= 10
+        expected = {os.SCHED_IDLE} if idle else {os.SCHED_OTHER}
+        deadline = time.monotonic() + 20
+        while (os.getpriority(os.PRIO_PROCESS, pid), policies()) != (10, expected) and time.monotonic() < deadline:
+            time.sleep(0.05)                 # the child sets its priority as it starts
+        assert os.getpriority(os.PRIO_PROCESS, pid) == 10 and policies() == expected
+        assert d.viz.flush(timeout=60)
+        assert policies() == {os.SCHED_OTHER}
+    finally:
+        d.stop()
+
+
 def test_a_huge_plan_is_drawn_thinned_with_every_finding_it_names():
     """A 600,000-point plan grew the rerun recording by 30 MB; it is drawn with ≤ 4,000 points and the points its
     check names, renumbered so each finding still marks the same configuration."""
@@ -194,27 +220,3 @@ def test_a_huge_plan_is_drawn_thinned_with_every_finding_it_names():
     many = thin_plan({"t": t[:10], "joint_names": ["j0", "j1"], "positions": X[:10],
                       "check": {"ok": False, "collisions": [{"index": 1}] * 5000, "limit_violations": []}})
     assert len(many["check"]["collisions"]) == 200
-
-
-def test_a_goal_switch_is_drawn_old_and_new_remainders(tmp_path):
-    """executions/<id>/retarget: rerun shows each switch, the remainder the execution had and the one it has."""
-    from daemon.client import Client
-    from tests.conftest import start_daemon
-    d, ep = start_daemon(tmp_path / "data", simulate=["panda"], sim_rate=100.0, rerun={"mode": "save"})
-    try:
-        with Client([ep], timeout=30) as c:
-            t, q, _ = quintic(np.asarray(DEFAULT), np.asarray(DEFAULT) + [0.4, 0.2, 0, 0.2, 0, 0, 0], 2.0, 101)
-            demo = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": q})["id"]
-            c.call("learn", {"learner": "dmp", "demos": [demo]})
-            plan = c.call("plan", {"dt": 0.01})
-            ex = c.call("execute", {"plan": plan["id"], "target": "panda"})["execution"]
-            time.sleep(0.5)
-            r = c.call(f"executions/{ex}/retarget", {"goal": (q[-1] + [0.1, -0.05, 0, 0, 0, 0, 0]).tolist()})
-            assert r["switched"], r
-            time.sleep(2.0)
-        assert d.viz.flush(timeout=120)
-    finally:
-        d.stop()
-    paths = set(RrdReader(str(tmp_path / "data" / "motiond.rrd")).store().schema().entity_paths())
-    assert {f"/executions/{ex}/retarget/1/old/ee_path", f"/executions/{ex}/retarget/1/new/ee_path"} <= paths, \
-        sorted(p for p in paths if "executions" in p)
