@@ -140,7 +140,6 @@ class Viewer:
         self.path = new_recording(Path(cfg.data_dir), int(opts.get("keep", 10))) if self.mode == "save" else None
         self._proc = None
         self._acks: dict[int, threading.Event] = {}
-        self._ready = threading.Event()     # the child's signal handlers are in place (it said "ready")
         self._ack_lock = threading.Lock()
         self._n = 0
         if self.mode == "off":
@@ -173,19 +172,15 @@ class Viewer:
 
     def _read_acks(self) -> None:
         for line in self._proc.stdout:
-            if line.strip() == b"ready":
-                self._ready.set()
-                with self._ack_lock:
-                    waiting = bool(self._acks)
-                if waiting:                  # a flush asked for before the child could be told
-                    self._wake()
-                continue
             try:
                 n = int(line)
             except ValueError:
                 continue
             with self._ack_lock:
                 ev = self._acks.pop(n, None)
+                others = bool(self._acks)
+            if others:                   # the child went back to idle after this flush: the others still wait
+                self._hurry()
             if ev is not None:
                 ev.set()
 
@@ -216,18 +211,15 @@ class Viewer:
             self._n += 1
             n, ev = self._n, threading.Event()
             self._acks[n] = ev
-        if self._ready.is_set():
-            self._wake()
+        self._hurry()
         self._q.put(lambda: [["flush", n]])
         return ev.wait(timeout)
 
-    def _wake(self) -> None:
-        """Someone waits for the recording: the child leaves its idle priority (:func:`background`). Sent only
-        to a child that said it is ready (SIGUSR2 would end one whose handler is not installed yet)."""
-        try:
-            self._proc.send_signal(signal.SIGUSR2)
-        except (OSError, ValueError):
-            pass
+    def _hurry(self) -> None:
+        """Someone waits for the recording: the child's threads leave SCHED_IDLE (:func:`priority`) until it has
+        acknowledged the flushes asked for (set from here: the child need not be scheduled to hear it)."""
+        if self._proc is not None:
+            normal_policy(self._proc.pid)
 
     def close(self) -> None:
         if self._proc is None:
@@ -252,6 +244,7 @@ class Viewer:
                 log.warning("rerun: %d queued log call(s) dropped at stop", dropped)
             self._q.put(None)
             self._thread.join(timeout=10)
+            self._hurry()                # the close and the file's footer at the normal policy
             self._send(["close"])
             try:
                 self._proc.stdin.close()
@@ -698,7 +691,7 @@ def make_preparer(opts: dict) -> Preparer:
     return Preparer(None, None, Path(opts["data_dir"]) / "viz", loader=load)
 
 
-def worker(stdin=None, stdout=None) -> None:
+def worker(stdin=None, stdout=None, idle: bool = False) -> None:
     """``python -m daemon.viz``: read frames from stdin until ``close`` or end of input.
 
     SIGINT and SIGTERM are ignored: a terminal's Ctrl-C and systemd's stop reach the whole process group,
@@ -709,10 +702,6 @@ def worker(stdin=None, stdout=None) -> None:
     signal.signal(signal.SIGUSR1, lambda *a: hurry.append(True))
     stdin = stdin or sys.stdin.buffer
     stdout = stdout or sys.stdout
-    if signal.getsignal(signal.SIGUSR2) in (signal.SIG_DFL, None):     # (background() left it: nothing to undo)
-        signal.signal(signal.SIGUSR2, signal.SIG_IGN)
-    stdout.write("ready\n")              # the signal handlers are in place (the daemon may send SIGUSR2 now)
-    stdout.flush()
     logger = preparer = None
     skipped = 0
     while True:
@@ -730,6 +719,8 @@ def worker(stdin=None, stdout=None) -> None:
             elif kind == "flush":
                 if logger is not None:
                     logger.rec.flush()
+                if idle and not hurry:   # before the ack: the daemon's next hurry comes after it (priority)
+                    idle_policy()
                 stdout.write(f"{payload}\n")
                 stdout.flush()
             elif hurry and kind in EVENTS:
@@ -789,14 +780,14 @@ def displayable_urdf(urdf: Path, out: Path, name: str | None = None) -> Path:
     return out
 
 
-def background() -> bool:
+def priority() -> bool:
     """This process's priority: on a busy machine the daemon's services go first and logging catches up when idle.
 
-    nice 10 always; and SCHED_IDLE (run only on a core nothing else wants) where this process may leave it again
-    (root, or RLIMIT_NICE allowing nice 10): nice 10 alone still took its share of a core — a plan's round trip
-    with rerun saving was 0.9–1.4 ms longer than without on 2 cores, with SCHED_IDLE 0.2–0.3 ms. SIGUSR2 (someone
-    waits for the recording: a flush, the stop; the daemon sends it once :func:`worker` has said it is ready)
-    returns every thread to the normal policy at nice 10. Returns whether SCHED_IDLE was taken."""
+    nice 10 always; and SCHED_IDLE (run only on a core nothing else wants) where the daemon may take it out of it
+    again (root, or an RLIMIT_NICE allowing nice 10): nice 10 alone still took its share of a core — a plan's round
+    trip with rerun saving was 0.9–1.4 ms longer than without on 2 cores, under SCHED_IDLE 0.2–0.3 ms. A flush
+    (a test, the demo, the stop) puts every thread back to the normal policy (the daemon does, :meth:`Viewer.flush`)
+    and this process returns to idle once it has acknowledged it. Returns whether SCHED_IDLE was taken."""
     try:
         os.nice(10)
     except OSError:
@@ -804,25 +795,40 @@ def background() -> bool:
     try:
         import resource
         reversible = os.geteuid() == 0 or resource.getrlimit(resource.RLIMIT_NICE)[0] >= 20 - os.nice(0)
-        if not (reversible and hasattr(os, "SCHED_IDLE")):
-            return False
-        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))      # the threads started later inherit it
     except (ImportError, OSError):
         return False
-    signal.signal(signal.SIGUSR2, lambda *a: _normal_policy())
-    return True
+    return reversible and idle_policy()
 
 
-def _normal_policy() -> None:
-    """Every thread of this process (rerun's encoder and writer too) back to SCHED_OTHER, nice 10 kept."""
-    for tid in os.listdir("/proc/self/task"):
+def idle_policy(pid: int | None = None) -> bool:
+    """Every thread of process ``pid`` (this one by default) under SCHED_IDLE; whether it could be set."""
+    return _policy(pid, "SCHED_IDLE")
+
+
+def normal_policy(pid: int | None = None) -> bool:
+    """Every thread of process ``pid`` (this one by default: rerun's encoder and writer too) under SCHED_OTHER,
+    its nice value kept."""
+    return _policy(pid, "SCHED_OTHER")
+
+
+def _policy(pid, name: str) -> bool:
+    policy = getattr(os, name, None)
+    if policy is None or not hasattr(os, "sched_setscheduler"):
+        return False
+    where = f"/proc/{pid if pid is not None else 'self'}/task"
+    try:
+        tids = [int(t) for t in os.listdir(where)]
+    except OSError:
+        return False
+    ok = True
+    for tid in tids:
         try:
-            os.sched_setscheduler(int(tid), os.SCHED_OTHER, os.sched_param(0))
-        except (OSError, ValueError):
-            pass
+            os.sched_setscheduler(tid, policy, os.sched_param(0))
+        except OSError:
+            ok = False
+    return ok
 
 
 if __name__ == "__main__":
     logging.basicConfig(level=logging.WARNING)
-    background()
-    worker()
+    worker(idle=priority())

@@ -196,7 +196,10 @@ def test_joint_states_with_many_new_names_cannot_grow_the_daemon(sim):
     for k in range(20):
         c.bus.publish("motiond/robots/ur5/joint_states", msgpack.packb({"names": names[k * 200:(k + 1) * 200],
                                                                        "positions": [0.0] * 200}))
-    time.sleep(0.5)
+    deadline = time.monotonic() + 10          # a loaded machine delivers the 3 big messages late (0.5 s was short)
+    while d.executor.states.bad < 3 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.2)                             # and the 20 small ones after them
     table = d.executor.states._latest.get("ur5", {})
     assert len(table) <= 256 and d.executor.states.bad >= 3
 

@@ -177,11 +177,11 @@ def test_the_daemon_outlives_its_logging_process(tmp_path):
         d.stop()
 
 
-def test_the_logging_process_runs_at_idle_priority_until_someone_waits_for_it(tmp_path):
-    """Every thread of the rerun process runs at nice 10, under SCHED_IDLE where it may leave it again (root, or
-    RLIMIT_NICE allowing it): a plan's round trip with rerun saving was ~1 ms longer on 2 cores under nice 10
-    alone. A flush (a test, the demo, the stop) waits for the recording: then every thread is back to the normal
-    policy, so the backlog is written at nice 10 as before."""
+def test_the_logging_process_runs_at_idle_priority_but_while_someone_waits_for_it(tmp_path):
+    """Every thread of the rerun process runs at nice 10, under SCHED_IDLE where the daemon may take it out again
+    (root, or RLIMIT_NICE allowing it): a plan's round trip with rerun saving was ~1 ms longer on 2 cores under
+    nice 10 alone. Someone waiting for the recording (a flush: a test, the demo, the stop) puts every thread back
+    to the normal policy; the process returns to idle once it has acknowledged the flush."""
     import os
     import resource
 
@@ -192,14 +192,19 @@ def test_the_logging_process_runs_at_idle_priority_until_someone_waits_for_it(tm
 
         def policies():
             return {os.sched_getscheduler(int(tid)) for tid in os.listdir(f"/proc/{pid}/task")}
-        idle = os.geteuid() == 0 or resource.getrlimit(resource.RLIMIT_NICE)[0] >= 10
-        expected = {os.SCHED_IDLE} if idle else {os.SCHED_OTHER}
-        deadline = time.monotonic() + 20
-        while (os.getpriority(os.PRIO_PROCESS, pid), policies()) != (10, expected) and time.monotonic() < deadline:
-            time.sleep(0.05)                 # the child sets its priority as it starts
-        assert os.getpriority(os.PRIO_PROCESS, pid) == 10 and policies() == expected
+
+        def settles(expected):
+            deadline = time.monotonic() + 20
+            while (os.getpriority(os.PRIO_PROCESS, pid), policies()) != (10, expected) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            return os.getpriority(os.PRIO_PROCESS, pid) == 10 and policies() == expected
+        idle = {os.SCHED_IDLE} if os.geteuid() == 0 or resource.getrlimit(resource.RLIMIT_NICE)[0] >= 10 \
+            else {os.SCHED_OTHER}
+        assert settles(idle)                       # as it starts
+        d.viz._hurry()
+        assert policies() == {os.SCHED_OTHER}      # someone waits: at once, whether the child runs or not
         assert d.viz.flush(timeout=60)
-        assert policies() == {os.SCHED_OTHER}
+        assert settles(idle)                       # acknowledged: idle again
     finally:
         d.stop()
 
