@@ -33,6 +33,9 @@ def physics(tmp_path_factory):
         d.stop()
 
 
+# run last, alone: beside the MuJoCo campaign on 2 cores its physics once lagged 0.7 mm past the tube it was certified
+# in (the executor stopped it, as it should, and the test asserts a finished execution)
+@pytest.mark.alone
 def test_mujoco_tracks_a_gated_plan_within_a_centiradian(physics):
     d, c = physics
     sim = d.simulators["panda"]
