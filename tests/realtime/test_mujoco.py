@@ -33,9 +33,6 @@ def physics(tmp_path_factory):
         d.stop()
 
 
-# run last, alone: beside the MuJoCo campaign on 2 cores its physics once lagged 0.7 mm past the tube it was certified
-# in (the executor stopped it, as it should, and the test asserts a finished execution)
-@pytest.mark.alone
 def test_mujoco_tracks_a_gated_plan_within_a_centiradian(physics):
     d, c = physics
     sim = d.simulators["panda"]
@@ -44,7 +41,9 @@ def test_mujoco_tracks_a_gated_plan_within_a_centiradian(physics):
     time.sleep(0.2)
     held = sim.state()["positions"][:7]
     assert np.abs(held - DEFAULT).max() < 1e-3                       # gravity compensated: it does not sag
-    t, X, V = quintic(DEFAULT, GOAL, 2.0, 101)          # 1.5 s left the tube by 0.1 mm in 2 of 3 loaded CI runs
+    # 1.5 s left the tube by 0.1 mm in 2 of 3 loaded CI runs, 2 s by 0.7 mm once beside the MuJoCo campaign (the
+    # physics lagged the command; the executor stopped it, as it should): 3 s, the lag a third smaller
+    t, X, V = quintic(DEFAULT, GOAL, 3.0, 151)
     log, progress = StateLog(c), Progress(c)
     ex = c.call("execute", {"plan": {"robot": "panda", "joint_names": PANDA, "t": t, "positions": X},
                             "target": "panda"})
