@@ -160,33 +160,18 @@ def test_dae_visuals_are_replaced_by_collision_meshes(tmp_path):
     assert ".dae" not in text and text.count("<visual>") >= 10 and "collision/link1.stl" in text
 
 
-def test_the_daemon_outlives_its_logging_process(tmp_path):
-    from daemon.client import Client
-    from tests.conftest import start_daemon, wave_demo
-    d, ep = start_daemon(tmp_path / "data", rerun={"mode": "save"})
-    try:
-        with Client([ep], timeout=30) as c:
-            d.viz.flush(timeout=60)
-            d.viz._proc.kill()
-            d.viz._proc.wait(10)
-            demo = c.call("demos/add", wave_demo())["id"]
-            c.call("learn", {"learner": "dmp", "demos": [demo]})
-            assert c.call("plan", {"dt": 0.05})["stop_reason"] == "duration"
-            d.viz.flush(timeout=1)          # returns at once: logging is off now
-    finally:
-        d.stop()
-
-
-def test_the_logging_process_runs_at_idle_priority_but_while_someone_waits_for_it(tmp_path):
+def test_the_logging_process_idles_but_while_someone_waits_and_the_daemon_outlives_it(tmp_path):
     """Every thread of the rerun process runs at nice 10, under SCHED_IDLE where the daemon may take it out again
     (root, or RLIMIT_NICE allowing it): a plan's round trip with rerun saving was ~1 ms longer on 2 cores under
     nice 10 alone. Someone waiting for the recording (a flush: a test, the demo, the stop) puts every thread back
-    to the normal policy; the process returns to idle once it has acknowledged the flush."""
+    to the normal policy; the process returns to idle once it has acknowledged the flush. And when the process
+    dies, the daemon serves on without it."""
     import os
     import resource
 
-    from tests.conftest import start_daemon
-    d, _ = start_daemon(tmp_path / "data", rerun={"mode": "save"})
+    from daemon.client import Client
+    from tests.conftest import start_daemon, wave_demo
+    d, ep = start_daemon(tmp_path / "data", rerun={"mode": "save"})
     try:
         pid = d.viz._proc.pid
 
@@ -205,6 +190,13 @@ def test_the_logging_process_runs_at_idle_priority_but_while_someone_waits_for_i
         assert policies() == {os.SCHED_OTHER}      # someone waits: at once, whether the child runs or not
         assert d.viz.flush(timeout=60)
         assert settles(idle)                       # acknowledged: idle again
+        with Client([ep], timeout=30) as c:
+            d.viz._proc.kill()
+            d.viz._proc.wait(10)
+            demo = c.call("demos/add", wave_demo())["id"]
+            c.call("learn", {"learner": "dmp", "demos": [demo]})
+            assert c.call("plan", {"dt": 0.05})["stop_reason"] == "duration"
+            d.viz.flush(timeout=1)          # returns at once: logging is off now
     finally:
         d.stop()
 
@@ -225,3 +217,32 @@ def test_a_huge_plan_is_drawn_thinned_with_every_finding_it_names():
     many = thin_plan({"t": t[:10], "joint_names": ["j0", "j1"], "positions": X[:10],
                       "check": {"ok": False, "collisions": [{"index": 1}] * 5000, "limit_violations": []}})
     assert len(many["check"]["collisions"]) == 200
+
+
+def test_a_goal_switch_is_drawn_old_and_new_remainders(tmp_path):
+    """executions/<id>/retarget: rerun shows each switch, the remainder the execution had and the one it has.
+    What is judged is the drawing: the staleness stop is tested in tests/realtime/test_retarget.py, and here its
+    bound is 0.5 s (in the parallel part of the suite the simulated joint states once went stale, 103 ms, and the
+    execution stopped before its goal could switch)."""
+    from daemon.client import Client
+    from tests.conftest import start_daemon
+    from tests.test_safe_execution import quintic
+    d, ep = start_daemon(tmp_path / "data", simulate=["panda"], sim_rate=100.0, rerun={"mode": "save"},
+                         execution={"stale_after": 0.5})
+    try:
+        with Client([ep], timeout=30) as c:
+            t, q, _ = quintic(np.asarray(DEFAULT), np.asarray(DEFAULT) + [0.4, 0.2, 0, 0.2, 0, 0, 0], 2.0, 101)
+            demo = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": q})["id"]
+            c.call("learn", {"learner": "dmp", "demos": [demo]})
+            plan = c.call("plan", {"dt": 0.01})
+            ex = c.call("execute", {"plan": plan["id"], "target": "panda"})["execution"]
+            time.sleep(0.5)
+            r = c.call(f"executions/{ex}/retarget", {"goal": (q[-1] + [0.1, -0.05, 0, 0, 0, 0, 0]).tolist()})
+            assert r["switched"], r
+            time.sleep(2.0)
+        assert d.viz.flush(timeout=120)
+    finally:
+        d.stop()
+    paths = set(RrdReader(str(tmp_path / "data" / "motiond.rrd")).store().schema().entity_paths())
+    assert {f"/executions/{ex}/retarget/1/old/ee_path", f"/executions/{ex}/retarget/1/new/ee_path"} <= paths, \
+        sorted(p for p in paths if "executions" in p)

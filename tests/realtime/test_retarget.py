@@ -295,28 +295,3 @@ def test_a_goal_streamed_at_50_hz_is_followed(cell):
     assert np.abs(q - goal).max() < 0.01, q - goal
     switched = [e for e in events if e.get("event") == "execution_retargeted" and e.get("execution") == ex]
     assert 5 <= len(switched) <= 50, len(switched)            # coalesced: at most one per goal, many switches
-
-
-def test_a_goal_switch_is_drawn_old_and_new_remainders(tmp_path):
-    """executions/<id>/retarget: rerun shows each switch, the remainder the execution had and the one it has.
-    (Here, not in test_viz: a 100 Hz simulator and the 100 ms staleness bound, run alone like the rest of this
-    module — in the parallel part its joint states once went stale, 103 ms.)"""
-    from rerun.chunk import RrdReader
-    d, ep = start_daemon(tmp_path / "data", simulate=["panda"], sim_rate=100.0, rerun={"mode": "save"})
-    try:
-        with Client([ep], timeout=30) as c:
-            t, q, _ = quintic(np.asarray(DEFAULT), np.asarray(DEFAULT) + [0.4, 0.2, 0, 0.2, 0, 0, 0], 2.0, 101)
-            demo = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": q})["id"]
-            c.call("learn", {"learner": "dmp", "demos": [demo]})
-            plan = c.call("plan", {"dt": 0.01})
-            ex = c.call("execute", {"plan": plan["id"], "target": "panda"})["execution"]
-            time.sleep(0.5)
-            r = c.call(f"executions/{ex}/retarget", {"goal": (q[-1] + [0.1, -0.05, 0, 0, 0, 0, 0]).tolist()})
-            assert r["switched"], r
-            time.sleep(2.0)
-        assert d.viz.flush(timeout=120)
-    finally:
-        d.stop()
-    paths = set(RrdReader(str(tmp_path / "data" / "motiond.rrd")).store().schema().entity_paths())
-    assert {f"/executions/{ex}/retarget/1/old/ee_path", f"/executions/{ex}/retarget/1/new/ee_path"} <= paths, \
-        sorted(p for p in paths if "executions" in p)
