@@ -265,7 +265,7 @@ class Store:
                              (rid, time.time(), model, _pack(data_fn(rid)), int(name is not None), name,
                               None if ok is None else int(ok)))
             # the newest ``keep`` unkept plans stay: the cut is the creation time of the keep-th newest, found on
-            # the creation index (a NOT IN over the newest ids built a 1,000-row table at every plan: 0.4 ms)
+            # the retention index (a NOT IN over the newest ids built a 1,000-row table at every plan: 0.4 ms)
             cut = self._db.execute("SELECT created FROM plans WHERE kept = 0 ORDER BY created DESC LIMIT 1 OFFSET ?",
                                    (max(int(keep), 0) - 1,)).fetchall() if keep > 0 else [(math.inf,)]
             oldest = max(time.time() - max_age, cut[0][0] if cut else -math.inf)

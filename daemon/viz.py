@@ -785,7 +785,7 @@ def priority() -> bool:
 
     nice 10 always; and SCHED_IDLE (run only on a core nothing else wants) where the daemon may take it out of it
     again (root, or an RLIMIT_NICE allowing nice 10): nice 10 alone still took its share of a core — a plan's round
-    trip with rerun saving was 0.9–1.4 ms longer than without on 2 cores, under SCHED_IDLE 0.2–0.3 ms. A flush
+    trip with rerun saving was 0.9–1.4 ms longer than without on 2 cores, under SCHED_IDLE 0.2–0.6 ms. A flush
     (a test, the demo, the stop) puts every thread back to the normal policy (the daemon does, :meth:`Viewer.flush`)
     and this process returns to idle once it has acknowledged it. Returns whether SCHED_IDLE was taken."""
     try:
