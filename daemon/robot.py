@@ -164,17 +164,11 @@ class Robot:
     def to_q(self, names: list[str], X: np.ndarray) -> np.ndarray:
         """Interface values X (T, k) of joints ``names`` → pinocchio configurations (T, nq);
         joints not named are at the default configuration."""
-        pc, pq, cc, cq = self._q_columns(names)
-        Q = np.tile(self.q_default, (X.shape[0], 1))
-        Q[:, pq] = X[:, pc]
-        if cc.size:
-            Q[:, cq] = np.cos(X[:, cc])
-            Q[:, cq + 1] = np.sin(X[:, cc])
-        return Q
+        return np.ascontiguousarray(self.to_q_columns(names, X).T)
 
     def to_q_columns(self, names: list[str], X: np.ndarray) -> np.ndarray:
         """:meth:`to_q` as the columns of a C-ordered (nq, T) array, what pinocchio's batch calls take — built
-        row by row (a (T, nq) array's column assignments and its transposed copy cost 2.4× more)."""
+        row by row (column assignments into a (T, nq) array cost 2.4× more)."""
         pc, pq, cc, cq = self._q_columns(names)
         Q = np.empty((len(self.q_default), X.shape[0]))
         Q[:] = self.q_default[:, None]

@@ -906,7 +906,8 @@ class Gate:
                 if close.any() and (cls & ~close).any():
                     # their reach: what fits the gap with room for the margins' rounding up (without it, a
                     # ±1 cm change of the panda gesture tipped one in six checks over: a level failing 56 of 90)
-                    split = (close, open_.copy(), max(0.5 * (float(gap[close].min()) - m - 0.5 * MARGIN_STEP), SPAN_FINEST))
+                    reach = 0.5 * (float(gap[close].min()) - m - 0.5 * MARGIN_STEP)
+                    split = (close, open_.copy(), max(reach, SPAN_FINEST))
                     cls = cls & ~close
                 # the others that fail here start at the level where their motion fits the gap they had (R
                 # shrinks about in proportion to ρ): the levels above it would fail wholesale

@@ -362,7 +362,7 @@ class DmpModel(Model):
         s = np.exp(-self.alpha_s * t / tau)
         omega = math.sqrt(self.K) / tau
         u = self.drive(s, org, goal, forcing) / (tau * tau)
-        if positions_only and coupled is None:
+        if positions_only:
             return t, spring_positions(y0 - goal, v0, u, omega, dt) + goal, None, None
         e, v, a = spring_response(y0 - goal, v0, u, omega, dt, tt)
         return t, e + goal, v, a
