@@ -257,6 +257,9 @@ def test_tracking_is_bounded_by_the_clearance_and_done_needs_arrival(sim, near):
 
 def test_a_scene_change_stops_the_robot_along_its_path_within_its_limits(sim):
     d, c = sim
+    # what is judged is the stop a scene change makes: in the parallel suite the simulated joint states once went
+    # stale first (159 ms > 100 ms), a stop of another kind (its own tests); this daemon allows 0.5 s
+    d.executor.opts["stale_after"] = 0.5
     panda = d.robots.get("panda")
     put(d, DEFAULT)
     goal = DEFAULT + [1.4, 0, 0, 0, 0, 0, 0]
