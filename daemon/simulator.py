@@ -18,7 +18,8 @@ robot's name, then calls ``start()``; ``stop()`` at shutdown. In between a simul
   (teleport, at rest), used by tests and the demo.
 
 :class:`Simulator` does the loop, the subscription and the publishing; a subclass writes
-``step(dt)`` (advance the world by dt seconds) and uses :class:`Follower` for the path.
+``step(dt)`` (advance the world by the dt seconds that passed since the last step: about 1/rate, at most
+``MAX_STEP`` periods) and uses :class:`Follower` for the path. A state is stamped with the moment it holds.
 """
 
 from __future__ import annotations
@@ -139,6 +140,9 @@ def malformed_state(s) -> str | None:
     return None
 
 
+MAX_STEP = 5        # the most periods one step of the loop moves the robot by
+
+
 class Simulator:
     """Base class: a thread that calls ``step(dt)`` at ``rate`` Hz and publishes ``joint_state()``.
 
@@ -204,11 +208,18 @@ class Simulator:
     def _run(self) -> None:
         dt = 1.0 / self.rate
         key = self.context.keys.joint_states(self.robot_name)
-        next_t = time.monotonic()
+        next_t = last = time.monotonic()
         while not self._stop.is_set():
             try:
                 with self.lock:
-                    self.step(dt)
+                    # the robot moves by the time that passed (a stall of up to MAX_STEP periods is caught up; a
+                    # longer one loses the rest): a loop held up by the machine, then woken early for the next
+                    # period, published a full period's motion a few milliseconds after the last stamp — twice
+                    # the velocity limit by the stamps — and fell behind the clock whenever it was late
+                    now = time.monotonic()
+                    stamp = time.time()
+                    self.step(min(now - last, MAX_STEP * dt))
+                    last = now
                     s = self.joint_state()
             except Exception as e:  # noqa: BLE001 - a simulator that fails is marked failed, once, by name
                 self.failed = f"{type(e).__name__}: {e}"
@@ -224,7 +235,7 @@ class Simulator:
                                              "(%d so far)", self.name, self.robot_name, why, self.malformed)
                 msg = None
             else:
-                msg = {"t": time.time(), **{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in s.items()}}
+                msg = {"t": stamp, **{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in s.items()}}
             try:
                 if msg is not None:
                     self.context.publish(key, msg)

@@ -257,3 +257,46 @@ def test_record_a_joint_group_and_plan_it(sim):
     assert model["joint_names"] == PANDA
     plan = c.call("plan", {"model": model["id"], "start": target, "goal": DEFAULT.tolist(), "duration": 6.0})
     assert plan["check"]["ok"] and plan["joint_names"] == PANDA
+
+
+def test_a_late_simulator_step_moves_the_arm_by_the_time_that_passed(sim):
+    """The kinematic robot moves in real time and stamps each state when it holds: a loop held up by the
+    machine (here: the simulator's lock taken from outside, 7 ms every 30 ms and 25 ms every 300 ms) neither
+    publishes a state that moved a full period in the few milliseconds since the last stamp (the realtime
+    retarget test once saw the arm "jump" at 2× its velocity limit that way) nor falls behind the clock."""
+    d, c = sim
+    sim_ = d.simulators["panda"]
+    sim_.set_state(PANDA, list(DEFAULT))
+    rows, stop = [], threading.Event()
+
+    def state(payload, key):
+        m = msgpack.unpackb(payload)
+        rows.append((m["t"], m["positions"][0]))
+
+    def hold_up():
+        k = 0
+        while not stop.is_set():
+            with sim_.lock:
+                time.sleep(0.025 if k % 10 == 9 else 0.007)
+            k += 1
+            time.sleep(0.023)
+
+    sub = c.bus.subscribe("motiond/robots/panda/joint_states", state)
+    noise = threading.Thread(target=hold_up, daemon=True)
+    noise.start()
+    try:
+        time.sleep(0.2)
+        sim_._on_command({"names": PANDA[:1], "positions": [2.0]}, "hand")     # joint 1 at its 2.175 rad/s, 0.92 s
+        assert wait_for(lambda: rows and rows[-1][1] == 2.0, timeout=5)
+        time.sleep(0.1)
+    finally:
+        stop.set()
+        noise.join()
+        c.bus.unsubscribe(sub)
+    t, q = np.array(rows).T
+    vmax = d.robots.get("panda").joints[0].velocity
+    h = np.diff(t)
+    assert (np.abs(np.diff(q)) <= vmax * h * 1.02 + 1e-6).all(), (np.abs(np.diff(q)) / h).max()
+    moving = np.flatnonzero(np.diff(q) > 0)
+    took = t[moving[-1] + 1] - t[moving[0]]
+    assert took == pytest.approx(2.0 / vmax, rel=0.05, abs=0.02)      # kept to the clock, not slowed by the stalls

@@ -365,6 +365,7 @@ class MujocoSimulator(Simulator):
         self.follower = Follower(self.names, self.robot.default_values(),
                                  np.array([j.velocity for j in self.robot.joints]))
         self._ref = (self.follower.q.copy(), np.zeros(len(self.names)))     # the reference at the state's time
+        self._owed = 0.0                     # seconds passed and not yet stepped (less than one timestep)
         self._worlds: dict = {}
         self._pools: dict = {}               # obstacle set -> RolloutPool (rollout_many), the last 2 kept
         self._world_lock = threading.Lock()
@@ -380,8 +381,13 @@ class MujocoSimulator(Simulator):
         self.follower.command(msg)
 
     def step(self, dt: float) -> None:
+        """Physics steps of the model's timestep for the time that passed; the remainder waits for the next
+        step, so the simulated world keeps to the clock the states are stamped with."""
         h = self.world.model.opt.timestep
-        for _ in range(max(1, int(round(dt / h)))):
+        self._owed += dt
+        n = int(self._owed / h + 1e-9)
+        self._owed -= n * h
+        for _ in range(n):
             self._ref = self.world.reference_step(self.data, self.follower, *self._ref, h)
 
     def joint_state(self) -> dict:
