@@ -275,7 +275,9 @@ class Executor:
         self.opts = execution_options(daemon.cfg.execution)
         self.executions: OrderedDict[str, Execution] = OrderedDict()
         self._lock = threading.Lock()
-        self._retarget_cost = RETARGET_CHECK_S
+        # what a retarget's work took the last times, per kind: a pose remainder's IK made it 5–8× a joint one's
+        # (85 ms against 12 ms), and a joint retarget's estimate before a pose one put three switch points too near
+        self._retarget_cost = {False: RETARGET_CHECK_S, True: RETARGET_CHECK_S}
         self._tubes: queue.SimpleQueue = queue.SimpleQueue()   # swapped-in remainders whose tube is to finish
         self._tube_thread: threading.Thread | None = None
         self.states = JointStates(daemon.bus, daemon.keys, daemon.robots.names(), daemon.cfg.max_payload,
@@ -799,7 +801,8 @@ class Executor:
         robot = self.d.robots.get(ex.robot)
         # the switch point: the first command point after what planning, checking and certifying the remainder
         # took the last time (a fresh daemon assumes RETARGET_CHECK_S), with a quarter of it (≥ 4 ms) to spare
-        lead = self._retarget_cost + max(0.25 * self._retarget_cost, RETARGET_SLACK_S)
+        cost = self._retarget_cost[pose]
+        lead = cost + max(0.25 * cost, RETARGET_SLACK_S)
         for _attempt in range(3):
             t_work = time.monotonic()
             now = time.monotonic() - ex.started
@@ -873,7 +876,7 @@ class Executor:
                                                      self.d.gate_obstacles(ex.robot, obstacles)[1], levels,
                                                      moving_start=near > 0, spans=spans)
             work = time.monotonic() - t_work
-            self._retarget_cost = 0.5 * self._retarget_cost + 0.5 * work
+            self._retarget_cost[pose] = 0.5 * self._retarget_cost[pose] + 0.5 * work
             with ex.lock:
                 # a scene change after the check would have been judged against the old remainder, and another
                 # retarget's swap meanwhile changed the path this one continues: plan and check again
@@ -900,8 +903,9 @@ class Executor:
                         "check": report, "state": "running"}
             if ex.state != "running":
                 raise Conflict(f"execution {eid!r} ended while the new remainder was checked")
-            if fresh:
-                lead *= 2             # the check took longer than the lead: switch later
+            if fresh:                 # the work took longer than the lead: switch later, past what it took
+                lead = max(2 * lead, work + max(0.25 * work, RETARGET_SLACK_S))
+                self._retarget_cost[pose] = max(self._retarget_cost[pose], work)
         raise Conflict("goal: the streamer passed the switch point three times while the remainder was checked; "
                        "send the goal again")
 
