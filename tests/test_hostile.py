@@ -190,18 +190,24 @@ def test_smoothing_that_would_make_millions_of_samples_is_refused_and_loses_noth
 def test_joint_states_with_many_new_names_cannot_grow_the_daemon(sim):
     d, c = sim
     names = [f"j{i}" for i in range(100_000)]
+    bad0 = d.executor.states.bad
     for k in range(3):
-        c.bus.publish("motiond/robots/ur5/joint_states", msgpack.packb({"names": names[k::3][:30_000],
-                                                                       "positions": [0.0] * 30_000}))
+        # a put is dropped when the transport's queue is full (zenoh's default congestion control), as one of the
+        # three 300 kB messages once was in the parallel suite: each is sent again until the daemon has counted it
+        for _ in range(5):
+            c.bus.publish("motiond/robots/ur5/joint_states", msgpack.packb({"names": names[k::3][:30_000],
+                                                                           "positions": [0.0] * 30_000}))
+            deadline = time.monotonic() + 3
+            while d.executor.states.bad < bad0 + k + 1 and time.monotonic() < deadline:
+                time.sleep(0.02)
+            if d.executor.states.bad >= bad0 + k + 1:
+                break
     for k in range(20):
         c.bus.publish("motiond/robots/ur5/joint_states", msgpack.packb({"names": names[k * 200:(k + 1) * 200],
                                                                        "positions": [0.0] * 200}))
-    deadline = time.monotonic() + 10          # a loaded machine delivers the 3 big messages late (0.5 s was short)
-    while d.executor.states.bad < 3 and time.monotonic() < deadline:
-        time.sleep(0.05)
-    time.sleep(0.2)                             # and the 20 small ones after them
+    time.sleep(0.3)                             # the 20 small ones after them
     table = d.executor.states._latest.get("ur5", {})
-    assert len(table) <= 256 and d.executor.states.bad >= 3
+    assert len(table) <= 256 and d.executor.states.bad >= bad0 + 3
 
 
 def test_ik_of_unreachable_poses_is_bounded(sim):
