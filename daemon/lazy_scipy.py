@@ -14,6 +14,11 @@ def cho_solve(*args, **kwargs):
     return f(*args, **kwargs)
 
 
+def solve_triangular(*args, **kwargs):
+    from scipy.linalg import solve_triangular as f
+    return f(*args, **kwargs)
+
+
 def eigh(*args, **kwargs):
     from scipy.linalg import eigh as f
     return f(*args, **kwargs)

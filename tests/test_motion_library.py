@@ -491,3 +491,19 @@ def test_a_library_is_stored_with_its_symmetric_statistics_halved_and_old_data_s
                                                                                           model.dof["within"])
     old = learner.load({**model.full_data(), "version": 1})
     assert np.array_equal(old.scatter, model.scatter) and old.recognize(demos[0])["label"] == "a"
+
+
+def test_recognising_at_every_fraction_keeps_a_bounded_cache_and_the_same_answers():
+    """A partial movement's factorisations are cached per observed row count: a client asking for every fraction
+    in turn must not grow the model past MotionLibrary.CACHED of them, and an answer recomputed after its entry
+    was evicted is the one first given (labels, distances and the goal estimate)."""
+    model, _ = MotionLibraryLearner().fit(demos_of(6), {})
+    probe = shape("s", np.random.default_rng(3))
+    fractions = np.linspace(0.05, 1.0, 120)
+    first = [model.recognize(probe, float(f)) for f in fractions]
+    assert 0 < len(model._pos) <= model.CACHED
+    again = model.recognize(probe, float(fractions[0]))          # long evicted
+    assert again["label"] == first[0]["label"]
+    assert [s["distance"] for s in again["scores"]] == pytest.approx([s["distance"] for s in first[0]["scores"]])
+    np.testing.assert_allclose(again["goal"], first[0]["goal"])
+    np.testing.assert_allclose(again["goal_std"], first[0]["goal_std"])

@@ -14,7 +14,7 @@ from daemon.learning import Demo
 
 from .library_forces import MIN_SAMPLES, flat, grid_positions, resample
 from .library_kernel import KERNEL_SHRINK
-from .library_stats import mahalanobis_scores, shrunk
+from .library_stats import Whitened, mahalanobis_scores, shrunk
 
 
 class Recognition:
@@ -23,17 +23,29 @@ class Recognition:
     # ---- recognition from positions (the default) ----
     SHRINK = 0.1     # pooled covariance shrunk towards its mean variance: (1 − α) S + α s̄ I
 
+    CACHED = 48      # factorisations kept per model (one per observed row count and kind; the oldest goes first)
+
+    def _keep(self, key, value) -> None:
+        """Cache ``value`` under ``key``: a client asking for every fraction cannot grow a model by (T·n)² floats a
+        row count (a 7-DoF library on 100 rows: 4 MB each)."""
+        while len(self._pos) >= self.CACHED:
+            try:
+                self._pos.pop(next(iter(self._pos)))
+            except (RuntimeError, KeyError, StopIteration):      # another request's recognition changed it
+                break
+        self._pos[key] = value
+
     def _within_dof(self) -> float:
         """Degrees of freedom of the pooled within-label scatters: demos − labels (at least 1)."""
         return max(float(self.label_count.sum()) - len(self.labels), 1.0)
 
     def _pos_stats(self, rows: int):
-        """Observed rows 1..rows−1 of each DoF (row 0 is 0 after the shift), the label means there and the
-        Cholesky factor of the shrunk pooled within-label covariance there."""
+        """Observed rows 1..rows−1 of each DoF (row 0 is 0 after the shift) and the label means there, whitened
+        under the shrunk pooled within-label covariance there."""
         if rows not in self._pos:
             idx = self.rows(list(range(self.n)), np.arange(1, rows))
             S = shrunk(self.pos_within[np.ix_(idx, idx)] / self._within_dof(), self.SHRINK)
-            self._pos[rows] = (idx, self.pos_mean[:, idx], cho_factor(S, lower=True))
+            self._keep(rows, (idx, Whitened(self.pos_mean[:, idx], cho_factor(S, lower=True))))
         return self._pos[rows]
 
     def observed_positions(self, demo: Demo, fraction: float) -> tuple[np.ndarray, int, np.ndarray]:
@@ -60,11 +72,11 @@ class Recognition:
         return [{"label": self.labels[i], "distance": float(math.sqrt(total[i]))} for i in np.argsort(total)]
 
     def _kern_stats(self, k: int):
-        """The label means of the first k features and the Cholesky factor of their shrunk pooled covariance."""
+        """The label means of the first k features, whitened under their shrunk pooled covariance."""
         key = ("kernel", k)
         if key not in self._pos:
             S = shrunk(self.kern["within"][:k, :k] / self._within_dof(), KERNEL_SHRINK)
-            self._pos[key] = (self.kern["mean"][:, :k], cho_factor(S, lower=True))
+            self._keep(key, Whitened(self.kern["mean"][:, :k], cho_factor(S, lower=True)))
         return self._pos[key]
 
     def recognize_kernel(self, seen) -> list[dict] | None:
@@ -76,16 +88,14 @@ class Recognition:
         if k == 0:
             return None
         X = np.hstack([np.zeros((self.n, 1)), obs.reshape(self.n, rows - 1)]).reshape(1, -1)
-        means, cf = self._kern_stats(k)
-        return mahalanobis_scores(self.labels, self.features(X, rows)[0][None, :] - means, cf)
+        return self._kern_stats(k).scores(self.labels, self.features(X, rows)[0])
 
     def recognize_positions(self, seen) -> list[dict]:
         """Scores from the observed positions ``seen``: a Gaussian per label with a pooled, shrunk covariance
         (LDA) on the observed part of normalised time. Statistics only: memory O((T·n)²), independent of the
         demos."""
         obs, rows, _ = seen
-        idx, means, cf = self._pos_stats(rows)
-        return mahalanobis_scores(self.labels, obs[None, :] - means, cf)
+        return self._pos_stats(rows)[1].scores(self.labels, obs)
 
     def goal_estimate(self, seen, label: str) -> tuple[np.ndarray, np.ndarray]:
         """The goal of a partial movement (``seen``: observed_positions' result) and its standard deviation: the
@@ -93,20 +103,28 @@ class Recognition:
         (the mean with a ridge of 1e-9 · s̄, the spread under the shrunk covariance)."""
         obs, rows, y0 = seen
         i = self.labels.index(label)
-        o = self.rows(list(range(self.n)), np.arange(1, rows))
-        g = self.rows(list(range(self.n)), np.array([self.T - 1]))
-        S = self.pos_within / self._within_dof()
-        Soo = S[np.ix_(o, o)]
-        ridge = 1e-9 * max(float(np.trace(Soo)) / max(len(o), 1), 1e-18)
-        cf = cho_factor(Soo + ridge * np.eye(len(o)), lower=True)
-        Sgo = S[np.ix_(g, o)]
-        mean = self.pos_mean[i, g] + Sgo @ cho_solve(cf, obs - self.pos_mean[i, o])
-        # the spread: under the shrunk covariance (as recognition uses), which also carries the variance the
-        # few demos leave out (the unshrunk one has rank N − labels and would claim certainty)
-        Sh = shrunk(S, self.SHRINK)
-        Sho = Sh[np.ix_(g, o)]
-        cov = Sh[np.ix_(g, g)] - Sho @ cho_solve(cho_factor(Sh[np.ix_(o, o)], lower=True), Sho.T)
-        return y0 + mean, np.sqrt(np.maximum(np.diag(cov), 0.0))
+        o, g, cf, Sgo, std = self._goal_stats(rows)
+        return y0 + self.pos_mean[i, g] + Sgo @ cho_solve(cf, obs - self.pos_mean[i, o]), std
+
+    def _goal_stats(self, rows: int):
+        """What goal_estimate needs of the observed rows 1..rows−1, whatever the query: the rows, the factor of
+        their covariance (with its ridge), the goal's covariance with them and the goal's spread (factored once
+        per row count: two factorisations a query were most of a half movement's recognition)."""
+        key = ("goal", rows)
+        if key not in self._pos:
+            o = self.rows(list(range(self.n)), np.arange(1, rows))
+            g = self.rows(list(range(self.n)), np.array([self.T - 1]))
+            S = self.pos_within / self._within_dof()
+            Soo = S[np.ix_(o, o)]
+            ridge = 1e-9 * max(float(np.trace(Soo)) / max(len(o), 1), 1e-18)
+            cf = cho_factor(Soo + ridge * np.eye(len(o)), lower=True)
+            # the spread: under the shrunk covariance (as recognition uses), which also carries the variance the
+            # few demos leave out (the unshrunk one has rank N − labels and would claim certainty)
+            Sh = shrunk(S, self.SHRINK)
+            Sho = Sh[np.ix_(g, o)]
+            cov = Sh[np.ix_(g, g)] - Sho @ cho_solve(cho_factor(Sh[np.ix_(o, o)], lower=True), Sho.T)
+            self._keep(key, (o, g, cf, S[np.ix_(g, o)], np.sqrt(np.maximum(np.diag(cov), 0.0))))
+        return self._pos[key]
 
     # ---- recognition ----
     def observe(self, demo: Demo, fraction: float):
