@@ -16,7 +16,8 @@ from tests.conftest import start_daemon
 from tests.test_safe_execution import DEFAULT, PANDA, quintic, sphere
 
 # latency and staleness bounds in real time (a 50 Hz goal stream): make test runs this module last, alone (beside
-# the MuJoCo campaign the simulated joint states went stale past the 100 ms bound)
+# the MuJoCo campaign the simulated joint states went stale past the 100 ms bound) on two workers, each with the
+# module's daemon of its own
 pytestmark = [pytest.mark.realtime, pytest.mark.alone]
 
 
