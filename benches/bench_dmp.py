@@ -6,7 +6,7 @@ import numpy as np
 
 from benches.common import best_of, row
 from daemon.learning import Demo, PlanRequest
-from plugins.learners.dmp import DmpLearner, fit_weights
+from plugins.learners.dmp import DmpLearner, fit_weights, unit_responses
 
 
 def demo_arrays(T=1000, n=7, duration=1.0):
@@ -44,7 +44,13 @@ def rows() -> list[dict]:
     req = PlanRequest(dt=0.001)
     plan = model.plan(req)
     ours_err = float(np.sqrt(((plan.positions[: len(t)] - y) ** 2).mean()))
-    ours_roll = best_of(lambda: model.plan(req))
+    # cold: the model and the shared unit responses forget their grids before each plan (the forcing term and the
+    # spring's filter run, as the anchor's integration does every time); warm: a new goal each call on a grid the
+    # model has planned on, which is what a daemon's cached model does from its second plan on
+    ours_roll = best_of(lambda: (model._grids.clear(), unit_responses.cache_clear(), model.plan(req)))
+    goals = [PlanRequest(dt=0.001, goal=y[-1] + 0.01 * k) for k in range(16)]
+    turn = iter(range(1 << 62))
+    ours_warm = best_of(lambda: model.plan(goals[next(turn) % 16]))
     best_anchor, best_name, best_err = float("inf"), "", float("nan")
     for step in ("euler-cython", "rk4-cython"):
         try:
@@ -56,6 +62,7 @@ def rows() -> list[dict]:
         if tm < best_anchor:
             best_anchor, best_name, best_err = tm, step, err
     out.append(row("dmp_rollout_1000_steps", ours_roll, f"movement_primitives open_loop {best_name}", best_anchor,
+                   note="cold: no grid cached", warm_new_goal_ms=round(ours_warm * 1e3, 3),
                    motiond_rmse=ours_err, anchor_rmse=best_err))
     return out + cartesian_rows() + promp_rows() + real_rows()
 
@@ -94,7 +101,8 @@ def cartesian_rows() -> list[dict]:
     n = min(len(Ymp), T)
     ours_err = float(np.degrees(quat.angle_between(plan.extra["poses"]["orientations"][:n], Q[:n])).max())
     mp_err = float(np.degrees(quat.angle_between(Ymp[:n, [4, 5, 6, 3]], Q[:n])).max())
-    out.append(row("cartesian_dmp_rollout_1000_steps", best_of(lambda: model.plan(req)),
+    out.append(row("cartesian_dmp_rollout_1000_steps",
+                   best_of(lambda: (model.inner._grids.clear(), unit_responses.cache_clear(), model.plan(req))),
                    "movement_primitives CartesianDMP.open_loop", best_of(lambda: mp.open_loop(), repeat=3),
                    motiond_max_deg=ours_err, anchor_max_deg=mp_err,
                    motiond_rmse_m=fit["position_rmse"]))

@@ -315,3 +315,25 @@ def test_the_positions_only_spring_and_the_start_velocity_are_what_they_shortcut
         y = rng.normal(size=(T, 4)) + np.outer(t - t[0], [1.0, 2.0, 3.0, 4.0])
         m = min(T, max(5, min(T // 20, 50)))
         np.testing.assert_allclose(start_velocity(t, y), np.polyfit(t[:m] - t[0], y[:m], 2)[1], rtol=1e-7, atol=1e-9)
+
+
+@pytest.mark.parametrize("formulation", ["pastor2009", "ijspeert2013", "ijspeert2013_noscale"])
+def test_a_plan_is_the_sum_of_its_grids_unit_responses_and_equals_the_direct_solution(formulation):
+    """rollout() sums the grid's cached unit responses (start error, start velocity, phase, forcing terms): for
+    new starts, goals, start velocities and a replan from t0 > 0 it equals the spring solved directly on the drive
+    (to 1e-11), and a model keeps at most GRIDS grids."""
+    import math
+    t = np.linspace(0, 2.0, 201)
+    X = np.stack([np.sin(t), t ** 2 / 4, np.cos(2 * t)], axis=1)
+    model, _ = DmpLearner().fit([Demo(t=t, positions=X, joint_names=["a", "b", "c"])], {"formulation": formulation})
+    rng = np.random.default_rng(4)
+    for k in range(12):
+        y0, goal, v0 = X[0] + rng.uniform(-0.2, 0.2, 3), X[-1] + rng.uniform(-0.5, 0.5, 3), rng.uniform(-0.5, 0.5, 3)
+        t0, dt = [0.0, 0.37, 1.1][k % 3], [0.01, 0.004][k % 2]
+        tt, y, v, a = model.rollout(y0, goal, 2.0, dt, 2.5, v0=v0, t0=t0, origin=X[0])
+        u = model.drive(np.exp(-model.alpha_s * tt / 2.0), X[0], goal) / 4.0
+        e, v_ref, a_ref = spring_response(y0 - goal, v0, u, math.sqrt(model.K) / 2.0, dt, tt - tt[0])
+        np.testing.assert_allclose(y, e + goal, rtol=0, atol=1e-11)
+        np.testing.assert_allclose(v, v_ref, rtol=0, atol=1e-11)
+        np.testing.assert_allclose(a, a_ref, rtol=0, atol=1e-10)
+    assert 0 < len(model._grids) <= model.GRIDS
