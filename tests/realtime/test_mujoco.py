@@ -121,6 +121,19 @@ def geom_clearance(world, robot_geoms, obstacle_geom, states, names):
     return best
 
 
+def at_rest_at(d, q, tol=2e-3, timeout=2.0):
+    """Wait until the executor's freshest measured panda state is at ``q`` and at rest (what execute starts
+    from): a fixed 0.15 s per campaign run was most of 7.5 s of waiting."""
+    deadline = time.monotonic() + timeout
+    while True:
+        x, v, age = d.executor.states.measured("panda", PANDA)
+        if (x is not None and age < 0.05 and np.abs(x - q).max() < tol
+                and not (np.abs(np.nan_to_num(v)) > 0.02).any()):
+            return
+        assert time.monotonic() < deadline, ("the simulator did not settle at the start", x, v, age)
+        time.sleep(0.005)
+
+
 #: the campaign's two parts, 50 executions in all: each on a daemon and simulator of its own, so `make test` runs
 #: them side by side (the second is a group of its own for pytest-xdist's --dist loadgroup)
 CAMPAIGN = [pytest.param(7, 21, id="21_seed7"),            # beside it on its worker: this module's other tests
@@ -170,7 +183,7 @@ def test_a_campaign_of_gated_plans_near_obstacles_never_comes_closer_than_half_t
             near, far = (near, mid) if passes(mid) else (mid, far)
         ball = sphere("ball", P[20] + far * side, 0.04)
         sim.set_state(PANDA, list(start))
-        time.sleep(0.15)
+        at_rest_at(d, start)
         c.call("scene/set", {"obstacles": [ball]})
         log.clear()
         eid = c.call("execute", {"plan": plan, "target": "panda"})["execution"]
