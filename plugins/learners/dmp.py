@@ -282,7 +282,7 @@ class DmpModel(Model):
         self.formulation = formulation
         self.scale_eps = float(scale_eps)
         self.params = params
-        self._grids: OrderedDict = OrderedDict()    # (tau, dt, t0, steps) -> the spring's unit responses there
+        self._grids: OrderedDict = OrderedDict()    # (tau, dt, t0, steps) -> the spring's response to f(s) there
         self._grids_lock = threading.Lock()
 
     # ---- serialisation ----

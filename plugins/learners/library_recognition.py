@@ -25,28 +25,33 @@ class Recognition:
 
     CACHED = 48      # factorisations kept per model (one per observed row count and kind; the oldest goes first)
 
-    def _keep(self, key, value) -> None:
-        """Cache ``value`` under ``key``: a client asking for every fraction cannot grow a model by (T·n)² floats a
-        row count (a 7-DoF library on 100 rows: 4 MB each)."""
-        while len(self._pos) >= self.CACHED:
-            try:
-                self._pos.pop(next(iter(self._pos)))
-            except (RuntimeError, KeyError, StopIteration):      # another request's recognition changed it
-                break
-        self._pos[key] = value
+    def _cached(self, key, build):
+        """The value cached under ``key``, built by ``build()`` when absent (the value built is returned, even
+        if another request's recognition evicts it at once). At most CACHED entries: a client asking for every
+        fraction cannot grow a model by (T·n)² floats a row count (a 7-DoF library on 100 rows: 4 MB each)."""
+        value = self._pos.get(key)
+        if value is None:
+            value = build()
+            while len(self._pos) >= self.CACHED:
+                try:
+                    self._pos.pop(next(iter(self._pos)))
+                except (RuntimeError, KeyError, StopIteration):      # another request's recognition changed it
+                    break
+            self._pos[key] = value
+        return value
 
     def _within_dof(self) -> float:
         """Degrees of freedom of the pooled within-label scatters: demos − labels (at least 1)."""
         return max(float(self.label_count.sum()) - len(self.labels), 1.0)
 
-    def _pos_stats(self, rows: int):
-        """Observed rows 1..rows−1 of each DoF (row 0 is 0 after the shift) and the label means there, whitened
-        under the shrunk pooled within-label covariance there."""
-        if rows not in self._pos:
+    def _pos_stats(self, rows: int) -> Whitened:
+        """The label means on observed rows 1..rows−1 of each DoF (row 0 is 0 after the shift), whitened under
+        the shrunk pooled within-label covariance there."""
+        def build():
             idx = self.rows(list(range(self.n)), np.arange(1, rows))
             S = shrunk(self.pos_within[np.ix_(idx, idx)] / self._within_dof(), self.SHRINK)
-            self._keep(rows, (idx, Whitened(self.pos_mean[:, idx], cho_factor(S, lower=True))))
-        return self._pos[rows]
+            return Whitened(self.pos_mean[:, idx], cho_factor(S, lower=True))
+        return self._cached(rows, build)
 
     def observed_positions(self, demo: Demo, fraction: float) -> tuple[np.ndarray, int, np.ndarray]:
         """The observed demo on the library's own grid rows u = r/(T−1) ≤ fraction (start-shifted, row 0
@@ -71,13 +76,12 @@ class Recognition:
                 total[self.labels.index(sc["label"])] += sc["distance"] ** 2
         return [{"label": self.labels[i], "distance": float(math.sqrt(total[i]))} for i in np.argsort(total)]
 
-    def _kern_stats(self, k: int):
+    def _kern_stats(self, k: int) -> Whitened:
         """The label means of the first k features, whitened under their shrunk pooled covariance."""
-        key = ("kernel", k)
-        if key not in self._pos:
+        def build():
             S = shrunk(self.kern["within"][:k, :k] / self._within_dof(), KERNEL_SHRINK)
-            self._keep(key, Whitened(self.kern["mean"][:, :k], cho_factor(S, lower=True)))
-        return self._pos[key]
+            return Whitened(self.kern["mean"][:, :k], cho_factor(S, lower=True))
+        return self._cached(("kernel", k), build)
 
     def recognize_kernel(self, seen) -> list[dict] | None:
         """Scores from the random Fourier features of the observed positions ``seen`` (observed_positions'
@@ -95,7 +99,7 @@ class Recognition:
         (LDA) on the observed part of normalised time. Statistics only: memory O((T·n)²), independent of the
         demos."""
         obs, rows, _ = seen
-        return self._pos_stats(rows)[1].scores(self.labels, obs)
+        return self._pos_stats(rows).scores(self.labels, obs)
 
     def goal_estimate(self, seen, label: str) -> tuple[np.ndarray, np.ndarray]:
         """The goal of a partial movement (``seen``: observed_positions' result) and its standard deviation: the
@@ -110,8 +114,7 @@ class Recognition:
         """What goal_estimate needs of the observed rows 1..rows−1, whatever the query: the rows, the factor of
         their covariance (with its ridge), the goal's covariance with them and the goal's spread (factored once
         per row count: two factorisations a query were most of a half movement's recognition)."""
-        key = ("goal", rows)
-        if key not in self._pos:
+        def build():
             o = self.rows(list(range(self.n)), np.arange(1, rows))
             g = self.rows(list(range(self.n)), np.array([self.T - 1]))
             S = self.pos_within / self._within_dof()
@@ -123,8 +126,8 @@ class Recognition:
             Sh = shrunk(S, self.SHRINK)
             Sho = Sh[np.ix_(g, o)]
             cov = Sh[np.ix_(g, g)] - Sho @ cho_solve(cho_factor(Sh[np.ix_(o, o)], lower=True), Sho.T)
-            self._keep(key, (o, g, cf, S[np.ix_(g, o)], np.sqrt(np.maximum(np.diag(cov), 0.0))))
-        return self._pos[key]
+            return o, g, cf, S[np.ix_(g, o)], np.sqrt(np.maximum(np.diag(cov), 0.0))
+        return self._cached(("goal", rows), build)
 
     # ---- recognition ----
     def observe(self, demo: Demo, fraction: float):

@@ -77,8 +77,8 @@ class Whitened:
 
     def scores(self, labels: list, f: np.ndarray) -> list[dict]:
         """Labels by the Mahalanobis distance of ``f`` (m,) to their means, nearest first."""
-        z = solve_triangular(self.cf[0], f, lower=True, check_finite=False)
-        dist = np.sqrt(np.einsum("ml,ml->l", z[:, None] - self.W, z[:, None] - self.W))
+        D = solve_triangular(self.cf[0], f, lower=True, check_finite=False)[:, None] - self.W
+        dist = np.sqrt(np.einsum("ml,ml->l", D, D))
         return [{"label": labels[i], "distance": float(dist[i])} for i in np.argsort(dist)]
 
 
