@@ -60,6 +60,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="Zenoh mode (default peer; client: reach the others through a router, --connect it)")
     run.add_argument("--zenoh-config", help="a Zenoh json5 file (users, TLS, access control: docs/recipes/); "
                                             "--listen/--connect override its endpoints")
+    run.add_argument("--rerun", choices=["save", "serve", "connect", "off"], metavar="MODE",
+                     help="the rerun recording: save (default: a file per run in the data directory), serve, "
+                          "connect (the other [rerun] keys from --config) or off (no viewer process)")
     run.add_argument("-v", "--verbose", action="store_true")
 
     router = sub.add_parser("router", help="host a plain Zenoh router for daemons and clients on other machines")
@@ -224,6 +227,8 @@ def cmd_run(args) -> int:
                  "namespace": args.namespace, "name": args.name, "simulate": args.simulate, "mode": args.mode,
                  "zenoh_config": args.zenoh_config}
     cfg = Config.load(args.config, **overrides)
+    if args.rerun is not None:                  # the mode only: port, url and keep stay as the file sets them
+        cfg.rerun = {**cfg.rerun, "mode": args.rerun}
     if cfg.zenoh_config is None:
         _ports_free(cfg.listen if cfg.listen is not None else ([] if cfg.mode == "client" else [DEFAULT_ENDPOINT]))
     from .server import Daemon

@@ -132,6 +132,19 @@ class Config:
             raise ConfigError("robots: expected tables [robots.<name>] with urdf = ... or preset = ...")
         if not isinstance(self.plugins, dict) or not all(isinstance(v, dict) for v in self.plugins.values()):
             raise ConfigError("plugins: expected tables [plugins.<plugin name>] of that plugin's options")
+        rerun_keys = {"mode", "port", "url", "keep", "allow_remote"}
+        if not isinstance(self.rerun, dict) or set(self.rerun) - rerun_keys:
+            raise ConfigError(f"rerun: expected a table [rerun] of {sorted(rerun_keys)}")
+        if self.rerun.get("mode", "save") not in ("save", "serve", "connect", "off"):
+            raise ConfigError(f"rerun.mode: {self.rerun['mode']!r} is not one of save, serve, connect, off")
+        for key, ok, what in (("keep", lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 1,
+                               "a count of recordings ≥ 1"),
+                              ("port", lambda v: isinstance(v, int) and not isinstance(v, bool) and 0 < v < 65536,
+                               "a TCP port"),
+                              ("url", lambda v: isinstance(v, str), "a rerun URL string"),
+                              ("allow_remote", lambda v: isinstance(v, bool), "true or false")):
+            if key in self.rerun and not ok(self.rerun[key]):
+                raise ConfigError(f"rerun.{key}: expected {what}, got {self.rerun[key]!r}")
         if not isinstance(self.obstacles, list) or not all(isinstance(v, dict) for v in self.obstacles):
             raise ConfigError("obstacles: expected an array of tables [[obstacles]]")
         if not isinstance(self.plans, dict) or set(self.plans) - {"keep", "max_age_days", "named_max", "named_max_mb"} or not all(

@@ -19,7 +19,7 @@ def run(*args, timeout=60):
 def test_run_serves_and_stops_on_sigterm(tmp_path):
     ep = endpoint()
     proc = subprocess.Popen([sys.executable, "-m", "daemon", "run", "--listen", ep, "--data-dir", str(tmp_path),
-                             "--namespace", "lab/cell1/motiond"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             "--namespace", "lab/cell1/motiond", "--rerun", "off"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
     try:
         deadline = time.time() + 30
@@ -33,6 +33,7 @@ def test_run_serves_and_stops_on_sigterm(tmp_path):
         else:
             raise AssertionError("daemon did not come up")
 
+        assert not (tmp_path / "recordings").exists()          # --rerun off: no recording, no logging process
         csv = tmp_path / "reach.csv"
         d = reach_demo(T=100, n=2)
         np.savetxt(csv, np.column_stack([d["t"], d["positions"]]), delimiter=",", header="t,shoulder,elbow",

@@ -26,7 +26,13 @@ def test_toml_and_overrides(tmp_path):
 
 @pytest.mark.parametrize("text, words", [("bogus = 1\n", "unknown config key"), ('namespace = "/x"\n', "namespace"),
                                          ("max_payload = 3\n", "max_payload"), ("listen = [1]\n", "listen"),
-                                         ("= broken", "m.toml")])
+                                         ("= broken", "m.toml"),
+                                         # a rerun key that is not a table, or a table of the wrong things, was a
+                                         # TypeError traceback from the viewer's start
+                                         ("rerun = 3\n", "rerun: expected a table"),
+                                         ('[rerun]\nmode = "film"\n', "rerun.mode"),
+                                         ('[rerun]\nkeep = "all"\n', "rerun.keep"),
+                                         ("[rerun]\nprot = 9876\n", "rerun: expected a table")])
 def test_bad_config_names_the_key(tmp_path, text, words):
     f = tmp_path / "m.toml"
     f.write_text(text)

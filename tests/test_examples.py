@@ -44,7 +44,7 @@ def daemon_with_examples(installed, tmp_path):
     ep = endpoint()
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(installed), str(ROOT)])}
     proc = subprocess.Popen([sys.executable, "-m", "daemon", "run", "--listen", ep, "--data-dir", str(tmp_path / "data"),
-                             "--simulate", "planar:echo"], cwd=str(tmp_path), env=env,
+                             "--simulate", "planar:echo", "--rerun", "off"], cwd=str(tmp_path), env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         with client_when_up(ep) as c:

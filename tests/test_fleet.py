@@ -55,7 +55,7 @@ def lab(tmp_path_factory):
     for name, ns in NAMESPACES.items():
         extra = ["--simulate", "panda"] if name == "c" else []
         procs[name] = start(["run", "--mode", "client", "--connect", ep, "--namespace", ns, "--name", name,
-                             "--data-dir", str(tmp / name), *extra], tmp, name)
+                             "--data-dir", str(tmp / name), "--rerun", "off", *extra], tmp, name)
     c = Client([ep], namespace=NAMESPACES["a"], timeout=60)
     try:
         assert wait_until(lambda: len(fleet(c, timeout=1.0)) == 3, 60), [p.poll() for p in procs.values()]
@@ -165,7 +165,7 @@ def test_a_second_daemon_in_a_namespace_is_refused_and_names_the_first(lab, tmp_
     start, across the router, naming the daemon that holds the namespace (its liveliness token)."""
     c, procs, ep = lab
     out = subprocess.run([sys.executable, "-m", "daemon", "run", "--mode", "client", "--connect", ep, "--namespace",
-                          NAMESPACES["a"], "--name", "intruder", "--data-dir", str(tmp_path / "intruder")],
+                          NAMESPACES["a"], "--name", "intruder", "--data-dir", str(tmp_path / "intruder"), "--rerun", "off"],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2, (out.returncode, out.stderr[-800:])
     assert "already served by daemon a" in out.stderr and "Traceback" not in out.stderr

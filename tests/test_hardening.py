@@ -259,7 +259,7 @@ def test_a_damaged_store_is_refused_in_one_line(tmp_path):
     import shutil
     shutil.rmtree(tmp_path / "data")
     proc = subprocess.Popen([sys.executable, "-m", "daemon", "run", "--listen", (ep2 := endpoint()), "--data-dir",
-                             str(tmp_path / "data")], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                             str(tmp_path / "data"), "--rerun", "off"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     from tests.conftest import client_when_up
     with client_when_up(ep2) as c:
         for k in range(5):
@@ -429,8 +429,8 @@ def test_closed_client_sessions_leave_no_memory_behind(tmp_path):
         with open(f"/proc/{pid}/status") as f:
             return next(int(x.split()[1]) for x in f if x.startswith("VmRSS:")) / 1024
     ep = endpoint()
-    proc = subprocess.Popen([sys.executable, "-m", "daemon", "run", "--listen", ep, "--data-dir", str(tmp_path)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen([sys.executable, "-m", "daemon", "run", "--listen", ep, "--data-dir", str(tmp_path),
+                             "--rerun", "off"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         client_when_up(ep).close()
         t = np.linspace(0, 1, 4096)

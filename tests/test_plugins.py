@@ -340,6 +340,9 @@ def test_a_simulator_whose_command_raises_aborts_the_execution_once(daemon, clie
             super().command(msg)
     daemon.host.registry["simulators"]["refuses"] = Entry(Refuses, "tests")
     daemon.start_simulator("panda", "refuses")
+    # what is tested is the command that raised: a simulator thread held up 164 ms beside the other workers once
+    # stopped this run as stale first
+    daemon.executor.opts["stale_after"] = 0.5
     daemon.simulators["panda"].set_state(PANDA, list(DEFAULT))
     time.sleep(0.2)
     t, X, V = quintic(DEFAULT, DEFAULT + [0.2, 0, 0, 0, 0, 0, 0], 0.5, 26)

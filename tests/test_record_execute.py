@@ -196,7 +196,7 @@ def test_cancel_and_stop_during_execution_stop_the_robot(tmp_path):
 def test_kill_9_mid_recording_loses_at_most_100_ms(tmp_path):
     ep = endpoint()
     data = tmp_path / "data"
-    cmd = [sys.executable, "-m", "daemon", "run", "--listen", ep, "--data-dir", str(data)]
+    cmd = [sys.executable, "-m", "daemon", "run", "--listen", ep, "--data-dir", str(data), "--rerun", "off"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         with client_when_up(ep) as c:
