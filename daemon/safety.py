@@ -1085,6 +1085,42 @@ class Gate:
         return np.where(np.isfinite(alim)[None, :], nearest, V_ref)
 
 
+class _PairSampler:
+    """Which of a geometry model's collision pairs collide in a configuration, at each pair's request margin.
+
+    A pair whose bounding spheres (each geometry's local AABB centre and radius, placed) are farther apart than
+    the two radii plus ``margin`` cannot collide: only the other pairs go to coal (``pin.computeCollision``).
+    On tiago's 1958 pairs that is ~210 a configuration, and sampling 2.4× faster than ``computeCollisions``
+    on them all. The answers are coal's, pair by pair (GJK's warm start differs, so a pair touching to
+    within its tolerance can read the other way once in a few hundred thousand tests)."""
+
+    def __init__(self, model, geom_model, margin: float):
+        self.model, self.geom = model, geom_model
+        self.data, self.gd = model.createData(), pin.GeometryData(geom_model)
+        for req in self.gd.collisionRequests:
+            req.security_margin = margin
+        self.pairs = np.array([(cp.first, cp.second) for cp in geom_model.collisionPairs], dtype=np.int64)
+        self.pairs = self.pairs.reshape(-1, 2)
+        centre, radius = [], []
+        for g in geom_model.geometryObjects:
+            g.geometry.computeLocalAABB()
+            centre.append(np.asarray(g.geometry.aabb_center, dtype=float))
+            radius.append(g.geometry.aabb_radius)
+        self.centre = np.array(centre).reshape(-1, 3)
+        radius = np.asarray(radius, dtype=float)
+        self.reach = radius[self.pairs[:, 0]] + radius[self.pairs[:, 1]] + margin + 1e-9
+
+    def __call__(self, q) -> np.ndarray:
+        pin.updateGeometryPlacements(self.model, self.data, self.geom, self.gd, q)
+        H = np.array([M.homogeneous for M in self.gd.oMg])
+        C = np.einsum("gij,gj->gi", H[:, :3, :3], self.centre) + H[:, :3, 3]
+        near = np.nonzero(np.linalg.norm(C[self.pairs[:, 0]] - C[self.pairs[:, 1]], axis=1) <= self.reach)[0]
+        hit = np.zeros(len(self.pairs), dtype=bool)
+        for k in near.tolist():
+            hit[k] = pin.computeCollision(self.geom, self.gd, k)
+        return hit
+
+
 def self_collision_matrix(robot, margin: float = DEFAULT_MARGIN, samples: int = 1000, seed: int = 0) -> list:
     """Pairs to disable for a robot without an SRDF (what MoveIt's setup assistant does).
 
@@ -1113,10 +1149,9 @@ def self_collision_matrix(robot, margin: float = DEFAULT_MARGIN, samples: int = 
     pin.seed(seed)
     try:
         hits = np.zeros(len(pairs), dtype=np.int64)
+        sample = _PairSampler(m, gm, margin)
         for _ in range(samples):
-            q = pin.randomConfiguration(m)
-            pin.computeCollisions(m, data, gm, gd, q, False)
-            hits += np.fromiter((r.isCollision() for r in gd.collisionResults), dtype=bool, count=len(pairs))
+            hits += sample(pin.randomConfiguration(m))
     finally:
         np.random.set_state(rng_state)
     for k in range(len(pairs)):
@@ -1164,23 +1199,20 @@ def verify_disabled_pairs(robot, samples: int = 2000, seed: int = 0, srdf_reason
     test.removeAllCollisionPairs()
     for k in cand:
         test.addCollisionPair(pin.CollisionPair(*pairs[k]))
-    gd = pin.GeometryData(test)
-    for req in gd.collisionRequests:
-        req.security_margin = 0.0
-    data = m.createData()
     lo = np.where(np.isfinite(m.lowerPositionLimit), m.lowerPositionLimit, -np.pi)
     hi = np.where(np.isfinite(m.upperPositionLimit), m.upperPositionLimit, np.pi)
     rng = np.random.default_rng(seed)
     hits = np.zeros(len(cand), dtype=np.int64)
     hit_qs: dict[int, list] = {}
+    sample = _PairSampler(m, test, 0.0)
     for _ in range(samples):
         q = pin.normalize(m, lo + rng.random(m.nq) * (hi - lo))
-        pin.computeCollisions(m, data, test, gd, q, False)
-        col = np.fromiter((r.isCollision() for r in gd.collisionResults), dtype=bool, count=len(cand))
+        col = sample(q)
         hits += col
         for i in np.nonzero(col)[0][:]:
             if len(hit_qs.setdefault(int(i), [])) < 50:
                 hit_qs[int(i)].append(q)
+    gd, data = sample.gd, sample.data
     for req in gd.collisionRequests:
         req.security_margin = margin
     pin.computeCollisions(m, data, test, gd, robot.q_default, False)

@@ -43,6 +43,38 @@ def test_presets_describe(robots):
     assert kinds["wheel_left_joint"] == "continuous"
 
 
+@pytest.mark.parametrize("name, margin", [("tiago", 0.01), ("talos", 0.0), ("panda", 0.01)])
+def test_the_pair_sampler_skips_only_pairs_coal_finds_apart(robots, name, margin):
+    """The self-collision sampling sends coal only the pairs whose bounding spheres come within the margin:
+    every pair it skips must be one that ``computeCollisions`` on all the pairs finds apart, and on the pairs
+    it sends it agrees with it (GJK's warm start may flip a pair touching to within its tolerance)."""
+    from daemon.safety import _PairSampler
+    robot = robots.get(name)
+    m, full = robot.model, robot.geom.copy()
+    full.addAllCollisionPairs()
+    sample = _PairSampler(m, full, margin)
+    gd, data = pin.GeometryData(full), m.createData()
+    for req in gd.collisionRequests:
+        req.security_margin = margin
+    pin.seed(3)
+    skipped = disagree = collide = 0
+    for _ in range(150):
+        q = pin.randomConfiguration(m)
+        got = sample(q)
+        pin.computeCollisions(m, data, full, gd, q, False)
+        ref = np.array([r.isCollision() for r in gd.collisionResults])
+        H = np.array([M.homogeneous for M in gd.oMg])
+        C = np.einsum("gij,gj->gi", H[:, :3, :3], sample.centre) + H[:, :3, 3]
+        far = np.linalg.norm(C[sample.pairs[:, 0]] - C[sample.pairs[:, 1]], axis=1) > sample.reach
+        assert not ref[far].any(), [full.geometryObjects[int(a)].name for a in sample.pairs[far & ref][0]]
+        assert not got[far].any()
+        skipped += far.sum()
+        disagree += (got != ref).sum()
+        collide += ref.sum()
+    assert skipped > 0.5 * 150 * len(sample.pairs)           # most pairs never reach coal
+    assert collide > 0 and disagree <= max(2, 1e-4 * 150 * len(sample.pairs)), disagree
+
+
 def test_continuous_joints_wrap_like_pin_difference(robots):
     tiago = robots.get("tiago")
     names = ["wheel_left_joint", "arm_1_joint"]
