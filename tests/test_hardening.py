@@ -188,7 +188,8 @@ def test_cheap_services_answer_while_heavy_ones_run(ctx):
     def heavy():
         with Client([ep], timeout=60) as h:
             try:
-                h.call("plan", {"model": ids["model"], "coupling": {"substep": 1e-4}, "duration": 2.0, "check": False,
+                # 0.6 s of CPU each here, ~3 s for the four (1e-4 took 4.7 s each, nearly all after the cheap calls were answered)
+                h.call("plan", {"model": ids["model"], "coupling": {"substep": 1e-3}, "duration": 2.0, "check": False,
                                 "obstacles": [{"name": "b", "shape": "sphere", "size": [0.05],
                                                "pose": {"position": [0.5, 0, 0.5], "orientation": [0, 0, 0, 1]}}]})
             except RemoteError as e:        # four at once on two cores may hit the 10 s bound: still bad_request
@@ -205,6 +206,7 @@ def test_cheap_services_answer_while_heavy_ones_run(ctx):
     for th in threads:
         th.join()
     assert cheap < 2.0, f"cheap services took {cheap:.2f} s behind heavy plans"
+    assert min(heavy_done) > t0 + cheap, "a heavy plan ended before the cheap calls did: they were not behind it"
 
 
 # ---- start-up, the data directory, the store, the recording ----

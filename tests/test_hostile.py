@@ -558,6 +558,7 @@ def test_an_execute_whose_client_gave_up_is_not_started(tmp_path):
             with pytest.raises(NoReply):
                 c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X}, "target": "panda"},
                        timeout=1.0)
+            assert busy.is_alive(), "the check ended before the execute's client gave up: nothing was queued"
             busy.join(30)
             time.sleep(1.5)                   # it would have run by now
             after = np.array(d.simulators["panda"].joint_state()["positions"][:7])
@@ -603,14 +604,19 @@ def test_long_requests_cannot_starve_plan_scene_and_execute(sim):
     ep = d.cfg.listen
     outcomes = []
 
-    def refine():
+    clients = [Client(ep, timeout=60) for _ in range(12)]     # sessions open first: the twelve are sent at once
+    go = threading.Barrier(12)
+
+    def refine(cc):
+        go.wait()
         try:
-            with Client(ep, timeout=60) as cc:
-                outcomes.append(cc.call("refine", {"model": model, "rewards": [{"term": "effort"}],
-                                                   "episodes": 5000, "max_seconds": 2})["stopped"])
+            outcomes.append(cc.call("refine", {"model": model, "rewards": [{"term": "effort"}],
+                                               "episodes": 5000, "max_seconds": 1})["stopped"])
         except RemoteError as e:
             outcomes.append(e.code)
-    refines = [threading.Thread(target=refine, daemon=True) for _ in range(12)]
+        finally:
+            cc.close()
+    refines = [threading.Thread(target=refine, args=(cc,), daemon=True) for cc in clients]
     for th in refines:
         th.start()
     time.sleep(1.0)
