@@ -57,13 +57,29 @@ def nn_baseline(demos, parts, fraction=1.0, T=100) -> float:
     return float(np.mean([nn_accuracy(demos, tr, te, fraction, T) for tr, te in splits(parts)]))
 
 
+_GRIDS: dict = {}      # (demo id, fraction, T) -> the baseline's positions of that demo (ids are per sample)
+
+
+def _grid(demo: Demo, fraction: float, T: int) -> np.ndarray:
+    """The demo's first ``fraction`` resampled to its rows of a T-point grid, shifted to start at 0 (computed
+    once per demo: the k folds and splits resample the same demos)."""
+    key = (demo.id, fraction, T) if demo.id is not None else None
+    if key in _GRIDS:
+        return _GRIDS[key]
+    rows = int(round(fraction * (T - 1))) + 1
+    h = demo if fraction == 1.0 else head(demo, fraction)
+    Y = resample(h.t, h.positions, fraction, rows)[0]
+    out = (Y - Y[0]).T.ravel()
+    if key is not None:
+        _GRIDS[key] = out
+    return out
+
+
 def nn_accuracy(demos, train, test, fraction=1.0, T=100) -> float:
     """Nearest neighbour's accuracy on the demos indexed by ``test`` among those indexed by ``train``."""
     rows = int(round(fraction * (T - 1))) + 1
-    P = np.stack([(lambda Y: (Y - Y[0])[:rows].T.ravel())(resample(demos[i].t, demos[i].positions, 1.0, T)[0])
-                  for i in train])
-    Q = np.stack([(lambda Y: (Y - Y[0]).T.ravel())(resample(h.t, h.positions, fraction, rows)[0])
-                  for h in (head(demos[i], fraction) for i in test)])
+    P = np.stack([_grid(demos[i], 1.0, T).reshape(-1, T)[:, :rows].ravel() for i in train])
+    Q = np.stack([_grid(demos[i], fraction, T) for i in test])
     dist = (Q ** 2).sum(1)[:, None] - 2 * Q @ P.T + (P ** 2).sum(1)[None]
     y = np.array([d.label for d in demos])
     return float((y[train][dist.argmin(1)] == y[test]).mean())
