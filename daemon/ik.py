@@ -33,10 +33,19 @@ def matrix_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
     return out
 
 
-def joint_path(solver, t: np.ndarray, positions: np.ndarray, orientations: np.ndarray, seed=None):
+#: random restarts along one pose path (a plan's, a retarget's remainder): its poses are warm-started from the one
+#: before and rarely need one, while a goal out of reach cost 31 cold descents for every pose past the reach
+#: (4.5 s for 21 poses); the poses still unreached when it runs out are reported unreachable
+PATH_RESTART_BUDGET = 60
+
+
+def joint_path(solver, t: np.ndarray, positions: np.ndarray, orientations: np.ndarray, seed=None,
+               restart_budget: int | None = PATH_RESTART_BUDGET, stop=None):
     """A pose path (T, 3) + (T, 4) at times t as joints of ``solver.joint_names``: warm-started IK along it
-    (seed: a configuration (nq,) or None), velocities by ``np.gradient``. Returns (X (T, k), V (T, k), reached (T,))."""
-    X, ok, _, _ = solver.solve(np.asarray(positions, dtype=float), np.asarray(orientations, dtype=float), seed)
+    (seed: a configuration (nq,) or None), velocities by ``np.gradient``. ``restart_budget`` and ``stop`` as
+    in :meth:`IkSolver.solve`. Returns (X (T, k), V (T, k), reached (T,))."""
+    X, ok, _, _ = solver.solve(np.asarray(positions, dtype=float), np.asarray(orientations, dtype=float), seed,
+                               restart_budget=restart_budget, stop=stop)
     V = np.gradient(X, t, axis=0) if len(t) > 2 else np.zeros_like(X)
     return X, V, ok
 

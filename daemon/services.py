@@ -531,7 +531,7 @@ class Services:
             seed_x = as_array(msg["seed"], "seed", ndim=1, cols=len(solver.joint_names))
             seed = solver.robot.to_q(solver.joint_names, seed_x[None, :])[0]
         t = result.t
-        X, V, ok = joint_path(solver, t, poses["positions"], poses["orientations"], seed)
+        X, V, ok = joint_path(solver, t, poses["positions"], poses["orientations"], seed, stop=self.d.stopping)
         poses["unreachable"] = np.nonzero(~ok)[0].tolist()      # also when the plan is not checked
         plan.update(robot=robot, joint_names=list(solver.joint_names), positions=X, velocities=V,
                     accelerations=np.gradient(V, t, axis=0) if len(t) > 2 else np.zeros_like(X))

@@ -146,6 +146,9 @@ def test_pose_plan_on_panda_over_zenoh(client, daemon):
     # a goal out of reach: the report lists the unreachable poses and the plan is not ok
     far = client.call("plan", {"goal": {"position": [2.0, 0.0, 0.5]}, "dt": 0.1})
     assert not far["check"]["ok"] and far["check"]["unreachable"]
+    # bounded: every pose past the reach took 30 cold restarts (630 here, 4.5 s of CPU)
+    from daemon.ik import PATH_RESTART_BUDGET
+    assert daemon.robots.ik("panda", "panda_hand_tcp").restarts_used <= PATH_RESTART_BUDGET
 
 
 def test_pose_demo_checks_name_the_field(client):
