@@ -35,7 +35,8 @@ def matrix_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
 
 #: random restarts along one pose path (a plan's, a retarget's remainder): its poses are warm-started from the one
 #: before and rarely need one, while a goal out of reach cost 31 cold descents for every pose past the reach
-#: (750 restarts, 4.5 s, for the 25 of 31 poses out of reach); the poses still unreached when it runs out are reported unreachable
+#: (750 restarts, 4.5 s, for the 25 of 31 poses out of reach); the poses still unreached when it runs out
+#: are reported unreachable
 PATH_RESTART_BUDGET = 60
 
 
