@@ -655,7 +655,7 @@ def test_sigterm_stops_the_daemon_within_2_s_while_heavy_requests_run(tmp_path):
         threads = [threading.Thread(target=call, args=h, daemon=True) for h in heavy]
         for th in threads:
             th.start()
-        time.sleep(2.0)
+        time.sleep(1.0)                      # all three are running by then (each takes seconds more)
         t0 = time.perf_counter()
         os.killpg(proc.pid, signal.SIGTERM)
         proc.wait(timeout=60)

@@ -206,7 +206,8 @@ def test_a_campaign_of_gated_plans_near_obstacles_never_comes_closer_than_half_t
     c.call("scene/set", {"obstacles": []})
     done = [o for o in outcomes if o["state"] == "done"]
     assert len(outcomes) == runs and len(done) >= 0.8 * len(outcomes), [o.get("reason") for o in outcomes]
-    print(f"campaign: {len(outcomes)} executed, {len(done)} done, closest published state {worst * 1000:.2f} mm")
+    print(f"campaign: {len(outcomes)} executed, {len(done)} done, closest published state {worst * 1000:.2f} mm; "
+          f"aborted: {[o.get('reason') for o in outcomes if o['state'] != 'done']}")
 
 
 def test_a_rollout_finds_contacts_between_the_points(physics):
