@@ -25,6 +25,33 @@ from daemon.services import Services
 from tests.conftest import client_when_up, endpoint, seed
 
 EXAMPLES = int(os.environ.get("MOTIOND_FUZZ_EXAMPLES", "10"))   # make test; 300 is the long run
+
+
+def _memoise_merged_strategies() -> None:
+    """hypothesis-jsonschema builds the strategy for each key of an object while drawing it (canonicalise, merge,
+    from_schema: ``merged_as_strategies``), again on every draw: a third of generating a ``check`` request
+    (3.6 -> 2.2 s for 10 examples). A strategy is an immutable description, so the same schemas get the same
+    one. Left as it is where the function is not there with the keyword-only signature of 0.23."""
+    import inspect
+    import json
+
+    import hypothesis_jsonschema._from_schema as impl
+    merged = getattr(impl, "merged_as_strategies", None)
+    if merged is None or getattr(merged, "memo", None) is not None or \
+            list(inspect.signature(merged).parameters) != ["schemas", "alphabet", "custom_formats"]:
+        return
+    memo: dict = {}
+
+    def memoised(schemas, *, alphabet, custom_formats):
+        key = (json.dumps(schemas, sort_keys=True, default=repr), id(alphabet), id(custom_formats))
+        if key not in memo:
+            memo[key] = (merged(schemas, alphabet=alphabet, custom_formats=custom_formats), alphabet, custom_formats)
+        return memo[key][0]          # alphabet and custom_formats are kept alive with it: their ids stay theirs
+    memoised.memo = memo
+    impl.merged_as_strategies = memoised
+
+
+_memoise_merged_strategies()
 PANDA = [f"panda_joint{i}" for i in range(1, 8)]
 DEFAULT = [0, -0.785398, 0, -2.35619, 0, 1.5707, 0.785398]
 
