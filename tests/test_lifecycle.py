@@ -36,9 +36,10 @@ def test_two_daemons_on_one_data_directory_and_a_port_in_use_are_one_line(tmp_pa
         assert out.returncode == 2 and f"listen: {ep} is already in use" in out.stderr, out.stderr
         assert took < 1.5, f"a port in use took {took:.2f} s to report"
         assert "Traceback" not in out.stderr and ".rs:" not in out.stderr
-        deadline = time.monotonic() + 15          # the first daemon's rerun process creates its file when it starts
-        while not list((tmp_path / "data" / "recordings").glob("*.rrd")) and time.monotonic() < deadline:
-            time.sleep(0.2)
+        # the first daemon's rerun process creates its file when it has started: at nice 10 beside four busy test
+        # workers that took more than the 15 s this waited before; a flush is acknowledged after it (and lifts the
+        # child's priority while it waits)
+        assert d.viz.flush(timeout=60)
         assert len(list((tmp_path / "data" / "recordings").glob("*.rrd"))) == 1     # the other left no recording
     finally:
         d.stop()
