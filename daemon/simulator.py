@@ -208,18 +208,22 @@ class Simulator:
     def _run(self) -> None:
         dt = 1.0 / self.rate
         key = self.context.keys.joint_states(self.robot_name)
-        next_t = last = time.monotonic()
+        next_t = time.monotonic()
+        last = time.time()
         while not self._stop.is_set():
             try:
                 with self.lock:
                     # the robot moves by the time that passed (a stall of up to MAX_STEP periods is caught up; a
                     # longer one loses the rest): a loop held up by the machine, then woken early for the next
                     # period, published a full period's motion a few milliseconds after the last stamp — twice
-                    # the velocity limit by the stamps — and fell behind the clock whenever it was late
-                    now = time.monotonic()
+                    # the velocity limit by the stamps — and fell behind the clock whenever it was late. The
+                    # motion and its stamp come from one reading of the clock: a thread preempted between a
+                    # monotonic reading and a wall-clock one stamped 10 ms of motion 8 ms after the last state
+                    # (1.23 x the velocity limit by the stamps, beside four busy test workers). A wall clock set
+                    # back moves nothing for a step; set forward, at most MAX_STEP periods.
                     stamp = time.time()
-                    self.step(min(now - last, MAX_STEP * dt))
-                    last = now
+                    self.step(min(max(stamp - last, 0.0), MAX_STEP * dt))
+                    last = stamp
                     s = self.joint_state()
             except Exception as e:  # noqa: BLE001 - a simulator that fails is marked failed, once, by name
                 self.failed = f"{type(e).__name__}: {e}"
