@@ -44,6 +44,7 @@ def test_two_daemons_on_one_data_directory_and_a_port_in_use_are_one_line(tmp_pa
     finally:
         d.stop()
     d, ep = start_daemon(tmp_path / "data", rerun={"mode": "save"})     # the lock went with the first daemon
+    assert d.viz.flush(timeout=60)          # its rerun child has opened its file (beside busy workers: seconds)
     d.stop()
     runs = sorted((tmp_path / "data" / "recordings").glob("*.rrd"))
     assert len(runs) == 2 and all(p.stat().st_size > 0 for p in runs)   # a restart truncated nothing
