@@ -20,16 +20,16 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/motiond demo
 
-# four workers on the two cores (many tests wait on a daemon or on real time; three left the cores idle 15 % of
-# the time, 131 s against 115 s): tests use their own ports and data directories; a module's tests stay on one
-# worker (its daemon is started once). The real-time physics
+# three workers on the two cores (many tests wait on a daemon or on real time; four were 15 s faster but the
+# 100 ms stop bound and the simulator's timing failed beside them in CI runs): tests use their own ports and data
+# directories; a module's tests stay on one worker (its daemon is started once). The real-time physics
 # tests (tests/realtime/, marker realtime) run afterwards, as beside the other tests' load the MuJoCo tracking
 # error grew past the certified tube: the MuJoCo groups (xdist_group, each a daemon and a simulator of its own,
 # a third of a core each) side by side, then the modules marked alone (the 50 Hz retarget stream) with nothing
 # else beside them: two workers, each a daemon and a kinematic simulator of its own (27 -> 19 s; they passed
 # beside a busy core too). `.venv/bin/python -m pytest tests/x.py` runs one module alone.
 test: $(STAMP)
-	$(BIN)/python -m pytest -n 4 --dist loadfile -m "not realtime" --ignore=tests/realtime
+	$(BIN)/python -m pytest -n 3 --dist loadfile -m "not realtime" --ignore=tests/realtime
 	$(BIN)/python -m pytest -n 2 --dist loadgroup -m "not alone" tests/realtime
 	$(BIN)/python -m pytest -n 2 --dist load -m alone tests/realtime
 
