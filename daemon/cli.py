@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from .config import DEFAULT_ENDPOINT, Config
+from .config import DEFAULT_ENDPOINT, RERUN_MODES, Config
 from .errors import ConfigError, PluginError, StartError
 
 
@@ -60,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="Zenoh mode (default peer; client: reach the others through a router, --connect it)")
     run.add_argument("--zenoh-config", help="a Zenoh json5 file (users, TLS, access control: docs/recipes/); "
                                             "--listen/--connect override its endpoints")
-    run.add_argument("--rerun", choices=["save", "serve", "connect", "off"], metavar="MODE",
+    run.add_argument("--rerun", choices=RERUN_MODES, metavar="MODE",
                      help="the rerun recording: save (default: a file per run in the data directory), serve, "
                           "connect (the other [rerun] keys from --config) or off (no viewer process)")
     run.add_argument("-v", "--verbose", action="store_true")

@@ -49,6 +49,7 @@ from .errors import ConfigError
 from .keys import valid_name, valid_namespace
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+RERUN_MODES = ("save", "serve", "connect", "off")   # [rerun] mode (motiond run --rerun)
 
 
 def default_data_dir() -> Path:
@@ -135,8 +136,8 @@ class Config:
         rerun_keys = {"mode", "port", "url", "keep", "allow_remote"}
         if not isinstance(self.rerun, dict) or set(self.rerun) - rerun_keys:
             raise ConfigError(f"rerun: expected a table [rerun] of {sorted(rerun_keys)}")
-        if self.rerun.get("mode", "save") not in ("save", "serve", "connect", "off"):
-            raise ConfigError(f"rerun.mode: {self.rerun['mode']!r} is not one of save, serve, connect, off")
+        if self.rerun.get("mode", "save") not in RERUN_MODES:
+            raise ConfigError(f"rerun.mode: {self.rerun['mode']!r} is not one of {', '.join(RERUN_MODES)}")
         for key, ok, what in (("keep", lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 1,
                                "a count of recordings ≥ 1"),
                               ("port", lambda v: isinstance(v, int) and not isinstance(v, bool) and 0 < v < 65536,

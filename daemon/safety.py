@@ -1099,8 +1099,7 @@ class _PairSampler:
         self.data, self.gd = model.createData(), pin.GeometryData(geom_model)
         for req in self.gd.collisionRequests:
             req.security_margin = margin
-        self.pairs = np.array([(cp.first, cp.second) for cp in geom_model.collisionPairs], dtype=np.int64)
-        self.pairs = self.pairs.reshape(-1, 2)
+        self.pairs = np.array([(cp.first, cp.second) for cp in geom_model.collisionPairs], dtype=np.int64).reshape(-1, 2)
         centre, radius = [], []
         for g in geom_model.geometryObjects:
             g.geometry.computeLocalAABB()
@@ -1129,9 +1128,6 @@ def self_collision_matrix(robot, margin: float = DEFAULT_MARGIN, samples: int = 
     random configurations. Returns ``[[name_a, name_b, reason], ...]``.
     """
     m, gm = robot.model, robot.geom
-    gd = pin.GeometryData(gm)
-    for req in gd.collisionRequests:
-        req.security_margin = margin
     names = [g.name for g in gm.geometryObjects]
     pairs = [(cp.first, cp.second) for cp in gm.collisionPairs]
     disabled = {}
@@ -1139,17 +1135,14 @@ def self_collision_matrix(robot, margin: float = DEFAULT_MARGIN, samples: int = 
         ja, jb = gm.geometryObjects[a].parentJoint, gm.geometryObjects[b].parentJoint
         if m.parents[ja] == jb or m.parents[jb] == ja or ja == jb:
             disabled[k] = "adjacent"
-    data = m.createData()
-    pin.computeCollisions(m, data, gm, gd, robot.q_default, False)
-    for k in range(len(pairs)):
-        if k not in disabled and gd.collisionResults[k].isCollision():
-            disabled[k] = "default"
+    sample = _PairSampler(m, gm, margin)
+    for k in np.flatnonzero(sample(robot.q_default)).tolist():
+        disabled.setdefault(k, "default")
     rng_state = np.random.get_state()
     np.random.seed(seed)
     pin.seed(seed)
     try:
         hits = np.zeros(len(pairs), dtype=np.int64)
-        sample = _PairSampler(m, gm, margin)
         for _ in range(samples):
             hits += sample(pin.randomConfiguration(m))
     finally:

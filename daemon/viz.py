@@ -130,8 +130,7 @@ class Viewer:
         self.cfg_obstacles = list(cfg.obstacles or [])
         opts = dict(cfg.rerun or {})
         self.mode = opts.get("mode", "save")
-        if self.mode not in ("save", "serve", "connect", "off"):
-            raise ValueError(f"rerun.mode: {self.mode!r} is not one of save, serve, connect, off")
+        # the mode and the other keys were checked with the config (Config.validate)
         if self.mode == "serve" and not opts.get("allow_remote", False):
             # rerun's gRPC server has no bind address: it listens on every interface
             raise ConfigError("rerun.mode = 'serve': rerun's gRPC server listens on every interface (it has no "
