@@ -115,6 +115,35 @@ class Follower:
             self.segment = None
         return self.q, self.v
 
+    def advance_many(self, dt: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """``n`` calls of :meth:`advance` at once: the references and their velocities after each step, (n, k)
+        each, bit for bit what the calls return (the phase accumulates as they add it up). Vectorised while
+        the segment keeps within the limits at its own pace (a rollout's case); step by step when a step
+        would have to be slowed down."""
+        seg = self.segment
+        if seg is None or n < 1:
+            return np.tile(self.q, (max(n, 0), 1)), np.zeros((max(n, 0), len(self.q)))
+        steps = np.full(n + 1, dt / seg[4])
+        steps[0] = seg[5]
+        s = np.minimum(np.cumsum(steps)[1:], 1.0)[:, None]
+        q0, v0, q1, v1 = seg[:4]
+        if v1 is None or v0 is None:
+            Q = q0 + s * (q1 - q0)
+        else:
+            s2, s3 = s * s, s * s * s
+            Q = (2 * s3 - 3 * s2 + 1) * q0 + (s3 - 2 * s2 + s) * seg[4] * v0 + (-2 * s3 + 3 * s2) * q1 \
+                + (s3 - s2) * seg[4] * v1
+        D = np.diff(Q, axis=0, prepend=self.q[None])
+        if len(self.q) and float((np.abs(D) / (self.vmax * dt)).max()) > 1.0 + 1e-9:
+            out = [tuple(x.copy() for x in self.advance(dt)) for _ in range(n)]
+            return np.array([q for q, _ in out]), np.array([v for _, v in out])
+        V = D / dt
+        self.q, self.v = Q[-1].copy(), V[-1].copy()
+        seg[5] = float(s[-1, 0])
+        if seg[5] >= 1.0:
+            self.segment = None
+        return Q, V
+
 
 def malformed_state(s) -> str | None:
     """Why a simulator's ``joint_state()`` cannot be published, or None: a dict with ``names`` (strings) and

@@ -300,3 +300,31 @@ def test_a_late_simulator_step_moves_the_arm_by_the_time_that_passed(sim):
     moving = np.flatnonzero(np.diff(q) > 0)
     took = t[moving[-1] + 1] - t[moving[0]]
     assert took == pytest.approx(2.0 / vmax, rel=0.05, abs=0.02)      # kept to the clock, not slowed by the stalls
+
+
+def test_the_followers_steps_at_once_are_its_steps_one_by_one_bit_for_bit():
+    """A MuJoCo rollout takes a segment's reference in one call (``advance_many``): it must be what the steps
+    taken one at a time give, to the bit, whether the segment is a Hermite one within the limits, a straight
+    line, one slowed down to the velocity limits, or one that ends within the batch."""
+    import copy
+    from daemon.simulator import Follower
+    names = ["a", "b", "c"]
+    cases = [({"execution": "e", "t": 0.01, "names": names, "positions": [0.01, -0.02, 0.005],
+               "velocities": [1.0, -2.0, 0.5]}, 10),                       # Hermite, within the limits
+             ({"names": names, "positions": [0.3, 0.1, -0.2]}, 40),         # no predecessor: a line at vmax
+             ({"execution": "e", "t": 0.01, "names": names, "positions": [0.5, 0.0, 0.0],
+               "velocities": [0.0, 0.0, 0.0]}, 30),                         # too fast: slowed down
+             ({"execution": "e", "t": 0.005, "names": names, "positions": [0.002, 0.001, 0.0],
+               "velocities": [0.1, 0.1, 0.0]}, 12)]                         # ends after 5 of the 12 steps
+    for msg, n in cases:
+        f = Follower(names, np.zeros(3), np.array([2.0, 2.5, 1.0]))
+        f.command({"execution": "e", "t": 0.0, "names": names, "positions": [0.0, 0.0, 0.0]})
+        f.advance(1e-3)
+        f.command(msg)
+        g = copy.deepcopy(f)
+        one = [tuple(x.copy() for x in f.advance(1e-3)) for _ in range(n)]
+        Q, V = g.advance_many(1e-3, n)
+        assert np.array_equal(Q, [q for q, _ in one]) and np.array_equal(V, [v for _, v in one]), msg
+        assert np.array_equal(g.q, f.q) and np.array_equal(g.v, f.v) and (g.segment is None) == (f.segment is None)
+    Q, V = Follower(names, np.ones(3), np.ones(3)).advance_many(1e-3, 4)         # no segment: it holds
+    assert np.array_equal(Q, np.ones((4, 3))) and not V.any()

@@ -285,14 +285,21 @@ class World:
             if i < len(t):
                 f.command({"execution": "rollout", "t": float(t[i]), "names": self.names, "positions": X[i],
                            "velocities": None if V is None else V[i]})
+            stamps = []                # the physics steps up to this point's time
             while now < ti - 1e-12:
-                q_ref, v_ref = self.reference_step(d, f, q_ref, v_ref, dt)
                 now += dt
+                stamps.append(now)
+            # the segment's reference at once (what reference_step takes one step at a time, bit for bit)
+            Q, Vr = f.advance_many(dt, len(stamps))
+            Ar = np.diff(Vr, axis=0, prepend=v_ref[None]) / dt
+            for k, stamp in enumerate(stamps):
+                self.control_step(d, q_ref, v_ref, Ar[k])
+                q_ref, v_ref = Q[k], Vr[k]
                 if d.ncon:             # every physics step, not only at the points: contacts between them count
                     for c in self.contacts(d):
                         key = (c["a"], c["b"], i)
                         if key not in touched or c["force"] > touched[key]["force"]:
-                            touched[key] = {"t": now, "index": i, **c}
+                            touched[key] = {"t": stamp, "index": i, **c}
             P[i], Vm[i], E[i] = self.state(d)
         contacts = sorted(touched.values(), key=lambda c: c["t"])
         return {"t": np.array(times), "positions": P, "velocities": Vm, "efforts": E, "contacts": contacts}
