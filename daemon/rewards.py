@@ -126,12 +126,13 @@ def obstacle_shapes(obstacles: list, robot=None) -> list:
 def min_distance(X: np.ndarray, shapes: list) -> float:
     """The smallest distance [m] from the points X (N, 3) to the obstacle shapes (negative inside)."""
     best = math.inf
-    point = coal.Sphere(1e-9)
+    point, at = coal.Sphere(1e-9), coal.Transform3s()
     req, res = coal.DistanceRequest(), coal.DistanceResult()
     for geom, T2 in shapes:
         for x in X[:: max(1, len(X) // 400)]:       # ≤ 400 samples per obstacle
             res.clear()
-            best = min(best, coal.distance(point, coal.Transform3s(np.eye(3), x), geom, T2, req, res))
+            at.setTranslation(x)
+            best = min(best, coal.distance(point, at, geom, T2, req, res))
     return best
 
 
