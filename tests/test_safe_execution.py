@@ -130,7 +130,7 @@ def test_the_execution_starts_from_the_measured_state(sim):
     d, c = sim
     panda = d.robots.get("panda")
     here, there = DEFAULT.copy(), DEFAULT.copy()
-    here[0], there[0] = -1.2, 1.2
+    here[0], there[0] = -0.6, 0.6
     block = sphere("block", ee(panda, PANDA, DEFAULT)[0], 0.08)     # where the arm passes at joint1 = 0
     c.call("scene/add", {"obstacles": [block]})
     t, X, V = quintic(there, there + [0.1, 0, 0, 0, 0, 0, 0], 1.0, 51)
@@ -142,14 +142,14 @@ def test_the_execution_starts_from_the_measured_state(sim):
         c.call("execute", {"plan": plan, "target": "panda"})
     assert e.value.code == "unsafe" and e.value.payload["reason"] == "start_mismatch"
     assert "panda_joint1" in e.value.message and "approach" in e.value.message
-    with pytest.raises(RemoteError) as e:            # the approach from −1.2 sweeps through the block
+    with pytest.raises(RemoteError) as e:            # the approach from −0.6 sweeps through the block
         c.call("execute", {"plan": plan, "target": "panda", "approach": True})
     assert e.value.code == "unsafe" and e.value.payload["report"]["first_failure"]["kind"] == "collision"
     assert e.value.payload["report"]["start"]["approach"] > 0
     time.sleep(0.3)
     hits, n = log.colliding(d, "panda", [block])
     assert n > 20 and hits == 0
-    assert abs(d.simulators["panda"].state()["positions"][0] + 1.2) < 1e-9      # it never moved
+    assert abs(d.simulators["panda"].state()["positions"][0] + 0.6) < 1e-9      # it never moved
     # without the block the approach is taken, checked, and the robot ends where the plan ends
     c.call("scene/remove", {"names": ["block"]})
     progress = Progress(c)
