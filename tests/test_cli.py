@@ -1,5 +1,8 @@
-"""The CLI client and `motiond run` as real processes."""
+"""The CLI client and `motiond run`: the daemon as a real process; the client commands in this process (``cli``)
+except where the process itself is what is tested (no daemon, a bad config, the README's walkthrough)."""
 
+import contextlib
+import io
 import os
 import signal
 import subprocess
@@ -13,7 +16,24 @@ from tests.conftest import endpoint, reach_demo
 
 
 def run(*args, timeout=60):
+    """``motiond ARGS`` as a process."""
     return subprocess.run([sys.executable, "-m", "daemon", *args], capture_output=True, text=True, timeout=timeout)
+
+
+def cli(*args):
+    """``motiond ARGS`` as the CLI's ``main`` in this process, its stdout, stderr and exit code captured: the same
+    parsing, calls, output and codes without a Python start and its imports per command (~0.4 s of CPU each,
+    60 of them). What only a process shows (zenoh's own stderr, the exit) is tested with ``run``."""
+    from daemon import cli as motiond
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = motiond.main(list(args))
+        except SystemExit as e:                   # argparse: 2 after its message; sys.exit(msg): 1
+            code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+            if isinstance(e.code, str):
+                print(e.code, file=sys.stderr)
+    return subprocess.CompletedProcess(["motiond", *args], code, out.getvalue(), err.getvalue())
 
 
 def test_run_serves_and_stops_on_sigterm(tmp_path):
@@ -39,21 +59,21 @@ def test_run_serves_and_stops_on_sigterm(tmp_path):
         np.savetxt(csv, np.column_stack([d["t"], d["positions"]]), delimiter=",", header="t,shoulder,elbow",
                    comments="")
         common = ["--connect", ep, "--namespace", "lab/cell1/motiond"]
-        out = run("demos", "add", str(csv), "--label", "reach", *common)
+        out = cli("demos", "add", str(csv), "--label", "reach", *common)
         assert out.returncode == 0, out.stderr
         demo_id = out.stdout.strip()
         assert demo_id.startswith("d-")
-        out = run("demos", "list", *common)
+        out = cli("demos", "list", *common)
         assert demo_id in out.stdout and "reach" in out.stdout
-        out = run("learn", demo_id, "--param", "n_bases=30", *common)
+        out = cli("learn", demo_id, "--param", "n_bases=30", *common)
         assert out.returncode == 0 and "learned m-" in out.stdout, out.stderr
         plan_file = tmp_path / "plan.npz"
-        out = run("plan", "--goal", "0.5,0.5", "--goal-tolerance", "0.001", "--out", str(plan_file), *common)
+        out = cli("plan", "--goal", "0.5,0.5", "--goal-tolerance", "0.001", "--out", str(plan_file), *common)
         assert out.returncode == 0 and "reached goal: True" in out.stdout, out.stdout + out.stderr
         assert np.abs(np.load(plan_file)["positions"][-1] - 0.5).max() <= 1e-3
-        out = run("plan", "--goal", "1,2,3", *common)
+        out = cli("plan", "--goal", "1,2,3", *common)
         assert out.returncode == 1 and "bad_request: goal: has 3 values, expected 2" in out.stderr
-        out = run("info", "--json", *common)
+        out = cli("info", "--json", *common)
         assert '"protocol": 1' in out.stdout
         # a motion library from the command line: learn, update, recognize
         ids = []
@@ -62,32 +82,32 @@ def test_run_serves_and_stops_on_sigterm(tmp_path):
             tt = np.linspace(0, 1, 60)
             shape = np.sin(np.pi * tt) if k < 2 else np.sin(2 * np.pi * tt)
             np.savetxt(path, np.column_stack([tt, amp * tt, amp * shape]), delimiter=",", header="t,x,y", comments="")
-            out = run("demos", "add", str(path), "--label", "arc" if k < 2 else "wave", *common)
+            out = cli("demos", "add", str(path), "--label", "arc" if k < 2 else "wave", *common)
             ids.append(out.stdout.strip())
-        out = run("learn", ids[0], ids[2], "--learner", "motion_library", "--param", "d=2", "--param", "samples=30",
+        out = cli("learn", ids[0], ids[2], "--learner", "motion_library", "--param", "d=2", "--param", "samples=30",
                   *common)
         assert out.returncode == 0 and "2 demos" in out.stdout, out.stdout + out.stderr
         lib = out.stdout.split()[1]
-        out = run("models", "update", lib, ids[1], ids[3], *common)
+        out = cli("models", "update", lib, ids[1], ids[3], *common)
         assert out.returncode == 0, out.stderr
-        out = run("recognize", ids[3], "--model", lib, *common)
+        out = cli("recognize", ids[3], "--model", lib, *common)
         assert out.returncode == 0 and out.stdout.startswith("wave  (kernel;"), out.stdout + out.stderr
-        out = run("recognize", ids[3], "--model", lib, "--method", "eigenforces", *common)
+        out = cli("recognize", ids[3], "--model", lib, "--method", "eigenforces", *common)
         assert out.returncode == 0 and out.stdout.startswith("wave  (eigenforces;"), out.stdout + out.stderr
         # the scene from a JSON file
         scene = tmp_path / "scene.json"
         scene.write_text('[{"name": "table", "shape": "box", "size": [1, 1, 0.05], '
                          '"pose": {"position": [0.5, 0, -0.03], "orientation": [0, 0, 0, 1]}}]')
-        out = run("scene", "add", str(scene), *common)
+        out = cli("scene", "add", str(scene), *common)
         assert out.returncode == 0 and "scene version 1: table" in out.stdout, out.stdout + out.stderr
-        out = run("scene", "get", *common)
+        out = cli("scene", "get", *common)
         assert "table" in out.stdout and "box" in out.stdout
-        out = run("scene", "add", str(scene), *common)
+        out = cli("scene", "add", str(scene), *common)
         assert out.returncode == 1 and "conflict" in out.stderr
-        out = run("scene", "remove", "table", *common)
+        out = cli("scene", "remove", "table", *common)
         assert out.returncode == 0 and "scene version 2: (empty)" in out.stdout
         (tmp_path / "broken.json").write_text("[{")
-        out = run("scene", "set", str(tmp_path / "broken.json"), *common)
+        out = cli("scene", "set", str(tmp_path / "broken.json"), *common)
         assert out.returncode != 0 and "not JSON" in out.stderr and "Traceback" not in out.stderr
 
         t0 = time.time()
@@ -129,7 +149,7 @@ def test_csv_problems_are_one_line_each(tmp_path):
         path = tmp_path / name
         if text is not None:
             path.write_text(text)
-        out = run("demos", "add", str(path), "--connect", endpoint())
+        out = cli("demos", "add", str(path), "--connect", endpoint())
         assert out.returncode != 0 and words in out.stderr and "Traceback" not in out.stderr, (name, out.stderr)
         assert len(out.stderr.strip().splitlines()) == 1, out.stderr
     from daemon.cli import read_demo_file
@@ -145,7 +165,7 @@ def test_out_writes_the_name_given_and_an_unknown_suffix_is_refused(tmp_path):
         _write_plan(reply, str(tmp_path / name))
         assert (tmp_path / name).exists()
     assert not (tmp_path / "p.npz.npz").exists()
-    out = run("plan", "--out", str(tmp_path / "plan.txt"), "--connect", endpoint())
+    out = cli("plan", "--out", str(tmp_path / "plan.txt"), "--connect", endpoint())
     assert out.returncode == 2 and "unknown format .txt" in out.stderr
 
 
@@ -162,7 +182,7 @@ def test_an_unsafe_plan_says_why_and_exits_non_zero(daemon, client):
     demo = client.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": X})["id"]
     client.call("learn", {"learner": "dmp", "demos": [demo]})
     client.call("scene/add", {"obstacles": [sphere("box1", ee(panda, PANDA, X[25])[0], 0.06)]})
-    out = run("plan", "--connect", daemon.cfg.listen[0])
+    out = cli("plan", "--connect", daemon.cfg.listen[0])
     assert out.returncode == 4, (out.returncode, out.stdout, out.stderr)
     assert "UNSAFE" in out.stdout and "motiond: unsafe: " in out.stderr and "hits box1 at t = " in out.stderr
 
@@ -223,41 +243,41 @@ def _every_service(daemon, client, tmp_path):
     t, X, _ = quintic(DEFAULT, DEFAULT + [0.3, 0.1, 0, 0.2, 0, 0, 0], 1.0, 51)
     csv = tmp_path / "reach.csv"
     np.savetxt(csv, np.column_stack([t, X]), delimiter=",", header=",".join(["t", *PANDA]), comments="")
-    out = run("demos", "add", str(csv), *ep, "--json")
+    out = cli("demos", "add", str(csv), *ep, "--json")
     assert out.returncode == 0 and '"robot": "panda"' in out.stdout, out.stdout + out.stderr   # its joints: panda's
     demo = client.call("demos/list", {"robot": "panda"})["demos"][-1]["id"]
-    model = run("learn", demo, "-q", *ep).stdout.strip()
+    model = cli("learn", demo, "-q", *ep).stdout.strip()
     assert model.startswith("m-")
-    planned = run("plan", "--model", model, "-q", *ep)
+    planned = cli("plan", "--model", model, "-q", *ep)
     assert planned.returncode == 0 and planned.stdout.strip().startswith("p-"), planned.stderr
     pid = planned.stdout.strip()
-    listed = run("plans", "list", "--model", model, *ep)
+    listed = cli("plans", "list", "--model", model, *ep)
     assert pid in listed.stdout and "safe" in listed.stdout, listed.stdout
-    assert run("plans", "get", pid, "--out", str(tmp_path / "p.npz"), *ep).returncode == 0
-    checked = run("check", str(tmp_path / "p.npz"), "--robot", "panda", *ep)
+    assert cli("plans", "get", pid, "--out", str(tmp_path / "p.npz"), *ep).returncode == 0
+    checked = cli("check", str(tmp_path / "p.npz"), "--robot", "panda", *ep)
     assert checked.returncode == 0 and checked.stdout.strip() == "safe", checked.stdout + checked.stderr
     bad = tmp_path / "bad.csv"
     Y = X.copy()
     Y[:, 3] = 0.5                                    # panda joint 4 must stay below −0.07
     np.savetxt(bad, np.column_stack([t, Y]), delimiter=",", header=",".join(["t", *PANDA]), comments="")
-    refused = run("check", str(bad), "--robot", "panda", *ep)
+    refused = cli("check", str(bad), "--robot", "panda", *ep)
     assert refused.returncode == 4 and "panda_joint4" in refused.stderr, refused.stdout + refused.stderr
-    described = run("robots", "describe", "panda", *ep)
+    described = cli("robots", "describe", "panda", *ep)
     assert described.returncode == 0 and "panda_joint4" in described.stdout and "groups:" in described.stdout
     # a model out to a binary file and back in
     f = tmp_path / "m.mpk"
-    assert run("models", "get", model, "--out", str(f), *ep).returncode == 0 and f.stat().st_size > 0
-    put = run("models", "put", str(f), "-q", *ep)
+    assert cli("models", "get", model, "--out", str(f), *ep).returncode == 0 and f.stat().st_size > 0
+    put = cli("models", "put", str(f), "-q", *ep)
     assert put.returncode == 0 and put.stdout.strip().startswith("m-") and put.stdout.strip() != model, put.stderr
     # a recording started and cancelled
-    rec = run("record", "start", "--robot", "panda", "-q", *ep).stdout.strip()
+    rec = cli("record", "start", "--robot", "panda", "-q", *ep).stdout.strip()
     assert rec.startswith("r-"), rec
-    cancelled = run("record", "cancel", rec, *ep)
+    cancelled = cli("record", "cancel", rec, *ep)
     assert cancelled.returncode == 0, cancelled.stderr
     # a demo whose joints are no robot's: the plan says why it was not checked
     client.call("demos/add", {"joint_names": ["a", "b"], "t": [0.0, 0.5, 1.0], "positions": [[0, 0], [1, 1], [2, 2]]})
     other = client.call("demos/list")["demos"][-1]["id"]
     client.call("learn", {"learner": "dmp", "demos": [other]})
-    loose = run("plan", *ep)
+    loose = cli("plan", *ep)
     assert "not checked: the model has no robot" in loose.stdout and "match 0 of the robots" in loose.stdout, \
         loose.stdout
