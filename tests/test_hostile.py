@@ -544,14 +544,17 @@ def test_an_execute_whose_client_gave_up_is_not_started(tmp_path):
             t, X, _ = quintic(DEFAULT, DEFAULT + np.array([0.3, 0.2, 0, 0.2, 0, 0, 0]), 1.0, 51)
             demo = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": X})["id"]
             model = c.call("learn", {"learner": "dmp", "demos": [demo]})["model"]["id"]
-            # a 300,001-point check inside a ball holds the one worker for seconds: every point collides, so no
-            # span of points is certified at once and each is tested (in free space it would take 0.4 s)
-            tb = np.linspace(0.0, 300.0, 300_001)
-            Xb = DEFAULT + 0.2 * np.sin(tb[:, None] / 50.0) * np.ones(7)
-            crate = sphere("crate", [0, 0, 0], 1.5)
+            # a check holds the one worker until this test lets it go (it burned 5 CPU-s on a 300,001-point
+            # trajectory inside a ball to be slow enough, and a faster machine would have made it too short)
+            release, real_check = threading.Event(), d.check_trajectory
+
+            def held_check(*a, **kw):
+                release.wait(30)
+                return real_check(*a, **kw)
+            d.check_trajectory = held_check
             busy = threading.Thread(target=lambda: c.call("check", {
-                "robot": "panda", "trajectory": {"joint_names": PANDA, "t": tb, "positions": Xb},
-                "obstacles": [crate]}, timeout=60), daemon=True)
+                "robot": "panda", "trajectory": {"joint_names": PANDA, "t": t, "positions": X}}, timeout=60),
+                daemon=True)
             busy.start()
             time.sleep(0.5)
             before = np.array(d.simulators["panda"].joint_state()["positions"][:7])
@@ -559,7 +562,9 @@ def test_an_execute_whose_client_gave_up_is_not_started(tmp_path):
                 c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X}, "target": "panda"},
                        timeout=1.0)
             assert busy.is_alive(), "the check ended before the execute's client gave up: nothing was queued"
+            release.set()
             busy.join(30)
+            d.check_trajectory = real_check
             time.sleep(1.5)                   # it would have run by now
             after = np.array(d.simulators["panda"].joint_state()["positions"][:7])
             assert np.abs(after - before).max() < 1e-6, "an execute nobody waited for moved the robot"
