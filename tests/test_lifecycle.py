@@ -62,7 +62,8 @@ def test_a_damaged_store_is_refused_in_one_line(tmp_path):
             saved = db.read_bytes()
             db.write_bytes(b"")
         else:
-            db.write_bytes(saved[:4096] + b"\xde\xad" * 2048 + saved[8192:])
+            ps = int.from_bytes(saved[16:18], "big")          # the header's page size: garbage over page 2
+            db.write_bytes(saved[:ps] + b"\xde\xad" * (ps // 2) + saved[2 * ps:])
         out = run_daemon("--listen", endpoint(), "--data-dir", str(tmp_path / "data"))
         assert out.returncode == 2 and str(db) in out.stderr and "Traceback" not in out.stderr, out.stderr
         assert len(out.stderr.strip().splitlines()) == 1
