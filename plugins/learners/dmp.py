@@ -117,7 +117,7 @@ def banded(s: np.ndarray, c: np.ndarray, h: np.ndarray):
     else:
         alpha = -math.log(c[-1])
         nearest = np.rint(-np.log(np.maximum(s, 1e-300)) * ((B - 1) / alpha)).astype(np.intp)
-        start = np.clip(nearest - k, 0, B - width)
+        start = np.minimum(np.maximum(nearest - k, 0), B - width)      # (np.clip: 4x the time)
         idx = start[:, None] + np.arange(width)
     d = s[:, None] - np.take(c, idx)
     psi = np.exp(-np.take(h, idx) * (d * d))
@@ -219,9 +219,11 @@ def spring_positions(e0: np.ndarray, v0: np.ndarray, u: np.ndarray, omega: float
         a1, a2 = -(phi[0, 0] + phi[1, 1]), phi[0, 0] * phi[1, 1] - phi[0, 1] * phi[1, 0]
         b = (Q[0], P[0] - phi[1, 1] * Q[0] + phi[0, 1] * Q[1], phi[0, 1] * P[1] - phi[1, 1] * P[0])
         # the filter's state (direct form II transposed) after inputs u_0, u_1 and outputs e_0, e_1
-        zi = np.stack([b[1] * u[1] + b[2] * u[0] - a1 * e[1] - a2 * e[0], b[2] * u[1] - a2 * e[1]])
+        zi = np.empty((u.shape[1], 2))
+        zi[:, 0] = b[1] * u[1] + b[2] * u[0] - a1 * e[1] - a2 * e[0]
+        zi[:, 1] = b[2] * u[1] - a2 * e[1]
         from scipy.signal import lfilter
-        e[2:] = lfilter(b, (1.0, a1, a2), u[2:], axis=0, zi=zi)[0]
+        e[2:] = lfilter(b, (1.0, a1, a2), u[2:].T, axis=-1, zi=zi)[0].T      # along time, the last axis
     return e
 
 
@@ -256,9 +258,11 @@ def start_velocity(t: np.ndarray, y: np.ndarray) -> np.ndarray:
     # equations in times scaled to [0, 1] (well conditioned whatever the sampling rate)
     scale = float(t[m - 1] - t[0])
     x = (t[:m] - t[0]) / scale
-    V = np.stack([np.ones(m), x, x * x], axis=1)
-    coef = np.linalg.solve(V.T @ V, V.T @ y[:m])
-    return coef[1] / scale
+    # the slope is a weighting of the samples: w = r0 + r1 x + r2 x², r the middle row of the inverse of the
+    # normal matrix (its entries are the moments Σ x^k); one 3 × 3 solve and one product, no (m, 3) design
+    S = [float(m), float(x.sum()), float((x2 := x * x).sum()), float((x2 * x).sum()), float((x2 * x2).sum())]
+    r = np.linalg.solve(np.array([S[0:3], S[1:4], S[2:5]]), np.array([0.0, 1.0, 0.0]))
+    return ((r[0] + r[1] * x + r[2] * x2) @ y[:m]) / scale
 
 
 class DmpModel(Model):
@@ -649,10 +653,10 @@ def fit_report(model: DmpModel, demo, features: np.ndarray | None = None) -> dic
     tt, y, _, _ = model.rollout(model.y0, model.goal, model.tau, dt, model.tau, v0=v0, forcing=f, positions_only=True)
     ref = demo.positions if uniform_times(t) else np.stack([np.interp(tt, t, demo.positions[:, j])
                                                             for j in range(demo.n)], axis=1)
-    err = y - ref
-    rng = tall.columns(np.max, demo.positions) - tall.columns(np.min, demo.positions)
-    return {"rmse": np.sqrt(tall.columns(np.mean, err ** 2)).tolist(), "max_error": tall.columns(np.max, np.abs(err)).tolist(),
-            "range": rng.tolist(), "n_bases": model.weights.shape[0], "samples": T}
+    err = np.ascontiguousarray((y - ref).T)                     # (n, T): the reductions run along rows
+    P = np.ascontiguousarray(demo.positions.T)
+    return {"rmse": np.sqrt(np.einsum("ij,ij->i", err, err) / T).tolist(), "max_error": np.abs(err).max(axis=1).tolist(),
+            "range": (P.max(axis=1) - P.min(axis=1)).tolist(), "n_bases": model.weights.shape[0], "samples": T}
 
 
 @hookimpl
