@@ -313,8 +313,9 @@ def test_sigterm_stops_the_daemon_within_2_s_while_heavy_requests_run(tmp_path):
     from tests.conftest import client_when_up
     from tests.test_safe_execution import DEFAULT, PANDA, quintic
     ep = endpoint()
+    # no viewer process (its stop under a signal is the process-group tests' subject): the heavy requests are this one's
     proc = subprocess.Popen([sys.executable, "-m", "daemon", "run", "--listen", ep, "--data-dir", str(tmp_path),
-                             "--simulate", "panda"],
+                             "--simulate", "panda", "--rerun", "off"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         with client_when_up(ep) as c:
