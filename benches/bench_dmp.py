@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from benches.common import best_of, row
+from benches.common import best_of, best_of_interleaved, row
 from daemon.learning import Demo, PlanRequest
 from plugins.learners.dmp import DmpLearner, fit_weights, unit_responses
 
@@ -29,7 +29,6 @@ def rows() -> list[dict]:
     model, _ = learner.fit([demo], params)
     # what `learn` runs: the learner's fit (checks, regression choice, the fit report), not fit_weights alone;
     # the anchor constructs its DMP and imitates, the same job on the same data
-    ours_fit = best_of(lambda: learner.fit([demo], params))
     ours_weights = best_of(lambda: fit_weights(t, y, model.params))
 
     def mp_fit():
@@ -37,7 +36,8 @@ def rows() -> list[dict]:
         dmp.imitate(t, y)
         return dmp
     mp = mp_fit()
-    anchor_fit = best_of(mp_fit)
+    # rounds taken in turn: a slow spell of the shared machine falls on both columns (apart, the ratio swung 7-9x)
+    ours_fit, anchor_fit = best_of_interleaved([lambda: learner.fit([demo], params), mp_fit])
     out = [row("dmp_fit_7dof_1000x50", ours_fit, "movement_primitives DMP() + imitate", anchor_fit,
                note="DmpLearner.fit, what learn runs", fit_weights_alone_ms=ours_weights * 1e3)]
 
