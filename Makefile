@@ -26,12 +26,13 @@ demo: $(STAMP)
 # tests (tests/realtime/, marker realtime) run afterwards, as beside the other tests' load the MuJoCo tracking
 # error grew past the certified tube: the MuJoCo groups (xdist_group, each a daemon and a simulator of its own,
 # a third of a core each) side by side, then the modules marked alone (the 50 Hz retarget stream) with nothing
-# else beside them: two workers, each a daemon and a kinematic simulator of its own (27 -> 19 s; they passed
-# beside a busy core too). `.venv/bin/python -m pytest tests/x.py` runs one module alone.
+# else beside them: three workers, each a daemon and a kinematic simulator of its own (27 -> 19 s on two, 15-17 s
+# on three in 11 of 11 runs; they passed beside a busy core too). `.venv/bin/python -m pytest tests/x.py` runs
+# one module alone.
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 3 --dist loadfile -m "not realtime" --ignore=tests/realtime
 	$(BIN)/python -m pytest -n 2 --dist loadgroup -m "not alone" tests/realtime
-	$(BIN)/python -m pytest -n 2 --dist load -m alone tests/realtime
+	$(BIN)/python -m pytest -n 3 --dist load -m alone tests/realtime
 
 bench: $(STAMP)
 	$(BIN)/python -m benches
