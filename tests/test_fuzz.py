@@ -76,8 +76,11 @@ BAD_VALUES = BAD_STRINGS + BAD_NUMBERS + BAD_ARRAYS + [None, True, {}, {"a": {"b
 
 
 # the daemon runs in a process of its own, so its memory is measured alone (hypothesis keeps what it generated)
+# it ends as `motiond run` does (daemon/cli.py): once the daemon has stopped, os._exit. The interpreter's own exit
+# joins every worker-pool thread, so a request still computing holds the process (the likely reason this child
+# outlived the test's 30 s once in a CI run); a stop that does not return still fails the test
 CHILD = """
-import signal, sys, threading
+import os, signal, sys, threading
 from daemon.config import Config
 from daemon.server import Daemon
 cfg = Config.load(None, listen=[sys.argv[1]], data_dir=sys.argv[2], check_replies=True, rerun={"mode": "off"},
@@ -87,6 +90,9 @@ signal.signal(signal.SIGTERM, lambda *a: stop.set())
 d = Daemon(cfg).start()
 stop.wait()
 d.stop()
+sys.stdout.flush()
+sys.stderr.flush()
+os._exit(0)
 """
 
 
