@@ -10,6 +10,7 @@ import math
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import msgpack
@@ -80,7 +81,8 @@ BAD_VALUES = BAD_STRINGS + BAD_NUMBERS + BAD_ARRAYS + [None, True, {}, {"a": {"b
 # joins every worker-pool thread, so a request still computing holds the process (the likely reason this child
 # outlived the test's 30 s once in a CI run); a stop that does not return still fails the test
 CHILD = """
-import os, signal, sys, threading
+import faulthandler, os, signal, sys, threading
+faulthandler.register(signal.SIGUSR1, all_threads=True)     # the test asks for every thread's stack if it hangs
 from daemon.config import Config
 from daemon.server import Daemon
 cfg = Config.load(None, listen=[sys.argv[1]], data_dir=sys.argv[2], check_replies=True, rerun={"mode": "off"},
@@ -100,8 +102,9 @@ os._exit(0)
 def fuzzed(tmp_path_factory):
     data = tmp_path_factory.mktemp("fuzz") / "data"
     ep = endpoint()
+    err = tmp_path_factory.mktemp("fuzz-log") / "daemon.stderr"
     proc = subprocess.Popen([sys.executable, "-c", CHILD, ep, str(data)], cwd=Path(__file__).resolve().parents[1],
-                            env={**os.environ, "OPENBLAS_NUM_THREADS": "1"})
+                            env={**os.environ, "OPENBLAS_NUM_THREADS": "1"}, stderr=open(err, "w"))
     try:
         c = client_when_up(ep)
         ids = seed(c, library_demos=2, label="keep")
@@ -115,7 +118,16 @@ def fuzzed(tmp_path_factory):
             c.close()
     finally:
         proc.terminate()
-        proc.wait(timeout=30)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            import signal
+            proc.send_signal(signal.SIGUSR1)           # its threads' stacks into its stderr, then it goes
+            time.sleep(1.0)
+            proc.kill()
+            proc.wait()
+            raise AssertionError("the fuzzed daemon did not stop within 30 s of SIGTERM; its threads:\n"
+                                 + err.read_text()[-6000:]) from None
 
 
 SENT = {"requests": 0, "rss0": 0.0}
