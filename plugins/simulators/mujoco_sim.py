@@ -265,6 +265,10 @@ class World:
     def state(self, d) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return d.qpos[self.qadr].copy(), d.qvel[self.dadr].copy(), d.qfrc_actuator[self.dadr].copy()
 
+    #: physics steps whose reference a rollout takes at once: a 10 s segment between two points (a plan's dt may be
+    #: 10 s) is 10,000 steps, and a plugin's longer one must not cost memory in proportion
+    CHUNK = 4096
+
     def rollout(self, t: np.ndarray, X: np.ndarray, V: np.ndarray | None = None, start: np.ndarray | None = None,
                 settle: float = 0.0) -> dict:
         """Follow the command points (t (N,), X (N, k) of all interface joints, V optional) from ``start``
@@ -285,21 +289,22 @@ class World:
             if i < len(t):
                 f.command({"execution": "rollout", "t": float(t[i]), "names": self.names, "positions": X[i],
                            "velocities": None if V is None else V[i]})
-            stamps = []                # the physics steps up to this point's time
             while now < ti - 1e-12:
-                now += dt
-                stamps.append(now)
-            # the segment's reference at once (what reference_step takes one step at a time, bit for bit)
-            Q, Vr = f.advance_many(dt, len(stamps))
-            Ar = np.diff(Vr, axis=0, prepend=v_ref[None]) / dt
-            for k, stamp in enumerate(stamps):
-                self.control_step(d, q_ref, v_ref, Ar[k])
-                q_ref, v_ref = Q[k], Vr[k]
-                if d.ncon:             # every physics step, not only at the points: contacts between them count
-                    for c in self.contacts(d):
-                        key = (c["a"], c["b"], i)
-                        if key not in touched or c["force"] > touched[key]["force"]:
-                            touched[key] = {"t": stamp, "index": i, **c}
+                stamps = []            # the physics steps up to this point's time, at most CHUNK at a time
+                while now < ti - 1e-12 and len(stamps) < self.CHUNK:
+                    now += dt
+                    stamps.append(now)
+                # their reference at once (what reference_step takes one step at a time, bit for bit)
+                Q, Vr = f.advance_many(dt, len(stamps))
+                Ar = np.diff(Vr, axis=0, prepend=v_ref[None]) / dt
+                for k, stamp in enumerate(stamps):
+                    self.control_step(d, q_ref, v_ref, Ar[k])
+                    q_ref, v_ref = Q[k], Vr[k]
+                    if d.ncon:         # every physics step, not only at the points: contacts between them count
+                        for c in self.contacts(d):
+                            key = (c["a"], c["b"], i)
+                            if key not in touched or c["force"] > touched[key]["force"]:
+                                touched[key] = {"t": stamp, "index": i, **c}
             P[i], Vm[i], E[i] = self.state(d)
         contacts = sorted(touched.values(), key=lambda c: c["t"])
         return {"t": np.array(times), "positions": P, "velocities": Vm, "efforts": E, "contacts": contacts}
