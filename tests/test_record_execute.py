@@ -328,3 +328,23 @@ def test_the_followers_steps_at_once_are_its_steps_one_by_one_bit_for_bit():
         assert np.array_equal(g.q, f.q) and np.array_equal(g.v, f.v) and (g.segment is None) == (f.segment is None)
     Q, V = Follower(names, np.ones(3), np.ones(3)).advance_many(1e-3, 4)         # no segment: it holds
     assert np.array_equal(Q, np.ones((4, 3))) and not V.any()
+
+
+def test_a_rollout_in_chunks_equals_one_in_a_single_piece(monkeypatch):
+    """A MuJoCo rollout takes a segment's reference CHUNK steps at a time (bounded memory for long segments):
+    the states it reaches are those of taking each segment whole, to the bit."""
+    pytest.importorskip("mujoco")
+    from plugins.robots import preset_factory
+    from plugins.simulators import mujoco_sim
+    panda = preset_factory("panda")("panda", {})
+    world = mujoco_sim.World(panda, [], mujoco_sim.options({}))
+    q0 = panda.default_values()
+    arm = np.r_[np.ones(7), np.zeros(len(q0) - 7)]                    # the fingers stay
+    t, X = np.array([0.0, 0.3, 0.45]), np.stack([q0, q0 + 0.2 * arm, q0 - 0.3 * arm])    # the second: too fast
+    monkeypatch.setattr(mujoco_sim.World, "CHUNK", 7)            # 300 and 150 steps: many chunks, a ragged last one
+    chunked = world.rollout(t, X, settle=0.05)
+    monkeypatch.setattr(mujoco_sim.World, "CHUNK", 10 ** 6)
+    whole = world.rollout(t, X, settle=0.05)
+    for k in ("t", "positions", "velocities", "efforts"):
+        assert np.array_equal(chunked[k], whole[k]), k
+    assert np.abs(whole["positions"][1, :7] - X[1, :7]).max() < 0.05       # the arm followed the first segment
