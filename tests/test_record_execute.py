@@ -348,3 +348,31 @@ def test_a_rollout_in_chunks_equals_one_in_a_single_piece(monkeypatch):
     for k in ("t", "positions", "velocities", "efforts"):
         assert np.array_equal(chunked[k], whole[k]), k
     assert np.abs(whole["positions"][1, :7] - X[1, :7]).max() < 0.05       # the arm followed the first segment
+
+
+def test_the_live_mujoco_tick_steps_as_its_steps_one_by_one():
+    """The running MuJoCo simulator takes a tick's physics steps (10 at 100 Hz) in one ``World.follow``: the
+    states it reaches are those of the steps taken one by one, commands arriving between ticks."""
+    pytest.importorskip("mujoco")
+    from daemon.simulator import Follower
+    from plugins.robots import preset_factory
+    from plugins.simulators import mujoco_sim
+    panda = preset_factory("panda")("panda", {})
+    world = mujoco_sim.World(panda, [], mujoco_sim.options({}))
+    q0, h = panda.default_values(), world.model.opt.timestep
+    arm = np.r_[np.ones(7), np.zeros(len(q0) - 7)]
+
+    def run(per_tick: int):
+        d = world.new_data(q0)
+        f = Follower(world.names, q0, np.array([j.velocity for j in panda.joints]))
+        ref, states = (f.q.copy(), np.zeros(len(q0))), []
+        for tick in range(40):
+            if tick % 5 == 0:
+                f.command({"execution": "e", "t": tick * 0.01, "names": world.names,
+                           "positions": q0 + 0.1 * np.sin(tick / 7.0) * arm})
+            for _ in range(10 // per_tick):
+                ref = world.follow(d, f, *ref, h, per_tick)
+            states.append(np.r_[d.qpos, d.qvel])
+        return np.array(states)
+    whole, single = run(10), run(1)
+    assert np.array_equal(whole, single) and np.abs(whole[-1] - whole[0]).max() > 0.05

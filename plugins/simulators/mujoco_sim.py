@@ -224,13 +224,25 @@ class World:
         self.mj.mj_forward(self.model, d)
         return d
 
-    def reference_step(self, d, follower, q_ref, v_ref, h):
-        """One step along the follower's reference: the feedback acts on the reference *at the state's time*
-        (q_ref, v_ref), the feed-forward is the reference's acceleration over the step; returns the next
-        reference. (Feedback on the reference one step ahead left a constant lag of v·h, 1–2 mrad.)"""
-        q_next, v_next = follower.advance(h)
-        self.control_step(d, q_ref, v_ref, (v_next - v_ref) / h)
-        return q_next.copy(), v_next.copy()
+    #: physics steps whose reference is taken at once: a 10 s segment between two points (a plan's dt may be 10 s)
+    #: is 10,000 steps, and a plugin's longer one must not cost memory in proportion
+    CHUNK = 4096
+
+    def follow(self, d, follower, q_ref, v_ref, h, n: int, each=None):
+        """``n`` physics steps along the follower's reference: the feedback acts on the reference *at the state's
+        time* (q_ref, v_ref), the feed-forward is the reference's acceleration over the step; returns the next
+        reference. (Feedback on the reference one step ahead left a constant lag of v·h, 1–2 mrad.) The
+        reference is taken CHUNK steps at a time (``Follower.advance_many``: bit for bit its steps one by one);
+        ``each(k)``, if given, runs after the k-th step (0-based)."""
+        for k0 in range(0, n, self.CHUNK):
+            Q, Vr = follower.advance_many(h, min(self.CHUNK, n - k0))
+            Ar = np.diff(Vr, axis=0, prepend=v_ref[None]) / h
+            for k in range(len(Q)):
+                self.control_step(d, q_ref, v_ref, Ar[k])
+                q_ref, v_ref = Q[k], Vr[k]
+                if each is not None:
+                    each(k0 + k)
+        return q_ref.copy(), v_ref.copy()
 
     def control_step(self, d, q_ref: np.ndarray, v_ref: np.ndarray, a_ref: np.ndarray | None = None) -> None:
         """One physics step under computed torque toward (q_ref, v_ref, a_ref) (module docstring).
@@ -265,10 +277,6 @@ class World:
     def state(self, d) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return d.qpos[self.qadr].copy(), d.qvel[self.dadr].copy(), d.qfrc_actuator[self.dadr].copy()
 
-    #: physics steps whose reference a rollout takes at once: a 10 s segment between two points (a plan's dt may be
-    #: 10 s) is 10,000 steps, and a plugin's longer one must not cost memory in proportion
-    CHUNK = 4096
-
     def rollout(self, t: np.ndarray, X: np.ndarray, V: np.ndarray | None = None, start: np.ndarray | None = None,
                 settle: float = 0.0) -> dict:
         """Follow the command points (t (N,), X (N, k) of all interface joints, V optional) from ``start``
@@ -289,22 +297,19 @@ class World:
             if i < len(t):
                 f.command({"execution": "rollout", "t": float(t[i]), "names": self.names, "positions": X[i],
                            "velocities": None if V is None else V[i]})
+            n, clock = 0, [now]        # the physics steps up to this point's time, and the clock along them
             while now < ti - 1e-12:
-                stamps = []            # the physics steps up to this point's time, at most CHUNK at a time
-                while now < ti - 1e-12 and len(stamps) < self.CHUNK:
-                    now += dt
-                    stamps.append(now)
-                # their reference at once (what reference_step takes one step at a time, bit for bit)
-                Q, Vr = f.advance_many(dt, len(stamps))
-                Ar = np.diff(Vr, axis=0, prepend=v_ref[None]) / dt
-                for k, stamp in enumerate(stamps):
-                    self.control_step(d, q_ref, v_ref, Ar[k])
-                    q_ref, v_ref = Q[k], Vr[k]
-                    if d.ncon:         # every physics step, not only at the points: contacts between them count
-                        for c in self.contacts(d):
-                            key = (c["a"], c["b"], i)
-                            if key not in touched or c["force"] > touched[key]["force"]:
-                                touched[key] = {"t": stamp, "index": i, **c}
+                now += dt
+                n += 1
+
+            def touching(k, i=i, clock=clock):
+                clock[0] += dt         # the step's time, added up as the count above added it
+                if d.ncon:             # every physics step, not only at the points: contacts between them count
+                    for c in self.contacts(d):
+                        key = (c["a"], c["b"], i)
+                        if key not in touched or c["force"] > touched[key]["force"]:
+                            touched[key] = {"t": clock[0], "index": i, **c}
+            q_ref, v_ref = self.follow(d, f, q_ref, v_ref, dt, n, touching)
             P[i], Vm[i], E[i] = self.state(d)
         contacts = sorted(touched.values(), key=lambda c: c["t"])
         return {"t": np.array(times), "positions": P, "velocities": Vm, "efforts": E, "contacts": contacts}
@@ -399,8 +404,8 @@ class MujocoSimulator(Simulator):
         self._owed += dt
         n = int(self._owed / h + 1e-9)
         self._owed -= n * h
-        for _ in range(n):
-            self._ref = self.world.reference_step(self.data, self.follower, *self._ref, h)
+        if n:
+            self._ref = self.world.follow(self.data, self.follower, *self._ref, h, n)
 
     def joint_state(self) -> dict:
         q, v, e = self.world.state(self.data)
