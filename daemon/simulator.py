@@ -126,13 +126,7 @@ class Follower:
         steps = np.full(n + 1, dt / seg[4])
         steps[0] = seg[5]
         s = np.minimum(np.cumsum(steps)[1:], 1.0)[:, None]
-        q0, v0, q1, v1 = seg[:4]
-        if v1 is None or v0 is None:
-            Q = q0 + s * (q1 - q0)
-        else:
-            s2, s3 = s * s, s * s * s
-            Q = (2 * s3 - 3 * s2 + 1) * q0 + (s3 - 2 * s2 + s) * seg[4] * v0 + (-2 * s3 + 3 * s2) * q1 \
-                + (s3 - s2) * seg[4] * v1
+        Q = self._at(seg, s)                 # the same operations on a column of phases as on one
         D = np.diff(Q, axis=0, prepend=self.q[None])
         if len(self.q) and float((np.abs(D) / (self.vmax * dt)).max()) > 1.0 + 1e-9:
             out = [tuple(x.copy() for x in self.advance(dt)) for _ in range(n)]
