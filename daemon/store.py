@@ -67,14 +67,24 @@ class StoreDamaged(Exception):
     """The database file cannot be trusted; the daemon refuses to start over it (never on the wire)."""
 
 
+#: a random byte -> a character of _ALPHABET by its low 5 bits (256 is a multiple of 32: each is equally likely)
+_BYTE_TO_CHAR = bytes(_ALPHABET.encode()[b & 31] for b in range(256))
+
+
+def _random_chars(n: int) -> str:
+    """n characters of _ALPHABET, 5 bits of the OS's randomness each: one ``token_bytes`` call (a ``secrets.choice``
+    per character read the OS's randomness 8 times; 41 of a plan's 670 µs in the store)."""
+    return secrets.token_bytes(n).translate(_BYTE_TO_CHAR).decode("ascii")
+
+
 def new_id(prefix: str) -> str:
-    return prefix + "-" + "".join(secrets.choice(_ALPHABET) for _ in range(8))
+    return prefix + "-" + _random_chars(8)
 
 
 def new_secret(prefix: str) -> str:
     """A session id that is its owner's capability: 24 more characters (~124 bits) after what :func:`public`
     shows. Only the client that opened the session is told it; events and messages name ``public(id)``."""
-    return new_id(prefix) + "".join(secrets.choice(_ALPHABET) for _ in range(24))
+    return new_id(prefix) + _random_chars(24)
 
 
 def public(session_id: str) -> str:

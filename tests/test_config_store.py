@@ -55,6 +55,23 @@ def test_store_is_one_wal_file_with_short_ids(tmp_path):
         s.delete("zzz")
 
 
+
+def test_ids_and_secrets_use_every_character_of_the_alphabet_evenly():
+    """Ids are 8 and session secrets 32 characters of Crockford base32, each character 5 uniform bits: over
+    16,000 characters every one of the 32 appears, none far from 1/32 (a chi-square bound a mapping that
+    favoured some characters, e.g. a byte modulo 30, fails)."""
+    from collections import Counter
+
+    from daemon.store import _ALPHABET, new_id, new_secret
+    ids = [new_id("p") for _ in range(1000)]
+    secrets_ = [new_secret("r") for _ in range(250)]
+    assert all(len(i) == 10 and i[:2] == "p-" for i in ids) and all(len(x) == 34 and x[:2] == "r-" for x in secrets_)
+    counts = Counter("".join(i[2:] for i in ids) + "".join(x[2:] for x in secrets_))
+    assert set(counts) == set(_ALPHABET)
+    n = sum(counts.values())
+    chi2 = sum((c - n / 32) ** 2 / (n / 32) for c in counts.values())
+    assert chi2 < 70, (chi2, counts)            # 31 degrees of freedom: p < 1e-4 that a uniform draw exceeds 70
+    assert len(set(ids)) == 1000
 def test_the_scene_is_stored_one_row_per_obstacle_and_an_old_scene_is_moved(tmp_path):
     """Each scene/add rewrote the whole scene (60 meshes of 10,000 vertices: 21 -> 271 ms per add); now it writes
     the rows it changes. A store of schema 2 (the scene in one setting) is moved into rows, order kept."""
