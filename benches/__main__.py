@@ -2,7 +2,7 @@
 
     python -m benches                  # a table
     python -m benches --json           # one JSON list of {name, motiond_s, anchor, anchor_s, ratio, ...}
-    python -m benches --markdown       # the README's table (one row a benchmark, its notes in the last column)
+    python -m benches --markdown       # a Markdown table (one row a benchmark, its notes in the last column)
     python -m benches --render RUN     # a saved --json run as that table, without running anything
 """
 
@@ -73,8 +73,8 @@ def _seconds(s: float) -> str:
 
 
 def markdown(results: list[dict]) -> str:
-    """The rows of one run as a Markdown table: what each column timed comes from the row itself, nothing
-    is added by hand (the README's table is this output)."""
+    """The rows of one run as a Markdown table, each cell from the row itself (the README's table is written
+    from such a run, in words that say what each row times)."""
     lines = ["| benchmark | motiond | anchor | ratio | notes |", "|---|---|---|---|---|"]
     for r in results:
         ratio = r["ratio"]
