@@ -297,18 +297,17 @@ class World:
             if i < len(t):
                 f.command({"execution": "rollout", "t": float(t[i]), "names": self.names, "positions": X[i],
                            "velocities": None if V is None else V[i]})
-            n, clock = 0, [now]        # the physics steps up to this point's time, and the clock along them
+            n, t_seg = 0, now          # the physics steps up to this point's time, from the segment's start
             while now < ti - 1e-12:
                 now += dt
                 n += 1
 
-            def touching(k, i=i, clock=clock):
-                clock[0] += dt         # the step's time, added up as the count above added it
+            def touching(k, i=i, t_seg=t_seg):
                 if d.ncon:             # every physics step, not only at the points: contacts between them count
                     for c in self.contacts(d):
                         key = (c["a"], c["b"], i)
                         if key not in touched or c["force"] > touched[key]["force"]:
-                            touched[key] = {"t": clock[0], "index": i, **c}
+                            touched[key] = {"t": t_seg + (k + 1) * dt, "index": i, **c}
             q_ref, v_ref = self.follow(d, f, q_ref, v_ref, dt, n, touching)
             P[i], Vm[i], E[i] = self.state(d)
         contacts = sorted(touched.values(), key=lambda c: c["t"])
