@@ -48,7 +48,7 @@ def test_the_pair_sampler_skips_only_pairs_coal_finds_apart(robots, name, margin
     """The self-collision sampling sends coal only the pairs whose bounding spheres come within the margin:
     every pair it skips must be one that ``computeCollisions`` on all the pairs finds apart, and on the pairs
     it sends it agrees with it (GJK's warm start may flip a pair touching to within its tolerance)."""
-    from daemon.safety import _PairSampler
+    from daemon.safety.self_collision import _PairSampler
     robot = robots.get(name)
     m, full = robot.model, robot.geom.copy()
     full.addAllCollisionPairs()
