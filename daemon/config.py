@@ -19,7 +19,7 @@
     named_max = 1000              # named plans kept at most; a plan {name} beyond is refused (too_large)
     named_max_mb = 512            # and their stored size at most
 
-    [execution]                   # see daemon/executor.py
+    [execution]                   # see daemon/execution/options.py
     max_state_age = 0.5           # [s] refuse to start on an older joint state
     stale_after = 0.1             # [s] stop the robot when joint states stop coming
     start_tolerance = 0.01        # measured state vs the plan's first point (else approach: true)
@@ -152,7 +152,7 @@ class Config:
                 isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 for v in self.plans.values()):
             raise ConfigError("plans: expected {keep = <count>, max_age_days = <days>, named_max = <count>, "
                               "named_max_mb = <MB>} with positive numbers")
-        from .executor import execution_options
+        from .execution import execution_options
         try:
             execution_options(self.execution if isinstance(self.execution, dict) else {"?": self.execution})
         except ValueError as e:

@@ -19,7 +19,7 @@ from .context import PluginContext
 from .errors import BadRequest, Internal, StartError
 from .keys import FLEET, Keys, fleet_key, parse_fleet_key
 from .plugins import PluginHost
-from .executor import Executor
+from .execution import Executor
 from .recorder import Recorder
 from .robots import RobotManager
 from .scene import Scene

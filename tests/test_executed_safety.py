@@ -297,13 +297,13 @@ def test_a_tube_that_does_not_reach_the_last_point_sent_stops_the_robot():
     """A retarget certifies its remainder's tube 0.15 s ahead before the swap and the rest right after; should the
     rest ever be late, the watch stops the robot at the end of what is certified instead of judging the measured
     state against samples behind it."""
-    from daemon.executor import Executor
+    from daemon.execution.watching import outside_tube
     t = np.linspace(0, 1, 11)
     X = np.zeros((11, 2))
     tube = {"t": t[:6], "X": X[:6], "groups": np.ones((2, 1)), "extra": np.full(6, 0.05), "static": np.zeros(1, bool),
             "static_allow": np.zeros(1), "allow": np.full((6, 1), 0.05), "half_margin": 0.005}
-    assert Executor._outside_tube(tube, t, np.zeros(2), 2, 5) is None
-    why = Executor._outside_tube(tube, t, np.zeros(2), 4, 6)
+    assert outside_tube(tube, t, np.zeros(2), 2, 5) is None
+    why = outside_tube(tube, t, np.zeros(2), 4, 6)
     assert why is not None and "tube" in why and "ends at t = 0.500 s" in why, why
 
 

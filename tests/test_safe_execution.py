@@ -400,7 +400,7 @@ def test_an_error_in_the_execution_thread_ends_it_aborted(sim, monkeypatch):
 
     def broken(ex, now):
         raise RuntimeError("injected")
-    monkeypatch.setattr(d.executor, "_watch", broken)
+    monkeypatch.setattr(d.executor.watch, "check", broken)
     progress = Progress(c)
     c.call("execute", {"plan": plan, "target": "panda"})
     final = progress.final(5)

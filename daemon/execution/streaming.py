@@ -1,0 +1,95 @@
+"""Streaming: an execution's command points sent at their times, watched between them, then its arrival."""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+
+import numpy as np
+
+from .braking import stop_robot
+from .options import PROGRESS_S, WATCH_S
+from .outbox import command, progress
+from .state import Execution
+from .watching import near
+
+log = logging.getLogger("motiond.executor")
+
+
+def run(x, ex: Execution) -> None:
+    """The execution thread: stream, stop the robot if it was cancelled or aborted, say how it ended."""
+    wall_start = time.time()
+    try:
+        progress(x.d, ex)
+        stream(x, ex)
+    except Exception as e:  # noqa: BLE001 - the execution ends aborted, never stays "running"
+        log.exception("execution %s failed", ex.id)
+        ex.abort(f"error in the execution thread: {type(e).__name__}: {e}")
+    if ex.cancel.is_set():
+        try:
+            stop_robot(x.d, ex)
+        except Exception:  # noqa: BLE001 - the bus is closing
+            log.exception("could not send stop for %s", ex.id)
+        ex.state = "aborted"
+        ex.reason = ex.reason or "cancelled"
+    else:
+        ex.state = "done"
+    try:
+        progress(x.d, ex)
+        n = ex.index + 1
+        x.d.viz.executed(ex.id, ex.robot, ex.names, wall_start + ex.t[:n], ex.X[:n])
+        x.d.emit("execution_" + ex.state, execution=ex.id, robot=ex.robot, index=max(ex.index, 0),
+                    **({"reason": ex.reason} if ex.reason else {}))
+        x.d.bus.forget(x.d.keys.execution(ex.id))
+    except Exception:  # noqa: BLE001 - stopping: the bus may be gone
+        log.debug("final progress of %s not sent", ex.id, exc_info=True)
+
+
+def stream(x, ex: Execution) -> None:
+    """Send the points at their plan times (the watch between them), then watch the robot arrive."""
+    interpolation = "linear" if ex.V is None else "hermite"
+    start = ex.started = time.monotonic()
+    last_progress = start
+    i = 0
+    while i < len(ex.t) and not ex.cancel.is_set():
+        now = time.monotonic() - start
+        if now >= ex.t[i]:
+            with ex.lock:                     # a retarget swaps the points after the switch point atomically
+                point = {"execution": ex.id, "index": i, "t": float(ex.t[i]), "names": ex.names,
+                         "positions": ex.X[i].tolist(), "interpolation": interpolation}
+                if ex.V is not None:
+                    point["velocities"] = ex.V[i].tolist()
+                ex.index = i
+            command(x.d, ex.robot, point)
+            i += 1
+            if time.monotonic() - last_progress > PROGRESS_S:
+                last_progress = time.monotonic()
+                progress(x.d, ex)
+            continue
+        if ex.cancel.wait(min(ex.t[i] - now, WATCH_S)):
+            break
+        reason = x.watch.check(ex, time.monotonic() - start)
+        if reason is not None:
+            ex.abort(reason)
+    # the last point is sent; the robot still moves along the last segment: watch it arrive
+    T = len(ex.t)
+    settle = (float(ex.t[-1] - ex.t[-2]) if T > 1 else 0.0) + 2 * x.opts["tracking_lag"] + 0.5
+    deadline = time.monotonic() + settle
+    tol = x.opts["arrival_tolerance"]
+    err = math.inf
+    while not ex.cancel.is_set():
+        q, _ = x.states.latest(ex.robot, ex.names)
+        if q is not None:
+            err = float(np.nanmax(np.abs(near(ex, q, ex.X[-1]) - ex.X[-1])))
+            if err <= tol:
+                return
+        if time.monotonic() >= deadline:
+            ex.abort(f"did not arrive: {err:.3g} from the last point {settle:.2f} s after it was sent "
+                     f"(execution.arrival_tolerance = {tol})")
+            return
+        if ex.cancel.wait(WATCH_S):
+            return
+        reason = x.watch.check(ex, time.monotonic() - start)
+        if reason is not None:
+            ex.abort(reason)

@@ -1,0 +1,105 @@
+"""Watching: the measured state against what was commanded and the certified tube (stale and conflicting
+sources included), and the remaining path against a changed scene."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .braking import stopping
+from .state import Execution
+
+
+def near(ex: Execution, q: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """Measured values with continuous joints moved by whole turns next to ``ref``."""
+    if not ex.continuous.any():
+        return q
+    return np.where(ex.continuous, ref + np.remainder(q - ref + np.pi, 2 * np.pi) - np.pi, q)
+
+
+class Watch:
+    """Why a running execution's robot must stop now, judged on the joint states ``states`` with ``opts``."""
+
+    def __init__(self, states, opts: dict):
+        self.states, self.opts = states, opts
+
+    def check(self, ex: Execution, now: float) -> str | None:
+        """Why the robot must stop now (stale joint states, tracking error, leaving the certified tube), or None."""
+        q, age = self.states.latest(ex.robot, ex.names)
+        if q is None or age > self.opts["stale_after"]:
+            return (f"joint states of {ex.robot!r} went stale: the last one is {age * 1000:.0f} ms old "
+                    f"(execution.stale_after = {self.opts['stale_after'] * 1000:.0f} ms)")
+        why = self.states.conflict(ex.robot, since=ex.started)
+        if why is not None:
+            return why
+        # a follower is one segment behind the last point sent, plus its lag: the commanded points from the
+        # one before the point current at (now - lag) up to the last one sent
+        with ex.lock:
+            t_all, X_all, tube = ex.t, ex.X, ex.tube
+        hi_i = max(ex.index, 0)
+        lo_i = max(0, int(np.searchsorted(t_all, now - self.opts["tracking_lag"], side="right")) - 2)
+        lo_i = min(lo_i, hi_i)
+        window = X_all[lo_i:hi_i + 1]
+        lo, hi = window.min(axis=0), window.max(axis=0)
+        q = near(ex, q, 0.5 * (lo + hi))     # a bridge may report continuous joints wrapped
+        q = np.where(np.isnan(q), 0.5 * (lo + hi), q)
+        err = np.maximum(np.maximum(lo - q, q - hi), 0.0)
+        if err.max() > self.opts["tracking_tolerance"]:
+            j = int(np.argmax(err))
+            return (f"tracking error: joint {ex.names[j]!r} is {err[j]:.3g} from the commanded motion "
+                    f"(execution.tracking_tolerance = {self.opts['tracking_tolerance']})")
+        return outside_tube(tube, t_all, q, lo_i, hi_i)
+
+
+def outside_tube(tube, t_all, q: np.ndarray, lo_i: int, hi_i: int) -> str | None:
+    """Why the measured state may be closer than margin/2 to something, or None: it must be certified by
+    at least one sample of the followed curve between the window's points (``Gate.tube``)."""
+    if tube is None:
+        return None
+    if t_all[hi_i] > tube["t"][-1] + 1e-9:
+        # a retarget's remainder is certified RETARGET_TUBE_S ahead at first, the rest right after its swap
+        return (f"left the certified tube: it ends at t = {tube['t'][-1]:.3f} s and the last point sent is at "
+                f"t = {t_all[hi_i]:.3f} s (the new remainder's tube was not finished in time)")
+    a, b = np.searchsorted(tube["t"], [t_all[lo_i], t_all[hi_i]])
+    b = max(b + 1, a + 1)
+    moved = np.abs(q[None, :] - tube["X"][a:b]) @ tube["groups"]         # (w, G) relative motion bounds
+    allow = tube["allow"][a:b]
+    slack = (allow - moved).min(axis=1)
+    best = int(np.argmax(slack))
+    if slack[best] >= 0:
+        return None
+    g = int(np.argmin(allow[best] - moved[best]))
+    return (f"left the certified tube: the measured state may have moved {moved[best, g] * 1000:.1f} mm "
+            f"toward something from the nearest certified configuration (t = {tube['t'][a + best]:.3f} s), "
+            f"whose clearance allows {allow[best, g] * 1000:.1f} mm before margin/2 = "
+            f"{tube['half_margin'] * 1000:.1f} mm")
+
+
+# ---- the scene changed ----
+def scene_changed(d, executions, version: int) -> None:
+    """Re-check the remaining points of every running execution; stop the robots they would now take into
+    an obstacle (synchronously, before the scene service replies), and narrow the tube of the others to
+    the new clearances."""
+    for ex in list(executions):
+        if ex.state != "running" or ex.cancel.is_set():
+            continue
+        first = max(ex.index - 1, 0)
+        sl = slice(first, None)
+        try:
+            report = d.check_trajectory(ex.robot, ex.names, ex.t[sl], ex.X[sl],
+                                             None if ex.V is None else ex.V[sl], None, ex.obstacles)
+            if not report["collision_count"]:
+                ex.tube = d.robots.gate(ex.robot).tube(ex.names, ex.t, ex.X, ex.V,
+                                                           d.gate_obstacles(ex.robot, ex.obstacles)[1])
+        except Exception as e:  # noqa: BLE001 - when in doubt, stop
+            ex.abort(f"scene changed (version {version}) and the remaining path could not be checked: {e}")
+            continue
+        if report["collision_count"]:
+            c = report["collisions"][0] if report["collisions"] else {}
+            hit_at = float(c.get("time", math.inf))
+            p0 = float(ex.t[max(ex.index, 0)])
+            _, _, p_end = stopping(ex, p0)
+            within = " — within the stopping distance" if hit_at <= p_end else ""
+            ex.abort(f"scene changed (version {version}): the remaining path collides ({c.get('a')} with "
+                     f"{c.get('b')} at t = {hit_at:.3f} s){within}; stopping along the path by t = {p_end:.3f} s")
