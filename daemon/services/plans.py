@@ -1,0 +1,186 @@
+"""Plans: plan a model's movement (checked), check a trajectory, and the stored plans (list, get, delete)."""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+
+from ..codec import as_array
+from ..errors import BadRequest, Internal, TooLarge
+from ..ik import joint_path
+from ..learning import PlanRequest
+from .base import ServiceBase
+
+class PlanServices(ServiceBase):
+    STOP_REASONS = ("duration", "goal_reached", "max_duration")
+
+    def plan(self, msg):
+        model, summary = self.model(msg.get("model"))
+        if isinstance(msg.get("observed"), str):        # a stored demo, as recognize takes it
+            demo = self.demo(msg["observed"])
+            names = list(model.joint_names)
+            if sorted(demo.joint_names) != sorted(names):
+                raise BadRequest(f"observed: demo {msg['observed']} has joints {demo.joint_names}; the model's are {names}")
+            cols = [demo.joint_names.index(n) for n in names]
+            msg = {**msg, "observed": {"t": demo.t, "positions": demo.positions[:, cols]}}
+        for key in ("cycles", "amplitude"):
+            if key in msg and not getattr(model, "rhythmic", False):
+                raise BadRequest(f"{key}: only rhythmic models take it (this is a {summary['learner']} model)")
+        req = PlanRequest.from_wire(msg)
+        if (msg.get("start") is None and msg.get("observed") is None and model.space == "joint"
+                and model.robot is not None and getattr(model, "start_shifted", False)):
+            req = PlanRequest.from_wire({**msg, "start": self._measured_start(model)})
+        if msg.get("coupling") and model.space == "joint" and model.robot is not None:
+            frame = msg["coupling"].get("frame") if isinstance(msg["coupling"], dict) else None
+            req.kinematics = self.d.robots.get(model.robot).point_kinematics(list(model.joint_names), frame)
+        with self.blame(summary["learner"], "plan"):
+            result = model.plan(req)
+        self.check_result(result, model, summary["learner"])
+        plan = {"model": summary["id"], "robot": model.robot, "joint_names": list(model.joint_names),
+                "t": result.t, "positions": result.positions, "velocities": result.velocities,
+                "accelerations": result.accelerations, "reached_goal": result.reached_goal,
+                "stop_reason": result.stop_reason, "goal_error": result.goal_error, **result.extra}
+        unreachable = self._pose_plan(model, plan, result, msg) if "poses" in result.extra else []
+        report = self.d.gate(plan, msg) if msg.get("check", True) else None
+        if report is not None and unreachable:
+            report["unreachable"] = unreachable
+            report["ok"] = False
+        if report is not None:
+            plan["check"] = report
+        elif not msg.get("check", True):
+            plan["unchecked"] = "check: false was asked"
+        else:
+            matches = self.robots_with_joints(plan["joint_names"]) if model.space == "joint" else []
+            plan["unchecked"] = (f"the model has no robot (its demos named none; joints {plan['joint_names'][:8]} "
+                                 f"match {len(matches)} of the robots it is set up with{': ' + ', '.join(matches) if matches else ''}"
+                                 "); plan with robot: NAME, or add the demos with robot, to check it")
+        # the plan remembers what it was checked against; execute re-checks with it and refuses a failed check
+        record = {**plan, "obstacles": list(msg.get("obstacles") or [])}
+        if msg.get("name") is not None:
+            record["name"] = msg["name"]
+        retention = self.d.cfg.plans
+        if msg.get("name") is not None:
+            self._named_quota(retention)
+        plan_id = self.store.add_plan(summary["id"], lambda pid: {**record, "id": pid}, name=msg.get("name"),
+                                      ok=None if report is None else bool(report["ok"]),
+                                      keep=int(retention.get("keep", 1000)),
+                                      max_age=float(retention.get("max_age_days", 7)) * 86400.0)
+        self.d.viz.plan(plan_id, plan)
+        self.d.emit("planned", id=plan_id, model=summary["id"], ok=None if report is None else report["ok"])
+        return {**plan, "id": plan_id}
+
+    def _measured_start(self, model) -> list:
+        """Where the model's robot is (its measured joints): the start of a start-shifted movement (a motion
+        library's) when the request gives none — never all zeros (the panda's joint 4 is not allowed at 0)."""
+        names = list(model.joint_names)
+        q, age = self.d.executor.states.latest(model.robot, names)
+        if q is None or not np.all(np.isfinite(q)) or age > 1.0:
+            raise BadRequest(f"start: a {model.learner} movement is relative to where it starts and robot "
+                             f"{model.robot!r} has no recent joint state; give start (its joints {names})")
+        return q.tolist()
+
+    def check_result(self, result, model, learner: str, client_data: bool = False) -> None:
+        """The host checks every learner's PlanResult at the door, always, against the Plan schema's contract: a
+        PlanResult; t, positions, velocities, accelerations of the right shapes (columns = joint names) and finite;
+        reached_goal a bool, stop_reason one of STOP_REASONS, goal_error a finite number ≥ 0. What is wrong is the
+        plugin's fault (``internal``, naming the learner and its plugin) — or, for a model a client imported
+        (``client_data``), that data's (``bad_request``)."""
+        from ..learning import PlanResult
+
+        def fault(what: str):
+            if client_data:
+                return BadRequest(f"data: the imported {learner} model's default plan is wrong: {what}")
+            logging.getLogger("motiond.services").error("learner %r (plugin %r) broke the plan contract: %s",
+                                                        learner, self.plugin_of(learner), what)
+            return Internal(f"learner {learner!r} (plugin {self.plugin_of(learner)!r}) broke the plan contract: "
+                            f"{what}")
+        if not isinstance(result, PlanResult):
+            raise fault(f"plan() returned {type(result).__name__}, not a daemon.learning.PlanResult")
+        t = np.asarray(result.t) if result.t is not None else None
+        n = len(model.joint_names)
+        if t is None or t.ndim != 1 or len(t) < 1:
+            raise fault(f"t must be a 1-D array of times, got shape {getattr(t, 'shape', None)}")
+        extra = result.extra if isinstance(result.extra, dict) else None
+        if extra is None:
+            raise fault(f"extra must be a dict, got {type(result.extra).__name__}")
+        for name in ("positions", "velocities", "accelerations"):
+            value = getattr(result, name)
+            shape = getattr(value, "shape", None)
+            if value is None or shape != (len(t), n if "poses" not in extra else shape[1] if shape else n):
+                raise fault(f"{name} has shape {shape}; the contract is ({len(t)}, {n}) = (len(t), len(joint_names))")
+        for name in ("t", "positions", "velocities", "accelerations"):
+            value = getattr(result, name)
+            if not np.issubdtype(np.asarray(value).dtype, np.number) or not np.all(np.isfinite(value)):
+                raise fault(f"{name} are not finite numbers")
+        if not isinstance(result.reached_goal, (bool, np.bool_)):
+            raise fault(f"reached_goal must be a bool, got {result.reached_goal!r}")
+        if result.stop_reason not in self.STOP_REASONS:
+            raise fault(f"stop_reason must be one of {list(self.STOP_REASONS)}, got {result.stop_reason!r}")
+        ge = result.goal_error
+        if isinstance(ge, (bool, np.bool_)) or not isinstance(ge, (int, float, np.integer, np.floating)) \
+                or not (math.isfinite(ge) and ge >= 0):
+            raise fault(f"goal_error must be a finite number ≥ 0, got {ge!r}")
+        result.reached_goal, result.goal_error = bool(result.reached_goal), float(ge)
+
+    def _pose_plan(self, model, plan: dict, result, msg) -> list[int]:
+        """A pose-space plan: joint path through warm-started IK when the model has a robot.
+
+        Without a robot the top-level trajectory is the end-effector position (x, y, z).
+        Returns the indices of poses IK could not reach.
+        """
+        poses = result.extra["poses"]
+        robot = msg.get("robot") or model.robot
+        if robot is None:
+            plan["joint_names"] = ["x", "y", "z"]
+            return []
+        solver = self.d.robots.ik(robot, poses["frame"])
+        seed = None
+        if msg.get("seed") is not None:
+            seed_x = as_array(msg["seed"], "seed", ndim=1, cols=len(solver.joint_names))
+            seed = solver.robot.to_q(solver.joint_names, seed_x[None, :])[0]
+        t = result.t
+        X, V, ok = joint_path(solver, t, poses["positions"], poses["orientations"], seed, stop=self.d.stopping)
+        poses["unreachable"] = np.nonzero(~ok)[0].tolist()      # also when the plan is not checked
+        plan.update(robot=robot, joint_names=list(solver.joint_names), positions=X, velocities=V,
+                    accelerations=np.gradient(V, t, axis=0) if len(t) > 2 else np.zeros_like(X))
+        return poses["unreachable"]
+
+    def check(self, msg):
+        traj = msg["trajectory"]
+        names = list(traj["joint_names"])
+        t = as_array(traj["t"], "trajectory.t", ndim=1)
+        if t.shape[0] < 1:
+            raise BadRequest("trajectory.t: the trajectory is empty")
+        if (np.diff(t) <= 0).any():
+            i = int(np.argmax(np.diff(t) <= 0)) + 1
+            raise BadRequest(f"trajectory.t: time must be strictly increasing (t[{i}] = {t[i]!r})")
+        X = as_array(traj["positions"], "trajectory.positions", ndim=2, rows=t.shape[0], cols=len(names))
+        V = A = None
+        if traj.get("velocities") is not None:
+            V = as_array(traj["velocities"], "trajectory.velocities", ndim=2, rows=t.shape[0], cols=len(names))
+        if traj.get("accelerations") is not None:
+            A = as_array(traj["accelerations"], "trajectory.accelerations", ndim=2, rows=t.shape[0], cols=len(names))
+        self.d.robots.get(msg["robot"]).columns(names, "trajectory.joint_names")
+        return self.d.check_trajectory(msg["robot"], names, t, X, V, A, msg.get("obstacles"))
+
+    def plans_list(self, msg):
+        return {"plans": self.store.list_plans(model=msg.get("model"), limit=int(msg.get("limit", 100)))}
+
+    def plans_get(self, msg):
+        plan = self.store.get_plan(msg["id"])
+        return {k: v for k, v in plan.items() if k != "obstacles"} | {"obstacles": plan.get("obstacles", [])}
+
+    def plans_delete(self, msg):
+        self._delete(msg["id"], "plan")
+        return {"id": msg["id"]}
+
+    def _named_quota(self, retention: dict) -> None:
+        """Named plans are kept for good: refuse one more past ``[plans] named_max`` / ``named_max_mb``."""
+        count, size = self.store.named_plans()
+        most, most_mb = int(retention.get("named_max", 1000)), float(retention.get("named_max_mb", 512))
+        if count >= most or size >= most_mb * 1e6:
+            raise TooLarge(f"name: {count} named plans ({size / 1e6:.0f} MB) are kept, the quota is {most} "
+                           f"({most_mb:.0f} MB; config [plans] named_max, named_max_mb): plans/delete some, or plan "
+                           "without a name")
