@@ -158,7 +158,7 @@ def test_csv_problems_are_one_line_each(tmp_path):
 
 
 def test_out_writes_the_name_given_and_an_unknown_suffix_is_refused(tmp_path):
-    from daemon.cli import _write_plan
+    from daemon.cli.files import write_plan as _write_plan
     reply = {"t": np.array([0.0, 1.0]), "positions": np.zeros((2, 1)), "velocities": np.zeros((2, 1)),
              "accelerations": np.zeros((2, 1)), "joint_names": ["a"]}
     for name in ("p.npz", "p.csv", "p.json"):
@@ -281,3 +281,18 @@ def _every_service(daemon, client, tmp_path):
     loose = cli("plan", *ep)
     assert "not checked: the model has no robot" in loose.stdout and "match 0 of the robots" in loose.stdout, \
         loose.stdout
+
+
+def test_every_command_and_option_has_its_help_written():
+    """The table of commands: each one's help and the help of each of its options and arguments (``--help`` is
+    the reference a newcomer reads first)."""
+    import argparse
+
+    from daemon.cli import COMMANDS, build_parser
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    assert set(sub.choices) == set(COMMANDS)
+    missing = [f"{name} {a.dest}" for name, p in sub.choices.items() for a in p._actions
+               if not isinstance(a, argparse._HelpAction) and not a.help]
+    assert not missing, f"options without help: {missing}"
+    assert all(c.help for c in COMMANDS.values())
