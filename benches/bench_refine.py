@@ -183,7 +183,7 @@ def mujoco_rows() -> list[dict]:
     except ImportError:
         return []
     from plugins.robots import preset_factory
-    from plugins.simulators.mujoco_sim import World, options
+    from plugins.simulators.mujoco_world import World, options
     panda = preset_factory("panda")("panda", {})
     world = World(panda, [], options({}))
     q0 = panda.default_values()

@@ -47,7 +47,7 @@ def _pd_at_default(world):
 def hold_rows(n: int = 300) -> list[dict]:
     from daemon.robots import RobotManager
     from daemon.store import Store
-    from plugins.simulators.mujoco_sim import World, options
+    from plugins.simulators.mujoco_world import World, options
     from daemon.plugins import PluginHost
     from daemon.config import Config
     cfg = Config.load(None, data_dir=tempfile.mkdtemp(prefix="motiond-bench-"), rerun={"mode": "off"})

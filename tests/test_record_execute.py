@@ -335,7 +335,7 @@ def test_a_rollout_in_chunks_equals_one_in_a_single_piece(monkeypatch):
     the states it reaches are those of taking each segment whole, to the bit."""
     pytest.importorskip("mujoco")
     from plugins.robots import preset_factory
-    from plugins.simulators import mujoco_sim
+    from plugins.simulators import mujoco_world as mujoco_sim
     panda = preset_factory("panda")("panda", {})
     world = mujoco_sim.World(panda, [], mujoco_sim.options({}))
     q0 = panda.default_values()
@@ -356,7 +356,7 @@ def test_the_live_mujoco_tick_steps_as_its_steps_one_by_one():
     pytest.importorskip("mujoco")
     from daemon.simulator import Follower
     from plugins.robots import preset_factory
-    from plugins.simulators import mujoco_sim
+    from plugins.simulators import mujoco_world as mujoco_sim
     panda = preset_factory("panda")("panda", {})
     world = mujoco_sim.World(panda, [], mujoco_sim.options({}))
     q0, h = panda.default_values(), world.model.opt.timestep

@@ -56,41 +56,10 @@ class Retargeter:
             k = max(int(np.searchsorted(t_all, now + lead)), src["first"], max(ex.index, 0) + 1)
             if k >= len(t_all) - 1:
                 raise Conflict("goal: the movement ends before a new remainder could start; plan a new movement")
-            cols = src["cols"]
-            tau_k = src["t0"] + float(t_all[k] - t_all[src["first"]])
-            if tau_k >= src["duration"] - src["dt"] / 2:
-                raise Conflict("goal: the movement is past its duration (arriving); plan a new movement")
-            v_k = V_all[k, cols] if V_all is not None else np.zeros(len(cols))
-            if pose:
-                # the pose DMP continues from the frame's planned pose and twist at the switch point
-                p_k, o_k, lin_k, ang_k = robot.frame_state(src["names"], X_all[k, cols], v_k, src["frame"])
-                start = {"position": p_k.tolist(), "orientation": o_k.tolist()}
-                start_velocity = [*lin_k.tolist(), *ang_k.tolist()]
-            else:
-                start, start_velocity = X_all[k, cols].tolist(), v_k.tolist()
-            req = PlanRequest.from_wire({"goal": goal if pose else goal.tolist(), "start": start, "dt": src["dt"],
-                                         "start_velocity": start_velocity, "t0": tau_k,
-                                         "duration": src["duration"], "origin": src["origin"]})
-            with self.d.services.blame(summary["learner"], "plan"):
-                result = model.plan(req)
-            self.d.services.check_result(result, model, summary["learner"])
-            n = len(result.t)
-            Xr = np.tile(X_all[k], (n, 1))
-            Vr = np.zeros_like(Xr)
-            if pose:
-                Xi, Vi, unreachable = self._pose_joints(ex.robot, src, result, X_all[k, cols], v_k)
-                if unreachable:
-                    why = (f"pose {unreachable[0]} of the new remainder (t = {float(t_all[k] + result.t[unreachable[0]] - result.t[0]):.3f} s "
-                           f"of the execution) is out of reach of {src['frame']!r}")
-                    return self._refused(ex, msg, f"refused: {why}", why, f"retarget refused: {why}")
-                Xr[:, cols], Vr[:, cols] = Xi, Vi
-            else:
-                Xr[:, cols] = result.positions
-                Vr[:, cols] = result.velocities
-            t_new = np.concatenate([t_all[:k], t_all[k] + (result.t - result.t[0])])
-            X_new = np.vstack([X_all[:k], Xr])
-            V_new = np.vstack([V_all[:k] if V_all is not None else np.zeros((k, Xr.shape[1])), Vr])
-            X_new = robot.unwrap(ex.names, X_new, near=X_all[k])
+            planned = self._plan_remainder(ex, msg, src, model, summary, pose, goal, robot, k, t_all, X_all, V_all)
+            if isinstance(planned, dict):
+                return planned                    # refused: a pose of it out of reach
+            t_new, X_new, V_new = planned
             j0 = max(ex.index, 0)
             obstacles = ex.obstacles
             # from the last point sent on: velocity and acceleration limits between the points come from the
@@ -136,6 +105,48 @@ class Retargeter:
                 self.cost[pose] = max(self.cost[pose], work)
         raise Conflict("goal: the streamer passed the switch point three times while the remainder was checked; "
                        "send the goal again")
+
+    def _plan_remainder(self, ex: Execution, msg: dict, src: dict, model, summary: dict, pose: bool, goal, robot,
+                        k: int, t_all, X_all, V_all):
+        """The model planned from the switch point ``k`` (its planned position and velocity, the phase there) to
+        the new goal, and spliced after the points before it: (t, X, V) of the whole new path — or the reply of
+        a refusal (a pose of a pose-space remainder out of reach)."""
+        cols = src["cols"]
+        tau_k = src["t0"] + float(t_all[k] - t_all[src["first"]])
+        if tau_k >= src["duration"] - src["dt"] / 2:
+            raise Conflict("goal: the movement is past its duration (arriving); plan a new movement")
+        v_k = V_all[k, cols] if V_all is not None else np.zeros(len(cols))
+        if pose:
+            # the pose DMP continues from the frame's planned pose and twist at the switch point
+            p_k, o_k, lin_k, ang_k = robot.frame_state(src["names"], X_all[k, cols], v_k, src["frame"])
+            start = {"position": p_k.tolist(), "orientation": o_k.tolist()}
+            start_velocity = [*lin_k.tolist(), *ang_k.tolist()]
+        else:
+            start, start_velocity = X_all[k, cols].tolist(), v_k.tolist()
+        req = PlanRequest.from_wire({"goal": goal if pose else goal.tolist(), "start": start, "dt": src["dt"],
+                                     "start_velocity": start_velocity, "t0": tau_k,
+                                     "duration": src["duration"], "origin": src["origin"]})
+        with self.d.services.blame(summary["learner"], "plan"):
+            result = model.plan(req)
+        self.d.services.check_result(result, model, summary["learner"])
+        n = len(result.t)
+        Xr = np.tile(X_all[k], (n, 1))
+        Vr = np.zeros_like(Xr)
+        if pose:
+            Xi, Vi, unreachable = self._pose_joints(ex.robot, src, result, X_all[k, cols], v_k)
+            if unreachable:
+                why = (f"pose {unreachable[0]} of the new remainder (t = {float(t_all[k] + result.t[unreachable[0]] - result.t[0]):.3f} s "
+                       f"of the execution) is out of reach of {src['frame']!r}")
+                return self._refused(ex, msg, f"refused: {why}", why, f"retarget refused: {why}")
+            Xr[:, cols], Vr[:, cols] = Xi, Vi
+        else:
+            Xr[:, cols] = result.positions
+            Vr[:, cols] = result.velocities
+        t_new = np.concatenate([t_all[:k], t_all[k] + (result.t - result.t[0])])
+        X_new = np.vstack([X_all[:k], Xr])
+        V_new = np.vstack([V_all[:k] if V_all is not None else np.zeros((k, Xr.shape[1])), Vr])
+        X_new = robot.unwrap(ex.names, X_new, near=X_all[k])
+        return t_new, X_new, V_new
 
     def _parse(self, msg: dict, key: str):
         """The running execution a retarget names, its stored plan's model and the new goal, validated."""

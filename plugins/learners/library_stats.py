@@ -4,13 +4,8 @@ forces into a model."""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 from daemon.lazy_scipy import cho_solve, solve_triangular
-
-if TYPE_CHECKING:
-    from .motion_library import MotionLibrary
 
 
 # ---------------------------------------------------------------- the statistics
@@ -82,8 +77,9 @@ class Whitened:
         return [{"label": labels[i], "distance": float(dist[i])} for i in np.argsort(dist)]
 
 
-def add_forces(model: MotionLibrary, F, norms, offsets, durations, labels, P=None, per_dof=None) -> None:
-    """Merge normalised forces (and start-shifted positions P, and per-DoF normalised forces) into the
+def add_forces(model, F, norms, offsets, durations, labels, P=None, per_dof=None) -> None:
+    """``model``: a :class:`~plugins.learners.motion_library.MotionLibrary` (not imported: the library imports
+    this module). Merge normalised forces (and start-shifted positions P, and per-DoF normalised forces) into the
     model's statistics (all of them, per label, within-label)."""
     N0 = model.N
     n = model.n

@@ -33,7 +33,7 @@ def main() -> int:
         os.environ[var] = "1"
     from daemon.codec import decode_arrays, pack, unpack
     from daemon.plugins import PluginHost
-    from plugins.simulators.mujoco_sim import World
+    from plugins.simulators.mujoco_world import World
     inp, out = sys.stdin.buffer, sys.stdout.buffer
     first = read_frame(inp)
     if first is None:

@@ -145,7 +145,7 @@ def test_a_campaign_of_gated_plans_near_obstacles_never_comes_closer_than_half_t
     """Random gate-ok reaches executed on the MuJoCo panda (50 over the two parts), each past a ball placed as near
     the hand's path as the gate certifies (to 8 mm); every joint state the simulator published is judged by
     MuJoCo's geom distances (a MuJoCo model of the test's own, from the URDF's meshes)."""
-    from plugins.simulators.mujoco_sim import World
+    from plugins.simulators.mujoco_world import World
     d, c = physics
     sim = d.simulators["panda"]
     panda = d.robots.get("panda")
