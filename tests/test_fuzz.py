@@ -77,7 +77,7 @@ BAD_VALUES = BAD_STRINGS + BAD_NUMBERS + BAD_ARRAYS + [None, True, {}, {"a": {"b
 
 
 # the daemon runs in a process of its own, so its memory is measured alone (hypothesis keeps what it generated)
-# it ends as `motiond run` does (daemon/cli.py): once the daemon has stopped, os._exit. The interpreter's own exit
+# it ends as `motiond run` does (daemon/cli/serve.py): once the daemon has stopped, os._exit. The interpreter's own exit
 # joins every worker-pool thread, so a request still computing holds the process (the likely reason this child
 # outlived the test's 30 s once in a CI run); a stop that does not return still fails the test
 CHILD = """
