@@ -293,6 +293,57 @@ def test_a_scene_change_stops_the_robot_along_its_path_within_its_limits(sim):
     assert 0.08 < tb[-1] - tb[1] < 0.5 and on_path_distance(np.array([m["positions"][:7] for m in brake]), X, 400) < 1e-4
 
 
+def hermite_accelerations(t, Q, W):
+    """The acceleration at both ends of each cubic Hermite segment through (t, Q, W): the test's own formula
+    (h''(s) / Δt² of h(s) = h00 q0 + h10 Δt v0 + h01 q1 + h11 Δt v1), not motiond's."""
+    dt = np.diff(t)[:, None]
+    dq = np.diff(Q, axis=0)
+    a0 = (6 * dq - 2 * dt * (2 * W[:-1] + W[1:])) / dt ** 2
+    a1 = (-6 * dq + 2 * dt * (W[:-1] + 2 * W[1:])) / dt ** 2
+    return np.maximum(np.abs(a0), np.abs(a1))
+
+
+@pytest.mark.parametrize("dt", [0.25, 0.02])
+def test_a_stop_continues_the_curve_already_sent_within_the_acceleration_limits(sim, dt):
+    """Issue 41.1: the brake's first point came from where the robot was (one segment behind the last point
+    sent), so the commanded curve turned back at the junction (0.60 rad in 10 ms with sparse plans) and its
+    acceleration there was up to 2,616× the limit. Judged on what was sent and on the executed states."""
+    d, c = sim
+    d.executor.opts["stale_after"] = 0.5
+    panda = d.robots.get("panda")
+    amax = np.array([panda.by_name[n].acceleration for n in PANDA])
+    put(d, DEFAULT)
+    t, X, V = quintic(DEFAULT, DEFAULT + [1.2, 0, 0, 0, 0, 0, 0], 2.0, int(round(2.0 / dt)) + 1)
+    log, progress, sent = StateLog(c), Progress(c), []
+    c.bus.subscribe("motiond/robots/panda/command", lambda p, k: sent.append(msgpack.unpackb(p)))
+    ex = c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V},
+                            "target": "panda"})
+    time.sleep(0.9 + 0.5 * dt)                            # mid-segment, at full speed
+    c.call(f"executions/{ex['execution']}/cancel", {})
+    assert progress.final(10)["state"] == "aborted"
+    time.sleep(0.2)
+    regular = [m for m in sent if "positions" in m and not m.get("stopping")]
+    brake = [m for m in sent if m.get("stopping")]
+    assert sent[-1].get("stop") and len(brake) >= 4
+    last = regular[-1]
+    # the brake goes on from the last point sent: later, and further along the path, never back
+    assert brake[0]["t"] > last["t"] and brake[0]["positions"][0] >= last["positions"][0] - 1e-9
+    tb = np.array([last["t"]] + [m["t"] for m in brake])
+    Qb = np.array([last["positions"][:7]] + [m["positions"][:7] for m in brake])
+    Wb = np.array([last["velocities"][:7]] + [m["velocities"][:7] for m in brake])
+    assert (np.diff(Qb[:, 0]) >= -1e-9).all()
+    acc = hermite_accelerations(tb, Qb, Wb)               # the junction's segment included
+    assert (acc <= 1.01 * amax[None, :]).all(), (acc / amax).max()
+    assert abs(Wb[-1]).max() < 1e-9                       # ... to rest
+    # executed: joint 1 never turns back, and it rests at or past the last point sent, on the path
+    with log.lock:
+        Q = np.array([q[:7] for _, q in log.states])
+    q1 = Q[:, 0]
+    assert (np.diff(q1) >= -1e-6).all(), np.diff(q1).min()
+    assert q1[-1] >= last["positions"][0] - 1e-6
+    assert on_path_distance(Q, X, 400) < 1e-3
+
+
 def test_a_tube_that_does_not_reach_the_last_point_sent_stops_the_robot():
     """A retarget certifies its remainder's tube 0.15 s ahead before the swap and the rest right after; should the
     rest ever be late, the watch stops the robot at the end of what is certified instead of judging the measured

@@ -32,7 +32,8 @@ than ``execution.tracking_tolerance`` (0.1 rad) from what was commanded over the
 the robot and ends the execution ``aborted`` with the reason. So does a scene change
 whose obstacles the remaining path would hit, a cancel, stopping the daemon, and an
 error in the execution thread. Stopping brakes along the path (:func:`.braking.brake`:
-the rest of the path re-timed within the acceleration limits, then ``{stop: true}``).
+from the last point sent on, the rest of the path re-timed within the acceleration limits, then
+``{stop: true}``).
 ``done`` needs arrival within ``execution.arrival_tolerance``. Progress goes out on
 ``<ns>/executions/<id>``: ``running`` (with the index reached), then ``done`` or
 ``aborted`` (with ``reason``).

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -25,82 +26,175 @@ def stop_robot(d, ex: Execution) -> None:
         command(d, ex.robot, {"execution": ex.id, "stop": True})
 
 
-def stopping(ex: Execution, p0: float):
-    """The stop along the path from plan time ``p0`` at full speed: the time-scaling ṗ = 1 − r·τ, with r
-    the largest deceleration that keeps every joint within its acceleration limit given the path's own
-    velocities and accelerations from p0 on (q̈ = a(p) ṗ² − v(p) r). Returns (r, stop time [s],
-    plan time reached when at rest)."""
-    i0 = int(np.searchsorted(ex.t, p0, side="right")) - 1
-    i0 = max(0, min(i0, len(ex.t) - 2))
-    dt = np.diff(ex.t[i0:])[:, None]
-    dX = np.diff(ex.X[i0:], axis=0)
-    v = np.abs(dX / dt).max(axis=0) if ex.V is None else \
-        np.maximum(np.abs(ex.V[i0:]).max(axis=0), np.abs(dX / dt).max(axis=0))
-    chord = dX / dt
-    a = np.abs(np.diff(chord, axis=0) / dt[1:]).max(axis=0) if len(dt) > 1 else np.zeros_like(v)
-    amax = ex.amax if ex.amax is not None else np.full(v.shape, np.inf)
-    fin = np.isfinite(amax) & (v > 1e-9)
-    if fin.any():
-        head = np.maximum(amax[fin] - a[fin], 0.25 * amax[fin])       # what the path leaves of each limit
-        r = float(np.min(head / v[fin]))
+BRAKE_STEP = 0.01     # [s] between brake points (at most: a stop shorter than 4 steps has 4 points)
+MAX_BRAKE_S = 10.0    # [s] the longest brake: a stop slower than this is the plan's own end instead
+SEARCH_STEPS = 12     # bisection steps of log(deceleration) between 0.1 and 50 /s: within 0.2 % of the best
+
+
+@dataclass
+class Brake:
+    """A stop along the path from the last point sent: brake points at ``taus`` [s] after its plan time ``p_s``."""
+    i: int                     # the last point sent: the brake continues the curve from it
+    p_s: float                 # its plan time [s]
+    r: float                   # the time-scaling's deceleration: ṗ = 1 − r·τ [1/s]
+    taus: np.ndarray           # (k,) [s] of each brake point after p_s (the last one at rest)
+    p: np.ndarray              # (k,) plan times the brake points are on the path at
+    X: np.ndarray              # (k, n) their positions
+    V: np.ndarray | None       # (k, n) their velocities (None: linear interpolation)
+    ratio: float               # the largest commanded |acceleration| over its limit, junction included
+    within_limits: bool        # ratio ≤ 1: no deceleration within the limits stops the robot on the path
+
+    @property
+    def seconds(self) -> float:
+        return float(self.taus[-1])
+
+    @property
+    def p_end(self) -> float:
+        """The plan time where the robot comes to rest."""
+        return float(self.p[-1])
+
+
+def profile(ex: Execution, i: int, r: float, t, X, V):
+    """Brake points for deceleration ``r`` from point ``i``: (taus, p, positions, velocities or None)."""
+    p_s, t_end = float(t[i]), float(t[-1])
+    T = 1.0 / r
+    h = min(BRAKE_STEP, T / 4)
+    taus = np.arange(1, int(math.ceil(T / h - 1e-9)) + 1) * h
+    taus[-1] = T
+    p = np.minimum(p_s + taus - 0.5 * r * taus ** 2, t_end)
+    sdot = np.maximum(1.0 - r * taus, 0.0)
+    P, dP = path_of(t, X, V, p)
+    if V is None:      # linear: a corner of the path is sent as a point of its own, so no corner is cut
+        corners = t[(t > p_s) & (t < p[-1])]
+        if corners.size:
+            tau_c = (1 - np.sqrt(np.maximum(1 - 2 * r * (corners - p_s), 0))) / r
+            order = np.argsort(np.concatenate([taus, tau_c]), kind="stable")
+            taus = np.concatenate([taus, tau_c])[order]
+            p = np.concatenate([p, corners])[order]
+            P = np.vstack([P, X[np.searchsorted(t, corners)]])[order]
+        return taus, p, P, None
+    return taus, p, P, dP * sdot[:, None]
+
+
+def commanded_acceleration(t, X, V, i: int, taus, p, P, W) -> np.ndarray:
+    """(n,) the largest |acceleration| of the command stream from point ``i`` through the brake points to rest,
+    under the interpolation contract. Hermite: the cubic of each segment (its acceleration is linear in s, so its
+    ends bound it), the junction at point i included. Linear: the change of chord velocity at each brake point
+    over the segment arriving there, as the gate measures a linear plan; at the path's own corners the change of
+    direction is the plan's, which the gate accepted, so only the brake's slowing down is judged there."""
+    tt = np.concatenate([[t[i]], t[i] + taus])
+    dt = np.diff(tt)[:, None]
+    Q = np.vstack([X[i][None], P])
+    dq = Q[1:] - Q[:-1]
+    if V is not None:
+        Wq = np.vstack([V[i][None], W])
+        a0 = (6 * dq - 2 * dt * (2 * Wq[:-1] + Wq[1:])) / dt ** 2
+        a1 = (-6 * dq + 2 * dt * (Wq[:-1] + 2 * Wq[1:])) / dt ** 2
+        return np.maximum(np.abs(a0).max(axis=0), np.abs(a1).max(axis=0))
+    chords = dq / dt
+    corner = np.isin(p[:-1], t)                           # brake points that are corners of the path
+    speed = np.linalg.norm(chords, axis=1)
+    change = np.where(corner[:, None],
+                      np.abs(speed[1:] - speed[:-1])[:, None] * np.abs(chords[1:]) / np.maximum(speed[1:], 1e-12)[:, None],
+                      np.abs(chords[1:] - chords[:-1]))
+    out = (change / dt[1:]).max(axis=0, initial=0.0)
+    return np.maximum(out, np.abs(chords[-1]) / dt[-1, 0])  # ... and at rest after the last point
+
+
+def plan_brake(ex: Execution, i: int | None = None) -> Brake:
+    """The fastest stop along the path from the last point sent (``ex.index``, or ``i``) that keeps every joint's
+    commanded acceleration within its limit, the junction at that point included: the time-scaling ṗ = 1 − r·τ
+    from the point's plan time, r the largest of a bisection between a stop at the path's end (or in
+    MAX_BRAKE_S) and one in 20 ms. Velocities are the path's scaled by ṗ ≤ 1: within the limits the gate
+    checked. When no r keeps the accelerations (a path at its limits), the slowest stop is taken and
+    ``within_limits`` says so."""
+    with ex.lock:
+        t, X, V = ex.t, ex.X, ex.V
+    i = max(0, min(ex.index if i is None else i, len(t) - 2))
+    amax = ex.amax if ex.amax is not None else np.full(X.shape[1], np.inf)
+    lim = np.isfinite(amax) & (amax > 0)
+    left = max(float(t[-1] - t[i]), 1e-3)
+    r_lo, r_hi = max(1.0 / (2 * left), 1.0 / MAX_BRAKE_S), 50.0
+    if r_lo >= r_hi:
+        r_lo = r_hi
+
+    def ratio(r):
+        taus, p, P, W = profile(ex, i, r, t, X, V)
+        a = commanded_acceleration(t, X, V, i, taus, p, P, W)
+        return (float(np.max(a[lim] / amax[lim])) if lim.any() else 0.0), (taus, p, P, W)
+
+    best = None
+    if not lim.any():
+        best = (r_hi, *ratio(r_hi))              # no limits: at rest in 20 ms
     else:
-        r = 5.0                                                        # no limits: at rest in 0.2 s
-    r = max(r, 1.0 / max(10.0, float(ex.t[-1])))                       # never slower than the plan itself
-    return r, 1.0 / r, min(float(ex.t[-1]), p0 + 0.5 / r)
+        lo, hi = math.log(r_lo), math.log(r_hi)
+        found = ratio(r_hi)
+        if found[0] <= 1.0 + 1e-6:
+            best = (r_hi, *found)
+        else:
+            for _ in range(SEARCH_STEPS):
+                mid = 0.5 * (lo + hi)
+                found = ratio(math.exp(mid))
+                if found[0] <= 1.0 + 1e-6:
+                    best, lo = (math.exp(mid), *found), mid
+                else:
+                    hi = mid
+            if best is None:
+                best = (r_lo, *ratio(r_lo))
+    r, worst, (taus, p, P, W) = best
+    return Brake(i, float(t[i]), float(r), taus, p, P, W, float(worst), worst <= 1.0 + 1e-6)
+
+
+def stopping(ex: Execution, i: int | None = None):
+    """The stop :func:`brake` would make now: (r, stop time [s], plan time reached when at rest)."""
+    b = plan_brake(ex, i)
+    return b.r, b.seconds, b.p_end
 
 
 def path(ex: Execution, p: np.ndarray):
     """Positions and velocities of the followed path (the interpolation contract) at plan times p."""
-    t = ex.t
+    return path_of(ex.t, ex.X, ex.V, p)
+
+
+def path_of(t, Xp, Vp, p: np.ndarray):
+    """:func:`path` of the points (t, Xp, Vp)."""
     i = np.clip(np.searchsorted(t, p, side="right") - 1, 0, len(t) - 2)
     dt = (t[i + 1] - t[i])[:, None]
     s = ((p - t[i])[:, None] / dt).clip(0, 1)
-    X0, X1 = ex.X[i], ex.X[i + 1]
-    if ex.V is None:
+    X0, X1 = Xp[i], Xp[i + 1]
+    if Vp is None:
         return X0 + s * (X1 - X0), (X1 - X0) / dt
-    V0, V1 = ex.V[i], ex.V[i + 1]
+    V0, V1 = Vp[i], Vp[i + 1]
     s2 = s * s                      # positions: the gate's own curve; velocities: its derivative / Δt
     dX = (6 * s2 - 6 * s) * (X0 - X1) + (3 * s2 - 4 * s + 1) * dt * V0 + (3 * s2 - 2 * s) * dt * V1
     return hermite(X0, V0, X1, V1, dt, s), dX / dt
 
 
 def brake(d, ex: Execution) -> None:
-    """Stream the rest of the path slowed down to rest: command points on the same path (sampled from the
-    interpolation the gate checked), so stopping never leaves the certified tube.
+    """Stream the rest of the path slowed down to rest (:func:`plan_brake`): command points on the same path,
+    continuing the curve from the last point sent — its position, velocity and (within the limits) acceleration
+    — so stopping never leaves the certified tube and never turns back.
 
-    A follower is one segment behind the last point it was sent: its reference is now at plan time
-    p0 = elapsed − Δt of the segment it is on. Each brake point is the path at the time-scaled
-    p(τ + h), sent at τ, reached over h (its ``t`` is h after the previous point's)."""
-    i = ex.index
-    now = time.monotonic() - ex.started
-    p0 = float(ex.t[0]) if i == 0 else float(np.clip(now - (ex.t[i] - ex.t[i - 1]), ex.t[i - 1], ex.t[i]))
-    r, T, _ = stopping(ex, p0)
-    h = min(0.01, T / 4)
-    taus = np.arange(1, int(math.ceil(T / h)) + 1) * h
-    taus[-1] = min(taus[-1], T)
-    p = np.minimum(p0 + taus - 0.5 * r * taus ** 2, float(ex.t[-1]))
-    sdot = np.maximum(1.0 - r * taus, 0.0)
-    X, dX = path(ex, p)
-    V = dX * sdot[:, None]
-    if ex.V is None:      # linear: a corner of the path is sent as a point of its own, so no corner is cut
-        corners = ex.t[(ex.t > p0) & (ex.t < p[-1])]
-        if corners.size:
-            tau_c = (1 - np.sqrt(np.maximum(1 - 2 * r * (corners - p0), 0))) / r
-            taus = np.concatenate([taus, tau_c])
-            order = np.argsort(taus, kind="stable")
-            taus = taus[order]
-            X = np.vstack([X, ex.X[np.searchsorted(ex.t, corners)]])[order]
-    interpolation = "linear" if ex.V is None else "hermite"
-    t0 = time.monotonic()
-    for k, tau in enumerate(taus):
-        delay = (taus[k - 1] if k else 0.0) - (time.monotonic() - t0)
+    A follower is one segment behind the last point it was sent: it reaches that point (``i``) one segment
+    after it was sent. The first brake point is sent then, each next one as the follower reaches the one before:
+    brake point k, on the path at p(τ_k) = t_i + τ_k − r τ_k²/2, goes out at τ_(k−1) with ``t`` = t_i + τ_k."""
+    b = plan_brake(ex)
+    i = b.i
+    with ex.lock:
+        t = ex.t
+    lag = float(t[i] - t[i - 1]) if i > 0 else 0.0
+    t0 = ex.started + float(t[i]) + lag                  # when the follower is at point i
+    interpolation = "linear" if b.V is None else "hermite"
+    for k, tau in enumerate(b.taus):
+        delay = t0 + (b.taus[k - 1] if k else 0.0) - time.monotonic()
         if delay > 0:
             time.sleep(delay)
-        point = {"execution": ex.id, "index": i, "t": float(ex.t[i]) + float(tau), "names": ex.names,
-                 "positions": X[k].tolist(), "interpolation": interpolation, "stopping": True}
-        if ex.V is not None:
-            point["velocities"] = V[k].tolist()
+        point = {"execution": ex.id, "index": i, "t": float(t[i]) + float(tau), "names": ex.names,
+                 "positions": b.X[k].tolist(), "interpolation": interpolation, "stopping": True}
+        if b.V is not None:
+            point["velocities"] = b.V[k].tolist()
         command(d, ex.robot, point)
     # the robot reaches the last point one step after it is sent; then one more joint state shows it at rest
-    time.sleep(max(0.0, float(taus[-1]) + h + 0.03 - (time.monotonic() - t0)))
-    ex.stop_info = {"from": p0, "to": float(p[-1]), "seconds": float(T), "deceleration": float(r)}
+    time.sleep(max(0.0, t0 + b.seconds + 0.03 - time.monotonic()))
+    ex.stop_info = {"from": b.p_s, "to": b.p_end, "seconds": b.seconds, "deceleration": b.r,
+                    "acceleration_ratio": b.ratio, "within_limits": b.within_limits}

@@ -98,8 +98,7 @@ def scene_changed(d, executions, version: int) -> None:
         if report["collision_count"]:
             c = report["collisions"][0] if report["collisions"] else {}
             hit_at = float(c.get("time", math.inf))
-            p0 = float(ex.t[max(ex.index, 0)])
-            _, _, p_end = stopping(ex, p0)
+            _, _, p_end = stopping(ex)
             within = " — within the stopping distance" if hit_at <= p_end else ""
             ex.abort(f"scene changed (version {version}): the remaining path collides ({c.get('a')} with "
                      f"{c.get('b')} at t = {hit_at:.3f} s){within}; stopping along the path by t = {p_end:.3f} s")
