@@ -387,3 +387,58 @@ def test_a_client_asking_while_the_daemon_starts_gets_answers_or_nothing_never_i
         poller.join(10)
         d.stop()
     assert "ok" in codes and "internal" not in codes, sorted(set(codes))
+
+
+def test_sigterm_on_a_fast_arm_brakes_to_rest_within_its_limits_and_says_stop(tmp_path):
+    """Issue 41.4: SIGTERM on a ur5 moving at 2–3 rad/s exited after 2.06 s mid-brake without sending
+    ``{stop: true}``: the arm coasted 2.31 rad where a brake at its 5 rad/s² limit needs 0.9 rad. Now the daemon
+    brakes along the path within the limit, sends ``{stop: true}``, and ends once the arm is at rest."""
+    import os
+    import signal
+    import msgpack
+    from daemon.codec import decode_arrays
+    from tests.conftest import client_when_up
+    from tests.test_executed_safety import hermite_accelerations
+    from tests.test_safe_execution import quintic
+    ep = endpoint()
+    proc = subprocess.Popen([sys.executable, "-m", "daemon", "run", "--listen", ep, "--data-dir", str(tmp_path),
+                             "--simulate", "ur5", "--rerun", "off"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        with client_when_up(ep) as c:
+            names = c.call("robots/ur5/describe", {})["joint_names"]
+            sent, states = [], []
+            c.bus.subscribe("motiond/robots/ur5/command", lambda p, k: sent.append(msgpack.unpackb(p)))
+            c.bus.subscribe("motiond/robots/ur5/joint_states",
+                            lambda p, k: states.append(decode_arrays(msgpack.unpackb(p))))
+            deadline = time.monotonic() + 10
+            while not states and time.monotonic() < deadline:
+                time.sleep(0.05)
+            q0 = np.asarray(states[-1]["positions"], dtype=float)
+            t, X, V = quintic(q0, q0 + np.array([3.0, 0, 0, 0, 0, 0]), 2.0, 101)   # 2.8 rad/s at 1 s
+            c.call("execute", {"plan": {"joint_names": names, "t": t, "positions": X, "velocities": V},
+                               "target": "ur5"})
+            time.sleep(1.0)
+            t0 = time.perf_counter()
+            os.killpg(proc.pid, signal.SIGTERM)
+            proc.wait(timeout=30)
+            took = time.perf_counter() - t0
+            time.sleep(0.2)
+        err = proc.stderr.read()
+        assert "Traceback" not in err, err
+        assert sent and sent[-1].get("stop"), sent[-1:]
+        regular = [m for m in sent if "positions" in m and not m.get("stopping")]
+        brake = [m for m in sent if m.get("stopping")]
+        tb = np.array([regular[-1]["t"]] + [m["t"] for m in brake])
+        Qb = np.array([regular[-1]["positions"]] + [m["positions"] for m in brake])
+        Wb = np.array([regular[-1]["velocities"]] + [m["velocities"] for m in brake])
+        assert Wb[0, 0] > 2.0 and abs(Wb[-1]).max() < 1e-9                # from full speed to rest ...
+        assert hermite_accelerations(tb, Qb, Wb).max() <= 1.01 * 5.0       # ... within the 5 rad/s² limit
+        travel = Qb[-1, 0] - Qb[0, 0]
+        assert travel <= Wb[0, 0] ** 2 / (2 * 5.0) * 1.6, travel           # near v²/2a, not a coast
+        assert abs(np.asarray(states[-1]["velocities"], dtype=float)).max() < 0.05   # at rest when it ended
+        print(f"SIGTERM at {Wb[0, 0]:.2f} rad/s: stopped in {took:.2f} s, braked {travel:.3f} rad")
+        assert took < 4.0
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)

@@ -4,8 +4,10 @@ the scene's re-check (:mod:`.watching`) and shutdown come through here."""
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
+import time
 from collections import OrderedDict
 
 import numpy as np
@@ -13,12 +15,18 @@ import numpy as np
 from ..errors import Conflict, NotFound, Unsafe
 from ..store import new_id
 from . import admission
+from .braking import MAX_BRAKE_S
 from .joint_states import JointStates
 from .options import KEEP_FINISHED, execution_options
+from .outbox import command
 from .retargeting import Retargeter
 from .state import Execution
 from .streaming import run
 from .watching import Watch, scene_changed
+
+log = logging.getLogger("motiond.executor")
+STOP_MARGIN_S = 0.5   # [s] past the longest brake, for a stop at shutdown
+REST_WAIT_S = 1.0     # [s] at most, after the brakes, for the measured states to show every robot at rest
 
 
 class Executor:
@@ -116,11 +124,28 @@ class Executor:
         return {"execution": ex.id, "state": ex.state, "index": max(ex.index, 0)}
 
     def stop_all(self) -> None:
-        """Stop every robot first (SIGTERM during an execution)."""
+        """Stop every robot first (SIGTERM during an execution): each brakes to rest along its path within its
+        limits (:func:`.braking.brake`) and is sent ``{stop: true}``. This waits for that — the brake's time at the
+        limits (at most MAX_BRAKE_S) plus STOP_MARGIN_S — and then until the measured states are at rest (below
+        ``execution.start_velocity``, at most REST_WAIT_S more); a robot whose execution thread did not end in
+        time is sent ``{stop: true}`` from here."""
         self.retargeter.stop()
+        stopped = []
         for ex in list(self.executions.values()):
             if ex.state == "running":
                 ex.abort("the daemon is stopping")
+                stopped.append(ex)
+        deadline = time.monotonic() + MAX_BRAKE_S + STOP_MARGIN_S
         for ex in list(self.executions.values()):
             if ex.thread is not None:
-                ex.thread.join(timeout=2)
+                ex.thread.join(timeout=max(0.0, deadline - time.monotonic()))
+                if ex.thread.is_alive():
+                    log.error("execution %s did not stop in time: {stop: true} sent to %s", ex.id, ex.robot)
+                    command(self.d, ex.robot, {"execution": ex.id, "stop": True})
+        rest = time.monotonic() + REST_WAIT_S
+        for ex in stopped:
+            while time.monotonic() < rest:
+                _, qd, _ = self.states.measured(ex.robot, ex.names)
+                if qd is None or float(np.nanmax(np.abs(qd), initial=0.0)) <= self.opts["start_velocity"]:
+                    break
+                time.sleep(0.01)
