@@ -293,11 +293,13 @@ class Daemon:
             extra.append(ob)
         return version, scene + extra
 
-    def check_trajectory(self, robot: str, names, t, X, V=None, A=None, obstacles=None, start_velocity=None) -> dict:
+    def check_trajectory(self, robot: str, names, t, X, V=None, A=None, obstacles=None, start_velocity=None,
+                         measured_start=None) -> dict:
         """The gate's report against the config's obstacles, the current scene and ``obstacles``;
-        it names the scene version and every obstacle used."""
+        it names the scene version and every obstacle used (``measured_start``: :meth:`Gate.check`)."""
         version, used = self.gate_obstacles(robot, obstacles)
-        report = self.robots.gate(robot).check(names, t, X, V, A, obstacles=used, start_velocity=start_velocity)
+        report = self.robots.gate(robot).check(names, t, X, V, A, obstacles=used, start_velocity=start_velocity,
+                                               measured_start=measured_start)
         report["scene_version"] = version
         return report
 

@@ -456,3 +456,29 @@ def test_random_scenes_and_plans_never_collide_on_the_simulator(sim):
         hits, n = log.colliding(d, "panda", scene)
         assert n > 50 and hits == 0, (trial, hits, n)
     assert accepted >= 2 and refused >= 1, (accepted, refused)
+
+
+def test_a_robot_pushed_past_a_position_limit_is_brought_back_by_a_checked_motion(sim):
+    """Issue 41.5: a robot outside a position limit could never be moved again — every motion, the approach back
+    into the limits too, was "refused by the safety gate (position at index 0)". A motion from where it is that
+    only goes back toward the limit runs; one that goes further out is still refused."""
+    d, c = sim
+    hi = d.robots.get("panda").by_name["panda_joint1"].upper
+    outside = DEFAULT.copy()
+    outside[0] = hi + 0.03                                  # pushed 3 cm past joint 1's upper limit
+    put(d, outside)
+    inside = DEFAULT.copy()
+    inside[0] = hi - 0.05
+    t, X, V = quintic(inside, inside - [0.3, 0, 0, 0, 0, 0, 0], 1.0, 51)
+    progress = Progress(c)
+    c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V},
+                       "target": "panda", "approach": True})
+    assert progress.final(10)["state"] == "done"
+    assert d.simulators["panda"].state()["positions"][0] < hi
+    put(d, outside)
+    t, X, V = quintic(outside, outside + [0.02, 0, 0, 0, 0, 0, 0], 1.0, 51)      # further out: refused
+    with pytest.raises(RemoteError) as e:
+        c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V},
+                           "target": "panda"})
+    assert e.value.code == "unsafe" and e.value.payload["report"]["first_failure"]["kind"] == "position"
+    put(d, DEFAULT)

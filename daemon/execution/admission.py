@@ -163,7 +163,8 @@ def approach_segment(opts: dict, robot, q, t, X, V, A):
 def checked(d, target, m: Motion, obstacles, again: int | None = None) -> dict:
     """The gate's report with the measured start, raising Unsafe when it fails (``again``: the scene version
     a first check used)."""
-    report = d.check_trajectory(target, m.names, m.t, m.X, m.V, m.A, obstacles, start_velocity=m.qd)
+    report = d.check_trajectory(target, m.names, m.t, m.X, m.V, m.A, obstacles, start_velocity=m.qd,
+                                measured_start=m.q)
     report["start"] = m.start
     if not report["ok"]:
         ff = report["first_failure"]

@@ -219,7 +219,8 @@ class Gate(TubeCertifier, JointLimitChecks):
 
     # ---- the check ----
     def check(self, names: list[str], t: np.ndarray, X: np.ndarray, velocities=None, accelerations=None,
-              obstacles: list | None = None, start_velocity: np.ndarray | None = None) -> dict:
+              obstacles: list | None = None, start_velocity: np.ndarray | None = None,
+              measured_start: np.ndarray | None = None) -> dict:
         """Check a trajectory: names (k joints), t (T,) [s], X (T, k) positions; returns a CheckReport.
 
         ``velocities`` (T, k), when given, are what the robot is sent: the motion between points
@@ -227,11 +228,14 @@ class Gate(TubeCertifier, JointLimitChecks):
         the velocity it really has, ``start_velocity`` (k,) (default: at rest), whatever the
         plan's first velocity says: that is the curve of the first segment the follower takes
         and the one checked. ``accelerations`` are only compared with the recomputed ones.
+        ``measured_start`` (k,): the robot's measured positions before it follows the trajectory; a joint
+        outside its range there may only move back toward it (:meth:`limits`).
         Checks of one robot take turns (its pinocchio data and collision pools are shared)."""
         with self._lock:
-            return self._check(names, t, X, velocities, accelerations, obstacles, start_velocity)
+            return self._check(names, t, X, velocities, accelerations, obstacles, start_velocity, measured_start)
 
-    def _check(self, names, t, X, velocities, accelerations, obstacles, start_velocity=None) -> dict:
+    def _check(self, names, t, X, velocities, accelerations, obstacles, start_velocity=None,
+               measured_start: np.ndarray | None = None) -> dict:
         t0 = time.perf_counter()
         r = self.robot
         joints = r.columns(names)
@@ -243,7 +247,7 @@ class Gate(TubeCertifier, JointLimitChecks):
             velocities = np.array(velocities, dtype=float, copy=True)
             velocities[0] = 0.0 if start_velocity is None else start_velocity
         S, vel, acc, between = followed_motion(t, X, velocities)
-        violations, n_viol = self.limits(joints, names, t, X, vel, acc, between)
+        violations, n_viol = self.limits(joints, names, t, X, vel, acc, between, measured_start)
         mismatch, n_mis = self.mismatches(joints, names, t, X, supplied, accelerations)
         violations += mismatch[: max(0, MAX_REPORTED - len(violations))]
         n_viol += n_mis

@@ -26,15 +26,22 @@ class JointLimitChecks:
                 for a in ("lower", "upper", "velocity", "acceleration"))
         return hit
 
-    def limits(self, joints, names, t, X, vel, acc, between=None):
+    def limits(self, joints, names, t, X, vel, acc, between=None, measured_start=None):
         """Every position/velocity/acceleration limit violation of the followed motion (at most MAX_REPORTED listed).
 
         ``vel``, ``acc`` and ``between`` (the positions reached between points) are (values, index, time)
         from :func:`followed_motion`; a position limit crossed between points is reported with
-        ``between: true`` at the index of the segment's first point."""
+        ``between: true`` at the index of the segment's first point.
+
+        ``measured_start`` (k,): where the robot is measured to be before it follows this motion (an execution's
+        check). A joint that is outside its range there may move back toward it and never further out: its bound
+        on that side is where it is, so a robot pushed past a limit can be brought back by a checked motion."""
         eps = 1e-9
         out, count = [], 0
         _, lo, hi, vmax, amax = self._joint_arrays(joints)
+        if measured_start is not None:
+            q = np.asarray(measured_start, dtype=float)
+            lo, hi = np.minimum(lo, q), np.maximum(hi, q)
         idx = np.arange(len(t))
         pos_bad = lambda v: (v < lo - eps) | (v > hi + eps)  # noqa: E731
         pos_limit = lambda v, c: lo[c] if v < lo[c] else hi[c]  # noqa: E731
