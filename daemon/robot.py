@@ -155,6 +155,19 @@ class Robot:
         return [j.name for j in self.joints]
 
     # ---- configurations ----
+    def in_range(self, names: list[str], values, field: str) -> None:
+        """Raise BadRequest when a value of joints ``names`` lies outside its joint's position range, naming the
+        field, the joint, the value and the range (goals and starts are refused before any planning)."""
+        v = np.asarray(values, dtype=float).reshape(-1)
+        joints = self.columns(names)
+        lo = np.array([j.lower for j in joints])
+        hi = np.array([j.upper for j in joints])
+        bad = np.flatnonzero((v < lo - 1e-9) | (v > hi + 1e-9))
+        if bad.size:
+            k = int(bad[0])
+            raise BadRequest(f"{field}[{k}]: {names[k]} = {v[k]:.6g} is outside its range "
+                             f"[{lo[k]:.6g}, {hi[k]:.6g}] on robot {self.name!r}")
+
     def columns(self, names: list[str], field: str = "joint_names") -> list[Joint]:
         unknown = [n for n in names if n not in self.by_name]
         if unknown:

@@ -133,3 +133,29 @@ def test_concurrent_plans_get_the_same_gate_verdict(client):
              for r in reports[1::2]}
     assert len(free) == 1 and len(boxed) == 1, (free, boxed)
     assert next(iter(free))[0] and not next(iter(boxed))[0]          # the crate is in the sweep's way
+
+
+def test_goals_and_starts_outside_a_joints_range_are_refused_before_planning(client):
+    """Issue 43.3 (and 40's plan to [100]*7, which tied up the gate for seconds while an execution ran): a goal
+    or start outside a joint's range is bad_request naming the field, the joint, the value and the range, at
+    once; so is an execute whose first point is outside."""
+    import time
+    demo = client.call("demos/add", panda_demo())["id"]
+    model = client.call("learn", {"learner": "dmp", "demos": [demo]})["model"]["id"]
+    t0 = time.perf_counter()
+    with pytest.raises(RemoteError) as e:
+        client.call("plan", {"model": model, "goal": [100.0] * 7})
+    took = time.perf_counter() - t0
+    assert e.value.code == "bad_request" and e.value.message.startswith("goal[0]: panda_joint1 = 100 is outside")
+    assert "[-2.8973, 2.8973]" in e.value.message and took < 0.5
+    start = DEFAULT.copy()
+    start[3] = 0.1                                  # joint 4 is at most -0.0698
+    with pytest.raises(RemoteError) as e:
+        client.call("plan", {"model": model, "start": start.tolist(), "goal": DEFAULT.tolist()})
+    assert e.value.code == "bad_request" and e.value.message.startswith("start[3]: panda_joint4 = 0.1 is outside")
+    t = np.linspace(0, 1, 11)
+    X = np.tile(start, (11, 1))
+    with pytest.raises(RemoteError) as e:
+        client.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X}, "target": "panda"})
+    assert e.value.code == "bad_request" and e.value.message.startswith("plan.positions[0][3]: panda_joint4")
+    client.call("plan", {"model": model, "goal": (DEFAULT + 0.1).tolist()})   # inside: planned as before

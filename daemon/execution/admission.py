@@ -67,6 +67,7 @@ def arrays_of(robot, plan: dict):
         if plan.get("velocities") is not None else None
     A = as_array(plan["accelerations"], "plan.accelerations", ndim=2, rows=len(t), cols=len(names)) \
         if plan.get("accelerations") is not None else None
+    robot.in_range(names, X[0], "plan.positions[0]")
     return names, t, X, V, A
 
 

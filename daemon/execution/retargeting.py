@@ -176,6 +176,7 @@ class Retargeter:
                     for k, v in goal.items()}
         else:
             goal = as_array(msg.get("goal"), "goal", ndim=1, cols=len(src["names"]))
+            self.d.robots.get(ex.robot).in_range(src["names"], goal, "goal")
         return ex, src, model, summary, pose, goal
 
     def _remainder_tube(self, ex: Execution, k: int, j0: int, t_all, tube_all, t_new, X_new, V_new):

@@ -28,6 +28,8 @@ class PlanServices(ServiceBase):
         for key in ("cycles", "amplitude"):
             if key in msg and not getattr(model, "rhythmic", False):
                 raise BadRequest(f"{key}: only rhythmic models take it (this is a {summary['learner']} model)")
+        if model.space == "joint" and model.robot is not None:
+            self._in_range(model, msg)
         req = PlanRequest.from_wire(msg)
         if (msg.get("start") is None and msg.get("observed") is None and model.space == "joint"
                 and model.robot is not None and getattr(model, "start_shifted", False)):
@@ -70,6 +72,23 @@ class PlanServices(ServiceBase):
         self.d.viz.plan(plan_id, plan)
         self.d.emit("planned", id=plan_id, model=summary["id"], ok=None if report is None else report["ok"])
         return {**plan, "id": plan_id}
+
+    def _in_range(self, model, msg: dict) -> None:
+        """A joint-space model's goal and start (numbers, one per joint) inside its robot's joint ranges, or
+        BadRequest naming the field, the joint, the value and the range — before any planning."""
+        names = list(model.joint_names)
+        try:
+            robot = self.d.robots.get(model.robot)
+            robot.columns(names)
+        except Exception:  # noqa: BLE001 - a model whose robot is not set up here: the plan is not checked
+            return
+        for field in ("goal", "start"):
+            value = msg.get(field)
+            if value is None or isinstance(value, (dict, str)):
+                continue
+            arr = as_array(value, field, ndim=1)
+            if arr.shape[0] == len(names):
+                robot.in_range(names, arr, field)
 
     def _measured_start(self, model) -> list:
         """Where the model's robot is (its measured joints): the start of a start-shifted movement (a motion
