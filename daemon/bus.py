@@ -162,12 +162,15 @@ class Bus:
     # ---- serving ----
     max_payload: int = 64 * 1024 * 1024
 
-    def serve(self, key: str, handler: Handler, light: bool = False, long: bool = False) -> None:
+    def serve(self, key: str, handler: Handler, light: bool = False, long: bool = False,
+              max_payload: int | None = None) -> None:
         """Declare a queryable on ``key``; ``handler(payload, key) -> reply bytes``.
 
         Only a query on exactly ``key`` runs the handler: a wildcard query (``motiond/**``) reaches every
-        queryable it intersects, with the same payload, and gets a ``bad_request`` from each instead."""
+        queryable it intersects, with the same payload, and gets a ``bad_request`` from each instead.
+        ``max_payload``: this service's own limit (below the daemon's), for requests that hold no bulk data."""
         pool = self._light if light else self._long if long else self._pool
+        own = max_payload
 
         def on_query(query):
             concrete = str(query.key_expr)
@@ -183,6 +186,11 @@ class Bus:
                 with query:
                     Bus._reply_err(query, codec.pack({"code": "too_large", "message": f"payload is {size} bytes, the "
                                    f"limit is {self.max_payload} (config max_payload)"}), as_json)
+                return
+            if own is not None and size > own:  # a request of ids and small fields: never worth decoding
+                with query:
+                    Bus._reply_err(query, codec.pack({"code": "too_large", "message": f"payload is {size} bytes; "
+                                   f"{key} takes at most {own} (its request holds no bulk data)"}), as_json)
                 return
             deadline = time.monotonic() + _client_timeout(query)
             if long and not self._long_slots.acquire(blocking=False):

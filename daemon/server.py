@@ -126,15 +126,17 @@ class Daemon:
             except BadRequest as e:
                 raise StartError(f"simulate {spec!r}: {e.message}") from None
         # the services last: a request that arrives as soon as one is declared finds every part in place
-        light = self.services.LIGHT
+        light, small = self.services.LIGHT, self.services.SMALL
         for name, (req_schema, reply_schema, method) in self.services.TABLE.items():
             self.bus.serve(self.keys.service(name), self._handler(name, req_schema, reply_schema,
                                                                   getattr(self.services, method)), light=name in light,
-                           long=name in self.services.LONG)
+                           long=name in self.services.LONG,
+                           max_payload=self.services.SMALL_PAYLOAD if name in small else None)
         for pattern, (req_schema, reply_schema, method) in self.services.PATTERNS.items():
             self.bus.serve(self.keys.service(pattern), self._handler(pattern, req_schema, reply_schema,
                                                                      getattr(self.services, method), with_key=True),
-                           light=pattern in light)
+                           light=pattern in light,
+                           max_payload=self.services.SMALL_PAYLOAD if pattern in small else None)
         self.bus.token(self.keys.alive(self.cfg.name))
         # the fleet: one token per daemon under one prefix (motiond fleet lists them); others coming and going
         self.bus.token(fleet_key(self.cfg.name, self.cfg.namespace))

@@ -637,3 +637,25 @@ def test_long_requests_cannot_starve_plan_scene_and_execute(sim):
         th.join(60)
     assert outcomes.count("conflict") == 2, outcomes      # 2 running + 8 queued; the 11th and 12th refused at once
     assert set(outcomes) <= {"max_seconds", "conflict", "episodes"}
+
+
+def test_a_small_service_refuses_a_payload_of_millions_of_tiny_maps_at_once_and_the_motion_goes_on(sim):
+    """Issue 40: a viewer's ``info`` with 2 MB of two million empty maps took 5 s to decode and validate, and
+    aborted the operator's running execution 3 of 3 times ("joint states went stale"). A service whose request
+    holds no bulk data refuses it as too_large before decoding; the execution ends done."""
+    d, c = sim
+    put(d, DEFAULT)
+    t, X, V = quintic(DEFAULT, DEFAULT + [0.6, 0, 0, 0, 0, 0, 0], 1.5, 76)
+    progress = Progress(c)
+    c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V}, "target": "panda"})
+    payload = msgpack.packb({"x": [{}] * 2_000_000})
+    took = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        (ok, reply), = c.raw("info", payload)
+        took.append(time.perf_counter() - t0)
+        err = msgpack.unpackb(reply)
+        assert not ok and err["code"] == "too_large" and "info takes at most 65536" in err["message"], err
+    assert min(took) < 0.05, took
+    assert progress.final(10)["state"] == "done"
+    assert c.call("info")["name"]                          # and a small info is answered as ever

@@ -49,6 +49,14 @@ class ServiceTable:
              "plans/list", "plans/get",
              "robots/*/describe", "executions/*/cancel"}
 
+    #: services whose requests hold only ids and small fields: a payload over SMALL_PAYLOAD is refused as
+    #: too_large before it is decoded (a 2 MB ``info`` of two million empty maps took 5 s to decode and validate)
+    SMALL = {"info", "demos/list", "demos/get", "demos/delete", "models/list", "models/get", "models/delete",
+             "models/activate", "plans/list", "plans/get", "plans/delete", "scene/get", "scene/remove",
+             "record/start", "record/stop", "record/cancel", "refine/stop",
+             "robots/*/describe", "executions/*/cancel", "executions/*/retarget"}
+    SMALL_PAYLOAD = 65536
+
     #: long services: a pool of their own with a bounded queue (a full queue answers conflict "busy")
     LONG = {"refine", "refine/start", "refine/tell", "refine/stop", "learn", "ik", "recognize", "record/stop",
             "models/update"}
