@@ -3,6 +3,7 @@ point ahead of the streamer, checked by the gate, certified and swapped in — a
 
 from __future__ import annotations
 
+import json
 import logging
 import queue
 import threading
@@ -17,6 +18,8 @@ from ..ik import joint_path
 from ..learning import PlanRequest
 from ..safety import TUBE_LEVELS
 from .options import RETARGET_CHECK_S, RETARGET_SLACK_S, RETARGET_TUBE_S
+
+GOAL_EVENT_S = 1.0    # [s] at most one execution_goal_malformed event this often per execution
 from .state import Execution, splice
 
 log = logging.getLogger("motiond.executor")
@@ -265,21 +268,41 @@ class Retargeter:
             ex.abort(f"the certified tube of the new remainder could not be built: {type(e).__name__}: {e}")
 
     def follow_goals(self, ex: Execution) -> None:
-        """``<ns>/executions/<id>/goal`` (a topic, ``{goal}``, e.g. a tracked target at up to 50 Hz): each new goal
-        retargets the execution; goals that arrive while one is being switched to are coalesced (the latest
-        wins). Refusals and errors are events (``execution_retarget_refused``), never a stop."""
+        """``<ns>/executions/<id>/goal`` (a topic, ``{goal}`` in msgpack or JSON, e.g. a tracked target at up to
+        50 Hz): each new goal retargets the execution; goals that arrive while one is being switched to are
+        coalesced (the latest wins). Only a put on exactly this key counts: one on a wildcard
+        (``executions/*/goal``) retargets nothing. Malformed goals and refusals are counted and said in events
+        (``execution_goal_malformed`` at most once a second with the counts, ``execution_retarget_refused``),
+        never a stop; ``execution_goals`` sums them up when the execution ends."""
         key = self.d.keys.execution(ex.id) + "/goal"
         latest: dict = {}
         wake = threading.Event()
+        counts = {"received": 0, "retargeted": 0, "refused": 0, "malformed": 0, "not_exact": 0}
+        said = [0.0]
+
+        def malformed(why: str) -> None:
+            counts["malformed"] += 1
+            now = time.monotonic()
+            if now - said[0] >= GOAL_EVENT_S:
+                said[0] = now
+                self.d.emit("execution_goal_malformed", execution=ex.id, robot=ex.robot, why=why,
+                            malformed=counts["malformed"], not_exact=counts["not_exact"])
 
         def on_goal(payload: bytes, k: str) -> None:
-            try:
-                msg = codec.unpack(payload, 1 << 16)
-            except Exception:  # noqa: BLE001 - not a goal message
+            if k != key:                      # a wildcard put reaches every execution's subscriber
+                counts["not_exact"] += 1
                 return
-            if isinstance(msg, dict) and "goal" in msg:
-                latest["msg"] = msg
-                wake.set()
+            counts["received"] += 1
+            try:
+                msg = json.loads(payload) if payload[:1] == b"{" else codec.unpack(payload, 1 << 16)
+            except Exception as e:  # noqa: BLE001 - not a goal message
+                malformed(f"not msgpack or JSON: {type(e).__name__}")
+                return
+            if not (isinstance(msg, dict) and isinstance(msg.get("goal"), (list, dict))):
+                malformed("expected {goal: [...]} or {goal: {position?, orientation?}}")
+                return
+            latest["msg"] = msg
+            wake.set()
         sub = self.d.bus.subscribe(key, on_goal, direct=True)
 
         def follow() -> None:
@@ -292,8 +315,10 @@ class Retargeter:
                     if msg is None:
                         continue
                     try:
-                        self.retarget({"goal": msg["goal"]}, self.d.keys.execution(ex.id) + "/retarget")
+                        reply = self.retarget({"goal": msg["goal"]}, self.d.keys.execution(ex.id) + "/retarget")
+                        counts["retargeted" if reply.get("switched") else "refused"] += 1
                     except Exception as e:  # noqa: BLE001 - a bad goal on a topic: said, the motion goes on
+                        counts["refused"] += 1
                         self.d.emit("execution_retarget_refused", execution=ex.id, robot=ex.robot,
                                     why=f"{type(e).__name__}: {getattr(e, 'message', e)}")
             finally:
@@ -301,6 +326,8 @@ class Retargeter:
                     self.d.bus.unsubscribe(sub)
                 except Exception:  # noqa: BLE001 - the bus is closing
                     pass
+                if counts["received"] or counts["not_exact"]:
+                    self.d.emit("execution_goals", execution=ex.id, robot=ex.robot, **counts)
         threading.Thread(target=follow, name=f"goals-{ex.id}", daemon=True).start()
 
     def stop(self) -> None:

@@ -296,3 +296,37 @@ def test_a_goal_streamed_at_50_hz_is_followed(cell):
     assert np.abs(q - goal).max() < 0.01, q - goal
     switched = [e for e in events if e.get("event") == "execution_retargeted" and e.get("execution") == ex]
     assert 5 <= len(switched) <= 50, len(switched)            # coalesced: at most one per goal, many switches
+
+
+def test_the_goal_topic_takes_only_its_exact_key_counts_malformed_goals_and_reads_json(cell):
+    """Issue 40: one put on executions/*/goal retargeted every running execution, and malformed goals were
+    dropped with no count and no event (20,000 puts, one in five malformed: 0 refusals reported). Issue 45.9: a
+    JSON {goal} was silently dropped."""
+    import json
+    d, c, model = cell
+    at_rest(d)
+    states = States(c)
+    events = []
+    c.bus.subscribe("motiond/events", lambda p, k: events.append(msgpack.unpackb(p)))
+    plan = c.call("plan", {"model": model, "dt": 0.01})
+    ex = c.call("execute", {"plan": plan["id"], "target": "panda"})["execution"]
+    base = DEFAULT + np.array([0.5, 0.3, 0, 0.3, 0, 0, 0])
+    time.sleep(0.3)
+    c.bus.publish("motiond/executions/*/goal", msgpack.packb({"goal": (base + [0.1, 0, 0, 0, 0, 0, 0]).tolist()}))
+    for junk in (b"\xc1", msgpack.packb({"goal": "up"}), msgpack.packb([1, 2]), b"{not json"):
+        c.bus.publish(f"motiond/executions/{ex}/goal", junk)
+    time.sleep(0.3)
+    mine = [e for e in events if e.get("execution") == ex]
+    assert not [e for e in mine if e["event"] == "execution_retargeted"]     # the wildcard moved nothing
+    assert [e for e in mine if e["event"] == "execution_goal_malformed"]      # the junk was said
+    goal = base + np.array([0.08, -0.04, 0, 0, 0, 0, 0])
+    c.bus.publish(f"motiond/executions/{ex}/goal", json.dumps({"goal": goal.tolist()}).encode())
+    final = states.final(ex)
+    assert final["state"] == "done", final.get("reason")
+    time.sleep(0.3)
+    with states.lock:
+        q = states.rows[-1][1]
+    assert np.abs(q - goal).max() < 0.01, q - goal                            # the JSON goal was followed
+    summary = [e for e in events if e.get("event") == "execution_goals" and e.get("execution") == ex]
+    assert summary and summary[-1]["malformed"] == 4 and summary[-1]["not_exact"] == 1
+    assert summary[-1]["retargeted"] == 1 and summary[-1]["received"] == 5
