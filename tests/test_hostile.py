@@ -659,3 +659,30 @@ def test_a_small_service_refuses_a_payload_of_millions_of_tiny_maps_at_once_and_
     assert min(took) < 0.05, took
     assert progress.final(10)["state"] == "done"
     assert c.call("info")["name"]                          # and a small info is answered as ever
+
+
+def test_request_work_that_holds_the_process_up_does_not_look_like_a_silent_robot(sim):
+    """Issue 40: a viewer's allowed request aborted the operator's execution 3 of 3 times ("joint states went
+    stale"): request work held the interpreter (a C call keeps the GIL), the watch woke to a state hundreds of
+    milliseconds old and blamed the robot. The watch now judges on its own clock too: a hold-up of the loop itself
+    is this daemon's silence. Three 0.3 s hold-ups during a 1.5 s execution: it ends done."""
+    d, c = sim
+    put(d, DEFAULT)
+    blob = msgpack.packb([{}] * 2_500_000)
+    t0 = time.perf_counter()
+    msgpack.unpackb(blob)
+    hold = time.perf_counter() - t0                     # one C call holding the GIL for this long
+    t, X, V = quintic(DEFAULT, DEFAULT + [0.6, 0, 0, 0, 0, 0, 0], 1.5, 76)
+    progress = Progress(c)
+    c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V}, "target": "panda"})
+
+    def hog():
+        for _ in range(3):
+            time.sleep(0.15)
+            msgpack.unpackb(blob)
+    th = threading.Thread(target=hog)
+    th.start()
+    final = progress.final(15)
+    th.join()
+    assert hold > 0.15, hold                              # really longer than execution.stale_after (0.1 s)
+    assert final["state"] == "done", final.get("reason")

@@ -476,9 +476,16 @@ def test_a_robot_pushed_past_a_position_limit_is_brought_back_by_a_checked_motio
     assert progress.final(10)["state"] == "done"
     assert d.simulators["panda"].state()["positions"][0] < hi
     put(d, outside)
-    t, X, V = quintic(outside, outside + [0.02, 0, 0, 0, 0, 0, 0], 1.0, 51)      # further out: refused
+    further = inside.copy()
+    further[0] = hi + 0.05                                  # back in, then further out than it was: refused
+    t, X, V = quintic(inside, further, 1.0, 51)
+    with pytest.raises(RemoteError) as e:
+        c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V},
+                           "target": "panda", "approach": True})
+    assert e.value.code == "unsafe" and e.value.payload["report"]["first_failure"]["kind"] == "position"
+    t, X, V = quintic(outside, inside, 1.0, 51)             # a plan may not start outside the range itself
     with pytest.raises(RemoteError) as e:
         c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V},
                            "target": "panda"})
-    assert e.value.code == "unsafe" and e.value.payload["report"]["first_failure"]["kind"] == "position"
+    assert e.value.code == "bad_request" and e.value.message.startswith("plan.positions[0][0]: panda_joint1")
     put(d, DEFAULT)

@@ -37,6 +37,9 @@ class Execution:
         self.lock = threading.Lock()          # guards (t, X, V, tube) against a retarget swapping them
         self.source: dict | None = None       # the stored plan's model and timing (what a retarget replans)
         self.retargets = 0
+        self.watched_at: float | None = None   # [s, monotonic] the watch's last tick
+        self.resumed_at: float | None = None   # when the loop last resumed after being held up itself
+        self.stalled = 0.0                     # [s] how long that hold-up was
 
     def abort(self, reason: str) -> None:
         if self.reason is None:

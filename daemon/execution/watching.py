@@ -4,11 +4,16 @@ sources included), and the remaining path against a changed scene."""
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 
 from .braking import stopping
+from .options import WATCH_S
 from .state import Execution
+
+#: the watch runs every WATCH_S; a tick later than this means the loop itself was held up
+STALL_S = 5 * WATCH_S
 
 
 def near(ex: Execution, q: np.ndarray, ref: np.ndarray) -> np.ndarray:
@@ -25,8 +30,21 @@ class Watch:
         self.states, self.opts = states, opts
 
     def check(self, ex: Execution, now: float) -> str | None:
-        """Why the robot must stop now (stale joint states, tracking error, leaving the certified tube), or None."""
+        """Why the robot must stop now (stale joint states, tracking error, leaving the certified tube), or None.
+
+        Judged on the loop's own clock too: when the watch itself ran late (the process was held up — the GIL,
+        the machine), the states that did not arrive meanwhile were this daemon's silence, not the robot's. So
+        only the time since the loop resumed counts toward staleness, and for the tracking lag plus that
+        hold-up the window of commanded points reaches that much further back (the robot, or this daemon's
+        simulator of it, fell behind while nothing was sent). The tube is the same checked path's: a measured
+        state certified by any of its samples keeps margin/2."""
+        mono = time.monotonic()
+        if ex.watched_at is not None and mono - ex.watched_at > STALL_S:
+            ex.resumed_at, ex.stalled = mono, mono - ex.watched_at
+        ex.watched_at = mono
         q, age = self.states.latest(ex.robot, ex.names)
+        if q is not None and ex.resumed_at is not None:
+            age = min(age, mono - ex.resumed_at)
         if q is None or age > self.opts["stale_after"]:
             return (f"joint states of {ex.robot!r} went stale: the last one is {age * 1000:.0f} ms old "
                     f"(execution.stale_after = {self.opts['stale_after'] * 1000:.0f} ms)")
@@ -38,7 +56,10 @@ class Watch:
         with ex.lock:
             t_all, X_all, tube = ex.t, ex.X, ex.tube
         hi_i = max(ex.index, 0)
-        lo_i = max(0, int(np.searchsorted(t_all, now - self.opts["tracking_lag"], side="right")) - 2)
+        lag = self.opts["tracking_lag"]
+        if ex.resumed_at is not None and mono - ex.resumed_at < lag + ex.stalled:
+            lag += ex.stalled
+        lo_i = max(0, int(np.searchsorted(t_all, now - lag, side="right")) - 2)
         lo_i = min(lo_i, hi_i)
         window = X_all[lo_i:hi_i + 1]
         lo, hi = window.min(axis=0), window.max(axis=0)
