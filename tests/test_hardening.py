@@ -80,7 +80,10 @@ def test_numbers_too_large_to_integrate_are_refused_naming_the_field(ctx, field)
     d, c, ep, ids = ctx
     got, message = code(c, "plan", {"model": ids["model"], field: [1e300] * 7})
     assert got == "bad_request" and message.startswith(f"{field}: values beyond ±1e+12"), message
-    assert code(c, "plan", {"model": ids["model"], field: [1e11] * 7, "check": False}) == (None, None)
+    # a value that can be integrated but lies outside a joint's range is refused before planning too (issue 43.3:
+    # this test once accepted [1e11] * 7 with check: false)
+    got, message = code(c, "plan", {"model": ids["model"], field: [1e11] * 7, "check": False})
+    assert got == "bad_request" and message.startswith(f"{field}[0]: panda_joint1 = 1e+11 is outside its range")
 
 
 def test_integers_are_integers_and_d_is_bounded(ctx):

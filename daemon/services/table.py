@@ -53,7 +53,7 @@ class ServiceTable:
     #: too_large before it is decoded (a 2 MB ``info`` of two million empty maps took 5 s to decode and validate)
     SMALL = {"info", "demos/list", "demos/get", "demos/delete", "models/list", "models/get", "models/delete",
              "models/activate", "plans/list", "plans/get", "plans/delete", "scene/get", "scene/remove",
-             "record/start", "record/stop", "record/cancel", "refine/stop",
+             "record/stop", "record/cancel", "refine/stop",
              "robots/*/describe", "executions/*/cancel", "executions/*/retarget"}
     SMALL_PAYLOAD = 65536
 
