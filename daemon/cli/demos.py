@@ -10,11 +10,86 @@ from .files import read_demo_file
 
 def demos_arguments(p) -> None:
     p.add_argument("action", choices=["add", "list", "get", "delete"], help="what to do with demos")
-    p.add_argument("target", nargs="?", help="FILE (add: .csv with a time column, or .npz) or demo id")
+    p.add_argument("target", nargs="?", help="FILE (add: .csv with a time column, .npz, or a ROS bag: a rosbag2 "
+                                             "folder, .mcap, .db3 or ROS 1 .bag) or demo id")
     p.add_argument("--robot", help="add: the robot the demo was recorded on; list: only this robot's")
     p.add_argument("--label", help="add: the demo's label (a motion library's class); list: only this label's")
     p.add_argument("--time-column", default=None, help="CSV column holding time (default: t or time)")
     p.add_argument("--dt", type=float, default=None, help="CSV without a time column: the sample period [s]")
+    p.add_argument("--topic", default="/joint_states", help="bag: the sensor_msgs/JointState topic (default %(default)s)")
+    p.add_argument("--split", action="store_true", help="bag: one demo per movement, cut at the arm's rests")
+    p.add_argument("--start", type=float, help="bag: from this many seconds after its first joint state")
+    p.add_argument("--end", type=float, help="bag: up to this many seconds after its first joint state")
+
+
+def demos_run(args) -> int:
+    """``demos add BAG`` makes one demo per movement (or one), the rest is one call."""
+    from ..bags import is_bag
+    from .calls import cmd_client
+    if args.action == "add" and args.target and is_bag(args.target):
+        return add_from_bag(args)
+    return cmd_client(args, DEMOS)
+
+
+def add_from_bag(args) -> int:
+    """The joint states of a bag as demos (``--robot``: its joints only, by name); prints each demo, or with
+    ``-q`` only the ids, one a line."""
+    import sys
+
+    from ..bags import BagError, read_joint_states, split_at_rests
+    from .calls import client, guarded
+    from .output import jsonable
+    try:
+        rec = read_joint_states(args.target, args.topic, args.start, args.end)
+    except BagError as e:
+        raise SystemExit(f"motiond: {e}") from None
+    names, X = rec.names, rec.positions
+
+    def add_all():
+        out = []
+        with client(args) as c:
+            cols = list(range(len(names)))
+            if args.robot:
+                robot_joints = c.call(f"robots/{args.robot}/describe", {})["joint_names"]
+                cols = [i for i, n in enumerate(names) if n in robot_joints]
+                extra = [n for n in names if n not in robot_joints]
+                missing = [n for n in robot_joints if n not in names]
+                if not cols:
+                    raise SystemExit(f"motiond: {args.target}: none of its joints {names[:8]} is a joint of "
+                                     f"{args.robot!r} ({robot_joints[:8]})")
+                if extra and not args.quiet:
+                    print(f"motiond: {args.topic}: joints not of {args.robot!r} dropped: {', '.join(extra)}",
+                          file=sys.stderr)
+                if missing and not args.quiet:
+                    print(f"motiond: {args.topic}: the bag has no {', '.join(missing)}: the demos hold "
+                          f"{len(cols)} of {args.robot!r}'s {len(robot_joints)} joints", file=sys.stderr)
+            parts = split_at_rests(rec.t, X[:, cols]) if args.split else [slice(0, len(rec.t))]
+            if not parts:
+                raise SystemExit(f"motiond: {args.target}: no movement in {args.topic} (every joint slower "
+                                 "than 0.02 rad/s throughout); add it without --split to keep it whole")
+            for sl in parts:
+                req = {"t": rec.t[sl] - rec.t[sl][0], "positions": X[sl][:, cols],
+                       "joint_names": [names[i] for i in cols],
+                       "meta": {"source": {"bag": str(args.target), "topic": args.topic,
+                                           "from": float(rec.t[sl][0]), "to": float(rec.t[sl][-1])}}}
+                for k in ("robot", "label"):
+                    if getattr(args, k):
+                        req[k] = getattr(args, k)
+                out.append((c.call("demos/add", req), req))
+        return out
+    added, code = guarded(add_all)
+    if code:
+        return code
+    for reply, req in added:
+        if args.json:
+            print(json.dumps(jsonable(reply)))
+        elif args.quiet:
+            print(reply["id"])
+        else:
+            src = req["meta"]["source"]
+            print(f"demo {reply['id']}: {len(req['t'])} samples over {req['t'][-1]:.2f} s of "
+                  f"{len(req['joint_names'])} joints ({args.topic} {src['from']:.2f}–{src['to']:.2f} s)")
+    return 0
 
 
 def demos_request(args) -> tuple[str, dict]:
@@ -81,8 +156,11 @@ def record_summary(service: str, r: dict) -> str | None:
     return None
 
 
+DEMOS = Command("demos", "add (a CSV, .npz or ROS bag), list, get or delete demos", demos_arguments, demos_request,
+                demos_summary, run=demos_run)
+
 COMMANDS = [
-    Command("demos", "add, list, get or delete demos", demos_arguments, demos_request, demos_summary),
+    DEMOS,
     Command("record", "record a demonstration: start (prints the session), stop SESSION, cancel SESSION",
             record_arguments, record_request, record_summary),
 ]
