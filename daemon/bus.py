@@ -277,6 +277,38 @@ class Bus:
                     jpub = self._publishers[json_key] = self.session.declare_publisher(json_key, encoding=JSON)
             jpub.put(codec.msgpack_to_json(payload))
 
+    def publish_raw(self, key: str, payload: bytes, attachment: bytes | None = None) -> None:
+        """Publish bytes that are not motiond's msgpack (another protocol's wire format, e.g. ROS 2's CDR over
+        rmw_zenoh), with an optional attachment."""
+        with self._lock:
+            pub = self._publishers.get(key)
+            if pub is None:
+                pub = self._publishers[key] = self.session.declare_publisher(key)
+        if attachment is None:
+            pub.put(payload)
+        else:
+            pub.put(payload, attachment=attachment)
+
+    def subscribe_raw(self, key: str, callback: Callable[[bytes, str, bytes | None], None]):
+        """``callback(payload, key, attachment or None)`` per sample, in Zenoh's receiving thread (keep it short)."""
+        def on_sample(sample):
+            try:
+                att = sample.attachment
+                callback(sample.payload.to_bytes(), str(sample.key_expr), None if att is None else att.to_bytes())
+            except Exception:  # noqa: BLE001
+                log.error("error in subscriber %s:\n%s", key, traceback.format_exc())
+        try:
+            handler = zenoh.handlers.Callback(on_sample, indirect=False)
+        except (AttributeError, TypeError):
+            handler = on_sample
+        sub = self.session.declare_subscriber(key, handler)
+        self._entities.append(sub)
+        return sub
+
+    def zid(self) -> str:
+        """This session's Zenoh id, as hex."""
+        return str(self.session.info.zid())
+
     def forget(self, key: str) -> None:
         """Undeclare the publisher of ``key`` (keys used once, e.g. an execution's progress) and of its JSON copy."""
         json_key = self.mirror(key) if self.mirror is not None else None
@@ -326,8 +358,10 @@ class Bus:
             eps = [e for v in eps.values() for e in (v or [])]
         return [str(e) for e in eps or []]
 
-    def token(self, key: str) -> None:
-        self._entities.append(self.session.liveliness().declare_token(key))
+    def token(self, key: str):
+        tok = self.session.liveliness().declare_token(key)
+        self._entities.append(tok)
+        return tok
 
     def alive(self, key: str, timeout: float = 2.0) -> list[str]:
         return [str(r.ok.key_expr) for r in self.session.liveliness().get(key, timeout=timeout) if r.ok is not None]

@@ -124,6 +124,33 @@ class PluginContext:
             return
         self._d.bus.unsubscribe(sub)
 
+    # ---- another protocol on the same bus (a driver's: ROS 2 over rmw_zenoh) ----
+    def publish_bytes(self, key: str, payload: bytes, attachment: bytes | None = None) -> None:
+        """Publish bytes in another protocol's format on ``key`` (nothing is checked or converted)."""
+        self._d.bus.publish_raw(key, payload, attachment)
+
+    def subscribe_bytes(self, key: str, callback: Callable[[bytes, str, bytes | None], None]):
+        """``callback(payload, key, attachment)`` for every sample on ``key``, raw, in Zenoh's thread (keep it
+        short; an exception is logged). ``unsubscribe`` ends it."""
+        return self._d.bus.subscribe_raw(key, callback)
+
+    def token(self, key: str):
+        """Declare a liveliness token (a ROS 2 node's graph presence): it lasts while the daemon runs, or until
+        ``undeclare()`` on what this returns."""
+        return self._d.bus.token(key)
+
+    def watch_alive(self, key: str, callback: Callable[[str, bool], None]) -> None:
+        """``callback(token_key, alive)`` as liveliness tokens matching ``key`` appear and go."""
+        self._d.bus.watch_alive(key, callback)
+
+    def alive(self, key: str, timeout: float = 1.0) -> list[str]:
+        """The liveliness tokens matching ``key`` now."""
+        return self._d.bus.alive(key, timeout=timeout)
+
+    def session_id(self) -> str:
+        """The daemon's Zenoh session id (hex): what other protocols' graph tokens carry."""
+        return self._d.bus.zid()
+
     def forget(self, key: str) -> None:
         """Release the publisher kept for ``key`` (after a plugin's last message on it)."""
         self._d.bus.forget(key)

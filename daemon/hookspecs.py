@@ -58,6 +58,19 @@ def register_simulators(register):
 
 
 @hookspec
+def register_drivers(register):
+    """Register robot drivers: ``register(Ros2Driver, name="ros2")``. A driver brings a real robot's joint
+    states in and sends it the executor's command points, in that robot stack's own protocol.
+
+    ``cls(context, robot, options)`` for a robot table with ``driver = "<name>"`` (``options``: its
+    ``[robots.<robot>.<name>]`` table; a bad key raises ``ConfigError`` naming it), then ``start()``;
+    ``stop()`` at shutdown (after the robots were stopped); ``unavailable() -> str | None``: why an execution
+    cannot start now (e.g. no controller in the graph), or None. It publishes the robot's joint states with
+    ``context.publish(context.keys.joint_states(robot), ...)`` and receives the command points with
+    ``context.subscribe(context.keys.command(robot), ...)``, as a simulator does."""
+
+
+@hookspec
 def register_rewards(register):
     """Register reward terms for refinement: ``register(fn, name="upright")``.
 

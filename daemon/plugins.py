@@ -2,7 +2,7 @@
 
 ``MOTIOND_PLUGINS=dmp,robots`` restricts loading to the named entry points (the
 names in ``[project.entry-points.motiond]``: the built-ins are ``dmp``, ``cartesian_dmp``,
-``promp``, ``motion_library``, ``robots``, ``inputs``, ``simulators``; unset or empty:
+``promp``, ``motion_library``, ``robots``, ``inputs``, ``simulators``, ``drivers``; unset or empty:
 load all). ``motiond plugins`` lists what loaded and from where, and what failed to.
 
 A plugin that fails to import, or whose ``register_*`` hook raises, is reported
@@ -26,7 +26,7 @@ from .errors import PluginError
 log = logging.getLogger("motiond.plugins")
 GROUP = "motiond"
 ENV_FILTER = "MOTIOND_PLUGINS"
-KINDS = ("robots", "inputs", "learners", "simulators", "rewards")
+KINDS = ("robots", "inputs", "learners", "simulators", "drivers", "rewards")
 
 
 @dataclass

@@ -31,6 +31,9 @@ class RobotManager:
             if name in self._robots:
                 return self._robots[name]
             entry = dict(self.cfg.robots.get(name, {}))
+            driver = entry.pop("driver", None)        # the robot's driver and its table: the server's (drivers)
+            if isinstance(driver, str):
+                entry.pop(driver, None)
             kind = entry.pop("preset", None) or ("urdf" if "urdf" in entry else name)
             factory = self.host.get("robots", kind)
             if factory is None or (kind == "urdf" and name not in self.cfg.robots):

@@ -16,7 +16,7 @@ from . import codec, heap, schemas
 from .bus import Bus
 from .config import Config
 from .context import PluginContext
-from .errors import BadRequest, Internal, StartError
+from .errors import BadRequest, ConfigError, Internal, StartError
 from .keys import FLEET, Keys, fleet_key, parse_fleet_key
 from .plugins import PluginHost
 from .execution import Executor
@@ -125,6 +125,8 @@ class Daemon:
                 self.start_simulator(robot, kind or "kinematic")
             except BadRequest as e:
                 raise StartError(f"simulate {spec!r}: {e.message}") from None
+        self.drivers = {}
+        self._start_drivers()
         # the services last: a request that arrives as soon as one is declared finds every part in place
         light, small = self.services.LIGHT, self.services.SMALL
         for name, (req_schema, reply_schema, method) in self.services.TABLE.items():
@@ -211,6 +213,11 @@ class Daemon:
         self.recorder.close()
         for sim in self.simulators.values():
             sim.stop()
+        for drv in getattr(self, "drivers", {}).values():
+            try:
+                drv.stop()
+            except Exception:  # noqa: BLE001 - a driver's failure never holds up the stop
+                log.exception("driver of %s did not stop cleanly", drv)
         for sim in list(self.services._rollout_sims.values()):      # rollout-only simulators: their workers
             if hasattr(sim, "close_workers"):
                 sim.close_workers()
@@ -231,6 +238,33 @@ class Daemon:
 
     def __exit__(self, *exc):
         self.stop()
+
+    def _start_drivers(self) -> None:
+        """A driver per robot table with ``driver = "<name>"`` (hookspecs.register_drivers), its options the
+        table ``[robots.<robot>.<name>]``; a robot is driven or simulated, not both."""
+        simulated = {spec.partition(":")[0] for spec in self.cfg.simulate}
+        for robot, table in self.cfg.robots.items():
+            kind = table.get("driver")
+            if kind is None:
+                continue
+            if not isinstance(kind, str):
+                raise StartError(f"robots.{robot}.driver: expected a driver's name; registered: "
+                                 f"{self.host.names('drivers')}")
+            cls = self.host.get("drivers", kind)
+            if cls is None:
+                raise StartError(f"robots.{robot}.driver: unknown driver {kind!r}; registered: "
+                                 f"{self.host.names('drivers')}")
+            if robot in simulated:
+                raise StartError(f"robots.{robot}: driven by {kind!r} and simulated too; a robot is one or the other")
+            options = table.get(kind, {})
+            if not isinstance(options, dict):
+                raise StartError(f"robots.{robot}.{kind}: expected a table of the driver's options")
+            try:
+                drv = cls(self.context(self.host.plugin_of("drivers", kind)), robot, dict(options))
+            except (ConfigError, BadRequest) as e:
+                raise StartError(f"robots.{robot}.{kind}: {getattr(e, 'message', e)}") from None
+            drv.start()
+            self.drivers[robot] = drv
 
     def start_simulator(self, robot: str, kind: str = "kinematic"):
         cls = self.host.get("simulators", kind)

@@ -75,6 +75,11 @@ def measured_start(x, target: str, robot, names: list[str]):
     """The robot's measured state (q, qd, age) to start from: refused when there is none, it is stale, two
     sources conflict, a joint the plan does not name is unknown, or the robot is still moving."""
     opts = x.opts
+    driver = getattr(x.d, "drivers", {}).get(target)
+    if driver is not None:
+        why = driver.unavailable()
+        if why is not None:
+            raise Unsafe(f"target: {why}", reason="no_controller")
     sim = x.d.simulators.get(target)
     if sim is not None and getattr(sim, "failed", None):
         raise Unsafe(f"target: the {getattr(sim, 'name', 'simulator')} simulator of {target!r} failed and stopped "

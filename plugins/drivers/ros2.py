@@ -1,0 +1,192 @@
+"""The ``ros2`` driver: a robot behind ros2_control, reached over rmw_zenoh (no bridge process, no DDS, no ROS
+install). Configured so::
+
+    [robots.panda]
+    preset = "panda"
+    driver = "ros2"
+    [robots.panda.ros2]
+    domain_id = 0                          # ROS_DOMAIN_ID
+    joint_states = "/joint_states"         # sensor_msgs/msg/JointState in
+    controller = "/panda_arm_controller"   # a JointTrajectoryController
+    interface = "topic"                    # <controller>/joint_trajectory ("action" is not supported yet)
+
+and started with ``motiond run --config motiond.toml --connect tcp/<rmw_zenohd host>:7447``.
+
+* The robot's JointState messages become ``robots/<robot>/joint_states`` (recording, the watch, retarget and the
+  viewer work unchanged): joints matched by name, names the robot does not have ignored and reported once,
+  malformed CDR counted (``info``-style stats in :meth:`Ros2Driver.stats`) and never fatal.
+* Each command point of an execution goes to ``<controller>/joint_trajectory`` as a JointTrajectory of one point,
+  stamped 0 ("now"), with positions and velocities and ``time_from_start`` the time since the point before: the
+  controller replaces its trajectory with a cubic spline from where it is to the point — what the
+  interpolation contract's follower does, so the curve it follows is the Hermite curve the gate checked.
+  Points are streamed, not sent whole, so braking, retargets and cancel act on the next point.
+* ``{stop: true}`` (braking's end, cancel, SIGTERM) sends the empty trajectory: the controller holds position.
+* ``execute`` is refused (``unsafe``, reason ``no_controller``) while no subscriber of the controller's topic is
+  in the ROS graph (its liveliness token), naming the controller and the domain.
+* The daemon is a ROS node (``motiond_<robot>``): its node, its JointState subscription and its JointTrajectory
+  publisher are liveliness tokens, so ``ros2 node list`` and ``ros2 topic list -v`` show them.
+"""
+
+from __future__ import annotations
+
+import re
+import threading
+import time
+
+import numpy as np
+
+from daemon.errors import ConfigError
+
+from . import rmw_zenoh as rz
+
+OPTIONS = {"domain_id", "joint_states", "controller", "interface", "node"}
+FIRST_POINT_S = 0.02   # [s] an execution's first point, within start_tolerance of the robot, is reached in this
+NAME = re.compile(r"^/?[A-Za-z][A-Za-z0-9_]*(/[A-Za-z][A-Za-z0-9_]*)*$")
+
+
+def ros_name(value, field: str) -> str:
+    if not isinstance(value, str) or not NAME.match(value) or len(value) > 256:
+        raise ConfigError(f"{field}: {value!r} is not a ROS name (letters, digits, _ and /, starting with a letter)")
+    return value
+
+
+class Ros2Driver:
+    """A ros2_control robot over rmw_zenoh (module docstring)."""
+
+    def __init__(self, context, robot: str, options: dict):
+        unknown = sorted(set(options) - OPTIONS)
+        if unknown:
+            raise ConfigError(f"{unknown[0]}: unknown option; known: {sorted(OPTIONS)}")
+        domain = options.get("domain_id", 0)
+        if not isinstance(domain, int) or isinstance(domain, bool) or not 0 <= domain <= 232:
+            raise ConfigError(f"domain_id: {domain!r} is not a ROS domain id (an integer 0 … 232)")
+        interface = options.get("interface", "topic")
+        if interface != "topic":
+            raise ConfigError(f"interface: {interface!r} is not supported yet; use 'topic' "
+                              "(<controller>/joint_trajectory)")
+        if "controller" not in options:
+            raise ConfigError("controller: missing: the JointTrajectoryController's name, e.g. /panda_arm_controller")
+        self.ctx, self.robot, self.domain = context, robot, domain
+        self.controller = rz.topic_name(ros_name(options["controller"], "controller"))
+        self.state_topic = rz.topic_name(ros_name(options.get("joint_states", "/joint_states"), "joint_states"))
+        self.node = ros_name(options.get("node", f"motiond_{robot}"), "node").strip("/")
+        self.command_topic = f"{self.controller}/joint_trajectory"
+        self.joints = list(context.robot(robot).joint_names)
+        self._pub = rz.Publication()
+        self._subscribers: set[str] = set()        # the controller topic's subscription tokens in the graph
+        self._lock = threading.Lock()
+        self._last_t: tuple[str, float] | None = None   # (execution, t) of the last point sent
+        self._seen: list[str] | None = None        # the robot's joints its JointState messages name
+        self._reported = False
+        self._entities: list = []
+        self.counts = {"states": 0, "malformed": 0, "trajectories": 0, "stops": 0}
+
+    # ---- lifecycle ----
+    def start(self) -> None:
+        ctx, zid, d = self.ctx, self.ctx.session_id(), self.domain
+        self._entities.append(ctx.token(rz.node_token(d, zid, 0, self.node)))
+        self._entities.append(ctx.token(rz.entity_token(d, zid, 0, 1, "MS", self.node, self.state_topic,
+                                                        rz.JOINT_STATE, rz.SUBSCRIBER_QOS)))
+        self._entities.append(ctx.token(rz.entity_token(d, zid, 0, 2, "MP", self.node, self.command_topic,
+                                                        rz.JOINT_TRAJECTORY)))
+        self._state_sub = ctx.subscribe_bytes(rz.data_key(d, self.state_topic, rz.JOINT_STATE), self._on_state)
+        self._cmd_sub = ctx.subscribe(ctx.keys.command(self.robot), self._on_command)
+        pattern = f"@ros2_lv/{d}/**"
+        ctx.watch_alive(pattern, self._on_token)
+        threading.Thread(target=self._look, args=(pattern,), name=f"ros2-graph-{self.robot}", daemon=True).start()
+        ctx.log.info("ros2 driver of %s: %s in, %s out (domain %d)", self.robot, self.state_topic,
+                     self.command_topic, d)
+
+    def _look(self, pattern: str) -> None:
+        for key in self.ctx.alive(pattern, timeout=2.0):
+            self._on_token(key, True)
+
+    def stop(self) -> None:
+        for ent in self._entities:
+            try:
+                ent.undeclare()
+            except Exception:  # noqa: BLE001 - the bus may be closing
+                pass
+        self._entities.clear()
+
+    def unavailable(self) -> str | None:
+        with self._lock:
+            if self._subscribers:
+                return None
+        return (f"robot {self.robot!r} is driven through ROS 2 and no subscriber of {self.command_topic} is in the "
+                f"graph of domain {self.domain}: is the controller {self.controller} loaded and active, and "
+                "rmw_zenohd reachable?")
+
+    def stats(self) -> dict:
+        return dict(self.counts)
+
+    # ---- the graph ----
+    def _on_token(self, key: str, alive: bool) -> None:
+        e = rz.parse_entity(key)
+        if e is None or e["kind"] != "MS" or e["topic"] != self.command_topic:
+            return
+        with self._lock:
+            (self._subscribers.add if alive else self._subscribers.discard)(key)
+
+    # ---- joint states in ----
+    def _on_state(self, payload: bytes, key: str, attachment) -> None:
+        try:
+            m = rz.decode(rz.JOINT_STATE, payload)
+            names, q = list(m.name), np.asarray(m.position, dtype=float)
+            v = np.asarray(m.velocity, dtype=float)
+        except Exception as e:  # noqa: BLE001 - malformed CDR: counted, never fatal
+            self.counts["malformed"] += 1
+            if self.counts["malformed"] == 1:
+                self.ctx.log.warning("ros2 %s: a malformed JointState (%s: %s); counting the others",
+                                     self.state_topic, type(e).__name__, e)
+            return
+        if len(q) != len(names) or (len(v) and len(v) != len(names)):
+            self.counts["malformed"] += 1
+            return
+        known = [i for i, n in enumerate(names) if n in self.joints]
+        if len(known) < len(names) and not self._reported:
+            self._reported = True
+            other = [n for n in names if n not in self.joints]
+            self.ctx.log.warning("ros2 %s: joints %s are not joints of %s: ignored", self.state_topic, other,
+                                 self.robot)
+            self.ctx.emit("driver_unknown_joints", robot=self.robot, topic=self.state_topic, joints=other[:64])
+        if not known:
+            return
+        self.counts["states"] += 1
+        names_k = [names[i] for i in known]
+        if self._seen is None or len(names_k) > len(self._seen):
+            self._seen = names_k
+        s = m.header.stamp
+        stamp = s.sec + s.nanosec * 1e-9
+        msg = {"t": stamp if stamp > 0 else time.time(), "names": names_k, "positions": q[known].tolist()}
+        if len(v):
+            msg["velocities"] = v[known].tolist()
+        self.ctx.publish(self.ctx.keys.joint_states(self.robot), msg)
+
+    # ---- command points out ----
+    def _on_command(self, msg: dict, key: str) -> None:
+        names = self._seen or self.joints
+        if msg.get("stop"):
+            self._last_t = None
+            self.counts["stops"] += 1
+            self._send(rz.joint_trajectory(names, []))
+            return
+        sent = list(msg.get("names") or [])
+        cols = [sent.index(n) for n in names if n in sent]
+        names = [sent[c] for c in cols]
+        q = np.asarray(msg["positions"], dtype=float)[cols]
+        v = None if msg.get("velocities") is None else np.asarray(msg["velocities"], dtype=float)[cols]
+        t, ex = float(msg.get("t", 0.0)), msg.get("execution")
+        last = self._last_t
+        if last is not None and last[0] == ex and t > last[1]:
+            dt = t - last[1]
+        else:            # an execution's first point: where the robot is (within execution.start_tolerance), at rest
+            dt, v = FIRST_POINT_S, np.zeros(len(names))
+        self._last_t = (ex, t)
+        self.counts["trajectories"] += 1
+        self._send(rz.joint_trajectory(names, [(dt, q, v)]))
+
+    def _send(self, traj) -> None:
+        stamp = time.time_ns()
+        self.ctx.publish_bytes(rz.data_key(self.domain, self.command_topic, rz.JOINT_TRAJECTORY),
+                               rz.encode(rz.JOINT_TRAJECTORY, traj), self._pub.attachment(stamp))

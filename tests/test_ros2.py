@@ -1,0 +1,260 @@
+"""A robot behind ros2_control, over rmw_zenoh (issue 42.1 and 42.2): the ``ros2`` driver against a stand-in.
+
+The stand-in plays the ROS side with plain zenoh and rosbags' CDR, none of motiond's code: it is a node with a
+JointTrajectoryController's subscription (its liveliness token), follows each JointTrajectory like the controller
+(a cubic from where it is to the point, over its time_from_start; the empty trajectory holds), and publishes
+sensor_msgs/JointState at 100 Hz on rmw_zenoh's data key with the 33-byte attachment."""
+
+import json
+import struct
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from daemon.client import Client, RemoteError
+from tests.conftest import start_daemon
+from tests.test_safe_execution import DEFAULT, PANDA, quintic
+
+JS_KEY = "0/joint_states/sensor_msgs::msg::dds_::JointState_/RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e"
+JT_KEY = ("0/panda_arm_controller/joint_trajectory/trajectory_msgs::msg::dds_::JointTrajectory_/"
+          "RIHS01_179b33eba59d676f6d967ac71fe35e7ca2f64b2f3928f4a018cec115e213796e")
+NAMES = PANDA + ["panda_finger_joint1", "camera_tilt"]          # camera_tilt: not a panda joint
+
+
+class StandIn:
+    """A ros2_control robot as the ROS graph shows it (module docstring)."""
+
+    def __init__(self, ep, controller=True):
+        from rosbags.typesys import Stores, get_typestore
+        self.ts = get_typestore(Stores.ROS2_JAZZY)
+        conf = zenoh.Config.from_json5(json.dumps({"mode": "peer", "connect": {"endpoints": [ep]},
+                                                    "scouting": {"multicast": {"enabled": False}}}))
+        self.z = zenoh.open(conf)
+        zid = str(self.z.info.zid())
+        self.q = np.concatenate([DEFAULT, [0.02, 0.0]])
+        self.v = np.zeros(len(NAMES))
+        self.segment = None                      # (t0, q0, v0, q1, v1, T)
+        self.received = []                       # (wall time, joint names, points)
+        self.lock = threading.Lock()
+        self.publishing = True
+        self.tokens = [self.z.liveliness().declare_token(f"@ros2_lv/0/{zid}/0/0/NN/%/%/panda_controllers")]
+        if controller:
+            self.tokens.append(self.z.liveliness().declare_token(
+                f"@ros2_lv/0/{zid}/0/3/MS/%/%/panda_controllers/%panda_arm_controller%joint_trajectory/"
+                f"trajectory_msgs::msg::dds_::JointTrajectory_/{JT_KEY.rsplit('/', 1)[1]}/::,10:,:,:,,"))
+        self.sub = self.z.declare_subscriber(JT_KEY, self._on_trajectory)
+        self.pub = self.z.declare_publisher(JS_KEY)
+        self.gid, self.seq = bytes(range(16)), 0
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _on_trajectory(self, sample):
+        m = self.ts.deserialize_cdr(sample.payload.to_bytes(), "trajectory_msgs/msg/JointTrajectory")
+        pts = [(p.time_from_start.sec + p.time_from_start.nanosec * 1e-9, np.array(p.positions),
+                np.array(p.velocities)) for p in m.points]
+        now = time.monotonic()
+        with self.lock:
+            self.received.append((time.time(), list(m.joint_names), pts))
+            if not pts:
+                self.segment = None              # the empty trajectory: hold where you are
+                self.v[:] = 0
+                return
+            T, q1, v1 = pts[0]
+            idx = [NAMES.index(n) for n in m.joint_names]
+            Q1, V1 = self.q.copy(), np.zeros(len(NAMES))
+            Q1[idx] = q1
+            V1[idx] = v1 if len(v1) else 0.0
+            self.segment = (now, self.q.copy(), self.v.copy(), Q1, V1, max(T, 1e-6))
+
+    def _advance(self, now):
+        with self.lock:
+            if self.segment is None:
+                return
+            t0, q0, v0, q1, v1, T = self.segment
+            s = min(1.0, (now - t0) / T)
+            h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
+            self.q = h00 * q0 + h10 * T * v0 + h01 * q1 + h11 * T * v1
+            d00, d10, d01, d11 = 6 * s**2 - 6 * s, 3 * s**2 - 4 * s + 1, -6 * s**2 + 6 * s, 3 * s**2 - 2 * s
+            self.v = (d00 * q0 + d10 * T * v0 + d01 * q1 + d11 * T * v1) / T
+            if s >= 1.0:
+                self.segment = None
+                self.v = v1.copy()
+
+    def _run(self):
+        JS = self.ts.types["sensor_msgs/msg/JointState"]
+        Header, Time = self.ts.types["std_msgs/msg/Header"], self.ts.types["builtin_interfaces/msg/Time"]
+        while not self.stop.wait(0.01):
+            self._advance(time.monotonic())
+            if not self.publishing:
+                continue
+            ns = time.time_ns()
+            with self.lock:
+                q, v = self.q.copy(), self.v.copy()
+            msg = JS(header=Header(stamp=Time(sec=ns // 10**9, nanosec=ns % 10**9), frame_id=""), name=NAMES,
+                     position=q, velocity=v, effort=np.zeros(0))
+            self.seq += 1
+            self.pub.put(bytes(self.ts.serialize_cdr(msg, "sensor_msgs/msg/JointState")),
+                         attachment=struct.pack("<Qq", self.seq, ns) + b"\x10" + self.gid)
+
+    def close(self):
+        self.stop.set()
+        self.thread.join()
+        for tok in self.tokens:
+            tok.undeclare()
+        self.z.close()
+
+
+@pytest.fixture(scope="module")
+def ros(tmp_path_factory):
+    robots = {"panda": {"preset": "panda", "driver": "ros2",
+                        "ros2": {"domain_id": 0, "joint_states": "/joint_states",
+                                 "controller": "/panda_arm_controller", "interface": "topic"}}}
+    d, ep = start_daemon(tmp_path_factory.mktemp("ros2") / "data", robots=robots)
+    c = Client([ep], timeout=20)
+    try:
+        yield d, c, ep
+    finally:
+        c.close()
+        d.stop()
+
+
+class Progress:
+    """Every execution's progress messages from the moment it is made."""
+
+    def __init__(self, c):
+        self.got = []
+        self.c = c
+        self.sub = c.bus.subscribe("motiond/executions/*", lambda p, k: self.got.append(msgpack.unpackb(p)))
+
+    def final(self, eid, timeout=15):
+        deadline = time.time() + timeout
+        while time.time() < deadline:
+            done = [m for m in self.got if m.get("execution") == eid and m["state"] in ("done", "aborted")]
+            if done:
+                self.c.bus.unsubscribe(self.sub)
+                return done[-1]
+            time.sleep(0.05)
+        raise AssertionError(f"{eid} did not end")
+
+
+def test_without_a_controller_in_the_graph_execute_is_refused_naming_it(ros):
+    d, c, ep = ros
+    events = []
+    c.bus.subscribe("motiond/events", lambda p, k: events.append(msgpack.unpackb(p)))
+    robot = StandIn(ep, controller=False)
+    try:
+        time.sleep(0.5)
+        # the robot's joints came in, the stranger's joint was left out and said once
+        assert [e for e in events if e.get("event") == "driver_unknown_joints" and e["joints"] == ["camera_tilt"]]
+        t, X, V = quintic(DEFAULT, DEFAULT + [0.3, 0, 0, 0, 0, 0, 0], 1.0, 51)
+        with pytest.raises(RemoteError) as e:
+            c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V},
+                               "target": "panda"})
+        assert e.value.code == "unsafe" and e.value.payload["reason"] == "no_controller"
+        assert "/panda_arm_controller/joint_trajectory" in e.value.message and "domain 0" in e.value.message
+    finally:
+        robot.close()
+
+
+def test_a_plan_runs_on_the_ros_robot_and_the_graph_shows_motiond(ros):
+    d, c, ep = ros
+    states = []
+    c.bus.subscribe("motiond/robots/panda/joint_states", lambda p, k: states.append(msgpack.unpackb(p)))
+    robot = StandIn(ep)
+    try:
+        time.sleep(0.6)
+        # the JointState messages became motiond's joint states (the stranger's joint left out)
+        assert states and states[-1]["names"] == PANDA + ["panda_finger_joint1"]
+        # the ROS graph: motiond's node, its subscription and its publisher
+        tokens = [str(r.ok.key_expr) for r in robot.z.liveliness().get("@ros2_lv/0/**", timeout=2) if r.ok]
+        mine = [k for k in tokens if "/motiond_panda" in k]
+        assert any("/NN/" in k for k in mine)
+        assert any("/MS/" in k and "%joint_states/sensor_msgs::msg::dds_::JointState_/RIHS01_a13ee3a3" in k for k in mine)
+        assert any("/MP/" in k and "%panda_arm_controller%joint_trajectory/trajectory_msgs" in k for k in mine)
+        goal = DEFAULT + np.array([0.4, -0.2, 0, 0.2, 0, 0, 0])
+        t, X, V = quintic(DEFAULT, goal, 1.5, 76)
+        progress = Progress(c)
+        ex = c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V},
+                                "target": "panda"})
+        assert progress.final(ex["execution"])["state"] == "done"
+        with robot.lock:
+            assert np.abs(robot.q[:7] - goal).max() < 0.01
+            got = list(robot.received)
+        # one JointTrajectory per point, positions and velocities, time_from_start the time since the one before
+        pts = [p for _, names, p in got if p]
+        assert len(pts) == len(t) and all(names[:7] == PANDA for _, names, p in got)
+        dts = np.array([p[0][0] for p in pts[1:]])
+        assert np.allclose(dts, np.diff(t), atol=1e-6)
+        assert np.allclose([p[0][2][:7] for p in pts[1:]], V[1:], atol=1e-9)
+    finally:
+        robot.close()
+
+
+def test_a_cancel_brakes_then_sends_the_empty_trajectory_and_silence_stops_the_motion(ros):
+    d, c, ep = ros
+    robot = StandIn(ep)
+    try:
+        time.sleep(0.5)
+        with robot.lock:
+            start = robot.q[:7].copy()
+        t, X, V = quintic(start, start + [0.8, 0, 0, 0, 0, 0, 0], 2.0, 101)
+        progress = Progress(c)
+        ex = c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V},
+                                "target": "panda"})["execution"]
+        time.sleep(0.8)
+        c.call(f"executions/{ex}/cancel", {})
+        assert progress.final(ex)["state"] == "aborted"
+        time.sleep(0.2)
+        with robot.lock:
+            last = robot.received[-1]
+            moving = np.abs(robot.v).max()
+        assert last[2] == [] and moving < 1e-9            # the empty trajectory: the controller holds
+        # a robot that goes silent: stale, stopped
+        with robot.lock:
+            start = robot.q[:7].copy()
+        t, X, V = quintic(start, start - [0.8, 0, 0, 0, 0, 0, 0], 2.0, 101)
+        progress = Progress(c)
+        ex = c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V},
+                                "target": "panda"})["execution"]
+        time.sleep(0.5)
+        robot.publishing = False
+        end = progress.final(ex)
+        assert end["state"] == "aborted" and "stale" in end["reason"]
+        with robot.lock:
+            assert robot.received[-1][2] == []
+    finally:
+        robot.close()
+
+
+def test_malformed_cdr_is_counted_never_fatal(ros):
+    d, c, ep = ros
+    robot = StandIn(ep)
+    try:
+        drv = d.drivers["panda"]
+        before = drv.stats()["malformed"]
+        for junk in (b"", b"\x00\x01\x00\x00garbage", b"\xff" * 64):
+            robot.z.put(JS_KEY, junk)
+        time.sleep(0.4)
+        assert drv.stats()["malformed"] >= before + 3
+        assert drv.stats()["states"] > 0 and c.call("info")["protocol"] == 1
+    finally:
+        robot.close()
+
+
+def test_a_bad_driver_table_is_refused_at_start_naming_the_key(tmp_path):
+    from daemon.errors import StartError
+    for table, words in [({"controller": "/c", "interface": "action"}, "interface: 'action' is not supported yet"),
+                         ({"controler": "/c"}, "controler: unknown option"),
+                         ({"controller": "/c", "domain_id": 999}, "domain_id: 999"),
+                         ({}, "controller: missing")]:
+        with pytest.raises(StartError) as e:
+            start_daemon(tmp_path / "d", robots={"panda": {"preset": "panda", "driver": "ros2", "ros2": table}})
+        assert words in str(e.value) and "robots.panda.ros2" in str(e.value), str(e.value)
+    with pytest.raises(StartError) as e:
+        start_daemon(tmp_path / "d", robots={"panda": {"preset": "panda", "driver": "ros3"}})
+    assert "unknown driver 'ros3'" in str(e.value)
