@@ -95,7 +95,8 @@ def test_values_in_the_recording_match_what_was_served(tmp_path):
             demo = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": q})["id"]
             dmp = c.call("learn", {"learner": "dmp", "demos": [demo]})["model"]["id"]
             plan = c.call("plan", {"dt": 0.05})
-            fast = c.call("plan", {"dt": 0.01, "duration": 0.05, "goal": (DEFAULT + 1.0).tolist()})   # too fast
+            fast = c.call("plan", {"dt": 0.01, "duration": 0.05, "goal": (DEFAULT + 1.0).tolist(),
+                                   "timing": "exact"})                 # too fast, as asked: its check fails
             lib_ids = [c.call("demos/add", wire(x))["id"] for x in demos_of(3)]
             lib = c.call("learn", {"learner": "motion_library", "demos": lib_ids, "params": {"samples": 40}})
             probe = wire(demos_of(1, seed=7)[2])

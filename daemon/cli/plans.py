@@ -17,6 +17,9 @@ def plan_arguments(p) -> None:
     p.add_argument("--duration", type=float, help="[s] the plan's duration (default: the demo's)")
     p.add_argument("--dt", type=float, help="[s] the time between points (default: the model's)")
     p.add_argument("--goal-tolerance", type=float, help="how close to the goal counts as reached")
+    p.add_argument("--timing", choices=["demo", "fastest", "exact"],
+                   help="demo (default): stretched to the robot's limits where too fast; fastest: time-optimal "
+                        "along the path (TOPP-RA); exact: as asked, refused by the check where a limit breaks")
     p.add_argument("--no-check", action="store_true", help="do not check the plan against the limits and the scene")
     p.add_argument("--out", help="write the plan to FILE (.npz or .csv)")
 
@@ -24,7 +27,7 @@ def plan_arguments(p) -> None:
 def plan_request(args) -> tuple[str, dict]:
     req = {k: v for k, v in (("model", args.model), ("start", args.start), ("goal", args.goal),
                              ("duration", args.duration), ("dt", args.dt),
-                             ("goal_tolerance", args.goal_tolerance)) if v is not None}
+                             ("goal_tolerance", args.goal_tolerance), ("timing", args.timing)) if v is not None}
     if args.no_check:
         req["check"] = False
     return "plan", req
@@ -36,7 +39,11 @@ def plan_summary(service: str, r: dict) -> str | None:
         check = r.get("check")
         verdict = (f"not checked: {r.get('unchecked') or 'no robot'}" if check is None
                    else ("safe" if check["ok"] else "UNSAFE"))
-        return (f"plan {r['id']}: {len(t)} points over {t[-1] - t[0]:.2f} s, {q.shape[1]} joints; "
+        tm = r.get("timing") or {}
+        timed = (f" (asked {tm['requested']:.2f} s, stretched {tm['stretch']:.2f}× for {tm['limiting']})"
+                 if tm.get("mode") == "demo" and tm.get("stretch", 1.0) > 1.0 else
+                 f" (fastest within the limits; {tm['limiting']} at its limit)" if tm.get("mode") == "fastest" else "")
+        return (f"plan {r['id']}: {len(t)} points over {t[-1] - t[0]:.2f} s{timed}, {q.shape[1]} joints; "
                 f"stop: {r['stop_reason']}, reached goal: {r['reached_goal']} (error {r['goal_error']:.3g}); {verdict}")
     return None
 

@@ -28,7 +28,7 @@ def stop_robot(d, ex: Execution) -> None:
 
 BRAKE_STEP = 0.01     # [s] between brake points (at most: a stop shorter than 4 steps has 4 points)
 MAX_BRAKE_S = 10.0    # [s] the longest brake: a stop slower than this is the plan's own end instead
-SEARCH_STEPS = 12     # bisection steps of log(deceleration) between 0.1 and 50 /s: within 0.2 % of the best
+SEARCH_STEPS = 8      # bisection steps of log(deceleration) between 0.1 and 50 /s: within 2.5 % of the best
 
 
 @dataclass
@@ -145,12 +145,6 @@ def plan_brake(ex: Execution, i: int | None = None) -> Brake:
     return Brake(i, float(t[i]), float(r), taus, p, P, W, float(worst), worst <= 1.0 + 1e-6)
 
 
-def stopping(ex: Execution, i: int | None = None):
-    """The stop :func:`brake` would make now: (r, stop time [s], plan time reached when at rest)."""
-    b = plan_brake(ex, i)
-    return b.r, b.seconds, b.p_end
-
-
 def path(ex: Execution, p: np.ndarray):
     """Positions and velocities of the followed path (the interpolation contract) at plan times p."""
     return path_of(ex.t, ex.X, ex.V, p)
@@ -178,7 +172,9 @@ def brake(d, ex: Execution) -> None:
     A follower is one segment behind the last point it was sent: it reaches that point (``i``) one segment
     after it was sent. The first brake point is sent then, each next one as the follower reaches the one before:
     brake point k, on the path at p(τ_k) = t_i + τ_k − r τ_k²/2, goes out at τ_(k−1) with ``t`` = t_i + τ_k."""
-    b = plan_brake(ex)
+    b = ex.brake
+    if b is None or b.i != max(0, min(ex.index, len(ex.t) - 2)):     # planned ahead for another point: again
+        b = plan_brake(ex)
     i = b.i
     with ex.lock:
         t = ex.t

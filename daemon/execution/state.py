@@ -40,6 +40,7 @@ class Execution:
         self.watched_at: float | None = None   # [s, monotonic] the watch's last tick
         self.resumed_at: float | None = None   # when the loop last resumed after being held up itself
         self.stalled = 0.0                     # [s] how long that hold-up was
+        self.brake = None                      # a stop planned ahead (braking.Brake), used if still current
 
     def abort(self, reason: str) -> None:
         if self.reason is None:

@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 
-from .braking import stopping
+from .braking import plan_brake
 from .options import WATCH_S
 from .state import Execution
 
@@ -119,7 +119,8 @@ def scene_changed(d, executions, version: int) -> None:
         if report["collision_count"]:
             c = report["collisions"][0] if report["collisions"] else {}
             hit_at = float(c.get("time", math.inf))
-            _, _, p_end = stopping(ex)
+            ex.brake = plan_brake(ex)          # the brake that follows, planned once
+            p_end = ex.brake.p_end
             within = " — within the stopping distance" if hit_at <= p_end else ""
             ex.abort(f"scene changed (version {version}): the remaining path collides ({c.get('a')} with "
                      f"{c.get('b')} at t = {hit_at:.3f} s){within}; stopping along the path by t = {p_end:.3f} s")

@@ -10,6 +10,7 @@ import numpy as np
 from ..codec import as_array
 from ..errors import BadRequest, Internal, TooLarge
 from ..ik import joint_path
+from .. import timing
 from ..learning import PlanRequest
 from .base import ServiceBase
 
@@ -40,10 +41,13 @@ class PlanServices(ServiceBase):
         with self.blame(summary["learner"], "plan"):
             result = model.plan(req)
         self.check_result(result, model, summary["learner"])
+        timing = self._timed(model, result, msg)
         plan = {"model": summary["id"], "robot": model.robot, "joint_names": list(model.joint_names),
                 "t": result.t, "positions": result.positions, "velocities": result.velocities,
                 "accelerations": result.accelerations, "reached_goal": result.reached_goal,
                 "stop_reason": result.stop_reason, "goal_error": result.goal_error, **result.extra}
+        if timing is not None:
+            plan["timing"] = timing.wire()
         unreachable = self._pose_plan(model, plan, result, msg) if "poses" in result.extra else []
         report = self.d.gate(plan, msg) if msg.get("check", True) else None
         if report is not None and unreachable:
@@ -72,6 +76,35 @@ class PlanServices(ServiceBase):
         self.d.viz.plan(plan_id, plan)
         self.d.emit("planned", id=plan_id, model=summary["id"], ok=None if report is None else report["ok"])
         return {**plan, "id": plan_id}
+
+    def _timed(self, model, result, msg: dict):
+        """``timing`` (daemon/timing.py) applied to a joint-space plan of a robot's model, in place; what it did,
+        or None (a model without a robot here, or a pose-space plan: its joints come from IK afterwards)."""
+        # without the check, the plan as the model made it (timing to the robot is part of fitting it to the robot)
+        mode = msg.get("timing", "demo" if msg.get("check", True) else "exact")
+        if model.space != "joint" or model.robot is None or "poses" in result.extra:
+            return None
+        names = list(model.joint_names)
+        try:
+            joints = self.d.robots.get(model.robot).columns(names)
+        except Exception:  # noqa: BLE001 - a model whose robot is not set up here: not timed, not checked
+            return None
+        t, X, V, A = result.t, result.positions, result.velocities, result.accelerations
+        requested = float(t[-1] - t[0]) if len(t) else 0.0
+        if len(t) < 2:
+            return timing.Timing(mode, requested, requested, 1.0, None)
+        s, limiting = timing.least_stretch(names, joints, t, X, V)
+        if mode == "demo" and s > 1.0:
+            if s > timing.MAX_STRETCH:
+                raise BadRequest(f"timing: the plan would have to last {s:.4g}× its {requested:.3g} s to keep "
+                                 f"{limiting}'s limit; plan a nearer goal or a longer duration")
+            result.t, result.positions, result.velocities, result.accelerations = timing.stretched(t, X, V, A, s)
+        elif mode == "fastest":
+            dt = float(msg.get("dt") or (t[1] - t[0]))
+            result.t, result.positions, result.velocities, result.accelerations = timing.fastest(names, joints, t, X, dt)
+            _, limiting = timing.limit_ratio(names, joints, result.t, result.positions, result.velocities)
+        duration = float(result.t[-1] - result.t[0])
+        return timing.Timing(mode, requested, duration, duration / max(requested, 1e-12), limiting)
 
     def _in_range(self, model, msg: dict) -> None:
         """A joint-space model's goal and start (numbers, one per joint) inside its robot's joint ranges, or

@@ -1,0 +1,71 @@
+"""Plans timed to the robot's limits (issue 43.1): ``timing`` demo (default), fastest, exact — over Zenoh, judged
+by the gate's own report and by this test's own finite differences of the plan."""
+
+import numpy as np
+import pytest
+
+from daemon.codec import decode_arrays
+from tests.test_robot_services import DEFAULT, PANDA, panda_demo
+
+
+@pytest.fixture
+def reach(client):
+    demo = client.call("demos/add", panda_demo(T=150, duration=3.0))["id"]
+    return client.call("learn", {"learner": "dmp", "demos": [demo]})["model"]["id"]
+
+
+def limits(daemon):
+    joints = daemon.robots.get("panda").columns(PANDA)
+    return np.array([j.velocity for j in joints]), np.array([j.acceleration for j in joints])
+
+
+def test_a_plan_asked_too_fast_is_stretched_to_the_limits_not_refused(client, daemon, reach):
+    """A learned reach asked for 0.4 s came back 1.76× over the velocity and 5.1× over the acceleration limit,
+    marked unsafe: the DMP user expects τ to stretch."""
+    goal = (DEFAULT + [1.0, 0.2, 0, 0.2, 0, 0, 0]).tolist()
+    exact = decode_arrays(client.call("plan", {"model": reach, "goal": goal, "duration": 0.4, "timing": "exact"}))
+    assert not exact["check"]["ok"] and exact["timing"]["stretch"] == 1.0
+    assert exact["timing"]["limiting"].startswith("panda_joint1 ")            # the limit it breaks, named
+    demo = decode_arrays(client.call("plan", {"model": reach, "goal": goal, "duration": 0.4}))
+    tm = demo["timing"]
+    assert demo["check"]["ok"], demo["check"]["first_failure"]
+    assert tm["mode"] == "demo" and tm["requested"] == pytest.approx(0.4, abs=1e-9)
+    assert tm["stretch"] > 1.5 and tm["duration"] == pytest.approx(0.4 * tm["stretch"], rel=1e-9)
+    assert tm["limiting"] in {f"{n} {k}" for n in PANDA for k in ("velocity", "acceleration")}
+    # the same points, uniformly slower: the demonstrated profile kept
+    assert np.allclose(demo["positions"], exact["positions"])
+    assert np.allclose(demo["t"], exact["t"] * tm["stretch"])
+    vmax, amax = limits(daemon)
+    v = np.diff(demo["positions"], axis=0) / np.diff(demo["t"])[:, None]
+    a = np.diff(demo["velocities"], axis=0) / np.diff(demo["t"])[:, None]
+    assert (np.abs(v) <= vmax * 1.001).all() and (np.abs(a) <= amax * 1.001).all()
+    # ... and by the least factor: a little faster breaks a limit
+    t = demo["t"] / 1.05
+    again = client.call("check", {"robot": "panda", "trajectory": {
+        "joint_names": PANDA, "t": t, "positions": demo["positions"], "velocities": demo["velocities"] * 1.05}})
+    assert not again["ok"]
+
+
+def test_a_slow_enough_plan_is_not_touched(client, reach):
+    plan = decode_arrays(client.call("plan", {"model": reach, "duration": 6.0}))
+    assert plan["check"]["ok"] and plan["timing"]["stretch"] == 1.0 and plan["timing"]["limiting"] is None
+    assert plan["t"][-1] == pytest.approx(6.0, abs=0.03)
+
+
+def test_fastest_is_time_optimal_along_the_same_path_within_the_limits(client, daemon, reach):
+    goal = (DEFAULT + [1.0, 0.2, 0, 0.2, 0, 0, 0]).tolist()
+    slow = decode_arrays(client.call("plan", {"model": reach, "goal": goal, "duration": 8.0}))
+    fast = decode_arrays(client.call("plan", {"model": reach, "goal": goal, "duration": 8.0, "timing": "fastest"}))
+    assert fast["check"]["ok"], fast["check"]["first_failure"]
+    assert fast["timing"]["mode"] == "fastest" and fast["t"][-1] < 0.5 * slow["t"][-1]
+    assert np.allclose(fast["positions"][0], slow["positions"][0], atol=1e-12)
+    assert np.allclose(fast["positions"][-1], slow["positions"][-1], atol=1e-12)      # the same ends, exactly
+    # on the same path: every fast sample lies on the slow plan's polyline (within its sampling)
+    P, Q = slow["positions"], fast["positions"]
+    d = np.min(np.linalg.norm(Q[:, None, :] - P[None, :, :], axis=2), axis=1)
+    assert d.max() < 0.02
+    # and at the limits: some joint uses at least 80 % of its velocity or acceleration limit
+    vmax, amax = limits(daemon)
+    v = np.abs(fast["velocities"]).max(axis=0) / vmax
+    a = np.abs(fast["accelerations"]).max(axis=0) / amax
+    assert max(v.max(), a.max()) > 0.8
