@@ -71,6 +71,7 @@ def check_values(obj, field: str = "payload") -> None:
             if depth >= MAX_DEPTH:
                 raise BadRequest(f"{where}: nested deeper than {MAX_DEPTH} levels")
             if is_typed_array(v):
+                check_typed_array(v, where)     # a map shaped like one is one: readable back, or refused now
                 continue
             for k, x in v.items():
                 stack.append((x, f"{where}.{k}" if where != "payload" else str(k), depth + 1))
@@ -122,6 +123,28 @@ def is_typed_array(v) -> bool:
 MAX_MAGNITUDE = 1e12
 
 
+MAX_DIM = 2 ** 31 - 1     # one dimension of a typed array, and the values of its non-zero ones (numpy refuses
+                          # some shapes beyond, even with a 0 beside them)
+
+
+def check_typed_array(value: dict, field: str) -> None:
+    """A typed-array map's dtype, shape and data, without allocating anything: dtype one of DTYPES, shape at most
+    8 integers in 0 … MAX_DIM, data bin of exactly the size they need. BadRequest naming ``field``."""
+    name, shape, data = value["dtype"], value["shape"], value["data"]
+    if not isinstance(name, str) or name not in DTYPES:
+        raise BadRequest(f"{field}: unknown dtype {str(name)[:40]!r} (one of {', '.join(DTYPES)})")
+    if (not isinstance(shape, list) or len(shape) > 8
+            or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s <= MAX_DIM for s in shape)):
+        raise BadRequest(f"{field}: shape must be a list of at most 8 integers in 0 … {MAX_DIM}")
+    if math.prod(s for s in shape if s) > MAX_DIM:   # a 0 beside huge dimensions: empty data, no shape numpy takes
+        raise BadRequest(f"{field}: shape {shape} holds more than {MAX_DIM} values in its non-zero dimensions")
+    if not isinstance(data, (bytes, bytearray)):
+        raise BadRequest(f"{field}: data must be msgpack bin, got {type(data).__name__}")
+    need = math.prod(shape) * DTYPES[name].itemsize
+    if len(data) != need:
+        raise BadRequest(f"{field}: data has {len(data)} bytes, shape {shape} of {name} needs {need}")
+
+
 def as_array(value, field: str, *, ndim: int | None = None, cols: int | None = None,
              rows: int | None = None, finite: bool = True, dtype=np.float64) -> np.ndarray:
     """Turn a request field (nested lists or a typed array) into a numpy array.
@@ -130,18 +153,8 @@ def as_array(value, field: str, *, ndim: int | None = None, cols: int | None = N
     has the wrong number of dimensions or columns, or holds NaN/inf.
     """
     if is_typed_array(value):
-        name, shape, data = value["dtype"], value["shape"], value["data"]
-        if name not in DTYPES:
-            raise BadRequest(f"{field}: unknown dtype {name!r} (one of {', '.join(DTYPES)})")
-        if (not isinstance(shape, list) or len(shape) > 8
-                or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape)):
-            raise BadRequest(f"{field}: shape must be a list of at most 8 non-negative integers")
-        if not isinstance(data, (bytes, bytearray)):
-            raise BadRequest(f"{field}: data must be msgpack bin, got {type(data).__name__}")
-        need = math.prod(shape) * DTYPES[name].itemsize
-        if len(data) != need:
-            raise BadRequest(f"{field}: data has {len(data)} bytes, shape {shape} of {name} needs {need}")
-        arr = np.frombuffer(data, dtype=DTYPES[name]).reshape(shape).astype(dtype)
+        check_typed_array(value, field)
+        arr = np.frombuffer(value["data"], dtype=DTYPES[value["dtype"]]).reshape(value["shape"]).astype(dtype)
     else:
         if isinstance(value, (dict, str, bytes)) or value is None:
             raise BadRequest(f"{field}: expected an array of numbers, got {type(value).__name__}")

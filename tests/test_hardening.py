@@ -345,3 +345,25 @@ def test_a_constrained_client_asks_for_a_small_reply(ctx):
     assert got == "bad_request" and message.startswith("fields:"), message
 
 
+
+
+@pytest.mark.parametrize("shape,dtype", [([0, 2 ** 62], "float64"), ([0, 2 ** 64 - 1], "float64"),
+                                         ([2 ** 64 - 1, 0], "float64"), ([2 ** 40, 2 ** 40, 0], "float64"),
+                                         ([3], []), ([3], ["x"])])
+def test_typed_arrays_at_the_edges_of_their_type_are_bad_requests_naming_the_field(ctx, shape, dtype):
+    """Issue 45.14 and 45.16: a zero dimension beside a huge one (empty data passes the size check) or an unhashable
+    dtype made internal errors in check, demos/add, plan, ik, recognize; inside a demo's meta such a map was stored
+    and made the demo unreadable for good. One door now checks every typed array of a request."""
+    d, c, ep, ids = ctx
+    edge = {"dtype": dtype, "shape": shape, "data": b""}
+    cases = [("plan", {"model": ids["model"], "start": edge}, "start"),
+             ("check", {"robot": "panda", "trajectory": {"joint_names": ["panda_joint1"], "t": edge,
+                                                         "positions": [[0.0]]}}, "trajectory.t"),
+             ("demos/add", {"joint_names": ["a"], "t": [0.0, 1.0], "positions": [[0.0], [1.0]],
+                            "meta": {"x": edge}}, "meta.x")]
+    for service, req, field in cases:
+        got, message = code(c, service, req)
+        assert got == "bad_request" and message.startswith(field), (service, message)
+    assert len(c.call("demos/list")["demos"]) >= 0          # and every stored demo still reads
+    for demo in c.call("demos/list")["demos"]:
+        c.call("demos/get", {"id": demo["id"]})
