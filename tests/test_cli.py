@@ -296,3 +296,38 @@ def test_every_command_and_option_has_its_help_written():
                if not isinstance(a, argparse._HelpAction) and not a.help]
     assert not missing, f"options without help: {missing}"
     assert all(c.help for c in COMMANDS.values())
+
+
+def test_the_doors_a_newcomer_meets(tmp_path, daemon, client):
+    """Issue 45.1–45.4 and 45.6, each as a newcomer met it: an endpoint without its protocol, exit codes of bad
+    local input and of a start-state refusal, floods of values, -q on lists, a CSV short of a robot's joint."""
+    ep = daemon.cfg.listen[0]
+    out = cli("info", "--connect", ep.removeprefix("tcp/"))              # 1: 127.0.0.1:PORT
+    assert out.returncode == 2 and f"did you mean tcp/{ep.removeprefix('tcp/')}" in out.stderr, out.stderr
+    out = run("run", "--listen", "127.0.0.1:7447", timeout=60)
+    assert out.returncode == 2 and "did you mean tcp/127.0.0.1:7447" in out.stderr and "Traceback" not in out.stderr
+    out = cli("check", str(tmp_path / "nosuchfile.json"), "--robot", "panda", "--connect", ep)   # 2: bad input here
+    assert out.returncode == 2 and "no such file" in out.stderr
+    out = cli("plans", "get", "--connect", ep)
+    assert out.returncode == 2 and "motiond plans get ID" in out.stderr
+    t = np.linspace(0, 2, 101)
+    X = np.tile([0, -0.785398, 0, -2.35619, 0, 1.5707, 0.785398], (101, 1))
+    X[:, 0] += 0.3 * t
+    out = cli("execute", "--connect", ep, "--target", "panda", str(_csv(tmp_path / "far.csv", t, X + 0.5)))
+    assert out.returncode == 4 and "unsafe" in out.stderr, (out.returncode, out.stderr)    # start state: exit 4
+    six = _csv(tmp_path / "six.csv", t, X[:, :6], names=[f"panda_joint{i}" for i in range(1, 7)])
+    out = cli("demos", "add", str(six), "--robot", "panda", "--connect", ep)              # 6: said, added
+    assert out.returncode == 0 and "no column for panda_joint7" in out.stderr, out.stderr
+    demo_id = out.stdout.strip()
+    out = cli("demos", "get", demo_id, "--connect", ep)                                  # 3: one line, not 3,000
+    assert out.returncode == 0 and len(out.stdout.splitlines()) == 1 and "101 samples" in out.stdout, out.stdout
+    out = cli("demos", "list", "-q", "--connect", ep)                                   # 4: ids only
+    assert out.stdout.split() == [d["id"] for d in client.call("demos/list")["demos"]]
+    out = cli("info", "-q", "--connect", ep)
+    assert out.stdout.strip() == daemon.cfg.name
+
+
+def _csv(path, t, X, names=None):
+    names = names or [f"panda_joint{i}" for i in range(1, X.shape[1] + 1)]
+    np.savetxt(path, np.column_stack([t, X]), delimiter=",", header=",".join(["t", *names]), comments="")
+    return path

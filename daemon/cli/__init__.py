@@ -51,6 +51,11 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, PluginError, StartError) as e:
         print(f"motiond: {e}", file=sys.stderr)
         return 2
+    except SystemExit as e:         # bad input here (a file, a flag): one line, exit 2 as the README says
+        if isinstance(e.code, str):
+            print(e.code, file=sys.stderr)
+            return 2
+        raise
 
 
 __all__ = ["COMMANDS", "build_parser", "fleet", "main", "read_demo_file", "read_plan_file"]

@@ -13,18 +13,34 @@ from .output import EXIT_UNSAFE, decode, first_failure, ident, jsonable
 
 def client(args, namespace: str | None = None):
     from ..client import Client
+    endpoint(args.connect, "--connect")
     return Client([args.connect], namespace=namespace or args.namespace, timeout=args.timeout,
                   zenoh_config=getattr(args, "zenoh_config", None))
 
 
+PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial", "vsock")
+
+
+def endpoint(value: str, option: str) -> str:
+    """A Zenoh endpoint, or one line saying what it should look like (exit 2): ``127.0.0.1:7447`` is
+    ``tcp/127.0.0.1:7447``."""
+    proto = value.split("/", 1)[0] if "/" in value else ""
+    if proto not in PROTOCOLS:
+        hint = f"; did you mean tcp/{value}?" if ":" in value and "/" not in value else ""
+        raise SystemExit(f"motiond: {option} {value!r} is not a Zenoh endpoint (PROTOCOL/ADDRESS, e.g. "
+                         f"tcp/127.0.0.1:7447){hint}")
+    return value
+
+
 def guarded(call):
-    """``(call(), 0)``, or a remote error / no daemon as one line on stderr and its exit code (1 / 3)."""
+    """``(call(), 0)``, or a remote error / no daemon as one line on stderr and its exit code (1; 4 for a
+    refusal by safety — the gate, the start state —; 3 for no daemon)."""
     from ..client import NoReply, RemoteError
     try:
         return call(), 0
     except RemoteError as e:
         print(f"motiond: {e.code}: {e.message}", file=sys.stderr)
-        return None, 1
+        return None, EXIT_UNSAFE if e.code == "unsafe" else 1
     except NoReply as e:
         print(f"motiond: {e}", file=sys.stderr)
         return None, 3
@@ -55,7 +71,7 @@ def cmd_client(args, command) -> int:
     if args.json:
         print(json.dumps(jsonable(reply), indent=2))
     elif getattr(args, "quiet", False) and ident(reply) is not None:
-        print(ident(reply))
+        print("\n".join(ident(reply)) if isinstance(ident(reply), list) else ident(reply))
     else:
         print(summarise(command, service, reply))
     check = reply.get("check") if isinstance(reply, dict) else None

@@ -28,7 +28,29 @@ def demos_run(args) -> int:
     from .calls import cmd_client
     if args.action == "add" and args.target and is_bag(args.target):
         return add_from_bag(args)
+    if args.action == "add" and args.target and args.robot and not args.quiet:
+        missing_joints(args)
     return cmd_client(args, DEMOS)
+
+
+def missing_joints(args) -> None:
+    """A file of a robot's demo that lacks some of its joints is said on stderr (a panda CSV without
+    panda_joint7 was stored as a 6-joint demo with no word); the demo is added as it is."""
+    import sys
+
+    from .calls import client, guarded
+    names = read_demo_file(args.target, args.time_column, args.dt)["joint_names"]
+
+    def describe():
+        with client(args) as c:
+            return c.call(f"robots/{args.robot}/describe", {})["joint_names"]
+    joints, code = guarded(describe)
+    if code:
+        return                             # the add says what is wrong
+    missing = [n for n in joints if n not in names]
+    if missing:
+        print(f"motiond: {args.target} has no column for {', '.join(missing)}: the demo holds "
+              f"{len([n for n in names if n in joints])} of {args.robot!r}'s {len(joints)} joints", file=sys.stderr)
 
 
 def add_from_bag(args) -> int:
@@ -113,6 +135,15 @@ def demos_summary(service: str, r: dict) -> str | None:
         lines = [f"{d['id']}  {d.get('label') or '-':<12} {d.get('robot') or '-':<8} {d['space']:<5} "
                  f"{d['samples']:>6} samples {d['duration']:.2f} s" for d in r["demos"]]
         return "\n".join(lines) or "(no demos)"
+    if service == "demos/get":          # a summary: the numbers with --json
+        t, names = r.get("t"), r.get("joint_names") or []
+        n = len(t) if t is not None else 0
+        span = f" over {float(t[-1] - t[0]):.2f} s" if n else ""
+        return (f"demo {r.get('id', '')}: {n} samples{span} of {len(names)} joints ({', '.join(names[:8])}"
+                f"{', …' if len(names) > 8 else ''}); label {r.get('label') or '-'}, robot {r.get('robot') or '-'}, "
+                f"space {r.get('space', 'joint')} (--json for the values)")
+    if service == "demos/add":
+        return r.get("id")
     return None
 
 

@@ -30,9 +30,15 @@ def jsonable(v):
 
 
 def ident(reply):
-    """What a reply made or names, for ``-q``: a recording session, a demo, a model, a plan, an execution."""
+    """What a reply made or names, for ``-q``: a recording session, a demo, a model, a plan, an execution; a
+    list's ids (one a line); the daemon's name for ``info``."""
     if not isinstance(reply, dict):
         return None
+    for key in ("demos", "models", "plans"):
+        if isinstance(reply.get(key), list):
+            return [str(x.get("id")) for x in reply[key] if isinstance(x, dict)]
+    if "protocol" in reply and isinstance(reply.get("name"), str):
+        return reply["name"]
     for key in ("session", "demo", "execution"):
         if isinstance(reply.get(key), str):
             return reply[key]

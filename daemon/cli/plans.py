@@ -68,6 +68,8 @@ def plans_summary(service: str, r: dict) -> str | None:
         lines = [f"{p['id']}  {p.get('model') or '-':<12} {p.get('name') or '':<12} "
                  f"{'unchecked' if p.get('ok') is None else 'safe' if p['ok'] else 'UNSAFE'}" for p in r["plans"]]
         return "\n".join(lines) or "(no plans)"
+    if service == "plans/get":          # the plan's summary line: the values with --json or --out
+        return plan_summary("plan", r)
     return None
 
 

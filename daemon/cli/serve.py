@@ -34,6 +34,10 @@ def _ports_free(endpoints) -> None:
 
 
 def cmd_run(args) -> int:
+    from .calls import endpoint
+    for option, values in (("--listen", args.listen), ("--connect", args.connect)):
+        for value in values or []:
+            endpoint(value, option)
     overrides = {"listen": args.listen, "connect": args.connect, "data_dir": args.data_dir,
                  "namespace": args.namespace, "name": args.name, "simulate": args.simulate, "mode": args.mode,
                  "zenoh_config": args.zenoh_config}
@@ -72,6 +76,10 @@ def cmd_run(args) -> int:
 
 def cmd_router(args) -> int:
     """A Zenoh router until SIGINT/SIGTERM: what zenohd would be, from the Python binding."""
+    from .calls import endpoint
+    for option, values in (("--listen", args.listen), ("--connect", args.connect)):
+        for value in values or []:
+            endpoint(value, option)
     import threading
     from ..bus import open_router, router_config
     listen = args.listen or [DEFAULT_ENDPOINT]
