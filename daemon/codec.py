@@ -132,17 +132,17 @@ def check_typed_array(value: dict, field: str) -> None:
     8 integers in 0 … MAX_DIM, data bin of exactly the size they need. BadRequest naming ``field``."""
     name, shape, data = value["dtype"], value["shape"], value["data"]
     if not isinstance(name, str) or name not in DTYPES:
-        raise BadRequest(f"{field}: unknown dtype {str(name)[:40]!r} (one of {', '.join(DTYPES)})")
+        raise BadRequest(f"{field}.dtype: unknown dtype {str(name)[:40]!r} (one of {', '.join(DTYPES)})")
     if (not isinstance(shape, list) or len(shape) > 8
             or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s <= MAX_DIM for s in shape)):
-        raise BadRequest(f"{field}: shape must be a list of at most 8 integers in 0 … {MAX_DIM}")
+        raise BadRequest(f"{field}.shape: must be a list of at most 8 integers in 0 … {MAX_DIM}")
     if math.prod(s for s in shape if s) > MAX_DIM:   # a 0 beside huge dimensions: empty data, no shape numpy takes
-        raise BadRequest(f"{field}: shape {shape} holds more than {MAX_DIM} values in its non-zero dimensions")
+        raise BadRequest(f"{field}.shape: {shape} holds more than {MAX_DIM} values in its non-zero dimensions")
     if not isinstance(data, (bytes, bytearray)):
-        raise BadRequest(f"{field}: data must be msgpack bin, got {type(data).__name__}")
+        raise BadRequest(f"{field}.data: must be msgpack bin, got {type(data).__name__}")
     need = math.prod(shape) * DTYPES[name].itemsize
     if len(data) != need:
-        raise BadRequest(f"{field}: data has {len(data)} bytes, shape {shape} of {name} needs {need}")
+        raise BadRequest(f"{field}.data: {len(data)} bytes, shape {shape} of {name} needs {need}")
 
 
 def as_array(value, field: str, *, ndim: int | None = None, cols: int | None = None,

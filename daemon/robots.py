@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import threading
 
-from .errors import BadRequest
+from .errors import BadRequest, ConfigError
 from .safety import Gate, disable_pairs, enable_pairs, self_collision_matrix, verify_disabled_pairs
 
 log = logging.getLogger("motiond.robots")
@@ -24,18 +24,47 @@ class RobotManager:
         presets = [n for n in self.host.names("robots") if n != "urdf"]
         return sorted(set(presets) | set(self.cfg.robots))
 
+    def _factory(self, name: str):
+        """(kind, the table the factory takes, the factory or None) of robot ``name``."""
+        entry = dict(self.cfg.robots.get(name, {}))
+        driver = entry.pop("driver", None)        # the robot's driver and its table: the server's (drivers)
+        if isinstance(driver, str):
+            entry.pop(driver, None)
+        kind = entry.pop("preset", None) or ("urdf" if "urdf" in entry else name)
+        return kind, entry, self.host.get("robots", kind)
+
+    def validate_config(self) -> None:
+        """Every ``[robots.*]`` table checked at start, before anything is built (a misspelled key, a URDF that
+        is not one, an unknown preset): ConfigError naming the table and the key, never ``internal`` at first use."""
+        for name in self.cfg.robots:
+            kind, entry, factory = self._factory(name)
+            presets = [n for n in self.host.names("robots") if n != "urdf"]
+            if factory is None and "preset" not in self.cfg.robots[name]:
+                urdf = self.host.get("robots", "urdf")         # neither urdf nor preset: a misspelling of one?
+                check = getattr(urdf, "validate", None)
+                try:
+                    if check is not None:
+                        check(name, {"urdf": "", **entry})
+                except BadRequest as e:
+                    if "unknown key" in e.message:
+                        raise ConfigError(e.message) from None
+                raise ConfigError(f"robots.{name}: needs urdf = \"FILE\" or preset = one of {presets}")
+            if factory is None:
+                raise ConfigError(f"robots.{name}: unknown preset {kind!r}; presets: {presets}")
+            check = getattr(factory, "validate", None)
+            if check is not None:
+                try:
+                    check(name, entry)
+                except BadRequest as e:
+                    raise ConfigError(e.message) from None
+
     def get(self, name: str, field: str = "robot"):
         if not isinstance(name, str):
             raise BadRequest(f"{field}: expected a robot name")
         with self._lock:
             if name in self._robots:
                 return self._robots[name]
-            entry = dict(self.cfg.robots.get(name, {}))
-            driver = entry.pop("driver", None)        # the robot's driver and its table: the server's (drivers)
-            if isinstance(driver, str):
-                entry.pop(driver, None)
-            kind = entry.pop("preset", None) or ("urdf" if "urdf" in entry else name)
-            factory = self.host.get("robots", kind)
+            kind, entry, factory = self._factory(name)
             if factory is None or (kind == "urdf" and name not in self.cfg.robots):
                 raise BadRequest(f"{field}: unknown robot {name!r}; known: {self.names()}")
             robot = factory(name, entry)

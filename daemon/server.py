@@ -105,6 +105,10 @@ class Daemon:
         except StoreDamaged as e:
             raise StartError(str(e)) from None
         self.robots = RobotManager(self.host, self.cfg, self.store)
+        try:
+            self.robots.validate_config()
+        except ConfigError as e:
+            raise StartError(str(e)) from None
         self.scene = Scene(self.store, self.robots)
         self.services = Services(self)
         self.viz = Viewer(self.cfg, self.robots)

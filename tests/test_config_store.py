@@ -148,3 +148,25 @@ def test_what_a_plan_asks_of_the_store_reads_indexes_not_the_trajectories(tmp_pa
     names = {r[0] for r in st._db.execute("SELECT name FROM sqlite_master WHERE type = 'index'")}
     assert {"plans_retention", "plans_named"} <= names
     st.close()
+
+
+def test_a_robot_table_that_cannot_build_is_refused_at_start_naming_the_key(tmp_path):
+    """Issue 45.7: a misspelled key in a [robots.*] table started fine and failed at first use as internal; a
+    URDF that is not a URDF (/etc/passwd) was internal: ValueError."""
+    import pytest
+
+    from daemon.errors import StartError
+    from tests.conftest import start_daemon
+    bad = tmp_path / "passwd.urdf"
+    bad.write_text("root:x:0:0:root:/root:/bin/bash\n")
+    html = tmp_path / "page.urdf"
+    html.write_text("<html><body/></html>")
+    for table, words in [({"urfd": "x.urdf"}, "robots.arm.urfd: unknown key — did you mean 'urdf'?"),
+                         ({"preset": "panda", "end_efector": "x"}, "robots.arm.end_efector: unknown key — did you mean 'end_effector'?"),
+                         ({"urdf": str(bad)}, "is not a URDF (not XML"),
+                         ({"urdf": str(html)}, "its root element is <html>, not <robot>"),
+                         ({"urdf": str(tmp_path / "none.urdf")}, "no such file"),
+                         ({"preset": "pandaa"}, "robots.arm: unknown preset 'pandaa'")]:
+        with pytest.raises(StartError) as e:
+            start_daemon(tmp_path / "d", robots={"arm": table})
+        assert words in str(e.value), (table, str(e.value))

@@ -10,6 +10,8 @@
     preset = "panda"
 """
 
+from pathlib import Path
+
 from daemon import hookimpl
 
 from .urdf import UrdfRobot, erd_share
@@ -39,8 +41,43 @@ PRESETS = {
 }
 
 
+KEYS = {"urdf", "srdf", "package_dirs", "default_state", "default", "end_effector", "acceleration_limits",
+        "default_acceleration", "description", "convex"}
+
+
+def check_keys(name: str, config: dict, allowed: set) -> None:
+    """A robot table's keys, before anything is built: a misspelling is named with the nearest key."""
+    import difflib
+
+    from daemon.errors import BadRequest
+    for key in sorted(set(config) - allowed):
+        near = difflib.get_close_matches(key, sorted(allowed), n=1, cutoff=0.6)
+        raise BadRequest(f"robots.{name}.{key}: unknown key" + (f" — did you mean {near[0]!r}?" if near else
+                                                                 f"; known: {sorted(allowed)}"))
+
+
+def check_urdf(name: str, path) -> None:
+    """A URDF file that exists and is a URDF (an XML document whose root is <robot>), or BadRequest naming it."""
+    import xml.etree.ElementTree as ET
+
+    from daemon.errors import BadRequest
+    p = Path(path).expanduser()
+    if not p.is_file():
+        raise BadRequest(f"robots.{name}.urdf: {p}: no such file")
+    try:
+        root = ET.parse(p).getroot()
+    except (ET.ParseError, UnicodeDecodeError, OSError) as e:
+        raise BadRequest(f"robots.{name}.urdf: {p} is not a URDF (not XML: {e})") from None
+    if root.tag != "robot":
+        raise BadRequest(f"robots.{name}.urdf: {p} is not a URDF (its root element is <{root.tag}>, not <robot>)")
+
+
 def preset_factory(preset: str):
+    def validate(name: str, config: dict) -> None:
+        check_keys(name, {k: v for k, v in config.items() if k != "preset"}, KEYS - {"urdf", "srdf"})
+
     def factory(name: str, config: dict) -> UrdfRobot:
+        validate(name, config)
         kw = dict(PRESETS[preset])
         share = erd_share()
         kw["urdf"] = share / ROBOTS / kw["urdf"]
@@ -51,19 +88,24 @@ def preset_factory(preset: str):
         kw.update(over)
         return UrdfRobot(name, **kw)
     factory.preset = preset
+    factory.validate = validate
     return factory
 
 
-def urdf_factory(name: str, config: dict) -> UrdfRobot:
+def validate_urdf(name: str, config: dict) -> None:
     from daemon.errors import BadRequest
     if "urdf" not in config:
         raise BadRequest(f"robots.{name}: a URDF robot needs 'urdf' (or 'preset': one of {sorted(PRESETS)})")
-    allowed = {"urdf", "srdf", "package_dirs", "default_state", "default", "end_effector",
-               "acceleration_limits", "default_acceleration", "description", "convex"}
-    unknown = sorted(set(config) - allowed)
-    if unknown:
-        raise BadRequest(f"robots.{name}: unknown key(s) {unknown}; known: {sorted(allowed)}")
+    check_keys(name, config, KEYS)
+    check_urdf(name, config["urdf"])
+
+
+def urdf_factory(name: str, config: dict) -> UrdfRobot:
+    validate_urdf(name, config)
     return UrdfRobot(name, **config)
+
+
+urdf_factory.validate = validate_urdf
 
 
 @hookimpl
