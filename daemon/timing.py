@@ -88,7 +88,12 @@ def fastest(names, joints, t, X, dt: float):
         missing = [n for n, v, a in zip(names, vmax, amax) if not (np.isfinite(v) and np.isfinite(a))]
         raise BadRequest(f"timing: 'fastest' needs velocity and acceleration limits; {missing[0]} has none "
                          "(configure acceleration_limits, or use timing: 'demo')")
-    ss = (t - t[0]) / max(float(t[-1] - t[0]), 1e-9)
+    # parameterised by arc length, not by the given times: a path whose times make it start and end at rest has
+    # dq/ds = 0 at its ends, and TOPP-RA found no parameterisation of it; the geometry is the same
+    chord = np.linalg.norm(np.diff(X, axis=0), axis=1)
+    if not chord.sum() > 0:
+        raise BadRequest("timing: the path does not move; nothing to time")
+    ss = np.concatenate([[0.0], np.cumsum(chord)]) / chord.sum()
     keep = np.concatenate([[True], np.diff(ss) > 1e-12])
     path = ta.SplineInterpolator(ss[keep], X[keep])
     vlim = np.stack([-vmax, vmax], axis=1) * FASTEST_SHARE

@@ -69,3 +69,37 @@ def test_fastest_is_time_optimal_along_the_same_path_within_the_limits(client, d
     v = np.abs(fast["velocities"]).max(axis=0) / vmax
     a = np.abs(fast["accelerations"]).max(axis=0) / amax
     assert max(v.max(), a.max()) > 0.8
+
+
+def test_retime_times_a_clients_path_to_the_limits_with_the_same_ends(client, daemon, tmp_path):
+    """Issue 43.2: motiond/retime (fastest and scale), execute {retime: true}, and the CLI verb."""
+    from tests.test_cli import cli
+    t = np.linspace(0, 10.0, 201)                        # a slow, sparse client path
+    s = t / 10.0
+    X = DEFAULT + np.outer(10 * s**3 - 15 * s**4 + 6 * s**5, [0.9, 0.3, 0, 0.3, 0, 0, 0])
+    vmax, amax = limits(daemon)
+    fast = decode_arrays(client.call("retime", {"robot": "panda", "trajectory": {
+        "joint_names": PANDA, "t": t, "positions": X}}))
+    tr = fast["trajectory"]
+    assert fast["timing"] == "fastest" and fast["duration"] < 3.0 and fast["limiting"]
+    assert np.array_equal(tr["positions"][0], X[0]) and np.array_equal(tr["positions"][-1], X[-1])
+    rep = client.call("check", {"robot": "panda", "trajectory": {k: tr[k] for k in ("joint_names", "t", "positions",
+                                                                                     "velocities")}})
+    assert rep["ok"], rep["first_failure"]
+    scaled = decode_arrays(client.call("retime", {"robot": "panda", "timing": "scale", "trajectory": {
+        "joint_names": PANDA, "t": t, "positions": X}}))
+    st = scaled["trajectory"]
+    assert np.array_equal(st["positions"], X) and scaled["duration"] < 10.0            # the same points, faster
+    assert np.allclose(np.diff(st["t"]) / np.diff(t), np.diff(st["t"])[0] / np.diff(t)[0])   # uniformly
+    assert max(np.abs(st["velocities"]).max(axis=0).max() / vmax.min(), 0) > 0 and scaled["limiting"]
+    without_t = decode_arrays(client.call("retime", {"robot": "panda", "trajectory": {
+        "joint_names": PANDA, "positions": X}}))
+    assert abs(without_t["duration"] - fast["duration"]) < 0.2 * fast["duration"]     # the path alone suffices
+    # the CLI verb writes what it made
+    path = tmp_path / "slow.csv"
+    np.savetxt(path, np.column_stack([t, X]), delimiter=",", header=",".join(["t", *PANDA]), comments="")
+    out = cli("retime", str(path), "--robot", "panda", "--out", str(tmp_path / "fast.npz"),
+              "--connect", daemon.cfg.listen[0])
+    assert out.returncode == 0 and "fastest" in out.stdout, out.stderr
+    with np.load(tmp_path / "fast.npz") as z:
+        assert z["t"][-1] == pytest.approx(fast["duration"], rel=1e-6)

@@ -67,7 +67,7 @@ def cmd_client(args, command) -> int:
         if service == "models/get":
             write_model(reply, args.out)
         else:
-            write_plan(reply, args.out)
+            write_plan(reply["trajectory"] if service == "retime" else reply, args.out)
     if args.json:
         print(json.dumps(jsonable(reply), indent=2))
     elif getattr(args, "quiet", False) and ident(reply) is not None:

@@ -36,7 +36,8 @@ def cmd_execute(args) -> int:
         if target is None:
             raise SystemExit("motiond: execute: give --target ROBOT (the plan names no robot)")
         c.bus.subscribe(f"{args.namespace}/executions/*", on_progress)
-        req = {"plan": plan, "target": target, **({"approach": True} if args.approach else {})}
+        req = {"plan": plan, "target": target, **({"approach": True} if args.approach else {}),
+               **({"retime": True} if args.retime else {})}
         return c.call("execute", req)
     from ..client import NoReply, RemoteError
     try:
@@ -83,6 +84,8 @@ def execute_arguments(p) -> None:
     p.add_argument("--approach", action="store_true",
                    help="start with a checked approach from where the robot is, if it is not at the start")
     p.add_argument("--no-wait", action="store_true", help="return once it starts (print its id)")
+    p.add_argument("--retime", action="store_true",
+                   help="a trajectory FILE timed to the robot's limits along its path first (TOPP-RA)")
 
 
 COMMANDS = [

@@ -96,9 +96,36 @@ def check_summary(service: str, r: dict) -> str | None:
     return None
 
 
+def retime_arguments(p) -> None:
+    p.add_argument("file", help="the trajectory: .npz/.csv (t and one column per joint) or .json (a plan)")
+    p.add_argument("--robot", required=True, help="the robot whose limits it is timed to")
+    p.add_argument("--timing", choices=["fastest", "scale"],
+                   help="fastest (default): time-optimal along the path (TOPP-RA); scale: its own times stretched "
+                        "or shrunk uniformly to the limits")
+    p.add_argument("--dt", type=float, help="fastest: the sample period [s] (default 0.01)")
+    p.add_argument("--out", help="write the timed trajectory to FILE (.npz, .csv or .json)")
+
+
+def retime_request(args) -> tuple[str, dict]:
+    traj = read_plan_file(args.file)
+    req = {"robot": args.robot, "trajectory": traj}
+    for k in ("timing", "dt"):
+        if getattr(args, k) is not None:
+            req[k] = getattr(args, k)
+    return "retime", req
+
+
+def retime_summary(service: str, r: dict) -> str | None:
+    tr = r["trajectory"]
+    return (f"{len(tr['t'])} points over {r['duration']:.3f} s ({r['timing']}; {r['limiting'] or 'no limit'} "
+            "reached); --out FILE writes it")
+
+
 COMMANDS = [
     Command("plan", "plan the active (or given) model to a goal", plan_arguments, plan_request, plan_summary),
     Command("plans", "list, get or delete stored plans", plans_arguments, plans_request, plans_summary),
     Command("check", "check a trajectory FILE (.npz/.csv/.json) against a robot's limits and the scene",
             check_arguments, check_request, check_summary),
+    Command("retime", "time a trajectory FILE to a robot's limits along the same path (same ends exactly)",
+            retime_arguments, retime_request, retime_summary),
 ]

@@ -12,7 +12,8 @@ from collections import OrderedDict
 
 import numpy as np
 
-from ..errors import Conflict, NotFound, Unsafe
+from .. import timing
+from ..errors import BadRequest, Conflict, NotFound, Unsafe
 from ..store import new_id
 from . import admission
 from .braking import MAX_BRAKE_S
@@ -55,6 +56,12 @@ class Executor:
         target = msg["target"]
         robot = self.d.robots.get(target, "target")
         names, t, X, V, A = admission.arrays_of(robot, plan)
+        if msg.get("retime"):
+            if isinstance(msg["plan"], str):
+                raise BadRequest("retime: a stored plan is timed when it is planned (plan {timing}); retime takes "
+                                 "an inline trajectory")
+            t, X, V, A = timing.fastest(names, robot.columns(names), t, X, 0.01)
+            A = None
         m = admission.motion_of(self, target, robot, names, t, X, V, A, msg.get("approach", False))
         obstacles = plan_obstacles + list(msg.get("obstacles") or [])
         report = admission.checked(self.d, target, m, obstacles)

@@ -12,7 +12,11 @@ from ..errors import BadRequest, Internal, TooLarge
 from ..ik import joint_path
 from .. import timing
 from ..learning import PlanRequest
+from ..safety import time_gradient
 from .base import ServiceBase
+
+MAX_RETIME_POINTS = 100_000   # points of one retime request
+
 
 class PlanServices(ServiceBase):
     STOP_REASONS = ("duration", "goal_reached", "max_duration")
@@ -216,6 +220,43 @@ class PlanServices(ServiceBase):
             A = as_array(traj["accelerations"], "trajectory.accelerations", ndim=2, rows=t.shape[0], cols=len(names))
         self.d.robots.get(msg["robot"]).columns(names, "trajectory.joint_names")
         return self.d.check_trajectory(msg["robot"], names, t, X, V, A, msg.get("obstacles"))
+
+    def retime(self, msg):
+        """``retime {robot, trajectory: {joint_names, t?, positions, velocities?}, timing?, dt?}``: the same path
+        timed to the robot's limits (daemon/timing.py): ``fastest`` (TOPP-RA) or ``scale`` (the least uniform
+        stretch). The same ends exactly; the reply says which limit it reaches."""
+        traj, mode = msg["trajectory"], msg.get("timing", "fastest")
+        names = list(traj["joint_names"])
+        joints = self.d.robots.get(msg["robot"]).columns(names, "trajectory.joint_names")
+        X = as_array(traj["positions"], "trajectory.positions", ndim=2, cols=len(names))
+        if len(X) < 2:
+            raise BadRequest("trajectory.positions: a path needs at least 2 points")
+        if len(X) > MAX_RETIME_POINTS:
+            raise BadRequest(f"trajectory.positions: {len(X)} points; retime takes at most {MAX_RETIME_POINTS}")
+        if traj.get("t") is not None:
+            t = as_array(traj["t"], "trajectory.t", ndim=1, cols=len(X))
+            if (np.diff(t) <= 0).any():
+                raise BadRequest("trajectory.t: time must be strictly increasing")
+        elif mode == "scale":
+            raise BadRequest("trajectory.t: timing 'scale' stretches the given times; send t, or timing 'fastest'")
+        else:                         # a path without times: parameterised by its length (TOPP-RA needs only s)
+            t = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(X, axis=0), axis=1))])
+            if (np.diff(t) <= 0).any():
+                raise BadRequest("trajectory.positions: two consecutive points are the same; send t, or drop one")
+        if mode == "fastest":
+            tt, XX, VV, AA = timing.fastest(names, joints, t, X, float(msg.get("dt", 0.01)))
+        else:
+            V = (as_array(traj["velocities"], "trajectory.velocities", ndim=2, rows=len(X), cols=len(names))
+                 if traj.get("velocities") is not None else time_gradient(X, t))
+            V = V.copy()
+            V[0] = V[-1] = 0.0                        # from rest, to rest: the robot follows no other path
+            ratio, _ = timing.limit_ratio(names, joints, t, X, V)
+            s = max(ratio * timing.MARGIN, 1e-3)     # slower or faster: to the limits
+            tt, XX, VV, AA = timing.stretched(t, X, V, time_gradient(V, t), s)
+        _, limiting = timing.limit_ratio(names, joints, tt, XX, VV)
+        return {"trajectory": {"joint_names": names, "t": tt - tt[0], "positions": XX, "velocities": VV,
+                               "accelerations": AA},
+                "duration": float(tt[-1] - tt[0]), "timing": mode, "limiting": limiting}
 
     def plans_list(self, msg):
         return {"plans": self.store.list_plans(model=msg.get("model"), limit=int(msg.get("limit", 100)))}

@@ -20,6 +20,7 @@ class ServiceTable:
         "recognize": ("RecognizeRequest", "RecognizeReply", "recognize"),
         "plan": ("PlanRequest", "Plan", "plan"),
         "check": ("CheckRequest", "CheckReport", "check"),
+        "retime": ("RetimeRequest", "RetimeReply", "retime"),
         "ik": ("IkRequest", "IkReply", "ik"),
         "record/start": ("RecordStart", "RecordStartReply", "record_start"),
         "record/stop": ("RecordStop", "RecordStopReply", "record_stop"),
