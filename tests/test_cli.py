@@ -10,6 +10,7 @@ import sys
 import time
 
 import numpy as np
+import pytest
 
 from daemon.client import Client
 from tests.conftest import endpoint, reach_demo
@@ -331,3 +332,53 @@ def _csv(path, t, X, names=None):
     names = names or [f"panda_joint{i}" for i in range(1, X.shape[1] + 1)]
     np.savetxt(path, np.column_stack([t, X]), delimiter=",", header=",".join(["t", *names]), comments="")
     return path
+
+
+def test_executions_events_and_joint_states_from_the_command_line(sim_daemon):
+    """Issue 45.10: list, watch, retarget-refused and cancel an execution; tail events and joint states."""
+    import json
+    import threading
+    d, ep = sim_daemon
+    common = ["--connect", ep]
+    t = np.linspace(0, 3, 151)
+    s = t / 3
+    X = np.tile([0, -0.785398, 0, -2.35619, 0, 1.5707, 0.785398], (151, 1))
+    X[:, 0] += 0.5 * (10 * s**3 - 15 * s**4 + 6 * s**5)
+    with Client([ep]) as c:
+        eid = c.call("execute", {"plan": {"joint_names": [f"panda_joint{i}" for i in range(1, 8)], "t": t,
+                                          "positions": X}, "target": "panda"})["execution"]
+    out = cli("executions", "list", *common)
+    assert out.returncode == 0 and eid in out.stdout and "running" in out.stdout, out.stdout
+    assert cli("executions", "list", "-q", *common).stdout.split()[-1] == eid     # -q: ids
+    out = cli("executions", "retarget", eid, "--goal", "0.1,0.2", *common)
+    assert out.returncode == 1 and "sent inline" in out.stderr, (out.returncode, out.stderr)   # said why
+    watched = {}
+    th = threading.Thread(target=lambda: watched.update(out=cli("executions", "watch", eid, *common)))
+    th.start()
+    time.sleep(0.5)
+    out = cli("executions", "cancel", eid, *common)
+    assert out.returncode == 0 and "aborted" in out.stdout, out.stdout
+    th.join(10)
+    assert watched["out"].returncode == 5 and "aborted" in watched["out"].stdout.splitlines()[-1]
+    out = cli("joint-states", "panda", "--count", "3", *common)
+    rows = [json.loads(line) for line in out.stdout.splitlines()]
+    assert len(rows) == 3 and all(r["names"][0] == "panda_joint1" for r in rows)
+    events = {}
+    th = threading.Thread(target=lambda: events.update(out=cli("events", "--count", "1", *common)))
+    th.start()
+    time.sleep(0.5)
+    with Client([ep]) as c:
+        c.call("demos/add", {"joint_names": ["a"], "t": [0.0, 1.0, 2.0], "positions": [[0.0], [1.0], [0.5]]})
+    th.join(10)
+    assert json.loads(events["out"].stdout.splitlines()[0])["event"] == "demo_added"
+
+
+@pytest.fixture
+def sim_daemon(tmp_path):
+    from tests.conftest import start_daemon
+    d, ep = start_daemon(tmp_path / "data", simulate=["panda"])
+    try:
+        time.sleep(0.3)
+        yield d, ep
+    finally:
+        d.stop()

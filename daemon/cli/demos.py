@@ -16,7 +16,8 @@ def demos_arguments(p) -> None:
     p.add_argument("--label", help="add: the demo's label (a motion library's class); list: only this label's")
     p.add_argument("--time-column", default=None, help="CSV column holding time (default: t or time)")
     p.add_argument("--dt", type=float, default=None, help="CSV without a time column: the sample period [s]")
-    p.add_argument("--topic", default="/joint_states", help="bag: the sensor_msgs/JointState topic (default %(default)s)")
+    p.add_argument("--topic", default="/joint_states",
+                   help="bag: the sensor_msgs/JointState topic (default %(default)s)")
     p.add_argument("--split", action="store_true", help="bag: one demo per movement, cut at the arm's rests")
     p.add_argument("--start", type=float, help="bag: from this many seconds after its first joint state")
     p.add_argument("--end", type=float, help="bag: up to this many seconds after its first joint state")

@@ -34,9 +34,9 @@ def ident(reply):
     list's ids (one a line); the daemon's name for ``info``."""
     if not isinstance(reply, dict):
         return None
-    for key in ("demos", "models", "plans"):
+    for key in ("demos", "models", "plans", "executions"):
         if isinstance(reply.get(key), list):
-            return [str(x.get("id")) for x in reply[key] if isinstance(x, dict)]
+            return [str(x.get("id", x.get("execution"))) for x in reply[key] if isinstance(x, dict)]
     if "protocol" in reply and isinstance(reply.get("name"), str):
         return reply["name"]
     for key in ("session", "demo", "execution"):

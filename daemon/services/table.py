@@ -21,6 +21,7 @@ class ServiceTable:
         "plan": ("PlanRequest", "Plan", "plan"),
         "check": ("CheckRequest", "CheckReport", "check"),
         "retime": ("RetimeRequest", "RetimeReply", "retime"),
+        "executions/list": ("Empty", "ExecutionList", "list_executions"),
         "ik": ("IkRequest", "IkReply", "ik"),
         "record/start": ("RecordStart", "RecordStartReply", "record_start"),
         "record/stop": ("RecordStop", "RecordStopReply", "record_stop"),
@@ -47,7 +48,7 @@ class ServiceTable:
 
     #: cheap services, served by threads of their own so heavy requests never queue them
     LIGHT = {"info", "demos/list", "demos/get", "models/list", "models/get", "scene/get", "record/cancel",
-             "plans/list", "plans/get",
+             "plans/list", "plans/get", "executions/list",
              "robots/*/describe", "executions/*/cancel"}
 
     #: services whose requests hold only ids and small fields: a payload over SMALL_PAYLOAD is refused as
@@ -55,7 +56,7 @@ class ServiceTable:
     SMALL = {"info", "demos/list", "demos/get", "demos/delete", "models/list", "models/get", "models/delete",
              "models/activate", "plans/list", "plans/get", "plans/delete", "scene/get", "scene/remove",
              "record/stop", "record/cancel", "refine/stop",
-             "robots/*/describe", "executions/*/cancel", "executions/*/retarget"}
+             "robots/*/describe", "executions/*/cancel", "executions/*/retarget", "executions/list"}
     SMALL_PAYLOAD = 65536
 
     #: long services: a pool of their own with a bounded queue (a full queue answers conflict "busy")
