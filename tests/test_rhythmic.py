@@ -64,6 +64,7 @@ def test_a_new_amplitude_anchor_and_tempo(wave):
     p = base["period"]
     mid = (base["t"] >= 2 * p) & (base["t"] < 3 * p)
     moving = np.ptp(base["positions"][mid], axis=0) > 0.05
+    assert moving.any(), np.ptp(base["positions"][mid], axis=0)   # not vacuous: the ratios below are of something
     ratio = np.ptp(new["positions"][mid], axis=0)[moving] / np.ptp(base["positions"][mid], axis=0)[moving]
     assert np.allclose(ratio, 0.5, atol=0.01), ratio
     centre = new["positions"][mid].mean(axis=0) - base["positions"][mid].mean(axis=0)
