@@ -77,17 +77,78 @@ def read_joint_states(path: str | Path, topic: str = "/joint_states", start: flo
         bad = [c.msgtype for c in conns if not c.msgtype.endswith("JointState")]
         if bad:
             raise BagError(f"{p}: {topic} carries {bad[0]}, not sensor_msgs/msg/JointState")
-        stamps, rows = [], []
-        for conn, bag_time, raw in reader.messages(connections=conns):
-            m = reader.deserialize(raw, conn.msgtype)
+        msgs = [(conn.msgtype, int(bag_time), bytes(raw)) for conn, bag_time, raw in reader.messages(connections=conns)]
+        stamps: list = [0] * len(msgs)
+        rows: list = [None] * len(msgs)
+        slow = _fast_cdr(msgs, stamps, rows) if getattr(reader, "is2", False) else range(len(msgs))
+        for k in slow:                      # what the fast path did not take: rosbags' own deserialisation
+            msgtype, bag_time, raw = msgs[k]
+            m = reader.deserialize(raw, msgtype)
             s = m.header.stamp
             stamp = int(s.sec) * 1_000_000_000 + int(s.nanosec)      # [ns]: a float of Unix seconds keeps 0.2 µs
-            stamps.append(stamp if stamp > 0 else int(bag_time))
-            rows.append((list(m.name), np.asarray(m.position, dtype=float)))
+            stamps[k] = stamp if stamp > 0 else bag_time
+            rows[k] = (list(m.name), np.asarray(m.position, dtype=float))
     finally:
         reader.close()
     ns = np.asarray(stamps, dtype=np.int64)
     return _columns(p, topic, (ns - ns.min()) * 1e-9, rows, start, end)
+
+
+def _layout(raw: bytes):
+    """A little-endian CDR JointState's joint names and where its positions are: (names, offset, count), or None.
+    CDR aligns each field to its size, counted from the end of the 4-byte encapsulation header."""
+    if len(raw) < 16 or raw[0] != 0 or raw[1] != 1:
+        return None
+
+    def align(o: int, n: int) -> int:
+        return 4 + (o - 4 + n - 1) // n * n
+
+    def u32(o: int) -> int:
+        return int.from_bytes(raw[o:o + 4], "little")
+    try:
+        o = 12 + 4 + u32(12)                           # stamp (sec, nanosec), then frame_id's length and bytes
+        o = align(o, 4)
+        n, o = u32(o), o + 4
+        names = []
+        for _ in range(n):
+            o = align(o, 4)
+            length = u32(o)
+            names.append(raw[o + 4:o + 4 + length - 1].decode())
+            o += 4 + length
+        o = align(o, 4)
+        count, o = u32(o), o + 4
+        o = align(o, 8)
+    except (UnicodeDecodeError, IndexError):
+        return None
+    return (names, o, count) if o + 8 * count <= len(raw) else None
+
+
+def _fast_cdr(msgs, stamps, rows) -> list[int]:
+    """Columns of the messages that share one layout (a broadcaster's: the same names, the same sizes), read as
+    arrays at once (rosbags' per-message deserialisation was most of a bag's import); the others' indices."""
+    by_len: dict[int, list[int]] = {}
+    for k, (_, _, raw) in enumerate(msgs):
+        by_len.setdefault(len(raw), []).append(k)
+    slow = []
+    for length, idx in by_len.items():
+        lay = _layout(msgs[idx[0]][2]) if len(idx) > 1 else None
+        if lay is None:
+            slow.extend(idx)
+            continue
+        names, off, count = lay
+        block = np.frombuffer(b"".join(msgs[k][2] for k in idx), dtype=np.uint8).reshape(len(idx), length)
+        same = (block[:, 12:off] == block[0, 12:off]).all(axis=1)       # the same frame_id, names and sizes
+        sec = block[:, 4:8].copy().view("<i4")[:, 0].astype(np.int64)
+        nsec = block[:, 8:12].copy().view("<u4")[:, 0].astype(np.int64)
+        pos = block[:, off:off + 8 * count].copy().view("<f8")
+        for r, k in enumerate(idx):
+            if not same[r]:
+                slow.append(k)
+                continue
+            stamp = int(sec[r]) * 1_000_000_000 + int(nsec[r])
+            stamps[k] = stamp if stamp > 0 else msgs[k][1]
+            rows[k] = (names, pos[r])
+    return slow
 
 
 def _columns(p, topic, stamps, rows, start, end) -> JointRecording:
@@ -102,11 +163,18 @@ def _columns(p, topic, stamps, rows, start, end) -> JointRecording:
                 index[n] = len(names)
                 names.append(n)
     order = np.argsort(stamps, kind="stable")
+    rank = np.empty(len(order), dtype=np.intp)
+    rank[order] = np.arange(len(order))
     Q = np.full((len(rows), len(names)), np.nan)
-    for r, k in enumerate(order):
-        ns, pos = rows[k]
-        cols = [index[n] for n in ns[:len(pos)]]
-        Q[r, cols] = pos[:len(cols)]
+    groups: dict[tuple, list[int]] = {}                 # messages naming the same joints: filled at once
+    for k, (ns, pos) in enumerate(rows):
+        groups.setdefault((tuple(ns), len(pos)), []).append(k)
+    for (ns, n_pos), ks in groups.items():
+        m = min(len(ns), n_pos)
+        if not m:
+            continue
+        cols = np.array([index[n] for n in ns[:m]])
+        Q[rank[ks][:, None], cols[None, :]] = np.stack([rows[k][1][:m] for k in ks])
     t = stamps[order]
     # the last value of each joint carried forward (numpy: the index of the last row that set it)
     filled = np.where(~np.isnan(Q), np.arange(len(Q))[:, None], 0)
