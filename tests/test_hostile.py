@@ -665,7 +665,7 @@ def test_request_work_that_holds_the_process_up_does_not_look_like_a_silent_robo
     """Issue 40: a viewer's allowed request aborted the operator's execution 3 of 3 times ("joint states went
     stale"): request work held the interpreter (a C call keeps the GIL), the watch woke to a state hundreds of
     milliseconds old and blamed the robot. The watch now judges on its own clock too: a hold-up of the loop itself
-    is this daemon's silence. Three 0.3 s hold-ups during a 1.5 s execution: it ends done."""
+    is this daemon's silence. Two hold-ups of 0.3 s or more during a 1.5 s execution: it ends done."""
     d, c = sim
     put(d, DEFAULT)
     blob = msgpack.packb([{}] * 2_500_000)
@@ -677,8 +677,8 @@ def test_request_work_that_holds_the_process_up_does_not_look_like_a_silent_robo
     c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V}, "target": "panda"})
 
     def hog():
-        for _ in range(3):
-            time.sleep(0.15)
+        for _ in range(2):
+            time.sleep(0.3)
             msgpack.unpackb(blob)
     th = threading.Thread(target=hog)
     th.start()

@@ -40,7 +40,11 @@ class Watch:
         state certified by any of its samples keeps margin/2."""
         mono = time.monotonic()
         if ex.watched_at is not None and mono - ex.watched_at > STALL_S:
-            ex.resumed_at, ex.stalled = mono, mono - ex.watched_at
+            held = mono - ex.watched_at
+            # hold-ups close together add up: the robot (or this daemon's simulator of it) fell behind by each
+            recent = (ex.resumed_at is not None
+                      and ex.watched_at - ex.resumed_at < self.opts["tracking_lag"] + ex.stalled)
+            ex.resumed_at, ex.stalled = mono, (ex.stalled + held if recent else held)
         ex.watched_at = mono
         q, age = self.states.latest(ex.robot, ex.names)
         if q is not None and ex.resumed_at is not None:
