@@ -340,9 +340,9 @@ def test_executions_events_and_joint_states_from_the_command_line(sim_daemon):
     import threading
     d, ep = sim_daemon
     common = ["--connect", ep]
-    t = np.linspace(0, 3, 151)
-    s = t / 3
-    X = np.tile([0, -0.785398, 0, -2.35619, 0, 1.5707, 0.785398], (151, 1))
+    t = np.linspace(0, 6, 301)
+    s = t / 6
+    X = np.tile([0, -0.785398, 0, -2.35619, 0, 1.5707, 0.785398], (301, 1))
     X[:, 0] += 0.5 * (10 * s**3 - 15 * s**4 + 6 * s**5)
     with Client([ep]) as c:
         eid = c.call("execute", {"plan": {"joint_names": [f"panda_joint{i}" for i in range(1, 8)], "t": t,
@@ -352,13 +352,13 @@ def test_executions_events_and_joint_states_from_the_command_line(sim_daemon):
     assert cli("executions", "list", "-q", *common).stdout.split()[-1] == eid     # -q: ids
     out = cli("executions", "retarget", eid, "--goal", "0.1,0.2", *common)
     assert out.returncode == 1 and "sent inline" in out.stderr, (out.returncode, out.stderr)   # said why
-    watched = {}
-    th = threading.Thread(target=lambda: watched.update(out=cli("executions", "watch", eid, *common)))
+    watched = {}                        # a process of its own: cli() redirects this process's stdout
+    th = threading.Thread(target=lambda: watched.update(out=run("executions", "watch", eid, *common)))
     th.start()
-    time.sleep(0.5)
+    time.sleep(2.0)
     out = cli("executions", "cancel", eid, *common)
     assert out.returncode == 0 and "aborted" in out.stdout, out.stdout
-    th.join(10)
+    th.join(30)
     assert watched["out"].returncode == 5 and "aborted" in watched["out"].stdout.splitlines()[-1]
     out = cli("joint-states", "panda", "--count", "3", *common)
     rows = [json.loads(line) for line in out.stdout.splitlines()]

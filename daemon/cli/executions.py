@@ -67,8 +67,11 @@ def watch(args) -> int:
             known = [e for e in c.call("executions/list", {})["executions"] if e["execution"] == args.id]
             if not known:
                 raise SystemExit(f"motiond: execution {args.id!r} is not running and not among the recent ones")
-            if known[0]["state"] != "running":
-                return known[0]
+            if known[0]["state"] != "running":        # it had ended: say how
+                e = known[0]
+                print(json.dumps(e) if args.json else f"{e['state']} {e['index']}/{e['points']}"
+                      + (f" ({e['reason']})" if e.get("reason") else ""), flush=True)
+                return e
             deadline = time.monotonic() + args.timeout + known[0]["duration"]
             shown = 0
             while time.monotonic() < deadline:
