@@ -175,14 +175,13 @@ class Daemon:
         max_size = self.cfg.max_payload
         check_replies = self.cfg.check_replies
 
-        selectable = name in ("plan", "plans/get")
-
         def handle(payload: bytes, key: str) -> bytes:
             msg = codec.unpack(payload, max_size)
             schemas.check(req_schema, msg)
-            if not selectable and isinstance(msg, dict) and "fields" in msg:
-                raise BadRequest(f"fields: {name} sends its whole reply (plan and plans/get select fields)")
-            fields = schemas.reply_fields(reply_schema, msg.get("fields")) if selectable else None
+            # every service sends only the reply fields asked for (a constrained client's 4 KB), checked first
+            fields = schemas.reply_fields(reply_schema, msg.get("fields"))
+            if fields is not None:
+                msg = {k: v for k, v in msg.items() if k != "fields"}
             reply = method(msg, key) if with_key else method(msg)
             out = codec.pack(reply)
             if check_replies:

@@ -341,8 +341,16 @@ def test_a_constrained_client_asks_for_a_small_reply(ctx):
     for bad, words in ((["chek.ok"], "fields[0]: 'chek'"), (["check.okay"], "fields[0]: 'okay' is not a field of check")):
         got, message = code(c, "plan", {"model": ids["model"], "fields": bad})
         assert got == "bad_request" and message.startswith(words), message
-    got, message = code(c, "demos/get", {"id": ids["demo"], "fields": ["t"]})
-    assert got == "bad_request" and message.startswith("fields:"), message
+    # every service takes fields now (issue 45.8: describe was 7.2 KB, past a default zenoh-pico's 4 KB)
+    demo = c.call("demos/get", {"id": ids["demo"], "fields": ["t", "label"]})
+    assert set(demo) <= {"id", "t", "label"} and "t" in demo
+    describe = c.call("robots/panda/describe", {"fields": ["joint_names", "end_effector"]})
+    assert set(describe) == {"joint_names", "end_effector"}
+    assert len(msgpack.packb(describe, use_bin_type=True)) < 4096 < len(msgpack.packb(
+        c.call("robots/panda/describe", {}), use_bin_type=True))
+    assert set(c.call("info", {"fields": ["name", "protocol"]})) == {"name", "protocol"}
+    got, message = code(c, "info", {"fields": ["nmae"]})
+    assert got == "bad_request" and message.startswith("fields[0]: 'nmae' is not a field of Info"), message
 
 
 
