@@ -273,8 +273,9 @@ def test_what_cannot_be_retargeted_says_why(cell):
     c.call(f"executions/{ex}/cancel", {})
 
 
-def test_a_goal_streamed_at_50_hz_is_followed(cell):
-    """executions/<id>/goal, a topic: a client streams a moving target; the arm ends at the last goal sent."""
+def reaching(cell):
+    """The cell's DMP reach executed from rest and watched (its states and the daemon's events), 0.3 s in:
+    (daemon, client, states, events, execution id, the reach's goal)."""
     d, c, model = cell
     at_rest(d)
     states = States(c)
@@ -282,8 +283,13 @@ def test_a_goal_streamed_at_50_hz_is_followed(cell):
     c.bus.subscribe("motiond/events", lambda p, k: events.append(msgpack.unpackb(p)))
     plan = c.call("plan", {"model": model, "dt": 0.01})
     ex = c.call("execute", {"plan": plan["id"], "target": "panda"})["execution"]
-    base = DEFAULT + np.array([0.5, 0.3, 0, 0.3, 0, 0, 0])
     time.sleep(0.3)
+    return d, c, states, events, ex, DEFAULT + np.array([0.5, 0.3, 0, 0.3, 0, 0, 0])
+
+
+def test_a_goal_streamed_at_50_hz_is_followed(cell):
+    """executions/<id>/goal, a topic: a client streams a moving target; the arm ends at the last goal sent."""
+    d, c, states, events, ex, base = reaching(cell)
     for i in range(50):                                       # 1 s at 50 Hz: the target drifts by 0.1 rad
         goal = base + np.array([0.1 * i / 49, -0.05 * i / 49, 0, 0, 0, 0, 0])
         c.bus.publish(f"motiond/executions/{ex}/goal", msgpack.packb({"goal": goal.tolist()}))
@@ -303,15 +309,7 @@ def test_the_goal_topic_takes_only_its_exact_key_counts_malformed_goals_and_read
     dropped with no count and no event (20,000 puts, one in five malformed: 0 refusals reported). Issue 45.9: a
     JSON {goal} was silently dropped."""
     import json
-    d, c, model = cell
-    at_rest(d)
-    states = States(c)
-    events = []
-    c.bus.subscribe("motiond/events", lambda p, k: events.append(msgpack.unpackb(p)))
-    plan = c.call("plan", {"model": model, "dt": 0.01})
-    ex = c.call("execute", {"plan": plan["id"], "target": "panda"})["execution"]
-    base = DEFAULT + np.array([0.5, 0.3, 0, 0.3, 0, 0, 0])
-    time.sleep(0.3)
+    d, c, states, events, ex, base = reaching(cell)
     c.bus.publish("motiond/executions/*/goal", msgpack.packb({"goal": (base + [0.1, 0, 0, 0, 0, 0, 0]).tolist()}))
     for junk in (b"\xc1", msgpack.packb({"goal": "up"}), msgpack.packb([1, 2]), b"{not json"):
         c.bus.publish(f"motiond/executions/{ex}/goal", junk)
