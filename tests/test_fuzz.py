@@ -90,7 +90,8 @@ cfg = Config.load(None, listen=[sys.argv[1]], data_dir=sys.argv[2], check_replie
 stop = threading.Event()
 signal.signal(signal.SIGTERM, lambda *a: stop.set())
 d = Daemon(cfg).start()
-stop.wait()
+while not stop.wait(0.2):    # as motiond run's serve_forever: a SIGTERM delivered to another thread (zenoh's) does not
+    pass                     # interrupt a wait without a timeout, and the handler only runs when the main thread does
 d.stop()
 sys.stdout.flush()
 sys.stderr.flush()
