@@ -344,6 +344,27 @@ def test_a_stop_continues_the_curve_already_sent_within_the_acceleration_limits(
     assert on_path_distance(Q, X, 400) < 1e-3
 
 
+def test_a_stop_on_a_long_segment_does_not_wait_for_its_end(sim):
+    """A brake continues from the last point sent once the follower reaches it — but on a sparse plan that is
+    seconds away: there it brakes from where the follower is, at once, and still never turns back."""
+    d, c = sim
+    d.executor.opts["stale_after"] = 0.5
+    put(d, DEFAULT)
+    t, X, V = quintic(DEFAULT, DEFAULT + [0.9, 0, 0, 0, 0, 0, 0], 6.0, 3)        # points at 0, 3 and 6 s
+    log, progress = StateLog(c), Progress(c)
+    ex = c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V},
+                            "target": "panda"})["execution"]
+    time.sleep(4.0)          # point 1 went out at 3 s; the follower reaches it at 6 s (one segment behind)
+    t0 = time.monotonic()
+    c.call(f"executions/{ex}/cancel", {})
+    assert progress.final(10)["state"] == "aborted"
+    took = time.monotonic() - t0
+    with log.lock:
+        Q = np.array([q[:7] for _, q in log.states])
+    assert took < 1.0, took                                   # not the 2 s left of the committed segment
+    assert (np.diff(Q[:, 0]) >= -1e-6).all() and Q[-1, 0] < X[1, 0]    # forward only, stopped before the point
+
+
 def test_a_tube_that_does_not_reach_the_last_point_sent_stops_the_robot():
     """A retarget certifies its remainder's tube 0.15 s ahead before the swap and the rest right after; should the
     rest ever be late, the watch stops the robot at the end of what is certified instead of judging the measured

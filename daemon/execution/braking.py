@@ -28,6 +28,7 @@ def stop_robot(d, ex: Execution) -> None:
 
 BRAKE_STEP = 0.01     # [s] between brake points (at most: a stop shorter than 4 steps has 4 points)
 MAX_BRAKE_S = 10.0    # [s] the longest brake: a stop slower than this is the plan's own end instead
+MAX_COMMITTED_S = 0.5  # [s] the longest a brake waits for the follower to finish the segment it is on
 SEARCH_STEPS = 8      # bisection steps of log(deceleration) between 0.1 and 50 /s: within 2.5 % of the best
 
 
@@ -54,9 +55,10 @@ class Brake:
         return float(self.p[-1])
 
 
-def profile(ex: Execution, i: int, r: float, t, X, V):
-    """Brake points for deceleration ``r`` from point ``i``: (taus, p, positions, velocities or None)."""
-    p_s, t_end = float(t[i]), float(t[-1])
+def profile(ex: Execution, i: int, r: float, t, X, V, p_s: float | None = None):
+    """Brake points for deceleration ``r`` from point ``i`` (or plan time ``p_s`` on the segment before it):
+    (taus, p, positions, velocities or None)."""
+    p_s, t_end = float(t[i]) if p_s is None else float(p_s), float(t[-1])
     T = 1.0 / r
     h = min(BRAKE_STEP, T / 4)
     taus = np.arange(1, int(math.ceil(T / h - 1e-9)) + 1) * h
@@ -76,7 +78,7 @@ def profile(ex: Execution, i: int, r: float, t, X, V):
     return taus, p, P, dP * sdot[:, None]
 
 
-def commanded_acceleration(t, X, V, i: int, taus, p, P, W) -> np.ndarray:
+def commanded_acceleration(t, X, V, i: int, taus, p, P, W, start=None) -> np.ndarray:
     """(n,) the largest |acceleration| of the command stream from point ``i`` through the brake points to rest,
     under the interpolation contract. Hermite: the cubic of each segment (its acceleration is linear in s, so its
     ends bound it), the junction at point i included. Linear: the change of chord velocity at each brake point
@@ -84,10 +86,11 @@ def commanded_acceleration(t, X, V, i: int, taus, p, P, W) -> np.ndarray:
     direction is the plan's, which the gate accepted, so only the brake's slowing down is judged there."""
     tt = np.concatenate([[t[i]], t[i] + taus])
     dt = np.diff(tt)[:, None]
-    Q = np.vstack([X[i][None], P])
+    q_s, v_s = (X[i], None if V is None else V[i]) if start is None else start
+    Q = np.vstack([q_s[None], P])
     dq = Q[1:] - Q[:-1]
     if V is not None:
-        Wq = np.vstack([V[i][None], W])
+        Wq = np.vstack([v_s[None], W])
         a0 = (6 * dq - 2 * dt * (2 * Wq[:-1] + Wq[1:])) / dt ** 2
         a1 = (-6 * dq + 2 * dt * (Wq[:-1] + 2 * Wq[1:])) / dt ** 2
         return np.maximum(np.abs(a0).max(axis=0), np.abs(a1).max(axis=0))
@@ -101,7 +104,7 @@ def commanded_acceleration(t, X, V, i: int, taus, p, P, W) -> np.ndarray:
     return np.maximum(out, np.abs(chords[-1]) / dt[-1, 0])  # ... and at rest after the last point
 
 
-def plan_brake(ex: Execution, i: int | None = None) -> Brake:
+def plan_brake(ex: Execution, i: int | None = None, p_s: float | None = None) -> Brake:
     """The fastest stop along the path from the last point sent (``ex.index``, or ``i``) that keeps every joint's
     commanded acceleration within its limit, the junction at that point included: the time-scaling ṗ = 1 − r·τ
     from the point's plan time, r the largest of a bisection between a stop at the path's end (or in
@@ -111,16 +114,20 @@ def plan_brake(ex: Execution, i: int | None = None) -> Brake:
     with ex.lock:
         t, X, V = ex.t, ex.X, ex.V
     i = max(0, min(ex.index if i is None else i, len(t) - 2))
+    start = None
+    if p_s is not None:              # from where the follower is on the segment to point i: its path state there
+        q, v = path_of(t, X, V, np.array([p_s]))
+        start = (q[0], None if V is None else v[0])
     amax = ex.amax if ex.amax is not None else np.full(X.shape[1], np.inf)
     lim = np.isfinite(amax) & (amax > 0)
-    left = max(float(t[-1] - t[i]), 1e-3)
+    left = max(float(t[-1] - (t[i] if p_s is None else p_s)), 1e-3)
     r_lo, r_hi = max(1.0 / (2 * left), 1.0 / MAX_BRAKE_S), 50.0
     if r_lo >= r_hi:
         r_lo = r_hi
 
     def ratio(r):
-        taus, p, P, W = profile(ex, i, r, t, X, V)
-        a = commanded_acceleration(t, X, V, i, taus, p, P, W)
+        taus, p, P, W = profile(ex, i, r, t, X, V, p_s)
+        a = commanded_acceleration(t, X, V, i, taus, p, P, W, start)
         return (float(np.max(a[lim] / amax[lim])) if lim.any() else 0.0), (taus, p, P, W)
 
     best = None
@@ -142,7 +149,8 @@ def plan_brake(ex: Execution, i: int | None = None) -> Brake:
             if best is None:
                 best = (r_lo, *ratio(r_lo))
     r, worst, (taus, p, P, W) = best
-    return Brake(i, float(t[i]), float(r), taus, p, P, W, float(worst), worst <= 1.0 + 1e-6)
+    return Brake(i, float(t[i]) if p_s is None else float(p_s), float(r), taus, p, P, W, float(worst),
+                 worst <= 1.0 + 1e-6)
 
 
 def path(ex: Execution, p: np.ndarray):
@@ -180,6 +188,12 @@ def brake(d, ex: Execution) -> None:
         t = ex.t
     lag = float(t[i] - t[i - 1]) if i > 0 else 0.0
     t0 = ex.started + float(t[i]) + lag                  # when the follower is at point i
+    now = time.monotonic()
+    if t0 - now > MAX_COMMITTED_S:
+        # a long committed segment (a sparse plan): the follower would go on for seconds before the brake took
+        # over — brake from where it is on that segment instead, at once
+        p_now = float(np.clip(now - ex.started - lag, t[i - 1] if i > 0 else t[0], t[i]))
+        b, t0 = plan_brake(ex, i, p_s=p_now), now
     interpolation = "linear" if b.V is None else "hermite"
     for k, tau in enumerate(b.taus):
         delay = t0 + (b.taus[k - 1] if k else 0.0) - time.monotonic()
