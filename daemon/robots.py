@@ -13,8 +13,9 @@ _VERIFIED: dict = {}          # fingerprint -> verified pairs, for daemons in on
 
 
 class RobotManager:
-    def __init__(self, host, cfg, store):
+    def __init__(self, host, cfg, store, shipped: bool = True):
         self.host, self.cfg, self.store = host, cfg, store
+        self.shipped = shipped        # take verdicts shipped or known in this process (False: compute, to ship them)
         self._robots: dict = {}
         self._gates: dict = {}
         self._ik: dict = {}
@@ -78,19 +79,25 @@ class RobotManager:
     def _self_collision(self, robot) -> None:
         """A robot without an SRDF: compute its self-collision matrix once, cache it in the store."""
         key = f"selfcollision:{robot.fingerprint()}:{self.cfg.margin}"
-        disabled = self.store.cache_get(key)
+        disabled = self.store.cache_get(key) or self._shipped(robot, key)
         if disabled is None:
             log.info("computing the self-collision matrix of %s (no SRDF; cached afterwards)", robot.name)
             disabled = self_collision_matrix(robot, margin=self.cfg.margin)
             self.store.cache_put(key, disabled)
         disable_pairs(robot, disabled)
 
+    def _shipped(self, robot, key: str):
+        """What the robot's plugin ships under cache ``key`` (``shipped_verdict``: the presets' verified pair
+        matrices, plugins/robots/pair_verdicts.py), or None: a first call then costs no sampling."""
+        look = getattr(robot, "shipped_verdict", None) if self.shipped else None
+        return look(key) if look is not None else None
+
     def _verify_pairs(self, robot) -> None:
         """The disabled self-collision pairs checked by sampling (``safety.verify_disabled_pairs``): the ones
         that really collide are turned back on. Computed once per robot model and kept in the store (and in
         this process); the verdict per pair is ``robot.self_collision`` (``robots/<r>/describe``)."""
         key = f"verifiedpairs:v1:{robot.fingerprint()}:{self.cfg.margin}"
-        verified = _VERIFIED.get(key) or self.store.cache_get(key)
+        verified = (_VERIFIED.get(key) if self.shipped else None) or self.store.cache_get(key) or self._shipped(robot, key)
         if verified is None:
             log.info("checking the disabled self-collision pairs of %s by sampling (cached afterwards)", robot.name)
             reasons = robot.srdf_reasons() if hasattr(robot, "srdf_reasons") else None

@@ -331,6 +331,10 @@ class Store:
     def cache_put(self, key: str, value) -> None:
         self._exec("INSERT OR REPLACE INTO cache VALUES (?, ?)", (key, _pack(value)))
 
+    def cache_items(self) -> list[tuple[str, object]]:
+        """Every (key, value) of the cache, by key."""
+        return [(k, _unpack(v)) for k, v in self._exec("SELECT key, value FROM cache ORDER BY key")]
+
     # ---- the scene (one row per obstacle, its version in settings) ----
     def scene_load(self) -> tuple[int, list[dict]]:
         """(version, obstacles in order). A store from before schema 3 kept the scene in one setting: it is

@@ -109,6 +109,11 @@ class UrdfRobot(Robot):
                            self.srdf.read_text())
         return {frozenset((a, b)): r or "unspecified" for a, b, r in found}
 
+    def shipped_verdict(self, key: str):
+        """The self-collision verdict shipped for this model under the daemon's cache ``key`` (None: none)."""
+        from .pair_verdicts import shipped
+        return shipped(key)
+
     def fingerprint(self) -> str:
         h = hashlib.sha256(self.urdf.read_bytes())
         if self.has_srdf:
