@@ -15,6 +15,14 @@ from daemon.server import Daemon  # noqa: E402
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
 
+@pytest.fixture(autouse=True)
+def _shell_memory(tmp_path, monkeypatch):
+    """Each test's CLI calls remember their models in a file of the test's own (daemon.cli.shell), never in the
+    developer's ~/.cache, and no test inherits another's (or the developer's $MOTIOND_MODEL)."""
+    monkeypatch.setenv("MOTIOND_SESSION", str(tmp_path / "shell.json"))
+    monkeypatch.delenv("MOTIOND_MODEL", raising=False)
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

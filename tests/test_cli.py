@@ -278,8 +278,8 @@ def _every_service(daemon, client, tmp_path):
     # a demo whose joints are no robot's: the plan says why it was not checked
     client.call("demos/add", {"joint_names": ["a", "b"], "t": [0.0, 0.5, 1.0], "positions": [[0, 0], [1, 1], [2, 2]]})
     other = client.call("demos/list")["demos"][-1]["id"]
-    client.call("learn", {"learner": "dmp", "demos": [other]})
-    loose = cli("plan", *ep)
+    loose_model = client.call("learn", {"learner": "dmp", "demos": [other]})["model"]["id"]
+    loose = cli("plan", "--model", loose_model, *ep)
     assert "not checked: the model has no robot" in loose.stdout and "match 0 of the robots" in loose.stdout, \
         loose.stdout
 
@@ -382,3 +382,32 @@ def sim_daemon(tmp_path):
         yield d, ep
     finally:
         d.stop()
+
+
+def test_a_scripts_model_does_not_break_this_shells_next_plan(tmp_path, daemon, client, monkeypatch):
+    """Issue 45.11: a script's 2-DoF model became the daemon's active one and the user's next ``motiond plan
+    --goal <7 values>`` failed. The CLI plans the model this shell last made active (its own file), a
+    script's model only when asked (--model or $MOTIOND_MODEL); another shell has its own memory."""
+    ep = daemon.cfg.listen[0]
+    t = np.linspace(0, 1, 51)
+    X = np.tile([0, -0.785398, 0, -2.35619, 0, 1.5707, 0.785398], (51, 1))
+    X[:, 0] += 0.3 * t
+    demo = cli("demos", "add", str(_csv(tmp_path / "reach.csv", t, X)), "--robot", "panda", "--connect", ep, "-q")
+    out = cli("learn", demo.stdout.strip(), "--connect", ep, "-q")
+    mine = out.stdout.strip()
+    assert out.returncode == 0 and mine.startswith("m-"), out
+    # a script learns a 2-DoF model through the client: the daemon's active model is now the script's
+    two = client.call("demos/add", {"joint_names": ["a", "b"], "t": t.tolist(),
+                                    "positions": np.column_stack([t, -t]).tolist()})["id"]
+    theirs = client.call("learn", {"learner": "dmp", "demos": [two]})["model"]["id"]
+    assert client.call("models/list")["active"] == theirs
+    goal = ",".join(str(x) for x in X[-1] + 0.05)
+    out = cli("plan", "--goal", goal, "--connect", ep, "--json")
+    assert out.returncode == 0, out.stderr
+    import json
+    assert json.loads(out.stdout)["model"] == mine
+    out = cli("plan", "--goal", "0.5,-0.5", "--model", theirs, "--connect", ep, "--json", "--no-check")
+    assert out.returncode == 0 and json.loads(out.stdout)["model"] == theirs, out.stderr
+    monkeypatch.setenv("MOTIOND_SESSION", str(tmp_path / "another-shell.json"))    # another terminal
+    out = cli("plan", "--goal", goal, "--connect", ep)
+    assert out.returncode == 1 and "goal" in out.stderr, out.stderr

@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+from . import shell
 from .files import write_model, write_plan
 from .output import EXIT_UNSAFE, decode, first_failure, ident, jsonable
 
@@ -63,6 +64,7 @@ def cmd_client(args, command) -> int:
     reply, code = guarded(call)
     if code:
         return code
+    shell.remember(args, service, reply)
     if getattr(args, "out", None):
         if service == "models/get":
             write_model(reply, args.out)

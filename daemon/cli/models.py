@@ -3,6 +3,7 @@ movement with a motion library, refine one by PoWER."""
 
 from __future__ import annotations
 
+from . import shell
 from .command import Command, param, read_json
 from .files import read_model_file
 
@@ -75,7 +76,8 @@ def models_summary(service: str, r: dict) -> str | None:
 
 def recognize_arguments(p) -> None:
     p.add_argument("demo", help="the demo id of the (partial) movement")
-    p.add_argument("--model", help="the motion library (default: the active model)")
+    p.add_argument("--model", help="the motion library (default: $MOTIOND_MODEL, else the last model this shell "
+                                   "made active, else the daemon's active model)")
     p.add_argument("--fraction", type=float, help="share of the whole movement the demo covers")
     p.add_argument("--d", type=int, help="eigenforces per library")
     p.add_argument("--method", choices=["kernel", "positions", "eigenforces"],
@@ -83,14 +85,15 @@ def recognize_arguments(p) -> None:
 
 
 def recognize_request(args) -> tuple[str, dict]:
-    return "recognize", {k: v for k, v in (("demo", args.demo), ("model", args.model),
+    return "recognize", {k: v for k, v in (("demo", args.demo), ("model", shell.model(args)),
                                            ("fraction", args.fraction), ("d", args.d),
                                            ("method", args.method)) if v is not None}
 
 
 def refine_arguments(p) -> None:
     p.add_argument("rewards", help="a .json file: a list of reward terms, or a refine request {rewards, ...}")
-    p.add_argument("--model", help="the model to improve (default: the active model)")
+    p.add_argument("--model", help="the model to improve (default: $MOTIOND_MODEL, else the last model this shell "
+                                   "made active, else the daemon's active model)")
     p.add_argument("--simulator", help="kinematic (default) or mujoco")
     p.add_argument("--episodes", type=int, help="rollouts to spend (default: the service's)")
     p.add_argument("--seed", type=int, help="the exploration's random seed (the same seed, the same result)")
@@ -100,7 +103,8 @@ def refine_arguments(p) -> None:
 def refine_request(args) -> tuple[str, dict]:
     spec = read_json(args.rewards)
     req = dict(spec) if isinstance(spec, dict) else {"rewards": spec}
-    req.update({k: v for k, v in (("model", args.model), ("simulator", args.simulator),
+    model = args.model or (None if "model" in req else shell.model(args))     # a file's model over the shell's
+    req.update({k: v for k, v in (("model", model), ("simulator", args.simulator),
                                   ("episodes", args.episodes), ("seed", args.seed)) if v is not None})
     if args.activate:
         req["activate"] = True

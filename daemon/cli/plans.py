@@ -5,13 +5,15 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from . import shell
 from .command import Command, floats
 from .files import read_plan_file
 from .output import first_failure
 
 
 def plan_arguments(p) -> None:
-    p.add_argument("--model", help="the model to plan (default: the active model)")
+    p.add_argument("--model", help="the model to plan (default: $MOTIOND_MODEL, else the last model this shell "
+                                   "made active, else the daemon's active model)")
     p.add_argument("--start", type=floats, help="the start, one value per joint: 0.1,0.2 (default: the demo's)")
     p.add_argument("--goal", type=floats, help="the goal, one value per joint (default: the demo's)")
     p.add_argument("--duration", type=float, help="[s] the plan's duration (default: the demo's)")
@@ -25,7 +27,7 @@ def plan_arguments(p) -> None:
 
 
 def plan_request(args) -> tuple[str, dict]:
-    req = {k: v for k, v in (("model", args.model), ("start", args.start), ("goal", args.goal),
+    req = {k: v for k, v in (("model", shell.model(args)), ("start", args.start), ("goal", args.goal),
                              ("duration", args.duration), ("dt", args.dt),
                              ("goal_tolerance", args.goal_tolerance), ("timing", args.timing)) if v is not None}
     if args.no_check:

@@ -300,7 +300,6 @@ class Gate(TubeCertifier, JointLimitChecks):
         failures = [(c["time"], c["index"], "collision") for c in collisions]
         failures += [(v["time"], v["index"], v["kind"]) for v in violations]
         first = min(failures) if failures else None
-        n_robot = len(r.geom.geometryObjects)
         return {
             "ok": not failures,
             "first_failure": None if first is None else {"index": first[1], "time": first[0], "kind": first[2]},
