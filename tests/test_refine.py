@@ -367,3 +367,40 @@ def test_power_beats_random_search_with_the_same_budget(lab, monkeypatch):
     print("miss, PoWER:", power, "random search:", random)
     assert np.median(power) < 0.7 * np.median(random), (power, random)
     assert max(power) < 0.015 < max(random), (power, random)
+
+
+def test_the_benchs_cma_es_baseline_learns_what_random_sampling_does_not():
+    """Issue 44: the refinement bench compares PoWER with CMA-ES (docs/simulation.md), and CMA-ES replaced by
+    random sampling failed no test. Here the bench's own ``run_cma`` on its via-point task (the EPFL demo, 100
+    episodes, 3 seeds) against the baseline it must beat: the same budget of samples at the same σ around θ₀.
+    Measured: CMA-ES best returns 0.45, 0.36, 0.11; random sampling 0, 0, 0 (initial return 2e-12)."""
+    from tests.conftest import need_shared
+    need_shared("epfl_kuka_3d_kinesthetic")
+    from benches import bench_refine as bench
+    from daemon.learning import PlanRequest
+    from plugins.learners.dmp import DmpLearner
+    demo = bench.load_demos()[0]
+    terms, obstacles = bench.task(demo)
+    dmp, _ = DmpLearner().fit([demo], {})
+    request = {"start": demo.positions[0].tolist(), "goal": demo.positions[-1].tolist(), "duration": demo.duration,
+               "dt": 0.02}
+    reference = dmp.plan(PlanRequest.from_wire(dict(request))).positions
+    theta0, scale = dmp.parameters({})
+
+    def evaluator():
+        return bench.Evaluator(dmp, request, terms, obstacles, reference)
+
+    def random_sampling(ev, seed, episodes=100, sigma=0.1):
+        rng = np.random.default_rng(seed)
+        return [ev(theta0 + sigma * scale * rng.standard_normal(theta0.size)) for _ in range(episodes)]
+    saved = bench.EPISODES
+    try:
+        bench.EPISODES = 100
+        cma_best = [max(bench.run_cma(evaluator(), theta0, scale, s, 0.1)) for s in range(3)]
+    finally:
+        bench.EPISODES = saved
+    rand_best = [max(random_sampling(evaluator(), s)) for s in range(3)]
+    initial = evaluator()(theta0)
+    print("best returns, CMA-ES:", cma_best, "random sampling:", rand_best, "initial:", initial)
+    assert np.median(cma_best) > 0.05 and min(cma_best) > 1e3 * max(initial, max(rand_best), 1e-12), \
+        (cma_best, rand_best, initial)
