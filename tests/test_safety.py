@@ -249,12 +249,15 @@ def test_a_small_sphere_anywhere_along_a_sweep_is_caught(panda):
     """A sweep certified span by span: a 2 cm ball on the hand's path, at a point or between two, wherever it is
     (at a span's tested centre or far from it), fails the check there — on a fine 300-point sweep and on a coarse
     21-point one (a span then reaches several cm from its centre). Testing the spans' centres at the bare margin,
-    without the span's motion added, passes the coarse ones."""
+    without the span's motion added, passes the coarse ones. On a sparse 7-point sweep a 1 cm ball midway between
+    two samples is clear of the robot at both (asserted): a gate that tested only the samples passes it (issue 44:
+    that mutation passed this test, whose balls all lay within reach of a sample)."""
     r = panda.robot
     q0 = r.default_values(PANDA)
     q1 = q0.copy()
     q1[0] = q0[0] + 2.0
-    for n, where in ((300, (17.5, 37.5, 71.5, 150.5, 233.5, 290.5)), (21, tuple(range(2, 19)))):
+    for n, where, radius in ((300, (17.5, 37.5, 71.5, 150.5, 233.5, 290.5), 0.02), (21, tuple(range(2, 19)), 0.02),
+                             (7, (1.5, 2.5, 3.5, 4.5), 0.01)):
         t = np.linspace(0, 6.0, n)
         x = t / 6.0
         X = q0 + (3 * x ** 2 - 2 * x ** 3)[:, None] * (q1 - q0)     # from rest to rest
@@ -263,7 +266,9 @@ def test_a_small_sphere_anywhere_along_a_sweep_is_caught(panda):
             i = int(k)
             at = X[i] + (k - i) * (X[i + 1] - X[i])
             P, _ = r.fk(r.to_q(PANDA, at[None, :]))
-            ball = {"name": "ball", "shape": "sphere", "size": [0.02], "pose": {"position": P[0].tolist()}}
+            ball = {"name": "ball", "shape": "sphere", "size": [radius], "pose": {"position": P[0].tolist()}}
+            if n == 7:                                 # between the samples: each of them alone is clear of it
+                assert all(panda.check(PANDA, t[j:j + 1], X[j:j + 1], obstacles=[ball])["ok"] for j in (i, i + 1))
             rep = panda.check(PANDA, t, X, obstacles=[ball])
             assert not rep["ok"] and rep["first_failure"]["kind"] == "collision", (n, k)
             hit = [c["time"] for c in rep["collisions"] if "ball" in (c["a"], c["b"])]
