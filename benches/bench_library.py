@@ -85,6 +85,19 @@ def nn_accuracy(demos, train, test, fraction=1.0, T=100) -> float:
     return float((y[train][dist.argmin(1)] == y[test]).mean())
 
 
+def ncm_accuracy(demos, train, test, fraction=1.0, T=100) -> float:
+    """Nearest class mean's accuracy (each label's mean of the resampled positions, the closest one wins): the
+    baseline a recogniser of statistics must beat by a clear margin."""
+    rows = int(round(fraction * (T - 1))) + 1
+    y = np.array([d.label for d in demos])
+    P = np.stack([_grid(demos[i], 1.0, T).reshape(-1, T)[:, :rows].ravel() for i in train])
+    labels = np.array(sorted(set(y[train])))
+    M = np.stack([P[y[train] == lab].mean(0) for lab in labels])
+    Q = np.stack([_grid(demos[i], fraction, T) for i in test])
+    dist = (Q ** 2).sum(1)[:, None] - 2 * Q @ M.T + (M ** 2).sum(1)[None]
+    return float((labels[dist.argmin(1)] == y[test]).mean())
+
+
 def rows() -> list[dict]:
     if not DATA.exists():
         print(f"  library: skipped, {DATA} is absent", file=sys.stderr)

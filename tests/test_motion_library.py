@@ -182,15 +182,19 @@ def test_over_zenoh_learn_update_recognize_complete(client):
 
 
 def test_uci_characters_recognised():
-    """Real handwriting: a library of 400 characters recognises 200 others (whole and first half)."""
+    """Real handwriting: a library of 400 characters recognises 200 others (whole and first half), clearly better
+    than nearest class mean on the same split (issue 44: recognition replaced by nearest class mean passed the
+    old bounds, 0.9 and 0.7). Measured: 0.98 / 0.97 against nearest class mean's 0.90 / 0.875."""
     need_shared("uci_character_trajectories/characters_dev.npz")
-    from benches.bench_library import head, load_characters
+    from benches.bench_library import head, load_characters, ncm_accuracy
     demos = load_characters()
     model, _ = MotionLibraryLearner().fit(demos[:400], {})
     test = demos[400:600]
     full = np.mean([model.recognize(d)["label"] == d.label for d in test])
     half = np.mean([model.recognize(head(d, 0.5), 0.5)["label"] == d.label for d in test])
-    assert full >= 0.9 and half >= 0.7, (full, half)
+    ncm = [ncm_accuracy(demos, np.arange(400), np.arange(400, 600), f) for f in (1.0, 0.5)]
+    assert full >= 0.95 and half >= 0.9, (full, half)
+    assert full >= ncm[0] + 0.05 and half >= ncm[1] + 0.05, (full, half, ncm)
 
 
 def test_flat_is_dof_major():
