@@ -545,9 +545,9 @@ def fitted(t: np.ndarray, y: np.ndarray, p: dict, regression: str, names: list[s
 
 
 def relative_error(report: dict) -> float:
-    """The worst reproduction error relative to the range; a pose model's orientation error counts too (its
-    RMSE in degrees against a 180° range)."""
-    rmse = np.atleast_1d(report.get("rmse", report.get("position_rmse")))
+    """The worst reproduction error of the fit (the spring's, from the demo's own start state) relative to the
+    range; a pose model's orientation error counts too (its RMSE in degrees against a 180° range)."""
+    rmse = np.atleast_1d(report.get("spring_rmse", report.get("rmse", report.get("position_rmse"))))
     rng = np.maximum(np.atleast_1d(report.get("range", 1.0)), 1e-9)
     err = float((rmse / rng).max())
     if "orientation_rmse_deg" in report:
@@ -643,20 +643,46 @@ def uniform_times(t: np.ndarray) -> bool:
 
 
 def fit_report(model: DmpModel, demo, features: np.ndarray | None = None) -> dict:
-    """Reproduction error of the model on its own demo: per-joint RMSE and max error. ``features``: the fit's
-    design matrix on the reproduction's grid, when it kept one (``fit_weights``)."""
+    """Reproduction error of the model on its own demo, per joint.
+
+    ``rmse`` and ``max_error`` are what the default plan reproduces (``plan {}``: from rest, arriving on time at
+    rest with zero acceleration): a demo that starts or ends moving (or ends accelerating) is reproduced that
+    much worse, and the report says so. ``spring_rmse`` and ``spring_max_error`` are the plain spring's from the
+    demo's own start state — what the regression fits, and what ``arrival: asymptotic`` with the demo's start
+    velocity reproduces. ``features``: the fit's design matrix on the reproduction's grid, when it kept one
+    (``fit_weights``)."""
     t = demo.t - demo.t[0]
     T = len(t)
     dt = model.tau / (T - 1)
-    v0 = start_velocity(t, demo.positions)   # reproduce from the demo's own start state
+    v0 = start_velocity(t, demo.positions)   # the spring from the demo's own start state
     f = features @ model.weights if features is not None else None
     tt, y, _, _ = model.rollout(model.y0, model.goal, model.tau, dt, model.tau, v0=v0, forcing=f, positions_only=True)
     ref = demo.positions if uniform_times(t) else np.stack([np.interp(tt, t, demo.positions[:, j])
                                                             for j in range(demo.n)], axis=1)
-    err = np.ascontiguousarray((y - ref).T)                     # (n, T): the reductions run along rows
+    _, plan, _, _ = model.rollout(model.y0, model.goal, model.tau, dt, model.tau, forcing=f, positions_only=True)
+    plan = arrive_at_rest(tt, plan, model.goal, model.tau)
     P = np.ascontiguousarray(demo.positions.T)
-    return {"rmse": np.sqrt(np.einsum("ij,ij->i", err, err) / T).tolist(), "max_error": np.abs(err).max(axis=1).tolist(),
-            "range": (P.max(axis=1) - P.min(axis=1)).tolist(), "n_bases": model.weights.shape[0], "samples": T}
+    out = {}
+    for prefix, got in (("spring_", y), ("", plan)):
+        err = np.ascontiguousarray((got - ref).T)                 # (n, T): the reductions run along rows
+        out[prefix + "rmse"] = np.sqrt(np.einsum("ij,ij->i", err, err) / T).tolist()
+        out[prefix + "max_error"] = np.abs(err).max(axis=1).tolist()
+    return {**out, "range": (P.max(axis=1) - P.min(axis=1)).tolist(), "n_bases": model.weights.shape[0],
+            "samples": T, "arrival": "on_time"}
+
+
+def arrive_at_rest(t: np.ndarray, y: np.ndarray, goal: np.ndarray, duration: float) -> np.ndarray:
+    """The positions ``y`` of a rollout from rest on the uniform grid ``t``, with :func:`arrive_on_time`'s
+    landing (its end velocity and acceleration taken from the positions by second-order one-sided
+    differences: the report needs no velocities otherwise)."""
+    k = int(np.argmin(np.abs(t - duration)))
+    if k < 3:
+        return y
+    h = t[1] - t[0]
+    v, a = np.zeros_like(y), np.zeros_like(y)
+    v[k] = (3 * y[k] - 4 * y[k - 1] + y[k - 2]) / (2 * h)
+    a[k] = (2 * y[k] - 5 * y[k - 1] + 4 * y[k - 2] - y[k - 3]) / (h * h)
+    return arrive_on_time(t, y.copy(), v, a, goal, 0.0, duration)[0]
 
 
 @hookimpl
