@@ -105,7 +105,7 @@ def cartesian_rows() -> list[dict]:
                    best_of(lambda: (model.inner._grids.clear(), unit_responses.cache_clear(), model.plan(req))),
                    "movement_primitives CartesianDMP.open_loop", best_of(lambda: mp.open_loop(), repeat=3),
                    motiond_max_deg=ours_err, anchor_max_deg=mp_err,
-                   motiond_rmse_m=fit["position_rmse"]))
+                   motiond_rmse_m=fit["spring_position_rmse"]))
     return out
 
 
@@ -176,4 +176,4 @@ def real_rows() -> list[dict]:
     mp_rmse = float(np.sqrt(((Y[:n, :3] - P[:n]) ** 2).sum(1).mean()))
     return [row(f"cartesian_dmp_fit_panda_1khz_{len(P)}_samples", best_of(lambda: learner.fit([demo], {}), repeat=3),
                 "movement_primitives CartesianDMP.imitate", best_of(mp_fit, repeat=1, number=1),
-                motiond_rmse_m=fit["position_rmse"], anchor_rmse_m=mp_rmse, regression=fit["regression"])]
+                motiond_rmse_m=fit["spring_position_rmse"], anchor_rmse_m=mp_rmse, regression=fit["regression"])]

@@ -53,7 +53,7 @@ def test_angular_velocity_matches_the_quaternion_path():
 def test_reproduction_new_goals_and_sign_flips():
     demo = synthetic()
     model, fit = CartesianDmpLearner().fit([demo], {})
-    assert fit["position_rmse"] < 1e-4 and fit["orientation_max_error_deg"] < 0.05
+    assert fit["spring_position_rmse"] < 1e-4 and fit["spring_orientation_max_error_deg"] < 0.05
     flipped, fit2 = CartesianDmpLearner().fit([synthetic(flip=True)], {})
     np.testing.assert_allclose(flipped.inner.weights, model.inner.weights, atol=1e-9)
     goal_q = Rotation.from_euler("xyz", [0.3, -0.5, 1.0]).as_quat()
@@ -103,7 +103,7 @@ def test_reproduces_than_movement_primitives_at_least_as_well():
     mp_pos = np.sqrt(((Ymp[:n, :3] - demo.positions[:n]) ** 2).sum(1).mean())
     mp_ang = np.degrees(quat.angle_between(Ymp[:n, [4, 5, 6, 3]], demo.orientations[:n])).max()
     model, fit = CartesianDmpLearner().fit([demo], {"n_bases": 25})
-    assert fit["position_rmse"] <= mp_pos and fit["orientation_max_error_deg"] <= mp_ang, (fit, mp_pos, mp_ang)
+    assert fit["spring_position_rmse"] <= mp_pos and fit["spring_orientation_max_error_deg"] <= mp_ang, (fit, mp_pos, mp_ang)
 
 
 def epfl_demos():
@@ -122,7 +122,7 @@ def test_epfl_demos_reproduce_within_2mm_and_1deg():
         r = np.stack([0.6 * np.sin(np.pi * u), 0.4 * (1 - np.cos(np.pi * u)), 0.8 * u], axis=1)   # smooth rotation
         demo = Demo(t=t, positions=P, space="pose", frame="tool", orientations=quat.exp(r))
         _, fit = CartesianDmpLearner().fit([demo], {})          # "auto" picks trajectory regression here
-        worst_p, worst_a = max(worst_p, fit["position_rmse"]), max(worst_a, fit["orientation_max_error_deg"])
+        worst_p, worst_a = max(worst_p, fit["spring_position_rmse"]), max(worst_a, fit["spring_orientation_max_error_deg"])
     assert worst_p < 2e-3 and worst_a < 1.0, (worst_p, worst_a)
 
 
@@ -197,7 +197,7 @@ def test_panda_1khz_recordings_reproduce_within_1mm():
         t = np.arange(len(P)) * 0.001
         demo = Demo(t=t, positions=P, space="pose", frame="panda_EE", orientations=np.tile([1.0, 0, 0, 0], (len(P), 1)))
         _, fit = CartesianDmpLearner().fit([demo], {})
-        assert fit["position_rmse"] < 1e-3, fit
+        assert fit["spring_position_rmse"] < 1e-3, fit
 
 
 def test_a_demo_rotating_more_than_180_degrees_is_reproduced():
@@ -211,7 +211,7 @@ def test_a_demo_rotating_more_than_180_degrees_is_reproduced():
     P = np.stack([0.3 + 0.1 * s, 0.1 * np.sin(np.pi * s), 0.4 + 0 * s], axis=1)
     demo = Demo(t=t, positions=P, space="pose", frame="tool", orientations=Q)
     model, fit = CartesianDmpLearner().fit([demo], {})
-    assert fit["orientation_rmse_deg"] < 1.0 and fit["orientation_max_error_deg"] < 3.0, fit
+    assert fit["spring_orientation_rmse_deg"] < 1.0 and fit["spring_orientation_max_error_deg"] < 3.0, fit
     plan = model.plan(PlanRequest.from_wire({"dt": 0.01}))
     Qp = plan.extra["poses"]["orientations"]
     yaw = np.unwrap(2 * np.arctan2(Qp[:, 2], Qp[:, 3]))
@@ -223,6 +223,6 @@ def test_auto_regression_judges_orientation_too():
     """Found: the auto regression's error ignored orientation, so a pose fit could stay on ridge while its
     orientation reproduced badly."""
     from plugins.learners.dmp import AUTO_TOLERANCE, relative_error
-    good_position_bad_orientation = {"position_rmse": 1e-5, "range": 0.5, "orientation_rmse_deg": 5.0}
+    good_position_bad_orientation = {"spring_position_rmse": 1e-5, "range": 0.5, "spring_orientation_rmse_deg": 5.0}
     assert relative_error(good_position_bad_orientation) > AUTO_TOLERANCE
-    assert relative_error({"position_rmse": 1e-5, "range": 0.5, "orientation_rmse_deg": 0.01}) <= AUTO_TOLERANCE
+    assert relative_error({"spring_position_rmse": 1e-5, "range": 0.5, "spring_orientation_rmse_deg": 0.01}) <= AUTO_TOLERANCE

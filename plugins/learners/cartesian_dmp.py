@@ -36,7 +36,7 @@ from daemon.learning import Learner, Model, PlanRequest, PlanResult, from_data, 
 
 from . import coupling
 from . import quaternion as quat
-from .dmp import DmpModel, auto_fit, fitted, one_demo, start_velocity
+from .dmp import DmpModel, arrive_on_time, auto_fit, fitted, one_demo, start_velocity
 
 CHANNELS = ["x", "y", "z", "ex", "ey", "ez"]
 
@@ -100,8 +100,11 @@ class CartesianDmpModel(Model):
                 out["series"][f"demo/{name}"] = np.interp(t, td, src)
         return out
 
-    def rollout(self, p0, q0, pg, qg, tau, dt, t_end, v0=None, w0=None, t0=0.0, origin=None, coupled=None):
-        """Poses from (p0, q0) to (pg, qg): t, P (N,3), Q (N,4), V (N,3), W (N,3), A (N,3), Wd (N,3)."""
+    def rollout(self, p0, q0, pg, qg, tau, dt, t_end, v0=None, w0=None, t0=0.0, origin=None, coupled=None,
+                arrival: str = "asymptotic"):
+        """Poses from (p0, q0) to (pg, qg): t, P (N,3), Q (N,4), V (N,3), W (N,3), A (N,3), Wd (N,3).
+        ``arrival`` "on_time": the six channels (position and log error) land at τ at rest, as the joint DMP's
+        (:func:`plugins.learners.dmp.arrive_on_time`)."""
         # the way round the demo went (its rotation may exceed 180°): the branch of the log nearest the demo's
         e0 = quat.nearest_branch(quat.log(quat.mul(qg, quat.conj(q0))), self.inner.y0[3:])
         y0 = np.concatenate([p0, e0])
@@ -116,6 +119,8 @@ class CartesianDmpModel(Model):
             po, qo = origin
             org = np.concatenate([po, quat.nearest_branch(quat.log(quat.mul(qg, quat.conj(qo))), self.inner.y0[3:])])
         t, y, v, a = self.inner.rollout(y0, goal, tau, dt, t_end, v0=vel0, t0=t0, origin=org, coupled=coupled)
+        if arrival == "on_time" and coupled is None:
+            y, v, a = arrive_on_time(t, y, v, a, goal, t0, tau)
         E, Ed = y[:, 3:], v[:, 3:]
         Q = quat.mul(quat.conj(quat.exp(E)), qg[None, :])
         W = -quat.right_jacobian_apply(E, Ed)
@@ -138,8 +143,11 @@ class CartesianDmpModel(Model):
         coupled = None
         if req.raw.get("coupling"):      # the obstacles act on the position channels directly
             coupled = (*coupling.parse(req.raw["coupling"], req.obstacles), lambda y, v: (y[:3], v[:3], None))
+        arrival = req.raw.get("arrival", "on_time")
+        if arrival not in ("on_time", "asymptotic"):
+            raise BadRequest(f"arrival: {arrival!r} is not one of on_time, asymptotic")
         t, P, Q, V, W, A, Wd = self.rollout(p0, q0, pg, qg, duration, req.dt, t_end, v0, w0, req.t0, origin,
-                                            coupled)
+                                            coupled, arrival)
         pos_err = np.linalg.norm(P - pg, axis=1)
         ang_err = quat.angle_between(Q, qg[None, :])
         end, stop = settle(np.maximum(pos_err, ang_err), int(round((duration - req.t0) / req.dt)), tol)
@@ -184,23 +192,34 @@ class CartesianDmpLearner(Learner):
 
 
 def fit_report(model: CartesianDmpModel, demo, t: np.ndarray, Q: np.ndarray) -> dict:
-    """Reproduction on the demo's own time grid: position RMSE/max [m], orientation RMSE/max [deg]."""
+    """Reproduction on the demo's own time grid: position RMSE/max [m], orientation RMSE/max [deg].
+
+    ``position_*`` and ``orientation_*`` are what the default plan reproduces (``plan {}``: from rest, arriving
+    on time); ``spring_position_*`` and ``spring_orientation_*`` the plain spring's from the demo's own start
+    state and twist — what the regression fits (and ``auto`` judges)."""
     dt = float(t[-1]) / (len(t) - 1)
     vel = start_velocity(t, demo.positions)
     _, E = orientation_path(demo)
     e_dot0 = start_velocity(t, E)
     w0 = -quat.right_jacobian_apply(E[0], e_dot0)
-    tt, P, Qr, _, _, _, _ = model.rollout(model.p0, model.q0, model.pg, model.qg, model.duration, dt,
-                                           model.duration, v0=vel, w0=w0)
+    runs = {"spring_": model.rollout(model.p0, model.q0, model.pg, model.qg, model.duration, dt, model.duration,
+                                     v0=vel, w0=w0),
+            "": model.rollout(model.p0, model.q0, model.pg, model.qg, model.duration, dt, model.duration,
+                              arrival="on_time")}
+    tt = runs[""][0]
     ref_p = np.stack([np.interp(tt, t, demo.positions[:, j]) for j in range(3)], axis=1)
     ref_e = np.stack([np.interp(tt, t, E[:, j]) for j in range(3)], axis=1)      # the demo's orientation at tt
     ref_q = quat.mul(quat.conj(quat.exp(ref_e)), Q[-1][None, :])
-    perr = np.linalg.norm(P - ref_p, axis=1)
-    ang = np.degrees(quat.angle_between(Qr, ref_q))
-    return {"position_rmse": float(np.sqrt((perr ** 2).mean())), "position_max_error": float(perr.max()),
-            "range": float(np.ptp(demo.positions, axis=0).max()),
-            "orientation_rmse_deg": float(np.sqrt((ang ** 2).mean())), "orientation_max_error_deg": float(ang.max()),
-            "n_bases": int(model.inner.weights.shape[0]), "samples": int(len(t))}
+    out = {}
+    for prefix, (_, P, Qr, *_rest) in runs.items():
+        perr = np.linalg.norm(P - ref_p, axis=1)
+        ang = np.degrees(quat.angle_between(Qr, ref_q))
+        out.update({f"{prefix}position_rmse": float(np.sqrt((perr ** 2).mean())),
+                    f"{prefix}position_max_error": float(perr.max()),
+                    f"{prefix}orientation_rmse_deg": float(np.sqrt((ang ** 2).mean())),
+                    f"{prefix}orientation_max_error_deg": float(ang.max())})
+    return {**out, "range": float(np.ptp(demo.positions, axis=0).max()), "n_bases": int(model.inner.weights.shape[0]),
+            "samples": int(len(t)), "arrival": "on_time"}
 
 
 @hookimpl

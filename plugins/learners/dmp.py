@@ -547,11 +547,11 @@ def fitted(t: np.ndarray, y: np.ndarray, p: dict, regression: str, names: list[s
 def relative_error(report: dict) -> float:
     """The worst reproduction error of the fit (the spring's, from the demo's own start state) relative to the
     range; a pose model's orientation error counts too (its RMSE in degrees against a 180° range)."""
-    rmse = np.atleast_1d(report.get("spring_rmse", report.get("rmse", report.get("position_rmse"))))
+    rmse = np.atleast_1d(report.get("spring_rmse", report.get("spring_position_rmse")))
     rng = np.maximum(np.atleast_1d(report.get("range", 1.0)), 1e-9)
     err = float((rmse / rng).max())
-    if "orientation_rmse_deg" in report:
-        err = max(err, float(report["orientation_rmse_deg"]) / 180.0)
+    if "spring_orientation_rmse_deg" in report:
+        err = max(err, float(report["spring_orientation_rmse_deg"]) / 180.0)
     return err
 
 

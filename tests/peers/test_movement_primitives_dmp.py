@@ -116,3 +116,53 @@ def test_dmp1d_random_weights_end_at_the_goal():
                  goal_tolerance=1e-12, arrival=arrival)
         assert r.positions[0, 0] == 0.0 and abs(r.positions[-1, 0] - 1) < 1.5e-3, (arrival, r.positions[-1])
         assert r.t[-1] <= 2.0 + 1e-9
+
+
+def _sigmoid_pose_demo():
+    """The peers' Cartesian test demo (test_cartesian_dmp.py): a sigmoid in y, the axis of a 45° rotation swung
+    from y to z, 1001 samples over 1 s."""
+    from pytransform3d import rotations as pr
+    Y = np.zeros((len(T), 7))
+    sig = 0.5 * (np.tanh(1.5 * np.pi * (T - 0.5)) + 1.0)
+    Y[:, 0], Y[:, 1], Y[:, 2] = 0.6, -0.2 + 0.4 * sig, 0.45
+    a, b = np.array([0.0, 1.0, 0.0, 0.25 * np.pi]), np.array([0.0, 0.0, 1.0, 0.25 * np.pi])
+    for i in range(len(T)):
+        aa = (1.0 - sig[i]) * a + sig[i] * b
+        aa[:3] /= np.linalg.norm(aa[:3])
+        Y[i, 3:] = pr.quaternion_from_axis_angle(aa)
+    return Y
+
+
+def test_cartesian_dmp_imitation_new_goals_and_a_half_turn():
+    """Peer (test_imitate_cartesian_dmp): reproduction within decimal 2. motiond: 2.4 mm and 0.5° (the default
+    plan); a new position goal and a goal turned 180° about z are reached at τ exactly on time, where the plain
+    spring was 3.7 mm and 0.081 rad off (the Cartesian plan had no on-time arrival: issue 44 measured 2.5 mm
+    and 0.079 rad)."""
+    from plugins.learners import quaternion as quat
+    from plugins.learners.cartesian_dmp import CartesianDmpLearner
+    Y = _sigmoid_pose_demo()
+    dmp = mp.CartesianDMP(execution_time=1.0, dt=DT, n_weights_per_dim=10, int_dt=0.0001)
+    dmp.imitate(T, Y, allow_final_velocity=True)
+    dmp.configure(start_y=Y[0], goal_y=Y[-1])
+    np.testing.assert_array_almost_equal(dmp.open_loop()[1], Y, decimal=2)                # the control
+    xyzw = Y[:, [4, 5, 6, 3]]
+    demo = Demo(t=T, positions=Y[:, :3], orientations=xyzw, space="pose", frame="tool")
+    model, fit = CartesianDmpLearner().fit([demo], {"n_bases": 10})
+    r = plan(model, dt=DT)
+    P, Q = r.extra["poses"]["positions"], r.extra["poses"]["orientations"]
+    np.testing.assert_array_almost_equal(P, Y[:, :3], decimal=2)
+    assert np.degrees(quat.angle_between(Q, xyzw)).max() < 1.0
+    assert np.linalg.norm(P - Y[:, :3], axis=1).max() == pytest.approx(fit["position_max_error"], rel=1e-3)
+    k = len(T) - 1
+    new_p = (Y[-1, :3] + [0.1, -0.1, 0.05]).tolist()
+    half_turn = quat.mul(np.array([0.0, 0.0, 1.0, 0.0]), xyzw[-1])
+    for goal in ({"position": new_p}, {"orientation": half_turn.tolist()}):
+        on_time = plan(model, dt=DT, goal=goal).extra["poses"]
+        late = plan(model, dt=DT, goal=goal, arrival="asymptotic").extra["poses"]
+        want_p = np.array(goal.get("position", Y[-1, :3]))
+        want_q = np.array(goal.get("orientation", xyzw[-1]))[None, :]
+        assert np.linalg.norm(on_time["positions"][k] - want_p) < 1e-9
+        assert quat.angle_between(on_time["orientations"][k:k + 1], want_q)[0] < 1e-6
+        late_off = max(np.linalg.norm(late["positions"][k] - want_p),
+                       quat.angle_between(late["orientations"][k:k + 1], want_q)[0])
+        assert late_off > 1e-3                       # the plain spring is still on its way (what on time fixes)
