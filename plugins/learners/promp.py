@@ -6,7 +6,8 @@ bases in the phase ``z = t / duration`` ∈ [0, 1] (centres evenly spaced,
 movement_primitives). Every demo's weights are fitted by ridge regression
 (DoF-major, n·B numbers). The model is the Gaussian of those weights: their mean
 and covariance over the demos (maximum likelihood) plus a smoothness prior: per joint a
-squared-exponential covariance over the basis centres, ``(prior · range_j)² exp(−Δc²/2ℓ²)``.
+squared-exponential covariance over the basis centres, ``(prior · range_j)² exp(−Δc²/2ℓ²)``, weighted
+as one pseudo-demo against the N − 1 degrees of freedom of the demos (``1/(N − 1)``: many demos, their spread).
 With few demos the maximum-likelihood covariance has rank N − 1 (6 demos of 7 joints: rank
 5 of 140), so a via point off the demos could not be met; with the prior it is met within
 its std from as few as 2 demos.
@@ -220,9 +221,10 @@ class ProMpLearner(Learner):
             c = np.linspace(0.0, 1.0, B)
             K = np.exp(-(c[:, None] - c[None, :]) ** 2 / (2 * p["prior_length"] ** 2))
             spans = np.ptp(np.vstack([d.positions for d in demos]), axis=0)
+            weight = 1.0 / max(len(demos) - 1, 1)     # one pseudo-demo against the N − 1 the demos give
             for j in range(n):
                 sig = p["prior"] * max(float(spans[j]), 1e-3)
-                cov[j * B:(j + 1) * B, j * B:(j + 1) * B] += sig * sig * K
+                cov[j * B:(j + 1) * B, j * B:(j + 1) * B] += weight * sig * sig * K
         cov[np.diag_indices_from(cov)] += p["cov_reg"] * max(float(np.trace(cov)), 1e-12) / (n * B)
         model = ProMpModel(joint_names=names, robot=demos[0].robot,
                            duration=float(np.mean([d.duration for d in demos])), mean=mean, cov=cov,
