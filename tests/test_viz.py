@@ -52,6 +52,8 @@ def test_recording_holds_demos_plans_checks_and_executions(tmp_path):
         if "finger" in g:                                    # primitives (the finger boxes) are drawn too
             assert f"/checks/{bad['id']}/links/{g}" in paths, g
     assert {"/scene/panda/ball", "/scene/panda/hull"} <= paths           # the scene, where it is
+    # issue 45.13: the check's own obstacles beside its verdict (the red links collided with something drawn)
+    assert f"/checks/{bad['id']}/obstacles/crate" in paths, sorted(p for p in paths if p.startswith("/checks/"))
     rid = refined["model"]["id"]                                          # refinement: returns, targets, the plan
     assert {f"/refine/{rid}/return", f"/refine/{rid}/targets", f"/plans/{rid}-refined/ee_path"} <= paths, \
         sorted(p for p in paths if "refine" in p)

@@ -77,7 +77,7 @@ class PlanServices(ServiceBase):
                                       ok=None if report is None else bool(report["ok"]),
                                       keep=int(retention.get("keep", 1000)),
                                       max_age=float(retention.get("max_age_days", 7)) * 86400.0)
-        self.d.viz.plan(plan_id, plan)
+        self.d.viz.plan(plan_id, plan, record["obstacles"])
         self.d.emit("planned", id=plan_id, model=summary["id"], ok=None if report is None else report["ok"])
         return {**plan, "id": plan_id}
 

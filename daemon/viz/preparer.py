@@ -118,6 +118,9 @@ class Preparer:
             out.append(self._curves(f"{prefix}/lower", "plan_time", plan["t"], plan["joint_names"], X - std))
         if plan.get("check") is not None:
             out += self._check(f"checks/{plan_id}", plan, plan["check"], robot)
+            # what this check alone was checked against (the scene is drawn under scene/): beside its verdict
+            out += self._obstacles(f"checks/{plan_id}/obstacles", plan.get("robot"), plan.get("obstacles") or [],
+                                   [255, 170, 60, 160])
         return out
 
     @staticmethod
@@ -189,24 +192,30 @@ class Preparer:
 
     def scene(self, m: dict) -> list:
         """Each obstacle under scene/<robot>/<name>, posed in the robot's base frame; old ones cleared."""
-        from ..safety import obstacle_geometry
         out = [["clear", {"path": "scene"}]]
         for rname in m["robots"]:
-            robot = None
-            for i, ob in enumerate(m["obstacles"]):
-                if ob.get("robot") not in (None, rname):
-                    continue
-                try:
-                    if ob.get("frame") not in (None, "world") and robot is None:
-                        robot = self.robots.get(rname)
-                    _, geom, M = obstacle_geometry(ob, i, robot)
-                except Exception:  # noqa: BLE001 - a robot that does not build here is not drawn
-                    continue
-                shape = {"shape": ob["shape"], "size": [float(x) for x in (ob["size"] if ob.get("size") is not None else [])],
-                         "rotation": np.asarray(M.rotation), "translation": np.asarray(M.translation)}
-                if ob["shape"] == "mesh":
-                    shape["vertices"] = np.asarray(ob["vertices"], float)
-                out.append(["shape", {"path": f"scene/{rname}/{ob['name']}", "color": [120, 160, 255, 160], **shape}])
+            out += self._obstacles(f"scene/{rname}", rname, [ob for ob in m["obstacles"]
+                                                             if ob.get("robot") in (None, rname)],
+                                   [120, 160, 255, 160])
+        return out
+
+    def _obstacles(self, prefix: str, rname: str | None, obstacles: list, color: list) -> list:
+        """Shapes of ``obstacles`` (wire form) under ``prefix/<name>``, in robot ``rname``'s base frame (an
+        obstacle on one of its frames needs the robot; one that does not build here is not drawn)."""
+        from ..safety import obstacle_geometry
+        out, robot = [], None
+        for i, ob in enumerate(obstacles):
+            try:
+                if ob.get("frame") not in (None, "world") and robot is None:
+                    robot = self.robots.get(rname)
+                _, geom, M = obstacle_geometry(ob, i, robot)
+            except Exception:  # noqa: BLE001 - a robot that does not build here is not drawn
+                continue
+            shape = {"shape": ob["shape"], "size": [float(x) for x in (ob["size"] if ob.get("size") is not None else [])],
+                     "rotation": np.asarray(M.rotation), "translation": np.asarray(M.translation)}
+            if ob["shape"] == "mesh":
+                shape["vertices"] = np.asarray(ob["vertices"], float)
+            out.append(["shape", {"path": f"{prefix}/{ob.get('name') or f'obstacle_{i}'}", "color": color, **shape}])
         return out
 
     def executed(self, m: dict) -> list:

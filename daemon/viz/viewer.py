@@ -227,12 +227,16 @@ class Viewer:
     def demo(self, demo_id: str, wire: dict) -> None:
         self._event("demo", {"id": demo_id, "wire": wire})
 
-    def plan(self, plan_id: str, plan: dict) -> None:
+    def plan(self, plan_id: str, plan: dict, obstacles: list | None = None) -> None:
+        """A plan, its check and the request's own ``obstacles`` it was checked against."""
         keep = ("t", "joint_names", "positions", "robot", "check", "std")
         view = {k: plan[k] for k in keep if plan.get(k) is not None}
         if plan.get("poses") is not None:
             view["poses"] = {"positions": plan["poses"]["positions"]}
-        self._event("plan", {"id": plan_id, "plan": thin_plan(view)})
+        view = thin_plan(view)
+        if obstacles and plan.get("check") is not None:
+            view["obstacles"] = list(obstacles)
+        self._event("plan", {"id": plan_id, "plan": view})
 
     def model(self, model_id: str, model, demo) -> None:
         """A model's insides, computed in the child from the model's plain data."""
