@@ -124,7 +124,7 @@ def mesh_collision(panda, a_link, b_link, seed=1, tries=4000):
 @pytest.mark.parametrize("a_link,b_link", [("panda_link5", "panda_hand"), ("panda_link5", "panda_link7")])
 def test_srdf_default_pairs_that_really_collide_are_checked(daemon, client, a_link, b_link):
     robot = daemon.robots.get("panda")
-    desc = client.call("robots/panda/describe", {})
+    desc = client.call("robots/panda/describe", {"detail": True})
     verdicts = {frozenset((p["a"].rsplit("_", 1)[0], p["b"].rsplit("_", 1)[0])): p for p in desc["self_collision"]}
     v = verdicts[frozenset((a_link, b_link))]
     assert v["reason"] == "enabled (srdf: Default)" and v["hits"] > 50

@@ -347,7 +347,7 @@ def test_a_constrained_client_asks_for_a_small_reply(ctx):
     describe = c.call("robots/panda/describe", {"fields": ["joint_names", "end_effector"]})
     assert set(describe) == {"joint_names", "end_effector"}
     assert len(msgpack.packb(describe, use_bin_type=True)) < 4096 < len(msgpack.packb(
-        c.call("robots/panda/describe", {}), use_bin_type=True))
+        c.call("robots/panda/describe", {"detail": True}), use_bin_type=True))
     assert set(c.call("info", {"fields": ["name", "protocol"]})) == {"name", "protocol"}
     got, message = code(c, "info", {"fields": ["nmae"]})
     assert got == "bad_request" and message.startswith("fields[0]: 'nmae' is not a field of Info"), message

@@ -23,6 +23,15 @@ def test_describe(client):
     d = client.call("robots/panda/describe")
     assert schemas.errors("RobotDescription", d) == []
     assert d["joint_names"][:7] == PANDA and d["end_effector"] == "panda_hand_tcp"
+    # issue 45.8: by default it fits a default zenoh-pico client's 4 KB (it was 7.2 KB); detail: true has every
+    # pair, and the counts say how many of each reason there are either way
+    import msgpack
+    full = client.call("robots/panda/describe", {"detail": True})
+    assert len(msgpack.packb(d, use_bin_type=True)) < 4096 < len(msgpack.packb(full, use_bin_type=True))
+    assert d["self_collision_counts"] == full["self_collision_counts"]
+    assert sum(full["self_collision_counts"].values()) == len(full["self_collision"])
+    assert {p["reason"].split()[0] for p in d["self_collision"]} <= {"always", "default", "hull_only", "enabled"}
+    assert any(p["reason"].startswith("enabled") for p in d["self_collision"])      # what was turned back on
     with pytest.raises(RemoteError) as e:
         client.call("robots/nosuchbot/describe")
     assert e.value.code == "bad_request" and "unknown robot 'nosuchbot'" in e.value.message
@@ -38,6 +47,16 @@ def test_check_service(client):
     rep = client.call("check", {"robot": "panda", "trajectory": {"joint_names": PANDA, "t": t, "positions": bad}})
     assert not rep["ok"] and rep["first_failure"]["index"] == 5
     assert any(v["joint"] == "panda_joint1" and v["kind"] == "position" for v in rep["limit_violations"])
+    # issue 45.8: a refusal with many findings was 17–23 KB, past a default zenoh-pico client's 4 KB: the first
+    # 8 of each by default (the counts exact), every one with detail: true
+    import msgpack
+    tt = np.linspace(0, 0.3, 301)
+    fast = DEFAULT + np.outer(np.linspace(0, 1, 301), [2.5, 0, 0, 2.2, 0, 0, 0])
+    req = {"robot": "panda", "trajectory": {"joint_names": PANDA, "t": tt, "positions": fast}}
+    short, full = client.call("check", req), client.call("check", {**req, "detail": True})
+    assert len(msgpack.packb(short, use_bin_type=True)) < 4096 < len(msgpack.packb(full, use_bin_type=True))
+    assert len(short["limit_violations"]) == 8 < len(full["limit_violations"]) <= full["violation_count"]
+    assert short["violation_count"] == full["violation_count"] and short["first_failure"] == full["first_failure"]
     with pytest.raises(RemoteError) as e:
         client.call("check", {"robot": "panda", "trajectory": {"joint_names": ["elbow"], "t": [0], "positions": [[0]]}})
     assert e.value.code == "bad_request" and "trajectory.joint_names" in e.value.message and "elbow" in e.value.message

@@ -16,6 +16,7 @@ from ..safety import time_gradient
 from .base import ServiceBase
 
 MAX_RETIME_POINTS = 100_000   # points of one retime request
+SUMMARY_FINDINGS = 8          # collisions and limit violations a check reply lists without detail (counts exact)
 
 
 class PlanServices(ServiceBase):
@@ -219,7 +220,11 @@ class PlanServices(ServiceBase):
         if traj.get("accelerations") is not None:
             A = as_array(traj["accelerations"], "trajectory.accelerations", ndim=2, rows=t.shape[0], cols=len(names))
         self.d.robots.get(msg["robot"]).columns(names, "trajectory.joint_names")
-        return self.d.check_trajectory(msg["robot"], names, t, X, V, A, msg.get("obstacles"))
+        report = self.d.check_trajectory(msg["robot"], names, t, X, V, A, msg.get("obstacles"))
+        if not msg.get("detail", False):      # the first few findings: a refusal fits a small client's 4 KB
+            for key in ("collisions", "limit_violations"):
+                report[key] = report[key][:SUMMARY_FINDINGS]
+        return report
 
     def retime(self, msg):
         """``retime {robot, trajectory: {joint_names, t?, positions, velocities?}, timing?, dt?}``: the same path

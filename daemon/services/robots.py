@@ -11,6 +11,7 @@ from .base import ServiceBase
 
 MAX_IK_POSES = 2000         # poses of one ik request
 IK_RESTART_BUDGET = 300     # random restarts of one ik request (a restart is one cold descent, ~5 ms)
+SUMMARY_PAIRS = 20          # self-collision pairs a describe lists without detail
 
 
 class RobotServices(ServiceBase):
@@ -33,7 +34,20 @@ class RobotServices(ServiceBase):
         return [r for r in mine if set(names) <= set(self.d.robots.get(r).joint_names)]
 
     def describe(self, msg, key):
-        return self.d.robots.get(self.d.keys.chunk(key, 1)).describe()
+        """The robot; its self-collision pairs in full with ``detail``, else the ones worth a look (at most
+        SUMMARY_PAIRS, not adjacent or never colliding) and the count of each reason: 7.2 KB → 1.5 KB for the
+        panda, under a default zenoh-pico client's 4 KB."""
+        out = self.d.robots.get(self.d.keys.chunk(key, 1)).describe()
+        pairs = out.get("self_collision") or []
+        counts: dict = {}
+        for p in pairs:
+            why = p["reason"].split(" ", 1)[0]
+            counts[why] = counts.get(why, 0) + 1
+        out["self_collision_counts"] = counts
+        if not msg.get("detail", False):
+            out["self_collision"] = [p for p in pairs if p["reason"].split(" ", 1)[0] not in
+                                     ("adjacent", "never")][:SUMMARY_PAIRS]
+        return out
 
     def ik(self, msg):
         poses = msg["poses"]

@@ -41,7 +41,7 @@ class ServiceTable:
     }
     #: wildcard services: key pattern (relative) -> (request schema, reply schema, method); the method gets the key
     PATTERNS = {
-        "robots/*/describe": ("Empty", "RobotDescription", "describe"),
+        "robots/*/describe": ("DescribeRequest", "RobotDescription", "describe"),
         "executions/*/cancel": ("Empty", "CancelReply", "cancel_execution"),
         "executions/*/retarget": ("RetargetRequest", "RetargetReply", "retarget_execution"),
     }
