@@ -52,12 +52,76 @@ def pack(obj) -> bytes:
 
 
 MAX_DEPTH = 32             # nesting of maps and arrays in one message
+#: maps and arrays one payload may hold: MIN_CONTAINERS + one per BYTES_PER_CONTAINER bytes. A trajectory row of 7
+#: floats is 64 bytes, an obstacle's vertex 28; two million empty maps in 2 MB were 5 s of decoding and checks
+MIN_CONTAINERS = 10_000
+BYTES_PER_CONTAINER = 16
 MAX_STRING = 65536         # characters of one string
 
 
 def check_values(obj, field: str = "payload") -> None:
     """Reject what no field of the protocol means: NaN or infinite numbers, nesting deeper than MAX_DEPTH,
-    strings longer than MAX_STRING. Iterative (a deeply nested message cannot exhaust the stack)."""
+    strings longer than MAX_STRING. Iterative (a deeply nested message cannot exhaust the stack).
+
+    A first pass, level by level, only says whether anything is wrong — a list that numpy reads as an array of
+    numbers (a trajectory's rows, nested) is checked at once, and no value's path is built; only when something
+    is, :func:`_name_the_bad_value` walks again to name it (2 M empty maps took 2.6 s with a path made for every
+    value, a 500 000 × 7 trajectory as nested lists 1.1 s)."""
+    if not _anything_wrong(obj):
+        return
+    _name_the_bad_value(obj, field)
+    raise BadRequest(f"{field}: a value no field of the protocol takes")      # (the walk above names it)
+
+
+_NONE = type(None)
+
+
+def _anything_wrong(obj) -> bool:
+    level, depth = [obj], 0
+    while level:
+        nxt = []
+        for v in level:
+            t = type(v)
+            if t is float:
+                if not math.isfinite(v):
+                    return True
+            elif t is str:
+                if len(v) > MAX_STRING:
+                    return True
+            elif t is dict:
+                if depth >= MAX_DEPTH:
+                    return True
+                if "dtype" in v and "shape" in v and "data" in v:
+                    try:
+                        check_typed_array(v, "")
+                    except BadRequest:
+                        return True
+                else:
+                    nxt.extend(v.values())
+            elif t is list:
+                if depth >= MAX_DEPTH:
+                    return True
+                if v and not _numeric_block(v, depth):
+                    nxt.extend(v)
+            elif t not in (int, bool, bytes, bytearray, _NONE):
+                return True
+        level, depth = nxt, depth + 1
+    return False
+
+
+def _numeric_block(v: list, depth: int) -> bool:
+    """Whether numpy reads the (nested) list at ``depth`` as a rectangular array of finite numbers, nested no
+    deeper than the limit allows (strings, None, maps or ragged rows: False, and the caller looks at each item)."""
+    try:
+        a = np.array(v)
+    except (ValueError, TypeError, OverflowError):
+        return False
+    return (a.dtype.kind in "fiub" and depth + a.ndim <= MAX_DEPTH
+            and (a.dtype.kind != "f" or bool(np.isfinite(a).all())))
+
+
+def _name_the_bad_value(obj, field: str) -> None:
+    """The walk that names the first wrong value it finds (BadRequest with its path)."""
     stack = [(obj, field, 0)]
     while stack:
         v, where, depth = stack.pop()
@@ -95,6 +159,16 @@ def unpack(data: bytes, max_size: int, check: bool = True) -> dict:
         raise TooLarge(f"payload is {len(data)} bytes, the limit is {max_size} (config max_payload)")
     if not data:
         return {}
+    budget = MIN_CONTAINERS + len(data) // BYTES_PER_CONTAINER
+    made = 0
+
+    def count(x):                   # every map and array as it is decoded: the work stops at the budget
+        nonlocal made
+        made += 1
+        if made > budget:
+            raise TooLarge(f"payload: more than {budget} maps and arrays in {len(data)} bytes (one per "
+                           f"{BYTES_PER_CONTAINER} bytes, + {MIN_CONTAINERS}); send numbers as typed arrays or rows")
+        return x
     try:
         obj = msgpack.unpackb(
             data,
@@ -104,7 +178,11 @@ def unpack(data: bytes, max_size: int, check: bool = True) -> dict:
             max_str_len=max_size,
             max_array_len=max_size,
             max_map_len=max_size,
+            object_hook=count,
+            list_hook=count,
         )
+    except TooLarge:
+        raise
     except Exception as e:  # msgpack raises several unrelated types
         raise BadRequest(f"payload: not decodable as msgpack ({type(e).__name__}: {e})") from None
     if not isinstance(obj, dict):
@@ -198,6 +276,11 @@ def json_to_msgpack(data: bytes) -> bytes:
     import json
     if not data.strip():
         return b""
+    budget = MIN_CONTAINERS + len(data) // BYTES_PER_CONTAINER
+    opened = data.count(b"{") + data.count(b"[")      # at C speed, before any parsing (brackets in strings count)
+    if opened > budget:
+        raise TooLarge(f"payload: {opened} objects and arrays in {len(data)} bytes of JSON, more than {budget} (one "
+                       f"per {BYTES_PER_CONTAINER} bytes, + {MIN_CONTAINERS}); send numbers as rows or typed arrays")
     try:
         # NaN/Infinity and integers beyond 64 bits (msgpack has none) become floats, refused or range-checked
         # later by the field's path like any other number

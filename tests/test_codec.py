@@ -117,3 +117,62 @@ def test_the_tall_array_reductions_are_numpys():
             np.testing.assert_array_equal(tall.rows(reduce, A), reduce(A, axis=1))
         np.testing.assert_allclose(tall.columns(np.mean, A), A.mean(axis=0), rtol=1e-12, atol=1e-15)
         np.testing.assert_array_equal(tall.rows(np.any, A > 1.5), (A > 1.5).any(axis=1))
+
+
+def test_the_fast_value_check_agrees_with_the_walk_that_names_the_bad_value():
+    """check_values's first pass (level by level, numeric lists at once by numpy, no paths) refuses exactly what
+    the walk that names each value refuses: NaN/inf anywhere, strings over MAX_STRING, nesting past MAX_DEPTH,
+    extension types, typed-array maps that are not ones — on random nested payloads."""
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    scalars = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-2**70, 2**70), st.booleans(),
+                        st.none(), st.text(max_size=3), st.just("n" * (codec.MAX_STRING + 1)), st.just("nan"),
+                        st.binary(max_size=4), st.just(msgpack.ExtType(1, b"")),
+                        st.just({"dtype": "f8", "shape": [2], "data": b"\0" * 16}),
+                        st.just({"dtype": "f8", "shape": [3], "data": b"\0" * 16}))
+    values = st.recursive(scalars, lambda kids: st.one_of(st.lists(kids, max_size=4),
+                                                          st.dictionaries(st.text(max_size=2), kids, max_size=3),
+                                                          st.lists(st.lists(st.floats(), min_size=2, max_size=2),
+                                                                   max_size=3)), max_leaves=30)
+
+    def deep(v, n):
+        for _ in range(n):
+            v = [v]
+        return v
+
+    @settings(max_examples=400, deadline=None)
+    @given(values, st.integers(0, 34))
+    def agree(v, nest):
+        payload = {"x": deep(v, nest)}
+        try:
+            codec._name_the_bad_value(payload, "payload")
+            want = None
+        except BadRequest as e:
+            want = e.message
+        try:
+            codec.check_values(payload)
+            got = None
+        except BadRequest as e:
+            got = e.message
+        assert (got is None) == (want is None), (payload, got, want)
+        if want is not None:
+            assert got == want
+    agree()
+
+
+def test_a_payload_of_millions_of_tiny_containers_is_refused_while_decoding():
+    """Issue 40: {"x": [{}] * N} took 0.64–4.97 s to decode and check for N = 0.25–2 M on every service, a 32 MB
+    scene/set got no reply in 10 s. Decoding now counts maps and arrays as they are made (msgpack's hooks) and
+    stops at one per 16 bytes (+ 10 000); JSON counts its brackets before parsing. A trajectory of nested rows
+    stays far inside the budget."""
+    import json
+    for n in (250_000, 2_000_000):
+        with pytest.raises(TooLarge, match="maps and arrays"):
+            codec.unpack(msgpack.packb({"x": [{}] * n}), 64 << 20)
+        with pytest.raises(TooLarge, match="objects and arrays"):
+            codec.json_to_msgpack(json.dumps({"x": [[]] * n}).encode())
+    rows = np.random.default_rng(0).random((100_000, 7)).tolist()
+    assert len(codec.unpack(msgpack.packb({"positions": rows}), 64 << 20)["positions"]) == 100_000
+    vertices = np.random.default_rng(0).random((50_000, 3)).tolist()
+    assert len(codec.unpack(codec.json_to_msgpack(json.dumps({"v": vertices}).encode()), 64 << 20)["v"]) == 50_000
