@@ -96,7 +96,7 @@ class RobotManager:
         """The disabled self-collision pairs checked by sampling (``safety.verify_disabled_pairs``): the ones
         that really collide are turned back on. Computed once per robot model and kept in the store (and in
         this process); the verdict per pair is ``robot.self_collision`` (``robots/<r>/describe``)."""
-        key = f"verifiedpairs:v1:{robot.fingerprint()}:{self.cfg.margin}"
+        key = f"verifiedpairs:v2:{robot.fingerprint()}:{self.cfg.margin}"
         verified = (_VERIFIED.get(key) if self.shipped else None) or self.store.cache_get(key) or self._shipped(robot, key)
         if verified is None:
             log.info("checking the disabled self-collision pairs of %s by sampling (cached afterwards)", robot.name)

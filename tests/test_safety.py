@@ -143,6 +143,33 @@ def test_the_shipped_pair_verdicts_are_what_the_daemon_computes():
         assert got == want, key
 
 
+def test_pairs_colliding_at_rest_are_verified_too(robots):
+    """Issue 41.6: tiago's 15 pairs left unchecked as "default" (colliding at rest at the margin) carried no
+    verification, though the torso column and arm 1 collide on the meshes in 92 of 300 random configurations.
+    Each now says its clearance at rest and how often the samples bring it closer than that by margin/2, judged
+    here on a geometry data of the test's own: the column and arm 1 overlap at rest by their mounting and never
+    close further (0 %); the hand's palm and fingers close on themselves (the hand's grasp, as a gripper's)."""
+    tiago = robots.get("tiago")
+    verdicts = {frozenset(p[:2]): p[2] for p in tiago.self_collision}
+    mount = verdicts[frozenset(("torso_fixed_column_link_0", "arm_1_link_0"))]
+    assert mount.startswith("default (at rest -11.5 mm apart; 0.0 % of the samples 5 mm closer)"), mount
+    hand = [w for pair, w in verdicts.items() if w.startswith("default") and any("hand_palm" in g for g in pair)]
+    assert len(hand) == 4 and all(float(w.split("; ")[1].split(" %")[0]) > 5 for w in hand), hand
+    # the test's own check of the mount: 300 random configurations, none deeper than at rest by 5 mm
+    g = tiago.geom.copy()
+    g.removeAllCollisionPairs()
+    g.addCollisionPair(pin.CollisionPair(g.getGeometryId("torso_fixed_column_link_0"), g.getGeometryId("arm_1_link_0")))
+    gd, data, m = pin.GeometryData(g), tiago.model.createData(), tiago.model
+    lo = np.where(np.isfinite(m.lowerPositionLimit), m.lowerPositionLimit, -np.pi)
+    hi = np.where(np.isfinite(m.upperPositionLimit), m.upperPositionLimit, np.pi)
+    rng = np.random.default_rng(7)
+    depth = []
+    for q in [tiago.q_default] + [pin.normalize(m, lo + rng.random(m.nq) * (hi - lo)) for _ in range(300)]:
+        pin.updateGeometryPlacements(m, data, g, gd, q)
+        depth.append(pin.computeDistance(g, gd, 0).min_distance)
+    assert min(depth[1:]) > depth[0] - 0.005, (depth[0], min(depth))
+
+
 def test_free_motion_passes(panda):
     q0 = panda.robot.default_values(PANDA)
     t, X = seg(q0, q0 + 0.2, n=50)

@@ -93,7 +93,10 @@ def verify_disabled_pairs(robot, samples: int = 2000, seed: int = 0, srdf_reason
     * ``never`` — collides in none of the samples;
     * ``always`` — collides in ≥ 95 % of them (a model whose hulls overlap for good; it cannot be checked);
     * ``default`` — collides in the default configuration at the gate's ``margin`` (so the robot could
-      not start: e.g. gripper fingers that close on each other);
+      not start: e.g. gripper fingers that close on each other). Verified too: the reason says the pair's
+      clearance at rest and in how many samples it comes closer than that by more than margin/2 — 0 % for a
+      pair that overlaps by its mounting and never closes further (tiago's torso column and arm 1), many for
+      a hand that closes on itself (its palm and fingers);
     * ``hull_only`` — the hulls collide in some samples but the robot's meshes never do
       (``robot.mesh_geometry()``, when the robot offers it): the meshes are apart, the hulls
       too coarse to check the pair without refusing good motions;
@@ -122,8 +125,10 @@ def verify_disabled_pairs(robot, samples: int = 2000, seed: int = 0, srdf_reason
     hits = np.zeros(len(cand), dtype=np.int64)
     hit_qs: dict[int, list] = {}
     sample = _PairSampler(m, test, 0.0)
+    sampled = []
     for _ in range(samples):
         q = pin.normalize(m, lo + rng.random(m.nq) * (hi - lo))
+        sampled.append(q)
         col = sample(q)
         hits += col
         for i in np.nonzero(col)[0][:]:
@@ -135,6 +140,8 @@ def verify_disabled_pairs(robot, samples: int = 2000, seed: int = 0, srdf_reason
     pin.computeCollisions(m, data, test, gd, robot.q_default, False)
     at_default = np.fromiter((r.isCollision() for r in gd.collisionResults), dtype=bool, count=len(cand))
     mesh = robot.mesh_geometry() if hasattr(robot, "mesh_geometry") else None
+    rest = _rest_clearance(m, test, [i for i in range(len(cand)) if at_default[i] and hits[i] < 0.95 * samples],
+                           robot.q_default, sampled, margin)
     out = []
     for i, k in enumerate(cand):
         a, b = pairs[k]
@@ -146,7 +153,9 @@ def verify_disabled_pairs(robot, samples: int = 2000, seed: int = 0, srdf_reason
         elif hits[i] >= 0.95 * samples:
             why = "always"
         elif at_default[i]:
-            why = "default"
+            d0, closer = rest.get(i, (0.0, 0))
+            why = (f"default (at rest {1000 * d0:.1f} mm apart; {100 * closer / samples:.1f} % of the samples "
+                   f"{500 * margin:.0f} mm closer)")
         elif mesh is not None and not _meshes_collide(m, mesh, names[a], names[b], hit_qs.get(i, [])):
             why = "hull_only"
         else:
@@ -158,6 +167,28 @@ def verify_disabled_pairs(robot, samples: int = 2000, seed: int = 0, srdf_reason
                 why = f"{why} (srdf: {said})"
         out.append([names[a], names[b], why, int(hits[i])])
     return out
+
+
+def _rest_clearance(model, geom, pairs: list, q_rest, configs: list, margin: float) -> dict:
+    """{pair index in ``geom``: (its distance at ``q_rest``, how many of ``configs`` bring it closer than that by
+    more than margin/2)} — what a pair that collides at rest does elsewhere."""
+    if not pairs:
+        return {}
+    g = geom.copy()
+    g.removeAllCollisionPairs()
+    for k in pairs:
+        cp = geom.collisionPairs[k]
+        g.addCollisionPair(pin.CollisionPair(cp.first, cp.second))
+    gd, data = pin.GeometryData(g), model.createData()
+
+    def distances(q):
+        pin.updateGeometryPlacements(model, data, g, gd, q)
+        return np.array([pin.computeDistance(g, gd, j).min_distance for j in range(len(pairs))])
+    d0 = distances(q_rest)
+    closer = np.zeros(len(pairs), dtype=np.int64)
+    for q in configs:
+        closer += distances(q) < d0 - 0.5 * margin
+    return {k: (float(d0[j]), int(closer[j])) for j, k in enumerate(pairs)}
 
 
 def _meshes_collide(model, mesh_geom, a: str, b: str, configs: list) -> bool:
