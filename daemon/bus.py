@@ -100,6 +100,10 @@ def key_matches(declared: str, key: str) -> bool:
     return len(want) == len(got) and all(w == g or (w == "*" and valid_name(g)) for w, g in zip(want, got))
 
 
+#: the long pool's slots (running + queued) one service may hold; the teaching pool's slots
+LONG_SHARE = 0.5
+TEACH_SLOTS = 6
+
 #: a query without ``?timeout=`` is taken to wait Zenoh's default query timeout (10 s)
 DEFAULT_QUERY_TIMEOUT = 10.0
 
@@ -142,6 +146,13 @@ class Bus:
         self._long = ThreadPoolExecutor(max_workers=long_workers, thread_name_prefix="motiond-long")
         self._long_slots = threading.BoundedSemaphore(long_workers + long_queue)
         self._long_limit = long_workers + long_queue
+        # teaching (learn, a recording's stop, a library's update) has a thread and a queue of its own: ten
+        # viewers' ik requests filling the long pool refused the operator's learn and record/stop at once
+        self._teach = ThreadPoolExecutor(max_workers=1, thread_name_prefix="motiond-teach")
+        self._teach_slots = threading.BoundedSemaphore(TEACH_SLOTS)
+        # and in the long pool one service holds at most its share of the slots: ik cannot keep refine out
+        self._in_use: dict[str, int] = {}
+        self._in_use_lock = threading.Lock()
         self._entities: list = []
         self._publishers: dict[str, object] = {}
         self.mirror: Callable[[str], str | None] | None = None   # key -> its JSON copy's key, or None
@@ -162,14 +173,34 @@ class Bus:
     # ---- serving ----
     max_payload: int = 64 * 1024 * 1024
 
-    def serve(self, key: str, handler: Handler, light: bool = False, long: bool = False,
+    def _take_share(self, key: str, limit: int) -> int | None:
+        """One of ``key``'s share of a pool's slots (None: it holds its share already); release with
+        :meth:`_give_share`."""
+        with self._in_use_lock:
+            held = self._in_use.get(key, 0)
+            if held >= limit:
+                return None
+            self._in_use[key] = held + 1
+            return held + 1
+
+    def _give_share(self, key: str) -> None:
+        with self._in_use_lock:
+            self._in_use[key] = max(0, self._in_use.get(key, 0) - 1)
+
+    def serve(self, key: str, handler: Handler, light: bool = False, long: bool | str = False,
               max_payload: int | None = None) -> None:
         """Declare a queryable on ``key``; ``handler(payload, key) -> reply bytes``.
 
         Only a query on exactly ``key`` runs the handler: a wildcard query (``motiond/**``) reaches every
         queryable it intersects, with the same payload, and gets a ``bad_request`` from each instead.
-        ``max_payload``: this service's own limit (below the daemon's), for requests that hold no bulk data."""
-        pool = self._light if light else self._long if long else self._pool
+        ``max_payload``: this service's own limit (below the daemon's), for requests that hold no bulk data.
+        ``long``: True (the long pool, where one service may hold at most LONG_SHARE of the slots) or "teach"
+        (a thread and queue of its own)."""
+        teach = long == "teach"
+        pool = self._light if light else self._teach if teach else self._long if long else self._pool
+        slots = self._teach_slots if teach else self._long_slots
+        limit = TEACH_SLOTS if teach else self._long_limit
+        share = limit if teach else max(1, int(LONG_SHARE * self._long_limit))
         own = max_payload
 
         def on_query(query):
@@ -193,19 +224,31 @@ class Bus:
                                    f"{key} takes at most {own} (its request holds no bulk data)"}), as_json)
                 return
             deadline = time.monotonic() + _client_timeout(query)
-            if long and not self._long_slots.acquire(blocking=False):
+            if long and self._take_share(key, share) is None:
                 with query:
                     Bus._reply_err(query, codec.pack({"code": "conflict", "message": (
-                        f"busy: {self._long_limit} long requests (refine, learn, ik, recognize, record/stop) are "
-                        "running or queued; try again when one has finished")}), as_json)
+                        f"busy: {key} holds its share of the long-request slots, {share} of {limit} running or "
+                        "queued; the others stay free for the rest; try again when one has finished")}), as_json)
                 return
+            if long and not slots.acquire(blocking=False):
+                self._give_share(key)
+                what = ("teaching requests (learn, record/stop, models/update)" if teach else
+                        "long requests (refine, ik, recognize)")
+                with query:
+                    Bus._reply_err(query, codec.pack({"code": "conflict", "message": (
+                        f"busy: {limit} {what} are running or queued; try again when one has finished")}), as_json)
+                return
+
+            def done(_f):
+                slots.release()
+                self._give_share(key)
             try:
                 fut = pool.submit(self._answer, query, handler, deadline)
                 if long:
-                    fut.add_done_callback(lambda _f: self._long_slots.release())
+                    fut.add_done_callback(done)
             except RuntimeError:  # pool shut down: we are stopping
                 if long:
-                    self._long_slots.release()
+                    done(None)
                 with query:
                     Bus._reply_err(query, codec.pack({"code": "conflict", "message": "daemon is stopping"}), as_json)
         self._entities.append(self.session.declare_queryable(key, on_query))
@@ -402,9 +445,9 @@ class Bus:
         # answers in flight still go out, for at most ``drain`` seconds: queued work is cancelled, and long work
         # (a refine checks the daemon's stop flag) ends early, so a stop never waits for a request to finish
         deadline = time.monotonic() + drain
-        for pool in (self._pool, self._light, self._long):
+        for pool in (self._pool, self._light, self._long, self._teach):
             pool.shutdown(wait=False, cancel_futures=True)
-        for pool in (self._pool, self._light, self._long):
+        for pool in (self._pool, self._light, self._long, self._teach):
             for th in list(getattr(pool, "_threads", ())):
                 th.join(timeout=max(0.0, deadline - time.monotonic()))
         for pub in self._publishers.values():

@@ -136,7 +136,7 @@ class Daemon:
         for name, (req_schema, reply_schema, method) in self.services.TABLE.items():
             self.bus.serve(self.keys.service(name), self._handler(name, req_schema, reply_schema,
                                                                   getattr(self.services, method)), light=name in light,
-                           long=name in self.services.LONG,
+                           long="teach" if name in self.services.TEACH else name in self.services.LONG,
                            max_payload=self.services.SMALL_PAYLOAD if name in small else None)
         for pattern, (req_schema, reply_schema, method) in self.services.PATTERNS.items():
             self.bus.serve(self.keys.service(pattern), self._handler(pattern, req_schema, reply_schema,

@@ -635,8 +635,49 @@ def test_long_requests_cannot_starve_plan_scene_and_execute(sim):
     assert max(took.values()) < 3.0, took                 # answered while the long pool is full
     for th in refines:
         th.join(60)
-    assert outcomes.count("conflict") == 2, outcomes      # 2 running + 8 queued; the 11th and 12th refused at once
+    # one service holds at most half of the 10 long slots (2 running + 8 queued): 5 refines in, 7 refused at once
+    assert outcomes.count("conflict") == 7, outcomes
     assert set(outcomes) <= {"max_seconds", "conflict", "episodes"}
+
+
+def test_a_viewers_ik_flood_leaves_the_operators_learn_and_record_stop_their_slots(sim):
+    """Issue 40: ten concurrent viewer ik requests of 2,000 unreachable poses filled the long-request pool (p50
+    18.7 s) and the operator's learn and record/stop were refused at once as busy. ik now holds at most half of
+    the long slots, and teaching (learn, record/stop, models/update) has a thread and queue of its own: the
+    operator's learn is answered while the flood runs, and the ik beyond its share is refused naming it."""
+    d, c = sim
+    from daemon.client import Client
+    t, X, _ = quintic(DEFAULT, DEFAULT + np.array([0.3, 0.2, 0, 0.2, 0, 0, 0]), 1.0, 51)
+    demo = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": X})["id"]
+    far = {"positions": [[5.0, 0, 0]] * 2000, "orientations": [[1.0, 0, 0, 0]] * 2000}
+    outcomes, messages = [], []
+    clients = [Client(d.cfg.listen, timeout=120) for _ in range(10)]
+    go = threading.Barrier(10)
+
+    def flood(cc):
+        go.wait()
+        try:
+            cc.call("ik", {"robot": "panda", "poses": far})
+            outcomes.append("ok")
+        except RemoteError as e:
+            outcomes.append(e.code)
+            messages.append(e.message)
+        finally:
+            cc.close()
+    threads = [threading.Thread(target=flood, args=(cc,), daemon=True) for cc in clients]
+    for th in threads:
+        th.start()
+    time.sleep(1.0)
+    learned = c.call("learn", {"learner": "dmp", "demos": [demo]}, timeout=60)      # not refused, not queued
+    assert learned["model"]["id"]
+    session = c.call("record/start", {"robot": "panda", "input": "joint"})["session"]
+    time.sleep(0.3)
+    stopped = c.call("record/stop", {"session": session}, timeout=60)
+    assert stopped["demo"], stopped
+    for th in threads:
+        th.join(120)
+    assert outcomes.count("conflict") == 5 and outcomes.count("ok") == 5, outcomes
+    assert all("ik holds its share" in m or "motiond/ik holds its share" in m for m in messages), messages
 
 
 def test_a_small_service_refuses_a_payload_of_millions_of_tiny_maps_at_once_and_the_motion_goes_on(sim):

@@ -62,4 +62,6 @@ class ServiceTable:
     #: long services: a pool of their own with a bounded queue (a full queue answers conflict "busy")
     LONG = {"refine", "refine/start", "refine/tell", "refine/stop", "learn", "ik", "recognize", "record/stop",
             "models/update"}
+    #: of those, the operator's teaching: a thread and queue of their own (a viewer's ik never queues them)
+    TEACH = {"learn", "record/stop", "models/update"}
 
