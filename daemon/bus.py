@@ -123,6 +123,27 @@ def _json_encoding(query) -> bool:
     return str(query.encoding).startswith(("application/json", "text/json"))
 
 
+class Shares:
+    """How many slots of a pool each service holds (running or queued), for a per-service share of it."""
+
+    def __init__(self):
+        self._held: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def take(self, key: str, limit: int) -> bool | None:
+        """True, or None when ``key`` holds ``limit`` slots already; release with :meth:`give`."""
+        with self._lock:
+            held = self._held.get(key, 0)
+            if held >= limit:
+                return None
+            self._held[key] = held + 1
+            return True
+
+    def give(self, key: str) -> None:
+        with self._lock:
+            self._held[key] = max(0, self._held.get(key, 0) - 1)
+
+
 class Bus:
     def __init__(self, conf: "zenoh.Config", workers: int = 4, light_workers: int = 2, long_workers: int = 2,
                  long_queue: int = 8):
@@ -151,8 +172,7 @@ class Bus:
         self._teach = ThreadPoolExecutor(max_workers=1, thread_name_prefix="motiond-teach")
         self._teach_slots = threading.BoundedSemaphore(TEACH_SLOTS)
         # and in the long pool one service holds at most its share of the slots: ik cannot keep refine out
-        self._in_use: dict[str, int] = {}
-        self._in_use_lock = threading.Lock()
+        self._shares = Shares()
         self._entities: list = []
         self._publishers: dict[str, object] = {}
         self.mirror: Callable[[str], str | None] | None = None   # key -> its JSON copy's key, or None
@@ -172,20 +192,6 @@ class Bus:
 
     # ---- serving ----
     max_payload: int = 64 * 1024 * 1024
-
-    def _take_share(self, key: str, limit: int) -> int | None:
-        """One of ``key``'s share of a pool's slots (None: it holds its share already); release with
-        :meth:`_give_share`."""
-        with self._in_use_lock:
-            held = self._in_use.get(key, 0)
-            if held >= limit:
-                return None
-            self._in_use[key] = held + 1
-            return held + 1
-
-    def _give_share(self, key: str) -> None:
-        with self._in_use_lock:
-            self._in_use[key] = max(0, self._in_use.get(key, 0) - 1)
 
     def serve(self, key: str, handler: Handler, light: bool = False, long: bool | str = False,
               max_payload: int | None = None) -> None:
@@ -224,14 +230,14 @@ class Bus:
                                    f"{key} takes at most {own} (its request holds no bulk data)"}), as_json)
                 return
             deadline = time.monotonic() + _client_timeout(query)
-            if long and self._take_share(key, share) is None:
+            if long and self._shares.take(key, share) is None:
                 with query:
                     Bus._reply_err(query, codec.pack({"code": "conflict", "message": (
                         f"busy: {key} holds its share of the long-request slots, {share} of {limit} running or "
                         "queued; the others stay free for the rest; try again when one has finished")}), as_json)
                 return
             if long and not slots.acquire(blocking=False):
-                self._give_share(key)
+                self._shares.give(key)
                 what = ("teaching requests (learn, record/stop, models/update)" if teach else
                         "long requests (refine, ik, recognize)")
                 with query:
@@ -241,7 +247,7 @@ class Bus:
 
             def done(_f):
                 slots.release()
-                self._give_share(key)
+                self._shares.give(key)
             try:
                 fut = pool.submit(self._answer, query, handler, deadline)
                 if long:
