@@ -323,7 +323,27 @@ class Session:
         if not self.candidates:
             thetas = self.power.ask()
             self.candidates = [self._within_limits(thetas, i) for i in range(len(thetas))]
+        elif self.candidates[0].get("compact"):       # asked again before a tell: the same θ, planned again
+            self.candidates = [self.candidate(c["theta"]) for c in self.candidates]
         return self.candidates
+
+    def compact(self) -> None:
+        """Between requests an ask/tell session keeps of its candidates only what tell needs — θ, safe, why —
+        not their plans and models (16 sessions at the largest candidate reply took RSS 284 → 1,060 MB: each
+        held three 2 M-value arrays and a model per candidate). :meth:`ask` plans them again if asked twice."""
+        self.candidates = [{"theta": c["theta"], "safe": c["safe"], "why": c["why"], "compact": True}
+                           for c in self.candidates]
+        self.first.pop("model", None)
+
+    def held_bytes(self) -> int:
+        """The numpy bytes this session holds (its candidates, the reference, PoWER's state)."""
+        arrays = [self.reference, self.theta0, self.power.theta]
+        for c in self.candidates:
+            arrays.append(c["theta"])
+            for v in (c.get("plan") or {}).values():
+                if isinstance(v, np.ndarray):
+                    arrays.append(v)
+        return int(sum(a.nbytes for a in arrays if isinstance(a, np.ndarray)))
 
     def _within_limits(self, thetas: np.ndarray, i: int) -> dict:
         """Candidate i, or — when the gate refuses it — the same exploration direction at BACKOFF of its size

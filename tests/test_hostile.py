@@ -11,6 +11,7 @@ import msgpack
 import numpy as np
 import pytest
 
+from daemon import codec
 from daemon.client import RemoteError
 from tests.test_record_execute import sim  # noqa: F401 - a daemon with a simulated panda at 100 Hz
 from tests.test_safe_execution import DEFAULT, PANDA, Progress, ee, put, quintic, sphere
@@ -357,6 +358,17 @@ def test_refinement_sessions_are_bounded_in_size_and_expire(sim, monkeypatch):
     with pytest.raises(RemoteError) as e:
         c.call("refine/start", {**task, "rollouts": 64, "request": {"duration": 60.0, "dt": 0.001}}, timeout=60)
     assert e.value.code == "bad_request" and e.value.message.startswith("rollouts:")
+    # issue 40: a session kept every candidate's plan (three arrays) and model between requests, ~48 MB at the
+    # largest reply; it now keeps θ until the client tells (the reply held the plans)
+    big = c.call("refine/start", {**task, "rollouts": 8, "request": {"duration": 10.0, "dt": 0.002}}, timeout=60)
+    session = d.services._refining[big["session"]]
+    sent = sum(np.asarray(codec.decode_arrays(cand["plan"])["positions"]).nbytes * 3 for cand in big["candidates"])
+    # what stays: the movement refined (its positions, the reward's reference) and the θ
+    assert session.held_bytes() <= session.reference.nbytes + 65536 and session.held_bytes() < 0.05 * sent, \
+        (session.held_bytes(), sent)
+    after = c.call("refine/tell", {"session": big["session"], "returns": [1.0] * 8}, timeout=60)
+    assert after["episodes"] == 8 and len(after["candidates"]) == 8
+    c.call("refine/stop", {"session": big["session"]}, timeout=60)
     import daemon.refine as refine
     monkeypatch.setattr(refine, "SESSION_IDLE_S", 0.5)
     sid = c.call("refine/start", {**task, "rollouts": 2})["session"]

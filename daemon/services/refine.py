@@ -109,10 +109,12 @@ class RefineServices(ServiceBase):
     def _candidates(self, session) -> dict:
         candidates = session.ask()
         best = session.power.best()[1]
-        return {"session": session.id, "iteration": session.episodes // session.power.rollouts,
-                "episodes": session.episodes, "best_return": None if best != best else best,
-                "candidates": [{"index": i, "safe": c["safe"], "why": c["why"], "plan": c["plan"],
-                                "check": c["check"]} for i, c in enumerate(candidates)]}
+        reply = {"session": session.id, "iteration": session.episodes // session.power.rollouts,
+                 "episodes": session.episodes, "best_return": None if best != best else best,
+                 "candidates": [{"index": i, "safe": c["safe"], "why": c["why"], "plan": c["plan"],
+                                 "check": c["check"]} for i, c in enumerate(candidates)]}
+        session.compact()          # the reply holds the plans now; the session keeps θ until the client tells
+        return reply
 
     def _refined(self, session, msg, initial: tuple, stopped: str) -> dict:
         """The refined model from the best episode; ``initial`` = (return, log return) of the movement refined
