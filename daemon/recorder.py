@@ -144,7 +144,8 @@ class Recorder:
                     raise Conflict(f"robot: {robot!r} is already being recorded from {topic} (session {public(s.id)}…)")
             sid = new_secret("r")
             meta = {"robot": robot, "input": msg["input"], "label": msg.get("label"), "topic": topic,
-                    "request": {k: msg[k] for k in ("source", "frame", "joints") if msg.get(k) is not None},
+                    "request": {k: msg[k] for k in ("source", "frame", "joints", "topic", "domain_id")
+                                if msg.get(k) is not None},
                     "started": time.time()}
             s = Session(sid, robot, msg["input"], inp, meta)
             self.d.store.start_recording(sid, meta)
@@ -154,7 +155,9 @@ class Recorder:
             if s.closed:
                 return
             try:
-                sample = inp.parse(codec.unpack(payload, self.d.cfg.max_payload))
+                decode = getattr(inp, "decode", None)          # an input of another wire format (CDR)
+                sample = inp.parse(decode(payload) if decode is not None else
+                                   codec.unpack(payload, self.d.cfg.max_payload))
             except Exception as e:  # noqa: BLE001 - a bad sample is counted, never fatal
                 s.rejected += 1
                 s.last_error = str(e)
@@ -247,6 +250,8 @@ class Recorder:
             wire["meta"]["pose_path"] = built["pose_path"]
         if built.get("unreachable") is not None:
             wire["meta"]["unreachable"] = built["unreachable"]
+        if isinstance(built.get("ros2_frame_id"), str):
+            wire["meta"]["ros2_frame_id"] = built["ros2_frame_id"][:128]
         demo = Demo.from_wire(wire)
         summary = demo.summary()
         summary["unreachable"] = len(built.get("unreachable") or [])

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from daemon import codec
 from daemon.client import Client, RemoteError
 from tests.conftest import start_daemon
 from tests.test_safe_execution import DEFAULT, PANDA, quintic
@@ -229,6 +230,60 @@ def test_a_cancel_brakes_then_sends_the_empty_trajectory_and_silence_stops_the_m
             assert robot.received[-1][2] == []
     finally:
         robot.close()
+
+
+POSE_KEY = ("0/spacemouse/pose/geometry_msgs::msg::dds_::PoseStamped_/"
+            "RIHS01_10f3786d7d40fd2b54367835614bff85d4ad3b5dab62bf8bca0cc232d73b4cd8")
+
+
+def test_a_pose_device_on_the_ros_graph_is_recorded_as_a_pose_demo(ros):
+    """Issue 42: a 6-D pose device publishing geometry_msgs/PoseStamped on a ROS 2 graph (rmw_zenoh) is recorded
+    by the ros2_pose input: the poses along a reachable arc become the panda's joints by IK, the header stamps
+    are the demo's times, malformed CDR is counted, and the joints reproduce the poses (FK, judged here)."""
+    from rosbags.typesys import Stores, get_typestore
+    d, c, ep = ros
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    assert ts.hash_rihs01("geometry_msgs/msg/PoseStamped") == POSE_KEY.rsplit("/", 1)[1]
+    PS, Header, Time = (ts.types[n] for n in ("geometry_msgs/msg/PoseStamped", "std_msgs/msg/Header",
+                                              "builtin_interfaces/msg/Time"))
+    Pose, Point, Quat = (ts.types[n] for n in ("geometry_msgs/msg/Pose", "geometry_msgs/msg/Point",
+                                               "geometry_msgs/msg/Quaternion"))
+    conf = zenoh.Config.from_json5(json.dumps({"mode": "peer", "connect": {"endpoints": [ep]},
+                                                "scouting": {"multicast": {"enabled": False}}}))
+    z = zenoh.open(conf)
+    try:
+        started = c.call("record/start", {"robot": "panda", "input": "ros2_pose", "topic": "/spacemouse/pose",
+                                          "label": "arc"})
+        assert started["topic"] == POSE_KEY
+        time.sleep(0.5)
+        pub = z.declare_publisher(POSE_KEY)
+        t0 = 1_700_000_000 * 10**9
+        points = []
+        for k in range(40):
+            p = [0.45, -0.1 + 0.005 * k, 0.45]
+            points.append(p)
+            ns = t0 + k * 20_000_000
+            msg = PS(header=Header(stamp=Time(sec=ns // 10**9, nanosec=ns % 10**9), frame_id="panda_link0"),
+                     pose=Pose(position=Point(x=p[0], y=p[1], z=p[2]), orientation=Quat(x=1.0, y=0.0, z=0.0, w=0.0)))
+            pub.put(bytes(ts.serialize_cdr(msg, "geometry_msgs/msg/PoseStamped")))
+            if k == 20:
+                pub.put(b"\x00\x01junk")
+            time.sleep(0.01)
+        time.sleep(0.5)
+        stopped = c.call("record/stop", {"session": started["session"]}, timeout=60)
+    finally:
+        z.close()
+    demo = c.call("demos/get", {"id": stopped["demo"]["id"]})
+    t = np.asarray(codec.decode_arrays(demo)["t"])
+    assert len(t) == 40 and np.allclose(np.diff(t), 0.02, atol=1e-6), t[:5]
+    assert demo["meta"]["ros2_frame_id"] == "panda_link0", demo["meta"]
+    assert stopped["demo"]["received"] == 40 and stopped["demo"]["rejected"] == 1, stopped   # the junk, counted
+    X = np.asarray(codec.decode_arrays(demo)["positions"])
+    robot = d.robots.get("panda")
+    P, _ = robot.fk(robot.to_q(demo["joint_names"], X))
+    assert np.abs(P - np.array(points)).max() < 0.01               # the demo is smoothed as it is stored
+    path = codec.decode_arrays(demo["meta"]["pose_path"])
+    np.testing.assert_allclose(np.asarray(path["positions"]), points, atol=1e-12)   # the poses as published
 
 
 def test_malformed_cdr_is_counted_never_fatal(ros):

@@ -152,10 +152,12 @@ def record_arguments(p) -> None:
     p.add_argument("action", choices=["start", "stop", "cancel"], help="start a session, stop (keep) or cancel it")
     p.add_argument("session", nargs="?", help="stop/cancel: the session record start printed")
     p.add_argument("--robot", help="start: the robot whose joint states (or frame) are recorded")
-    p.add_argument("--input", default="joint", help="joint (default) | pose | a plugin's")
+    p.add_argument("--input", default="joint", help="joint (default) | pose | ros2_pose | a plugin's")
     p.add_argument("--label", help="start: the label of the demo it makes")
     p.add_argument("--source", help="pose: the device (default teleop)")
     p.add_argument("--frame", help="pose: the robot frame the device drives")
+    p.add_argument("--topic", help="ros2_pose: the ROS 2 topic of the device's geometry_msgs/PoseStamped")
+    p.add_argument("--domain-id", type=int, help="ros2_pose: the ROS_DOMAIN_ID (default 0)")
     p.add_argument("--joints", help="joint: a group of the robot (robots describe lists them) or J1,J2,...")
     p.add_argument("--smoothing", help="stop: a JSON smoothing spec, e.g. '{\"method\": \"savgol\"}'")
 
@@ -163,7 +165,8 @@ def record_arguments(p) -> None:
 def record_request(args) -> tuple[str, dict]:
     if args.action == "start":
         req = {k: v for k, v in (("robot", args.robot), ("input", args.input), ("label", args.label),
-                                 ("source", args.source), ("frame", args.frame)) if v is not None}
+                                 ("source", args.source), ("frame", args.frame), ("topic", args.topic),
+                                 ("domain_id", args.domain_id)) if v is not None}
         if args.joints:
             req["joints"] = args.joints.split(",") if "," in args.joints else args.joints
         return "record/start", req

@@ -8,6 +8,8 @@ An input turns messages of one topic into samples for the recorder and, at
   from any 6-D device and turns each pose into joints of the robot with warm-started
   IK on ``frame`` (default: the robot's end effector). The pose path is kept with the
   demo; poses IK cannot reach are reported in ``meta.unreachable``, never dropped silently.
+* ``ros2_pose`` reads a ROS 2 topic's ``geometry_msgs/msg/PoseStamped`` over rmw_zenoh and records it as
+  ``pose`` does (``ros2_pose.py``).
 """
 
 from __future__ import annotations
@@ -137,5 +139,7 @@ class PoseInput(Input):
 
 @hookimpl
 def register_inputs(register):
+    from .ros2_pose import Ros2PoseInput
     register(JointInput, name="joint")
     register(PoseInput, name="pose")
+    register(Ros2PoseInput, name="ros2_pose")
