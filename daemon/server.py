@@ -257,7 +257,7 @@ class Daemon:
             if cls is None:
                 raise StartError(f"robots.{robot}.driver: unknown driver {kind!r}; registered: "
                                  f"{self.host.names('drivers')}")
-            if robot in simulated:
+            if robot in simulated and not getattr(cls, "mirror", False):    # a mirror (ros2_publish) commands nothing
                 raise StartError(f"robots.{robot}: driven by {kind!r} and simulated too; a robot is one or the other")
             options = table.get(kind, {})
             if not isinstance(options, dict):

@@ -313,3 +313,35 @@ def test_a_bad_driver_table_is_refused_at_start_naming_the_key(tmp_path):
     with pytest.raises(StartError) as e:
         start_daemon(tmp_path / "d", robots={"panda": {"preset": "panda", "driver": "ros3"}})
     assert "unknown driver 'ros3'" in str(e.value)
+
+
+def test_a_simulated_robots_joint_states_are_published_on_the_ros_graph_for_rviz(tmp_path):
+    """Issue 42: RViz could not show a simulated robot. The ros2_publish driver (a mirror: it commands nothing,
+    so the robot may be simulated) publishes its joint states as sensor_msgs/JointState CDR on rmw_zenoh's key,
+    with its node and publisher in the graph; read here with plain zenoh and rosbags."""
+    from rosbags.typesys import Stores, get_typestore
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    robots = {"panda": {"preset": "panda", "driver": "ros2_publish", "ros2_publish": {"domain_id": 0}}}
+    d, ep = start_daemon(tmp_path / "data", robots=robots, simulate=["panda"], sim_rate=100.0)
+    got, tokens = [], []
+    conf = zenoh.Config.from_json5(json.dumps({"mode": "peer", "connect": {"endpoints": [ep]},
+                                                "scouting": {"multicast": {"enabled": False}}}))
+    z = zenoh.open(conf)
+    try:
+        sub = z.declare_subscriber(JS_KEY, lambda s: got.append((ts.deserialize_cdr(s.payload.to_bytes(),
+                                                                                     "sensor_msgs/msg/JointState"),
+                                                                  s.attachment)))
+        time.sleep(1.0)
+        for reply in z.liveliness().get("@ros2_lv/0/**", timeout=2.0):
+            tokens.append(str(reply.ok.key_expr))
+        sub.undeclare()
+    finally:
+        z.close()
+        state = d.simulators["panda"].state()
+        d.stop()
+    assert len(got) > 30, len(got)                                     # ~100 Hz for a second
+    msg, att = got[-1]
+    assert list(msg.name)[:7] == PANDA and np.allclose(msg.position[:7], state["positions"][:7], atol=1e-6)
+    assert att is not None and len(att.to_bytes()) == 33               # rmw_zenoh's attachment
+    assert any("/MP/" in k and "%joint_states" in k and "motiond_panda_states" in k for k in tokens), tokens
+    assert any("/NN/" in k and k.endswith("motiond_panda_states") for k in tokens), tokens

@@ -190,3 +190,68 @@ class Ros2Driver:
         stamp = time.time_ns()
         self.ctx.publish_bytes(rz.data_key(self.domain, self.command_topic, rz.JOINT_TRAJECTORY),
                                rz.encode(rz.JOINT_TRAJECTORY, traj), self._pub.attachment(stamp))
+
+
+class Ros2StatePublisher:
+    """The ``ros2_publish`` driver: a robot's joint states (a simulated one's, or any robot's) published on a ROS 2
+    graph as ``sensor_msgs/msg/JointState`` over rmw_zenoh, for RViz (robot_state_publisher) and ROS tools. It
+    commands nothing — a *mirror*, so the robot may be simulated at the same time::
+
+        [robots.panda]
+        preset = "panda"
+        driver = "ros2_publish"
+        [robots.panda.ros2_publish]
+        domain_id = 0
+        joint_states = "/joint_states"
+
+    The node ``motiond_<robot>_states`` and its publisher are liveliness tokens (``ros2 topic list -v``)."""
+
+    mirror = True
+    OPTIONS = {"domain_id", "joint_states", "node"}
+
+    def __init__(self, context, robot: str, options: dict):
+        unknown = sorted(set(options) - self.OPTIONS)
+        if unknown:
+            raise ConfigError(f"{unknown[0]}: unknown option; known: {sorted(self.OPTIONS)}")
+        domain = options.get("domain_id", 0)
+        if not isinstance(domain, int) or isinstance(domain, bool) or not 0 <= domain <= 232:
+            raise ConfigError(f"domain_id: {domain!r} is not a ROS domain id (an integer 0 … 232)")
+        self.ctx, self.robot, self.domain = context, robot, domain
+        self.topic = rz.topic_name(ros_name(options.get("joint_states", "/joint_states"), "joint_states"))
+        self.node = ros_name(options.get("node", f"motiond_{robot}_states"), "node").strip("/")
+        self.key = rz.data_key(domain, self.topic, rz.JOINT_STATE)
+        self._pub = rz.Publication()
+        self._entities: list = []
+        self.counts = {"published": 0}
+
+    def start(self) -> None:
+        ctx, zid, d = self.ctx, self.ctx.session_id(), self.domain
+        self._entities.append(ctx.token(rz.node_token(d, zid, 0, self.node)))
+        self._entities.append(ctx.token(rz.entity_token(d, zid, 0, 1, "MP", self.node, self.topic, rz.JOINT_STATE)))
+        self._entities.append(ctx.subscribe(ctx.keys.joint_states(self.robot), self._on_state))
+        ctx.log.info("ros2_publish of %s: its joint states on %s (domain %d)", self.robot, self.topic, d)
+
+    def _on_state(self, msg: dict, key: str) -> None:
+        names, q = msg.get("names"), msg.get("positions")
+        if not isinstance(names, list) or not isinstance(q, list) or len(names) != len(q):
+            return
+        t = msg.get("t") if isinstance(msg.get("t"), (int, float)) else time.time()
+        ns = int(t * 1e9)
+        v = msg.get("velocities") if isinstance(msg.get("velocities"), list) and len(msg["velocities"]) == len(q) else ()
+        self.counts["published"] += 1
+        self.ctx.publish_bytes(self.key, rz.encode(rz.JOINT_STATE, rz.joint_state(ns, names, q, v)),
+                               self._pub.attachment(time.time_ns()))
+
+    def stop(self) -> None:
+        for ent in self._entities:
+            try:
+                ent.undeclare()
+            except Exception:  # noqa: BLE001 - the bus may be closing
+                pass
+        self._entities.clear()
+
+    def unavailable(self) -> str | None:
+        return None
+
+    def stats(self) -> dict:
+        return dict(self.counts)
