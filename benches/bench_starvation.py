@@ -1,5 +1,7 @@
-"""Executions that never starve: command period and joint-state staleness of a running execution, idle and
-while heavy requests run (4 refines and an ``ik`` of 1,000 unreachable poses), in one daemon, one run.
+"""Executions that never starve: command period and joint-state staleness of a running execution, idle, while
+heavy requests run (4 refines and an ``ik`` of 1,000 unreachable poses), and while a viewer's heaviest allowed
+requests run in a loop (coupled plans, checks among 200 boxes, ik floods, info with 60 KB of tiny maps: issue
+40's attack), in one daemon, one run.
 
     python -m benches --only starvation
 
@@ -103,6 +105,7 @@ def rows() -> list[dict]:
             loaded = _watch(d, c, plan)
             for th in threads:
                 th.join(120)
+            viewer = _viewer_load(ep, model, lambda: _watch(d, c, plan))
     finally:
         d.stop()
     return [row("execution under load: command p99", loaded["p99"] / 1e3,
@@ -110,4 +113,52 @@ def rows() -> list[dict]:
                 idle_p50_ms=idle["p50"], loaded_p50_ms=loaded["p50"], loaded_max_ms=loaded["max"],
                 idle_max_ms=idle["max"], state_age_max_ms=loaded["age_max"], idle_state_age_max_ms=idle["age_max"],
                 idle_end=idle["state"], loaded_end=f"{loaded['state']} {loaded['reason']}".strip(),
-                heavy=",".join(sorted(map(str, outcomes))))]
+                heavy=",".join(sorted(map(str, outcomes)))),
+            row("execution under a viewer's requests: command p99", viewer["p99"] / 1e3,
+                "the same execution, idle (p99)", idle["p99"] / 1e3, loaded_p50_ms=viewer["p50"],
+                loaded_max_ms=viewer["max"], state_age_max_ms=viewer["age_max"],
+                loaded_end=f"{viewer['state']} {viewer['reason']}".strip(), requests=viewer["requests"])]
+
+
+def _viewer_load(ep, model, watch) -> dict:
+    """Issue 40's viewer (read, plan and check services only), four clients in a loop while ``watch()`` runs
+    the execution: coupled plans (integrated step by step), checks of a 3,000-point sweep among 200 boxes,
+    ik of 2,000 unreachable poses, and info with 60 KB of tiny maps. Returns watch()'s figures and how many
+    requests were answered (or refused) meanwhile."""
+    import msgpack
+    stop = threading.Event()
+    count = {"n": 0}
+    t = np.linspace(0, 6, 3000)
+    sweep = {"joint_names": PANDA, "t": t, "positions": DEFAULT + np.outer(np.sin(t), [0.3, 0.2, 0, 0.2, 0, 0, 0])}
+    boxes = [{"name": f"b{i}", "shape": "box", "size": [0.02, 0.02, 0.02],
+              "pose": {"position": [0.6 + 0.01 * (i % 10), -0.5 + 0.05 * (i // 10), 0.1], "orientation": [0, 0, 0, 1]}}
+             for i in range(200)]
+    ball = [{"name": "ball", "shape": "sphere", "size": [0.05],
+             "pose": {"position": [0.5, 0.0, 0.4], "orientation": [0, 0, 0, 1]}}]
+    far = {"positions": [[5.0, 0, 0]] * 2000, "orientations": [[1.0, 0, 0, 0]] * 2000}
+    requests = [("plan", {"model": model, "obstacles": ball, "coupling": True, "dt": 0.005}),
+                ("check", {"robot": "panda", "trajectory": sweep, "obstacles": boxes}),
+                ("ik", {"robot": "panda", "poses": far}), ("info", None)]
+
+    def loop(service, req):
+        with Client([ep], timeout=120) as cc:
+            while not stop.is_set():
+                try:
+                    if req is None:
+                        cc.raw(service, msgpack.packb({"x": [{}] * 60_000}))
+                    else:
+                        cc.call(service, req)
+                except RemoteError:
+                    pass
+                count["n"] += 1
+    threads = [threading.Thread(target=loop, args=r, daemon=True) for r in requests]
+    for th in threads:
+        th.start()
+    time.sleep(1.0)
+    try:
+        out = watch()
+    finally:
+        stop.set()
+        for th in threads:
+            th.join(120)
+    return {**out, "requests": count["n"]}
