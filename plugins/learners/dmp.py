@@ -659,8 +659,11 @@ def fit_report(model: DmpModel, demo, features: np.ndarray | None = None) -> dic
     tt, y, _, _ = model.rollout(model.y0, model.goal, model.tau, dt, model.tau, v0=v0, forcing=f, positions_only=True)
     ref = demo.positions if uniform_times(t) else np.stack([np.interp(tt, t, demo.positions[:, j])
                                                             for j in range(demo.n)], axis=1)
-    _, plan, _, _ = model.rollout(model.y0, model.goal, model.tau, dt, model.tau, forcing=f, positions_only=True)
-    plan = arrive_at_rest(tt, plan, model.goal, model.tau)
+    # the default plan starts at rest: the same linear spring less its (exact, critically damped) response to the
+    # start velocity, v0 · t · exp(−ω t) — no second rollout
+    omega = math.sqrt(model.K) / model.tau
+    rel = tt - tt[0]
+    plan = arrive_at_rest(tt, y - np.outer(rel * np.exp(-omega * rel), v0), model.goal, model.tau)
     P = np.ascontiguousarray(demo.positions.T)
     out = {}
     for prefix, got in (("spring_", y), ("", plan)):
@@ -672,17 +675,27 @@ def fit_report(model: DmpModel, demo, features: np.ndarray | None = None) -> dic
 
 
 def arrive_at_rest(t: np.ndarray, y: np.ndarray, goal: np.ndarray, duration: float) -> np.ndarray:
-    """The positions ``y`` of a rollout from rest on the uniform grid ``t``, with :func:`arrive_on_time`'s
-    landing (its end velocity and acceleration taken from the positions by second-order one-sided
-    differences: the report needs no velocities otherwise)."""
+    """The positions ``y`` of a rollout from rest on the uniform grid ``t`` with :func:`arrive_on_time`'s landing,
+    positions only (its end velocity and acceleration from the positions by second-order one-sided differences:
+    the report needs nothing else), in place."""
     k = int(np.argmin(np.abs(t - duration)))
     if k < 3:
         return y
     h = t[1] - t[0]
-    v, a = np.zeros_like(y), np.zeros_like(y)
-    v[k] = (3 * y[k] - 4 * y[k - 1] + y[k - 2]) / (2 * h)
-    a[k] = (2 * y[k] - 5 * y[k - 1] + 4 * y[k - 2] - y[k - 3]) / (h * h)
-    return arrive_on_time(t, y.copy(), v, a, goal, 0.0, duration)[0]
+    w = int(np.searchsorted(t, t[k] * (1.0 - ARRIVAL_WINDOW) - 1e-9))
+    W = t[k] - t[w]
+    if W <= 0:
+        return y
+    vk = (3 * y[k] - 4 * y[k - 1] + y[k - 2]) / (2 * h)
+    ak = (2 * y[k] - 5 * y[k - 1] + 4 * y[k - 2] - y[k - 3]) / (h * h)
+    e0, e1, e2 = goal - y[k], -vk * W, -ak * W * W
+    c5 = (e2 - 6 * e1 + 12 * e0) / 2
+    c4 = e1 - 3 * e0 - 2 * c5
+    c3 = e0 - c4 - c5
+    sg = ((t[w:k + 1] - t[w]) / W)[:, None]
+    y[w:k + 1] += sg ** 3 * (c3 + sg * (c4 + sg * c5))
+    y[k + 1:] = goal
+    return y
 
 
 @hookimpl
