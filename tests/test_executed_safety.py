@@ -221,14 +221,22 @@ def drifting(simulator, offset):
     return on, real
 
 
-@pytest.mark.parametrize("near", [True, False])
-def test_tracking_is_bounded_by_the_clearance_and_done_needs_arrival(sim, near):
+@pytest.mark.parametrize("drift", ["toward", "away", "free"])
+def test_tracking_is_bounded_by_the_clearance_and_done_needs_arrival(sim, drift):
+    """A robot that reports itself off its path, beside a ball placed as near as the gate certifies (to 8 mm):
+    drifting toward the ball it is stopped (the tube's bound fails, and so does the exact check of the state);
+    drifting as far the other way it is not — the tube's lever-arm bound fails there too, but the state checked
+    exactly keeps margin/2 (issue 41.3: 16 of 30 MuJoCo executions near a ball were stopped with 10–65 mm of
+    clearance) — and in free space the tube is wide. Both run to the end, where 'done' needs arrival."""
     d, c = sim
     panda = d.robots.get("panda")
     simulator = d.simulators["panda"]
     put(d, DEFAULT)
     t, X, V = quintic(DEFAULT, DEFAULT + [0.8, 0, 0, 0, 0, 0, 0], 1.5, 76)
-    if near:       # a ball beside the hand's path at its middle, as near as the gate certifies (to 8 mm)
+    offset = np.zeros(len(simulator.joint_state()["names"]))
+    if drift == "free":
+        offset[1] = 0.03              # across the path (joint 2; joint 1 moves along it): inside the old 0.1 rad
+    else:          # a ball beside the hand's path at its middle, as near as the gate certifies (to 8 mm)
         P = ee(panda, PANDA, X, frame="panda_hand")
         out = np.cross(P[45] - P[30], [0, 0, 1.0])
         out /= np.linalg.norm(out)
@@ -239,8 +247,15 @@ def test_tracking_is_bounded_by_the_clearance_and_done_needs_arrival(sim, near):
             gap += 0.008
             ball = sphere("ball", P[38] + gap * out, 0.05)
         c.call("scene/add", {"obstacles": [ball]})
-    offset = np.zeros(len(simulator.joint_state()["names"]))
-    offset[1] = 0.03                  # across the path (joint 2; joint 1 moves along it): inside the old 0.1 rad
+        # the joints' motion that moves the hand 2 cm along `out` at the ball (its Jacobian's pseudo-inverse):
+        # more than the 10–18 mm of clearance the gate certified there
+        import pinocchio as pin
+        q = panda.to_q(PANDA, X[38][None, :])[0]
+        J = pin.computeFrameJacobian(panda.model, panda.model.createData(), q, panda.frame_id("panda_hand"),
+                                     pin.LOCAL_WORLD_ALIGNED)[:3, :7]
+        dq = np.linalg.pinv(J) @ (0.02 * out) * (1 if drift == "toward" else -1)
+        assert np.abs(dq).max() < 0.09, dq                      # inside execution.tracking_tolerance
+        offset[:7] = dq
     on, real = drifting(simulator, offset)
     progress = Progress(c)
     c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V}, "target": "panda"})
@@ -248,10 +263,11 @@ def test_tracking_is_bounded_by_the_clearance_and_done_needs_arrival(sim, near):
     on.set()
     final = progress.final(20)
     simulator.joint_state = real
+    c.call("scene/set", {"obstacles": []})
     assert final["state"] == "aborted"
-    if near:
-        assert "left the certified tube" in final["reason"], final["reason"]
-    else:                                                # in free space the tube is wide: it runs to the end,
+    if drift == "toward":
+        assert "left the certified tube" in final["reason"] and "checked exactly" in final["reason"], final["reason"]
+    else:                                                # away, or in free space: it runs to the end,
         assert final["reason"].startswith("did not arrive"), final["reason"]   # but 'done' needs arrival
 
 

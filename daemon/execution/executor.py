@@ -76,8 +76,9 @@ class Executor:
             # it was registered for scene changes) is checked now; later ones reach on_scene_change
             while report["scene_version"] != self.d.scene.version:
                 report = admission.checked(self.d, target, m, obstacles, again=report["scene_version"])
-            ex.tube = self.d.robots.gate(target).tube(m.names, m.t, m.X, m.V,
-                                                     self.d.gate_obstacles(target, obstacles)[1])
+            around = self.d.gate_obstacles(target, obstacles)[1]
+            ex.tube = self.d.robots.gate(target).tube(m.names, m.t, m.X, m.V, around)
+            ex.probe = self.d.robots.gate(target).probe(around)
             if ex.cancel.is_set():
                 raise Unsafe(f"plan: {ex.reason}", report=report)
         except Exception:

@@ -25,6 +25,8 @@ class Execution:
         self.continuous = continuous          # boolean mask of continuous joints
         self.obstacles = obstacles            # the plan's and the request's obstacles (the scene is added)
         self.tube = tube                      # Gate.tube(): how far from each point the robot may be
+        self.probe = None                     # Gate.probe(): a measured state checked exactly, when the tube's
+        self.probed = 0                       #   bound fails; how many states it found clear
         self.amax = amax                      # acceleration limits per joint (inf: none), for the stop
         self.stop_info: dict | None = None    # how the robot was stopped along its path
         self.started = time.monotonic()       # when streaming began

@@ -74,7 +74,15 @@ class Watch:
             j = int(np.argmax(err))
             return (f"tracking error: joint {ex.names[j]!r} is {err[j]:.3g} from the commanded motion "
                     f"(execution.tracking_tolerance = {self.opts['tracking_tolerance']})")
-        return outside_tube(tube, t_all, q, lo_i, hi_i)
+        why = outside_tube(tube, t_all, q, lo_i, hi_i)
+        probe = ex.probe
+        if why is not None and probe is not None:
+            # the tube's lever-arm bound is an upper bound: the state itself, checked exactly (daemon/safety/probe)
+            if probe.clear(ex.names, q):
+                ex.probed += 1
+                return None
+            why += f"; checked exactly, the state is within margin/2 = {probe.half_margin * 1000:.1f} mm of something"
+        return why
 
 
 def outside_tube(tube, t_all, q: np.ndarray, lo_i: int, hi_i: int) -> str | None:
@@ -115,8 +123,9 @@ def scene_changed(d, executions, version: int) -> None:
             report = d.check_trajectory(ex.robot, ex.names, ex.t[sl], ex.X[sl],
                                              None if ex.V is None else ex.V[sl], None, ex.obstacles)
             if not report["collision_count"]:
-                ex.tube = d.robots.gate(ex.robot).tube(ex.names, ex.t, ex.X, ex.V,
-                                                           d.gate_obstacles(ex.robot, ex.obstacles)[1])
+                around = d.gate_obstacles(ex.robot, ex.obstacles)[1]
+                ex.tube = d.robots.gate(ex.robot).tube(ex.names, ex.t, ex.X, ex.V, around)
+                ex.probe = d.robots.gate(ex.robot).probe(around)
         except Exception as e:  # noqa: BLE001 - when in doubt, stop
             ex.abort(f"scene changed (version {version}) and the remaining path could not be checked: {e}")
             continue

@@ -72,6 +72,14 @@ class Gate(TubeCertifier, JointLimitChecks):
         slack = max(TUBE_LEVELS) + 2 * self.margin
         return bool(np.linalg.norm(centre) - geom.aabb_radius > self.reach + slack)
 
+    def probe(self, obstacles: list | None = None):
+        """A :class:`~daemon.safety.probe.ClearanceProbe` of this robot among ``obstacles`` (the config's are
+        added, as in :meth:`check`), with geometry data of its own."""
+        from .probe import ClearanceProbe
+        with self._lock:
+            geom = self.setup(list(obstacles or [])).geom.copy()
+        return ClearanceProbe(self.robot, geom, 0.5 * self.margin)
+
     def setup(self, obstacles: list) -> Setup:
         # the whole obstacle list, exactly: repr() would abbreviate a large vertex array with "..."
         key = hashlib.sha256(pack(obstacles)).hexdigest() if obstacles else ""
