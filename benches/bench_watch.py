@@ -8,12 +8,14 @@ on the MuJoCo panda (``--simulate panda:mujoco``, 100 Hz). Every joint state the
 by an independent geometry — MuJoCo's ``mj_geomDistance`` on a MuJoCo model built here from the URDF's meshes —
 and against the plan: an abort is *false* when every published state stayed ≥ 5 mm from the ball and within
 0.1 rad of the commanded path. Printed: how the executions ended, each abort reason counted, the false-abort rate,
-the closest published state to the ball, and the executed velocity and acceleration (finite differences of the
-published states, averaged over 10 ms) over the robot's limits, worst and share of executions over 1.
+the closest published state to the ball, and the executed velocity (finite differences of the published positions)
+and acceleration (of the published velocities, MuJoCo's own) over 10 ms, over the robot's limits: worst, and how
+many executions went over 1.
 """
 
 from __future__ import annotations
 
+import os
 import sys
 import tempfile
 import threading
@@ -27,7 +29,7 @@ from benches.common import loopback_endpoint, row
 
 PANDA = [f"panda_joint{i}" for i in range(1, 8)]
 DEFAULT = np.array([0, -0.785398, 0, -2.35619, 0, 1.5707, 0.785398])
-RUNS = int(__import__('os').environ.get('MOTIOND_BENCH_WATCH_RUNS', '30'))
+RUNS = int(os.environ.get("MOTIOND_BENCH_WATCH_RUNS", "30"))
 FALSE_CLEARANCE = 0.005      # [m] an abort whose states all kept this from the ball ...
 FALSE_DEVIATION = 0.1        # [rad] ... and this near the commanded path was not needed
 
@@ -56,7 +58,8 @@ def rows() -> list[dict]:
     from plugins.simulators.mujoco_world import World
     ep = loopback_endpoint()
     cfg = Config.load(None, listen=[ep], data_dir=tempfile.mkdtemp(prefix="motiond-bench-watch-"),
-                      simulate=["panda:mujoco"], sim_rate=100.0, rerun={"mode": "off"})
+                      simulate=["panda:mujoco"], sim_rate=100.0, rerun={"mode": "off"},
+                      execution={"lead": float(os.environ.get("MOTIOND_BENCH_LEAD", "0.02"))})   # execution.lead
     d = Daemon(cfg).start()
     states, ends, lock = [], [], threading.Lock()
     try:
@@ -64,7 +67,8 @@ def rows() -> list[dict]:
             def on_state(p, key):
                 m = msgpack.unpackb(p)
                 with lock:
-                    states.append((float(m["t"]), np.array(m["positions"], float)))
+                    states.append((float(m["t"]), np.array(m["positions"], float),
+                                   np.array(m.get("velocities") or [np.nan] * len(m["positions"]), float)))
             c.bus.subscribe("motiond/robots/panda/joint_states", on_state)
             c.bus.subscribe("motiond/executions/*", lambda p, key: ends.append(msgpack.unpackb(p)))
             sim, panda = d.simulators["panda"], d.robots.get("panda")
@@ -147,6 +151,10 @@ def rows() -> list[dict]:
                     robot_geoms = [g for g in range(world.model.ngeom) if g != ob and world.model.geom_contype[g]]
                 world.model.geom_pos[ob] = ball["pose"]["position"]
                 results.append(_judge(world, robot_geoms, ob, got, commanded, end, retarget, vmax, amax))
+                A_plan = np.asarray(p.get("accelerations", np.zeros((1, 7))))
+                results[-1]["plan_a_ratio"] = float((np.abs(A_plan) / amax).max())
+                if os.environ.get("MOTIOND_BENCH_WATCH_DEBUG"):
+                    print(f"  the plan's own acceleration ratio {results[-1]['plan_a_ratio']:.2f}", file=sys.stderr)
     finally:
         d.stop()
     aborted = [r for r in results if r["state"] != "done"]
@@ -166,7 +174,8 @@ def rows() -> list[dict]:
                 reasons="; ".join(f"{k}: {v}" for k, v in reasons.most_common()),
                 closest_mm=round(min(r["clearance"] for r in results) * 1e3, 2),
                 executed_v_ratio_max=round(float(vr.max()), 3), executed_v_over_1=int((vr > 1).sum()),
-                executed_a_ratio_max=round(float(ar.max()), 3), executed_a_over_1=int((ar > 1).sum()))]
+                executed_a_ratio_max=round(float(ar.max()), 3), executed_a_over_1=int((ar > 1).sum()),
+                planned_a_ratio_max=round(max(r.get("plan_a_ratio", 0.0) for r in results), 3))]
 
 
 def _judge(world, robot_geoms, ob, states, commanded, end, retarget, vmax, amax) -> dict:
@@ -174,13 +183,14 @@ def _judge(world, robot_geoms, ob, states, commanded, end, retarget, vmax, amax)
     m = world.model
     data = mujoco.MjData(m)
     best = np.inf
-    for _, q in states:
+    for _, q, _ in states:
         data.qpos[:] = world.full_q(q)
         mujoco.mj_kinematics(m, data)
         for g in robot_geoms:
             best = min(best, mujoco.mj_geomDistance(m, data, g, ob, 0.2, None))
-    Q = np.array([q[:7] for _, q in states]) if states else np.zeros((0, 7))
-    T = np.array([t for t, _ in states]) if states else np.zeros(0)
+    Q = np.array([q[:7] for _, q, _ in states]) if states else np.zeros((0, 7))
+    W = np.array([w[:7] for _, _, w in states]) if states else np.zeros((0, 7))
+    T = np.array([t for t, _, _ in states]) if states else np.zeros(0)
     dev = (np.abs(Q[:, None, :] - commanded[None]).max(axis=2).min(axis=1).max() if len(Q) else 0.0)
     v_ratio = a_ratio = 0.0
     if len(Q) > 4:
@@ -188,10 +198,15 @@ def _judge(world, robot_geoms, ob, states, commanded, end, retarget, vmax, amax)
         ok = dt > 1e-4
         V = np.diff(Q, axis=0)[ok] / dt[ok, None]
         v_ratio = float((np.abs(V) / vmax).max())
-        if len(V) > 2:
-            tv = 0.5 * (T[1:] + T[:-1])[ok]
-            A = np.diff(V, axis=0) / np.maximum(np.diff(tv), 1e-4)[:, None]
+        # accelerations from the velocities the simulator published (MuJoCo's qvel), over 10 ms steps: a second
+        # difference of the positions amplified the states' timing jitter
+        if np.isfinite(W).all() and len(W) > 2:
+            A = np.diff(W, axis=0)[ok] / dt[ok, None]
             a_ratio = float((np.abs(A) / amax).max())
+            if os.environ.get("MOTIOND_BENCH_WATCH_DEBUG"):
+                i, j = np.unravel_index(np.argmax(np.abs(A) / amax), A.shape)
+                print(f"  worst acceleration: joint {j + 1} {A[i, j]:.2f} rad/s² at {T[1:][ok][i] - T[0]:.3f} s "
+                      f"of {T[-1] - T[0]:.2f} s (ratio {a_ratio:.2f})", file=sys.stderr)
     reason = end.get("reason") or ""
     return {"state": end.get("state"), "reason": reason, "retarget": retarget, "clearance": best,
             "false": end.get("state") == "aborted" and best >= FALSE_CLEARANCE and dev <= FALSE_DEVIATION,

@@ -5,9 +5,11 @@
 robot's name, then calls ``start()``; ``stop()`` at shutdown. In between a simulator
 
 * follows the command points the executor publishes on ``<ns>/robots/<robot>/command``:
-  ``{execution, t [s from the start], names, positions [rad|m], velocities?, interpolation}``,
+  ``{execution, t [s from the start], names, positions [rad|m], velocities?, interpolation, replace?}``,
   or ``{stop: true}`` (hold where you are). It moves from where it is to each point in
-  the time since the point before it, along the **interpolation contract**: a straight
+  the time since the point before it (a point that arrives before the segment it follows has ended waits for
+  it: points go out ``execution.lead`` early; ``replace: true`` starts at once from where it is), along the
+  **interpolation contract**: a straight
   line in joint space without velocities (``linear``), the cubic Hermite curve through
   both positions and velocities with them (``hermite``). That curve is what the safety
   gate checked; a simulator that cuts corners leaves the checked path.
@@ -38,7 +40,15 @@ class Follower:
     moves the reference along it (never faster than ``vmax`` per joint: a segment that would be
     is slowed down along the same path) and returns (q, v). A point with no predecessor of the
     same execution (a bare ``{names, positions}``) is reached along a straight line at ``vmax``.
+
+    A point of the same execution that arrives while a segment is still being followed waits for it
+    to end (at most ``MAX_PENDING`` wait), and its segment then starts from the end of that one, in
+    the same step: the executor sends each point a little ahead of its time (``execution.lead``), so
+    a point that arrives a few milliseconds late no longer leaves the robot holding still between two
+    segments (stop-and-go: MuJoCo's panda reached 7× its acceleration limits on 20 of 20 reaches).
     """
+
+    MAX_PENDING = 4
 
     def __init__(self, names: list[str], q0: np.ndarray, vmax: np.ndarray):
         self.names = list(names)
@@ -48,7 +58,8 @@ class Follower:
         vmax = np.asarray(vmax, dtype=float)
         self.vmax = np.where(np.isfinite(vmax) & (vmax > 0), vmax, 1.0)
         self.segment = None          # [q0, v0, q1, v1 or None, duration, s]
-        self.last_point = None       # (execution, t) of the previous command point
+        self.last_point = None       # (execution, t) of the last command point received
+        self.pending: list = []      # (q1, v1 or None, duration) of points waiting for the segment to end
 
     @property
     def moving(self) -> bool:
@@ -60,6 +71,7 @@ class Follower:
             self.q[self.index[n]] = p
         self.v[:] = 0
         self.segment, self.last_point = None, None
+        self.pending = []
 
     def command(self, msg: dict) -> None:
         if msg.get("stop"):
@@ -79,14 +91,28 @@ class Follower:
                 if i is not None:
                     vel[i] = float(v)
         prev, t = self.last_point, msg.get("t")
-        if prev is not None and prev[0] == msg.get("execution") and isinstance(t, (int, float)) and t > prev[1]:
+        follows = (prev is not None and prev[0] == msg.get("execution") and isinstance(t, (int, float))
+                   and t > prev[1])
+        self.last_point = (msg.get("execution"), float(t)) if isinstance(t, (int, float)) else None
+        if follows:
             duration = float(t - prev[1])
+            if msg.get("replace"):         # a brake from where the reference is: it takes over at once
+                self.pending = []
+            elif self.segment is not None and len(self.pending) < self.MAX_PENDING:
+                self.pending.append((target, vel, max(duration, 1e-6)))     # after the segment being followed
+                return
         else:
             duration = float(np.max(np.abs(target - self.q) / self.vmax)) if len(self.q) else 0.0
             vel = None if prev is None else vel
-        self.last_point = (msg.get("execution"), float(t)) if isinstance(t, (int, float)) else None
+            self.pending = []
         self.segment = [self.q.copy(), self.v.copy() if vel is not None else None, target, vel,
                         max(duration, 1e-6), 0.0]
+
+    def _next(self, seg) -> None:
+        """The next pending point's segment, from the end of ``seg`` (its end velocity: continuous)."""
+        q1, v1, T = self.pending.pop(0)
+        end_v = seg[3] if seg[3] is not None else None
+        self.segment = [seg[2].copy(), None if v1 is None or end_v is None else end_v.copy(), q1, v1, T, 0.0]
 
     @staticmethod
     def _at(seg, s: float) -> np.ndarray:
@@ -101,28 +127,43 @@ class Follower:
         if seg is None:
             self.v[:] = 0
             return self.q, self.v
-        s0 = seg[5]
-        s1 = min(1.0, s0 + dt / seg[4])
-        q_new = self._at(seg, s1)
-        over = float(np.max(np.abs(q_new - self.q) / (self.vmax * dt))) if len(self.q) else 0.0
-        if over > 1.0 + 1e-9:        # slow down along the same path, never faster than the limits
-            s1 = s0 + (s1 - s0) / over
+        left, q_new = dt, self.q
+        while True:
+            s0 = seg[5]
+            s1 = min(1.0, s0 + left / seg[4])
             q_new = self._at(seg, s1)
+            over = float(np.max(np.abs(q_new - self.q) / (self.vmax * dt))) if len(self.q) else 0.0
+            if over > 1.0 + 1e-9:        # slow down along the same path, never faster than the limits
+                s1 = s0 + (s1 - s0) / over
+                q_new = self._at(seg, s1)
+                left = 0.0
+            else:
+                left -= (s1 - s0) * seg[4]
+            seg[5] = s1
+            if s1 < 1.0:
+                break
+            if not self.pending:
+                self.segment = None
+                break
+            self._next(seg)                # the next point waited for this segment: it takes the rest of the step
+            seg = self.segment
+            if left <= 1e-12:
+                break
         self.v = (q_new - self.q) / dt
         self.q = q_new
-        seg[5] = s1
-        if s1 >= 1.0:
-            self.segment = None
         return self.q, self.v
 
     def advance_many(self, dt: float, n: int) -> tuple[np.ndarray, np.ndarray]:
         """``n`` calls of :meth:`advance` at once: the references and their velocities after each step, (n, k)
         each, bit for bit what the calls return (the phase accumulates as they add it up). Vectorised while
-        the segment keeps within the limits at its own pace (a rollout's case); step by step when a step
-        would have to be slowed down."""
+        the segment keeps within the limits at its own pace (a rollout's case) and no point waits for it;
+        step by step otherwise."""
         seg = self.segment
         if seg is None or n < 1:
             return np.tile(self.q, (max(n, 0), 1)), np.zeros((max(n, 0), len(self.q)))
+        if self.pending:
+            out = [tuple(x.copy() for x in self.advance(dt)) for _ in range(n)]
+            return np.array([q for q, _ in out]), np.array([v for _, v in out])
         steps = np.full(n + 1, dt / seg[4])
         steps[0] = seg[5]
         s = np.minimum(np.cumsum(steps)[1:], 1.0)[:, None]

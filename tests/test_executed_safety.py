@@ -378,7 +378,8 @@ def test_a_stop_on_a_long_segment_does_not_wait_for_its_end(sim):
     with log.lock:
         Q = np.array([q[:7] for _, q in log.states])
     assert took < 1.0, took                                   # not the 2 s left of the committed segment
-    assert (np.diff(Q[:, 0]) >= -1e-6).all() and Q[-1, 0] < X[1, 0]    # forward only, stopped before the point
+    dq = np.diff(Q[:, 0])
+    assert (dq >= -1e-6).all() and Q[-1, 0] < X[1, 0], (np.flatnonzero(dq < -1e-6), len(dq), dq[dq != 0][:40])
 
 
 def test_a_tube_that_does_not_reach_the_last_point_sent_stops_the_robot():

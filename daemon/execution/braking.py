@@ -187,6 +187,9 @@ def brake(d, ex: Execution) -> None:
     with ex.lock:
         t = ex.t
     lag = float(t[i] - t[i - 1]) if i > 0 else 0.0
+    # the follower chains the points from point 1's arrival, which went out execution.lead early
+    lead = d.executor.opts["lead"] if hasattr(d, "executor") else 0.0
+    lag -= min(lead, 0.9 * float(t[1] - t[0])) if len(t) > 1 else 0.0
     t0 = ex.started + float(t[i]) + lag                  # when the follower is at point i
     now = time.monotonic()
     if t0 - now > MAX_COMMITTED_S:
@@ -195,12 +198,17 @@ def brake(d, ex: Execution) -> None:
         p_now = float(np.clip(now - ex.started - lag, t[i - 1] if i > 0 else t[0], t[i]))
         b, t0 = plan_brake(ex, i, p_s=p_now), now
     interpolation = "linear" if b.V is None else "hermite"
+    replace = t0 == now           # from where the follower is on its segment: this brake replaces it at once
     for k, tau in enumerate(b.taus):
-        delay = t0 + (b.taus[k - 1] if k else 0.0) - time.monotonic()
+        step = float(tau - (b.taus[k - 1] if k else 0.0))
+        ahead = 0.0 if (replace and k == 0) else min(lead, 0.9 * step)     # queued by the follower, as points are
+        delay = t0 + (b.taus[k - 1] if k else 0.0) - ahead - time.monotonic()
         if delay > 0:
             time.sleep(delay)
         point = {"execution": ex.id, "index": i, "t": float(t[i]) + float(tau), "names": ex.names,
                  "positions": b.X[k].tolist(), "interpolation": interpolation, "stopping": True}
+        if replace and k == 0:
+            point["replace"] = True
         if b.V is not None:
             point["velocities"] = b.V[k].tolist()
         command(d, ex.robot, point)

@@ -28,7 +28,14 @@ DEFAULTS = {
     "approach_speed": 0.25,      # share of the velocity (and acceleration) limits of an approach segment
     "start_velocity": 0.05,      # [rad/s or m/s] a robot moving faster than this at execute is refused
     "arrival_tolerance": 0.01,   # [rad or m] 'done' only when the robot is this close to the last point
+    "lead": 0.02,                # [s] a command point goes out this much before its time (at most 90 % of
+                                 #   its segment): a follower queues it, so a late point is no stop-and-go
 }
+
+
+def lead_of(opts: dict, t, i: int) -> float:
+    """How early point ``i`` of times ``t`` goes out: ``execution.lead``, at most 90 % of its own segment."""
+    return min(opts["lead"], 0.9 * float(t[i] - t[i - 1])) if i > 0 else 0.0
 
 
 def execution_options(opts: dict | None) -> dict:

@@ -9,7 +9,7 @@ import time
 import numpy as np
 
 from .braking import stop_robot
-from .options import PROGRESS_S, WATCH_S
+from .options import PROGRESS_S, WATCH_S, lead_of
 from .outbox import command, progress
 from .state import Execution
 from .watching import near
@@ -54,7 +54,8 @@ def stream(x, ex: Execution) -> None:
     i = 0
     while i < len(ex.t) and not ex.cancel.is_set():
         now = time.monotonic() - start
-        if now >= ex.t[i]:
+        due = ex.t[i] - lead_of(x.opts, ex.t, i)       # a little ahead: the follower queues it (options.lead_of)
+        if now >= due:
             with ex.lock:                     # a retarget swaps the points after the switch point atomically
                 point = {"execution": ex.id, "index": i, "t": float(ex.t[i]), "names": ex.names,
                          "positions": ex.X[i].tolist(), "interpolation": interpolation}
@@ -67,7 +68,7 @@ def stream(x, ex: Execution) -> None:
                 last_progress = time.monotonic()
                 progress(x.d, ex)
             continue
-        if ex.cancel.wait(min(ex.t[i] - now, WATCH_S)):
+        if ex.cancel.wait(min(due - now, WATCH_S)):
             break
         reason = x.watch.check(ex, time.monotonic() - start)
         if reason is not None:
