@@ -60,31 +60,43 @@ class StandIn:
                 np.array(p.velocities)) for p in m.points]
         now = time.monotonic()
         with self.lock:
+            self._advance_locked(now)
             self.received.append((time.time(), list(m.joint_names), pts))
             if not pts:
                 self.segment = None              # the empty trajectory: hold where you are
                 self.v[:] = 0
                 return
-            T, q1, v1 = pts[0]
             idx = [NAMES.index(n) for n in m.joint_names]
-            Q1, V1 = self.q.copy(), np.zeros(len(NAMES))
-            Q1[idx] = q1
-            V1[idx] = v1 if len(v1) else 0.0
-            self.segment = (now, self.q.copy(), self.v.copy(), Q1, V1, max(T, 1e-6))
+            knots = [(0.0, self.q.copy(), self.v.copy())]     # a JTC splines from where it is through the points
+            for T, q1, v1 in pts:
+                Q1, V1 = self.q.copy(), np.zeros(len(NAMES))
+                Q1[idx] = q1
+                V1[idx] = v1 if len(v1) else 0.0
+                knots.append((max(T, knots[-1][0] + 1e-6), Q1, V1))
+            self.segment = (now, knots)
 
     def _advance(self, now):
         with self.lock:
-            if self.segment is None:
-                return
-            t0, q0, v0, q1, v1, T = self.segment
-            s = min(1.0, (now - t0) / T)
-            h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
-            self.q = h00 * q0 + h10 * T * v0 + h01 * q1 + h11 * T * v1
-            d00, d10, d01, d11 = 6 * s**2 - 6 * s, 3 * s**2 - 4 * s + 1, -6 * s**2 + 6 * s, 3 * s**2 - 2 * s
-            self.v = (d00 * q0 + d10 * T * v0 + d01 * q1 + d11 * T * v1) / T
-            if s >= 1.0:
-                self.segment = None
-                self.v = v1.copy()
+            self._advance_locked(now)
+
+    def _advance_locked(self, now):
+        if self.segment is None:
+            return
+        t0, knots = self.segment
+        e = now - t0
+        k = 0
+        while k + 2 < len(knots) and e >= knots[k + 1][0]:
+            k += 1
+        (ta, q0, v0), (tb, q1, v1) = knots[k], knots[k + 1]
+        T = tb - ta
+        s = min(1.0, max(0.0, (e - ta) / T))
+        h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
+        self.q = h00 * q0 + h10 * T * v0 + h01 * q1 + h11 * T * v1
+        d00, d10, d01, d11 = 6 * s**2 - 6 * s, 3 * s**2 - 4 * s + 1, -6 * s**2 + 6 * s, 3 * s**2 - 2 * s
+        self.v = (d00 * q0 + d10 * T * v0 + d01 * q1 + d11 * T * v1) / T
+        if s >= 1.0 and k + 2 >= len(knots):
+            self.segment = None
+            self.v = v1.copy()
 
     def _run(self):
         JS = self.ts.types["sensor_msgs/msg/JointState"]
@@ -186,12 +198,18 @@ def test_a_plan_runs_on_the_ros_robot_and_the_graph_shows_motiond(ros):
         with robot.lock:
             assert np.abs(robot.q[:7] - goal).max() < 0.01
             got = list(robot.received)
-        # one JointTrajectory per point, positions and velocities, time_from_start the time since the one before
+        # one JointTrajectory per point, positions and velocities, its time_from_start the time since the one
+        # before; a point that came execution.lead early while the controller was still on the segment before
+        # it follows that segment's end point at its remaining time (the spline keeps the checked curve)
         pts = [p for _, names, p in got if p]
         assert len(pts) == len(t) and all(names[:7] == PANDA for _, names, p in got)
-        dts = np.array([p[0][0] for p in pts[1:]])
-        assert np.allclose(dts, np.diff(t), atol=1e-6)
-        assert np.allclose([p[0][2][:7] for p in pts[1:]], V[1:], atol=1e-9)
+        for p, dt_i, x_i, v_i, x_prev in zip(pts[1:], np.diff(t), X[1:], V[1:], X[:-1]):
+            last = p[-1]
+            assert np.allclose(last[1][:7], x_i, atol=1e-9) and np.allclose(last[2][:7], v_i, atol=1e-9)
+            assert abs(last[0] - (p[-2][0] if len(p) > 1 else 0.0) - dt_i) < 1e-6, p
+            if len(p) == 2:
+                assert np.allclose(p[0][1][:7], x_prev, atol=1e-9) and 0 < p[0][0] <= 0.021
+        assert sum(len(p) == 2 for p in pts[1:]) > 0.5 * len(pts), [len(p) for p in pts]
     finally:
         robot.close()
 

@@ -15,10 +15,12 @@ and started with ``motiond run --config motiond.toml --connect tcp/<rmw_zenohd h
 * The robot's JointState messages become ``robots/<robot>/joint_states`` (recording, the watch, retarget and the
   viewer work unchanged): joints matched by name, names the robot does not have ignored and reported once,
   malformed CDR counted (``info``-style stats in :meth:`Ros2Driver.stats`) and never fatal.
-* Each command point of an execution goes to ``<controller>/joint_trajectory`` as a JointTrajectory of one point,
-  stamped 0 ("now"), with positions and velocities and ``time_from_start`` the time since the point before: the
-  controller replaces its trajectory with a cubic spline from where it is to the point — what the
-  interpolation contract's follower does, so the curve it follows is the Hermite curve the gate checked.
+* Each command point of an execution goes to ``<controller>/joint_trajectory`` as a JointTrajectory stamped 0
+  ("now"), with positions and velocities and ``time_from_start`` the time since the point before: the controller
+  replaces its trajectory with a cubic spline from where it is to the point — what the interpolation contract's
+  follower does, so the curve it follows is the Hermite curve the gate checked. Points come ``execution.lead``
+  early; one that comes while the controller is still on the segment before it is sent after that segment's end
+  point (two points: the end of the current segment at its time, then the new one).
   Points are streamed, not sent whole, so braking, retargets and cancel act on the next point.
 * ``{stop: true}`` (braking's end, cancel, SIGTERM) sends the empty trajectory: the controller holds position.
 * ``execute`` is refused (``unsafe``, reason ``no_controller``) while no subscriber of the controller's topic is
@@ -76,6 +78,8 @@ class Ros2Driver:
         self._subscribers: set[str] = set()        # the controller topic's subscription tokens in the graph
         self._lock = threading.Lock()
         self._last_t: tuple[str, float] | None = None   # (execution, t) of the last point sent
+        self._last_point = None                    # its (positions, velocities)
+        self._segment_end: float | None = None     # [s, monotonic] when the controller reaches it
         self._seen: list[str] | None = None        # the robot's joints its JointState messages name
         self._reported = False
         self._entities: list = []
@@ -168,6 +172,7 @@ class Ros2Driver:
         names = self._seen or self.joints
         if msg.get("stop"):
             self._last_t = None
+            self._segment_end = self._last_point = None
             self.counts["stops"] += 1
             self._send(rz.joint_trajectory(names, []))
             return
@@ -178,13 +183,27 @@ class Ros2Driver:
         v = None if msg.get("velocities") is None else np.asarray(msg["velocities"], dtype=float)[cols]
         t, ex = float(msg.get("t", 0.0)), msg.get("execution")
         last = self._last_t
+        now = time.monotonic()
+        points = None
         if last is not None and last[0] == ex and t > last[1]:
             dt = t - last[1]
+            left = self._segment_end - now if self._segment_end is not None else 0.0
+            if left > 1e-3 and not msg.get("replace") and self._last_point is not None:
+                # the point came execution.lead early, while the controller is still on the segment before it:
+                # that segment's end first, then this one — the controller replaces its trajectory with a spline
+                # through both, so the arm keeps the Hermite curve the gate checked instead of cutting it short
+                q0, v0 = self._last_point
+                points = [(left, q0, v0), (left + dt, q, v)]
+                self._segment_end += dt
         else:            # an execution's first point: where the robot is (within execution.start_tolerance), at rest
             dt, v = FIRST_POINT_S, np.zeros(len(names))
+        if points is None:
+            points = [(dt, q, v)]
+            self._segment_end = now + dt
         self._last_t = (ex, t)
+        self._last_point = (q, v)
         self.counts["trajectories"] += 1
-        self._send(rz.joint_trajectory(names, [(dt, q, v)]))
+        self._send(rz.joint_trajectory(names, points))
 
     def _send(self, traj) -> None:
         stamp = time.time_ns()
