@@ -140,7 +140,7 @@ class MujocoSimulator(Simulator):
         n = int(self._owed / h + 1e-9)
         self._owed -= n * h
         if n:
-            self._ref = self.world.follow(self.data, self.follower, *self._ref, h, n)
+            self._ref = self.world.follow(self.data, self.follower, *self._ref, h, n, within_limits=True)
 
     def joint_state(self) -> dict:
         q, v, e = self.world.state(self.data)

@@ -192,23 +192,27 @@ class World:
     #: is 10,000 steps, and a plugin's longer one must not cost memory in proportion
     CHUNK = 4096
 
-    def follow(self, d, follower, q_ref, v_ref, h, n: int, each=None):
+    def follow(self, d, follower, q_ref, v_ref, h, n: int, each=None, within_limits: bool = False):
         """``n`` physics steps along the follower's reference: the feedback acts on the reference *at the state's
         time* (q_ref, v_ref), the feed-forward is the reference's acceleration over the step; returns the next
         reference. (Feedback on the reference one step ahead left a constant lag of v·h, 1–2 mrad.) The
         reference is taken CHUNK steps at a time (``Follower.advance_many``: bit for bit its steps one by one);
-        ``each(k)``, if given, runs after the k-th step (0-based)."""
+        ``each(k)``, if given, runs after the k-th step (0-based). ``within_limits``: the commanded acceleration
+        (feed-forward and feedback together) is held to the joints' acceleration limits, as a drive that respects
+        them (the running simulator: a plan at 0.98 of the limits was executed at up to 4.5×, the feedback
+        correcting a tracking error at full gain)."""
         for k0 in range(0, n, self.CHUNK):
             Q, Vr = follower.advance_many(h, min(self.CHUNK, n - k0))
             Ar = np.diff(Vr, axis=0, prepend=v_ref[None]) / h
             for k in range(len(Q)):
-                self.control_step(d, q_ref, v_ref, Ar[k])
+                self.control_step(d, q_ref, v_ref, Ar[k], within_limits)
                 q_ref, v_ref = Q[k], Vr[k]
                 if each is not None:
                     each(k0 + k)
         return q_ref.copy(), v_ref.copy()
 
-    def control_step(self, d, q_ref: np.ndarray, v_ref: np.ndarray, a_ref: np.ndarray | None = None) -> None:
+    def control_step(self, d, q_ref: np.ndarray, v_ref: np.ndarray, a_ref: np.ndarray | None = None,
+                     within_limits: bool = False) -> None:
         """One physics step under computed torque toward (q_ref, v_ref, a_ref) (module docstring).
         ~25 µs of Python around MuJoCo's step: index maps are slices where they can be, no np.clip."""
         qi, di = self._qi, self._di
@@ -216,6 +220,8 @@ class World:
         acc = self.kp * (q_ref - q) + self.kd * (v_ref - v)
         if a_ref is not None:
             acc += np.minimum(np.maximum(a_ref, -self.amax), self.amax)
+        if within_limits:
+            acc = np.minimum(np.maximum(acc, -self.amax), self.amax)
         vec, res = self._vec, self._res
         vec[di] = acc
         self.mj.mj_mulM(self.model, d, res, vec)            # M(q) · acc, without forming M
