@@ -52,6 +52,16 @@ def ros_name(value, field: str) -> str:
     return value
 
 
+def undeclare_all(entities: list) -> None:
+    """Undeclare a driver's tokens and subscriptions (the bus may be closing: what fails is gone already)."""
+    for ent in entities:
+        try:
+            ent.undeclare()
+        except Exception:  # noqa: BLE001 - the bus may be closing
+            pass
+    entities.clear()
+
+
 class Ros2Driver:
     """A ros2_control robot over rmw_zenoh (module docstring)."""
 
@@ -106,12 +116,7 @@ class Ros2Driver:
             self._on_token(key, True)
 
     def stop(self) -> None:
-        for ent in self._entities:
-            try:
-                ent.undeclare()
-            except Exception:  # noqa: BLE001 - the bus may be closing
-                pass
-        self._entities.clear()
+        undeclare_all(self._entities)
 
     def unavailable(self) -> str | None:
         with self._lock:
@@ -262,12 +267,7 @@ class Ros2StatePublisher:
                                self._pub.attachment(time.time_ns()))
 
     def stop(self) -> None:
-        for ent in self._entities:
-            try:
-                ent.undeclare()
-            except Exception:  # noqa: BLE001 - the bus may be closing
-                pass
-        self._entities.clear()
+        undeclare_all(self._entities)
 
     def unavailable(self) -> str | None:
         return None
