@@ -29,6 +29,7 @@ def stop_robot(d, ex: Execution) -> None:
 BRAKE_STEP = 0.01     # [s] between brake points (at most: a stop shorter than 4 steps has 4 points)
 MAX_BRAKE_S = 10.0    # [s] the longest brake: a stop slower than this is the plan's own end instead
 MAX_COMMITTED_S = 0.5  # [s] the longest a brake waits for the follower to finish the segment it is on
+ESTIMATE_AHEAD_S = 0.02  # [s] a long segment's brake starts this much past where the follower is estimated
 SEARCH_STEPS = 8      # bisection steps of log(deceleration) between 0.1 and 50 /s: within 2.5 % of the best
 
 
@@ -195,7 +196,9 @@ def brake(d, ex: Execution) -> None:
     if t0 - now > MAX_COMMITTED_S:
         # a long committed segment (a sparse plan): the follower would go on for seconds before the brake took
         # over — brake from where it is on that segment instead, at once
-        p_now = float(np.clip(now - ex.started - lag, t[i - 1] if i > 0 else t[0], t[i]))
+        # where the follower is, to within the streaming loop's wake-up (WATCH_S) and a simulator's step: taken
+        # ESTIMATE_AHEAD_S further along, so the brake never starts behind the follower and turns it back
+        p_now = float(np.clip(now - ex.started - lag + ESTIMATE_AHEAD_S, t[i - 1] if i > 0 else t[0], t[i]))
         b, t0 = plan_brake(ex, i, p_s=p_now), now
     interpolation = "linear" if b.V is None else "hermite"
     replace = t0 == now           # from where the follower is on its segment: this brake replaces it at once
