@@ -739,3 +739,47 @@ def test_request_work_that_holds_the_process_up_does_not_look_like_a_silent_robo
     th.join()
     assert hold > 0.15, hold                              # really longer than execution.stale_after (0.1 s)
     assert final["state"] == "done", final.get("reason")
+
+
+def test_an_execution_under_a_viewers_heaviest_allowed_requests_ends_done(sim):
+    """Issue 40: a viewer allowed only read, plan and check services aborted the operator's execution 3 of 3
+    times. Here three viewer clients loop over the heaviest of those while a 3 s reach runs — plans integrated
+    step by step (coupling) among obstacles, checks of a 3,000-point sweep among 200 boxes, ik of 2,000
+    unreachable poses — and the execution ends done, its watch never tripped (the command stream's timing under
+    this load is the starvation bench's: p99 65 ms, not isolated yet)."""
+    d, c = sim
+    from daemon.client import Client
+    put(d, DEFAULT)
+    t, X, V = quintic(DEFAULT, DEFAULT + [0.6, 0.2, 0, 0.3, 0, 0, 0], 3.0, 151)
+    demo = c.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": X})["id"]
+    model = c.call("learn", {"learner": "dmp", "demos": [demo]})["model"]["id"]
+    ts = np.linspace(0, 6, 3000)
+    sweep = {"joint_names": PANDA, "t": ts, "positions": DEFAULT + np.outer(np.sin(ts), [0.3, 0.2, 0, 0.2, 0, 0, 0])}
+    boxes = [sphere(f"b{i}", [0.6 + 0.01 * (i % 10), -0.5 + 0.05 * (i // 10), 0.1], 0.01) for i in range(200)]
+    far = {"positions": [[5.0, 0, 0]] * 2000, "orientations": [[1.0, 0, 0, 0]] * 2000}
+    work = [("plan", {"model": model, "obstacles": [sphere("ball", [0.5, 0.0, 0.4], 0.05)], "coupling": True,
+                      "dt": 0.005}),
+            ("check", {"robot": "panda", "trajectory": sweep, "obstacles": boxes}),
+            ("ik", {"robot": "panda", "poses": far})]
+    stop, answered = threading.Event(), []
+
+    def viewer(service, req):
+        with Client(d.cfg.listen, timeout=60) as cc:
+            while not stop.is_set():
+                try:
+                    cc.call(service, req)
+                    answered.append(service)
+                except RemoteError as e:
+                    answered.append(e.code)
+    threads = [threading.Thread(target=viewer, args=w, daemon=True) for w in work]
+    for th in threads:
+        th.start()
+    time.sleep(0.5)
+    progress = Progress(c)
+    c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V}, "target": "panda"})
+    final = progress.final(30)
+    stop.set()
+    for th in threads:
+        th.join(60)
+    assert final["state"] == "done", final.get("reason")
+    assert {"plan", "check", "ik"} <= set(answered), answered        # the load really ran beside it
