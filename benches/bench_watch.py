@@ -8,7 +8,8 @@ on the MuJoCo panda (``--simulate panda:mujoco``, 100 Hz). Every joint state the
 by an independent geometry — MuJoCo's ``mj_geomDistance`` on a MuJoCo model built here from the URDF's meshes —
 and against the plan: an abort is *false* when every published state stayed ≥ 5 mm from the ball and within
 0.1 rad of the commanded path. Printed: how the executions ended, each abort reason counted, the false-abort rate,
-the closest published state to the ball, and the executed velocity (finite differences of the published positions)
+the closest published state to the ball; a sixth are cancelled half-way, and their brakes' commanded (junction
+included) and executed accelerations over the limits are reported; and the executed velocity (finite differences of the published positions)
 and acceleration (of the published velocities, MuJoCo's own) over 10 ms, over the robot's limits: worst, and how
 many executions went over 1.
 """
@@ -122,8 +123,12 @@ def rows() -> list[dict]:
                     states.clear()
                 eid = c.call("execute", {"plan": planned["id"], "target": "panda"})["execution"]
                 retarget = len(results) % 3 == 2
+                cancel = len(results) % 6 == 1                 # a sixth stopped half-way: the brake's figures
                 ex = d.executor.executions.get(eid)
                 commanded = [X]
+                if cancel:
+                    time.sleep(0.35)
+                    c.call(f"executions/{eid}/cancel", {})
                 if retarget:
                     time.sleep(0.4)
                     new_goal = goal + rng.uniform(-0.15, 0.15, 7) * [1, 0.5, 1, 0.5, 1, 0.5, 1]
@@ -151,13 +156,16 @@ def rows() -> list[dict]:
                     robot_geoms = [g for g in range(world.model.ngeom) if g != ob and world.model.geom_contype[g]]
                 world.model.geom_pos[ob] = ball["pose"]["position"]
                 results.append(_judge(world, robot_geoms, ob, got, commanded, end, retarget, vmax, amax))
+                results[-1]["cancelled"] = cancel
+                results[-1]["brake_ratio"] = float((ex.stop_info or {}).get("acceleration_ratio", 0.0)) if ex else 0.0
                 A_plan = np.asarray(p.get("accelerations", np.zeros((1, 7))))
                 results[-1]["plan_a_ratio"] = float((np.abs(A_plan) / amax).max())
                 if os.environ.get("MOTIOND_BENCH_WATCH_DEBUG"):
                     print(f"  the plan's own acceleration ratio {results[-1]['plan_a_ratio']:.2f}", file=sys.stderr)
     finally:
         d.stop()
-    aborted = [r for r in results if r["state"] != "done"]
+    cancelled = [r for r in results if r.get("cancelled")]
+    aborted = [r for r in results if r["state"] != "done" and not r.get("cancelled")]
     false = [r for r in aborted if r["false"]]
     reasons = Counter(r["reason"].split(":")[0] for r in aborted)
     vr = np.array([r["v_ratio"] for r in results])
@@ -167,15 +175,19 @@ def rows() -> list[dict]:
         print(f"  false abort (clearance {r['clearance'] * 1e3:.1f} mm, off the path {r['deviation']:.3f} rad): "
               f"{r['reason'][:240]}", file=sys.stderr)
     # motiond_s: the share of executions stopped without need; anchor: every execution stopped without need (1.0)
-    return [row("watch: executions stopped without need (MuJoCo campaign)", len(false) / max(len(results), 1),
+    return [row("watch: executions stopped without need (MuJoCo campaign)",
+                len(false) / max(len(results) - len(cancelled), 1),
                 "all of them (1.0); the oracle's judgement", 1.0, false_abort_rate=round(rate, 3),
-                executions=len(results), done=len(results) - len(aborted), aborted=len(aborted),
+                executions=len(results), done=sum(r["state"] == "done" for r in results), aborted=len(aborted),
                 false_aborts=len(false), retargeted=sum(r["retarget"] for r in results),
                 reasons="; ".join(f"{k}: {v}" for k, v in reasons.most_common()),
                 closest_mm=round(min(r["clearance"] for r in results) * 1e3, 2),
                 executed_v_ratio_max=round(float(vr.max()), 3), executed_v_over_1=int((vr > 1).sum()),
                 executed_a_ratio_max=round(float(ar.max()), 3), executed_a_over_1=int((ar > 1).sum()),
-                planned_a_ratio_max=round(max(r.get("plan_a_ratio", 0.0) for r in results), 3))]
+                planned_a_ratio_max=round(max(r.get("plan_a_ratio", 0.0) for r in results), 3),
+                cancelled=len(cancelled),
+                brake_commanded_a_ratio_max=round(max([r["brake_ratio"] for r in cancelled] or [0.0]), 3),
+                brake_executed_a_ratio_max=round(max([r["a_ratio"] for r in cancelled] or [0.0]), 3))]
 
 
 def _judge(world, robot_geoms, ob, states, commanded, end, retarget, vmax, amax) -> dict:
