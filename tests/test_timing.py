@@ -103,3 +103,26 @@ def test_retime_times_a_clients_path_to_the_limits_with_the_same_ends(client, da
     assert out.returncode == 0 and "fastest" in out.stdout, out.stderr
     with np.load(tmp_path / "fast.npz") as z:
         assert z["t"][-1] == pytest.approx(fast["duration"], rel=1e-6)
+
+
+@pytest.mark.parametrize("cut", ["end", "start"])
+def test_a_demo_recorded_while_the_arm_still_moved_plans_to_rest_and_passes_the_gate(client, daemon, cut):
+    """Issue 43.4: a recording stopped before the arm was at rest (or started after it moved) gave plans the gate
+    refused. The plan of such a demo ends at rest and passes the gate, in each timing; its limits are judged
+    here by finite differences of the returned positions."""
+    t = np.linspace(0, 2, 201)
+    phase = np.sin(1.25 * np.pi * t / 2) if cut == "end" else np.sin(np.pi * (0.25 + 0.375 * t))
+    X = DEFAULT + np.outer(phase, [0.4, 0.2, 0, 0.3, 0, 0, 0])
+    assert np.abs(np.gradient(X, t, axis=0)[-1 if cut == "end" else 0]).max() > 0.1      # really moving there
+    demo = client.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": X})["id"]
+    model = client.call("learn", {"learner": "dmp", "demos": [demo]})["model"]["id"]
+    robot = daemon.robots.get("panda")
+    vmax = np.array([j.velocity for j in robot.columns(PANDA)])
+    for timing in ("demo", "exact", "fastest"):
+        plan = decode_arrays(client.call("plan", {"model": model, "timing": timing, "dt": 0.01}))
+        assert plan["check"]["ok"], (timing, plan["check"]["first_failure"])
+        tp, P = np.asarray(plan["t"]), np.asarray(plan["positions"])
+        assert np.abs(np.asarray(plan["velocities"])[-1]).max() < 1e-6, timing      # at rest at the end
+        v = np.diff(P, axis=0) / np.diff(tp)[:, None]
+        assert (np.abs(v) <= 1.02 * vmax).all(), timing
+        assert np.abs(v[-1]).max() < 0.05, timing
