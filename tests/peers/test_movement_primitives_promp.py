@@ -37,3 +37,22 @@ def test_the_plans_std_is_the_demos_spread():
     assert 0.97 < np.median(ratio) < 1.03 and ratio.max() < 1.2, (np.median(ratio), ratio.max())
     mean = np.mean(Y, axis=0)
     assert np.linalg.norm(plan.positions[: len(T)] - mean) / len(T) < 0.01     # the peer's bound on the mean
+
+
+def test_certain_conditioning_on_the_start():
+    """Peer (test_conditional_promps.py, test_certain_conditioning): 100 demos of its 1-D trajectory distribution,
+    50 weights; the mean is the demos' mean (decimal 3) with a spread at the start; conditioned on a start from -1
+    to 2.5 held exactly, the plan starts there (decimal 7) with no spread left there (decimal 7)."""
+    from movement_primitives.data import generate_1d_trajectory_distribution
+    T, Y = generate_1d_trajectory_distribution(100, 101)
+    promp = mp.ProMP(n_dims=1, n_weights_per_dim=50)
+    promp.imitate([T] * 100, Y)
+    np.testing.assert_array_almost_equal(promp.mean_trajectory(T), Y.mean(axis=0), decimal=3)      # the control
+    model, _ = ProMpLearner().fit([Demo(t=T, positions=y, joint_names=["y"]) for y in Y], {"n_bases": 50})
+    free = model.plan(PlanRequest.from_wire({"dt": 0.01}))
+    np.testing.assert_array_almost_equal(free.positions[: len(T)], Y.mean(axis=0), decimal=3)
+    assert free.extra["std"][0, 0] > 0
+    for y0 in np.linspace(-1, 2.5, 7):
+        c = model.plan(PlanRequest.from_wire({"dt": 0.01, "start": [float(y0)], "start_std": 1e-9}))
+        assert abs(c.positions[0, 0] - y0) < 1.5e-7, (y0, c.positions[0, 0])
+        assert c.extra["std"][0, 0] ** 2 < 1.5e-7
