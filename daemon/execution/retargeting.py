@@ -69,6 +69,13 @@ class Retargeter:
             # interpolation the robot follows (Hermite with these velocities), as for any checked plan
             report = self.d.check_trajectory(ex.robot, ex.names, t_new[j0:] - t_new[j0], X_new[j0:], V_new[j0:],
                                              None, obstacles, start_velocity=V_new[j0])
+            if not report["ok"] and not pose and _limits_only(report):
+                # a goal too far for the remainder's time: the same DMP slowed from its phase at the switch point
+                # (issue 43.5: slowed, not refused), by the least stretch that keeps the limits, checked again
+                slowed = self._slowed(ex, msg, src, model, summary, goal, robot, k, t_all, X_all, V_all, j0,
+                                      t_new, X_new, V_new)
+                if slowed is not None:
+                    (t_new, X_new, V_new), report = slowed
             if not report["ok"]:
                 ff = report["first_failure"]
                 why = f"{ff['kind']} at t = {float(t_new[j0] + ff['time']):.3f} s of the execution"
@@ -109,8 +116,30 @@ class Retargeter:
         raise Conflict("goal: the streamer passed the switch point three times while the remainder was checked; "
                        "send the goal again")
 
+    def _slowed(self, ex, msg, src, model, summary, goal, robot, k, t_all, X_all, V_all, j0, t_new, X_new, V_new):
+        """The remainder planned ``stretch`` times slower (the DMP's duration and its time at the switch point both
+        stretched: the same phase there, the same position and velocity) and its check, or None when no stretch
+        up to timing.MAX_STRETCH passes the limits."""
+        from .. import timing
+        joints = robot.columns(ex.names)
+        s, _ = timing.least_stretch(ex.names, joints, t_new[j0:], X_new[j0:], V_new[j0:])
+        for stretch in (s, 1.5 * s, 2.5 * s):
+            if not 1.0 < stretch <= timing.MAX_STRETCH:
+                return None
+            planned = self._plan_remainder(ex, msg, src, model, summary, False, goal, robot, k, t_all, X_all, V_all,
+                                           stretch=stretch)
+            t2, X2, V2 = planned
+            report = self.d.check_trajectory(ex.robot, ex.names, t2[j0:] - t2[j0], X2[j0:], V2[j0:], None,
+                                             ex.obstacles, start_velocity=V2[j0])
+            if report["ok"]:
+                report["stretch"] = float(stretch)
+                return planned, report
+            if not _limits_only(report):
+                return None
+        return None
+
     def _plan_remainder(self, ex: Execution, msg: dict, src: dict, model, summary: dict, pose: bool, goal, robot,
-                        k: int, t_all, X_all, V_all):
+                        k: int, t_all, X_all, V_all, stretch: float = 1.0):
         """The model planned from the switch point ``k`` (its planned position and velocity, the phase there) to
         the new goal, and spliced after the points before it: (t, X, V) of the whole new path — or the reply of
         a refusal (a pose of a pose-space remainder out of reach)."""
@@ -127,8 +156,8 @@ class Retargeter:
         else:
             start, start_velocity = X_all[k, cols].tolist(), v_k.tolist()
         req = PlanRequest.from_wire({"goal": goal if pose else goal.tolist(), "start": start, "dt": src["dt"],
-                                     "start_velocity": start_velocity, "t0": tau_k,
-                                     "duration": src["duration"], "origin": src["origin"]})
+                                     "start_velocity": start_velocity, "t0": tau_k * stretch,
+                                     "duration": src["duration"] * stretch, "origin": src["origin"]})
         with self.d.services.blame(summary["learner"], "plan"):
             result = model.plan(req)
         self.d.services.check_result(result, model, summary["learner"])
@@ -333,3 +362,10 @@ class Retargeter:
     def stop(self) -> None:
         """End the tube thread (the daemon is stopping)."""
         self._tubes.put(None)
+
+
+def _limits_only(report: dict) -> bool:
+    """Whether a failed check failed on velocity or acceleration limits only (no collision, no position limit)."""
+    kinds = {v.get("kind") for v in report.get("limit_violations") or []}
+    return (not report.get("collision_count") and bool(kinds)
+            and kinds <= {"velocity", "acceleration", "acceleration_mismatch", "velocity_mismatch"})

@@ -139,6 +139,35 @@ def test_the_goal_moves_three_times_and_the_arm_arrives_at_the_last(cell):
     assert all(np.abs(Vc[k] - Vc[k - 1]).max() <= amax.max() * 0.01 for k in switch)
 
 
+def test_a_goal_too_far_for_the_time_left_is_slowed_not_refused(cell):
+    """Issue 43.5: a new goal 1.6 rad further on joint 1 with 1.2 s of the reach left was refused by the gate
+    (the remainder over its acceleration limit). The remainder is the same DMP slowed from its phase at the switch point, by the least
+    stretch that keeps the limits (the reply's check says by how much): the arm gets there, what it was told
+    stays within the velocity and acceleration limits, and it never jumped."""
+    d, c, model = cell
+    at_rest(d)
+    states = States(c)
+    plan = c.call("plan", {"model": model, "dt": 0.01})
+    ex = c.call("execute", {"plan": plan["id"], "target": "panda"})["execution"]
+    time.sleep(1.8)                           # 1.2 s of the 3 s reach left
+    goal = DEFAULT + np.array([0.45, 0.25, 0.1, 0.25, 0, 0, 0]) + np.array([1.6, 0, 0, 0, 0, 0, 0])
+    r = c.call(f"executions/{ex}/retarget", {"goal": goal.tolist()})
+    assert r["switched"] and r["check"]["stretch"] > 1.2, r.get("why")
+    final = states.final(ex, timeout=30)
+    assert final["state"] == "done", final.get("reason")
+    time.sleep(0.2)
+    with states.lock:
+        ts = np.array([row[0] for row in states.rows])
+        Q = np.array([row[1] for row in states.rows])
+    assert np.abs(Q[-1] - goal).max() < 0.01
+    panda = d.robots.get("panda")
+    vmax = np.array([j.velocity for j in panda.joints][:7])
+    dt = np.diff(ts)[:, None]
+    ok = dt[:, 0] > 1e-4
+    assert (np.abs(np.diff(Q, axis=0))[ok] <= 1.05 * vmax * dt[ok] + 1e-4).all()
+    commands_within_limits(states, ex, panda)
+
+
 def test_a_pose_goal_moves_twice_and_the_hand_arrives_at_the_last(cell):
     """A cartesian_dmp reach (learned from the hand's poses along the joint demo) retargeted to two new pose goals
     while it runs: the pose DMP continues from its phase and the hand's planned pose and twist at the switch
