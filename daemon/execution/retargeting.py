@@ -72,8 +72,8 @@ class Retargeter:
             if not report["ok"] and not pose and _limits_only(report):
                 # a goal too far for the remainder's time: the same DMP slowed from its phase at the switch point
                 # (issue 43.5: slowed, not refused), by the least stretch that keeps the limits, checked again
-                slowed = self._slowed(ex, msg, src, model, summary, goal, robot, k, t_all, X_all, V_all, j0,
-                                      t_new, X_new, V_new)
+                slowed = slowed_remainder(self, ex, msg, src, model, summary, goal, robot, k, t_all, X_all, V_all,
+                                          j0, t_new, X_new, V_new)
                 if slowed is not None:
                     (t_new, X_new, V_new), report = slowed
             if not report["ok"]:
@@ -115,28 +115,6 @@ class Retargeter:
                 self.cost[pose] = max(self.cost[pose], work)
         raise Conflict("goal: the streamer passed the switch point three times while the remainder was checked; "
                        "send the goal again")
-
-    def _slowed(self, ex, msg, src, model, summary, goal, robot, k, t_all, X_all, V_all, j0, t_new, X_new, V_new):
-        """The remainder planned ``stretch`` times slower (the DMP's duration and its time at the switch point both
-        stretched: the same phase there, the same position and velocity) and its check, or None when no stretch
-        up to timing.MAX_STRETCH passes the limits."""
-        from .. import timing
-        joints = robot.columns(ex.names)
-        s, _ = timing.least_stretch(ex.names, joints, t_new[j0:], X_new[j0:], V_new[j0:])
-        for stretch in (s, 1.5 * s, 2.5 * s):
-            if not 1.0 < stretch <= timing.MAX_STRETCH:
-                return None
-            planned = self._plan_remainder(ex, msg, src, model, summary, False, goal, robot, k, t_all, X_all, V_all,
-                                           stretch=stretch)
-            t2, X2, V2 = planned
-            report = self.d.check_trajectory(ex.robot, ex.names, t2[j0:] - t2[j0], X2[j0:], V2[j0:], None,
-                                             ex.obstacles, start_velocity=V2[j0])
-            if report["ok"]:
-                report["stretch"] = float(stretch)
-                return planned, report
-            if not _limits_only(report):
-                return None
-        return None
 
     def _plan_remainder(self, ex: Execution, msg: dict, src: dict, model, summary: dict, pose: bool, goal, robot,
                         k: int, t_all, X_all, V_all, stretch: float = 1.0):
@@ -369,3 +347,26 @@ def _limits_only(report: dict) -> bool:
     kinds = {v.get("kind") for v in report.get("limit_violations") or []}
     return (not report.get("collision_count") and bool(kinds)
             and kinds <= {"velocity", "acceleration", "acceleration_mismatch", "velocity_mismatch"})
+
+
+def slowed_remainder(rt, ex, msg, src, model, summary, goal, robot, k, t_all, X_all, V_all, j0, t_new, X_new, V_new):
+    """Retargeter ``rt``'s remainder planned ``stretch`` times slower (the DMP's duration and its time at the
+    switch point both stretched: the same phase there, the same position and velocity) and its check, or None
+    when no stretch up to timing.MAX_STRETCH passes the limits."""
+    from .. import timing
+    joints = robot.columns(ex.names)
+    s, _ = timing.least_stretch(ex.names, joints, t_new[j0:], X_new[j0:], V_new[j0:])
+    for stretch in (s, 1.5 * s, 2.5 * s):
+        if not 1.0 < stretch <= timing.MAX_STRETCH:
+            return None
+        planned = rt._plan_remainder(ex, msg, src, model, summary, False, goal, robot, k, t_all, X_all, V_all,
+                                     stretch=stretch)
+        t2, X2, V2 = planned
+        report = rt.d.check_trajectory(ex.robot, ex.names, t2[j0:] - t2[j0], X2[j0:], V2[j0:], None,
+                                       ex.obstacles, start_velocity=V2[j0])
+        if report["ok"]:
+            report["stretch"] = float(stretch)
+            return planned, report
+        if not _limits_only(report):
+            return None
+    return None
