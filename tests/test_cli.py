@@ -339,6 +339,9 @@ def test_executions_events_and_joint_states_from_the_command_line(sim_daemon):
     import json
     import threading
     d, ep = sim_daemon
+    # the execution is only what the commands list, watch and cancel: a simulator thread held up by the suite's
+    # load (252 ms once, in a full parallel run) must not end it as stale before they see it
+    d.executor.opts["stale_after"] = 1.0
     common = ["--connect", ep]
     t = np.linspace(0, 6, 301)
     s = t / 6
