@@ -48,6 +48,23 @@ def sphere(name, p, r):
                                                                    "orientation": [0, 0, 0, 1]}}
 
 
+def nearest_certified_ball(c, plan: dict, centre, side, radius: float = 0.04) -> dict | None:
+    """A ball of ``radius`` beside ``centre`` along ``side``, as near as the gate certifies the panda ``plan``
+    past it: the nearest passing gap in 5 … 30 cm, to 8 mm, by bisection (None: no gap in that range passes)."""
+    def passes(gap):
+        return c.call("check", {"robot": "panda", "trajectory": plan,
+                                "obstacles": [sphere("ball", centre + gap * side, radius)]})["ok"]
+    near, far = 0.05, 0.3
+    if passes(near):
+        far = near
+    elif not passes(far):
+        return None
+    while far - near > 0.008:
+        mid = 0.5 * (near + far)
+        near, far = (near, mid) if passes(mid) else (mid, far)
+    return sphere("ball", centre + far * side, radius)
+
+
 def rows() -> list[dict]:
     try:
         import mujoco  # noqa: F401
@@ -103,19 +120,9 @@ def rows() -> list[dict]:
                 if np.linalg.norm(side) < 1e-6:
                     continue
                 side /= np.linalg.norm(side)
-
-                def passes(gap):
-                    return c.call("check", {"robot": "panda", "trajectory": plan,
-                                            "obstacles": [sphere("ball", P[mid_i] + gap * side, 0.04)]})["ok"]
-                near, far = 0.05, 0.3
-                if passes(near):
-                    far = near
-                elif not passes(far):
+                ball = nearest_certified_ball(c, plan, P[mid_i], side)
+                if ball is None:
                     continue
-                while far - near > 0.008:
-                    mid = 0.5 * (near + far)
-                    near, far = (near, mid) if passes(mid) else (mid, far)
-                ball = sphere("ball", P[mid_i] + far * side, 0.04)
                 sim.set_state(PANDA, list(start))
                 time.sleep(0.3)
                 c.call("scene/set", {"obstacles": [ball]})

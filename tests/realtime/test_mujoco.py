@@ -145,6 +145,7 @@ def test_a_campaign_of_gated_plans_near_obstacles_never_comes_closer_than_half_t
     """Random gate-ok reaches executed on the MuJoCo panda (50 over the two parts), each past a ball placed as near
     the hand's path as the gate certifies (to 8 mm); every joint state the simulator published is judged by
     MuJoCo's geom distances (a MuJoCo model of the test's own, from the URDF's meshes)."""
+    from benches.bench_watch import nearest_certified_ball
     from plugins.simulators.mujoco_world import World
     d, c = physics
     sim = d.simulators["panda"]
@@ -168,20 +169,10 @@ def test_a_campaign_of_gated_plans_near_obstacles_never_comes_closer_than_half_t
         if np.linalg.norm(side) < 1e-6:
             continue
         side /= np.linalg.norm(side)
-
-        def passes(gap):
-            return c.call("check", {"robot": "panda", "trajectory": plan,
-                                    "obstacles": [sphere("ball", P[20] + gap * side, 0.04)]})["ok"]
         # the nearest passing gap in 5 cm .. 30 cm, to 8 mm, by bisection (the gate passes a ball farther out)
-        near, far = 0.05, 0.3
-        if passes(near):
-            far = near
-        elif not passes(far):
+        ball = nearest_certified_ball(c, plan, P[20], side)
+        if ball is None:
             continue
-        while far - near > 0.008:
-            mid = 0.5 * (near + far)
-            near, far = (near, mid) if passes(mid) else (mid, far)
-        ball = sphere("ball", P[20] + far * side, 0.04)
         sim.set_state(PANDA, list(start))
         at_rest_at(d, start)
         c.call("scene/set", {"obstacles": [ball]})
