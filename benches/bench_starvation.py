@@ -121,10 +121,30 @@ def rows() -> list[dict]:
 
 
 def _viewer_load(ep, model, watch) -> dict:
-    """Issue 40's viewer (read, plan and check services only), four clients in a loop while ``watch()`` runs
-    the execution: coupled plans (integrated step by step), checks of a 3,000-point sweep among 200 boxes,
-    ik of 2,000 unreachable poses, and info with 60 KB of tiny maps. Returns watch()'s figures and how many
-    requests were answered (or refused) meanwhile."""
+    """Issue 40's viewer (read, plan and check services only), four clients in a loop in a process of their own
+    (an attacker's packing and unpacking is not this daemon's work) while ``watch()`` runs the execution:
+    coupled plans (integrated step by step), checks of a 3,000-point sweep among 200 boxes, ik of 2,000
+    unreachable poses, and info with 60 KB of tiny maps. Returns watch()'s figures and how many requests were
+    answered (or refused) meanwhile."""
+    import subprocess
+    import sys
+    child = subprocess.Popen([sys.executable, "-m", "benches.bench_starvation", ep, model], stdin=subprocess.PIPE,
+                             stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "loading", "the viewer process did not start"
+        time.sleep(1.0)
+        out = watch()
+    finally:
+        child.stdin.close()              # the viewer stops at the end of its input
+        n = child.stdout.read().split()
+        child.wait(120)
+    return {**out, "requests": int(n[-1]) if n else 0}
+
+
+def _viewer(ep: str, model: str) -> None:
+    """The viewer's four loops (:func:`_viewer_load`) until stdin closes; prints how many requests ended."""
+    import sys
+
     import msgpack
     stop = threading.Event()
     count = {"n": 0}
@@ -154,11 +174,14 @@ def _viewer_load(ep, model, watch) -> dict:
     threads = [threading.Thread(target=loop, args=r, daemon=True) for r in requests]
     for th in threads:
         th.start()
-    time.sleep(1.0)
-    try:
-        out = watch()
-    finally:
-        stop.set()
-        for th in threads:
-            th.join(120)
-    return {**out, "requests": count["n"]}
+    print("loading", flush=True)
+    sys.stdin.read()
+    stop.set()
+    for th in threads:
+        th.join(120)
+    print(count["n"], flush=True)
+
+
+if __name__ == "__main__":
+    import sys
+    _viewer(sys.argv[1], sys.argv[2])

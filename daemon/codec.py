@@ -13,6 +13,7 @@ import msgpack
 import numpy as np
 
 from .errors import BadRequest, TooLarge
+from .handoff import checkpoint
 
 DTYPES = {
     "float64": np.dtype("<f8"),
@@ -165,6 +166,8 @@ def unpack(data: bytes, max_size: int, check: bool = True) -> dict:
     def count(x):                   # every map and array as it is decoded: the work stops at the budget
         nonlocal made
         made += 1
+        if not made & 1023:
+            checkpoint()
         if made > budget:
             raise TooLarge(f"payload: more than {budget} maps and arrays in {len(data)} bytes (one per "
                            f"{BYTES_PER_CONTAINER} bytes, + {MIN_CONTAINERS}); send numbers as typed arrays or rows")

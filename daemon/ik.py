@@ -14,6 +14,7 @@ import numpy as np
 import pinocchio as pin
 
 from .errors import Conflict
+from .handoff import checkpoint
 
 
 def quat_xyzw_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -100,6 +101,7 @@ class IkSolver:
         model, data, fid = self.model, self.data, self.fid
         eye = np.eye(6)
         for _ in range(self.max_iter):
+            checkpoint()              # np.linalg.solve releases the GIL: daemon/handoff.py
             pin.forwardKinematics(model, data, q)
             dM = pin.updateFramePlacement(model, data, fid).actInv(M)
             err = pin.log6(dM).vector

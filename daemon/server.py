@@ -7,8 +7,10 @@ reverse order of startup and closes the Zenoh session last so final messages
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
+import sys
 import threading
 import time
 
@@ -37,6 +39,19 @@ def pin_blas_threads() -> None:
         threadpool_limits(1)
     except Exception:  # noqa: BLE001 - threadpoolctl missing or no BLAS found
         pass
+
+
+SWITCH_INTERVAL_S = 0.001  # [s] CPython's default 5 ms let a request's pure-Python loop hold the GIL that long
+
+
+def realtime_friendly() -> None:
+    """The interpreter tuned for the real-time threads (daemon/handoff.py has the GIL's other half): a shorter
+    switch interval (a command point waited up to 37 ms behind four refines and an ik; 15 ms with this), and
+    what was built at start frozen out of the collector (a full collection walked it: 25–57 ms pauses)."""
+    if sys.getswitchinterval() > SWITCH_INTERVAL_S:
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
+    gc.collect()
+    gc.freeze()
 
 
 class Daemon:
@@ -150,6 +165,7 @@ class Daemon:
         self.started = True
         self.host.call("daemon_started", self.context)
         self.emit("started", name=self.cfg.name)
+        realtime_friendly()
         log.info("motiond %r serving on %s (namespace %r, data %s)", self.cfg.name,
                  ", ".join(self.bus.locators()) or "(no endpoint)", self.cfg.namespace, self.cfg.data_dir)
         return self
@@ -235,6 +251,7 @@ class Daemon:
         if self._lock_file is not None:
             self._lock_file.release()
             self._lock_file = None
+        gc.unfreeze()          # what this daemon built may be collected now (realtime_friendly)
 
     def __enter__(self):
         return self.start()

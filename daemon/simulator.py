@@ -32,6 +32,8 @@ import time
 
 import numpy as np
 
+from . import handoff
+
 
 class Follower:
     """The reference a robot follows under the interpolation contract, one command point at a time.
@@ -270,6 +272,12 @@ class Simulator:
             self.command(msg)
 
     def _run(self) -> None:
+        try:
+            self._steps()
+        finally:
+            handoff.release()
+
+    def _steps(self) -> None:
         dt = 1.0 / self.rate
         key = self.context.keys.joint_states(self.robot_name)
         next_t = time.monotonic()
@@ -312,6 +320,6 @@ class Simulator:
             next_t += dt
             delay = next_t - time.monotonic()
             if delay > 0:
-                self._stop.wait(delay)
+                handoff.wait(self._stop, delay)      # request work hands it the GIL on time
             else:
                 next_t = time.monotonic()

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .. import handoff
 from ..safety import hermite
 from .outbox import command
 from .state import Execution
@@ -207,7 +208,7 @@ def brake(d, ex: Execution) -> None:
         ahead = 0.0 if (replace and k == 0) else min(lead, 0.9 * step)     # queued by the follower, as points are
         delay = t0 + (b.taus[k - 1] if k else 0.0) - ahead - time.monotonic()
         if delay > 0:
-            time.sleep(delay)
+            handoff.sleep(delay)
         point = {"execution": ex.id, "index": i, "t": float(t[i]) + float(tau), "names": ex.names,
                  "positions": b.X[k].tolist(), "interpolation": interpolation, "stopping": True}
         if replace and k == 0:
@@ -216,6 +217,6 @@ def brake(d, ex: Execution) -> None:
             point["velocities"] = b.V[k].tolist()
         command(d, ex.robot, point)
     # the robot reaches the last point one step after it is sent; then one more joint state shows it at rest
-    time.sleep(max(0.0, t0 + b.seconds + 0.03 - time.monotonic()))
+    handoff.sleep(max(0.0, t0 + b.seconds + 0.03 - time.monotonic()))
     ex.stop_info = {"from": b.p_s, "to": b.p_end, "seconds": b.seconds, "deceleration": b.r,
                     "acceleration_ratio": b.ratio, "within_limits": b.within_limits}

@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 
+from .. import handoff
 from .braking import stop_robot
 from .options import PROGRESS_S, WATCH_S, lead_of
 from .outbox import command, progress
@@ -44,6 +45,8 @@ def run(x, ex: Execution) -> None:
         x.d.bus.forget(x.d.keys.execution(ex.id))
     except Exception:  # noqa: BLE001 - stopping: the bus may be gone
         log.debug("final progress of %s not sent", ex.id, exc_info=True)
+    finally:
+        handoff.release()
 
 
 def stream(x, ex: Execution) -> None:
@@ -68,7 +71,7 @@ def stream(x, ex: Execution) -> None:
                 last_progress = time.monotonic()
                 progress(x.d, ex)
             continue
-        if ex.cancel.wait(min(due - now, WATCH_S)):
+        if handoff.wait(ex.cancel, min(due - now, WATCH_S)):
             break
         reason = x.watch.check(ex, time.monotonic() - start)
         if reason is not None:
@@ -89,7 +92,7 @@ def stream(x, ex: Execution) -> None:
             ex.abort(f"did not arrive: {err:.3g} from the last point {settle:.2f} s after it was sent "
                      f"(execution.arrival_tolerance = {tol})")
             return
-        if ex.cancel.wait(WATCH_S):
+        if handoff.wait(ex.cancel, WATCH_S):
             return
         reason = x.watch.check(ex, time.monotonic() - start)
         if reason is not None:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
+from ..handoff import checkpoint
 from .constants import MARGIN_STEP, MAX_TUBE, PROBE_PAIRS, SPAN_FINEST, SPAN_MIN, SPAN_REACH, TUBE_LEVELS
 from .interpolation import curve_samples, followed_motion
 from .setup import Setup
@@ -164,6 +165,7 @@ class TubeCertifier:
         T = Q.shape[1]
         split, tested, W_of = None, 0, None
         while rho >= SPAN_FINEST * (1 - 1e-9) and open_.any():
+            checkpoint()
             if W_of is not cls:           # per class: its motion, cumulative, and its pairs
                 Gc = G[:, cls]
                 W = CS @ Gc.max(axis=1)   # bounds the motion of every group of the class: cuts spans

@@ -25,6 +25,7 @@ import numpy as np
 
 from daemon.codec import as_array
 from daemon.errors import BadRequest
+from daemon.handoff import checkpoint
 from daemon.safety import obstacle_geometry
 
 MIN_SUBSTEP = 1e-4          # [s]
@@ -110,6 +111,7 @@ def integrate(drive_fn, y0, v0, goal, K: float, tau: float, t0: float, dt: float
     damping = 1e-4
     deadline = time.monotonic() + DEADLINE_S
     for k in range(n_out * sub + 1):
+        checkpoint()                  # np.linalg.solve releases the GIL: daemon/handoff.py
         if k % 1000 == 999 and time.monotonic() > deadline:
             raise BadRequest(f"coupling: the coupled plan took longer than {DEADLINE_S:g} s ({k} of {n_out * sub} "
                              "steps); use a larger substep or a shorter plan")

@@ -12,6 +12,7 @@ import numpy as np
 import pinocchio as pin
 
 from daemon.errors import BadRequest
+from daemon.handoff import checkpoint
 from daemon.safety import obstacle_geometry
 from daemon.simulator import Follower
 
@@ -205,6 +206,7 @@ class World:
             Q, Vr = follower.advance_many(h, min(self.CHUNK, n - k0))
             Ar = np.diff(Vr, axis=0, prepend=v_ref[None]) / h
             for k in range(len(Q)):
+                checkpoint()
                 self.control_step(d, q_ref, v_ref, Ar[k], within_limits)
                 q_ref, v_ref = Q[k], Vr[k]
                 if each is not None:
@@ -268,6 +270,7 @@ class World:
                 f.command({"execution": "rollout", "t": float(t[i]), "names": self.names, "positions": X[i],
                            "velocities": None if V is None else V[i]})
             n, t_seg = 0, now          # the physics steps up to this point's time, from the segment's start
+            checkpoint()
             while now < ti - 1e-12:
                 now += dt
                 n += 1

@@ -1,0 +1,101 @@
+"""daemon/handoff.py: request work hands the GIL to a real-time thread whose wake-up time has passed, and only
+then. How much that helps is measured by ``python -m benches --only handoff``: a 1 ms sleeper beside an IK of
+unreachable poses waited up to 66 ms for the GIL without the checkpoints, and 0.2 ms with them."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from daemon import handoff
+
+
+class _CountingTime:
+    """The module's clock as it is, its sleeps counted."""
+
+    def __init__(self):
+        self.sleeps = 0
+        self.monotonic = time.monotonic
+
+    def sleep(self, s):
+        self.sleeps += 1
+        time.sleep(s)
+
+
+@pytest.fixture
+def counted(monkeypatch):
+    clock = _CountingTime()
+    monkeypatch.setattr(handoff, "time", clock)
+    yield clock
+    with handoff._lock:
+        handoff._wakes.clear()
+        handoff._due[0] = float("inf")
+
+
+def test_a_checkpoint_costs_nothing_while_no_real_time_thread_is_due(counted):
+    ev = threading.Event()
+    th = threading.Thread(target=lambda: handoff.wait(ev, 5.0))      # due in 5 s
+    th.start()
+    try:
+        for _ in range(10_000):
+            handoff.checkpoint()
+        assert counted.sleeps == 0
+        assert handoff.pending() == 1
+    finally:
+        ev.set()
+        th.join()
+
+
+def test_a_real_time_thread_past_its_wake_up_is_handed_the_gil_until_it_ran(counted):
+    """A thread that woke is served until it ran; one that never comes back (ended without release) is
+    forgotten ACTIVE_S after its wake-up time, so request work is never slowed for longer."""
+    handoff._set(12345, time.monotonic() - 0.001)       # due, has not run: a thread waiting for the GIL
+    t0 = time.monotonic()
+    handoff.checkpoint()
+    assert counted.sleeps >= 2                           # it kept handing off, not one short sleep only
+    assert time.monotonic() - t0 <= handoff.ACTIVE_S + 0.05
+    deadline = time.monotonic() + 1.0
+    while handoff.pending() and time.monotonic() < deadline:
+        handoff.checkpoint()
+    assert handoff.pending() == 0                        # gone: pruned after ACTIVE_S
+    before = counted.sleeps
+    handoff.checkpoint()
+    assert counted.sleeps == before
+
+
+def test_a_real_time_thread_that_ran_gets_one_short_sleep_per_checkpoint(counted):
+    handoff._set(777, time.monotonic() - 0.0001, ran=time.monotonic())
+    handoff.checkpoint()
+    assert counted.sleeps == 1
+
+
+def test_wait_and_sleep_register_the_wake_up_and_release_forgets_it(counted):
+    handoff.sleep(0.001)
+    assert handoff.pending() == 1          # still served for RAN_S: its own work may release the GIL
+    handoff.release()
+    assert handoff.pending() == 0
+    assert handoff.wait(threading.Event(), 0.001) is False
+    handoff.release()
+
+
+def test_the_ik_descent_hands_off(counted, daemon):
+    """The IK's descent (np.linalg.solve releases the GIL at every step) reaches a checkpoint: removing it
+    fails this test."""
+    solver = daemon.robots.get("panda").ik_solver()
+    handoff._set(4242, time.monotonic() + 0.002)         # a real-time thread due in 2 ms, that never runs
+    solver.solve(np.array([[5.0, 0.0, 0.0]]), np.array([[0.0, 0.0, 0.0, 1.0]]), restart_budget=2)
+    assert counted.sleeps >= 1
+
+
+def test_the_coupled_dmp_integration_hands_off(counted):
+    """The coupled DMP's step-by-step integration reaches a checkpoint: removing it fails this test."""
+    from plugins.learners import coupling
+    handoff._set(4343, time.monotonic() + 0.002)
+    n = 3
+    coupling.integrate(lambda tt: np.zeros((len(tt), n)), np.zeros(n), np.zeros(n), np.ones(n), 100.0, 1.0, 0.0,
+                       0.01, 1.0, lambda y, v: (y, v, None), np.array([[5.0, 5.0, 5.0]]), np.array([0.1]),
+                       {**coupling.DEFAULTS})
+    assert counted.sleeps >= 1
