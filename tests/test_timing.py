@@ -126,3 +126,31 @@ def test_a_demo_recorded_while_the_arm_still_moved_plans_to_rest_and_passes_the_
         v = np.diff(P, axis=0) / np.diff(tp)[:, None]
         assert (np.abs(v) <= 1.02 * vmax).all(), timing
         assert np.abs(v[-1]).max() < 0.05, timing
+
+
+def test_the_timing_chart_draws_velocity_and_acceleration_against_the_limits(daemon, client, tmp_path):
+    """``motiond timing PLAN``: finite differences of the plan's own positions against the robot's limits. A plan
+    timed to the limits (``fastest``) stays under them in every slice; the same plan asked too fast with
+    ``exact`` shows the slices past them (``!``) and its largest ratio over 1."""
+    from tests.test_cli import cli
+    from tests.test_safe_execution import DEFAULT, PANDA, quintic
+    t, X, _ = quintic(DEFAULT, DEFAULT + [0.6, 0.3, 0, 0.4, 0, 0, 0], 2.0, 201)
+    demo = client.call("demos/add", {"robot": "panda", "joint_names": PANDA, "t": t, "positions": X})["id"]
+    model = client.call("learn", {"learner": "dmp", "demos": [demo]})["model"]["id"]
+    ep = ["--connect", daemon.cfg.listen[0]]
+    fast = client.call("plan", {"model": model, "duration": 0.3, "timing": "fastest"})["id"]
+    rushed = client.call("plan", {"model": model, "duration": 0.3, "timing": "exact", "check": False})["id"]
+    drawn = cli("timing", fast, *ep)
+    assert drawn.returncode == 0, drawn.stderr
+    lines = drawn.stdout.splitlines()
+    assert lines[0].split()[:2] == ["t", "[s]"] and len(lines) == 22, drawn.stdout     # header, 20 slices, summary
+    assert "!" not in "".join(lines[1:-1]), drawn.stdout
+    import json
+    fast_max = json.loads(cli("timing", fast, "--json", *ep).stdout)
+    assert 0.9 <= max(fast_max["velocity_ratio_max"], fast_max["acceleration_ratio_max"]) <= 1.05, fast_max
+    rushed_drawn = cli("timing", rushed, "--rows", "10", *ep)
+    assert rushed_drawn.returncode == 0 and "!" in rushed_drawn.stdout and len(rushed_drawn.stdout.splitlines()) == 12
+    rushed_max = json.loads(cli("timing", rushed, "--json", *ep).stdout)
+    assert rushed_max["velocity_ratio_max"] > 1.5, rushed_max
+    assert cli("timing", fast, "--rows", "0", *ep).returncode == 2
+    assert cli("timing", "p-nope", *ep).returncode == 1

@@ -9,7 +9,7 @@
 
 The commands are a table (:data:`COMMANDS`), one module per group: :mod:`.serve` (run, router, plugins, demo,
 view), :mod:`.info` (info, robots), :mod:`.fleet`, :mod:`.demos` (demos, record), :mod:`.models` (learn, models,
-recognize, refine), :mod:`.plans` (plan, plans, check, retime), :mod:`.motion` (execute),
+recognize, refine), :mod:`.plans` (plan, plans, check, retime), :mod:`.timing` (timing), :mod:`.motion` (execute),
 :mod:`.executions` (executions, events, joint-states), :mod:`.scene`. Each command
 is a :class:`.command.Command`; :mod:`.calls`, :mod:`.files` and :mod:`.output` are what they share.
 """
@@ -21,15 +21,15 @@ import sys
 
 from .. import __version__
 from ..errors import ConfigError, PluginError, StartError
-from . import demos, executions, fleet as fleet_commands, info, models, motion, plans, scene, serve
+from . import demos, executions, fleet as fleet_commands, info, models, motion, plans, scene, serve, timing
 from .calls import cmd_client
 from .command import client_options
 from .files import read_demo_file, read_plan_file
 from .fleet import fleet
 
 #: every command, in the order ``motiond --help`` lists them
-COMMANDS = {c.name: c for group in (serve, info, fleet_commands, demos, models, plans, motion, executions, scene)
-            for c in group.COMMANDS}
+GROUPS = (serve, info, fleet_commands, demos, models, plans, timing, motion, executions, scene)
+COMMANDS = {c.name: c for group in GROUPS for c in group.COMMANDS}
 
 
 def build_parser() -> argparse.ArgumentParser:
