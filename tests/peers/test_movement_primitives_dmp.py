@@ -98,6 +98,39 @@ def test_dmp_steps(formulation, arrival, bound):
         assert abs(1 - r.positions[k][0]) > 1e-3                           # the deviation is what the docs say
 
 
+@pytest.mark.parametrize("formulation, arrival", [("ijspeert2013", "asymptotic"), ("pastor2009", "asymptotic"),
+                                                   ("pastor2009", "on_time")])
+def test_set_current_time(formulation, arrival):
+    """Peer: a zero-weight DMP from 0 to 1 over 1 s, its clock set to 0.5 s with y = 0 at rest, stepped to
+    1.15 s: 2.70e-3 from the goal. motiond replans from the same state at ``t0 = 0.5`` (``origin`` where the
+    movement began): the plain spring in the peer's form gives the peer's number (to 1e-8), Pastor's form 0.0148
+    (its start term, the documented deviation), and the default plan is at the goal at τ, at rest."""
+    sd = mp.DMP(n_dims=1, execution_time=1.0, dt=0.01)
+    sd.configure(start_y=np.zeros(1), goal_y=np.ones(1), start_yd=np.zeros(1))
+    sd.t = 0.5
+    y, yd = np.zeros(1), np.zeros(1)
+    while sd.t < 1.15 - 1e-9:
+        y, yd = sd.step(y, yd)
+    peer_off = abs(1 - y[0])
+    assert 1e-3 < peer_off < 5e-3                                          # the control
+    s = np.linspace(0, 1, 101)[:, None]
+    model, _ = learn(np.linspace(0, 1, 101), s, formulation=formulation)
+    zero = model.with_parameters(np.zeros(model.weights.size))
+    r = plan(zero, start=[0.0], goal=[1.0], origin=[0.0], t0=0.5, dt=0.01, duration=1.0, max_duration=1.5,
+             goal_tolerance=1e-12, arrival=arrival)
+    assert abs(r.t[0] - 0.5) < 1e-12
+    if arrival == "on_time":
+        assert abs(r.t[-1] - 1.0) < 1e-9 and abs(1 - r.positions[-1][0]) < 1e-9
+        assert abs(r.velocities[-1][0]) < 1e-9
+        return
+    k = int(np.argmin(np.abs(r.t - 1.15)))
+    off = abs(1 - r.positions[k][0])
+    if formulation == "ijspeert2013":
+        assert abs(off - peer_off) < 1e-6, (off, peer_off)
+    else:
+        assert 0.01 < off < 0.02, off
+
+
 def test_dmp1d_random_weights_end_at_the_goal():
     """Peer (test_dmp1d): 6 random weights of scale 200, from 0 to 1 at dt 0.05, run for twice the execution time:
     41 samples from the start, the last within decimal 3 of the goal. motiond's weights are on normalised
