@@ -69,11 +69,11 @@ class Retargeter:
             # interpolation the robot follows (Hermite with these velocities), as for any checked plan
             report = self.d.check_trajectory(ex.robot, ex.names, t_new[j0:] - t_new[j0], X_new[j0:], V_new[j0:],
                                              None, obstacles, start_velocity=V_new[j0])
-            if not report["ok"] and not pose and _limits_only(report):
+            if not report["ok"] and _limits_only(report):
                 # a goal too far for the remainder's time: the same DMP slowed from its phase at the switch point
                 # (issue 43.5: slowed, not refused), by the least stretch that keeps the limits, checked again
-                slowed = slowed_remainder(self, ex, msg, src, model, summary, goal, robot, k, t_all, X_all, V_all,
-                                          j0, t_new, X_new, V_new)
+                slowed = slowed_remainder(self, ex, msg, src, model, summary, pose, goal, robot, k, t_all, X_all,
+                                          V_all, j0, t_new, X_new, V_new)
                 if slowed is not None:
                     (t_new, X_new, V_new), report = slowed
             if not report["ok"]:
@@ -349,18 +349,22 @@ def _limits_only(report: dict) -> bool:
             and kinds <= {"velocity", "acceleration", "acceleration_mismatch", "velocity_mismatch"})
 
 
-def slowed_remainder(rt, ex, msg, src, model, summary, goal, robot, k, t_all, X_all, V_all, j0, t_new, X_new, V_new):
+def slowed_remainder(rt, ex, msg, src, model, summary, pose, goal, robot, k, t_all, X_all, V_all, j0, t_new, X_new,
+                     V_new):
     """Retargeter ``rt``'s remainder planned ``stretch`` times slower (the DMP's duration and its time at the
-    switch point both stretched: the same phase there, the same position and velocity) and its check, or None
-    when no stretch up to timing.MAX_STRETCH passes the limits."""
+    switch point both stretched: the same phase there, the same position and velocity; a pose DMP's joints by
+    IK along its slowed poses) and its check, or None when no stretch up to timing.MAX_STRETCH passes the
+    limits (or a slowed pose is out of reach: the first refusal stands)."""
     from .. import timing
     joints = robot.columns(ex.names)
     s, _ = timing.least_stretch(ex.names, joints, t_new[j0:], X_new[j0:], V_new[j0:])
     for stretch in (s, 1.5 * s, 2.5 * s):
         if not 1.0 < stretch <= timing.MAX_STRETCH:
             return None
-        planned = rt._plan_remainder(ex, msg, src, model, summary, False, goal, robot, k, t_all, X_all, V_all,
+        planned = rt._plan_remainder(ex, msg, src, model, summary, pose, goal, robot, k, t_all, X_all, V_all,
                                      stretch=stretch)
+        if isinstance(planned, dict):
+            return None
         t2, X2, V2 = planned
         report = rt.d.check_trajectory(ex.robot, ex.names, t2[j0:] - t2[j0], X2[j0:], V2[j0:], None,
                                        ex.obstacles, start_velocity=V2[j0])

@@ -204,6 +204,37 @@ def test_a_pose_goal_moves_twice_and_the_hand_arrives_at_the_last(cell):
     commands_within_limits(states, ex, panda)
 
 
+def test_a_pose_goal_too_far_for_the_time_left_is_slowed_not_refused(cell):
+    """Issue 43.5 for a pose-space remainder: a cartesian_dmp reach retargeted, with 1 s of its 4 s left, to a
+    hand goal too far for that time (1 s left; 0.46 m further). The pose DMP is slowed from its phase at the switch point (its joints by IK
+    along the slowed poses) instead of refused; the hand gets there and the commands keep the limits."""
+    from scipy.spatial.transform import Rotation
+    d, c, _ = cell
+    at_rest(d)
+    panda = d.robots.get("panda")
+    t, X, _ = quintic(DEFAULT, DEFAULT + np.array([0.5, 0.3, 0, 0.3, 0, 0, 0]), 4.0, 201)
+    P, R = panda.fk(panda.to_q(PANDA, X), "panda_hand_tcp")
+    O = Rotation.from_matrix(R).as_quat()
+    did = c.call("demos/add", {"robot": "panda", "space": "pose", "frame": "panda_hand_tcp", "t": t, "positions": P,
+                               "orientations": O})["id"]
+    model = c.call("learn", {"learner": "cartesian_dmp", "demos": [did]})["model"]["id"]
+    plan = c.call("plan", {"model": model, "dt": 0.02, "seed": DEFAULT.tolist()})
+    assert plan["check"]["ok"]
+    states = States(c)
+    ex = c.call("execute", {"plan": plan["id"], "target": "panda"})["execution"]
+    time.sleep(3.0)
+    goal = P[-1] + [-0.3, 0.35, 0.05]
+    r = c.call(f"executions/{ex}/retarget", {"goal": {"position": goal.tolist(), "orientation": O[-1].tolist()}})
+    assert r["switched"] and r["check"].get("stretch", 1.0) > 1.05, (r.get("why"), r["check"].get("stretch"))
+    assert states.final(ex, timeout=30)["state"] == "done"
+    time.sleep(0.2)
+    with states.lock:
+        q_end = states.rows[-1][1]
+    hand, _ = panda.fk(panda.to_q(PANDA, q_end[None, :]), "panda_hand_tcp")
+    assert np.linalg.norm(hand[0] - goal) < 0.01, hand[0] - goal
+    commands_within_limits(states, ex, panda)
+
+
 def goal_and_its_hand(d, c, model):
     """A goal away from the reach's, and where the hand ends when the DMP is planned to it (a ball there is in
     the way of a retarget to it, not of the reach itself)."""
