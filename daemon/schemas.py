@@ -13,6 +13,7 @@ import msgpack
 from referencing import Registry, Resource
 
 from .errors import BadRequest
+from .handoff import checkpoint
 
 def _schema_dir() -> Path:
     """The installed ``schemas`` package (package data of the wheel), else the source tree's folder."""
@@ -106,7 +107,10 @@ _brief = _Brief().repr
 
 def _type_keyword(validator, types, instance, schema):
     """jsonschema's ``type`` with the refused value's repr cut short: an ``anyOf`` branch refusing a 601 × 7
-    nested list wrote all of it into an error text (3 ms) that nobody reads."""
+    nested list wrote all of it into an error text (3 ms) that nobody reads. It runs at every node of the walk, so
+    it is also where the walk gives way to a real-time thread that is due (daemon/handoff.py): a 3,000-point
+    check's walk took the GIL from a command point for tens of milliseconds."""
+    checkpoint()
     types = [types] if isinstance(types, str) else types
     if not any(validator.is_type(instance, t) for t in types):
         yield jsonschema.exceptions.ValidationError(f"{_brief(instance)} is not of type "
