@@ -11,84 +11,98 @@ and the releasing thread takes the GIL back within microseconds, before the woke
 
 How. A real-time thread says when it wakes (:func:`sleep`, :func:`wait`). Request work calls
 :func:`checkpoint` in its hot loops (an IK descent step, a DMP integration step, a gate chunk, a refine
-episode, a decoded container). Once a real-time thread's wake-up time has passed, the checkpoint sleeps
-:data:`HANDOFF_S`. That releases the GIL for real, so the woken thread takes it. Between deadlines a
-checkpoint costs one clock reading.
+episode, a jsonschema node, a decoded container). Once a real-time thread's wake-up time has passed, the
+checkpoint sleeps :data:`HANDOFF_S` at a time until that thread sleeps again (it registers its next wake-up
+then), at most :data:`ACTIVE_S`. That releases the GIL for real, so the woken thread takes it and keeps it for
+its work. Between deadlines a checkpoint costs one clock reading.
 """
 
 from __future__ import annotations
 
+import gc
 import math
 import threading
 import time
 
 HANDOFF_S = 0.0002      # [s] a checkpoint's sleep while a real-time thread is due: the GIL goes to it
-ACTIVE_S = 0.005        # [s] after its wake-up time a thread that has not run yet is served at most this long
-RAN_S = 0.001           # [s] and once it ran, this long (its own work releases the GIL too: a zenoh put)
-_wakes: dict[int, list] = {}      # thread ident -> [the monotonic time it wakes, when it ran since (or None)]
-_due = [math.inf]                 # the earliest wake-up time (a list: read without a lock, replaced whole)
+ACTIVE_S = 0.005        # [s] after its wake-up time a real-time thread is served at most this long (its work
+                        #   takes ~0.5 ms; it registers its next wake-up when it sleeps again)
+_wakes: dict[int, float] = {}     # thread ident -> the monotonic time it wakes (while it works: the time it woke)
+_due = [math.inf]                 # the earliest of them (a list: read without a lock, replaced whole)
 _lock = threading.Lock()
 
 
-def _set(ident: int, at: float | None, ran: float | None = None) -> None:
+def _set(ident: int, at: float | None) -> None:
     with _lock:
         if at is None:
             _wakes.pop(ident, None)
         else:
-            _wakes[ident] = [at, ran]
-        _due[0] = min((w[0] for w in _wakes.values()), default=math.inf)
-
-
-def _ran() -> None:
-    w = _wakes.get(threading.get_ident())
-    if w is not None:
-        w[1] = time.monotonic()
+            _wakes[ident] = at
+        _due[0] = min(_wakes.values(), default=math.inf)
 
 
 def checkpoint() -> None:
-    """In request work's hot loops: give the GIL to a real-time thread whose wake-up time has passed — until
-    it has run (several request threads each taking it back after one short sleep starved it as before),
-    at most ACTIVE_S; to one that ran less than RAN_S ago, for one short sleep."""
+    """In request work's hot loops: give the GIL to the real-time threads whose wake-up time has passed until
+    each is asleep again (it registers its next wake-up then), at most ACTIVE_S. Giving way once was not enough:
+    a request thread back from its short sleep took the GIL from the woken thread in the middle of its work."""
     now = time.monotonic()
     if now < _due[0]:
         return
     until = now + ACTIVE_S
     while True:
         with _lock:
-            for ident, (at, ran) in list(_wakes.items()):
-                if now > at + ACTIVE_S or (ran is not None and now > ran + RAN_S):
-                    del _wakes[ident]            # served (or gone): its next sleep registers it again
-            _due[0] = min((w[0] for w in _wakes.values()), default=math.inf)
-            due = [ran is not None for at, ran in _wakes.values() if at <= now]
-        if not due:
+            for ident, at in list(_wakes.items()):
+                if now > at + ACTIVE_S:          # gone, or stuck elsewhere: not waited for longer
+                    del _wakes[ident]
+            _due[0] = min(_wakes.values(), default=math.inf)
+        if now < _due[0] or now >= until:
             return
         time.sleep(HANDOFF_S)
         now = time.monotonic()
-        if all(due) or now >= until:
-            return
 
 
 def sleep(seconds: float) -> None:
-    """``time.sleep`` for a real-time thread: request work hands it the GIL when it wakes."""
+    """``time.sleep`` for a real-time thread: request work hands it the GIL when it wakes, until it sleeps
+    again."""
     _set(threading.get_ident(), time.monotonic() + max(seconds, 0.0))
     if seconds > 0:
         time.sleep(seconds)
-    _ran()
 
 
 def wait(event: threading.Event, timeout: float) -> bool:
-    """``event.wait(timeout)`` for a real-time thread: request work hands it the GIL when the timeout ends
-    (or at once, when the event is set)."""
+    """``event.wait(timeout)`` for a real-time thread: request work hands it the GIL when the timeout ends (or
+    once it would have, when the event is set earlier), until it sleeps again."""
     _set(threading.get_ident(), time.monotonic() + max(timeout, 0.0))
-    try:
-        return event.wait(max(timeout, 0.0))
-    finally:
-        _ran()
+    return event.wait(max(timeout, 0.0))
 
 
 def release() -> None:
     """A real-time thread that ends (or stops being one) is no longer waited for."""
     _set(threading.get_ident(), None)
+
+
+_moving = [0]                     # executions streaming now, in this process
+
+
+def motion_started() -> None:
+    """An execution starts streaming: what exists now is frozen out of the garbage collector until no execution
+    streams (an O(1) move). A full collection walks every tracked object with the GIL held: under a viewer's
+    requests, six in 8 s walked ~48,000 objects built since the start, 22–42 ms each, and a command point waited
+    behind each. During motion the collector walks only what was made since it began."""
+    with _lock:
+        _moving[0] += 1
+        first = _moving[0] == 1
+    if first:
+        gc.freeze()
+
+
+def motion_ended() -> None:
+    """The execution ended: once none streams, what was frozen for the motion is collected as usual again."""
+    with _lock:
+        _moving[0] = max(0, _moving[0] - 1)
+        last = _moving[0] == 0
+    if last:
+        gc.unfreeze()
 
 
 def pending() -> int:

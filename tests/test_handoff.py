@@ -49,32 +49,53 @@ def test_a_checkpoint_costs_nothing_while_no_real_time_thread_is_due(counted):
         th.join()
 
 
-def test_a_real_time_thread_past_its_wake_up_is_handed_the_gil_until_it_ran(counted):
-    """A thread that woke is served until it ran; one that never comes back (ended without release) is
-    forgotten ACTIVE_S after its wake-up time, so request work is never slowed for longer."""
-    handoff._set(12345, time.monotonic() - 0.001)       # due, has not run: a thread waiting for the GIL
+def test_a_real_time_thread_past_its_wake_up_is_handed_the_gil_until_it_sleeps_again(counted):
+    """A woken thread is served until it registers its next wake-up (it sleeps again); one that never does
+    (ended without release, or stuck elsewhere) is forgotten ACTIVE_S after its wake-up time, so request work
+    is never slowed for longer."""
+    handoff._set(12345, time.monotonic() - 0.001)       # due: a thread waiting for the GIL, or working
     t0 = time.monotonic()
     handoff.checkpoint()
     assert counted.sleeps >= 2                           # it kept handing off, not one short sleep only
     assert time.monotonic() - t0 <= handoff.ACTIVE_S + 0.05
-    deadline = time.monotonic() + 1.0
-    while handoff.pending() and time.monotonic() < deadline:
-        handoff.checkpoint()
     assert handoff.pending() == 0                        # gone: pruned after ACTIVE_S
     before = counted.sleeps
     handoff.checkpoint()
     assert counted.sleeps == before
 
 
-def test_a_real_time_thread_that_ran_gets_one_short_sleep_per_checkpoint(counted):
-    handoff._set(777, time.monotonic() - 0.0001, ran=time.monotonic())
-    handoff.checkpoint()
-    assert counted.sleeps == 1
+def test_a_thread_that_sleeps_again_is_no_longer_waited_for(counted):
+    ev = threading.Event()
+    woke, slept = threading.Event(), threading.Event()
+
+    def rt():
+        handoff.wait(ev, 0.0)          # due at once
+        woke.set()
+        slept.wait(5)
+        handoff.wait(ev, 5.0)          # its next wake-up, in 5 s
+    th = threading.Thread(target=rt)
+    th.start()
+    try:
+        woke.wait(5)
+        slept.set()
+        deadline = time.monotonic() + 2
+        while time.monotonic() < deadline:
+            handoff.checkpoint()
+            with handoff._lock:
+                if all(at > time.monotonic() + 1 for at in handoff._wakes.values()) and handoff._wakes:
+                    break
+        before = counted.sleeps
+        for _ in range(1000):
+            handoff.checkpoint()
+        assert counted.sleeps == before
+    finally:
+        ev.set()
+        th.join()
 
 
 def test_wait_and_sleep_register_the_wake_up_and_release_forgets_it(counted):
     handoff.sleep(0.001)
-    assert handoff.pending() == 1          # still served for RAN_S: its own work may release the GIL
+    assert handoff.pending() == 1          # still served until it sleeps again: its work may release the GIL
     handoff.release()
     assert handoff.pending() == 0
     assert handoff.wait(threading.Event(), 0.001) is False
@@ -99,3 +120,22 @@ def test_the_coupled_dmp_integration_hands_off(counted):
                        0.01, 1.0, lambda y, v: (y, v, None), np.array([[5.0, 5.0, 5.0]]), np.array([0.1]),
                        {**coupling.DEFAULTS})
     assert counted.sleeps >= 1
+
+
+def test_the_collector_leaves_what_existed_alone_while_an_execution_streams():
+    """Executions freeze the objects that existed when the first began (one O(1) move) and the last to end
+    unfreezes them; nested executions keep the freeze until the last ends."""
+    import gc
+    gc.unfreeze()
+    junk = [[i] for i in range(1000)]                 # tracked objects that exist before the motion
+    handoff.motion_started()
+    try:
+        frozen = gc.get_freeze_count()
+        assert frozen >= 1000
+        handoff.motion_started()                      # a second execution on another robot
+        handoff.motion_ended()
+        assert gc.get_freeze_count() >= frozen        # still frozen: one execution streams
+    finally:
+        handoff.motion_ended()
+    assert gc.get_freeze_count() == 0
+    del junk

@@ -55,8 +55,7 @@ class JointStates:
     def conflict(self, robot: str, since: float | None = None) -> str | None:
         """Why ``robot``'s bridged state cannot be trusted now (its states jumped within CONFLICT_WINDOW, or
         since ``since``), or None."""
-        with self._lock:
-            at = self.conflict_at.get(robot)
+        at = self.conflict_at.get(robot)        # one read of a dict: the watch takes no lock
         if at is None or (since is not None and at < since) or time.monotonic() - at > CONFLICT_WINDOW:
             return None
         return (f"joint states of {robot!r} jumped further than the robot can move between two messages "
@@ -121,7 +120,7 @@ class JointStates:
             self.limits[robot] = self._limits_of(robot)
         with self._lock:
             self.received += 1
-            joints = self._latest.setdefault(robot, {})
+            joints = self._latest.get(robot, {})
             if robot not in self.local and self._jumped(robot, joints, values):
                 self.conflicts[robot] = self.conflicts.get(robot, 0) + 1
                 self.conflict_at[robot] = now
@@ -130,7 +129,9 @@ class JointStates:
                                 "its key? executions on it are refused and stopped", robot, self.conflicts[robot])
             if len(joints) + len(values) > MAX_STATE_JOINTS:      # a flood of new names cannot grow the table
                 values = {n: v for n, v in values.items() if n in joints}
-            joints.update(values)
+            # a new table, never one changed in place: the watch reads it without the lock (a state's writer
+            # that held the lock while it waited for the GIL held up the command stream behind it)
+            self._latest[robot] = {**joints, **values}
 
     def latest(self, robot: str, names: list[str]) -> tuple[np.ndarray | None, float]:
         """Measured values of ``names`` (NaN for joints never measured) and the age [s] of the oldest measured
@@ -140,11 +141,10 @@ class JointStates:
 
     def measured(self, robot: str, names: list[str]):
         """(positions, velocities (NaN where not reported), age of the oldest measured joint [s]) of ``names``."""
-        with self._lock:
-            entry = self._latest.get(robot)
-            if not entry:
-                return None, None, math.inf
-            rows = [entry.get(n) for n in names]
+        entry = self._latest.get(robot)        # one consistent table (replaced whole by _take): no lock
+        if not entry:
+            return None, None, math.inf
+        rows = [entry.get(n) for n in names]
         now = time.monotonic()
         q = np.array([r[0] if r else math.nan for r in rows])
         v = np.array([r[1] if r else math.nan for r in rows])

@@ -19,7 +19,17 @@ log = logging.getLogger("motiond.executor")
 
 
 def run(x, ex: Execution) -> None:
-    """The execution thread: stream, stop the robot if it was cancelled or aborted, say how it ended."""
+    """The execution thread: stream, stop the robot if it was cancelled or aborted, say how it ended. While it
+    runs it is a real-time thread (daemon/handoff.py) and the collector leaves what existed before it alone."""
+    handoff.motion_started()
+    try:
+        _run(x, ex)
+    finally:
+        handoff.release()
+        handoff.motion_ended()
+
+
+def _run(x, ex: Execution) -> None:
     wall_start = time.time()
     try:
         progress(x.d, ex)
@@ -45,8 +55,6 @@ def run(x, ex: Execution) -> None:
         x.d.bus.forget(x.d.keys.execution(ex.id))
     except Exception:  # noqa: BLE001 - stopping: the bus may be gone
         log.debug("final progress of %s not sent", ex.id, exc_info=True)
-    finally:
-        handoff.release()
 
 
 def stream(x, ex: Execution) -> None:
