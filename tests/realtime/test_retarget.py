@@ -168,13 +168,10 @@ def test_a_goal_too_far_for_the_time_left_is_slowed_not_refused(cell):
     commands_within_limits(states, ex, panda)
 
 
-def test_a_pose_goal_moves_twice_and_the_hand_arrives_at_the_last(cell):
-    """A cartesian_dmp reach (learned from the hand's poses along the joint demo) retargeted to two new pose goals
-    while it runs: the pose DMP continues from its phase and the hand's planned pose and twist at the switch
-    point, warm-started IK gives the joints; the hand arrives at the last goal, and what the robot is told stays
-    within its limits, continuous across the switches."""
+def pose_reach(d, c):
+    """The panda at rest and a checked 4 s cartesian_dmp reach learned from the hand's poses along a joint demo:
+    (panda, the demo's hand positions, its orientations, the plan)."""
     from scipy.spatial.transform import Rotation
-    d, c, _ = cell
     at_rest(d)
     panda = d.robots.get("panda")
     t, X, _ = quintic(DEFAULT, DEFAULT + np.array([0.5, 0.3, 0, 0.3, 0, 0, 0]), 4.0, 201)
@@ -185,6 +182,17 @@ def test_a_pose_goal_moves_twice_and_the_hand_arrives_at_the_last(cell):
     model = c.call("learn", {"learner": "cartesian_dmp", "demos": [did]})["model"]["id"]
     plan = c.call("plan", {"model": model, "dt": 0.02, "seed": DEFAULT.tolist()})
     assert plan["check"]["ok"], [(v["value"], v["limit"]) for v in plan["check"]["limit_violations"][:3]]
+    return panda, P, O, plan
+
+
+def test_a_pose_goal_moves_twice_and_the_hand_arrives_at_the_last(cell):
+    """A cartesian_dmp reach (learned from the hand's poses along the joint demo) retargeted to two new pose goals
+    while it runs: the pose DMP continues from its phase and the hand's planned pose and twist at the switch
+    point, warm-started IK gives the joints; the hand arrives at the last goal, and what the robot is told stays
+    within its limits, continuous across the switches."""
+    from scipy.spatial.transform import Rotation
+    d, c, _ = cell
+    panda, P, O, plan = pose_reach(d, c)
     states = States(c)
     ex = c.call("execute", {"plan": plan["id"], "target": "panda"})["execution"]
     goals = [P[-1] + [0.0, 0.05, 0.03], P[-1] + [0.03, -0.03, 0.05]]
@@ -206,20 +214,10 @@ def test_a_pose_goal_moves_twice_and_the_hand_arrives_at_the_last(cell):
 
 def test_a_pose_goal_too_far_for_the_time_left_is_slowed_not_refused(cell):
     """Issue 43.5 for a pose-space remainder: a cartesian_dmp reach retargeted, with 1 s of its 4 s left, to a
-    hand goal too far for that time (1 s left; 0.46 m further). The pose DMP is slowed from its phase at the switch point (its joints by IK
-    along the slowed poses) instead of refused; the hand gets there and the commands keep the limits."""
-    from scipy.spatial.transform import Rotation
+    hand goal 0.46 m further. The pose DMP is slowed from its phase at the switch point (its joints by IK along
+    the slowed poses) instead of refused; the hand gets there and the commands keep the limits."""
     d, c, _ = cell
-    at_rest(d)
-    panda = d.robots.get("panda")
-    t, X, _ = quintic(DEFAULT, DEFAULT + np.array([0.5, 0.3, 0, 0.3, 0, 0, 0]), 4.0, 201)
-    P, R = panda.fk(panda.to_q(PANDA, X), "panda_hand_tcp")
-    O = Rotation.from_matrix(R).as_quat()
-    did = c.call("demos/add", {"robot": "panda", "space": "pose", "frame": "panda_hand_tcp", "t": t, "positions": P,
-                               "orientations": O})["id"]
-    model = c.call("learn", {"learner": "cartesian_dmp", "demos": [did]})["model"]["id"]
-    plan = c.call("plan", {"model": model, "dt": 0.02, "seed": DEFAULT.tolist()})
-    assert plan["check"]["ok"]
+    panda, P, O, plan = pose_reach(d, c)
     states = States(c)
     ex = c.call("execute", {"plan": plan["id"], "target": "panda"})["execution"]
     time.sleep(3.0)
