@@ -10,8 +10,9 @@ in-process; its command points come back in-process too), so every command point
 executor takes is time-stamped where it happens. The anchor is the same 6 s execution with nothing else
 running; the row's ratio is idle p99 / loaded p99 of the command period (1.0: the load costs nothing). Also
 reported: the worst period, the oldest joint state the executor saw at a command point, how each execution
-ended (an abort as stale would be the daemon's own latency), and how many refines were answered at once
-with ``conflict`` busy or ran.
+ended (an abort as stale would be the daemon's own latency), how many refines were answered at once
+with ``conflict`` busy or ran, and how often the simulated robot ran out of points (``follower_held``: a point
+that came after the segment before it had ended, so the reference held still in between: stop-and-go).
 """
 
 from __future__ import annotations
@@ -58,9 +59,11 @@ def _watch(d, c, plan) -> dict:
         if m.get("state") in ("done", "aborted"):
             final.update(m)
             done.set()
+    follower = d.simulators["panda"].follower
     try:
         d.simulators["panda"].set_state(PANDA, list(DEFAULT))
         time.sleep(0.3)
+        held = follower.starved
         reply = c.call("execute", {"plan": plan, "target": "panda"})
         sub = c.bus.subscribe(f"motiond/executions/{reply['execution']}", on_progress)
         done.wait(60)
@@ -70,7 +73,8 @@ def _watch(d, c, plan) -> dict:
     periods = np.diff(stamps) * 1e3
     return {"p50": float(np.median(periods)), "p99": float(np.percentile(periods, 99)),
             "max": float(periods.max()), "age_max": float(np.max(ages) * 1e3) if ages else float("nan"),
-            "state": final.get("state", "no end"), "reason": final.get("reason", "")}
+            "state": final.get("state", "no end"), "reason": final.get("reason", ""),
+            "held": int(follower.starved - held)}
 
 
 def rows() -> list[dict]:
@@ -113,11 +117,13 @@ def rows() -> list[dict]:
                 idle_p50_ms=idle["p50"], loaded_p50_ms=loaded["p50"], loaded_max_ms=loaded["max"],
                 idle_max_ms=idle["max"], state_age_max_ms=loaded["age_max"], idle_state_age_max_ms=idle["age_max"],
                 idle_end=idle["state"], loaded_end=f"{loaded['state']} {loaded['reason']}".strip(),
+                follower_held=loaded["held"], idle_follower_held=idle["held"],
                 heavy=",".join(sorted(map(str, outcomes)))),
             row("execution under a viewer's requests: command p99", viewer["p99"] / 1e3,
                 "the same execution, idle (p99)", idle["p99"] / 1e3, loaded_p50_ms=viewer["p50"],
                 loaded_max_ms=viewer["max"], state_age_max_ms=viewer["age_max"],
-                loaded_end=f"{viewer['state']} {viewer['reason']}".strip(), requests=viewer["requests"])]
+                loaded_end=f"{viewer['state']} {viewer['reason']}".strip(), requests=viewer["requests"],
+                follower_held=viewer["held"])]
 
 
 def _viewer_load(ep, model, watch) -> dict:

@@ -62,6 +62,8 @@ class Follower:
         self.segment = None          # [q0, v0, q1, v1 or None, duration, s]
         self.last_point = None       # (execution, t) of the last command point received
         self.pending: list = []      # (q1, v1 or None, duration) of points waiting for the segment to end
+        self.starved = 0             # points of an execution that came after the segment before had ended: the
+                                     #   reference held still between them (stop-and-go; a late command stream)
 
     @property
     def moving(self) -> bool:
@@ -98,6 +100,8 @@ class Follower:
         self.last_point = (msg.get("execution"), float(t)) if isinstance(t, (int, float)) else None
         if follows:
             duration = float(t - prev[1])
+            if self.segment is None and not msg.get("replace"):
+                self.starved += 1
             if msg.get("replace"):         # a brake from where the reference is: it takes over at once
                 self.pending = []
             elif self.segment is not None and len(self.pending) < self.MAX_PENDING:

@@ -302,6 +302,29 @@ def test_a_late_simulator_step_moves_the_arm_by_the_time_that_passed(sim):
     assert took == pytest.approx(2.0 / vmax, rel=0.05, abs=0.02)      # kept to the clock, not slowed by the stalls
 
 
+def test_the_follower_counts_the_points_that_came_after_it_had_run_out():
+    """``starved``: a point of an execution that came once the segment before it had ended (the reference held
+    still in between: a late command stream). A point queued while its predecessor's segment runs, the first
+    point, and a brake that replaces the queue do not count."""
+    from daemon.simulator import Follower
+    names = ["a"]
+    f = Follower(names, np.zeros(1), np.array([10.0]))
+    point = lambda t, q, **k: {"execution": "e", "t": t, "names": names, "positions": [q], **k}  # noqa: E731
+    f.command(point(0.0, 0.0))
+    f.command(point(0.01, 0.01))
+    f.command(point(0.02, 0.02))           # queued behind the segment being followed: on time
+    assert f.starved == 0
+    for _ in range(5):
+        f.advance(0.01)                    # both segments end; nothing is pending: the reference holds
+    assert f.segment is None
+    f.command(point(0.03, 0.03))           # late
+    assert f.starved == 1
+    for _ in range(3):
+        f.advance(0.01)
+    f.command(point(0.04, 0.035, replace=True))
+    assert f.starved == 1
+
+
 def test_the_followers_steps_at_once_are_its_steps_one_by_one_bit_for_bit():
     """A MuJoCo rollout takes a segment's reference in one call (``advance_many``): it must be what the steps
     taken one at a time give, to the bit, whether the segment is a Hermite one within the limits, a straight
