@@ -48,6 +48,7 @@ def checkpoint() -> None:
     now = time.monotonic()
     if now < _due[0]:
         return
+    me = threading.get_ident()          # a real-time thread's own work (a MuJoCo step) never waits for itself
     until = now + ACTIVE_S
     while True:
         with _lock:
@@ -55,7 +56,8 @@ def checkpoint() -> None:
                 if now > at + ACTIVE_S:          # gone, or stuck elsewhere: not waited for longer
                     del _wakes[ident]
             _due[0] = min(_wakes.values(), default=math.inf)
-        if now < _due[0] or now >= until:
+            others = min((at for ident, at in _wakes.items() if ident != me), default=math.inf)
+        if now < others or now >= until:
             return
         time.sleep(HANDOFF_S)
         now = time.monotonic()

@@ -139,3 +139,15 @@ def test_the_collector_leaves_what_existed_alone_while_an_execution_streams():
         handoff.motion_ended()
     assert gc.get_freeze_count() == 0
     del junk
+
+
+def test_a_real_time_thread_never_waits_for_itself(counted):
+    """The live MuJoCo simulator's step runs the same physics loop as a rollout, checkpoints included: in its own
+    thread, due itself, the checkpoint returns at once (it waited up to ACTIVE_S per step before)."""
+    handoff.sleep(0.0)                  # this thread: a real-time thread, due now
+    try:
+        for _ in range(100):
+            handoff.checkpoint()
+        assert counted.sleeps == 0
+    finally:
+        handoff.release()
