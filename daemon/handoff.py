@@ -48,7 +48,8 @@ def checkpoint() -> None:
     now = time.monotonic()
     if now < _due[0]:
         return
-    me = threading.get_ident()          # a real-time thread's own work (a MuJoCo step) never waits for itself
+    if threading.get_ident() in _wakes:
+        return                          # a real-time thread's own work (a MuJoCo step) waits for no one
     until = now + ACTIVE_S
     while True:
         with _lock:
@@ -56,8 +57,7 @@ def checkpoint() -> None:
                 if now > at + ACTIVE_S:          # gone, or stuck elsewhere: not waited for longer
                     del _wakes[ident]
             _due[0] = min(_wakes.values(), default=math.inf)
-            others = min((at for ident, at in _wakes.items() if ident != me), default=math.inf)
-        if now < others or now >= until:
+        if now < _due[0] or now >= until:
             return
         time.sleep(HANDOFF_S)
         now = time.monotonic()

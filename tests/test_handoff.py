@@ -141,10 +141,12 @@ def test_the_collector_leaves_what_existed_alone_while_an_execution_streams():
     del junk
 
 
-def test_a_real_time_thread_never_waits_for_itself(counted):
-    """The live MuJoCo simulator's step runs the same physics loop as a rollout, checkpoints included: in its own
-    thread, due itself, the checkpoint returns at once (it waited up to ACTIVE_S per step before)."""
+def test_a_real_time_thread_never_waits_in_a_checkpoint(counted):
+    """The live MuJoCo simulator's step runs the same physics loop as a rollout, checkpoints included: in a
+    real-time thread the checkpoint returns at once, for itself (it waited up to ACTIVE_S per step before) and
+    for another real-time thread that is due (real-time threads do not queue behind each other)."""
     handoff.sleep(0.0)                  # this thread: a real-time thread, due now
+    handoff._set(999, time.monotonic() - 0.001)          # and another one, due too
     try:
         for _ in range(100):
             handoff.checkpoint()
