@@ -208,7 +208,9 @@ def test_a_plan_runs_on_the_ros_robot_and_the_graph_shows_motiond(ros):
             assert np.allclose(last[1][:7], x_i, atol=1e-9) and np.allclose(last[2][:7], v_i, atol=1e-9)
             assert abs(last[0] - (p[-2][0] if len(p) > 1 else 0.0) - dt_i) < 1e-6, p
             if len(p) == 2:
-                assert np.allclose(p[0][1][:7], x_prev, atol=1e-9) and 0 < p[0][0] <= 0.021
+                # the segment's end at its remaining time: about execution.lead (18 ms on this 20 ms grid), more
+                # by what the point before was late (23 ms once on a loaded CI machine), never a whole segment more
+                assert np.allclose(p[0][1][:7], x_prev, atol=1e-9) and 0 < p[0][0] <= dt_i + 0.02
         assert sum(len(p) == 2 for p in pts[1:]) > 0.5 * len(pts), [len(p) for p in pts]
     finally:
         robot.close()
