@@ -10,8 +10,8 @@ and the releasing thread takes the GIL back within microseconds, before the woke
 0.7 ms (p99 0.16 ms): ``python -m benches --only handoff``.
 
 How. A real-time thread says when it wakes (:func:`sleep`, :func:`wait`). Request work calls
-:func:`checkpoint` in its hot loops (an IK descent step, a DMP integration step, a gate chunk, a refine
-episode, a jsonschema node, a decoded container). Once a real-time thread's wake-up time has passed, the
+:func:`checkpoint` in its hot loops (an IK descent step, a coupled DMP step, a tube pass, a MuJoCo physics
+step, a jsonschema node, every 1,024 decoded containers). Once a real-time thread's wake-up time has passed, the
 checkpoint sleeps :data:`HANDOFF_S` at a time until that thread sleeps again (it registers its next wake-up
 then), at most :data:`ACTIVE_S`. That releases the GIL for real, so the woken thread takes it and keeps it for
 its work. Between deadlines a checkpoint costs one clock reading.

@@ -7,7 +7,6 @@ reverse order of startup and closes the Zenoh session last so final messages
 
 from __future__ import annotations
 
-import gc
 import logging
 import os
 import sys
@@ -45,13 +44,11 @@ SWITCH_INTERVAL_S = 0.001  # [s] CPython's default 5 ms let a request's pure-Pyt
 
 
 def realtime_friendly() -> None:
-    """The interpreter tuned for the real-time threads (daemon/handoff.py has the GIL's other half): a shorter
-    switch interval (a command point waited up to 37 ms behind four refines and an ik; 15 ms with this), and
-    what was built at start frozen out of the collector (a full collection walked it: 25–57 ms pauses)."""
+    """The interpreter tuned for the real-time threads (daemon/handoff.py has the GIL's other half, and freezes
+    the collector's old objects while an execution streams): a shorter switch interval (a command point waited
+    up to 37 ms behind four refines and an ik; 15 ms with this)."""
     if sys.getswitchinterval() > SWITCH_INTERVAL_S:
         sys.setswitchinterval(SWITCH_INTERVAL_S)
-    gc.collect()
-    gc.freeze()
 
 
 class Daemon:
@@ -251,7 +248,6 @@ class Daemon:
         if self._lock_file is not None:
             self._lock_file.release()
             self._lock_file = None
-        gc.unfreeze()          # what this daemon built may be collected now (realtime_friendly)
 
     def __enter__(self):
         return self.start()

@@ -20,9 +20,9 @@ OVER = 6          # and at most this many past it ('!' ends a bar past the limit
 
 
 def ratios(t, X, names, robot_names, vmax, amax):
-    """(velocity ratio (T-1,), acceleration ratio (T-2,), the joint at each, the middle time of each) of the plan
-    (t, X) with joints ``names``, by finite differences: |Δx/Δt| over the velocity limit, the change of that
-    velocity over the mean Δt over the acceleration limit; the largest over the joints with a finite limit."""
+    """(velocity ratios (T-1, k), acceleration ratios (T-2, k), the times of each) of the plan (t, X) with joints
+    ``names``, by finite differences: |Δx/Δt| over the velocity limit, the change of that velocity over the mean
+    Δt over the acceleration limit (a joint without a limit: 0)."""
     t = np.asarray(t, dtype=float)
     X = np.asarray(X, dtype=float).reshape(len(t), -1)
     col = [robot_names.index(n) for n in names]
@@ -31,23 +31,27 @@ def ratios(t, X, names, robot_names, vmax, amax):
     dt = np.diff(t)
     V = np.diff(X, axis=0) / dt[:, None]
     A = np.diff(V, axis=0) / (0.5 * (dt[1:] + dt[:-1]))[:, None]
-    rv = np.abs(V) / v_lim
-    ra = np.abs(A) / a_lim
-    return rv, ra, 0.5 * (t[1:] + t[:-1]), t[1:-1]
+    return np.abs(V) / v_lim, np.abs(A) / a_lim, 0.5 * (t[1:] + t[:-1]), t[1:-1]
 
 
-def chart(t, X, names, robot_names, vmax, amax, rows: int = 20) -> str:
-    """The chart: ``rows`` time slices, in each the largest velocity and acceleration ratio and the joint."""
-    rv, ra, tv, ta = ratios(t, X, names, robot_names, vmax, amax)
+def largest(r: np.ndarray) -> float:
+    """The largest finite ratio (0 for none)."""
+    return float(np.max(r[np.isfinite(r)], initial=0.0))
+
+
+def chart(names, rv, ra, tv, ta, t0: float, t1: float, rows: int = 20) -> str:
+    """The chart of :func:`ratios`: ``rows`` time slices of [t0, t1], in each the largest velocity and
+    acceleration ratio and the joint."""
     if rv.size == 0:
         return "(one point: nothing moves)"
-    edges = np.linspace(float(t[0]), float(t[-1]), rows + 1)
-    lines = [f"{'t [s]':>8}  {'velocity / limit':<{BAR + OVER + 15}}  acceleration / limit"]
+    width = BAR + OVER + 15
+    edges = np.linspace(t0, t1, rows + 1)
+    lines = [f"{'t [s]':>8}  {'velocity / limit':<{width}}  acceleration / limit"]
 
     def cell(r, tt, lo, hi):
         sel = (tt >= lo) & (tt <= hi)
         if not sel.any() or not np.isfinite(r[sel]).any():
-            return " " * (BAR + OVER + 15)
+            return " " * width
         m = np.where(np.isfinite(r[sel]), r[sel], -1.0)
         k, j = np.unravel_index(int(np.argmax(m)), m.shape)
         x = float(m[k, j])
@@ -55,12 +59,9 @@ def chart(t, X, names, robot_names, vmax, amax, rows: int = 20) -> str:
         over = x > 1.0 + 1e-9
         bar = ("#" * min(BAR, n)).ljust(BAR) + "|" + (("#" * max(0, min(OVER, n - BAR)) + "!") if over else "")
         return f"{bar:<{BAR + OVER + 2}} {x:5.2f} {names[j][-6:]:>6}"
-    for i in range(rows):
-        lo, hi = edges[i], edges[i + 1]
-        lines.append(f"{lo:8.3f}  {cell(rv, tv, lo, hi):<{BAR + OVER + 15}}  {cell(ra, ta, lo, hi)}")
-    worst_v = float(np.nanmax(np.where(np.isfinite(rv), rv, np.nan), initial=0.0))
-    worst_a = float(np.nanmax(np.where(np.isfinite(ra), ra, np.nan), initial=0.0)) if ra.size else 0.0
-    lines.append(f"largest: velocity {worst_v:.2f} × its limit, acceleration {worst_a:.2f} × its limit "
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        lines.append(f"{lo:8.3f}  {cell(rv, tv, lo, hi):<{width}}  {cell(ra, ta, lo, hi)}")
+    lines.append(f"largest: velocity {largest(rv):.2f} × its limit, acceleration {largest(ra):.2f} × its limit "
                  "('|' marks the limit; '!' a slice past it)")
     return "\n".join(lines)
 
@@ -96,15 +97,13 @@ def timing_run(args) -> int:
     if unknown:
         print(f"motiond: timing: joint(s) {unknown} are not joints of {robot}", file=sys.stderr)
         return 1
-    text = chart(p["t"], p["positions"], names, desc["joint_names"], desc["velocity_limits"],
-                 desc["acceleration_limits"], rows=args.rows)
+    rv, ra, tv, ta = ratios(p["t"], p["positions"], names, desc["joint_names"], desc["velocity_limits"],
+                            desc["acceleration_limits"])
     if args.json:
-        rv, ra, _, _ = ratios(p["t"], p["positions"], names, desc["joint_names"], desc["velocity_limits"],
-                              desc["acceleration_limits"])
-        fin = lambda r: float(np.nanmax(np.where(np.isfinite(r), r, np.nan), initial=0.0)) if r.size else 0.0  # noqa: E731
-        print(json.dumps({"robot": robot, "velocity_ratio_max": fin(rv), "acceleration_ratio_max": fin(ra)}))
+        print(json.dumps({"robot": robot, "velocity_ratio_max": largest(rv), "acceleration_ratio_max": largest(ra)}))
     else:
-        print(text)
+        t = np.asarray(p["t"], dtype=float)
+        print(chart(names, rv, ra, tv, ta, float(t[0]), float(t[-1]), rows=args.rows))
     return 0
 
 

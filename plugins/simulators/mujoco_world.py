@@ -270,7 +270,6 @@ class World:
                 f.command({"execution": "rollout", "t": float(t[i]), "names": self.names, "positions": X[i],
                            "velocities": None if V is None else V[i]})
             n, t_seg = 0, now          # the physics steps up to this point's time, from the segment's start
-            checkpoint()
             while now < ti - 1e-12:
                 now += dt
                 n += 1
