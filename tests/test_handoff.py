@@ -134,7 +134,9 @@ def test_the_collector_leaves_what_existed_alone_while_an_execution_streams():
         assert frozen >= 1000
         handoff.motion_started()                      # a second execution on another robot
         handoff.motion_ended()
-        assert gc.get_freeze_count() >= frozen        # still frozen: one execution streams
+        # still frozen: one execution streams (other threads of this process may free a few frozen objects,
+        # so the count can drop by those, never back to what an unfreeze leaves)
+        assert gc.get_freeze_count() >= len(junk)
     finally:
         handoff.motion_ended()
     assert gc.get_freeze_count() == 0
