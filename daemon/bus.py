@@ -144,7 +144,74 @@ class Shares:
             self._held[key] = max(0, self._held.get(key, 0) - 1)
 
 
-class Bus:
+class OtherProtocols:
+    """What a driver needs of the bus to speak another protocol on it (ROS 2 over rmw_zenoh): raw samples with
+    attachments, raw queries, and the graph's liveliness tokens. Mixed into :class:`Bus` (its session, lock,
+    publishers and entities)."""
+
+    def publish_raw(self, key: str, payload: bytes, attachment: bytes | None = None) -> None:
+        """Publish bytes that are not motiond's msgpack (another protocol's wire format, e.g. ROS 2's CDR over
+        rmw_zenoh), with an optional attachment."""
+        with self._lock:
+            pub = self._publishers.get(key)
+            if pub is None:
+                pub = self._publishers[key] = self.session.declare_publisher(key)
+        if attachment is None:
+            pub.put(payload)
+        else:
+            pub.put(payload, attachment=attachment)
+
+    def subscribe_raw(self, key: str, callback: Callable[[bytes, str, bytes | None], None]):
+        """``callback(payload, key, attachment or None)`` per sample, in Zenoh's receiving thread (keep it short)."""
+        def on_sample(sample):
+            try:
+                att = sample.attachment
+                callback(sample.payload.to_bytes(), str(sample.key_expr), None if att is None else att.to_bytes())
+            except Exception:  # noqa: BLE001
+                log.error("error in subscriber %s:\n%s", key, traceback.format_exc())
+        try:
+            handler = zenoh.handlers.Callback(on_sample, indirect=False)
+        except (AttributeError, TypeError):
+            handler = on_sample
+        sub = self.session.declare_subscriber(key, handler)
+        self._entities.append(sub)
+        return sub
+
+    def query_raw(self, key: str, payload: bytes, attachment: bytes | None,
+                  callback: Callable[[bool, bytes, bytes | None], None], timeout: float) -> None:
+        """Query ``key`` in another protocol's format (a ROS 2 service over rmw_zenoh: every complete
+        queryable, latest consolidation, as rmw_zenoh's clients do) without waiting: ``callback(ok, payload,
+        attachment)`` per reply, in Zenoh's thread (keep it short); no reply within ``timeout`` is no call."""
+        def on_reply(reply):
+            try:
+                r = reply.ok if reply.ok is not None else reply.err
+                ok = reply.ok is not None
+                att = getattr(r, "attachment", None)
+                callback(ok, r.payload.to_bytes(), None if att is None else att.to_bytes())
+            except Exception:  # noqa: BLE001
+                log.error("error in the reply handler of %s:\n%s", key, traceback.format_exc())
+        self.session.get(key, on_reply, payload=payload, attachment=attachment, timeout=timeout,
+                         target=zenoh.QueryTarget.ALL_COMPLETE, consolidation=zenoh.ConsolidationMode.LATEST)
+
+    def token(self, key: str):
+        tok = self.session.liveliness().declare_token(key)
+        self._entities.append(tok)
+        return tok
+
+    def alive(self, key: str, timeout: float = 2.0) -> list[str]:
+        return [str(r.ok.key_expr) for r in self.session.liveliness().get(key, timeout=timeout) if r.ok is not None]
+
+    def watch_alive(self, key: str, callback: Callable[[str, bool], None]) -> None:
+        """``callback(token_key, alive)`` whenever a liveliness token matching ``key`` appears or goes."""
+        def on_sample(sample):
+            try:
+                callback(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+            except Exception:  # noqa: BLE001 - never let an exception into zenoh's thread
+                log.exception("liveliness watcher of %s failed", key)
+        self._entities.append(self.session.liveliness().declare_subscriber(key, on_sample))
+
+
+class Bus(OtherProtocols):
     def __init__(self, conf: "zenoh.Config", workers: int = 4, light_workers: int = 2, long_workers: int = 2,
                  long_queue: int = 8):
         try:
@@ -326,34 +393,6 @@ class Bus:
                     jpub = self._publishers[json_key] = self.session.declare_publisher(json_key, encoding=JSON)
             jpub.put(codec.msgpack_to_json(payload))
 
-    def publish_raw(self, key: str, payload: bytes, attachment: bytes | None = None) -> None:
-        """Publish bytes that are not motiond's msgpack (another protocol's wire format, e.g. ROS 2's CDR over
-        rmw_zenoh), with an optional attachment."""
-        with self._lock:
-            pub = self._publishers.get(key)
-            if pub is None:
-                pub = self._publishers[key] = self.session.declare_publisher(key)
-        if attachment is None:
-            pub.put(payload)
-        else:
-            pub.put(payload, attachment=attachment)
-
-    def subscribe_raw(self, key: str, callback: Callable[[bytes, str, bytes | None], None]):
-        """``callback(payload, key, attachment or None)`` per sample, in Zenoh's receiving thread (keep it short)."""
-        def on_sample(sample):
-            try:
-                att = sample.attachment
-                callback(sample.payload.to_bytes(), str(sample.key_expr), None if att is None else att.to_bytes())
-            except Exception:  # noqa: BLE001
-                log.error("error in subscriber %s:\n%s", key, traceback.format_exc())
-        try:
-            handler = zenoh.handlers.Callback(on_sample, indirect=False)
-        except (AttributeError, TypeError):
-            handler = on_sample
-        sub = self.session.declare_subscriber(key, handler)
-        self._entities.append(sub)
-        return sub
-
     def zid(self) -> str:
         """This session's Zenoh id, as hex."""
         return str(self.session.info.zid())
@@ -406,23 +445,6 @@ class Bus:
         if isinstance(eps, dict):          # per-mode endpoints {peer: [...], router: [...]}
             eps = [e for v in eps.values() for e in (v or [])]
         return [str(e) for e in eps or []]
-
-    def token(self, key: str):
-        tok = self.session.liveliness().declare_token(key)
-        self._entities.append(tok)
-        return tok
-
-    def alive(self, key: str, timeout: float = 2.0) -> list[str]:
-        return [str(r.ok.key_expr) for r in self.session.liveliness().get(key, timeout=timeout) if r.ok is not None]
-
-    def watch_alive(self, key: str, callback: Callable[[str, bool], None]) -> None:
-        """``callback(token_key, alive)`` whenever a liveliness token matching ``key`` appears or goes."""
-        def on_sample(sample):
-            try:
-                callback(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
-            except Exception:  # noqa: BLE001 - never let an exception into zenoh's thread
-                log.exception("liveliness watcher of %s failed", key)
-        self._entities.append(self.session.liveliness().declare_subscriber(key, on_sample))
 
     # ---- querying ----
     def get(self, key: str, payload: bytes = b"", timeout: float = 10.0, json: bool = False) -> list[tuple[bool, bytes]]:

@@ -134,6 +134,12 @@ class PluginContext:
         short; an exception is logged). ``unsubscribe`` ends it."""
         return self._d.bus.subscribe_raw(key, callback)
 
+    def query_bytes(self, key: str, payload: bytes, attachment: bytes | None,
+                    callback: Callable[[bool, bytes, bytes | None], None], timeout: float = 2.0) -> None:
+        """Call a service in another protocol's format (a ROS 2 service over rmw_zenoh) without waiting:
+        ``callback(ok, payload, attachment)`` per reply, in Zenoh's thread (keep it short)."""
+        self._d.bus.query_raw(key, payload, attachment, callback, timeout)
+
     def token(self, key: str):
         """Declare a liveliness token (a ROS 2 node's graph presence): it lasts while the daemon runs, or until
         ``undeclare()`` on what this returns."""

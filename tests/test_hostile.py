@@ -721,10 +721,15 @@ def test_request_work_that_holds_the_process_up_does_not_look_like_a_silent_robo
     is this daemon's silence. Two hold-ups of 0.3 s or more during a 1.5 s execution: it ends done."""
     d, c = sim
     put(d, DEFAULT)
-    blob = msgpack.packb([{}] * 2_500_000)
-    t0 = time.perf_counter()
-    msgpack.unpackb(blob)
-    hold = time.perf_counter() - t0                     # one C call holding the GIL for this long
+    n = 2_500_000
+    for _ in range(3):                                   # sized on this machine: a hold-up of at least 0.2 s
+        blob = msgpack.packb([{}] * n)
+        t0 = time.perf_counter()
+        msgpack.unpackb(blob)
+        hold = time.perf_counter() - t0                 # one C call holding the GIL for this long
+        if hold > 0.2:
+            break
+        n = int(n * 0.25 / max(hold, 0.01))
     t, X, V = quintic(DEFAULT, DEFAULT + [0.6, 0, 0, 0, 0, 0, 0], 1.5, 76)
     progress = Progress(c)
     c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V}, "target": "panda"})

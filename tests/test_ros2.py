@@ -58,15 +58,20 @@ class StandIn:
         m = self.ts.deserialize_cdr(sample.payload.to_bytes(), "trajectory_msgs/msg/JointTrajectory")
         pts = [(p.time_from_start.sec + p.time_from_start.nanosec * 1e-9, np.array(p.positions),
                 np.array(p.velocities)) for p in m.points]
+        self.follow(list(m.joint_names), pts)
+
+    def follow(self, names, pts):
+        """Replace the trajectory as a JTC does: a spline from where the arm is through ``pts`` (the empty
+        trajectory holds)."""
         now = time.monotonic()
         with self.lock:
             self._advance_locked(now)
-            self.received.append((time.time(), list(m.joint_names), pts))
+            self.received.append((time.time(), names, pts))
             if not pts:
                 self.segment = None              # the empty trajectory: hold where you are
                 self.v[:] = 0
                 return
-            idx = [NAMES.index(n) for n in m.joint_names]
+            idx = [NAMES.index(n) for n in names]
             knots = [(0.0, self.q.copy(), self.v.copy())]     # a JTC splines from where it is through the points
             for T, q1, v1 in pts:
                 Q1, V1 = self.q.copy(), np.zeros(len(NAMES))
@@ -203,15 +208,19 @@ def test_a_plan_runs_on_the_ros_robot_and_the_graph_shows_motiond(ros):
         # it follows that segment's end point at its remaining time (the spline keeps the checked curve)
         pts = [p for _, names, p in got if p]
         assert len(pts) == len(t) and all(names[:7] == PANDA for _, names, p in got)
+        left = []
         for p, dt_i, x_i, v_i, x_prev in zip(pts[1:], np.diff(t), X[1:], V[1:], X[:-1]):
             last = p[-1]
             assert np.allclose(last[1][:7], x_i, atol=1e-9) and np.allclose(last[2][:7], v_i, atol=1e-9)
             assert abs(last[0] - (p[-2][0] if len(p) > 1 else 0.0) - dt_i) < 1e-6, p
             if len(p) == 2:
-                # the segment's end at its remaining time: about execution.lead (18 ms on this 20 ms grid), more
-                # by what the point before was late (23 ms once on a loaded CI machine), never a whole segment more
-                assert np.allclose(p[0][1][:7], x_prev, atol=1e-9) and 0 < p[0][0] <= dt_i + 0.02
+                assert np.allclose(p[0][1][:7], x_prev, atol=1e-9) and p[0][0] > 0
+                left.append(p[0][0])
         assert sum(len(p) == 2 for p in pts[1:]) > 0.5 * len(pts), [len(p) for p in pts]
+        # the segment's end at its remaining time: about execution.lead (18 ms on this 20 ms grid), more by what
+        # the point before was late (up to 41 ms on a loaded machine, where a late point shifts the controller's
+        # timeline); it never accumulates: the median stays the lead
+        assert np.median(left) <= 0.02 + 0.003 and max(left) < 0.1, left
     finally:
         robot.close()
 
@@ -323,7 +332,7 @@ def test_malformed_cdr_is_counted_never_fatal(ros):
 
 def test_a_bad_driver_table_is_refused_at_start_naming_the_key(tmp_path):
     from daemon.errors import StartError
-    for table, words in [({"controller": "/c", "interface": "action"}, "interface: 'action' is not supported yet"),
+    for table, words in [({"controller": "/c", "interface": "actions"}, "interface: 'actions' is neither"),
                          ({"controler": "/c"}, "controler: unknown option"),
                          ({"controller": "/c", "domain_id": 999}, "domain_id: 999"),
                          ({}, "controller: missing")]:

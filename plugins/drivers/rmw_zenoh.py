@@ -23,10 +23,108 @@ JOINT_STATE = "sensor_msgs/msg/JointState"
 JOINT_TRAJECTORY = "trajectory_msgs/msg/JointTrajectory"
 
 
+FOLLOW_JOINT_TRAJECTORY = "control_msgs/action/FollowJointTrajectory"
+CANCEL_GOAL = "action_msgs/srv/CancelGoal"
+
+# control_msgs is not in rosbags' Jazzy store: its definitions as control_msgs 5.x (Jazzy, and Humble's 4.x) has
+# them (comments dropped; constants do not enter a type's hash)
+CONTROL_MSGS = {
+    "control_msgs/msg/JointTolerance": "string name\nfloat64 position\nfloat64 velocity\nfloat64 acceleration\n",
+    "control_msgs/msg/JointComponentTolerance":
+        "uint16 X_AXIS=1\nuint16 Y_AXIS=2\nuint16 Z_AXIS=3\nuint16 TRANSLATION=4\nuint16 ROTATION=5\n"
+        "string joint_name\nuint16 component\nfloat64 position\nfloat64 velocity\nfloat64 acceleration\n",
+}
+FJT_GOAL = ("trajectory_msgs/msg/JointTrajectory trajectory\n"
+            "trajectory_msgs/msg/MultiDOFJointTrajectory multi_dof_trajectory\n"
+            "control_msgs/msg/JointTolerance[] path_tolerance\n"
+            "control_msgs/msg/JointComponentTolerance[] component_path_tolerance\n"
+            "control_msgs/msg/JointTolerance[] goal_tolerance\n"
+            "control_msgs/msg/JointComponentTolerance[] component_goal_tolerance\n"
+            "builtin_interfaces/msg/Duration goal_time_tolerance\n")
+FJT_RESULT = ("int32 SUCCESSFUL=0\nint32 INVALID_GOAL=-1\nint32 INVALID_JOINTS=-2\nint32 OLD_HEADER_TIMESTAMP=-3\n"
+              "int32 PATH_TOLERANCE_VIOLATED=-4\nint32 GOAL_TOLERANCE_VIOLATED=-5\n"
+              "int32 error_code\nstring error_string\n")
+FJT_FEEDBACK = ("std_msgs/msg/Header header\nstring[] joint_names\n"
+                "trajectory_msgs/msg/JointTrajectoryPoint desired\ntrajectory_msgs/msg/JointTrajectoryPoint actual\n"
+                "trajectory_msgs/msg/JointTrajectoryPoint error\nstring[] multi_dof_joint_names\n"
+                "trajectory_msgs/msg/MultiDOFJointTrajectoryPoint multi_dof_desired\n"
+                "trajectory_msgs/msg/MultiDOFJointTrajectoryPoint multi_dof_actual\n"
+                "trajectory_msgs/msg/MultiDOFJointTrajectoryPoint multi_dof_error\n")
+# Jazzy's service_msgs/msg/ServiceEventInfo: rosbags 0.11.9 has client_gid as char[16], which gives every
+# service type a hash no ROS 2 node uses; as uint8[16] the services' hashes are the published ones (checked
+# against example_interfaces/action/Fibonacci's and action_msgs/srv/CancelGoal's keys in tests/test_ros2.py)
+SERVICE_EVENT_INFO = ("uint8 REQUEST_SENT=0\nuint8 REQUEST_RECEIVED=1\nuint8 RESPONSE_SENT=2\n"
+                      "uint8 RESPONSE_RECEIVED=3\nuint8 event_type\nbuiltin_interfaces/msg/Time stamp\n"
+                      "uint8[16] client_gid\nint64 sequence_number\n")
+
+
+def parse_types(text: str, name: str) -> dict:
+    """rosbags' parse of one definition, its names as ROS 2 spells them (it files ``pkg/srv/X`` as
+    ``pkg/srv/msg/X``)."""
+    from rosbags.typesys import get_types_from_msg
+    from rosbags.typesys.base import Nodetype
+
+    def fix(n):
+        return n.replace("/srv/msg/", "/srv/")
+
+    def field(d):
+        kind, rest = d
+        if kind == Nodetype.NAME:
+            return (kind, fix(rest))
+        if kind in (Nodetype.ARRAY, Nodetype.SEQUENCE):
+            return (kind, (field(rest[0]), rest[1]))
+        return d
+    return {fix(k): (consts, [(f, field(d)) for f, d in fields])
+            for k, (consts, fields) in get_types_from_msg(text, name).items()}
+
+
+def service_types(name: str, request: str, response: str) -> dict:
+    """A service's types as rosidl derives them: ``<name>_Request``, ``_Response``, ``_Event`` (the service
+    introspection message) and ``<name>`` itself (request_message, response_message, event_message)."""
+    out = {}
+    out.update(parse_types(request, f"{name}_Request"))
+    out.update(parse_types(response, f"{name}_Response"))
+    out.update(parse_types(f"service_msgs/msg/ServiceEventInfo info\n{name}_Request[<=1] request\n"
+                           f"{name}_Response[<=1] response\n", f"{name}_Event"))
+    out.update(parse_types(f"{name}_Request request_message\n{name}_Response response_message\n"
+                           f"{name}_Event event_message\n", name))
+    return out
+
+
+def action_types(name: str, goal: str, result: str, feedback: str) -> dict:
+    """An action's types as rosidl derives them (rosidl_parser's ``Action``): Goal, Result, Feedback, the
+    SendGoal and GetResult services and the FeedbackMessage."""
+    out = {}
+    out.update(parse_types(goal, f"{name}_Goal"))
+    out.update(parse_types(result, f"{name}_Result"))
+    out.update(parse_types(feedback, f"{name}_Feedback"))
+    out.update(service_types(f"{name}_SendGoal", f"unique_identifier_msgs/msg/UUID goal_id\n{name}_Goal goal\n",
+                             "bool accepted\nbuiltin_interfaces/msg/Time stamp\n"))
+    out.update(service_types(f"{name}_GetResult", "unique_identifier_msgs/msg/UUID goal_id\n",
+                             f"int8 status\n{name}_Result result\n"))
+    out.update(parse_types(f"unique_identifier_msgs/msg/UUID goal_id\n{name}_Feedback feedback\n",
+                           f"{name}_FeedbackMessage"))
+    return out
+
+
+def register(ts, types: dict) -> None:
+    """Add types to a store (what it has already is kept: ROS 2's definitions do not change within a distro)."""
+    ts.register({k: v for k, v in types.items() if k not in ts.fielddefs})
+
+
 @lru_cache(maxsize=1)
 def typestore():
     from rosbags.typesys import Stores, get_typestore
-    return get_typestore(Stores.ROS2_JAZZY)
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    ts.fielddefs.update(parse_types(SERVICE_EVENT_INFO, "service_msgs/msg/ServiceEventInfo"))
+    for name, text in CONTROL_MSGS.items():
+        register(ts, parse_types(text, name))
+    register(ts, action_types(FOLLOW_JOINT_TRAJECTORY, FJT_GOAL, FJT_RESULT, FJT_FEEDBACK))
+    register(ts, service_types(CANCEL_GOAL, "action_msgs/msg/GoalInfo goal_info\n",
+                               "int8 ERROR_NONE=0\nint8 ERROR_REJECTED=1\nint8 ERROR_UNKNOWN_GOAL_ID=2\n"
+                               "int8 ERROR_GOAL_TERMINATED=3\nint8 return_code\n"
+                               "action_msgs/msg/GoalInfo[] goals_canceling\n"))
+    return ts
 
 
 def dds_type(msgtype: str) -> str:
@@ -49,6 +147,14 @@ def topic_name(topic: str, namespace: str = "") -> str:
 
 def data_key(domain: int, topic: str, msgtype: str) -> str:
     return f"{domain}/{topic.strip('/')}/{dds_type(msgtype)}/{type_hash(msgtype)}"
+
+
+def action_keys(domain: int, action: str, action_type: str = FOLLOW_JOINT_TRAJECTORY) -> dict:
+    """An action's services as rmw_zenoh maps them (``<action>/_action/send_goal`` etc.): role → (name, type)."""
+    name = action.rstrip("/")
+    return {"send_goal": (f"{name}/_action/send_goal", f"{action_type}_SendGoal"),
+            "get_result": (f"{name}/_action/get_result", f"{action_type}_GetResult"),
+            "cancel_goal": (f"{name}/_action/cancel_goal", CANCEL_GOAL)}
 
 
 def mangle(name: str) -> str:

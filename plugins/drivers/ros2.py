@@ -8,7 +8,8 @@ install). Configured so::
     domain_id = 0                          # ROS_DOMAIN_ID
     joint_states = "/joint_states"         # sensor_msgs/msg/JointState in
     controller = "/panda_arm_controller"   # a JointTrajectoryController
-    interface = "topic"                    # <controller>/joint_trajectory ("action" is not supported yet)
+    interface = "topic"                    # <controller>/joint_trajectory, or "action":
+                                           # <controller>/follow_joint_trajectory (plugins/drivers/ros2_action.py)
 
 and started with ``motiond run --config motiond.toml --connect tcp/<rmw_zenohd host>:7447``.
 
@@ -22,9 +23,13 @@ and started with ``motiond run --config motiond.toml --connect tcp/<rmw_zenohd h
   early; one that comes while the controller is still on the segment before it is sent after that segment's end
   point (two points: the end of the current segment at its time, then the new one).
   Points are streamed, not sent whole, so braking, retargets and cancel act on the next point.
-* ``{stop: true}`` (braking's end, cancel, SIGTERM) sends the empty trajectory: the controller holds position.
-* ``execute`` is refused (``unsafe``, reason ``no_controller``) while no subscriber of the controller's topic is
-  in the ROS graph (its liveliness token), naming the controller and the domain.
+  With ``interface = "action"`` each of those trajectories is a FollowJointTrajectory goal instead
+  (:mod:`plugins.drivers.ros2_action`).
+* ``{stop: true}`` (braking's end, cancel, SIGTERM) sends the empty trajectory (the action: cancels its goals):
+  the controller holds position.
+* ``execute`` is refused (``unsafe``, reason ``no_controller``) while no subscriber of the controller's topic
+  (the action: no server of its ``send_goal``) is in the ROS graph (its liveliness token), naming the
+  controller and the domain.
 * The daemon is a ROS node (``motiond_<robot>``): its node, its JointState subscription and its JointTrajectory
   publisher are liveliness tokens, so ``ros2 node list`` and ``ros2 topic list -v`` show them.
 """
@@ -73,9 +78,9 @@ class Ros2Driver:
         if not isinstance(domain, int) or isinstance(domain, bool) or not 0 <= domain <= 232:
             raise ConfigError(f"domain_id: {domain!r} is not a ROS domain id (an integer 0 … 232)")
         interface = options.get("interface", "topic")
-        if interface != "topic":
-            raise ConfigError(f"interface: {interface!r} is not supported yet; use 'topic' "
-                              "(<controller>/joint_trajectory)")
+        if interface not in ("topic", "action"):
+            raise ConfigError(f"interface: {interface!r} is neither 'topic' (<controller>/joint_trajectory) nor "
+                              "'action' (<controller>/follow_joint_trajectory)")
         if "controller" not in options:
             raise ConfigError("controller: missing: the JointTrajectoryController's name, e.g. /panda_arm_controller")
         self.ctx, self.robot, self.domain = context, robot, domain
@@ -83,6 +88,12 @@ class Ros2Driver:
         self.state_topic = rz.topic_name(ros_name(options.get("joint_states", "/joint_states"), "joint_states"))
         self.node = ros_name(options.get("node", f"motiond_{robot}"), "node").strip("/")
         self.command_topic = f"{self.controller}/joint_trajectory"
+        self.action = None
+        if interface == "action":
+            from .ros2_action import FollowJointTrajectory
+            self.action = FollowJointTrajectory(self, f"{self.controller}/follow_joint_trajectory")
+        # the controller's entity in the graph: its topic's subscription, or its action's send_goal server
+        self._wanted = ("MS", self.command_topic) if self.action is None else ("SS", self.action.send_goal_name)
         self.joints = list(context.robot(robot).joint_names)
         self._pub = rz.Publication()
         self._subscribers: set[str] = set()        # the controller topic's subscription tokens in the graph
@@ -101,15 +112,18 @@ class Ros2Driver:
         self._entities.append(ctx.token(rz.node_token(d, zid, 0, self.node)))
         self._entities.append(ctx.token(rz.entity_token(d, zid, 0, 1, "MS", self.node, self.state_topic,
                                                         rz.JOINT_STATE, rz.SUBSCRIBER_QOS)))
-        self._entities.append(ctx.token(rz.entity_token(d, zid, 0, 2, "MP", self.node, self.command_topic,
-                                                        rz.JOINT_TRAJECTORY)))
+        if self.action is None:
+            self._entities.append(ctx.token(rz.entity_token(d, zid, 0, 2, "MP", self.node, self.command_topic,
+                                                            rz.JOINT_TRAJECTORY)))
+        else:
+            self._entities.extend(ctx.token(k) for k in self.action.tokens(zid, 2))
         self._state_sub = ctx.subscribe_bytes(rz.data_key(d, self.state_topic, rz.JOINT_STATE), self._on_state)
         self._cmd_sub = ctx.subscribe(ctx.keys.command(self.robot), self._on_command)
         pattern = f"@ros2_lv/{d}/**"
         ctx.watch_alive(pattern, self._on_token)
         threading.Thread(target=self._look, args=(pattern,), name=f"ros2-graph-{self.robot}", daemon=True).start()
         ctx.log.info("ros2 driver of %s: %s in, %s out (domain %d)", self.robot, self.state_topic,
-                     self.command_topic, d)
+                     self.command_topic if self.action is None else self.action.action, d)
 
     def _look(self, pattern: str) -> None:
         for key in self.ctx.alive(pattern, timeout=2.0):
@@ -122,17 +136,21 @@ class Ros2Driver:
         with self._lock:
             if self._subscribers:
                 return None
-        return (f"robot {self.robot!r} is driven through ROS 2 and no subscriber of {self.command_topic} is in the "
-                f"graph of domain {self.domain}: is the controller {self.controller} loaded and active, and "
-                "rmw_zenohd reachable?")
+        what = (f"no subscriber of {self.command_topic}" if self.action is None
+                else f"no server of the action {self.action.action}")
+        return (f"robot {self.robot!r} is driven through ROS 2 and {what} is in the graph of domain "
+                f"{self.domain}: is the controller {self.controller} loaded and active, and rmw_zenohd reachable?")
 
     def stats(self) -> dict:
-        return dict(self.counts)
+        out = dict(self.counts)
+        if self.action is not None:
+            out["action"] = self.action.stats()
+        return out
 
     # ---- the graph ----
     def _on_token(self, key: str, alive: bool) -> None:
         e = rz.parse_entity(key)
-        if e is None or e["kind"] != "MS" or e["topic"] != self.command_topic:
+        if e is None or (e["kind"], e["topic"]) != self._wanted:
             return
         with self._lock:
             (self._subscribers.add if alive else self._subscribers.discard)(key)
@@ -179,7 +197,10 @@ class Ros2Driver:
             self._last_t = None
             self._segment_end = self._last_point = None
             self.counts["stops"] += 1
-            self._send(rz.joint_trajectory(names, []))
+            if self.action is not None:
+                self.action.stop()
+            else:
+                self._send(rz.joint_trajectory(names, []))
             return
         sent = list(msg.get("names") or [])
         cols = [sent.index(n) for n in names if n in sent]
@@ -208,7 +229,10 @@ class Ros2Driver:
         self._last_t = (ex, t)
         self._last_point = (q, v)
         self.counts["trajectories"] += 1
-        self._send(rz.joint_trajectory(names, points))
+        if self.action is not None:
+            self.action.send(rz.joint_trajectory(names, points), ex)
+        else:
+            self._send(rz.joint_trajectory(names, points))
 
     def _send(self, traj) -> None:
         stamp = time.time_ns()
