@@ -196,6 +196,9 @@ class Daemon:
             if fields is not None:
                 msg = {k: v for k, v in msg.items() if k != "fields"}
             reply = method(msg, key) if with_key else method(msg)
+            fit = getattr(method, "fit", None)      # a default reply cut to a budget (describe's 4 KB)
+            if fit is not None and fields is None:
+                reply = fit(reply, msg)
             out = codec.pack(reply)
             if check_replies:
                 problems = schemas.errors(reply_schema, codec.unpack(out, 1 << 40))

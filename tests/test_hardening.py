@@ -355,6 +355,36 @@ def test_a_constrained_client_asks_for_a_small_reply(ctx):
 
 
 
+def test_describe_of_a_robot_of_many_joints_fits_a_default_zenoh_pico_client(tmp_path):
+    """Issue 45.8: tiago's and talos's describe were 7.3 and 7.0 KB, past the 4 KB a default zenoh-pico client
+    reassembles (it gets nothing). Without detail the reply now fits: every required field, the optional ones in
+    their order while they fit (the rest named in omitted), and as many frames as fit, the end effector always."""
+    d, ep = start_daemon(tmp_path / "d", robots={"tiago": {"preset": "tiago"}, "talos": {"preset": "talos"}})
+    c = Client([ep], timeout=60)
+    try:
+        for robot in ("tiago", "talos", "panda"):
+            raw = c.bus.get(f"motiond/robots/{robot}/describe", msgpack.packb({}), timeout=60)
+            assert raw and raw[0][0], raw
+            small = msgpack.unpackb(raw[0][1])
+            full = c.call(f"robots/{robot}/describe", {"detail": True})
+            assert len(raw[0][1]) <= 4096, (robot, len(raw[0][1]))
+            for k in ("name", "joint_names", "position_limits", "velocity_limits", "default", "end_effector"):
+                assert small[k] == full[k], (robot, k)
+            assert small["end_effector"] in small["frames"] and set(small["frames"]) <= set(full["frames"])
+            assert small.get("frames_count", len(small["frames"])) == len(full["frames"])
+            assert set(small) | set(small.get("omitted", [])) >= set(full) - {"self_collision"}, robot
+            assert "joint_kinds" in small and "acceleration_limits" in small      # the first optional ones
+            if robot == "panda":
+                assert "omitted" not in small and small["frames"] == full["frames"]   # it fits as it is
+            else:
+                assert small["omitted"] and small["frames_count"] > len(small["frames"]), robot
+                chosen = c.call(f"robots/{robot}/describe", {"fields": ["frames", small["omitted"][0]]})
+                assert chosen["frames"] == full["frames"] and small["omitted"][0] in chosen   # fields: all of them
+    finally:
+        c.close()
+        d.stop()
+
+
 @pytest.mark.parametrize("shape,dtype", [([0, 2 ** 62], "float64"), ([0, 2 ** 64 - 1], "float64"),
                                          ([2 ** 64 - 1, 0], "float64"), ([2 ** 40, 2 ** 40, 0], "float64"),
                                          ([3], []), ([3], ["x"])])

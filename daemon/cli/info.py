@@ -23,7 +23,8 @@ def robots_arguments(p) -> None:
 
 
 def robots_request(args) -> tuple[str, dict]:
-    return f"robots/{args.robot}/describe", {}
+    return f"robots/{args.robot}/describe", {"fields": ["name", "joint_names", "position_limits", "velocity_limits",
+                                                        "end_effector", "groups"]}
 
 
 def robots_summary(service: str, r: dict) -> str | None:

@@ -86,7 +86,8 @@ def timing_run(args) -> int:
             robot = args.robot or p.get("robot")
             if not robot:
                 raise SystemExit("motiond: timing: give --robot ROBOT (the plan names no robot)")
-            return p, robot, c.call(f"robots/{robot}/describe", {})
+            return p, robot, c.call(f"robots/{robot}/describe", {"fields": ["joint_names", "velocity_limits",
+                                                                             "acceleration_limits"]})
     out, code = guarded(call)
     if code:
         return code

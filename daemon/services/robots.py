@@ -5,13 +5,51 @@ from __future__ import annotations
 import numpy as np
 
 from .. import PROTOCOL, __version__
-from ..codec import as_array
+from ..codec import as_array, pack
 from ..errors import BadRequest
 from .base import ServiceBase
 
 MAX_IK_POSES = 2000         # poses of one ik request
 IK_RESTART_BUDGET = 300     # random restarts of one ik request (a restart is one cold descent, ~5 ms)
 SUMMARY_PAIRS = 20          # self-collision pairs a describe lists without detail
+REPLY_BUDGET = 4096         # [bytes] a describe without detail: what a default zenoh-pico client reassembles
+REQUIRED = ("name", "joint_names", "position_limits", "velocity_limits", "default", "end_effector", "frames")
+# the optional fields of a describe, in the order they are kept when not all fit the budget
+OPTIONAL = ("joint_kinds", "acceleration_limits", "collision_pairs", "self_collision_counts", "description", "srdf",
+            "urdf", "groups", "self_collision")
+BUDGET_RESERVE = 200        # [bytes] for frames_count and omitted
+
+
+def within_budget(out: dict, budget: int = REPLY_BUDGET) -> dict:
+    """A describe that fits ``budget`` bytes of msgpack: as it is when it fits; else the required fields, the
+    optional ones in OPTIONAL's order while they fit (the rest named in ``omitted``), and as many frames as fit
+    (the end effector always; ``frames_count`` says how many there are)."""
+    if len(pack(out)) <= budget:
+        return out
+    fit = {k: out[k] for k in REQUIRED if k in out}
+    fit["frames"] = [out["end_effector"]]
+    omitted = []
+    for k in OPTIONAL:
+        if k in out:
+            trial = {**fit, k: out[k]}
+            if len(pack(trial)) + BUDGET_RESERVE <= budget:
+                fit = trial
+            else:
+                omitted.append(k)
+    room = budget - BUDGET_RESERVE - len(pack(fit))
+    keep = {out["end_effector"]}
+    for f in out["frames"]:
+        cost = len(pack(f))
+        if f in keep or cost > room:
+            continue
+        keep.add(f)
+        room -= cost
+    fit["frames"] = [f for f in out["frames"] if f in keep]
+    if len(fit["frames"]) < len(out["frames"]):
+        fit["frames_count"] = len(out["frames"])
+    if omitted:
+        fit["omitted"] = omitted
+    return fit
 
 
 class RobotServices(ServiceBase):
@@ -36,7 +74,8 @@ class RobotServices(ServiceBase):
     def describe(self, msg, key):
         """The robot; its self-collision pairs in full with ``detail``, else the ones worth a look (at most
         SUMMARY_PAIRS, not adjacent or never colliding) and the count of each reason: 7.2 KB → 1.5 KB for the
-        panda, under a default zenoh-pico client's 4 KB."""
+        panda, under a default zenoh-pico client's 4 KB. Without ``detail`` a robot of many joints and frames
+        (tiago 7.3 KB, talos 7.0 KB) is cut to fit that budget (:func:`within_budget`)."""
         out = self.d.robots.get(self.d.keys.chunk(key, 1)).describe()
         pairs = out.get("self_collision") or []
         counts: dict = {}
@@ -48,6 +87,9 @@ class RobotServices(ServiceBase):
             out["self_collision"] = [p for p in pairs if p["reason"].split(" ", 1)[0] not in
                                      ("adjacent", "never")][:SUMMARY_PAIRS]
         return out
+
+    # the server cuts a describe without detail to REPLY_BUDGET unless the client chose its fields
+    describe.fit = lambda reply, msg: reply if msg.get("detail", False) else within_budget(reply)
 
     def ik(self, msg):
         poses = msg["poses"]
