@@ -257,24 +257,43 @@ def reply_fields(reply_schema: str, fields) -> list[tuple[str, ...]] | None:
         if head not in top:
             raise BadRequest(f"fields[{i}]: {head!r} is not a field of {reply_schema}; known: {sorted(top)}")
         if sub:
-            ref = top[head].get("$ref", "")
-            inner = docs[ref.removesuffix(".json")].get("properties", {}) if ref.endswith(".json") else {}
+            inner = _properties(docs, top[head])
             if sub not in inner:
                 raise BadRequest(f"fields[{i}]: {sub!r} is not a field of {head}; known: {sorted(inner)}")
         out.append((head, sub) if sub else (head,))
     return out
 
 
+def _properties(docs: dict, field: dict) -> dict:
+    """The properties of an object field, or of the items of a list of objects (``demos.id``), by ``$ref`` or
+    inline."""
+    if field.get("type") == "array" and isinstance(field.get("items"), dict):
+        field = field["items"]
+    ref = field.get("$ref", "")
+    if ref.endswith(".json"):
+        return docs[ref.removesuffix(".json")].get("properties", {})
+    return field.get("properties", {})
+
+
 def select(reply: dict, fields: list[tuple[str, ...]]) -> dict:
-    """The reply with only ``fields`` (paths from :func:`reply_fields`)."""
+    """The reply with only ``fields`` (paths from :func:`reply_fields`): ``check.ok`` picks from an object,
+    ``demos.id`` from each item of a list."""
     out: dict = {}
+    subs: dict[str, list[str]] = {}
     for path in fields:
         if path[0] not in reply:
             continue
         if len(path) == 1:
             out[path[0]] = reply[path[0]]
-        elif isinstance(reply[path[0]], dict) and path[1] in reply[path[0]]:
-            sub = out.setdefault(path[0], {})
-            if isinstance(sub, dict):
-                sub[path[1]] = reply[path[0]][path[1]]
+        else:
+            subs.setdefault(path[0], []).append(path[1])
+    for head, names in subs.items():
+        if head in out:                       # the whole field was asked for as well
+            continue
+        v = reply[head]
+        if isinstance(v, dict):
+            out[head] = {k: v[k] for k in names if k in v}
+        elif isinstance(v, list):
+            out[head] = [{k: item[k] for k in names if k in item} if isinstance(item, dict) else item
+                         for item in v]
     return out

@@ -349,6 +349,15 @@ def test_a_constrained_client_asks_for_a_small_reply(ctx):
     assert len(msgpack.packb(describe, use_bin_type=True)) < 4096 < len(msgpack.packb(
         c.call("robots/panda/describe", {"detail": True}), use_bin_type=True))
     assert set(c.call("info", {"fields": ["name", "protocol"]})) == {"name", "protocol"}
+    # in a list a dot picks from each item (a constrained client lists its demos in 4 KB)
+    whole = c.call("demos/list", {})
+    ids_only = c.call("demos/list", {"fields": ["demos.id", "demos.label"]})
+    assert [set(x) for x in ids_only["demos"]] == [{"id", "label"}] * len(whole["demos"]) and whole["demos"]
+    assert [x["id"] for x in ids_only["demos"]] == [x["id"] for x in whole["demos"]]
+    per_demo = len(msgpack.packb(ids_only["demos"][0], use_bin_type=True))
+    assert per_demo < 40 and len(msgpack.packb(whole["demos"][0], use_bin_type=True)) > 3 * per_demo
+    got, message = code(c, "demos/list", {"fields": ["demos.nope"]})
+    assert got == "bad_request" and message.startswith("fields[0]: 'nope' is not a field of demos"), message
     got, message = code(c, "info", {"fields": ["nmae"]})
     assert got == "bad_request" and message.startswith("fields[0]: 'nmae' is not a field of Info"), message
 
