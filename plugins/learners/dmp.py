@@ -166,28 +166,18 @@ def spring_response(e0: np.ndarray, v0: np.ndarray, u: np.ndarray, omega: float,
 
     e0, v0: initial error and velocity, shape (n,); u: input samples, shape (N, n).
     Returns e, ė, ë, each (N, n). Exact for piecewise-linear u.
+
+    The positions come from one filter (:func:`spring_positions`); the velocities from the recurrence's first
+    row solved for ė_k, e_{k+1} = φ₀₀ e_k + φ₀₁ ė_k + P₀ u_k + Q₀ u_{k+1} (φ₀₁ ≈ h: 1e-12 of the largest
+    velocity off filtering ė as well, at two thirds of the time), the last from its second row.
     """
     phi, P, Q = spring_discretisation(omega, h)
-    n = u.shape[1]
-    uT = u.T                                                          # (n, N): filter along the last axis
-    c0 = P[0] * uT[:, :-1] + Q[0] * uT[:, 1:]                         # x_{k+1} = Φ x_k + c_k
-    c1 = P[1] * uT[:, :-1] + Q[1] * uT[:, 1:]
-    c0[:, 0] += phi[0, 0] * e0 + phi[0, 1] * v0                       # the initial state enters as Φ x_0
-    c1[:, 0] += phi[1, 0] * e0 + phi[1, 1] * v0
-    # x = z⁻¹ adj(I − Φ z⁻¹) c / det(I − Φ z⁻¹): the numerators first, then one all-pole filter for both
-    N = u.shape[0]
-    num = np.empty((2 * n, N - 1))
-    num[:n] = c0
-    num[:n, 1:] += phi[0, 1] * c1[:, :-1] - phi[1, 1] * c0[:, :-1]
-    num[n:] = c1
-    num[n:, 1:] += phi[1, 0] * c0[:, :-1] - phi[0, 0] * c1[:, :-1]
-    a = [1.0, -(phi[0, 0] + phi[1, 1]), phi[0, 0] * phi[1, 1] - phi[0, 1] * phi[1, 0]]
-    from scipy.signal import lfilter          # here: scipy.signal costs ~0.9 s to import (motiond plugins)
-    x = lfilter([1.0], a, num, axis=-1)
-    ev = np.empty((N, 2 * n))
-    ev[0, :n], ev[0, n:] = e0, v0
-    ev[1:] = x.T
-    e, v = ev[:, :n], ev[:, n:]
+    e = spring_positions(e0, v0, u, omega, h)
+    v = np.empty_like(e)
+    v[0] = v0
+    if len(e) > 1:
+        v[1:-1] = (e[2:] - phi[0, 0] * e[1:-1] - P[0] * u[1:-1] - Q[0] * u[2:]) / phi[0, 1]
+        v[-1] = phi[1, 0] * e[-2] + phi[1, 1] * v[-2] + P[1] * u[-2] + Q[1] * u[-1]
     acc = u - 2.0 * omega * v - omega * omega * e
     return e, v, acc
 
