@@ -45,12 +45,13 @@ class Follower:
 
     A point of the same execution that arrives while a segment is still being followed waits for it
     to end (at most ``MAX_PENDING`` wait), and its segment then starts from the end of that one, in
-    the same step: the executor sends each point a little ahead of its time (``execution.lead``), so
-    a point that arrives a few milliseconds late no longer leaves the robot holding still between two
-    segments (stop-and-go: MuJoCo's panda reached 7× its acceleration limits on 20 of 20 reaches).
+    the same step: the executor sends the points ahead of their time (``execution.lead`` and
+    ``execution.lookahead``), so a command stream a few milliseconds late no longer leaves the robot
+    holding still between two segments (stop-and-go: MuJoCo's panda reached 7× its acceleration limits
+    on 20 of 20 reaches).
     """
 
-    MAX_PENDING = 4
+    MAX_PENDING = 1024     # points queued behind the segment being followed (execution.lookahead of 1 kHz points)
 
     def __init__(self, names: list[str], q0: np.ndarray, vmax: np.ndarray):
         self.names = list(names)

@@ -213,14 +213,14 @@ def test_a_plan_runs_on_the_ros_robot_and_the_graph_shows_motiond(ros):
             last = p[-1]
             assert np.allclose(last[1][:7], x_i, atol=1e-9) and np.allclose(last[2][:7], v_i, atol=1e-9)
             assert abs(last[0] - (p[-2][0] if len(p) > 1 else 0.0) - dt_i) < 1e-6, p
-            if len(p) == 2:
-                assert np.allclose(p[0][1][:7], x_prev, atol=1e-9) and p[0][0] > 0
-                left.append(p[0][0])
-        assert sum(len(p) == 2 for p in pts[1:]) > 0.5 * len(pts), [len(p) for p in pts]
-        # the segment's end at its remaining time: about execution.lead (18 ms on this 20 ms grid), more by what
-        # the points before were late (a late point shifts the controller's timeline, 41 ms seen under a full
-        # parallel test run); bounded, never a runaway
-        assert min(left) < 0.02 + 0.003 and max(left) < 0.1, left
+            if len(p) >= 2:
+                assert np.allclose(p[-2][1][:7], x_prev, atol=1e-9) and p[0][0] > 0
+                left.append(p[-2][0])
+        assert sum(len(p) >= 2 for p in pts[1:]) > 0.5 * len(pts), [len(p) for p in pts]
+        # the points the controller had not reached yet, at their remaining times: the point before about
+        # execution.lead + execution.lookahead + the first point's 20 ms ahead (78 ms on this 20 ms grid), more
+        # by what the points before were late (a late point shifts the controller's timeline); never a runaway
+        assert 0.04 < np.median(left) < 0.1 and max(left) < 0.15, left
     finally:
         robot.close()
 

@@ -10,6 +10,7 @@ import numpy as np
 
 from .. import handoff
 from ..safety import hermite
+from .options import follower_lag
 from .outbox import command
 from .state import Execution
 
@@ -179,33 +180,35 @@ def brake(d, ex: Execution) -> None:
     continuing the curve from the last point sent — its position, velocity and (within the limits) acceleration
     — so stopping never leaves the certified tube and never turns back.
 
-    A follower is one segment behind the last point it was sent: it reaches that point (``i``) one segment
-    after it was sent. The first brake point is sent then, each next one as the follower reaches the one before:
-    brake point k, on the path at p(τ_k) = t_i + τ_k − r τ_k²/2, goes out at τ_(k−1) with ``t`` = t_i + τ_k."""
+    A follower reaches each point ``follower_lag`` after its plan time (the points it was sent ahead of that are
+    queued: execution.lead and execution.lookahead). The first brake point goes out as the follower nears the
+    last point sent (``i``), each next one as it nears the one before, ``lead_of``'s margin ahead: brake point
+    k, on the path at p(τ_k) = t_i + τ_k − r τ_k²/2, has ``t`` = t_i + τ_k."""
     b = ex.brake
     if b is None or b.i != max(0, min(ex.index, len(ex.t) - 2)):     # planned ahead for another point: again
         b = plan_brake(ex)
-    i = b.i
+    i = b.i                                              # the last point sent: the brake points' times follow it
     with ex.lock:
         t = ex.t
-    lag = float(t[i] - t[i - 1]) if i > 0 else 0.0
-    # the follower chains the points from point 1's arrival, which went out execution.lead early
-    lead = d.executor.opts["lead"] if hasattr(d, "executor") else 0.0
-    lag -= min(lead, 0.9 * float(t[1] - t[0])) if len(t) > 1 else 0.0
+    opts = d.executor.opts if hasattr(d, "executor") else {"lead": 0.0}
+    lag = follower_lag(opts, t)
+    lead, lookahead = opts["lead"], opts.get("lookahead", 0.0)
     t0 = ex.started + float(t[i]) + lag                  # when the follower is at point i
     now = time.monotonic()
     if t0 - now > MAX_COMMITTED_S:
         # a long committed segment (a sparse plan): the follower would go on for seconds before the brake took
-        # over — brake from where it is on that segment instead, at once
-        # where the follower is, to within the streaming loop's wake-up (WATCH_S) and a simulator's step: taken
-        # ESTIMATE_AHEAD_S further along, so the brake never starts behind the follower and turns it back
-        p_now = float(np.clip(now - ex.started - lag + ESTIMATE_AHEAD_S, t[i - 1] if i > 0 else t[0], t[i]))
-        b, t0 = plan_brake(ex, i, p_s=p_now), now
+        # over — brake from where it is instead, at once: where the follower is, to within the streaming loop's
+        # wake-up (WATCH_S) and a simulator's step, taken ESTIMATE_AHEAD_S further along, so the brake never
+        # starts behind the follower and turns it back; on the segment it is on (the look-ahead may have sent
+        # the point after it already)
+        p_now = float(np.clip(now - ex.started - lag + ESTIMATE_AHEAD_S, t[0], t[i]))
+        j = int(np.clip(np.searchsorted(t, p_now, side="left"), 1, i)) if i > 0 else 0
+        b, t0 = plan_brake(ex, j, p_s=p_now), now
     interpolation = "linear" if b.V is None else "hermite"
     replace = t0 == now           # from where the follower is on its segment: this brake replaces it at once
     for k, tau in enumerate(b.taus):
         step = float(tau - (b.taus[k - 1] if k else 0.0))
-        ahead = 0.0 if (replace and k == 0) else min(lead, 0.9 * step)     # queued by the follower, as points are
+        ahead = 0.0 if (replace and k == 0) else min(lead, 0.9 * step) + lookahead   # queued, as points are
         delay = t0 + (b.taus[k - 1] if k else 0.0) - ahead - time.monotonic()
         if delay > 0:
             handoff.sleep(delay)

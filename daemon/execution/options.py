@@ -30,12 +30,30 @@ DEFAULTS = {
     "arrival_tolerance": 0.01,   # [rad or m] 'done' only when the robot is this close to the last point
     "lead": 0.02,                # [s] a command point goes out this much before its time (at most 90 % of
                                  #   its segment): a follower queues it, so a late point is no stop-and-go
+    "lookahead": 0.04,           # [s] points after the first go out this much earlier still: the motion a
+                                 #   follower has queued, so a command stream up to this late never holds the
+                                 #   robot; a stop takes over after it (0: off)
 }
+NON_NEGATIVE = {"lookahead"}     # the keys that may be 0
 
 
 def lead_of(opts: dict, t, i: int) -> float:
-    """How early point ``i`` of times ``t`` goes out: ``execution.lead``, at most 90 % of its own segment."""
-    return min(opts["lead"], 0.9 * float(t[i] - t[i - 1])) if i > 0 else 0.0
+    """How early point ``i`` of times ``t`` goes out: ``execution.lead`` (at most 90 % of its own segment),
+    and from the second point on ``execution.lookahead`` earlier still.
+
+    A follower starts point 1's segment as point 1 arrives and chains the rest after it, so with the lead
+    alone each point arrives just as the segment before it ends (a point late by a millisecond left the robot
+    holding). Points 2, 3, … going out ``lookahead`` earlier than that is the follower's queue: the slack
+    between a point's arrival and the moment it is needed."""
+    if i <= 0:
+        return 0.0
+    return min(opts["lead"], 0.9 * float(t[i] - t[i - 1])) + (opts.get("lookahead", 0.0) if i >= 2 else 0.0)
+
+
+def follower_lag(opts: dict, t) -> float:
+    """How long after its plan time a follower reaches each point: it starts point 1's segment as point 1
+    arrives, ``lead_of(1)`` before point 1's time, so it is one first segment minus that behind."""
+    return float(t[1] - t[0]) - lead_of(opts, t, 1) if len(t) > 1 else 0.0
 
 
 def execution_options(opts: dict | None) -> dict:
@@ -44,8 +62,10 @@ def execution_options(opts: dict | None) -> dict:
     for k, v in (opts or {}).items():
         if k not in DEFAULTS:
             raise ValueError(f"execution.{k}: unknown key; known: {sorted(DEFAULTS)}")
-        if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v <= 0:
-            raise ValueError(f"execution.{k}: expected a positive number")
+        if (not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0
+                or (v == 0 and k not in NON_NEGATIVE)):
+            raise ValueError(f"execution.{k}: expected a {'non-negative' if k in NON_NEGATIVE else 'positive'} "
+                             "number")
         out[k] = float(v)
     if out["approach_speed"] > 1:
         raise ValueError("execution.approach_speed: a share of the limits, 0 < approach_speed ≤ 1")

@@ -9,7 +9,7 @@ import time
 import numpy as np
 
 from .braking import plan_brake
-from .options import WATCH_S
+from .options import WATCH_S, follower_lag
 from .state import Execution
 
 #: the watch runs every WATCH_S; a tick later than this means the loop itself was held up
@@ -117,7 +117,11 @@ def scene_changed(d, executions, version: int) -> None:
     for ex in list(executions):
         if ex.state != "running" or ex.cancel.is_set():
             continue
-        first = max(ex.index - 1, 0)
+        # from the segment the follower is on: the points sent ahead of it (execution.lookahead) are re-checked
+        # too, so a collision within what is committed is found and said
+        lag = follower_lag(d.executor.opts, ex.t) if hasattr(d, "executor") else 0.0
+        p_now = time.monotonic() - ex.started - lag if ex.started else 0.0
+        first = max(0, min(int(np.searchsorted(ex.t, p_now, side="right")) - 2, ex.index - 1))
         sl = slice(first, None)
         try:
             report = d.check_trajectory(ex.robot, ex.names, ex.t[sl], ex.X[sl],

@@ -19,9 +19,9 @@ and started with ``motiond run --config motiond.toml --connect tcp/<rmw_zenohd h
 * Each command point of an execution goes to ``<controller>/joint_trajectory`` as a JointTrajectory stamped 0
   ("now"), with positions and velocities and ``time_from_start`` the time since the point before: the controller
   replaces its trajectory with a cubic spline from where it is to the point — what the interpolation contract's
-  follower does, so the curve it follows is the Hermite curve the gate checked. Points come ``execution.lead``
-  early; one that comes while the controller is still on the segment before it is sent after that segment's end
-  point (two points: the end of the current segment at its time, then the new one).
+  follower does, so the curve it follows is the Hermite curve the gate checked. Points come ahead of their time
+  (``execution.lead`` and ``execution.lookahead``); one that comes while the controller has points it has not
+  reached is sent after them (those points at their remaining times, then the new one).
   Points are streamed, not sent whole, so braking, retargets and cancel act on the next point.
   With ``interface = "action"`` each of those trajectories is a FollowJointTrajectory goal instead
   (:mod:`plugins.drivers.ros2_action`).
@@ -99,8 +99,8 @@ class Ros2Driver:
         self._subscribers: set[str] = set()        # the controller topic's subscription tokens in the graph
         self._lock = threading.Lock()
         self._last_t: tuple[str, float] | None = None   # (execution, t) of the last point sent
-        self._last_point = None                    # its (positions, velocities)
-        self._segment_end: float | None = None     # [s, monotonic] when the controller reaches it
+        self._queue: list = []                     # (when the controller reaches it [s, monotonic], positions,
+                                                   #   velocities) of each point sent it has not reached yet
         self._seen: list[str] | None = None        # the robot's joints its JointState messages name
         self._reported = False
         self._entities: list = []
@@ -195,7 +195,7 @@ class Ros2Driver:
         names = self._seen or self.joints
         if msg.get("stop"):
             self._last_t = None
-            self._segment_end = self._last_point = None
+            self._queue = []
             self.counts["stops"] += 1
             if self.action is not None:
                 self.action.stop()
@@ -210,24 +210,25 @@ class Ros2Driver:
         t, ex = float(msg.get("t", 0.0)), msg.get("execution")
         last = self._last_t
         now = time.monotonic()
-        points = None
         if last is not None and last[0] == ex and t > last[1]:
             dt = t - last[1]
-            left = self._segment_end - now if self._segment_end is not None else 0.0
-            if left > 1e-3 and not msg.get("replace") and self._last_point is not None:
-                # the point came execution.lead early, while the controller is still on the segment before it:
-                # that segment's end first, then this one — the controller replaces its trajectory with a spline
-                # through both, so the arm keeps the Hermite curve the gate checked instead of cutting it short
-                q0, v0 = self._last_point
-                points = [(left, q0, v0), (left + dt, q, v)]
-                self._segment_end += dt
+            # the points sent that the controller has not reached yet: the ones that came ahead of their time
+            # (execution.lead and execution.lookahead)
+            self._queue = [p for p in self._queue if p[0] - now > 1e-3]
         else:            # an execution's first point: where the robot is (within execution.start_tolerance), at rest
             dt, v = FIRST_POINT_S, np.zeros(len(names))
-        if points is None:
+            self._queue = []
+        if self._queue and not msg.get("replace"):
+            # the controller replaces its trajectory with a spline through the points it has not reached and
+            # this one, each at its remaining time: the arm keeps the Hermite curve the gate checked instead of
+            # cutting it short
+            end = self._queue[-1][0]
+            points = [(e - now, q0, v0) for e, q0, v0 in self._queue] + [(end - now + dt, q, v)]
+            self._queue.append((end + dt, q, v))
+        else:
             points = [(dt, q, v)]
-            self._segment_end = now + dt
+            self._queue = [(now + dt, q, v)]
         self._last_t = (ex, t)
-        self._last_point = (q, v)
         self.counts["trajectories"] += 1
         if self.action is not None:
             self.action.send(rz.joint_trajectory(names, points), ex)
