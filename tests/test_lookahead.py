@@ -2,7 +2,7 @@
 segment as point 1 arrives and chains the rest, so with execution.lead alone each later point arrived just as the
 segment before it ended: a stream late by a millisecond left the robot holding (the starvation bench counted 2–4
 holds per execution under a viewer's load). execution.lookahead sends the points after the first that much
-earlier: the follower's queue. Judged here on the real Follower and the executor's own send times, with the
+earlier: the follower's queue (off by default: a stop or a retarget takes over only after it). Judged here on the real Follower and the executor's own send times, with the
 stream's delays drawn as a loaded machine gives them."""
 
 import numpy as np
@@ -37,7 +37,7 @@ def follow(opts, late_ms, seed=0, dt=0.01, n=150):
 
 
 def test_a_stream_late_by_up_to_the_lookahead_never_holds_the_follower():
-    opts = dict(DEFAULTS)
+    opts = dict(DEFAULTS, lookahead=0.04)
     holds = [follow(opts, 30, seed)[0] for seed in range(5)]
     assert holds == [0] * 5, holds
     without = dict(opts, lookahead=0.0)
@@ -52,3 +52,12 @@ def test_the_follower_reaches_the_end_when_the_brake_expects_it():
         _, end_lag = follow(opts, 0.0)
         t = np.arange(150) * 0.01
         assert abs(end_lag - follower_lag(opts, t)) <= 0.002, (lookahead, end_lag, follower_lag(opts, t))
+
+
+def test_the_lookahead_is_off_by_default_and_then_every_point_goes_out_as_before():
+    """A stop or a retarget takes over after the queued motion (the retarget bench: 17.6 ms with none, 73 ms
+    with 40 ms queued), so the default queues none: lead_of is what it was."""
+    t = np.arange(10) * 0.01
+    assert DEFAULTS["lookahead"] == 0.0
+    assert np.allclose([lead_of(DEFAULTS, t, i) for i in range(4)], [0.0] + [min(DEFAULTS["lead"], 0.9 * 0.01)] * 3,
+                       rtol=0, atol=1e-15)

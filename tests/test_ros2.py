@@ -160,6 +160,17 @@ class Progress:
         raise AssertionError(f"{eid} did not end")
 
 
+def start_reach(c, robot, delta: float, duration: float = 2.0, n: int = 101):
+    """An execution from where the stand-in is, ``delta`` on joint 1: (its id, its Progress)."""
+    with robot.lock:
+        start = robot.q[:7].copy()
+    t, X, V = quintic(start, start + np.array([delta, 0, 0, 0, 0, 0, 0]), duration, n)
+    progress = Progress(c)
+    ex = c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V},
+                            "target": "panda"})["execution"]
+    return ex, progress
+
+
 def test_without_a_controller_in_the_graph_execute_is_refused_naming_it(ros):
     d, c, ep = ros
     events = []
@@ -217,10 +228,11 @@ def test_a_plan_runs_on_the_ros_robot_and_the_graph_shows_motiond(ros):
                 assert np.allclose(p[-2][1][:7], x_prev, atol=1e-9) and p[0][0] > 0
                 left.append(p[-2][0])
         assert sum(len(p) >= 2 for p in pts[1:]) > 0.5 * len(pts), [len(p) for p in pts]
-        # the points the controller had not reached yet, at their remaining times: the point before about
-        # execution.lead + execution.lookahead + the first point's 20 ms ahead (78 ms on this 20 ms grid), more
-        # by what the points before were late (a late point shifts the controller's timeline); never a runaway
-        assert 0.04 < np.median(left) < 0.1 and max(left) < 0.15, left
+        # the points the controller had not reached yet, at their remaining times: the point before about the
+        # first point's 20 ms ahead (idle: execution.lead and a 3 ms look-ahead), more by the look-ahead a late
+        # stream earns (at most execution.lookahead, 50 ms) and by what the points before were late (a late
+        # point shifts the controller's timeline); never a runaway
+        assert 0.005 < np.median(left) < 0.09 and max(left) < 0.15, left
     finally:
         robot.close()
 
@@ -230,12 +242,7 @@ def test_a_cancel_brakes_then_sends_the_empty_trajectory_and_silence_stops_the_m
     robot = StandIn(ep)
     try:
         time.sleep(0.5)
-        with robot.lock:
-            start = robot.q[:7].copy()
-        t, X, V = quintic(start, start + [0.8, 0, 0, 0, 0, 0, 0], 2.0, 101)
-        progress = Progress(c)
-        ex = c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V},
-                                "target": "panda"})["execution"]
+        ex, progress = start_reach(c, robot, 0.8)
         time.sleep(0.8)
         c.call(f"executions/{ex}/cancel", {})
         assert progress.final(ex)["state"] == "aborted"
@@ -245,12 +252,7 @@ def test_a_cancel_brakes_then_sends_the_empty_trajectory_and_silence_stops_the_m
             moving = np.abs(robot.v).max()
         assert last[2] == [] and moving < 1e-9            # the empty trajectory: the controller holds
         # a robot that goes silent: stale, stopped
-        with robot.lock:
-            start = robot.q[:7].copy()
-        t, X, V = quintic(start, start - [0.8, 0, 0, 0, 0, 0, 0], 2.0, 101)
-        progress = Progress(c)
-        ex = c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V},
-                                "target": "panda"})["execution"]
+        ex, progress = start_reach(c, robot, -0.8)
         time.sleep(0.5)
         robot.publishing = False
         end = progress.final(ex)

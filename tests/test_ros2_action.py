@@ -16,7 +16,7 @@ import pytest
 from daemon.client import Client, RemoteError
 from plugins.drivers import rmw_zenoh as rz
 from tests.conftest import start_daemon
-from tests.test_ros2 import Progress, StandIn
+from tests.test_ros2 import Progress, StandIn, start_reach
 from tests.test_safe_execution import DEFAULT, PANDA, quintic
 
 ACTION = "0/panda_arm_controller/follow_joint_trajectory/_action"
@@ -207,12 +207,7 @@ def test_a_plan_runs_as_goals_and_a_cancel_cancels_them_and_the_arm_holds(ros_ac
         stats = d.drivers["panda"].stats()["action"]
         assert stats["accepted"] >= len(t) and stats["rejected"] == 0 and stats["succeeded"] >= 1, stats
         # a cancel: the brake's goals, then every goal cancelled; the arm holds
-        with robot.lock:
-            start = robot.q[:7].copy()
-        t, X, V = quintic(start, start + [0.8, 0, 0, 0, 0, 0, 0], 2.0, 101)
-        progress = Progress(c)
-        ex = c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V},
-                                "target": "panda"})["execution"]
+        ex, progress = start_reach(c, robot, 0.8)
         time.sleep(0.8)
         c.call(f"executions/{ex}/cancel", {})
         assert progress.final(ex)["state"] == "aborted"
@@ -236,12 +231,7 @@ def test_a_refused_goal_is_counted_and_said_once_and_the_watch_stops_the_motion(
     robot = ActionStandIn(ep, accept=False)
     try:
         time.sleep(0.6)
-        with robot.lock:
-            start = robot.q[:7].copy()
-        t, X, V = quintic(start, start + [0.8, 0, 0, 0, 0, 0, 0], 2.0, 101)
-        progress = Progress(c)
-        ex = c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V},
-                                "target": "panda"})["execution"]
+        ex, progress = start_reach(c, robot, 0.8)
         end = progress.final(ex)
         assert end["state"] == "aborted", end             # the arm never followed: the watch stopped it
         said = [e for e in events if e.get("event") == "driver_goal_rejected" and e.get("execution") == ex]

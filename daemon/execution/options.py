@@ -30,9 +30,9 @@ DEFAULTS = {
     "arrival_tolerance": 0.01,   # [rad or m] 'done' only when the robot is this close to the last point
     "lead": 0.02,                # [s] a command point goes out this much before its time (at most 90 % of
                                  #   its segment): a follower queues it, so a late point is no stop-and-go
-    "lookahead": 0.04,           # [s] points after the first go out this much earlier still: the motion a
+    "lookahead": 0.0,            # [s] points after the first go out this much earlier still: the motion a
                                  #   follower has queued, so a command stream up to this late never holds the
-                                 #   robot; a stop takes over after it (0: off)
+                                 #   robot; a stop or a retarget takes over only after it (0: off, the default)
 }
 NON_NEGATIVE = {"lookahead"}     # the keys that may be 0
 

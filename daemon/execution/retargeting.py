@@ -51,14 +51,13 @@ class Retargeter:
         # took the last time (a fresh daemon assumes RETARGET_CHECK_S), with a quarter of it (≥ 4 ms) to spare
         cost = self.cost[pose]
         lead = cost + max(0.25 * cost, RETARGET_SLACK_S)
-        opts = self.d.executor.opts
-        ahead = opts["lead"] + opts.get("lookahead", 0.0)
+        ahead = self.d.executor.opts.get("lookahead", 0.0)   # the points the streamer sends that much earlier
         for _attempt in range(3):
             t_work = time.monotonic()
             now = time.monotonic() - ex.started
             with ex.lock:
                 t_all, X_all, V_all, tube_all = ex.t, ex.X, ex.V, ex.tube
-            # the streamer sends a point lead + lookahead before its time: the switch point is that much later
+            # the streamer sends points execution.lookahead earlier still: the switch point is that much later
             k = max(int(np.searchsorted(t_all, now + lead + ahead)), src["first"], max(ex.index, 0) + 1)
             if k >= len(t_all) - 1:
                 raise Conflict("goal: the movement ends before a new remainder could start; plan a new movement")
