@@ -94,7 +94,7 @@ class Retargeter:
                     fresh = (ex.tube is not None and ex.tube["t"][-1] >= t_all[k - 1]
                              and ex.tube["groups"].shape == tube["groups"].shape)
                     tube = splice(ex.tube, tube) if fresh else tube
-                if ex.index < k and ex.state == "running" and fresh:
+                if ex.index < k and ex.state == "running" and not ex.cancel.is_set() and fresh:
                     ex.t, ex.X, ex.V, ex.tube = t_new, X_new, V_new, tube
                     ex.retargets += 1
                     swapped = True
@@ -110,8 +110,10 @@ class Retargeter:
                 return {"execution": ex.id, "switched": True, "index": int(k), "t": float(t_new[k]),
                         "latency": latency, "work": work, "points": int(len(t_new)), "duration": float(t_new[-1]),
                         "check": report, "state": "running"}
-            if ex.state != "running":
-                raise Conflict(f"execution {ex.id!r} ended while the new remainder was checked")
+            if ex.state != "running" or ex.cancel.is_set():
+                # a cancel (or a fault) while the remainder was checked: the robot is braking on the old path
+                raise Conflict(f"execution {ex.id!r} " + ("ended" if ex.state != "running" else "began to stop")
+                               + " while the new remainder was checked")
             if fresh:                 # the work took longer than the lead: switch later, past what it took
                 lead = max(2 * lead, work + max(0.25 * work, RETARGET_SLACK_S))
                 self.cost[pose] = max(self.cost[pose], work)

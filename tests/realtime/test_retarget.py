@@ -292,6 +292,36 @@ def test_an_obstacle_added_while_a_remainder_is_checked_is_judged_before_the_swa
         d.scene.remove(["late"])
 
 
+def test_a_cancel_while_a_remainder_is_checked_refuses_the_retarget_and_the_brake_keeps_the_old_path(cell,
+                                                                                                  monkeypatch):
+    """Issue 40 (a retarget racing a cancel): a cancel that lands while the new remainder is checked stops the
+    robot along the old path; the retarget's swap came after it and put a new path under a braking execution
+    (answered "switched"). Now it is refused, conflict, saying the execution began to stop."""
+    d, c, model = cell
+    at_rest(d)
+    states = States(c)
+    real, armed, holder = d.check_trajectory, threading.Event(), {}
+
+    def check_then_a_cancel(*a, **kw):
+        report = real(*a, **kw)
+        if armed.is_set():
+            armed.clear()
+            ex = d.executor.executions[holder["ex"]]
+            ex.abort("cancelled")                       # what executions/<id>/cancel does, at this moment
+            holder["X"] = ex.X
+        return report
+    monkeypatch.setattr(d, "check_trajectory", check_then_a_cancel)
+    plan = c.call("plan", {"model": model, "dt": 0.01})
+    ex = holder["ex"] = c.call("execute", {"plan": plan["id"], "target": "panda"})["execution"]
+    time.sleep(0.5)
+    armed.set()
+    with pytest.raises(RemoteError) as e:
+        c.call(f"executions/{ex}/retarget", {"goal": (DEFAULT + np.array([0.5, 0.3, 0, 0.3, 0, 0, 0])).tolist()})
+    assert e.value.code == "conflict" and "began to stop" in e.value.message, e.value.message
+    assert d.executor.executions[ex].X is holder["X"]             # no new path under the brake
+    assert states.final(ex)["state"] == "aborted"
+
+
 def test_a_new_remainder_is_certified_to_its_end_right_after_the_swap(cell):
     """A switch certifies the first RETARGET_TUBE_S of the new remainder before the swap (the latency bound) and
     the rest right after it: the execution's tube soon reaches its last point."""
