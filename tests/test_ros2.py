@@ -229,9 +229,9 @@ def test_a_plan_runs_on_the_ros_robot_and_the_graph_shows_motiond(ros):
                 left.append(p[-2][0])
         assert sum(len(p) >= 2 for p in pts[1:]) > 0.5 * len(pts), [len(p) for p in pts]
         # the points the controller had not reached yet, at their remaining times: the point before about the
-        # first point's 20 ms ahead (idle: execution.lead and a 3 ms look-ahead), more by the look-ahead a late
-        # stream earns (at most execution.lookahead, 50 ms) and by what the points before were late (a late
-        # point shifts the controller's timeline); never a runaway
+        # driver's first 20 ms (execution.lead keeps the schedule; execution.lookahead, when set, adds its own),
+        # more by what the points before were late (a late point shifts the controller's timeline for good);
+        # never a runaway
         assert 0.005 < np.median(left) < 0.09 and max(left) < 0.15, left
     finally:
         robot.close()
