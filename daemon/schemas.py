@@ -132,6 +132,11 @@ def _where(err) -> str:
 
 
 @lru_cache(maxsize=None)
+def required(name: str) -> tuple[str, ...]:
+    """The required top-level fields of schema ``name``, in its order."""
+    return tuple(_load()[0][name].get("required", ()))
+
+
 def known_fields(name: str) -> frozenset:
     """The top-level fields schema ``name`` defines (its ``properties``, and those of every schema it composes
     with ``allOf`` / ``$ref``)."""

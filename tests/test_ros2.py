@@ -171,6 +171,16 @@ def start_reach(c, robot, delta: float, duration: float = 2.0, n: int = 101):
     return ex, progress
 
 
+def refused_without_controller(c) -> str:
+    """An execute the driver refuses because its controller is not in the graph: the refusal's message."""
+    t, X, V = quintic(DEFAULT, DEFAULT + [0.3, 0, 0, 0, 0, 0, 0], 1.0, 51)
+    with pytest.raises(RemoteError) as e:
+        c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V},
+                           "target": "panda"})
+    assert e.value.code == "unsafe" and e.value.payload["reason"] == "no_controller"
+    return e.value.message
+
+
 def test_without_a_controller_in_the_graph_execute_is_refused_naming_it(ros):
     d, c, ep = ros
     events = []
@@ -180,12 +190,8 @@ def test_without_a_controller_in_the_graph_execute_is_refused_naming_it(ros):
         time.sleep(0.5)
         # the robot's joints came in, the stranger's joint was left out and said once
         assert [e for e in events if e.get("event") == "driver_unknown_joints" and e["joints"] == ["camera_tilt"]]
-        t, X, V = quintic(DEFAULT, DEFAULT + [0.3, 0, 0, 0, 0, 0, 0], 1.0, 51)
-        with pytest.raises(RemoteError) as e:
-            c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V},
-                               "target": "panda"})
-        assert e.value.code == "unsafe" and e.value.payload["reason"] == "no_controller"
-        assert "/panda_arm_controller/joint_trajectory" in e.value.message and "domain 0" in e.value.message
+        message = refused_without_controller(c)
+        assert "/panda_arm_controller/joint_trajectory" in message and "domain 0" in message
     finally:
         robot.close()
 

@@ -13,10 +13,10 @@ import time
 import numpy as np
 import pytest
 
-from daemon.client import Client, RemoteError
+from daemon.client import Client
 from plugins.drivers import rmw_zenoh as rz
 from tests.conftest import start_daemon
-from tests.test_ros2 import Progress, StandIn, start_reach
+from tests.test_ros2 import Progress, StandIn, refused_without_controller, start_reach
 from tests.test_safe_execution import DEFAULT, PANDA, quintic
 
 ACTION = "0/panda_arm_controller/follow_joint_trajectory/_action"
@@ -168,12 +168,8 @@ def test_without_the_action_server_execute_is_refused_naming_it(ros_action):
     robot = StandIn(ep, controller=True)           # the topic's subscriber is there, the action's server is not
     try:
         time.sleep(0.5)
-        t, X, V = quintic(DEFAULT, DEFAULT + [0.3, 0, 0, 0, 0, 0, 0], 1.0, 51)
-        with pytest.raises(RemoteError) as e:
-            c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X, "velocities": V},
-                               "target": "panda"})
-        assert e.value.code == "unsafe" and e.value.payload["reason"] == "no_controller"
-        assert "/panda_arm_controller/follow_joint_trajectory" in e.value.message, e.value.message
+        message = refused_without_controller(c)
+        assert "/panda_arm_controller/follow_joint_trajectory" in message, message
     finally:
         robot.close()
 

@@ -120,7 +120,7 @@ def scene_changed(d, executions, version: int) -> None:
         # from the segment the follower is on: the points sent ahead of it (execution.lookahead) are re-checked
         # too, so a collision within what is committed is found and said
         lag = follower_lag(d.executor.opts, ex.t) if hasattr(d, "executor") else 0.0
-        p_now = time.monotonic() - ex.started - lag if ex.started else 0.0
+        p_now = time.monotonic() - ex.started - lag
         first = max(0, min(int(np.searchsorted(ex.t, p_now, side="right")) - 2, ex.index - 1))
         sl = slice(first, None)
         try:

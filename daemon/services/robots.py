@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import PROTOCOL, __version__
+from .. import PROTOCOL, __version__, schemas
 from ..codec import as_array, pack
 from ..errors import BadRequest
 from .base import ServiceBase
@@ -13,7 +13,6 @@ MAX_IK_POSES = 2000         # poses of one ik request
 IK_RESTART_BUDGET = 300     # random restarts of one ik request (a restart is one cold descent, ~5 ms)
 SUMMARY_PAIRS = 20          # self-collision pairs a describe lists without detail
 REPLY_BUDGET = 4096         # [bytes] a describe without detail: what a default zenoh-pico client reassembles
-REQUIRED = ("name", "joint_names", "position_limits", "velocity_limits", "default", "end_effector", "frames")
 # the optional fields of a describe, in the order they are kept when not all fit the budget
 OPTIONAL = ("joint_kinds", "acceleration_limits", "collision_pairs", "self_collision_counts", "description", "srdf",
             "urdf", "groups", "self_collision")
@@ -21,12 +20,12 @@ BUDGET_RESERVE = 200        # [bytes] for frames_count and omitted
 
 
 def within_budget(out: dict, budget: int = REPLY_BUDGET) -> dict:
-    """A describe that fits ``budget`` bytes of msgpack: as it is when it fits; else the required fields, the
+    """A describe that fits ``budget`` bytes of msgpack: as it is when it fits; else the schema's required fields, the
     optional ones in OPTIONAL's order while they fit (the rest named in ``omitted``), and as many frames as fit
     (the end effector always; ``frames_count`` says how many there are)."""
     if len(pack(out)) <= budget:
         return out
-    fit = {k: out[k] for k in REQUIRED if k in out}
+    fit = {k: out[k] for k in schemas.required("RobotDescription") if k in out}
     fit["frames"] = [out["end_effector"]]
     omitted = []
     for k in OPTIONAL:

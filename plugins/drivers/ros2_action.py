@@ -25,6 +25,7 @@ from . import rmw_zenoh as rz
 
 GOAL_REPLY_S = 2.0        # [s] a send_goal or cancel_goal without a reply by then is counted as unanswered
 RESULT_WAIT_S = 120.0     # [s] how long a goal's get_result may wait for its end
+SAID_MAX = 1024           # (event, execution) pairs remembered as said once
 STATUS = {0: "unknown", 1: "accepted", 2: "executing", 3: "canceling", 4: "succeeded", 5: "canceled",
           6: "aborted"}
 
@@ -137,6 +138,8 @@ class FollowJointTrajectory:
         with self._lock:
             if (event, execution) in self._said:
                 return
+            if len(self._said) >= SAID_MAX:          # the executions of long ago
+                self._said.clear()
             self._said.add((event, execution))
         self.d.ctx.log.warning("ros2 %s: %s %s", self.action, event, fields)
         self.d.ctx.emit(event, robot=self.d.robot, execution=execution, **fields)
