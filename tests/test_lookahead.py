@@ -61,3 +61,14 @@ def test_the_lookahead_is_off_by_default_and_then_every_point_goes_out_as_before
     assert DEFAULTS["lookahead"] == 0.0
     assert np.allclose([lead_of(DEFAULTS, t, i) for i in range(4)], [0.0] + [min(DEFAULTS["lead"], 0.9 * 0.01)] * 3,
                        rtol=0, atol=1e-15)
+
+
+def test_a_lookahead_past_what_a_follower_queues_is_refused_naming_the_key():
+    import pytest
+    from daemon.execution.options import execution_options
+    from daemon.simulator import Follower
+    assert execution_options({"lookahead": 0})["lookahead"] == 0.0
+    for bad in (-0.01, 5.0, float("nan"), True):
+        with pytest.raises(ValueError, match="execution.lookahead"):
+            execution_options({"lookahead": bad})
+    assert Follower.MAX_PENDING >= 1000            # a second of a 1 kHz plan fits its queue

@@ -35,6 +35,7 @@ DEFAULTS = {
                                  #   robot; a stop or a retarget takes over only after it (0: off, the default)
 }
 NON_NEGATIVE = {"lookahead"}     # the keys that may be 0
+MAX_LOOKAHEAD = 1.0              # [s] daemon.simulator.Follower.MAX_PENDING points of a 1 kHz plan
 
 
 def lead_of(opts: dict, t, i: int) -> float:
@@ -67,6 +68,9 @@ def execution_options(opts: dict | None) -> dict:
             raise ValueError(f"execution.{k}: expected a {'non-negative' if k in NON_NEGATIVE else 'positive'} "
                              "number")
         out[k] = float(v)
+    if out["lookahead"] > MAX_LOOKAHEAD:
+        raise ValueError(f"execution.lookahead: at most {MAX_LOOKAHEAD} s (a follower queues at most 1,024 points: "
+                         "a second of a 1 kHz plan)")
     if out["approach_speed"] > 1:
         raise ValueError("execution.approach_speed: a share of the limits, 0 < approach_speed ≤ 1")
     return out
