@@ -47,7 +47,7 @@ class Parts:
         f = getattr(obj, attr)
 
         def timed(*a, **k):
-            if not threading.current_thread().name.startswith(("motiond-svc", "motiond-light")):
+            if not threading.current_thread().name.startswith(("motiond-svc", "motiond-light", "motiond-viewer")):
                 return f(*a, **k)                # only what the request's own worker spends
             t0 = time.perf_counter()
             try:

@@ -218,6 +218,10 @@ class Bus(OtherProtocols):
             self._listen = json.loads(conf.get_json("listen/endpoints") or "[]")
         except Exception:  # noqa: BLE001 - a config without listen endpoints
             self._listen = []
+        try:       # the access-control section, for the roles' fair shares (daemon/roles.py)
+            self.acl = json.loads(conf.get_json("access_control") or "null")
+        except Exception:  # noqa: BLE001 - a config without one
+            self.acl = None
         try:
             self.session = zenoh.open(conf)
         except Exception as e:  # noqa: BLE001 - zenoh.ZError: one line for the user, not a Rust source path
@@ -240,6 +244,8 @@ class Bus(OtherProtocols):
         self._teach_slots = threading.BoundedSemaphore(TEACH_SLOTS)
         # and in the long pool one service holds at most its share of the slots: ik cannot keep refine out
         self._shares = Shares()
+        # a restricted role's services (a viewer's plan, check) have threads of their own: daemon/roles.py
+        self._role_pools: dict[str, ThreadPoolExecutor] = {}
         self._entities: list = []
         self._publishers: dict[str, object] = {}
         self.mirror: Callable[[str], str | None] | None = None   # key -> its JSON copy's key, or None
@@ -260,17 +266,36 @@ class Bus(OtherProtocols):
     # ---- serving ----
     max_payload: int = 64 * 1024 * 1024
 
+    @property
+    def long_slots(self) -> int:
+        return self._long_limit
+
+    def _pools(self) -> list[ThreadPoolExecutor]:
+        return [self._pool, self._light, self._long, self._teach, *self._role_pools.values()]
+
+    def _role_pool(self, role) -> ThreadPoolExecutor:
+        with self._lock:
+            pool = self._role_pools.get(role.name)
+            if pool is None:
+                pool = self._role_pools[role.name] = ThreadPoolExecutor(max_workers=role.workers,
+                                                                        thread_name_prefix=role.pool_name())
+            return pool
+
     def serve(self, key: str, handler: Handler, light: bool = False, long: bool | str = False,
-              max_payload: int | None = None) -> None:
+              max_payload: int | None = None, role=None) -> None:
         """Declare a queryable on ``key``; ``handler(payload, key) -> reply bytes``.
 
         Only a query on exactly ``key`` runs the handler: a wildcard query (``motiond/**``) reaches every
         queryable it intersects, with the same payload, and gets a ``bad_request`` from each instead.
         ``max_payload``: this service's own limit (below the daemon's), for requests that hold no bulk data.
         ``long``: True (the long pool, where one service may hold at most LONG_SHARE of the slots) or "teach"
-        (a thread and queue of its own)."""
+        (a thread and queue of its own).
+        ``role``: the narrowest restricted role that may call this service (a :class:`daemon.roles.Role`): its
+        work runs on that role's threads, and long work holds one of that role's long slots too."""
         teach = long == "teach"
-        pool = self._light if light else self._teach if teach else self._long if long else self._pool
+        pool = (self._light if light else self._teach if teach else self._long if long else
+                self._role_pool(role) if role is not None else self._pool)
+        role_share = f"role {role.name}" if role is not None and long and not teach else None
         slots = self._teach_slots if teach else self._long_slots
         limit = TEACH_SLOTS if teach else self._long_limit
         share = limit if teach else max(1, int(LONG_SHARE * self._long_limit))
@@ -303,8 +328,19 @@ class Bus(OtherProtocols):
                         f"busy: {key} holds its share of the long-request slots, {share} of {limit} running or "
                         "queued; the others stay free for the rest; try again when one has finished")}), as_json)
                 return
+            if role_share is not None and self._shares.take(role_share, role.long) is None:
+                self._shares.give(key)
+                with query:
+                    Bus._reply_err(query, codec.pack({"code": "conflict", "message": (
+                        f"busy: the long services a {role.name} may call hold that role's share of the long-request "
+                        f"slots, {role.long} of {limit} running or queued ([limits.{role.name.split(',')[0]}] long = "
+                        f"{role.long}); the rest stay free for the services only other roles may call; try again "
+                        "when one has finished")}), as_json)
+                return
             if long and not slots.acquire(blocking=False):
                 self._shares.give(key)
+                if role_share is not None:
+                    self._shares.give(role_share)
                 what = ("teaching requests (learn, record/stop, models/update)" if teach else
                         "long requests (refine, ik, recognize)")
                 with query:
@@ -315,6 +351,8 @@ class Bus(OtherProtocols):
             def done(_f):
                 slots.release()
                 self._shares.give(key)
+                if role_share is not None:
+                    self._shares.give(role_share)
             try:
                 fut = pool.submit(self._answer, query, handler, deadline)
                 if long:
@@ -473,9 +511,9 @@ class Bus(OtherProtocols):
         # answers in flight still go out, for at most ``drain`` seconds: queued work is cancelled, and long work
         # (a refine checks the daemon's stop flag) ends early, so a stop never waits for a request to finish
         deadline = time.monotonic() + drain
-        for pool in (self._pool, self._light, self._long, self._teach):
+        for pool in self._pools():
             pool.shutdown(wait=False, cancel_futures=True)
-        for pool in (self._pool, self._light, self._long, self._teach):
+        for pool in self._pools():
             for th in list(getattr(pool, "_threads", ())):
                 th.join(timeout=max(0.0, deadline - time.monotonic()))
         for pub in self._publishers.values():

@@ -27,6 +27,10 @@
     tracking_lag = 0.2            # [s]
     approach_speed = 0.25         # share of the limits for an approach segment
 
+    [limits.viewer]               # a restricted role's fair shares, see daemon/roles.py
+    workers = 2                   # its threads for plan, check, retime (default: half of workers)
+    long = 5                      # the long slots its ik and recognize hold together (default: half)
+
     [robots.myarm]                # a URDF robot (see plugins/robots)
     urdf = "/path/to/arm.urdf"
 
@@ -75,6 +79,7 @@ class Config:
     rerun: dict = field(default_factory=dict)
     execution: dict = field(default_factory=dict)
     plans: dict = field(default_factory=dict)     # retention: keep (newest unnamed plans), max_age_days
+    limits: dict = field(default_factory=dict)    # [limits.<role>]: a restricted role's shares (daemon/roles.py)
     plugins: dict = field(default_factory=dict)   # [plugins.<plugin name>]: each plugin's own table (context.config)
     margin: float = 0.01          # safety gate security margin [m]
     check_replies: bool = False  # validate every reply against schemas/ (tests turn it on)
@@ -152,6 +157,11 @@ class Config:
                 isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 for v in self.plans.values()):
             raise ConfigError("plans: expected {keep = <count>, max_age_days = <days>, named_max = <count>, "
                               "named_max_mb = <MB>} with positive numbers")
+        from .roles import check_limits
+        try:
+            check_limits(self.limits)
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
         from .execution import execution_options
         try:
             execution_options(self.execution if isinstance(self.execution, dict) else {"?": self.execution})

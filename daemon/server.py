@@ -22,6 +22,7 @@ from .keys import FLEET, Keys, fleet_key, parse_fleet_key
 from .plugins import PluginHost
 from .execution import Executor
 from .recorder import Recorder
+from .roles import for_daemon, role_of
 from .robots import RobotManager
 from .scene import Scene
 from .services import Services
@@ -125,6 +126,7 @@ class Daemon:
         self.services = Services(self)
         self.viz = Viewer(self.cfg, self.robots)
         self.bus = Bus.for_daemon(self.cfg)
+        self.roles = for_daemon(self.cfg, [*self.services.TABLE, *self.services.PATTERNS], self.bus)
         if self.cfg.json_topics:
             self.bus.mirror = self.keys.json_mirror(self.cfg.json_topics)
         self._one_per_namespace()
@@ -149,12 +151,14 @@ class Daemon:
             self.bus.serve(self.keys.service(name), self._handler(name, req_schema, reply_schema,
                                                                   getattr(self.services, method)), light=name in light,
                            long="teach" if name in self.services.TEACH else name in self.services.LONG,
-                           max_payload=self.services.SMALL_PAYLOAD if name in small else None)
+                           max_payload=self.services.SMALL_PAYLOAD if name in small else None,
+                           role=role_of(name, self.roles))
         for pattern, (req_schema, reply_schema, method) in self.services.PATTERNS.items():
             self.bus.serve(self.keys.service(pattern), self._handler(pattern, req_schema, reply_schema,
                                                                      getattr(self.services, method), with_key=True),
                            light=pattern in light,
-                           max_payload=self.services.SMALL_PAYLOAD if pattern in small else None)
+                           max_payload=self.services.SMALL_PAYLOAD if pattern in small else None,
+                           role=role_of(pattern, self.roles))
         self.bus.token(self.keys.alive(self.cfg.name))
         # the fleet: one token per daemon under one prefix (motiond fleet lists them); others coming and going
         self.bus.token(fleet_key(self.cfg.name, self.cfg.namespace))

@@ -549,7 +549,8 @@ def test_an_execute_whose_client_gave_up_is_not_started(tmp_path):
     The client's timeout travels in the selector (``?timeout=``); work queued past it is not started."""
     from daemon.client import Client, NoReply
     from tests.conftest import start_daemon
-    d, ep = start_daemon(tmp_path / "data", workers=1, simulate=["panda"])
+    # check on the execute's one worker: the viewer's role (whose check runs on threads of its own) is only info
+    d, ep = start_daemon(tmp_path / "data", workers=1, simulate=["panda"], limits={"viewer": {"services": ["info"]}})
     try:
         with Client([ep], timeout=30) as c:
             put(d, DEFAULT)
