@@ -97,6 +97,9 @@ def serve(endpoint: str, data_dir: str, out: str) -> None:
     parts.handlers(Daemon)
     d = Daemon(Config.load(None, listen=[endpoint], data_dir=data_dir, rerun={"mode": "save"})).start()
     parts.wrap(d.store, "add_plan", "store")
+    parts.wrap(d.services, "_timed", "timing")          # the plan's fit to the robot's limits (daemon/timing.py)
+    parts.wrap(d.services, "model", "model lookup")
+    parts.wrap(d.services, "check_result", "result check")
     parts.wrap(d.viz, "plan", "rerun hand-off")
     parts.wrap(d, "emit", "events")
     signal.signal(signal.SIGTERM, lambda *_: d.request_stop())
@@ -177,6 +180,11 @@ def rows() -> list[dict]:
         extra = {f"{k}_ms": round(v * 1e3, 3) for k, v in p.items() if k not in ("round trip", "handler")}
         extra["handler_ms"] = round(p["handler"] * 1e3, 3)
         extra["transport_ms"] = round((p["round trip"] - p["handler"]) * 1e3, 3)
+        # what the request's own work costs: every timed part of the handler plus the door (an info round trip);
+        # the anchor leaves out the learner, the timing and the durable write, which a plan must do
+        work = info_rt + sum(v for k, v in p.items() if k not in ("round trip", "handler"))
+        extra["over_work"] = round(p["round trip"] / work, 2)
+        extra["untimed_handler_ms"] = round((p["handler"] - (work - info_rt)) * 1e3, 3)
         result.append(row(f"{service} round trip, 601-point panda (p50)", p["round trip"],
                           f"gate + info round trip (target ≤ {target}×)", anchor,
                           over_anchor=round(p["round trip"] / anchor, 2), info_ms=round(info_rt * 1e3, 3),

@@ -543,3 +543,26 @@ def test_a_thousand_scene_boxes_cost_only_what_is_new_and_what_is_in_reach(panda
     assert took < 0.5, f"a check with one new obstacle next to 1,000 far ones took {took:.2f} s"
     setup = panda.setup(far + [crate])
     assert len(setup.geom.geometryObjects) < len(panda.robot.geom.geometryObjects) + 5   # the far ones: no pairs
+
+
+def test_the_followed_motion_of_the_same_points_is_computed_once_by_value_and_read_only():
+    """A plan's timing and its gate follow the same points: the second call is the first's result. The
+    cache compares the points by value, so the same arrays changed in place are computed anew, and what it
+    returns cannot be changed (a caller's t stays its own)."""
+    from daemon.safety import interpolation
+    rng = np.random.default_rng(3)
+    t = np.linspace(0, 1, 51)
+    X, V = rng.normal(size=(51, 3)), rng.normal(size=(51, 3))
+    first = interpolation.followed_motion(t, X, V)
+    assert interpolation.followed_motion(t.copy(), X.copy(), V.copy()) is first
+    X[10, 1] += 0.5                                   # the same array, another point
+    again = interpolation.followed_motion(t, X, V)
+    fresh = interpolation._followed_motion(t, X, V)
+    assert again is not first
+    np.testing.assert_array_equal(again[0], fresh[0])
+    np.testing.assert_array_equal(again[1][0], fresh[1][0])
+    with pytest.raises(ValueError):
+        again[1][0][0, 0] = 1.0
+    lin = interpolation.followed_motion(t, X, None)    # the linear motion's samples hold the caller's times
+    assert lin[1][2] is not t and t.flags.writeable
+    t[0] = 0.0

@@ -3,6 +3,8 @@ with the points' velocities), sampled densely, and the velocities and accelerati
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 
 from .. import tall
@@ -44,7 +46,41 @@ def time_gradient(f: np.ndarray, t: np.ndarray) -> np.ndarray:
     return out
 
 
+MEMO_VALUES = 70_000         # positions (points × joints) up to which the last followed motion is kept
+_last = threading.local()    # per thread: the last followed motion and copies of what it was computed from
+
+
+def _same(a, b) -> bool:
+    return (a is None and b is None) or (a is not None and b is not None and a.shape == b.shape
+                                         and np.array_equal(a, b))
+
+
+def _frozen(tree):
+    """``tree`` (nested tuples of arrays) as read-only views: a cached result nobody may change (views: an
+    array of the caller's own that the result holds, its ``t``, stays writable for the caller)."""
+    if isinstance(tree, np.ndarray):
+        view = tree.view()
+        view.setflags(write=False)
+        return view
+    return tuple(_frozen(x) for x in tree)
+
+
 def followed_motion(t: np.ndarray, X: np.ndarray, V: np.ndarray | None):
+    """:func:`_followed_motion`, computed once for the same points in a row: a plan's timing and its gate
+    follow the same points (0.3 ms of a 601-point plan's 5 ms). The cache holds one entry per thread and
+    compares the points by value (a few microseconds); what it returns is read-only."""
+    t, X = np.asarray(t, dtype=float), np.asarray(X, dtype=float)
+    V = None if V is None else np.asarray(V, dtype=float)
+    last = getattr(_last, "entry", None)
+    if last is not None and _same(t, last[0]) and _same(X, last[1]) and _same(V, last[2]):
+        return last[3]
+    out = _frozen(_followed_motion(t, X, V))
+    # a long trajectory's copies are not kept: the cache is for plans, and holds at most ~2 MB per thread
+    _last.entry = (t.copy(), X.copy(), None if V is None else V.copy(), out) if X.size <= MEMO_VALUES else None
+    return out
+
+
+def _followed_motion(t: np.ndarray, X: np.ndarray, V: np.ndarray | None):
     """What the robot follows between points (module docstring, "The interpolation contract").
 
     Returns S (T-1, k): a bound on |dq/ds| per segment and joint; velocity and acceleration
