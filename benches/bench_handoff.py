@@ -1,6 +1,7 @@
 """The GIL handed to a real-time thread on time (daemon/handoff.py): how late a 1 ms real-time sleeper wakes
 while request work runs beside it in the same process. Two kinds of request work, each run as the service
-runs it: the IK of unreachable poses (the panda) and a coupled DMP plan (integrated step by step). The anchor
+runs it: the IK of unreachable poses (the panda), a coupled DMP plan (integrated step by step) and the decoding
+of a check among 200 boxes (msgpack, then the walk over its values: a numpy call per list). The anchor
 is the same work with the checkpoints switched off. That is how the daemon behaved before: the work's small
 C calls release and re-take the GIL, so the waiting thread's timeout starts over each time and it is never
 forced in.
@@ -9,7 +10,7 @@ forced in.
 
 The ratio is the anchor's p99 lateness over motiond's (above 1: the checkpoints help). The worst case of
 each is in the notes. The coupled plan's checkpoint is in plugins/learners/coupling.py, the IK's in
-daemon/ik.py.
+daemon/ik.py, the decoding's in daemon/codec.py.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import time
 import numpy as np
 
 from benches.common import PANDA_ARM, PANDA_DEFAULT, loopback_endpoint, row
-from daemon import handoff
+from daemon import codec, handoff
 from daemon.config import Config
 from daemon.server import Daemon
 
@@ -88,9 +89,18 @@ def rows() -> list[dict]:
 
         def plan():
             d.services.plan({"model": model, "obstacles": ball, "coupling": True, "dt": 0.005})
+        # the door of a viewer's check among 200 boxes: msgpack and the walk over its values (a numpy call per list)
+        boxes = [{"name": f"b{i}", "shape": "box", "size": [0.02, 0.02, 0.02],
+                  "pose": {"position": [3.0, 0.05 * i, 0.1], "orientation": [0, 0, 0, 1]}} for i in range(200)]
+        payload = codec.pack({"robot": "panda", "trajectory": {"joint_names": PANDA_ARM, "t": t, "positions": X},
+                              "obstacles": boxes})
+
+        def decode():
+            codec.unpack(payload, cfg.max_payload)
         out = []
         for name, work, modules in (("ik of unreachable poses", ik, [ik_module]),
-                                    ("coupled DMP plan", plan, [coupling_module])):
+                                    ("coupled DMP plan", plan, [coupling_module]),
+                                    ("decoding a check among 200 boxes", decode, [codec])):
             with_ = _lateness(work)
             without = _without_checkpoints(modules, work)
             out.append(row(f"GIL handoff beside {name}: 1 ms sleeper's lateness p99",

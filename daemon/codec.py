@@ -81,7 +81,9 @@ def _anything_wrong(obj) -> bool:
     level, depth = [obj], 0
     while level:
         nxt = []
-        for v in level:
+        for i, v in enumerate(level):
+            if not i & 63:
+                checkpoint()          # small numpy calls below never let a due real-time thread in otherwise
             t = type(v)
             if t is float:
                 if not math.isfinite(v):

@@ -122,6 +122,20 @@ def test_the_coupled_dmp_integration_hands_off(counted):
     assert counted.sleeps >= 1
 
 
+def test_the_check_of_a_payloads_values_hands_off(counted):
+    """The walk that refuses NaN, deep nesting and long strings (codec.check_values) makes a small numpy call
+    per list: beside a loop decoding a check with 200 obstacles, a 1 ms real-time sleeper woke p50 183 ms late
+    (the switch interval never ran out: each call released and re-took the GIL), 0.1 ms with a checkpoint.
+    Removing it fails this test."""
+    from daemon import codec
+    obstacles = [{"name": f"b{i}", "shape": "box", "size": [0.02, 0.02, 0.02],
+                  "pose": {"position": [3.0, 0.05 * i, 0.1], "orientation": [0, 0, 0, 1]}} for i in range(200)]
+    handoff._set(4444, time.monotonic() + 0.002)
+    time.sleep(0.003)
+    codec.check_values({"robot": "panda", "obstacles": obstacles})
+    assert counted.sleeps >= 1
+
+
 def test_the_collector_leaves_what_existed_alone_while_an_execution_streams():
     """Executions freeze the objects that existed when the first began (one O(1) move) and the last to end
     unfreezes them; nested executions keep the freeze until the last ends."""
