@@ -332,10 +332,10 @@ class Bus(OtherProtocols):
                 self._shares.give(key)
                 with query:
                     Bus._reply_err(query, codec.pack({"code": "conflict", "message": (
-                        f"busy: the long services a {role.name} may call hold that role's share of the long-request "
-                        f"slots, {role.long} of {limit} running or queued ([limits.{role.name.split(',')[0]}] long = "
-                        f"{role.long}); the rest stay free for the services only other roles may call; try again "
-                        "when one has finished")}), as_json)
+                        f"busy: the long services the role {role.name!r} may call hold its share of the long-request "
+                        f"slots, {role.long} of {limit} running or queued ([limits.{role.key}] long = {role.long}); "
+                        "the rest stay free for the services only other roles may call; try again when one has "
+                        "finished")}), as_json)
                 return
             if long and not slots.acquire(blocking=False):
                 self._shares.give(key)

@@ -47,6 +47,7 @@ class Role:
     services: frozenset[str]
     workers: int
     long: int
+    key: str = "viewer"       # the name of its [limits.<key>] table (one of its names)
 
     def pool_name(self) -> str:
         return "motiond-" + "-".join(self.name.replace(",", " ").split())
@@ -133,7 +134,9 @@ def roles(services: list[str], namespace: str, *, acl: dict | None, limits: dict
         tables = [limits.get(n, {}) for n in sorted(names)]
         w = min((t["workers"] for t in tables if "workers" in t), default=default_workers(workers))
         lg = min((t["long"] for t in tables if "long" in t), default=default_long(long_slots))
-        out.append(Role(", ".join(sorted(names)), allowed, w, lg))
+        named = sorted(names)
+        key = next((n for n in named if n in limits), "viewer" if "viewer" in named else named[0])
+        out.append(Role(", ".join(named), allowed, w, lg, key))
     return out
 
 

@@ -41,7 +41,7 @@ def test_the_recipes_policies_give_the_viewer_its_services_and_the_operator_ever
     assert may["viewer"] == VIEWER_SERVICES == may["bridge"]
     assert may["daemon"] == frozenset(SERVICES)
     found = roles(SERVICES, "motiond", acl=recipe_acl(tmp_path), limits={}, workers=4, long_slots=10)
-    assert [(r.name, r.workers, r.long) for r in found] == [("bridge, viewer", 2, 5)]
+    assert [(r.name, r.workers, r.long, r.key) for r in found] == [("bridge, viewer", 2, 5, "viewer")]
     assert role_of("plan", found) is found[0] and role_of("execute", found) is None
     assert role_of("robots/*/describe", found) is found[0] and role_of("refine", found) is None
 
