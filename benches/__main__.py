@@ -4,6 +4,9 @@
     python -m benches --json           # one JSON list of {name, motiond_s, anchor, anchor_s, ratio, ...}
     python -m benches --markdown       # a Markdown table (one row a benchmark, its notes in the last column)
     python -m benches --render RUN     # a saved --json run as that table, without running anything
+    python -m benches --repeat 3 --only latency --json > runs.json   # three runs (a list of runs)
+    python -m benches --render runs.json night.json                  # each row's ratio over the runs: median,
+                                                                     # min–max, how many runs
 """
 
 import os
@@ -28,20 +31,32 @@ def main() -> int:
     ap = argparse.ArgumentParser(prog="python -m benches")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--markdown", action="store_true", help="print the rows as a Markdown table")
-    ap.add_argument("--render", metavar="RUN", help="a saved --json run (a file) as a Markdown table; runs nothing")
+    ap.add_argument("--render", metavar="RUN", nargs="+",
+                    help="saved --json runs (files) as a Markdown table, several as each row's spread; runs nothing")
     ap.add_argument("--only", help="run only modules whose name contains this")
+    ap.add_argument("--repeat", type=int, default=1, metavar="N",
+                    help="run N times: the table gives each row's ratio over the runs (--json: a list of runs)")
     args = ap.parse_args()
     if args.render:
-        with open(args.render) as f:
-            print(markdown(json.load(f)))
+        runs = []
+        for path in args.render:
+            with open(path) as f:
+                runs.extend(as_runs(json.load(f)))
+        print(markdown(runs[0]) if len(runs) == 1 else spread_markdown(runs))
         return 0
     from threadpoolctl import threadpool_limits
     threadpool_limits(1)
-    results = []
-    for name in MODULES:
-        if args.only and args.only not in name:
-            continue
-        results.extend(importlib.import_module(name).rows())
+    runs = []
+    for _ in range(max(1, args.repeat)):
+        results = []
+        for name in MODULES:
+            if args.only and args.only not in name:
+                continue
+            results.extend(importlib.import_module(name).rows())
+        runs.append(results)
+    if len(runs) > 1:
+        print(json.dumps(runs, indent=1) if args.json else spread_markdown(runs))
+        return 0
     if args.json:
         print(json.dumps(results, indent=1))
         return 0
@@ -81,6 +96,54 @@ def markdown(results: list[dict]) -> str:
         ratio = r["ratio"]
         cells = [r["name"], _seconds(r["motiond_s"]), f"{r['anchor']}: {_seconds(r['anchor_s'])}",
                  f"{ratio:.3g}×" if ratio == ratio and ratio != float("inf") else "—", _notes(r)]
+        lines.append("| " + " | ".join(str(c).replace("|", "\\|") for c in cells) + " |")
+    return "\n".join(lines)
+
+
+def as_runs(saved) -> list[list[dict]]:
+    """A saved --json output as a list of runs: one run (a list of rows) or several (a list of such lists)."""
+    if saved and all(isinstance(r, list) for r in saved):
+        return saved
+    return [saved]
+
+
+def spread(runs: list[list[dict]]) -> list[dict]:
+    """Each row name's ratios over the runs, in the order of their first appearance: median, min, max, n; the
+    median motiond and anchor times; the notes of the run whose ratio is the median's nearest."""
+    import statistics
+    names, by = [], {}
+    for run in runs:
+        for r in run:
+            if r["name"] not in by:
+                names.append(r["name"])
+                by[r["name"]] = []
+            by[r["name"]].append(r)
+    out = []
+    for name in names:
+        rows = by[name]
+        ratios = [r["ratio"] for r in rows if r["ratio"] == r["ratio"] and abs(r["ratio"]) != float("inf")]
+        med = statistics.median(ratios) if ratios else float("nan")
+        typical = min(rows, key=lambda r: abs(r["ratio"] - med)) if ratios else rows[0]
+        out.append({"name": name, "anchor": typical["anchor"], "n": len(rows),
+                    "motiond_s": statistics.median(r["motiond_s"] for r in rows),
+                    "anchor_s": statistics.median(r["anchor_s"] for r in rows),
+                    "ratio": med, "ratio_min": min(ratios, default=float("nan")),
+                    "ratio_max": max(ratios, default=float("nan")),
+                    "notes": _notes(typical)})
+    return out
+
+
+def spread_markdown(runs: list[list[dict]]) -> str:
+    """:func:`spread` as a Markdown table: medians, the ratio's range over the runs, and one run's notes."""
+    lines = [f"{len(runs)} runs; each cell the median over the runs that have the row",
+             "", "| benchmark | motiond | anchor | ratio | ratio min–max (runs) | notes (the median run) |",
+             "|---|---|---|---|---|---|"]
+
+    def x(v):
+        return f"{v:.3g}×" if v == v and abs(v) != float("inf") else "—"
+    for r in spread(runs):
+        cells = [r["name"], _seconds(r["motiond_s"]), f"{r['anchor']}: {_seconds(r['anchor_s'])}", x(r["ratio"]),
+                 f"{x(r['ratio_min'])} – {x(r['ratio_max'])} ({r['n']})", r["notes"]]
         lines.append("| " + " | ".join(str(c).replace("|", "\\|") for c in cells) + " |")
     return "\n".join(lines)
 
