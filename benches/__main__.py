@@ -24,7 +24,7 @@ MODULES = ["benches.bench_dmp", "benches.bench_gate", "benches.bench_recorder", 
            "benches.bench_fleet", "benches.bench_stop_hold", "benches.bench_starvation",
            "benches.bench_latency", "benches.bench_rhythmic",
            "benches.bench_retarget", "benches.bench_ros2", "benches.bench_watch", "benches.bench_sigterm",
-           "benches.bench_handoff", "benches.bench_timing"]
+           "benches.bench_handoff", "benches.bench_timing", "benches.bench_peers"]
 
 
 def main() -> int:
