@@ -117,11 +117,63 @@ def _type_keyword(validator, types, instance, schema):
                                                     f"{', '.join(repr(t) for t in types)}")
 
 
+#: maps that passed an ``items`` subschema, by (the subschema's id, the map packed): a client sends the same
+#: obstacles with every check and plan, and 200 of them took 80 ms to walk each time. Bounded: cleared when full.
+_ITEMS_PASSED: dict = {}
+MAX_ITEMS_PASSED = 4096
+ITEM_BYTES = 2048           # maps packed longer than this are walked each time
+
+
+def _item_key(item):
+    """A map item packed (its verdict's key), or None: not a map, too long, or not packable exactly."""
+    if not isinstance(item, dict):
+        return None
+    try:
+        key = msgpack.packb(item, use_bin_type=True, strict_types=True)
+    except (OverflowError, TypeError, ValueError):
+        return None
+    return key if len(key) <= ITEM_BYTES else None
+
+
+_COMPARES: dict = {}
+
+
+def _compares_items(items: dict) -> bool:
+    """Whether an ``items`` subschema compares values with each other (``uniqueItems``), by its id (the
+    schemas are built once and kept)."""
+    got = _COMPARES.get(id(items))
+    if got is None:
+        got = _COMPARES[id(items)] = "uniqueItems" in json.dumps(items)
+    return got
+
+
+def _items_keyword(validator, items, instance, schema):
+    """jsonschema's ``items``, with each map item that passed the same subschema before passing without its
+    walk (:data:`_ITEMS_PASSED`). The verdict of an ``items`` subschema on an item depends on the item alone
+    (the schemas are inlined: no reference changes its meaning by where it is), so the same map passes again."""
+    if (not validator.is_type(instance, "array") or not isinstance(items, dict) or schema.get("prefixItems")
+            or _compares_items(items)):
+        yield from jsonschema._keywords.items(validator, items, instance, schema)
+        return
+    for index, item in enumerate(instance):
+        key = _item_key(item)
+        if key is not None and (id(items), key) in _ITEMS_PASSED:
+            continue
+        errors = list(validator.descend(instance=item, schema=items, path=index))
+        if errors:
+            yield from errors
+            return
+        if key is not None:
+            if len(_ITEMS_PASSED) >= MAX_ITEMS_PASSED:
+                _ITEMS_PASSED.clear()
+            _ITEMS_PASSED[(id(items), key)] = True
+
+
 @lru_cache(maxsize=None)
 def validator(name: str):
     docs, registry = _load()
     base = jsonschema.validators.validator_for(docs[name])
-    cls = jsonschema.validators.extend(base, validators={"type": _type_keyword},
+    cls = jsonschema.validators.extend(base, validators={"type": _type_keyword, "items": _items_keyword},
                                        type_checker=base.TYPE_CHECKER.redefine("integer", _is_integer))
     return cls(inline(name), registry=registry)
 

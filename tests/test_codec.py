@@ -176,3 +176,36 @@ def test_a_payload_of_millions_of_tiny_containers_is_refused_while_decoding():
     assert len(codec.unpack(msgpack.packb({"positions": rows}), 64 << 20)["positions"]) == 100_000
     vertices = np.random.default_rng(0).random((50_000, 3)).tolist()
     assert len(codec.unpack(codec.json_to_msgpack(json.dumps({"v": vertices}).encode()), 64 << 20)["v"]) == 50_000
+
+
+def test_an_obstacle_that_passed_is_not_walked_again_and_a_bad_one_is_named_among_known_ones(monkeypatch):
+    """A client sends the same obstacles with every check and plan: 200 took 80 ms of jsonschema walk each time.
+    A map item that passed an ``items`` subschema passes again without its walk; a changed or wrong one is
+    walked and refused by its index, even among items that passed; another subschema (scene/set's) walks it."""
+    from daemon import schemas
+    from daemon.errors import BadRequest
+    monkeypatch.setattr(schemas, "_ITEMS_PASSED", {})
+    monkeypatch.setattr(schemas, "_PASSED", {})
+    boxes = [{"name": f"b{i}", "shape": "box", "size": [0.02, 0.02, 0.02],
+              "pose": {"position": [3.0, 0.05 * i, 0.1], "orientation": [0, 0, 0, 1]}} for i in range(300)]
+    traj = {"joint_names": ["a"], "t": list(range(300)), "positions": [[0]] * 300}    # walked each time
+    cls = type(schemas.validator("CheckRequest"))
+    real, descents = cls.descend, [0]
+
+    def counted(self, *a, **kw):
+        descents[0] += 1
+        return real(self, *a, **kw)
+    monkeypatch.setattr(cls, "descend", counted)
+    schemas.check("CheckRequest", {"robot": "panda", "trajectory": traj, "obstacles": boxes})
+    first, walked = len(schemas._ITEMS_PASSED), descents[0]
+    assert first >= 300 and walked > 3000
+    schemas.check("CheckRequest", {"robot": "panda", "trajectory": traj, "obstacles": boxes})
+    assert len(schemas._ITEMS_PASSED) == first                    # nothing new: every box passed before
+    assert descents[0] - walked < walked / 3, (walked, descents[0] - walked)    # the trajectory's walk only
+    wrong = [*boxes[:150], {**boxes[150], "shape": "blob"}, *boxes[151:]]
+    with pytest.raises(BadRequest, match=r"obstacles\[150\]"):
+        schemas.check("CheckRequest", {"robot": "panda", "trajectory": traj, "obstacles": wrong})
+    with pytest.raises(BadRequest, match=r"obstacles\[150\]"):    # and again: a refusal is never remembered
+        schemas.check("CheckRequest", {"robot": "panda", "trajectory": traj, "obstacles": wrong})
+    schemas.check("SceneSet", {"obstacles": boxes[:5]})
+    assert len(schemas._ITEMS_PASSED) > first                     # scene/set's own subschema walked them
