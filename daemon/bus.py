@@ -18,7 +18,7 @@ from typing import Callable
 
 import zenoh
 
-from . import codec, heap
+from . import codec, handoff, heap
 from .errors import Internal, MotiondError, StartError
 from .keys import valid_name
 
@@ -374,6 +374,7 @@ class Bus(OtherProtocols):
         try:
             Bus._answer_query(query, handler, deadline)
         finally:
+            handoff.settle()                              # what a module it imported made: out of the collector
             if time.monotonic() - t0 > TRIM_AFTER_S:      # a long request's temporaries: back to the system
                 heap.trim()
 

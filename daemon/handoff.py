@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import gc
 import math
+import sys
 import threading
 import time
 
@@ -110,3 +111,28 @@ def motion_ended() -> None:
 def pending() -> int:
     """How many real-time threads are registered now (for tests)."""
     return len(_wakes)
+
+
+
+_imported = [False]               # a module was imported while an execution streams
+
+
+def _audit(event: str, args) -> None:
+    if event == "import" and _moving[0]:
+        _imported[0] = True
+
+
+def settle() -> None:
+    """After a request: what a module imported meanwhile made (scipy's parts, TOPP-RA: ~85,000 objects) frozen
+    out of the collector, when an execution streams. Imported during a motion they were new to the collector, and
+    its next full collection walked them with the GIL held: a ``learn`` beside a streaming execution once took
+    45 ms, 42 of them in that collection. Nothing is frozen unless an import happened (an audit hook sees it)."""
+    if not _imported[0]:
+        return
+    with _lock:
+        _imported[0] = False
+        if _moving[0]:
+            gc.freeze()
+
+
+sys.addaudithook(_audit)

@@ -169,3 +169,26 @@ def test_a_real_time_thread_never_waits_in_a_checkpoint(counted):
         assert counted.sleeps == 0
     finally:
         handoff.release()
+
+
+def test_a_module_imported_during_a_motion_is_frozen_out_of_the_collector_after_the_request():
+    """What requests import on first use made ~85,000 objects; imported during a motion they were new to the
+    collector and its next full collection walked them with the GIL held (42 ms beside a streaming execution).
+    After the request that imported one, what it made is frozen; without an import, nothing is."""
+    import gc
+    import sys
+    handoff.motion_started()
+    try:
+        handoff.settle()
+        before = gc.get_freeze_count()
+        junk = [[i] for i in range(1000)]                 # made during the motion, no import: left alone
+        handoff.settle()
+        assert gc.get_freeze_count() == before
+        sys.modules.pop("json.tool", None)
+        exec("import json.tool")                          # a module this process had not imported (an import
+        #                                                   statement: what the lazy imports are)
+        handoff.settle()
+        assert gc.get_freeze_count() > before
+        del junk
+    finally:
+        handoff.motion_ended()
