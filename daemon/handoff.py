@@ -113,7 +113,6 @@ def pending() -> int:
     return len(_wakes)
 
 
-
 _imported = [False]               # a module was imported while an execution streams
 
 

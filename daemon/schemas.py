@@ -147,33 +147,37 @@ def _compares_items(items: dict) -> bool:
     return got
 
 
-def _items_keyword(validator, items, instance, schema):
-    """jsonschema's ``items``, with each map item that passed the same subschema before passing without its
-    walk (:data:`_ITEMS_PASSED`). The verdict of an ``items`` subschema on an item depends on the item alone
-    (the schemas are inlined: no reference changes its meaning by where it is), so the same map passes again."""
-    if (not validator.is_type(instance, "array") or not isinstance(items, dict) or schema.get("prefixItems")
-            or _compares_items(items)):
-        yield from jsonschema._keywords.items(validator, items, instance, schema)
-        return
-    for index, item in enumerate(instance):
-        key = _item_key(item)
-        if key is not None and (id(items), key) in _ITEMS_PASSED:
-            continue
-        errors = list(validator.descend(instance=item, schema=items, path=index))
-        if errors:
-            yield from errors
+def _items_keyword(original):
+    """jsonschema's ``items`` (``original``), with each map item that passed the same subschema before passing
+    without its walk (:data:`_ITEMS_PASSED`). The verdict of an ``items`` subschema on an item depends on the
+    item alone (the schemas are inlined: no reference changes its meaning by where it is), so the same map
+    passes again. Errors come as lazily as the original's: the caller stops after the first few."""
+    def items_keyword(validator, items, instance, schema):
+        if (not validator.is_type(instance, "array") or not isinstance(items, dict) or schema.get("prefixItems")
+                or _compares_items(items)):
+            yield from original(validator, items, instance, schema)
             return
-        if key is not None:
-            if len(_ITEMS_PASSED) >= MAX_ITEMS_PASSED:
-                _ITEMS_PASSED.clear()
-            _ITEMS_PASSED[(id(items), key)] = True
+        for index, item in enumerate(instance):
+            key = _item_key(item)
+            if key is not None and (id(items), key) in _ITEMS_PASSED:
+                continue
+            failed = False
+            for error in validator.descend(instance=item, schema=items, path=index):
+                failed = True
+                yield error
+            if not failed and key is not None:
+                if len(_ITEMS_PASSED) >= MAX_ITEMS_PASSED:
+                    _ITEMS_PASSED.clear()
+                _ITEMS_PASSED[(id(items), key)] = True
+    return items_keyword
 
 
 @lru_cache(maxsize=None)
 def validator(name: str):
     docs, registry = _load()
     base = jsonschema.validators.validator_for(docs[name])
-    cls = jsonschema.validators.extend(base, validators={"type": _type_keyword, "items": _items_keyword},
+    cls = jsonschema.validators.extend(base, validators={"type": _type_keyword,
+                                                        "items": _items_keyword(base.VALIDATORS["items"])},
                                        type_checker=base.TYPE_CHECKER.redefine("integer", _is_integer))
     return cls(inline(name), registry=registry)
 
