@@ -194,12 +194,15 @@ def test_a_plan_runs_as_goals_and_a_cancel_cancels_them_and_the_arm_holds(ros_ac
             goals = list(robot.goals)
             status = dict(robot.status)
         # one goal per point, each the point's positions and velocities (after the current segment's end when it
-        # came early), every goal but the last preempted, the last succeeded
+        # came early), the goals before the last preempted (5) — or, once in a while under a loaded suite, reached
+        # (4) just before the next came (a clean-clone run had one of 75) — none aborted, the last succeeded
         assert len(goals) == len(t)
         for (gid, names, p), x_i, v_i in zip(goals[1:], X[1:], V[1:]):
             assert names[:7] == PANDA
             assert np.allclose(p[-1][1][:7], x_i, atol=1e-9) and np.allclose(p[-1][2][:7], v_i, atol=1e-9)
-        assert [status[g[0]] for g in goals[:-1]] == [5] * (len(goals) - 1) and status[goals[-1][0]] == 4
+        before = [status[g[0]] for g in goals[:-1]]
+        assert set(before) <= {4, 5} and before.count(5) >= 0.9 * len(before), before
+        assert status[goals[-1][0]] == 4
         stats = d.drivers["panda"].stats()["action"]
         assert stats["accepted"] >= len(t) and stats["rejected"] == 0 and stats["succeeded"] >= 1, stats
         # a cancel: the brake's goals, then every goal cancelled; the arm holds
