@@ -18,6 +18,58 @@ from tests.conftest import start_daemon
 from tests.test_safe_execution import DEFAULT, PANDA, quintic
 
 
+def _answer(call) -> object:
+    """What a call answered: its result, "noreply", or the refusal's code."""
+    try:
+        return call()
+    except NoReply:
+        return "noreply"
+    except RemoteError as e:
+        return e.code
+
+
+def _round(d, c, c2, c3, plan, rng, stats, r) -> None:
+    """One race: execute, then a retarget (session c2) and a cancel (c3) 0–20 ms apart; counted in ``stats``."""
+    d.simulators["panda"].set_state(PANDA, list(DEFAULT))
+    time.sleep(0.12)
+    ex = _answer(lambda: c.call("execute", {"plan": plan, "target": "panda"})["execution"])
+    if not str(ex).startswith("e-"):
+        stats["other"][str(ex)] = stats["other"].get(str(ex), 0) + 1
+        return
+    time.sleep(rng.uniform(0.1, 0.5))
+    goal = (DEFAULT + np.array([0.45, 0.25, 0.1, 0.25, 0, 0, 0]) * rng.uniform(0.5, 1.2)).tolist()
+    delay = rng.uniform(0, 0.02)
+    out = {}
+
+    def retarget():
+        out["r"] = _answer(lambda: c2.call(f"executions/{ex}/retarget", {"goal": goal})["switched"])
+
+    def cancel():
+        time.sleep(delay)
+        out["c"] = _answer(lambda: c3.call(f"executions/{ex}/cancel", {})["state"])
+    threads = [threading.Thread(target=retarget), threading.Thread(target=cancel)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    stats["rounds"] += 1
+    if out["r"] == "noreply":
+        stats["noreply_retarget"] += 1
+        print("NOREPLY retarget, round", r, out, flush=True)
+    elif out["r"] is True:
+        stats["switched"] += 1
+    elif out["r"] == "conflict":
+        stats["conflict"] += 1
+    else:
+        stats["other"][str(out["r"])] = stats["other"].get(str(out["r"]), 0) + 1
+    if out["c"] == "noreply":
+        stats["noreply_cancel"] += 1
+        print("NOREPLY cancel, round", r, flush=True)
+    deadline = time.time() + 5                     # the execution's end (its brake) before the next round
+    while d.executor.executions[ex].state == "running" and time.time() < deadline:
+        time.sleep(0.02)
+
+
 def main(rounds: int, seconds: float) -> dict:
     """``rounds`` races (at most ``seconds``); the counts: rounds, unanswered retargets and cancels, switched,
     refused as conflict, other outcomes."""
@@ -32,41 +84,18 @@ def main(rounds: int, seconds: float) -> dict:
     rng = random.Random(1)
     stats = {"rounds": 0, "noreply_retarget": 0, "noreply_cancel": 0, "switched": 0, "conflict": 0, "other": {}}
     t_end = time.time() + seconds
-    for r in range(rounds):
-        if time.time() > t_end: break
-        d.simulators["panda"].set_state(PANDA, list(DEFAULT))
-        time.sleep(0.12)
-        try:
-            ex = c.call("execute", {"plan": plan, "target": "panda"})["execution"]
-        except RemoteError as e:
-            stats["other"][e.code] = stats["other"].get(e.code, 0) + 1; continue
-        time.sleep(rng.uniform(0.1, 0.5))
-        goal = (DEFAULT + np.array([0.45, 0.25, 0.1, 0.25, 0, 0, 0]) * rng.uniform(0.5, 1.2)).tolist()
-        out = {}
-        def retarget():
-            try:
-                out["r"] = c2.call(f"executions/{ex}/retarget", {"goal": goal})["switched"]
-            except NoReply: out["r"] = "noreply"
-            except RemoteError as e: out["r"] = e.code
-        def cancel():
-            time.sleep(rng.uniform(0, 0.02))
-            try: out["c"] = c3.call(f"executions/{ex}/cancel", {})["state"]
-            except NoReply: out["c"] = "noreply"
-            except RemoteError as e: out["c"] = e.code
-        a, b = threading.Thread(target=retarget), threading.Thread(target=cancel)
-        a.start(); b.start(); a.join(); b.join()
-        stats["rounds"] += 1
-        if out["r"] == "noreply": stats["noreply_retarget"] += 1; print("NOREPLY retarget round", r, out, flush=True)
-        elif out["r"] is True: stats["switched"] += 1
-        elif out["r"] == "conflict": stats["conflict"] += 1
-        else: stats["other"][str(out["r"])] = stats["other"].get(str(out["r"]), 0) + 1
-        if out["c"] == "noreply": stats["noreply_cancel"] += 1; print("NOREPLY cancel round", r, flush=True)
-        # wait for the end
-        deadline = time.time() + 5
-        while d.executor.executions[ex].state == "running" and time.time() < deadline: time.sleep(0.02)
-        if r % 50 == 49: print(stats, flush=True)
-    print("final", stats, flush=True)
-    c.close(); c2.close(); c3.close(); d.stop()
+    try:
+        for r in range(rounds):
+            if time.time() > t_end:
+                break
+            _round(d, c, c2, c3, plan, rng, stats, r)
+            if r % 50 == 49:
+                print(stats, flush=True)
+    finally:
+        print("final", stats, flush=True)
+        for cc in (c, c2, c3):
+            cc.close()
+        d.stop()
     return stats
 
 
