@@ -143,6 +143,19 @@ class Shares:
         with self._lock:
             self._held[key] = max(0, self._held.get(key, 0) - 1)
 
+    def take_all(self, claims) -> str | None:
+        """Take a slot of each ``(key, limit, refusal)`` claim in turn; the refusal of the first one full (the
+        ones taken before it given back), or None."""
+        for i, (key, limit, refusal) in enumerate(claims):
+            if self.take(key, limit) is None:
+                self.give_all(claims[:i])
+                return refusal
+        return None
+
+    def give_all(self, claims) -> None:
+        for key, _, _ in claims:
+            self.give(key)
+
 
 class OtherProtocols:
     """What a driver needs of the bus to speak another protocol on it (ROS 2 over rmw_zenoh): raw samples with
@@ -295,11 +308,19 @@ class Bus(OtherProtocols):
         teach = long == "teach"
         pool = (self._light if light else self._teach if teach else self._long if long else
                 self._role_pool(role) if role is not None else self._pool)
-        role_share = f"role {role.name}" if role is not None and long and not teach else None
         slots = self._teach_slots if teach else self._long_slots
         limit = TEACH_SLOTS if teach else self._long_limit
         share = limit if teach else max(1, int(LONG_SHARE * self._long_limit))
         own = max_payload
+        # the shares a long request holds while it runs or queues: its service's, and its role's
+        claims = [(key, share, f"busy: {key} holds its share of the long-request slots, {share} of {limit} running "
+                               "or queued; the others stay free for the rest; try again when one has finished")]
+        if role is not None and not teach:
+            claims.append((f"role {role.name}", role.long, (
+                f"busy: the long services the role {role.name!r} may call hold its share of the long-request "
+                f"slots, {role.long} of {limit} running or queued ([limits.{role.key}] long = {role.long}); "
+                "the rest stay free for the services only other roles may call; try again when one has finished")))
+        claims = claims if long else []
 
         def on_query(query):
             concrete = str(query.key_expr)
@@ -322,25 +343,13 @@ class Bus(OtherProtocols):
                                    f"{key} takes at most {own} (its request holds no bulk data)"}), as_json)
                 return
             deadline = time.monotonic() + _client_timeout(query)
-            if long and self._shares.take(key, share) is None:
+            refused = self._shares.take_all(claims)
+            if refused is not None:
                 with query:
-                    Bus._reply_err(query, codec.pack({"code": "conflict", "message": (
-                        f"busy: {key} holds its share of the long-request slots, {share} of {limit} running or "
-                        "queued; the others stay free for the rest; try again when one has finished")}), as_json)
-                return
-            if role_share is not None and self._shares.take(role_share, role.long) is None:
-                self._shares.give(key)
-                with query:
-                    Bus._reply_err(query, codec.pack({"code": "conflict", "message": (
-                        f"busy: the long services the role {role.name!r} may call hold its share of the long-request "
-                        f"slots, {role.long} of {limit} running or queued ([limits.{role.key}] long = {role.long}); "
-                        "the rest stay free for the services only other roles may call; try again when one has "
-                        "finished")}), as_json)
+                    Bus._reply_err(query, codec.pack({"code": "conflict", "message": refused}), as_json)
                 return
             if long and not slots.acquire(blocking=False):
-                self._shares.give(key)
-                if role_share is not None:
-                    self._shares.give(role_share)
+                self._shares.give_all(claims)
                 what = ("teaching requests (learn, record/stop, models/update)" if teach else
                         "long requests (refine, ik, recognize)")
                 with query:
@@ -350,9 +359,7 @@ class Bus(OtherProtocols):
 
             def done(_f):
                 slots.release()
-                self._shares.give(key)
-                if role_share is not None:
-                    self._shares.give(role_share)
+                self._shares.give_all(claims)
             try:
                 fut = pool.submit(self._answer, query, handler, deadline)
                 if long:

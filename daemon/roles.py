@@ -68,23 +68,19 @@ def acl_services(acl: dict, services: list[str], namespace: str) -> dict[str, fr
     that intersects its key and no ``deny`` rule of the policy for queries does, or with ``default_permission:
     "allow"`` when no deny rule does."""
     import zenoh
-    rules = {r.get("id"): r for r in acl.get("rules") or [] if isinstance(r, dict)}
+    # per query rule: its permission and its key expressions (parsed once)
+    rules = {r.get("id"): (r.get("permission"), [zenoh.KeyExpr(k) for k in r.get("key_exprs") or []])
+             for r in acl.get("rules") or [] if isinstance(r, dict) and "query" in (r.get("messages") or [])}
+    keys = {name: zenoh.KeyExpr(f"{namespace}/{name}") for name in services}
     default_allow = acl.get("default_permission") == "allow"
     out: dict[str, frozenset[str]] = {}
     for policy in acl.get("policies") or []:
-        mine = [rules[r] for r in policy.get("rules") or [] if r in rules]
-        queries = [r for r in mine if "query" in (r.get("messages") or [])]
+        queries = [rules[r] for r in policy.get("rules") or [] if r in rules]
 
-        def hits(rule, key):
-            return any(zenoh.KeyExpr(k).intersects(key) for k in rule.get("key_exprs") or [])
-        allowed = set()
-        for name in services:
-            key = zenoh.KeyExpr(f"{namespace}/{name}")
-            if any(r.get("permission") == "deny" and hits(r, key) for r in queries):
-                continue
-            if default_allow or any(r.get("permission") == "allow" and hits(r, key) for r in queries):
-                allowed.add(name)
-        out[str(policy.get("id"))] = frozenset(allowed)
+        def hit(permission, key):
+            return any(p == permission and any(k.intersects(key) for k in exprs) for p, exprs in queries)
+        out[str(policy.get("id"))] = frozenset(
+            name for name, key in keys.items() if not hit("deny", key) and (default_allow or hit("allow", key)))
     return out
 
 
