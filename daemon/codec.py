@@ -53,6 +53,8 @@ def pack(obj) -> bytes:
 
 
 MAX_DEPTH = 32             # nesting of maps and arrays in one message
+SMALL_LIST = 32            # a list shorter than this is checked item by item, not by numpy: an obstacle's size,
+                           #   position and orientation took ~3 µs each as an array, 200 obstacles 2 ms
 #: maps and arrays one payload may hold: MIN_CONTAINERS + one per BYTES_PER_CONTAINER bytes. A trajectory row of 7
 #: floats is 64 bytes, an obstacle's vertex 28; two million empty maps in 2 MB were 5 s of decoding and checks
 MIN_CONTAINERS = 10_000
@@ -75,6 +77,7 @@ def check_values(obj, field: str = "payload") -> None:
 
 
 _NONE = type(None)
+_ROWS = (float, int, list)        # what a list numpy may read as an array of numbers starts with
 
 
 def _anything_wrong(obj) -> bool:
@@ -104,8 +107,8 @@ def _anything_wrong(obj) -> bool:
             elif t is list:
                 if depth >= MAX_DEPTH:
                     return True
-                if v and not _numeric_block(v, depth):
-                    nxt.extend(v)
+                if len(v) < SMALL_LIST or type(v[0]) not in _ROWS or not _numeric_block(v, depth):
+                    nxt.extend(v)             # a short list's items (or maps, strings) one by one
             elif t not in (int, bool, bytes, bytearray, _NONE):
                 return True
         level, depth = nxt, depth + 1

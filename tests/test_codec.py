@@ -209,3 +209,21 @@ def test_an_obstacle_that_passed_is_not_walked_again_and_a_bad_one_is_named_amon
         schemas.check("CheckRequest", {"robot": "panda", "trajectory": traj, "obstacles": wrong})
     schemas.check("SceneSet", {"obstacles": boxes[:5]})
     assert len(schemas._ITEMS_PASSED) > first                     # scene/set's own subschema walked them
+
+
+def test_short_lists_are_checked_item_by_item_not_by_a_numpy_call_each(monkeypatch):
+    """An obstacle's size, position and orientation are lists of 1–4 numbers. check_values read each as a numpy
+    array (~3 µs a call), and the list of obstacles too (an object array of 200 maps): 601 calls and 1.6 ms of
+    a check's decoding, 0.5 ms without. A long list of numbers or rows (a trajectory's) still goes to numpy at
+    once; a NaN in a short one is still named."""
+    calls = []
+    real = codec._numeric_block
+    monkeypatch.setattr(codec, "_numeric_block", lambda v, depth: calls.append(len(v)) or real(v, depth))
+    obstacles = [{"name": f"b{i}", "shape": "box", "size": [0.02, 0.02, 0.02],
+                  "pose": {"position": [0.6, 0.05 * i, 0.1], "orientation": [0, 0, 0, 1]}} for i in range(200)]
+    rows = np.random.default_rng(0).normal(size=(601, 7)).tolist()
+    codec.check_values({"robot": "panda", "obstacles": obstacles, "trajectory": {"positions": rows}})
+    assert calls == [601], calls                 # the trajectory at once; no call for a short list
+    obstacles[123]["pose"]["position"][1] = float("nan")
+    with pytest.raises(BadRequest, match=r"obstacles\[123\]\.pose\.position\[1\]: nan is not a finite number"):
+        codec.check_values({"obstacles": obstacles}, "payload")
