@@ -34,6 +34,9 @@ PANDA = [f"panda_joint{i}" for i in range(1, 8)]
 DEFAULT = np.array([0, -0.785398, 0, -2.35619, 0, 1.5707, 0.785398])
 ROUNDS = 40
 SERVICES = ("info", "plan", "check")
+#: each round's calls in turn: (name, service); the check twice, its trajectory as typed arrays and as nested lists
+#: (what every JSON client sends)
+CALLS = (("info", "info"), ("plan", "plan"), ("check", "check"), ("check, nested lists", "check"))
 
 
 class Parts:
@@ -119,7 +122,7 @@ def rows() -> list[dict]:
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen([sys.executable, "-m", "benches.bench_latency", ep, data, out], env=env)
     sent = {name: 0 for name in SERVICES}
-    rt = {name: [] for name in SERVICES}
+    rt = {name: [] for name, _ in CALLS}
     try:
         c = None
         for _ in range(300):                     # the daemon's start (its imports, the robots) takes a few seconds
@@ -149,14 +152,17 @@ def rows() -> list[dict]:
             # each round: an info, a plan to a goal of its own (a fresh trajectory for the gate: nothing of the
             # last round's margins or caches is reused), and a check of that plan — the three in turn, so a slow
             # spell of the machine falls on the service and its anchor alike
+            plan_t = plan_x = None                # the round's plan, which its checks check
             for _ in range(ROUNDS):
                 plan_req = {"model": model, "dt": 0.01, "goal": goal + rng.uniform(-0.02, 0.02, 7)}
-                for service in SERVICES:
+                for name, service in CALLS:
                     req = {} if service == "info" else plan_req if service == "plan" else {
                         "robot": "panda", "trajectory": {"joint_names": PANDA, "t": plan_t, "positions": plan_x}}
+                    if name == "check, nested lists":
+                        req["trajectory"] = {"joint_names": PANDA, "t": plan_t.tolist(), "positions": plan_x.tolist()}
                     t0 = time.perf_counter()
                     reply = c.call(service, req)
-                    rt[service].append(time.perf_counter() - t0)
+                    rt[name].append(time.perf_counter() - t0)
                     if service == "plan":
                         plan_t = codec.as_array(reply["t"], "t", ndim=1)
                         plan_x = codec.as_array(reply["positions"], "positions", ndim=2)
@@ -167,14 +173,18 @@ def rows() -> list[dict]:
         served = json.load(f)
     out_p50 = {}
     for service in SERVICES:
+        names = [name for name, s in CALLS if s == service]
         records = served[service][sent[service]:]              # the measured rounds, in the order they came
-        assert len(records) == len(rt[service]) == ROUNDS, (service, len(records), len(rt[service]))
-        keys = sorted({k for r in records for k in r})
-        out_p50[service] = {k: float(np.median([r.get(k, 0.0) for r in records])) for k in keys}
-        out_p50[service]["round trip"] = float(np.median(rt[service]))
+        assert len(records) == len(names) * ROUNDS, (service, len(records))
+        for k, name in enumerate(names):                       # a service called twice a round: in turn
+            mine = records[k::len(names)]
+            assert len(mine) == len(rt[name]) == ROUNDS, (name, len(mine), len(rt[name]))
+            keys = sorted({key for r in mine for key in r})
+            out_p50[name] = {key: float(np.median([r.get(key, 0.0) for r in mine])) for key in keys}
+            out_p50[name]["round trip"] = float(np.median(rt[name]))
     info_rt = out_p50["info"]["round trip"]
     result = []
-    for service, target in (("plan", 1.2), ("check", 1.1)):
+    for service, target in (("plan", 1.2), ("check", 1.1), ("check, nested lists", 1.1)):
         p = out_p50[service]
         anchor = p.get("gate", 0.0) + info_rt
         extra = {f"{k}_ms": round(v * 1e3, 3) for k, v in p.items() if k not in ("round trip", "handler")}

@@ -381,6 +381,7 @@ class Bus(OtherProtocols):
         try:
             Bus._answer_query(query, handler, deadline)
         finally:
+            codec.forget()                                # the arrays its payload's check built (codec._kept)
             handoff.settle()                              # what a module it imported made: out of the collector
             if time.monotonic() - t0 > TRIM_AFTER_S:      # a long request's temporaries: back to the system
                 heap.trim()

@@ -8,6 +8,7 @@ as nested lists. Replies always use typed arrays; requests may use either form.
 from __future__ import annotations
 
 import math
+import threading
 
 import msgpack
 import numpy as np
@@ -117,13 +118,42 @@ def _anything_wrong(obj) -> bool:
 
 def _numeric_block(v: list, depth: int) -> bool:
     """Whether numpy reads the (nested) list at ``depth`` as a rectangular array of finite numbers, nested no
-    deeper than the limit allows (strings, None, maps or ragged rows: False, and the caller looks at each item)."""
+    deeper than the limit allows (strings, None, maps or ragged rows: False, and the caller looks at each item).
+    The array it built is kept for :func:`as_array` (:func:`_keep`)."""
     try:
         a = np.array(v)
     except (ValueError, TypeError, OverflowError):
         return False
-    return (a.dtype.kind in "fiub" and depth + a.ndim <= MAX_DEPTH
-            and (a.dtype.kind != "f" or bool(np.isfinite(a).all())))
+    ok = (a.dtype.kind in "fiub" and depth + a.ndim <= MAX_DEPTH
+          and (a.dtype.kind != "f" or bool(np.isfinite(a).all())))
+    if ok:
+        _keep(v, a)
+    return ok
+
+
+#: the arrays :func:`_numeric_block` built from this thread's request, by the id of their list: the handler's
+#: :func:`as_array` takes each once instead of converting the list again (a 601 × 7 trajectory's rows: 0.12 ms a
+#: conversion, twice per field). Emptied when the next payload is decoded and when the request ends (:func:`forget`).
+_kept = threading.local()
+
+
+def _keep(v: list, a: np.ndarray) -> None:
+    arrays = getattr(_kept, "arrays", None)
+    if arrays is None:
+        arrays = _kept.arrays = {}
+    arrays[id(v)] = (v, a)
+
+
+def _taken(v: list) -> np.ndarray | None:
+    """The array built from list ``v`` while its payload was checked (once: a second call converts again)."""
+    arrays = getattr(_kept, "arrays", None)
+    entry = arrays.pop(id(v), None) if arrays else None
+    return entry[1] if entry is not None and entry[0] is v else None
+
+
+def forget() -> None:
+    """The end of a request on this thread: the arrays kept from its payload are let go."""
+    _kept.arrays = None
 
 
 def _name_the_bad_value(obj, field: str) -> None:
@@ -196,6 +226,7 @@ def unpack(data: bytes, max_size: int, check: bool = True) -> dict:
     if not isinstance(obj, dict):
         raise BadRequest(f"payload: expected a msgpack map, got {type(obj).__name__}")
     if check:
+        forget()                    # the last request's arrays, if its handler did not say it had ended
         check_values(obj)
     return obj
 
@@ -244,10 +275,16 @@ def as_array(value, field: str, *, ndim: int | None = None, cols: int | None = N
     else:
         if isinstance(value, (dict, str, bytes)) or value is None:
             raise BadRequest(f"{field}: expected an array of numbers, got {type(value).__name__}")
-        try:
-            arr = np.array(value, dtype=dtype)
-        except (ValueError, TypeError, OverflowError):
-            raise BadRequest(f"{field}: expected a rectangular array of numbers") from None
+        arr = _taken(value) if isinstance(value, list) else None
+        if arr is None:
+            try:
+                arr = np.array(value)
+            except (ValueError, TypeError, OverflowError):
+                raise BadRequest(f"{field}: expected a rectangular array of numbers") from None
+        if arr.dtype.kind not in "fiu":      # numpy would read "1.5" and true as numbers: no field means them
+            raise BadRequest(f"{field}: expected an array of numbers, got "
+                             f"{'booleans' if arr.dtype.kind == 'b' else 'strings or other values'}")
+        arr = arr.astype(dtype, copy=False)
     if ndim is not None and arr.ndim != ndim:
         raise BadRequest(f"{field}: expected {ndim} dimension(s), got shape {list(arr.shape)}")
     if cols is not None and arr.ndim >= 2 and arr.shape[-1] != cols:

@@ -227,3 +227,24 @@ def test_short_lists_are_checked_item_by_item_not_by_a_numpy_call_each(monkeypat
     obstacles[123]["pose"]["position"][1] = float("nan")
     with pytest.raises(BadRequest, match=r"obstacles\[123\]\.pose\.position\[1\]: nan is not a finite number"):
         codec.check_values({"obstacles": obstacles}, "payload")
+
+
+def test_a_list_checked_at_decoding_is_converted_once_and_numbers_sent_as_strings_or_booleans_are_refused():
+    """The value check reads a trajectory's nested lists as one numpy array; as_array takes that array instead
+    of converting the lists again (601 × 7 rows: 0.12 ms a conversion; the check handler 1.15 → 0.84 ms), once
+    (a second call converts anew, so two callers never share one array), and nothing is kept past the request.
+    numpy also reads "1.5" and true as numbers: before, a trajectory of strings was planned and checked."""
+    rows = np.random.default_rng(1).normal(size=(601, 7))
+    msg = codec.unpack(codec.pack({"t": rows[:, 0].tolist(), "positions": rows.tolist()}), 1 << 30)
+    assert len(codec._kept.arrays) == 2                  # t and positions, as the check built them
+    first = codec.as_array(msg["positions"], "positions", ndim=2)
+    np.testing.assert_array_equal(first, rows)
+    assert len(codec._kept.arrays) == 1
+    again = codec.as_array(msg["positions"], "positions", ndim=2)
+    assert again is not first and np.array_equal(again, first)
+    codec.forget()
+    assert codec._kept.arrays is None
+    np.testing.assert_array_equal(codec.as_array(msg["t"], "t", ndim=1), rows[:, 0])   # converted anew
+    for bad, what in (([["0.1", "0.2"]], "strings"), ([[True, False]], "booleans"), ([[None, 1.0]], "strings or")):
+        with pytest.raises(BadRequest, match=f"positions: expected an array of numbers, got {what}"):
+            codec.as_array(bad, "positions")
