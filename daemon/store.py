@@ -14,6 +14,7 @@ import secrets
 import sqlite3
 import threading
 import time
+from collections import OrderedDict
 from pathlib import Path
 
 import msgpack
@@ -42,6 +43,7 @@ CREATE TABLE IF NOT EXISTS cache (key TEXT PRIMARY KEY, value BLOB);
 """
 
 TABLES = {"d": "demos", "m": "models", "p": "plans"}
+SUMMARIES = 64            # model summaries kept in memory (get_model_summary)
 SCHEMA_VERSION = 3
 #: version -> SQL that takes a store from version - 1 to it (version 1: the tables above)
 MIGRATIONS: dict[int, str] = {
@@ -111,6 +113,7 @@ class Store:
         try:
             self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None, timeout=10)
             self._lock = threading.RLock()
+            self._summaries: OrderedDict[str, dict] = OrderedDict()      # get_model_summary's
             with self._lock:
                 self._db.execute("PRAGMA journal_mode=WAL")
                 self._db.execute("PRAGMA synchronous=NORMAL")
@@ -243,18 +246,32 @@ class Store:
     def update_model(self, model_id: str, summary: dict, data: dict) -> None:
         """Replace a model's summary and data in one transaction (recursive updates)."""
         self.get_model(model_id)
-        self._exec("UPDATE models SET summary = ?, data = ? WHERE id = ?", (_pack(summary), _pack(data), model_id))
+        with self._lock:
+            self._summaries.pop(model_id, None)
+            self._exec("UPDATE models SET summary = ?, data = ? WHERE id = ?", (_pack(summary), _pack(data), model_id))
 
     def list_models(self) -> list[dict]:
         rows = self._exec("SELECT id, created, summary FROM models ORDER BY created, id")
         return [{"id": r[0], "created": r[1], **_unpack(r[2])} for r in rows]
 
     def get_model_summary(self, model_id: str) -> dict:
-        """A model's summary without its data (a motion library's data is megabytes)."""
-        rows = self._exec("SELECT created, summary FROM models WHERE id = ?", (model_id,))
-        if not rows:
-            raise NotFound(f"model {model_id!r} does not exist")
-        return {"id": model_id, "created": rows[0][0], **_unpack(rows[0][1])}
+        """A model's summary without its data (a motion library's data is megabytes); a copy of the top level.
+        Kept for the last SUMMARIES models asked for: every plan looks its model up, and the read and decoding
+        of the fit report took 0.12 ms of it. This store is the only writer (the data directory's lock), and
+        update_model and delete forget what they change."""
+        with self._lock:
+            summary = self._summaries.get(model_id)
+            if summary is None:
+                rows = self._exec("SELECT created, summary FROM models WHERE id = ?", (model_id,))
+                if not rows:
+                    raise NotFound(f"model {model_id!r} does not exist")
+                summary = {"id": model_id, "created": rows[0][0], **_unpack(rows[0][1])}
+                self._summaries[model_id] = summary
+                while len(self._summaries) > SUMMARIES:
+                    self._summaries.popitem(last=False)
+            else:
+                self._summaries.move_to_end(model_id)
+            return dict(summary)
 
     def get_model(self, model_id: str) -> tuple[dict, dict]:
         rows = self._exec("SELECT created, summary, data FROM models WHERE id = ?", (model_id,))
@@ -312,6 +329,7 @@ class Store:
         if table is None:
             raise NotFound(f"{rid!r} is not a demo, model or plan id")
         with self._lock:
+            self._summaries.pop(rid, None)
             if self._db.execute(f"DELETE FROM {table} WHERE id = ?", (rid,)).rowcount == 0:
                 raise NotFound(f"{table[:-1]} {rid!r} does not exist")
             if table != "plans":

@@ -170,3 +170,23 @@ def test_a_robot_table_that_cannot_build_is_refused_at_start_naming_the_key(tmp_
         with pytest.raises(StartError) as e:
             start_daemon(tmp_path / "d", robots={"arm": table})
         assert words in str(e.value), (table, str(e.value))
+
+
+def test_a_models_summary_is_read_once_and_forgotten_when_the_model_changes_or_goes(tmp_path):
+    """Every plan looks its model's summary up: the read and the fit report's decoding took 0.12 ms of a plan.
+    It is kept, a copy is handed out, and an update or a delete of the model is seen at once."""
+    store = Store(tmp_path)
+    mid = store.add_model("dmp", "panda", {"learner": "dmp", "fit": {"rmse": [0.1]}}, {"w": [1.0]})
+    reads = []
+    store._db.set_trace_callback(lambda sql: reads.append(sql) if "FROM models" in sql else None)
+    first = store.get_model_summary(mid)
+    first["learner"] = "changed by a caller"
+    again = store.get_model_summary(mid)
+    assert again["learner"] == "dmp" and again["fit"] == {"rmse": [0.1]} and again["id"] == mid
+    assert len(reads) == 1, reads                          # the second came from memory
+    store.update_model(mid, {"learner": "dmp", "fit": {"rmse": [0.2]}}, {"w": [2.0]})
+    assert store.get_model_summary(mid)["fit"] == {"rmse": [0.2]}
+    store.delete(mid)
+    with pytest.raises(NotFound, match=mid):
+        store.get_model_summary(mid)
+    store.close()
