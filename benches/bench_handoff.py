@@ -1,7 +1,8 @@
 """The GIL handed to a real-time thread on time (daemon/handoff.py): how late a 1 ms real-time sleeper wakes
 while request work runs beside it in the same process. Two kinds of request work, each run as the service
-runs it: the IK of unreachable poses (the panda), a coupled DMP plan (integrated step by step) and the decoding
-of a check among 200 boxes (msgpack, then the walk over its values: a numpy call per list). The anchor
+runs it: the IK of unreachable poses (the panda), a coupled DMP plan (integrated step by step), the decoding
+of a check among 200 boxes (msgpack, then the walk over its values) and the gate's check of a 3,000-point sweep
+among 200 boxes about the arm (pinocchio holds the GIL for a whole batch of configurations). The anchor
 is the same work with the checkpoints switched off. That is how the daemon behaved before: the work's small
 C calls release and re-take the GIL, so the waiting thread's timeout starts over each time and it is never
 forced in.
@@ -10,7 +11,7 @@ forced in.
 
 The ratio is the anchor's p99 lateness over motiond's (above 1: the checkpoints help). The worst case of
 each is in the notes. The coupled plan's checkpoint is in plugins/learners/coupling.py, the IK's in
-daemon/ik.py, the decoding's in daemon/codec.py.
+daemon/ik.py, the decoding's in daemon/codec.py, the gate's between its batches in daemon/safety/gate.py.
 """
 
 from __future__ import annotations
@@ -97,10 +98,25 @@ def rows() -> list[dict]:
 
         def decode():
             codec.unpack(payload, cfg.max_payload)
+        # a check of a 3,000-point sweep among 200 boxes about the arm: the gate's collision batches (pinocchio
+        # holds the GIL for a whole batch)
+        near = [{"name": f"n{i}", "shape": "box", "size": [0.02, 0.02, 0.02],
+                 "pose": {"position": [0.3 + 0.01 * (i % 10), -0.5 + 0.05 * (i // 10), 0.3],
+                          "orientation": [0, 0, 0, 1]}} for i in range(199)]
+        near.append({"name": "at_the_hand", "shape": "box", "size": [0.1, 0.1, 0.1],
+                     "pose": {"position": [0.31, 0.0, 0.59], "orientation": [0, 0, 0, 1]}})
+        ts = np.linspace(0.0, 6.0, 3000)
+        sweep = {"joint_names": PANDA_ARM, "t": ts,
+                 "positions": np.asarray(PANDA_DEFAULT) + np.outer(np.sin(ts), [1.2, 0.6, 0.0, 0.5, 0.0, 0.0, 0.0])}
+
+        def check():
+            d.services.check({"robot": "panda", "trajectory": sweep, "obstacles": near})
+        import daemon.safety.gate as gate_module
         out = []
         for name, work, modules in (("ik of unreachable poses", ik, [ik_module]),
                                     ("coupled DMP plan", plan, [coupling_module]),
-                                    ("decoding a check among 200 boxes", decode, [codec])):
+                                    ("decoding a check among 200 boxes", decode, [codec]),
+                                    ("a 3,000-point check among 200 boxes", check, [gate_module])):
             with_ = _lateness(work)
             without = _without_checkpoints(modules, work)
             out.append(row(f"GIL handoff beside {name}: 1 ms sleeper's lateness p99",

@@ -246,11 +246,13 @@ class TubeCertifier:
         gd.setSecurityMargins(s.geom, self._table(s, s.margins), True, True)
         gd.setActiveCollisionPairs(s.geom, self._table(s, s.active), True)
         r = self.robot
+        checkpoint()
         pin.computeCollisions(r.model, r.data, s.geom, gd, q, False)
         res = gd.collisionResults
         gap = np.full(s.groups.shape[1], np.inf)
         for k in np.nonzero(s.active)[0].tolist():
             if res[k].isCollision():
+                checkpoint()                         # a distance is a GJK/EPA run, the GIL held
                 g = s.pair_group[k]
                 gap[g] = min(gap[g], pin.computeDistance(s.geom, gd, k).min_distance)
         return gap
