@@ -402,9 +402,10 @@ class Bus(OtherProtocols):
             try:
                 payload = query.payload.to_bytes() if query.payload is not None else b""
                 as_json = _json_encoding(query) or payload.lstrip()[:1] == b"{"
-                if as_json:
-                    payload = codec.json_to_msgpack(payload)
-                out = handler(payload, key)
+                with handoff.collector_paused(len(payload) >= handoff.BIG_PAYLOAD):
+                    if as_json:
+                        payload = codec.json_to_msgpack(payload)
+                    out = handler(payload, key)
             except MotiondError as e:
                 Bus._reply_err(query, codec.pack(e.to_wire()), as_json)
                 return

@@ -120,15 +120,37 @@ def _numeric_block(v: list, depth: int) -> bool:
     """Whether numpy reads the (nested) list at ``depth`` as a rectangular array of finite numbers, nested no
     deeper than the limit allows (strings, None, maps or ragged rows: False, and the caller looks at each item).
     The array it built is kept for :func:`as_array` (:func:`_keep`)."""
-    try:
-        a = np.array(v)
-    except (ValueError, TypeError, OverflowError):
+    a = _converted(v)
+    if a is None:
         return False
     ok = (a.dtype.kind in "fiub" and depth + a.ndim <= MAX_DEPTH
           and (a.dtype.kind != "f" or bool(np.isfinite(a).all())))
     if ok:
         _keep(v, a)
     return ok
+
+
+ROWS_AT_ONCE = 4096         # rows of a long nested list numpy converts in one call (~1 ms for rows of 7 numbers)
+
+
+def _converted(v: list) -> np.ndarray | None:
+    """``np.array(v)``, or None where numpy cannot read it as one array. A long list goes in pieces of
+    ROWS_AT_ONCE rows (of 8 × that many numbers when flat) with a checkpoint between them: numpy holds the GIL
+    for a whole conversion, and a 58 MB check of 800,000 × 7 numbers as nested lists kept a real-time thread
+    waiting 190 ms in one call."""
+    step = ROWS_AT_ONCE if type(v[0]) is list else 8 * ROWS_AT_ONCE
+    try:
+        if len(v) <= step:
+            return np.array(v)
+        parts = []
+        for a in range(0, len(v), step):
+            parts.append(np.array(v[a:a + step]))
+            if parts[-1].shape[1:] != parts[0].shape[1:] or parts[-1].dtype.kind not in "fiub":
+                return None                     # ragged between pieces, or not numbers: the caller walks it
+            checkpoint()
+        return np.concatenate(parts)
+    except (ValueError, TypeError, OverflowError):
+        return None
 
 
 #: the arrays :func:`_numeric_block` built from this thread's request, by the id of their list: the handler's
@@ -316,6 +338,10 @@ def decode_arrays(v):
     return v
 
 
+def _json_float(s: str) -> float:
+    return float(s)
+
+
 def json_to_msgpack(data: bytes) -> bytes:
     """A JSON request as the msgpack the services read; raises BadRequest naming the position of a syntax error."""
     import json
@@ -329,7 +355,9 @@ def json_to_msgpack(data: bytes) -> bytes:
     try:
         # NaN/Infinity and integers beyond 64 bits (msgpack has none) become floats, refused or range-checked
         # later by the field's path like any other number
-        obj = json.loads(data, parse_constant=lambda c: float(c),
+        # every number through a Python function: json's scanner holds the GIL for the whole text otherwise
+        # (61 MB of trajectory rows: 663 ms), and a Python call is where a waiting real-time thread gets it
+        obj = json.loads(data, parse_constant=lambda c: float(c), parse_float=_json_float,
                          parse_int=lambda s: int(s) if len(s.lstrip("-")) < 19 else float(s))
     except (ValueError, UnicodeDecodeError) as e:
         raise BadRequest(f"payload: not valid JSON ({e})") from None

@@ -24,6 +24,7 @@ import math
 import sys
 import threading
 import time
+from contextlib import contextmanager
 
 HANDOFF_S = 0.0002      # [s] a checkpoint's sleep while a real-time thread is due: the GIL goes to it
 ACTIVE_S = 0.005        # [s] after its wake-up time a real-time thread is served at most this long (its work
@@ -135,3 +136,31 @@ def settle() -> None:
 
 
 sys.addaudithook(_audit)
+
+
+BIG_PAYLOAD = 1 << 20             # [bytes] requests from this size run with the cyclic collector paused
+_paused = [0, True]               # requests running with it paused; whether it was enabled before the first
+
+
+@contextmanager
+def collector_paused(on: bool = True):
+    """The cyclic garbage collector paused while a big request runs (``on``), in any thread, until the last such
+    request ends. Decoding 58 MB of nested lists makes millions of lists; each full collection the allocations
+    set off walked all of them with the GIL held (30, 46, 59 … 116 ms), and a real-time thread waited through
+    each. Decoded messages hold no cycles: what they leave is freed by reference counting as before, and cycles
+    made meanwhile elsewhere wait for the collector's return."""
+    if not on:
+        yield
+        return
+    with _lock:
+        _paused[0] += 1
+        if _paused[0] == 1:
+            _paused[1] = gc.isenabled()
+            gc.disable()
+    try:
+        yield
+    finally:
+        with _lock:
+            _paused[0] -= 1
+            if _paused[0] == 0 and _paused[1]:
+                gc.enable()

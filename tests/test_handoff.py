@@ -219,3 +219,57 @@ def test_a_gate_batch_among_many_obstacles_goes_to_pinocchio_in_pieces_that_hand
     whole = np.flatnonzero(pin.computeCollisionsInParallel(2, setup.pool, Q, True, False))   # the pool as set
     assert 0 < whole.size < Q.shape[1]                  # some configurations hit a box, some do not
     np.testing.assert_array_equal(pieces, whole)
+
+
+def test_a_long_nested_list_is_converted_in_pieces_with_checkpoints_between(monkeypatch):
+    """numpy holds the GIL for a whole conversion: the value check of a 58 MB check of 800,000 × 7 numbers as
+    nested lists kept a real-time thread waiting 190 ms in one np.array call. In pieces of ROWS_AT_ONCE rows
+    with a checkpoint between them, the same array comes out (the kept one as_array takes); a ragged row in a
+    later piece is still found."""
+    from daemon import codec
+    calls = []
+    monkeypatch.setattr(codec, "checkpoint", lambda: calls.append(1))
+    rows = np.random.default_rng(2).normal(size=(5 * codec.ROWS_AT_ONCE + 7, 7))
+    msg = {"positions": rows.tolist()}
+    codec.check_values(msg)
+    assert len(calls) >= 5                     # one after each piece (and the walk's own)
+    np.testing.assert_array_equal(codec.as_array(msg["positions"], "positions", ndim=2), rows)
+    codec.forget()
+    msg["positions"][-1] = [1.0, 2.0]          # ragged in the last piece: refused by as_array, by name
+    codec.check_values(msg)
+    with pytest.raises(Exception, match="positions: expected a rectangular array of numbers"):
+        codec.as_array(msg["positions"], "positions", ndim=2)
+
+
+def test_a_big_request_runs_with_the_collector_paused_until_the_last_one_ends():
+    """Decoding 58 MB of nested lists makes millions of lists, and each full collection they set off walked all
+    of them with the GIL held (30 … 116 ms each, a real-time thread waiting through each): requests from
+    BIG_PAYLOAD bytes run with the collector paused, across threads, and it comes back as it was."""
+    import gc
+    assert gc.isenabled()
+    with handoff.collector_paused(False):
+        assert gc.isenabled()
+    with handoff.collector_paused():
+        assert not gc.isenabled()
+        with handoff.collector_paused():        # a second big request in another thread
+            assert not gc.isenabled()
+        assert not gc.isenabled()               # the first still runs
+    assert gc.isenabled()
+    gc.disable()                                # an embedding program that runs without the collector
+    try:
+        with handoff.collector_paused():
+            pass
+        assert not gc.isenabled()               # left as it was
+    finally:
+        gc.enable()
+
+
+def test_a_json_requests_numbers_go_through_a_python_call_where_a_real_time_thread_gets_the_gil(monkeypatch):
+    """json's scanner holds the GIL for the whole text: 61 MB of JSON rows kept a real-time sleeper waiting
+    663 ms. Each float now goes through a Python function (the switch interval then hands the GIL over)."""
+    from daemon import codec
+    seen = []
+    monkeypatch.setattr(codec, "_json_float", lambda s: seen.append(s) or float(s))
+    out = codec.unpack(codec.json_to_msgpack(b'{"t": [0.0, 0.5, 1.0], "positions": [[0.1, 2], [0.3, 4]]}'), 1 << 20)
+    assert out == {"t": [0.0, 0.5, 1.0], "positions": [[0.1, 2], [0.3, 4]]}
+    assert seen == ["0.0", "0.5", "1.0", "0.1", "0.3"]

@@ -14,11 +14,12 @@ import pinocchio as pin
 
 from .. import tall
 from ..handoff import checkpoint
+from .batches import in_collision
 from ..codec import pack
 from ..errors import BadRequest
 from .constants import (
-    BATCH_S, DEFAULT_MARGIN, FEW_PAIRS, FIRST_BATCH, MARGIN_STEP, MAX_BUILT, MAX_BUILT_BYTES, MAX_CONFIGS,
-    MAX_DIAGNOSED, MAX_REPORTED, MIN_BATCH, PARALLEL_MIN, PARALLEL_S, PLAIN_PAIRS, TUBE_LEVELS)
+    DEFAULT_MARGIN, FEW_PAIRS, MARGIN_STEP, MAX_BUILT, MAX_BUILT_BYTES, MAX_CONFIGS, MAX_DIAGNOSED, MAX_REPORTED,
+    PLAIN_PAIRS, TUBE_LEVELS)
 from .geometry import OBSTACLE_PREFIX, obstacle_geometry
 from .interpolation import curve_samples, followed_motion
 from .limits import JointLimitChecks
@@ -221,35 +222,7 @@ class Gate(TubeCertifier, JointLimitChecks):
             for gd in applied[2]:
                 gd.setActiveCollisionPairs(s.geom, table, True)
             applied[1] = s.active_key
-        return self._batches(pool, Q, applied)
-
-    def _batches(self, pool, Q: np.ndarray, applied: list) -> np.ndarray:
-        """Indices of the columns of Q in collision, tested in batches of about BATCH_S each with a checkpoint
-        between them. A pinocchio call holds the GIL for its whole batch: among 200 boxes a configuration takes
-        ~25 µs, and 3,000 at once held it 64 ms, a real-time thread waiting all along. ``applied[3]``: the
-        seconds per configuration this pool took last under its present margins and activations (``applied[0]``,
-        ``applied[1]``: a tube's wide margins cost 100 µs and more a configuration); not known yet, the first
-        batch is FIRST_BATCH."""
-        n = Q.shape[1]
-        rates, key = applied[3], (applied[0], applied[1])
-        per = rates.get(key, 0.0)
-        step = max(MIN_BATCH, int(BATCH_S / per)) if per > 0 else FIRST_BATCH
-        hits = []
-        for a in range(0, n, step):
-            part = Q[:, a:a + step] if step < n else Q
-            m = part.shape[1]
-            # a short, cheap batch on one thread: a parallel region costs more than it saves below ~0.2 ms
-            threads = self.threads if m >= PARALLEL_MIN or m * per >= PARALLEL_S else 1
-            t0 = time.perf_counter()
-            res = pin.computeCollisionsInParallel(threads, pool, part, True, False)
-            if m >= MIN_BATCH:
-                if len(rates) >= 64 and key not in rates:
-                    rates.clear()
-                rates[key] = (time.perf_counter() - t0) / m
-            hits.append(np.flatnonzero(res) + a)      # indices (a new array) while `res` is alive
-            if a + step < n:
-                checkpoint()
-        return hits[0] if len(hits) == 1 else np.concatenate(hits)
+        return in_collision(pool, Q, applied, self.threads)
 
     # ---- the check ----
     def check(self, names: list[str], t: np.ndarray, X: np.ndarray, velocities=None, accelerations=None,
