@@ -8,6 +8,7 @@ as nested lists. Replies always use typed arrays; requests may use either form.
 from __future__ import annotations
 
 import math
+import sys
 import threading
 
 import msgpack
@@ -176,6 +177,37 @@ def _taken(v: list) -> np.ndarray | None:
 def forget() -> None:
     """The end of a request on this thread: the arrays kept from its payload are let go."""
     _kept.arrays = None
+
+
+RELEASE_CONTAINERS = 100_000     # containers :func:`release` looks at, at most (the rest is freed as before)
+
+
+def release(obj) -> None:
+    """A decoded message at the end of its request: its long lists that nothing else holds emptied in pieces
+    (ROWS_AT_ONCE rows at a time), with a checkpoint between them, before the rest is freed. Freeing frees
+    every row and number of a list at once, the GIL held: 29 MB of nested lists took 82 ms. A list that
+    something else still holds (a reply, the scene, a plan kept in memory: more references than its container
+    and this walk's) is left as it is."""
+    forget()                                  # the kept arrays hold their lists too
+    stack, budget = [obj], RELEASE_CONTAINERS
+    while stack and budget > 0:
+        c = stack.pop()
+        budget -= 1
+        for k in (list(c) if type(c) is dict else range(len(c))):
+            v = c[k]
+            t = type(v)
+            if t is dict:
+                stack.append(v)
+            elif t is list:
+                if len(v) <= ROWS_AT_ONCE:
+                    if len(v) >= SMALL_LIST:
+                        stack.append(v)
+                elif sys.getrefcount(v) == 3:        # its container's, ``v`` and getrefcount's own
+                    step = ROWS_AT_ONCE if type(v[0]) in (list, dict) else 8 * ROWS_AT_ONCE
+                    while len(v) > step:
+                        del v[-step:]
+                        checkpoint()
+            v = None
 
 
 def _name_the_bad_value(obj, field: str) -> None:
@@ -364,9 +396,11 @@ def json_to_msgpack(data: bytes) -> bytes:
     except RecursionError:
         raise BadRequest(f"payload: nested deeper than {MAX_DEPTH} levels") from None
     try:
-        return msgpack.packb(obj, use_bin_type=True)
+        out = msgpack.packb(obj, use_bin_type=True)
     except UnicodeEncodeError:      # a lone UTF-16 surrogate (\\ud800): valid JSON text, not a Unicode string
         raise BadRequest(f"{_surrogate(obj)}: a string holds a lone UTF-16 surrogate (not valid Unicode)") from None
+    release(obj)
+    return out
 
 
 def _surrogate(obj, where: str = "payload") -> str:

@@ -189,29 +189,8 @@ class Daemon:
                              "or start this one with another --namespace")
 
     def _handler(self, name, req_schema, reply_schema, method, with_key=False):
-        max_size = self.cfg.max_payload
-        check_replies = self.cfg.check_replies
-
-        def handle(payload: bytes, key: str) -> bytes:
-            msg = codec.unpack(payload, max_size)
-            schemas.check(req_schema, msg)
-            # every service sends only the reply fields asked for (a constrained client's 4 KB), checked first
-            fields = schemas.reply_fields(reply_schema, msg.get("fields"))
-            if fields is not None:
-                msg = {k: v for k, v in msg.items() if k != "fields"}
-            reply = method(msg, key) if with_key else method(msg)
-            fit = getattr(method, "fit", None)      # a default reply cut to a budget (describe's 4 KB)
-            if fit is not None and fields is None:
-                reply = fit(reply, msg)
-            out = codec.pack(reply)
-            if check_replies:
-                problems = schemas.errors(reply_schema, codec.unpack(out, 1 << 40))
-                if problems:
-                    raise Internal(f"reply of {name} does not conform to {reply_schema}: {problems[:3]}")
-            if fields is not None:          # a constrained client asked for part of the reply (docs/constrained-clients.md)
-                out = codec.pack(schemas.select(reply, fields))
-            return out
-        return handle
+        return request_handler(name, req_schema, reply_schema, method, with_key, self.cfg.max_payload,
+                               self.cfg.check_replies)
 
     # ---- serve ----
     def serve_forever(self, poll: float = 0.05) -> None:
@@ -371,3 +350,35 @@ class Daemon:
     def _scene_changed(self, version: int, changed: list[str]) -> None:
         self.emit("scene_changed", version=version, changed=changed)
         self.viz.scene(self.scene.get(), self.robots.names())
+
+
+def request_handler(name, req_schema, reply_schema, method, with_key: bool, max_size: int, check_replies: bool):
+    """A service's door: the request's bytes decoded, validated, answered by ``method`` and packed (the reply
+    fields a client asked for only); the message freed in pieces at the end (codec.release)."""
+
+    def handle(payload: bytes, key: str) -> bytes:
+        msg = codec.unpack(payload, max_size)
+        try:
+            return answer(msg, key)
+        finally:
+            codec.release(msg)          # its long lists freed in pieces, where nothing else holds them
+
+    def answer(msg: dict, key: str) -> bytes:
+        schemas.check(req_schema, msg)
+        # every service sends only the reply fields asked for (a constrained client's 4 KB), checked first
+        fields = schemas.reply_fields(reply_schema, msg.get("fields"))
+        if fields is not None:
+            msg = {k: v for k, v in msg.items() if k != "fields"}
+        reply = method(msg, key) if with_key else method(msg)
+        fit = getattr(method, "fit", None)      # a default reply cut to a budget (describe's 4 KB)
+        if fit is not None and fields is None:
+            reply = fit(reply, msg)
+        out = codec.pack(reply)
+        if check_replies:
+            problems = schemas.errors(reply_schema, codec.unpack(out, 1 << 40))
+            if problems:
+                raise Internal(f"reply of {name} does not conform to {reply_schema}: {problems[:3]}")
+        if fields is not None:          # a constrained client asked for part of the reply (docs/constrained-clients.md)
+            out = codec.pack(schemas.select(reply, fields))
+        return out
+    return handle

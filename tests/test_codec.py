@@ -248,3 +248,30 @@ def test_a_list_checked_at_decoding_is_converted_once_and_numbers_sent_as_string
     for bad, what in (([["0.1", "0.2"]], "strings"), ([[True, False]], "booleans"), ([[None, 1.0]], "strings or")):
         with pytest.raises(BadRequest, match=f"positions: expected an array of numbers, got {what}"):
             codec.as_array(bad, "positions")
+
+
+def test_a_messages_long_lists_are_freed_in_pieces_unless_something_else_holds_them(monkeypatch):
+    """Freeing a decoded message frees every row and number of its lists at once, the GIL held: 29 MB of
+    nested lists took 82 ms beside a real-time thread (2.8 ms at worst in pieces). release() empties in
+    pieces only the long lists nothing else holds; a list something still holds (the scene, a reply) stays."""
+    calls = []
+    monkeypatch.setattr(codec, "checkpoint", lambda: calls.append(1))
+    n = 3 * codec.ROWS_AT_ONCE + 5
+    msg = codec.unpack(codec.pack({"a": {"rows": [[0.5] * 7] * n}, "held": [[1.0, 2.0]] * n,
+                                   "flat": [0.25] * (9 * 8 * codec.ROWS_AT_ONCE), "short": [[1.0]] * 40}), 1 << 30)
+    held = msg["held"]
+    codec.release(msg)
+    assert len(msg["a"]["rows"]) <= codec.ROWS_AT_ONCE and len(msg["flat"]) <= 8 * codec.ROWS_AT_ONCE
+    assert len(calls) >= 3 + 8
+    assert len(held) == n and held[-1] == [1.0, 2.0]          # another holder: left whole
+    assert len(msg["short"]) == 40
+
+
+def test_a_mesh_the_scene_keeps_is_whole_after_the_request_that_added_it(client):
+    """The scene keeps the obstacles a request sent; freeing the request in pieces must not empty them."""
+    rng = np.random.default_rng(3)
+    vertices = (0.05 * rng.normal(size=(codec.ROWS_AT_ONCE + 100, 3)) + [0.5, 0.5, 0.9]).tolist()
+    client.call("scene/add", {"obstacles": [{"name": "cloud", "shape": "mesh", "vertices": vertices,
+                                             "pose": {"position": [0, 0, 0], "orientation": [0, 0, 0, 1]}}]})
+    got = [o for o in client.call("scene/get")["obstacles"] if o["name"] == "cloud"][0]
+    np.testing.assert_allclose(codec.as_array(got["vertices"], "vertices"), vertices)
