@@ -374,13 +374,56 @@ def _json_float(s: str) -> float:
     return float(s)
 
 
+TEXT_AT_ONCE = 1 << 20     # bytes of a JSON request scanned or decoded in one C call (~1 ms): a checkpoint between
+
+
+def _text(data: bytes) -> str | bytes:
+    """A UTF-8 JSON text decoded in pieces with checkpoints (61 MB at once held the GIL 44 ms); other encodings
+    (json reads UTF-16 and UTF-32 too) and short texts as they are."""
+    import codecs
+    import json
+    if len(data) <= TEXT_AT_ONCE or json.detect_encoding(data) != "utf-8":
+        return data
+    decoder, parts = codecs.getincrementaldecoder("utf-8")("surrogatepass"), []
+    for a in range(0, len(data), TEXT_AT_ONCE):
+        parts.append(decoder.decode(data[a:a + TEXT_AT_ONCE]))
+        checkpoint()
+    parts.append(decoder.decode(b"", final=True))
+    return "".join(parts)
+
+
+def _pack_in_pieces(obj) -> bytes:
+    """``msgpack.packb(obj)`` of a decoded JSON request, its long lists ROWS_AT_ONCE items at a time with a
+    checkpoint between (61 MB of rows in one call held the GIL 89 ms); maps are walked, short lists packed whole."""
+    packer, out = msgpack.Packer(use_bin_type=True), []
+
+    def emit(v, depth: int) -> None:
+        if type(v) is dict and depth < MAX_DEPTH:
+            out.append(packer.pack_map_header(len(v)))
+            for k, x in v.items():
+                out.append(packer.pack(k))
+                emit(x, depth + 1)
+        elif type(v) is list and len(v) > ROWS_AT_ONCE and depth < MAX_DEPTH:
+            out.append(packer.pack_array_header(len(v)))
+            for a in range(0, len(v), ROWS_AT_ONCE):
+                out.append(b"".join(map(packer.pack, v[a:a + ROWS_AT_ONCE])))
+                checkpoint()
+        else:
+            out.append(packer.pack(v))
+    emit(obj, 0)
+    return b"".join(out)
+
+
 def json_to_msgpack(data: bytes) -> bytes:
     """A JSON request as the msgpack the services read; raises BadRequest naming the position of a syntax error."""
     import json
     if not data.strip():
         return b""
     budget = MIN_CONTAINERS + len(data) // BYTES_PER_CONTAINER
-    opened = data.count(b"{") + data.count(b"[")      # at C speed, before any parsing (brackets in strings count)
+    opened = 0                      # at C speed, before any parsing (brackets in strings count), in pieces
+    for a in range(0, len(data), TEXT_AT_ONCE):
+        opened += data.count(b"{", a, a + TEXT_AT_ONCE) + data.count(b"[", a, a + TEXT_AT_ONCE)
+        checkpoint()
     if opened > budget:
         raise TooLarge(f"payload: {opened} objects and arrays in {len(data)} bytes of JSON, more than {budget} (one "
                        f"per {BYTES_PER_CONTAINER} bytes, + {MIN_CONTAINERS}); send numbers as rows or typed arrays")
@@ -389,14 +432,14 @@ def json_to_msgpack(data: bytes) -> bytes:
         # later by the field's path like any other number
         # every number through a Python function: json's scanner holds the GIL for the whole text otherwise
         # (61 MB of trajectory rows: 663 ms), and a Python call is where a waiting real-time thread gets it
-        obj = json.loads(data, parse_constant=lambda c: float(c), parse_float=_json_float,
+        obj = json.loads(_text(data), parse_constant=lambda c: float(c), parse_float=_json_float,
                          parse_int=lambda s: int(s) if len(s.lstrip("-")) < 19 else float(s))
     except (ValueError, UnicodeDecodeError) as e:
         raise BadRequest(f"payload: not valid JSON ({e})") from None
     except RecursionError:
         raise BadRequest(f"payload: nested deeper than {MAX_DEPTH} levels") from None
     try:
-        out = msgpack.packb(obj, use_bin_type=True)
+        out = _pack_in_pieces(obj)
     except UnicodeEncodeError:      # a lone UTF-16 surrogate (\\ud800): valid JSON text, not a Unicode string
         raise BadRequest(f"{_surrogate(obj)}: a string holds a lone UTF-16 surrogate (not valid Unicode)") from None
     release(obj)

@@ -273,3 +273,21 @@ def test_a_json_requests_numbers_go_through_a_python_call_where_a_real_time_thre
     out = codec.unpack(codec.json_to_msgpack(b'{"t": [0.0, 0.5, 1.0], "positions": [[0.1, 2], [0.3, 4]]}'), 1 << 20)
     assert out == {"t": [0.0, 0.5, 1.0], "positions": [[0.1, 2], [0.3, 4]]}
     assert seen == ["0.0", "0.5", "1.0", "0.1", "0.3"]
+
+
+def test_a_big_json_request_is_scanned_decoded_and_packed_in_pieces_to_the_same_bytes(monkeypatch):
+    """The JSON door's C calls held the GIL for the whole text: 61 MB counted 41 ms, decoded 44 ms, packed
+    89 ms. In pieces with checkpoints between them, the msgpack is byte for byte what one packb made."""
+    import json
+
+    import msgpack
+
+    from daemon import codec
+    calls = []
+    monkeypatch.setattr(codec, "checkpoint", lambda: calls.append(1))
+    obj = {"robot": "panda", "trajectory": {"t": [0.01 * i for i in range(3 * codec.ROWS_AT_ONCE)],
+                                            "positions": [[0.5, -1.25, 2, "é☃"]] * (3 * codec.ROWS_AT_ONCE)},
+           "obstacles": [{"name": "b", "size": [0.1]}] * 40, "note": "ü" * (2 * codec.TEXT_AT_ONCE)}
+    data = json.dumps(obj, ensure_ascii=False).encode()
+    assert codec.json_to_msgpack(data) == msgpack.packb(json.loads(data), use_bin_type=True)
+    assert len(calls) >= 2 * len(data) // codec.TEXT_AT_ONCE + 4
