@@ -41,6 +41,7 @@ def _lateness(work, seconds: float = SECONDS) -> np.ndarray:
     th = threading.Thread(target=loop, daemon=True)
     th.start()
     time.sleep(0.2)
+    handoff.motion_started()        # as an execution does: the collector leaves what exists alone meanwhile
     late = []
     end = time.monotonic() + seconds
     try:
@@ -50,6 +51,7 @@ def _lateness(work, seconds: float = SECONDS) -> np.ndarray:
             late.append(time.perf_counter() - t0 - 0.001)
     finally:
         handoff.release()
+        handoff.motion_ended()
         stop.set()
         th.join(30)
     return np.array(late) * 1e3

@@ -1,7 +1,7 @@
 """Executions that never starve: command period and joint-state staleness of a running execution, idle, while
 heavy requests run (4 refines and an ``ik`` of 1,000 unreachable poses), and while a viewer's heaviest allowed
 requests run in a loop (coupled plans, checks among 200 boxes, ik floods, info with 60 KB of tiny maps: issue
-40's attack), in one daemon, one run.
+40's attack), and beside a viewer's checks of 300,000 points as nested lists (22 MB each), in one daemon, one run.
 
     python -m benches --only starvation
 
@@ -110,6 +110,15 @@ def rows() -> list[dict]:
             for th in threads:
                 th.join(120)
             viewer = _viewer_load(ep, model, lambda: _watch(d, c, plan))
+            child = big_viewer(ep)
+            try:
+                child.stdout.readline()
+                time.sleep(2.0)                  # its first checks are being decoded and gated
+                big = _watch(d, c, plan)
+            finally:
+                child.stdin.close()
+                answered = int(child.stdout.read().split()[-1])
+                child.wait(120)
     finally:
         d.stop()
     return [row("execution under load: command p99", loaded["p99"] / 1e3,
@@ -123,7 +132,12 @@ def rows() -> list[dict]:
                 "the same execution, idle (p99)", idle["p99"] / 1e3, loaded_p50_ms=viewer["p50"],
                 loaded_max_ms=viewer["max"], state_age_max_ms=viewer["age_max"],
                 loaded_end=f"{viewer['state']} {viewer['reason']}".strip(), requests=viewer["requests"],
-                follower_held=viewer["held"])]
+                follower_held=viewer["held"]),
+            row("execution beside a viewer's 22 MB nested-list checks: command p99", big["p99"] / 1e3,
+                "the same execution, idle (p99)", idle["p99"] / 1e3, loaded_p50_ms=big["p50"],
+                loaded_max_ms=big["max"], state_age_max_ms=big["age_max"],
+                loaded_end=f"{big['state']} {big['reason']}".strip(), checks_answered=answered,
+                follower_held=big["held"])]
 
 
 def _viewer_load(ep, model, watch) -> dict:
@@ -188,6 +202,46 @@ def _viewer(ep: str, model: str) -> None:
     print(count["n"], flush=True)
 
 
+def _big_viewer(ep: str, n: int) -> None:
+    """A viewer that loops ``check`` requests of ``n`` points as nested lists (300,000: 22 MB, under
+    max_payload) until stdin closes: prints the payload's size, then how many were answered (tests/realtime/
+    test_viewer_load.py and the row below)."""
+    import sys
+
+    from daemon import codec
+    payload = codec.pack({"robot": "panda", "trajectory": {
+        "joint_names": PANDA, "t": (np.arange(n) * 0.01).tolist(),
+        "positions": (DEFAULT + 0.1 * np.random.default_rng(0).random((n, 7))).tolist()}})
+    stop, answered = threading.Event(), [0]
+
+    def loop():
+        with Client([ep], timeout=120) as c:
+            while not stop.is_set():
+                try:
+                    c.raw("check", payload)
+                except (RemoteError, OSError):
+                    pass
+                answered[0] += 1
+    th = threading.Thread(target=loop, daemon=True)
+    th.start()
+    print(len(payload), flush=True)
+    sys.stdin.read()
+    stop.set()
+    th.join(120)
+    print(answered[0], flush=True)
+
+
+def big_viewer(ep: str, n: int = 300_000):
+    """The :func:`_big_viewer` process, started; read its first line (the payload's size) before the load."""
+    import subprocess
+    import sys
+    return subprocess.Popen([sys.executable, "-m", "benches.bench_starvation", "--big", ep, str(n)],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+
+
 if __name__ == "__main__":
     import sys
-    _viewer(sys.argv[1], sys.argv[2])
+    if sys.argv[1] == "--big":
+        _big_viewer(sys.argv[2], int(sys.argv[3]))
+    else:
+        _viewer(sys.argv[1], sys.argv[2])

@@ -1,13 +1,11 @@
 """Issue 40's viewer, with what a viewer may send: checks of 300,000 points as nested lists (22 MB each, under
 max_payload), looped from a process of their own while the operator's execution runs. Before, the decoding
 and freeing of each held the GIL up to seconds (one np.array call 190 ms, full collections of the millions of
-lists 30–116 ms each, the free 82 ms): the command stream stopped for 2.2 s and the execution ended aborted
+lists 30–116 ms each, the free 82 ms): the command stream stopped for 1.6 s and the execution ended aborted
 ('did not arrive'). Now they give way (daemon/codec.py, daemon/handoff.py): it ends done, every point sent."""
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import threading
 import time
 
@@ -15,38 +13,12 @@ import msgpack
 import numpy as np
 import pytest
 
+from benches.bench_starvation import big_viewer
 from daemon.client import Client
 from tests.conftest import start_daemon
 from tests.test_safe_execution import DEFAULT, PANDA, quintic
 
 pytestmark = [pytest.mark.realtime, pytest.mark.alone]
-
-VIEWER = r"""
-import sys, threading
-import numpy as np
-from daemon import codec
-from daemon.client import Client
-ep, n = sys.argv[1], int(sys.argv[2])
-names = [f"panda_joint{i}" for i in range(1, 8)]
-payload = codec.pack({"robot": "panda", "trajectory": {"joint_names": names, "t": (np.arange(n) * 0.01).tolist(),
-                      "positions": (np.asarray(%r) + 0.1 * np.random.default_rng(0).random((n, 7))).tolist()}})
-stop, answered = threading.Event(), [0]
-def loop():
-    with Client([ep], timeout=120) as c:
-        while not stop.is_set():
-            try:
-                c.raw("check", payload)
-            except Exception:
-                pass
-            answered[0] += 1
-th = threading.Thread(target=loop, daemon=True)
-th.start()
-print(len(payload), flush=True)
-sys.stdin.read()
-stop.set()
-th.join(120)
-print(answered[0], flush=True)
-""" % (list(DEFAULT),)
 
 
 def test_an_execution_beside_a_viewers_22_mb_nested_list_checks_ends_done_with_every_point_sent(tmp_path):
@@ -54,8 +26,7 @@ def test_an_execution_beside_a_viewers_22_mb_nested_list_checks_ends_done_with_e
     stamps = []
     d.local_commands.setdefault("panda", []).append(
         lambda msg, key: stamps.append(time.perf_counter()) if "positions" in msg else None)
-    viewer = subprocess.Popen([sys.executable, "-c", VIEWER, ep, "300000"], stdin=subprocess.PIPE,
-                              stdout=subprocess.PIPE, text=True)
+    viewer = big_viewer(ep, 300_000)          # a process of its own, as a viewer on another machine
     try:
         size = int(viewer.stdout.readline())
         assert size > 20_000_000
