@@ -194,12 +194,16 @@ def test_a_module_imported_during_a_motion_is_frozen_out_of_the_collector_after_
         handoff.motion_ended()
 
 
-def test_a_gate_batch_among_many_obstacles_goes_to_pinocchio_in_pieces_that_hand_off(counted, daemon):
+def test_a_gate_batch_among_many_obstacles_goes_to_pinocchio_in_pieces_that_hand_off(daemon, monkeypatch):
     """pinocchio holds the GIL for a whole computeCollisionsInParallel batch: 3,000 configurations among 200
     boxes held it 64 ms, and a 1 ms real-time sleeper beside it woke p99 67 ms late (1.5 ms in pieces of about
     BATCH_S). The pieces find the same collisions as one call, and a checkpoint comes between them: removing
     it fails this test."""
     import pinocchio as pin
+
+    from daemon.safety import batches
+    calls = []
+    monkeypatch.setattr(batches, "checkpoint", lambda: calls.append(1))
     gate = daemon.robots.gate("panda")
     boxes = [{"name": f"b{i}", "shape": "box", "size": [0.02, 0.02, 0.02],
               "pose": {"position": [0.3 + 0.01 * (i % 10), -0.5 + 0.05 * (i // 10), 0.3],
@@ -213,9 +217,8 @@ def test_a_gate_batch_among_many_obstacles_goes_to_pinocchio_in_pieces_that_hand
     Q = np.tile(pin.neutral(robot.model)[:, None], (1, len(t)))
     Q[:7] = (np.array([0, -0.785398, 0, -2.35619, 0, 1.5707, 0.785398])
              + np.outer(np.sin(t), [1.2, 0.6, 0, 0.5, 0, 0, 0])).T
-    handoff._set(4343, time.monotonic())               # a real-time thread due now, that never runs
     pieces = gate._collide(setup, Q)
-    assert counted.sleeps >= 1
+    assert len(calls) >= 2                              # between the pieces
     whole = np.flatnonzero(pin.computeCollisionsInParallel(2, setup.pool, Q, True, False))   # the pool as set
     assert 0 < whole.size < Q.shape[1]                  # some configurations hit a box, some do not
     np.testing.assert_array_equal(pieces, whole)
