@@ -27,12 +27,14 @@ demo: $(STAMP)
 # error grew past the certified tube: the MuJoCo groups (xdist_group, each a daemon and a simulator of its own,
 # a third of a core each) side by side, then the modules marked alone (the 50 Hz retarget stream) with nothing
 # else beside them: three workers, each a daemon and a kinematic simulator of its own (27 -> 19 s on two, 15-17 s
-# on three in 11 of 11 runs; they passed beside a busy core too). `.venv/bin/python -m pytest tests/x.py` runs
-# one module alone.
+# on three in 11 of 11 runs; they passed beside a busy core too). Last, one at a time, the tests marked solo,
+# which load the machine on purpose (a viewer process looping 22 MB checks: beside it the retarget stream
+# missed its switch points). `.venv/bin/python -m pytest tests/x.py` runs one module alone.
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 3 --dist loadfile -m "not realtime" --ignore=tests/realtime
-	$(BIN)/python -m pytest -n 2 --dist loadgroup -m "not alone" tests/realtime
+	$(BIN)/python -m pytest -n 2 --dist loadgroup -m "not alone and not solo" tests/realtime
 	$(BIN)/python -m pytest -n 3 --dist load -m alone tests/realtime
+	$(BIN)/python -m pytest -m solo tests/realtime
 
 bench: $(STAMP)
 	$(BIN)/python -m benches

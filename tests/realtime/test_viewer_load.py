@@ -18,7 +18,7 @@ from daemon.client import Client
 from tests.conftest import start_daemon
 from tests.test_safe_execution import DEFAULT, PANDA, quintic
 
-pytestmark = [pytest.mark.realtime, pytest.mark.alone]
+pytestmark = [pytest.mark.realtime, pytest.mark.solo]     # its load would starve others' real time
 
 
 def test_an_execution_beside_a_viewers_22_mb_nested_list_checks_ends_done_with_every_point_sent(tmp_path):
