@@ -25,7 +25,7 @@ def in_collision(pool, Q: np.ndarray, applied: list, threads: int) -> np.ndarray
     margins cost 100 µs and more a configuration, the gate's a few). Not known yet, the first piece is
     FIRST_BATCH."""
     n = Q.shape[1]
-    rates, key = applied[3], (applied[0], applied[1])
+    rates, key = applied[3], hash((applied[0], applied[1]))     # (a hash: the keys are the margins' bytes)
     per = rates.get(key, 0.0)
     step = max(MIN_BATCH, int(BATCH_S / per)) if per > 0 else FIRST_BATCH
     hits = []
