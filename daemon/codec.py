@@ -15,7 +15,7 @@ import msgpack
 import numpy as np
 
 from .errors import BadRequest, TooLarge
-from .handoff import checkpoint
+from .handoff import BIG_PAYLOAD, checkpoint
 
 DTYPES = {
     "float64": np.dtype("<f8"),
@@ -438,11 +438,13 @@ def json_to_msgpack(data: bytes) -> bytes:
         raise BadRequest(f"payload: not valid JSON ({e})") from None
     except RecursionError:
         raise BadRequest(f"payload: nested deeper than {MAX_DEPTH} levels") from None
+    big = len(data) >= BIG_PAYLOAD           # what a smaller request's C calls hold costs less than the walks
     try:
-        out = _pack_in_pieces(obj)
+        out = _pack_in_pieces(obj) if big else msgpack.packb(obj, use_bin_type=True)
     except UnicodeEncodeError:      # a lone UTF-16 surrogate (\\ud800): valid JSON text, not a Unicode string
         raise BadRequest(f"{_surrogate(obj)}: a string holds a lone UTF-16 surrogate (not valid Unicode)") from None
-    release(obj)
+    if big:
+        release(obj)
     return out
 
 

@@ -13,7 +13,7 @@ import sys
 import threading
 import time
 
-from . import codec, heap, schemas
+from . import codec, handoff, heap, schemas
 from .bus import Bus
 from .config import Config
 from .context import PluginContext
@@ -354,14 +354,16 @@ class Daemon:
 
 def request_handler(name, req_schema, reply_schema, method, with_key: bool, max_size: int, check_replies: bool):
     """A service's door: the request's bytes decoded, validated, answered by ``method`` and packed (the reply
-    fields a client asked for only); the message freed in pieces at the end (codec.release)."""
+    fields a client asked for only); a message of BIG_PAYLOAD bytes or more freed in pieces at the end
+    (codec.release)."""
 
     def handle(payload: bytes, key: str) -> bytes:
         msg = codec.unpack(payload, max_size)
         try:
             return answer(msg, key)
         finally:
-            codec.release(msg)          # its long lists freed in pieces, where nothing else holds them
+            if len(payload) >= handoff.BIG_PAYLOAD:     # a smaller one frees in ~2 ms; the walk would cost more
+                codec.release(msg)      # its long lists freed in pieces, where nothing else holds them
 
     def answer(msg: dict, key: str) -> bytes:
         schemas.check(req_schema, msg)

@@ -267,11 +267,17 @@ def test_a_messages_long_lists_are_freed_in_pieces_unless_something_else_holds_t
     assert len(msg["short"]) == 40
 
 
-def test_a_mesh_the_scene_keeps_is_whole_after_the_request_that_added_it(client):
-    """The scene keeps the obstacles a request sent; freeing the request in pieces must not empty them."""
+def test_the_meshes_the_scene_keeps_are_whole_after_the_big_request_that_added_them(client):
+    """The scene keeps the obstacles a request sent; freeing a big request (1 MB and more) in pieces must not
+    empty them."""
+    from daemon import handoff
     rng = np.random.default_rng(3)
-    vertices = (0.05 * rng.normal(size=(codec.ROWS_AT_ONCE + 100, 3)) + [0.5, 0.5, 0.9]).tolist()
-    client.call("scene/add", {"obstacles": [{"name": "cloud", "shape": "mesh", "vertices": vertices,
-                                             "pose": {"position": [0, 0, 0], "orientation": [0, 0, 0, 1]}}]})
-    got = [o for o in client.call("scene/get")["obstacles"] if o["name"] == "cloud"][0]
-    np.testing.assert_allclose(codec.as_array(got["vertices"], "vertices"), vertices)
+    clouds = [(0.05 * rng.normal(size=(10_000, 3)) + [0.5, 0.5 + 0.2 * k, 0.9]).tolist() for k in range(4)]
+    request = {"obstacles": [{"name": f"cloud{k}", "shape": "mesh", "vertices": v,
+                              "pose": {"position": [0, 0, 0], "orientation": [0, 0, 0, 1]}}
+                             for k, v in enumerate(clouds)]}
+    assert len(codec.pack(request)) >= handoff.BIG_PAYLOAD
+    client.call("scene/add", request)
+    got = {o["name"]: o for o in client.call("scene/get")["obstacles"]}
+    for k, v in enumerate(clouds):
+        np.testing.assert_allclose(codec.as_array(got[f"cloud{k}"]["vertices"], "vertices"), v)
