@@ -109,16 +109,9 @@ def rows() -> list[dict]:
             loaded = _watch(d, c, plan)
             for th in threads:
                 th.join(120)
-            viewer = _viewer_load(ep, model, lambda: _watch(d, c, plan))
-            child = big_viewer(ep)
-            try:
-                child.stdout.readline()
-                time.sleep(2.0)                  # its first checks are being decoded and gated
-                big = _watch(d, c, plan)
-            finally:
-                child.stdin.close()
-                answered = int(child.stdout.read().split()[-1])
-                child.wait(120)
+            viewer = _beside_viewer([ep, model], lambda: _watch(d, c, plan), 1.0)
+            # its first checks are being decoded and gated when the execution starts
+            big = _beside_viewer(["--big", ep, "300000"], lambda: _watch(d, c, plan), 2.0)
     finally:
         d.stop()
     return [row("execution under load: command p99", loaded["p99"] / 1e3,
@@ -136,23 +129,27 @@ def rows() -> list[dict]:
             row("execution beside a viewer's 22 MB nested-list checks: command p99", big["p99"] / 1e3,
                 "the same execution, idle (p99)", idle["p99"] / 1e3, loaded_p50_ms=big["p50"],
                 loaded_max_ms=big["max"], state_age_max_ms=big["age_max"],
-                loaded_end=f"{big['state']} {big['reason']}".strip(), checks_answered=answered,
+                loaded_end=f"{big['state']} {big['reason']}".strip(), checks_answered=big["requests"],
                 follower_held=big["held"])]
 
 
-def _viewer_load(ep, model, watch) -> dict:
-    """Issue 40's viewer (read, plan and check services only), four clients in a loop in a process of their own
-    (an attacker's packing and unpacking is not this daemon's work) while ``watch()`` runs the execution:
-    coupled plans (integrated step by step), checks of a 3,000-point sweep among 200 boxes, ik of 2,000
-    unreachable poses, and info with 60 KB of tiny maps. Returns watch()'s figures and how many requests were
-    answered (or refused) meanwhile."""
+def viewer_process(*args: str):
+    """A viewer of this module in a process of its own (an attacker's packing and unpacking is not this daemon's
+    work): ``EP MODEL`` for :func:`_viewer`, ``--big EP N`` for :func:`_big_viewer`. It prints a line once its
+    loops run, and how many requests ended once its stdin closes."""
     import subprocess
     import sys
-    child = subprocess.Popen([sys.executable, "-m", "benches.bench_starvation", ep, model], stdin=subprocess.PIPE,
-                             stdout=subprocess.PIPE, text=True)
+    return subprocess.Popen([sys.executable, "-m", "benches.bench_starvation", *args], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, text=True)
+
+
+def _beside_viewer(args: list[str], watch, settle: float) -> dict:
+    """``watch()`` (the execution) while :func:`viewer_process` ``args`` loops, ``settle`` seconds after its loops
+    began; watch()'s figures and how many of the viewer's requests were answered (or refused) meanwhile."""
+    child = viewer_process(*args)
     try:
-        assert child.stdout.readline().strip() == "loading", "the viewer process did not start"
-        time.sleep(1.0)
+        assert child.stdout.readline().strip(), "the viewer process did not start"
+        time.sleep(settle)
         out = watch()
     finally:
         child.stdin.close()              # the viewer stops at the end of its input
@@ -161,13 +158,36 @@ def _viewer_load(ep, model, watch) -> dict:
     return {**out, "requests": int(n[-1]) if n else 0}
 
 
-def _viewer(ep: str, model: str) -> None:
-    """The viewer's four loops (:func:`_viewer_load`) until stdin closes; prints how many requests ended."""
+def _loops(ep: str, calls, first_line) -> None:
+    """Each of ``calls`` (a function of a client) in a loop, on a client of its own, until stdin closes; prints
+    ``first_line`` once they run, then how many requests ended."""
     import sys
+    stop, ended = threading.Event(), [0]
 
+    def loop(call):
+        with Client([ep], timeout=120) as c:
+            while not stop.is_set():
+                try:
+                    call(c)
+                except (RemoteError, OSError):
+                    pass
+                ended[0] += 1
+    threads = [threading.Thread(target=loop, args=(call,), daemon=True) for call in calls]
+    for th in threads:
+        th.start()
+    print(first_line, flush=True)
+    sys.stdin.read()
+    stop.set()
+    for th in threads:
+        th.join(120)
+    print(ended[0], flush=True)
+
+
+def _viewer(ep: str, model: str) -> None:
+    """Issue 40's viewer (read, plan and check services only), four loops: coupled plans (integrated step by
+    step), checks of a 3,000-point sweep among 200 boxes, ik of 2,000 unreachable poses, and info with 60 KB of
+    tiny maps."""
     import msgpack
-    stop = threading.Event()
-    count = {"n": 0}
     t = np.linspace(0, 6, 3000)
     sweep = {"joint_names": PANDA, "t": t, "positions": DEFAULT + np.outer(np.sin(t), [0.3, 0.2, 0, 0.2, 0, 0, 0])}
     boxes = [{"name": f"b{i}", "shape": "box", "size": [0.02, 0.02, 0.02],
@@ -178,65 +198,20 @@ def _viewer(ep: str, model: str) -> None:
     far = {"positions": [[5.0, 0, 0]] * 2000, "orientations": [[1.0, 0, 0, 0]] * 2000}
     requests = [("plan", {"model": model, "obstacles": ball, "coupling": True, "dt": 0.005}),
                 ("check", {"robot": "panda", "trajectory": sweep, "obstacles": boxes}),
-                ("ik", {"robot": "panda", "poses": far}), ("info", None)]
-
-    def loop(service, req):
-        with Client([ep], timeout=120) as cc:
-            while not stop.is_set():
-                try:
-                    if req is None:
-                        cc.raw(service, msgpack.packb({"x": [{}] * 60_000}))
-                    else:
-                        cc.call(service, req)
-                except RemoteError:
-                    pass
-                count["n"] += 1
-    threads = [threading.Thread(target=loop, args=r, daemon=True) for r in requests]
-    for th in threads:
-        th.start()
-    print("loading", flush=True)
-    sys.stdin.read()
-    stop.set()
-    for th in threads:
-        th.join(120)
-    print(count["n"], flush=True)
+                ("ik", {"robot": "panda", "poses": far})]
+    tiny = msgpack.packb({"x": [{}] * 60_000})
+    calls = [lambda c, service=service, req=req: c.call(service, req) for service, req in requests]
+    _loops(ep, calls + [lambda c: c.raw("info", tiny)], "loading")
 
 
 def _big_viewer(ep: str, n: int) -> None:
     """A viewer that loops ``check`` requests of ``n`` points as nested lists (300,000: 22 MB, under
-    max_payload) until stdin closes: prints the payload's size, then how many were answered (tests/realtime/
-    test_viewer_load.py and the row below)."""
-    import sys
-
+    max_payload); its first line is the payload's size (tests/realtime/test_viewer_load.py and the row above)."""
     from daemon import codec
     payload = codec.pack({"robot": "panda", "trajectory": {
         "joint_names": PANDA, "t": (np.arange(n) * 0.01).tolist(),
         "positions": (DEFAULT + 0.1 * np.random.default_rng(0).random((n, 7))).tolist()}})
-    stop, answered = threading.Event(), [0]
-
-    def loop():
-        with Client([ep], timeout=120) as c:
-            while not stop.is_set():
-                try:
-                    c.raw("check", payload)
-                except (RemoteError, OSError):
-                    pass
-                answered[0] += 1
-    th = threading.Thread(target=loop, daemon=True)
-    th.start()
-    print(len(payload), flush=True)
-    sys.stdin.read()
-    stop.set()
-    th.join(120)
-    print(answered[0], flush=True)
-
-
-def big_viewer(ep: str, n: int = 300_000):
-    """The :func:`_big_viewer` process, started; read its first line (the payload's size) before the load."""
-    import subprocess
-    import sys
-    return subprocess.Popen([sys.executable, "-m", "benches.bench_starvation", "--big", ep, str(n)],
-                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    _loops(ep, [lambda c: c.raw("check", payload)], len(payload))
 
 
 if __name__ == "__main__":

@@ -13,10 +13,10 @@ import numpy as np
 import pinocchio as pin
 
 from .. import tall
-from ..handoff import checkpoint
-from .batches import in_collision
 from ..codec import pack
 from ..errors import BadRequest
+from ..handoff import checkpoint
+from .batches import in_collision
 from .constants import (
     DEFAULT_MARGIN, FEW_PAIRS, MARGIN_STEP, MAX_BUILT, MAX_BUILT_BYTES, MAX_CONFIGS, MAX_DIAGNOSED, MAX_REPORTED,
     PLAIN_PAIRS, TUBE_LEVELS)

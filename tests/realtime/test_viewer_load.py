@@ -13,7 +13,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from benches.bench_starvation import big_viewer
+from benches.bench_starvation import viewer_process
 from daemon.client import Client
 from tests.conftest import start_daemon
 from tests.test_safe_execution import DEFAULT, PANDA, quintic
@@ -26,7 +26,7 @@ def test_an_execution_beside_a_viewers_22_mb_nested_list_checks_ends_done_with_e
     stamps = []
     d.local_commands.setdefault("panda", []).append(
         lambda msg, key: stamps.append(time.perf_counter()) if "positions" in msg else None)
-    viewer = big_viewer(ep, 300_000)          # a process of its own, as a viewer on another machine
+    viewer = viewer_process("--big", ep, "300000")     # a process of its own, as a viewer on another machine
     try:
         size = int(viewer.stdout.readline())
         assert size > 20_000_000
