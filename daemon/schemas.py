@@ -138,12 +138,18 @@ def _item_key(item):
 _COMPARES: dict = {}
 
 
+def _compares(schema) -> bool:
+    """Whether ``schema`` compares values with each other anywhere (``uniqueItems``): the one keyword whose
+    verdict on a value depends on more than that value."""
+    return "uniqueItems" in json.dumps(schema)
+
+
 def _compares_items(items: dict) -> bool:
     """Whether an ``items`` subschema compares values with each other (``uniqueItems``), by its id (the
     schemas are built once and kept)."""
     got = _COMPARES.get(id(items))
     if got is None:
-        got = _COMPARES[id(items)] = "uniqueItems" in json.dumps(items)
+        got = _COMPARES[id(items)] = _compares(items)
     return got
 
 
@@ -234,7 +240,7 @@ SKELETON_BYTES = 8192       # and skeletons longer than this
 def _bytes_blind(name: str) -> bool:
     """Whether schema ``name``'s verdict cannot depend on the content of a binary value: no JSON Schema literal
     is binary, so only ``uniqueItems`` (comparing items with each other) could tell two of them apart."""
-    return "uniqueItems" not in json.dumps(inline(name))
+    return not _compares(inline(name))
 
 
 def _skeleton(msg):
