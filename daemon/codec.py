@@ -14,6 +14,7 @@ import threading
 import msgpack
 import numpy as np
 
+from . import float_rows
 from .errors import BadRequest, TooLarge
 from .handoff import BIG_PAYLOAD, checkpoint
 
@@ -241,10 +242,16 @@ def _name_the_bad_value(obj, field: str) -> None:
                              "(numbers, strings, bin, arrays and maps are)")
 
 
-def unpack(data: bytes, max_size: int, check: bool = True) -> dict:
+#: the smallest payload worth looking for lists of floats in: one of MIN_ROWS floats (9 bytes each)
+MIN_ROWS_PAYLOAD = 9 * float_rows.MIN_ROWS
+
+
+def unpack(data: bytes, max_size: int, check: bool = True, arrays: tuple | None = None) -> dict:
     """Parse a request payload (an empty payload is ``{}``); raise BadRequest/TooLarge.
 
-    ``check`` (default): refuse NaN/inf, deep nesting and huge strings anywhere (:func:`check_values`)."""
+    ``check`` (default): refuse NaN/inf, deep nesting and huge strings anywhere (:func:`check_values`).
+    ``arrays``: the request schema's array fields (:func:`daemon.schemas.array_paths`); a nested list of floats
+    at one arrives as a typed array (:mod:`daemon.float_rows`)."""
     if len(data) > max_size:
         raise TooLarge(f"payload is {len(data)} bytes, the limit is {max_size} (config max_payload)")
     if not data:
@@ -261,18 +268,13 @@ def unpack(data: bytes, max_size: int, check: bool = True) -> dict:
             raise TooLarge(f"payload: more than {budget} maps and arrays in {len(data)} bytes (one per "
                            f"{BYTES_PER_CONTAINER} bytes, + {MIN_CONTAINERS}); send numbers as typed arrays or rows")
         return x
+    options = dict(raw=False, strict_map_key=True, max_bin_len=max_size, max_str_len=max_size,
+                   max_array_len=max_size, max_map_len=max_size)
     try:
-        obj = msgpack.unpackb(
-            data,
-            raw=False,
-            strict_map_key=True,
-            max_bin_len=max_size,
-            max_str_len=max_size,
-            max_array_len=max_size,
-            max_map_len=max_size,
-            object_hook=count,
-            list_hook=count,
-        )
+        if arrays and arrays[0] and len(data) >= MIN_ROWS_PAYLOAD:
+            obj = float_rows.unpack(data, *arrays, count, **options)
+        else:
+            obj = msgpack.unpackb(data, object_hook=count, list_hook=count, **options)
     except TooLarge:
         raise
     except Exception as e:  # msgpack raises several unrelated types

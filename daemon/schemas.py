@@ -243,27 +243,104 @@ def _bytes_blind(name: str) -> bool:
     return not _compares(inline(name))
 
 
-def _skeleton(msg):
-    """``msg`` with every binary value (typed arrays' ``data``) empty, packed: what the schema's verdict depends
-    on. None when it has more than SKELETON_NODES values."""
+def _skeleton(msg, arrays: frozenset = frozenset()):
+    """``msg`` with every binary value (typed arrays' ``data``) empty, and every list at one of the schema's
+    array fields (``arrays``: :func:`array_paths`, where any list passes) empty, packed: what the schema's verdict
+    depends on. None when it has more than SKELETON_NODES values."""
     budget = [SKELETON_NODES]
 
-    def walk(x):
+    def walk(x, path):
         budget[0] -= 1
         if budget[0] < 0:
             raise OverflowError
         if isinstance(x, dict):
-            return {k: walk(v) for k, v in x.items()}
+            return {k: walk(v, path + (k,)) for k, v in x.items()}
         if isinstance(x, (list, tuple)):
-            return [walk(v) for v in x]
+            return [] if path in arrays else [walk(v, path + (None,)) for v in x]
         if isinstance(x, (bytes, bytearray, memoryview)):
             return b""
         return x
     try:
-        key = msgpack.packb(walk(msg), use_bin_type=True, strict_types=True)
+        key = msgpack.packb(walk(msg, ()), use_bin_type=True, strict_types=True)
     except (OverflowError, TypeError, ValueError):
         return None
     return key if len(key) <= SKELETON_BYTES else None
+
+
+#: keywords that never apply to a list (JSON Schema 2020-12): an object's, a number's, a string's, and annotations
+_NOT_FOR_LISTS = frozenset({
+    "required", "properties", "additionalProperties", "patternProperties", "minProperties", "maxProperties",
+    "propertyNames", "dependentRequired", "dependentSchemas", "unevaluatedProperties",
+    "minimum", "maximum", "exclusiveMinimum", "exclusiveMaximum", "multipleOf",
+    "minLength", "maxLength", "pattern", "format", "contentEncoding", "contentMediaType", "contentSchema",
+    "deprecated", "readOnly", "writeOnly", "$schema", "$anchor"}) | _ANNOTATIONS
+#: keywords whose verdict on a field's value may come from elsewhere than the field's own subschemas (another key's
+#: pattern, a branch, a comparison of items): no field below a node that has one is taken as an array field
+_UNSURE = frozenset({"patternProperties", "unevaluatedProperties", "dependentSchemas", "anyOf", "oneOf", "not",
+                     "if", "then", "else", "prefixItems", "contains", "unevaluatedItems", "uniqueItems", "$ref",
+                     "$dynamicRef"})
+#: the typed arrays the decoder makes of nested lists of floats (codec.unpack): each array field must take them
+_SAMPLES = ({"dtype": "float64", "shape": [2], "data": bytes(16)},
+            {"dtype": "float64", "shape": [2, 3], "data": bytes(48)})
+
+
+def _any_list_passes(node) -> bool:
+    """Whether every list passes ``node``: the type allows arrays and nothing else of it looks at a list."""
+    if node is True:
+        return True
+    if not isinstance(node, dict):
+        return False
+    for k, v in node.items():
+        if k == "type":
+            if "array" not in ([v] if isinstance(v, str) else v):
+                return False
+        elif k == "allOf":
+            if not all(_any_list_passes(part) for part in v):
+                return False
+        elif k not in _NOT_FOR_LISTS:
+            return False
+    return True
+
+
+def _names_array(node) -> bool:
+    """Whether ``node`` (or a part of its ``allOf``) says its type may be an array (a typed array's ``data``,
+    which says nothing, is no array field)."""
+    t = node.get("type", ())
+    return "array" in ([t] if isinstance(t, str) else t) or any(
+        isinstance(part, dict) and _names_array(part) for part in node.get("allOf", ()))
+
+
+@lru_cache(maxsize=None)
+def array_paths(name: str) -> tuple[frozenset, frozenset]:
+    """Where schema ``name`` takes any nested list and a float64 typed array alike (common.json's ``array``:
+    a trajectory's ``t`` and ``positions``, a mesh's vertices), as paths of keys (None: any item of a list); and
+    every proper prefix of those paths. At such a field the verdict does not depend on a list's content, so the
+    decoder may read a nested list of floats as a typed array (codec.unpack) and the skeleton leaves it out."""
+    found: dict = {}
+    unsure: set = set()
+
+    def collect(node, path, whole=True):        # whole: the field's own subschema (not a part of its allOf)
+        if not isinstance(node, dict):
+            return
+        if whole:
+            found.setdefault(path, []).append(node)
+        if _UNSURE & node.keys() or isinstance(node.get("additionalProperties"), dict) or (
+                "items" in node and not isinstance(node["items"], dict)):
+            unsure.add(path)
+        for k, sub in (node.get("properties") or {}).items():
+            collect(sub, path + (k,))
+        if isinstance(node.get("items"), dict):
+            collect(node["items"], path + (None,))
+        for part in node.get("allOf", ()):
+            collect(part, path, whole=False)
+    collect(inline(name), ())
+    check = jsonschema.validators.validator_for({})
+
+    def takes_both(sub):
+        return _names_array(sub) and _any_list_passes(sub) and all(check(sub).is_valid(s) for s in _SAMPLES)
+    paths = frozenset(p for p, subs in found.items()
+                      if p and not any(p[:i] in unsure for i in range(len(p) + 1)) and all(map(takes_both, subs)))
+    return paths, frozenset(p[:i] for p in paths for i in range(len(p)))
 
 
 def check(name: str, msg: dict) -> None:
@@ -275,7 +352,7 @@ def check(name: str, msg: dict) -> None:
         for field in msg:
             if field not in known:
                 raise unknown_field(str(field), known)
-    key = _skeleton(msg) if _bytes_blind(name) else None
+    key = _skeleton(msg, array_paths(name)[0]) if _bytes_blind(name) else None
     if key is not None and (name, key) in _PASSED:
         return
     _validate(name, msg)

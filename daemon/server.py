@@ -357,8 +357,10 @@ def request_handler(name, req_schema, reply_schema, method, with_key: bool, max_
     fields a client asked for only); a message of BIG_PAYLOAD bytes or more freed in pieces at the end
     (codec.release)."""
 
+    arrays = schemas.array_paths(req_schema)
+
     def handle(payload: bytes, key: str) -> bytes:
-        msg = codec.unpack(payload, max_size)
+        msg = codec.unpack(payload, max_size, arrays=arrays)
         try:
             return answer(msg, key)
         finally:

@@ -74,10 +74,15 @@ def test_a_request_structure_that_passed_is_not_walked_again_and_a_changed_value
         schemas.check("CheckRequest", request(X, robot="a/b"))
     with pytest.raises(BadRequest, match="joint_names"):
         schemas.check("CheckRequest", request(X, names=[1] * 7))
+    # the lists of an array field (any list passes there: schemas.array_paths) are left out of the skeleton
     big = {"robot": "panda", "trajectory": {"joint_names": ["a"], "t": list(range(300)), "positions": [[0]] * 300}}
     schemas.check("CheckRequest", big)
-    schemas.check("CheckRequest", big)                           # more values than a skeleton keeps: walked
-    assert walked.count("CheckRequest") == 7
+    schemas.check("CheckRequest", big)
+    assert walked.count("CheckRequest") == 6
+    many = {**big, "obstacles": [{"shape": "sphere", "size": [0.1]}] * 120}
+    schemas.check("CheckRequest", many)
+    schemas.check("CheckRequest", many)                          # more values than a skeleton keeps: walked
+    assert walked.count("CheckRequest") == 8
 
 
 def test_nested_lists_are_validated_without_a_refused_typed_array_match(monkeypatch):
