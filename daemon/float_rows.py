@@ -17,8 +17,8 @@ import msgpack
 import numpy as np
 
 MIN_ROWS = 32          # a shorter list is decoded by msgpack (an obstacle's size, a goal): cheaper than the check
-MAX_WALKED = 1024      # a longer map or list on the way to an array field is decoded by msgpack whole (the schemas
-                       #   take at most 1,000 obstacles): a walk item by item here costs ~1 µs an item
+MAX_WALKED = 64        # a map of more keys on the way to an array field is decoded by msgpack whole (no request has
+                       #   so many fields): a walk key by key here costs ~1 µs a key
 FLOAT64 = 0xCB
 _BIG_ENDIAN = np.dtype(">f8")
 
@@ -82,8 +82,8 @@ def float_rows(data, o: int) -> tuple[np.ndarray, int] | None:
 
 def unpack(data, paths: frozenset, inner: frozenset, count, **options):
     """``msgpack.unpackb(data, **options)``, except that a nested list of floats at one of ``paths`` (tuples of
-    keys, None for any item of a list) becomes a float64 typed-array map. Maps and lists on the way to those
-    paths (``inner``) are walked here, everything else is decoded by msgpack in one call. ``count`` is the
+    keys) becomes a float64 typed-array map. The maps on the way to those paths (``inner``) are walked here,
+    everything else is decoded by msgpack in one call (a list of obstacles too: a mesh's vertices stay lists). ``count`` is the
     caller's hook for every map and list (its budget)."""
     up = msgpack.Unpacker(max_buffer_size=max(len(data), 1), object_hook=count, list_hook=count, **options)
     up.feed(data)
@@ -105,7 +105,7 @@ def _value(up, data, path: tuple, paths: frozenset, inner: frozenset, count):
             up.read_bytes(end - at)       # past the list, unparsed: its layout was read above
             count(None)
             return {"dtype": "float64", "shape": list(values.shape), "data": values.tobytes()}
-    if path in inner and at < len(data):
+    if path in inner and at < len(data):           # a map on the way to an array field
         b = data[at]
         if (0x80 <= b <= 0x8F or b in (0xDE, 0xDF)) and _items(data, at) <= MAX_WALKED:
             n = up.read_map_header()
@@ -117,8 +117,4 @@ def _value(up, data, path: tuple, paths: frozenset, inner: frozenset, count):
                     raise ValueError(f"{type(key).__name__} is not allowed for map key")
                 out[key] = _value(up, data, path + (key,), paths, inner, count)
             return out
-        if _array_header(data, at) is not None and _items(data, at) <= MAX_WALKED:
-            n = up.read_array_header()
-            count(None)
-            return [_value(up, data, path + (None,), paths, inner, count) for _ in range(n)]
     return up.unpack()

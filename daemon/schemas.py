@@ -314,8 +314,10 @@ def _names_array(node) -> bool:
 def array_paths(name: str) -> tuple[frozenset, frozenset]:
     """Where schema ``name`` takes any nested list and a float64 typed array alike (common.json's ``array``:
     a trajectory's ``t`` and ``positions``, a mesh's vertices), as paths of keys (None: any item of a list); and
-    every proper prefix of those paths. At such a field the verdict does not depend on a list's content, so the
-    decoder may read a nested list of floats as a typed array (codec.unpack) and the skeleton leaves it out."""
+    the maps on the way to those reached through maps only (every proper prefix). At such a field the verdict
+    does not depend on a list's content, so the skeleton leaves its list out, and where maps lead to it the
+    decoder may read a nested list of floats as a typed array (codec.unpack). (Not through a list: walking 200
+    obstacles' maps in Python to reach a mesh's vertices cost 0.9 ms more than msgpack's decode.)"""
     found: dict = {}
     unsure: set = set()
 
@@ -340,7 +342,7 @@ def array_paths(name: str) -> tuple[frozenset, frozenset]:
         return _names_array(sub) and _any_list_passes(sub) and all(check(sub).is_valid(s) for s in _SAMPLES)
     paths = frozenset(p for p, subs in found.items()
                       if p and not any(p[:i] in unsure for i in range(len(p) + 1)) and all(map(takes_both, subs)))
-    return paths, frozenset(p[:i] for p in paths for i in range(len(p)))
+    return paths, frozenset(p[:i] for p in paths if None not in p for i in range(len(p)))
 
 
 def check(name: str, msg: dict) -> None:

@@ -82,7 +82,7 @@ def test_a_check_with_nested_lists_answers_as_the_same_check_with_typed_arrays(c
 def test_only_the_schemas_array_fields_are_read_as_arrays():
     assert {("trajectory", "t"), ("trajectory", "positions"), ("obstacles", None, "vertices")} <= CHECK[0]
     assert not any(p[-1] in ("joint_names", "data", "size", "robot") for p in CHECK[0])
-    assert ("trajectory",) in CHECK[1] and ("obstacles", None) in CHECK[1]
+    assert ("trajectory",) in CHECK[1] and ("obstacles", None) not in CHECK[1]      # maps only lead there
 
 
 #: what a row's or a time's value may be on the wire: a float64 (the fast layout), or what breaks it
@@ -145,13 +145,21 @@ def test_the_decode_budget_still_counts_the_maps_and_lists_it_walks(monkeypatch)
             codec.unpack(many, 1 << 26, arrays=arrays)
 
 
-def test_a_long_list_on_the_way_is_left_to_msgpack_whole(monkeypatch):
-    """A map or list of more than MAX_WALKED entries on the way to an array field is one msgpack call, not a walk
-    item by item (a million small obstacles would otherwise be a second of Python)."""
+def test_a_list_or_a_long_map_on_the_way_is_left_to_msgpack_whole(monkeypatch):
+    """Only maps of at most MAX_WALKED keys are walked here on the way to an array field: a list of obstacles is
+    one msgpack call (walking 200 obstacles' maps to reach a mesh's vertices cost 0.9 ms more), and so is a map
+    of more keys than any request has."""
     walked = []
     real = float_rows._value
     monkeypatch.setattr(float_rows, "_value", lambda up, data, path, *a: (walked.append(path), real(up, data,
                                                                                                    path, *a))[1])
-    payload = msgpack.packb({"robot": "panda", "obstacles": [{"shape": "box"}] * (float_rows.MAX_WALKED + 1)})
-    assert len(codec.unpack(payload, 1 << 26, arrays=CHECK)["obstacles"]) == float_rows.MAX_WALKED + 1
-    assert ("obstacles", None) not in walked
+    mesh = {"shape": "mesh", "vertices": np.random.default_rng(2).uniform(-1, 1, (40, 3)).tolist()}
+    payload = check_request(np.linspace(0, 1, 40).tolist(), np.zeros((40, 7)).tolist(), obstacles=[mesh] * 3)
+    got = codec.unpack(payload, 1 << 26, arrays=CHECK)
+    assert got["obstacles"] == [mesh] * 3 and codec.is_typed_array(got["trajectory"]["positions"])
+    assert ("obstacles",) in walked and ("obstacles", None) not in walked
+    walked.clear()
+    wide = {f"k{i}": i for i in range(float_rows.MAX_WALKED)}
+    wide["positions"] = np.zeros((40, 7)).tolist()
+    got = codec.unpack(msgpack.packb({"trajectory": wide}), 1 << 26, arrays=CHECK)
+    assert got["trajectory"]["positions"] == wide["positions"] and walked == [(), ("trajectory",)]
