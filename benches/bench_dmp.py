@@ -6,7 +6,7 @@ import numpy as np
 
 from benches.common import best_of, best_of_interleaved, row
 from daemon.learning import Demo, PlanRequest
-from plugins.learners.dmp import DmpLearner, fit_weights, unit_responses
+from plugins.learners.dmp import DmpLearner, fit_weights
 
 
 def demo_arrays(T=1000, n=7, duration=1.0):
@@ -44,10 +44,10 @@ def rows() -> list[dict]:
     req = PlanRequest(dt=0.001)
     plan = model.plan(req)
     ours_err = float(np.sqrt(((plan.positions[: len(t)] - y) ** 2).mean()))
-    # cold: the model and the shared unit responses forget their grids before each plan (the forcing term and the
+    # cold: the model forgets its grids before each plan (the forcing term and the
     # spring's filter run, as the anchor's integration does every time); warm: a new goal each call on a grid the
     # model has planned on, which is what a daemon's cached model does from its second plan on
-    ours_roll = best_of(lambda: (model._grids.clear(), unit_responses.cache_clear(), model.plan(req)))
+    ours_roll = best_of(lambda: (model._grids.clear(), model.plan(req)))
     goals = [PlanRequest(dt=0.001, goal=y[-1] + 0.01 * k) for k in range(16)]
     turn = iter(range(1 << 62))
     ours_warm = best_of(lambda: model.plan(goals[next(turn) % 16]))
@@ -102,7 +102,7 @@ def cartesian_rows() -> list[dict]:
     ours_err = float(np.degrees(quat.angle_between(plan.extra["poses"]["orientations"][:n], Q[:n])).max())
     mp_err = float(np.degrees(quat.angle_between(Ymp[:n, [4, 5, 6, 3]], Q[:n])).max())
     out.append(row("cartesian_dmp_rollout_1000_steps",
-                   best_of(lambda: (model.inner._grids.clear(), unit_responses.cache_clear(), model.plan(req))),
+                   best_of(lambda: (model.inner._grids.clear(), model.plan(req))),
                    "movement_primitives CartesianDMP.open_loop", best_of(lambda: mp.open_loop(), repeat=3),
                    motiond_max_deg=ours_err, anchor_max_deg=mp_err,
                    motiond_rmse_m=fit["spring_position_rmse"]))

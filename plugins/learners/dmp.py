@@ -87,6 +87,9 @@ def basis_centres(n_bases: int, alpha_s: float, width: float) -> tuple[np.ndarra
     return _centres(int(n_bases), float(alpha_s), float(width))
 
 
+#: the forcing term as one product with the dense features up to this many of them (T × bases: 1.6 MB); beyond,
+#: band column by band column (a 100,000-step plan on 2,000 bases would be 1.6 GB dense)
+DENSE_FORCING = 200_000
 BAND = 4  # bases either side of the nearest one that are evaluated at the default width (see band())
 
 
@@ -180,19 +183,6 @@ def spring_response(e0: np.ndarray, v0: np.ndarray, u: np.ndarray, omega: float,
         v[-1] = phi[1, 0] * e[-2] + phi[1, 1] * v[-2] + P[1] * u[-2] + Q[1] * u[-1]
     acc = u - 2.0 * omega * v - omega * omega * e
     return e, v, acc
-
-
-@functools.lru_cache(maxsize=64)
-def unit_responses(K: float, alpha_s: float, tau: float, dt: float, t0: float, n_steps: int) -> np.ndarray:
-    """The spring's response on the grid t0 + k·dt (k = 0 … n_steps) to a unit start error, to a unit start
-    velocity and to the phase s = exp(−α_s t/τ) as input: U (3, N, 3), U[k] the positions, velocities or
-    accelerations (N, 3) of the three; read-only (every DmpModel with this spring and phase shares it)."""
-    tt = np.arange(n_steps + 1) * dt
-    u = np.zeros((len(tt), 3))
-    u[:, 2] = np.exp(-alpha_s * (t0 + tt) / tau)
-    U = np.stack(spring_response(np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]), u, math.sqrt(K) / tau, dt, tt))
-    U.setflags(write=False)
-    return U
 
 
 def spring_positions(e0: np.ndarray, v0: np.ndarray, u: np.ndarray, omega: float, h: float) -> np.ndarray:
@@ -306,10 +296,13 @@ class DmpModel(Model):
 
     # ---- the primitive ----
     def forcing(self, s: np.ndarray) -> np.ndarray:
-        """The learned forcing term f(s), shape (len(s), n): each sample's few nonzero bases (``banded``) times
-        their weights, gathered directly (building a sparse matrix for one product cost more than the product)."""
-        idx, psi = banded(s, self.centres, self.widths)
+        """The learned forcing term f(s), shape (len(s), n): the features times the weights, dense up to
+        DENSE_FORCING of them; beyond, each sample's few nonzero bases (``banded``) times their weights, gathered
+        directly (building a sparse matrix for one product cost more than the product)."""
         w = self.weights
+        if len(s) * len(w) <= DENSE_FORCING:
+            return features(s, self.centres, self.widths) @ w        # 0.75× the band loop's time
+        idx, psi = banded(s, self.centres, self.widths)
         f = psi[:, :1] * w.take(idx[:, 0], axis=0)        # one band column at a time: 0.8× einsum's time
         for j in range(1, idx.shape[1]):
             f += psi[:, j:j + 1] * w.take(idx[:, j], axis=0)
@@ -337,27 +330,37 @@ class DmpModel(Model):
 
     def responses(self, tau: float, dt: float, t0: float, n_steps: int):
         """The spring's response on the grid t0 + k·dt (k = 0 … n_steps) to each input of a plan alone: U (3, N, 3)
-        to a unit start error, a unit start velocity and the phase s as input (:func:`unit_responses`, shared by
-        every model with this spring), and (positions, velocities, accelerations) (N, n) each to the joints'
+        to a unit start error, a unit start velocity and the phase s as input, and (positions, velocities, accelerations) (N, n) each to the joints'
         forcing terms f(s) as input (this model's). The spring is linear, so a plan on the grid is their weighted
         sum (:meth:`rollout`): the forcing term and the filter run once per grid, not per goal (a new goal of a
         601-point panda plan: 0.59 → 0.26 ms), and the first plan on a grid filters the n forcing columns alone,
         as solving it directly did."""
         key = (float(tau), float(dt), float(t0), int(n_steps))
         with self._grids_lock:
-            Rf = self._grids.get(key)
-            if Rf is not None:
+            got = self._grids.get(key)
+            if got is not None:
                 self._grids.move_to_end(key)
-        if Rf is None:
-            tt = np.arange(n_steps + 1) * dt
-            f = self.forcing(np.exp(-self.alpha_s * (t0 + tt) / tau))
-            z = np.zeros(f.shape[1])
-            Rf = spring_response(z, z, f, math.sqrt(self.K) / tau, dt, tt)
-            with self._grids_lock:
-                self._grids[key] = Rf
-                while len(self._grids) > self.GRIDS:
-                    self._grids.popitem(last=False)
-        return unit_responses(self.K, self.alpha_s, *key), Rf
+                return got
+        tt = np.arange(n_steps + 1) * dt
+        s = np.exp(-self.alpha_s * (t0 + tt) / tau)
+        f = self.forcing(s)
+        n = f.shape[1]
+        # one filter for both: the n forcing columns and the three unit inputs (a unit start error, a unit start
+        # velocity, the phase), column by column the same numbers as a filter each, at 0.8× the time
+        u = np.zeros((len(tt), n + 3))
+        u[:, :n] = f
+        u[:, n + 2] = s
+        e0, v0 = np.zeros(n + 3), np.zeros(n + 3)
+        e0[n], v0[n + 1] = 1.0, 1.0
+        R = spring_response(e0, v0, u, math.sqrt(self.K) / tau, dt, tt)
+        U = np.stack([r[:, n:] for r in R])
+        U.setflags(write=False)
+        got = U, tuple(np.ascontiguousarray(r[:, :n]) for r in R)
+        with self._grids_lock:
+            self._grids[key] = got
+            while len(self._grids) > self.GRIDS:
+                self._grids.popitem(last=False)
+        return got
 
     def insides(self, demo=None) -> dict:
         """What the viewer shows under models/<id>/: phase, forcing term (learned vs target), bases."""
