@@ -9,7 +9,6 @@ strings with a kind prefix: ``d-3fk2m9qa`` (demo), ``m-…`` (model), ``p-…`` 
 from __future__ import annotations
 
 import json
-import math
 import secrets
 import sqlite3
 import threading
@@ -21,6 +20,7 @@ import msgpack
 
 from .codec import decode_arrays, pack
 from .errors import NotFound
+from .plan_writes import PlanWrites
 
 _ALPHABET = "0123456789abcdefghjkmnpqrstvwxyz"  # Crockford base32, lower case
 SCHEMA = """
@@ -114,6 +114,7 @@ class Store:
             self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None, timeout=10)
             self._lock = threading.RLock()
             self._summaries: OrderedDict[str, dict] = OrderedDict()      # get_model_summary's
+            self._plans = PlanWrites(self._db, self._lock)
             with self._lock:
                 self._db.execute("PRAGMA journal_mode=WAL")
                 self._db.execute("PRAGMA synchronous=NORMAL")
@@ -182,6 +183,7 @@ class Store:
         self.version = SCHEMA_VERSION
 
     def close(self) -> None:
+        self._plans.close()
         with self._lock:
             try:
                 self._db.execute("PRAGMA wal_checkpoint(TRUNCATE)")   # a clean stop leaves nothing in the WAL
@@ -283,32 +285,29 @@ class Store:
     def add_plan(self, model: str | None, data_fn, name: str | None = None, ok: bool | None = None,
                  keep: int = 1000, max_age: float = 7 * 86400.0) -> str:
         """Store a plan; ``data_fn(id)`` builds the record once the id is known. Unnamed, unexecuted plans
-        beyond the newest ``keep`` or older than ``max_age`` seconds are deleted (config ``[plans]``)."""
-        with self._lock:
+        beyond the newest ``keep`` or older than ``max_age`` seconds are deleted (config ``[plans]``). The row is
+        written right after, by the writer thread (:mod:`daemon.plan_writes`); every read of the plans waits for
+        it."""
+        rid = new_id("p")
+        while self._plans.queued(rid):
             rid = new_id("p")
-            while self._db.execute("SELECT 1 FROM plans WHERE id = ?", (rid,)).fetchall():
-                rid = new_id("p")
-            self._db.execute("INSERT INTO plans (id, created, model, data, kept, name, ok) VALUES (?,?,?,?,?,?,?)",
-                             (rid, time.time(), model, _pack(data_fn(rid)), int(name is not None), name,
-                              None if ok is None else int(ok)))
-            # the newest ``keep`` unkept plans stay: the cut is the creation time of the keep-th newest, found on
-            # the retention index (a NOT IN over the newest ids built a 1,000-row table at every plan: 0.4 ms)
-            cut = self._db.execute("SELECT created FROM plans WHERE kept = 0 ORDER BY created DESC LIMIT 1 OFFSET ?",
-                                   (max(int(keep), 0) - 1,)).fetchall() if keep > 0 else [(math.inf,)]
-            oldest = max(time.time() - max_age, cut[0][0] if cut else -math.inf)
-            self._db.execute("DELETE FROM plans WHERE kept = 0 AND created < ?", (oldest,))
-            return rid
+        row = (rid, time.time(), model, _pack(data_fn(rid)), int(name is not None), name, None if ok is None else int(ok))
+        self._plans.add(rid, row, keep, max_age)
+        return rid
 
     def named_plans(self) -> tuple[int, int]:
         """(count, stored bytes) of the named plans (what the ``[plans] named_max*`` quota counts)."""
+        self._plans.flush()
         rows = self._exec("SELECT COUNT(*), COALESCE(SUM(LENGTH(data)), 0) FROM plans WHERE name IS NOT NULL")
         return int(rows[0][0]), int(rows[0][1])
 
     def keep_plan(self, plan_id: str) -> None:
         """An executed plan is kept whatever the retention policy says."""
+        self._plans.flush()
         self._exec("UPDATE plans SET kept = 1 WHERE id = ?", (plan_id,))
 
     def list_plans(self, model: str | None = None, limit: int = 100) -> list[dict]:
+        self._plans.flush()
         sql, args = "SELECT id, created, model, name, kept, ok FROM plans", []
         if model is not None:
             sql += " WHERE model = ?"
@@ -318,6 +317,7 @@ class Store:
                  "ok": None if r[5] is None else bool(r[5])} for r in rows]
 
     def get_plan(self, plan_id: str) -> dict:
+        self._plans.flush()
         rows = self._exec("SELECT data FROM plans WHERE id = ?", (plan_id,))
         if not rows:
             raise NotFound(f"plan {plan_id!r} does not exist")
@@ -328,6 +328,8 @@ class Store:
         table = TABLES.get(rid.split("-", 1)[0]) if isinstance(rid, str) and "-" in rid else None
         if table is None:
             raise NotFound(f"{rid!r} is not a demo, model or plan id")
+        if table == "plans":
+            self._plans.flush()
         with self._lock:
             self._summaries.pop(rid, None)
             if self._db.execute(f"DELETE FROM {table} WHERE id = ?", (rid,)).rowcount == 0:

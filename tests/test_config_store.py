@@ -1,5 +1,7 @@
 import json
 import sqlite3
+import threading
+import time
 
 import pytest
 
@@ -134,7 +136,7 @@ def test_what_a_plan_asks_of_the_store_reads_indexes_not_the_trajectories(tmp_pa
     st.named_plans()
     st._db.set_trace_callback(None)
     queries = [q for q in ran if q.lstrip().upper().startswith(("SELECT", "DELETE")) and "plans" in q]
-    assert len(queries) >= 5
+    assert len(queries) >= 3 and {q.split()[0] for q in queries} == {"SELECT", "DELETE"}   # the cut, the retention, the quota
     for q in queries:
         args = tuple(0 for _ in range(q.count("?")))
         plan = " ".join(r[3] for r in st._db.execute("EXPLAIN QUERY PLAN " + q, args).fetchall())
@@ -190,3 +192,38 @@ def test_a_models_summary_is_read_once_and_forgotten_when_the_model_changes_or_g
     with pytest.raises(NotFound, match=mid):
         store.get_model_summary(mid)
     store.close()
+
+
+def test_a_plan_is_named_at_once_and_written_beside_the_reply_and_every_read_finds_it(tmp_path):
+    """add_plan returns the plan's id without touching the database (a 601-point plan's row took 0.45–0.9 ms to
+    write while the reply waited); the writer thread commits it. A read of the plans right after finds every
+    plan, written by the reader if the writer has not yet, and a stop writes what is queued."""
+    import numpy as np
+    st = Store(tmp_path)
+    rec = {"positions": np.zeros((601, 7))}
+    busy = threading.Event()
+    done = threading.Event()
+
+    def hold():                        # the database busy for as long as the test wants (a long write, a read)
+        with st._lock:
+            busy.set()
+            done.wait(10)
+    holder = threading.Thread(target=hold)
+    holder.start()
+    busy.wait(5)
+    t0 = time.perf_counter()
+    ids = [st.add_plan("m-1", lambda pid: {**rec, "id": pid}, keep=3) for _ in range(5)]
+    assert time.perf_counter() - t0 < 1.0          # (it waited for nothing: the lock is held for 10 s)
+    assert all(st._plans.queued(i) for i in ids)
+    done.set()
+    holder.join()
+    assert [p["id"] for p in st.list_plans()] == ids[::-1][:3]       # the retention applied to the batch
+    assert st.get_plan(ids[-1])["id"] == ids[-1]
+    more = st.add_plan("m-1", lambda pid: {**rec, "id": pid}, name="mine", keep=3)
+    st.keep_plan(ids[-1])
+    assert {p["id"]: p["name"] for p in st.list_plans()}[more] == "mine"
+    last = st.add_plan("m-1", lambda pid: {**rec, "id": pid}, keep=3)
+    st.close()                                       # queued: written by the stop
+    st = Store(tmp_path)
+    assert {more, last, ids[-1]} <= {p["id"] for p in st.list_plans()}
+    st.close()
