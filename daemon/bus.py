@@ -379,7 +379,8 @@ class Bus(OtherProtocols):
         started: an execute nobody waits for must not move the robot."""
         t0 = time.monotonic()
         try:
-            Bus._answer_query(query, handler, deadline)
+            with handoff.serving():                      # background work waits for its end
+                Bus._answer_query(query, handler, deadline)
         finally:
             codec.forget()                                # the arrays its payload's check built (codec._kept)
             handoff.settle()                              # what a module it imported made: out of the collector

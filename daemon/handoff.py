@@ -164,3 +164,33 @@ def collector_paused(on: bool = True):
             _paused[0] -= 1
             if _paused[0] == 0 and _paused[1]:
                 gc.enable()
+
+
+#: requests being answered (decode to reply) and the condition background work waits on until there are none
+_serving = [0]
+_quiet = threading.Condition()
+QUIET_WAIT_S = 0.02     # [s] background work (the viewer's frames, the plans' writes) waits at most this long for a
+                        #   moment with no request in flight: under continuous load it runs anyway
+
+
+@contextmanager
+def serving():
+    """A request being answered: background work waits for the end of it (:func:`wait_quiet`)."""
+    with _quiet:
+        _serving[0] += 1
+    try:
+        yield
+    finally:
+        with _quiet:
+            _serving[0] -= 1
+            if not _serving[0]:
+                _quiet.notify_all()
+
+
+def wait_quiet(timeout: float = QUIET_WAIT_S) -> None:
+    """Until no request is being answered, at most ``timeout`` s: background work that can wait a few
+    milliseconds (the viewer's frames, a plan's write) runs between requests, not beside them, where it took
+    CPU and the GIL from the reply of the next one (a check's round trip 0.07 ms longer with the viewer on)."""
+    with _quiet:
+        if _serving[0]:
+            _quiet.wait_for(lambda: not _serving[0], timeout)

@@ -20,6 +20,8 @@ import threading
 import time
 from collections import OrderedDict
 
+from . import handoff
+
 log = logging.getLogger("motiond.store")
 
 MAX_QUEUED = 64          # plans queued at most: beyond, add() writes what is queued before it returns
@@ -99,6 +101,7 @@ class PlanWrites:
                     self._wake.wait()
                 if self._closed and not self._queued:
                     return
+            handoff.wait_quiet()           # between requests (a read of the plans writes them at once itself)
             try:
                 self.flush()
             except sqlite3.Error:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import codec
+from .. import codec, handoff
 from ..errors import ConfigError
 from .frames import FRAME
 from .scheduling import normal_policy
@@ -153,6 +153,7 @@ class Viewer:
             job = self._q.get()
             if job is None:
                 return
+            handoff.wait_quiet()           # between requests: a plan's frames beside the next request slowed it
             try:
                 for frame in job():
                     self._send(frame)
