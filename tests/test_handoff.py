@@ -294,3 +294,30 @@ def test_a_big_json_request_is_scanned_decoded_and_packed_in_pieces_to_the_same_
     data = json.dumps(obj, ensure_ascii=False).encode()
     assert codec.json_to_msgpack(data) == msgpack.packb(json.loads(data), use_bin_type=True)
     assert len(calls) >= 2 * len(data) // codec.TEXT_AT_ONCE + 4
+
+
+def test_background_work_waits_for_the_request_in_flight_and_at_most_its_timeout():
+    """The viewer's frames and the plans' writes run between requests (handoff.wait_quiet): while one is being
+    answered they wait for its end, and never longer than their timeout (under continuous load they run anyway)."""
+    import threading
+    import time
+    from daemon import handoff
+    t0 = time.perf_counter()
+    handoff.wait_quiet(5.0)                                   # nothing in flight: at once
+    assert time.perf_counter() - t0 < 0.05
+    ended = []
+
+    def request():
+        with handoff.serving():
+            time.sleep(0.2)
+            ended.append(time.perf_counter())
+    r = threading.Thread(target=request)
+    r.start()
+    time.sleep(0.05)
+    handoff.wait_quiet(5.0)
+    assert ended and time.perf_counter() - ended[0] < 0.05    # it ran when the request ended, not before
+    r.join()
+    with handoff.serving():                                   # a request that does not end soon
+        t0 = time.perf_counter()
+        handoff.wait_quiet(0.1)
+        assert 0.09 < time.perf_counter() - t0 < 1.0
