@@ -166,16 +166,18 @@ def collector_paused(on: bool = True):
                 gc.enable()
 
 
-#: requests being answered (decode to reply) and the condition background work waits on until there are none
-_serving = [0]
+#: requests being answered (decode to reply), when the last one ended, and the condition background work waits on
+_serving = [0, 0.0]
 _quiet = threading.Condition()
 QUIET_WAIT_S = 0.02     # [s] background work (the viewer's frames, the plans' writes) waits at most this long for a
-                        #   moment with no request in flight: under continuous load it runs anyway
+                        #   quiet moment: under continuous load it runs anyway
+QUIET_GAP_S = 0.002     # [s] a quiet moment: no request in flight, none ended this recently (a client's next request
+                        #   follows its last reply within a millisecond or so: a plan, then its check)
 
 
 @contextmanager
 def serving():
-    """A request being answered: background work waits for the end of it (:func:`wait_quiet`)."""
+    """A request being answered: background work waits for a quiet moment after it (:func:`wait_quiet`)."""
     with _quiet:
         _serving[0] += 1
     try:
@@ -183,14 +185,26 @@ def serving():
     finally:
         with _quiet:
             _serving[0] -= 1
+            _serving[1] = time.monotonic()
             if not _serving[0]:
                 _quiet.notify_all()
 
 
 def wait_quiet(timeout: float = QUIET_WAIT_S) -> None:
-    """Until no request is being answered, at most ``timeout`` s: background work that can wait a few
-    milliseconds (the viewer's frames, a plan's write) runs between requests, not beside them, where it took
-    CPU and the GIL from the reply of the next one (a check's round trip 0.07 ms longer with the viewer on)."""
+    """Until a quiet moment (no request being answered, none for QUIET_GAP_S), at most ``timeout`` s: background
+    work that can wait a few milliseconds (the viewer's frames, a plan's write) runs between a client's requests,
+    not beside the next one, where it took CPU and the GIL from its reply (a check's round trip 0.07 ms longer
+    with the viewer on)."""
+    end = time.monotonic() + timeout
     with _quiet:
-        if _serving[0]:
-            _quiet.wait_for(lambda: not _serving[0], timeout)
+        while True:
+            now = time.monotonic()
+            if now >= end:
+                return
+            if _serving[0]:
+                _quiet.wait(end - now)
+                continue
+            gap = _serving[1] + QUIET_GAP_S - now
+            if gap <= 0:
+                return
+            _quiet.wait(min(gap, end - now))

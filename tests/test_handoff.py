@@ -321,3 +321,15 @@ def test_background_work_waits_for_the_request_in_flight_and_at_most_its_timeout
         t0 = time.perf_counter()
         handoff.wait_quiet(0.1)
         assert 0.09 < time.perf_counter() - t0 < 1.0
+
+
+def test_background_work_waits_for_a_gap_after_the_last_request():
+    """A client's next request follows its last reply within a millisecond or so: background work waits until
+    none has ended for QUIET_GAP_S."""
+    import time
+    from daemon import handoff
+    with handoff.serving():
+        pass
+    t0 = time.perf_counter()
+    handoff.wait_quiet(1.0)
+    assert handoff.QUIET_GAP_S * 0.9 <= time.perf_counter() - t0 < 0.5

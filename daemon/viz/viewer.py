@@ -154,11 +154,18 @@ class Viewer:
             if job is None:
                 return
             handoff.wait_quiet()           # between requests: a plan's frames beside the next request slowed it
-            try:
-                for frame in job():
-                    self._send(frame)
-            except Exception:  # noqa: BLE001 - a viewer problem never reaches a client
-                log.exception("rerun logging failed")
+            while job is not None:         # then what queued meanwhile, at once
+                try:
+                    for frame in job():
+                        self._send(frame)
+                except Exception:  # noqa: BLE001 - a viewer problem never reaches a client
+                    log.exception("rerun logging failed")
+                try:
+                    job = self._q.get_nowait()
+                except queue.Empty:
+                    break
+                if job is None:
+                    return
 
     def _submit(self, fn, *args) -> None:
         if not self.on:
