@@ -271,7 +271,7 @@ def unpack(data: bytes, max_size: int, check: bool = True, arrays: tuple | None 
     options = dict(raw=False, strict_map_key=True, max_bin_len=max_size, max_str_len=max_size,
                    max_array_len=max_size, max_map_len=max_size)
     try:
-        if arrays and arrays[0] and len(data) >= MIN_ROWS_PAYLOAD:
+        if arrays and arrays[1] and len(data) >= MIN_ROWS_PAYLOAD:      # an array field that maps lead to
             obj = float_rows.unpack(data, *arrays, count, **options)
         else:
             obj = msgpack.unpackb(data, object_hook=count, list_hook=count, **options)
