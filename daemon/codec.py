@@ -271,9 +271,15 @@ def unpack(data: bytes, max_size: int, check: bool = True, arrays: tuple | None 
     options = dict(raw=False, strict_map_key=True, max_bin_len=max_size, max_str_len=max_size,
                    max_array_len=max_size, max_map_len=max_size)
     try:
+        obj = None
         if arrays and arrays[1] and len(data) >= MIN_ROWS_PAYLOAD:      # an array field that maps lead to
-            obj = float_rows.unpack(data, *arrays, count, **options)
-        else:
+            try:        # no list of MIN_ROWS items or more (typed arrays): msgpack alone, 3× faster than the walk
+                obj = msgpack.unpackb(data, object_hook=count, list_hook=count,
+                                      **{**options, "max_array_len": float_rows.MIN_ROWS - 1})
+            except ValueError:        # a long list (or a fault, which the walk meets and names again)
+                made = 0
+                obj = float_rows.unpack(data, *arrays, count, **options)
+        if obj is None:
             obj = msgpack.unpackb(data, object_hook=count, list_hook=count, **options)
     except TooLarge:
         raise

@@ -163,3 +163,13 @@ def test_a_list_or_a_long_map_on_the_way_is_left_to_msgpack_whole(monkeypatch):
     wide["positions"] = np.zeros((40, 7)).tolist()
     got = codec.unpack(msgpack.packb({"trajectory": wide}), 1 << 26, arrays=CHECK)
     assert got["trajectory"]["positions"] == wide["positions"] and walked == [(), ("trajectory",)]
+
+
+def test_a_request_without_long_lists_is_decoded_by_msgpack_alone(monkeypatch):
+    """Typed arrays (or lists shorter than MIN_ROWS): msgpack's one call, as before, not the walk (3× its time)."""
+    walked = []
+    monkeypatch.setattr(float_rows, "_value", lambda *a: walked.append(a[2]))
+    X = np.zeros((601, 7))
+    got = codec.unpack(codec.pack({"robot": "panda", "trajectory": {"joint_names": PANDA, "t": np.arange(601.0),
+                                                                     "positions": X}}), 1 << 26, arrays=CHECK)
+    assert walked == [] and codec.is_typed_array(got["trajectory"]["positions"])
