@@ -399,3 +399,23 @@ def test_the_live_mujoco_tick_steps_as_its_steps_one_by_one():
         return np.array(states)
     whole, single = run(10), run(1)
     assert np.array_equal(whole, single) and np.abs(whole[-1] - whole[0]).max() > 0.05
+
+
+def test_an_executions_first_point_goes_out_before_its_first_progress(sim):
+    """The robot's first command point is not kept waiting for the execution's first progress message (its
+    publisher is declared then: 0.4–0.5 ms, which a ROS 2 controller waited for before its first trajectory)."""
+    d, c = sim
+    sent = []
+    real = d.bus.publish
+
+    def publish(key, payload, *a, **k):
+        sent.append(key)
+        return real(key, payload, *a, **k)
+    d.bus.publish = publish
+    here = d.simulators["panda"].state()["positions"][:7]
+    t = np.linspace(0, 0.5, 26)
+    X = here + np.outer(np.sin(np.pi * t / 1.0) ** 2, [0.05, 0, 0, 0, 0, 0, 0])
+    ex = c.call("execute", {"plan": {"joint_names": PANDA, "t": t, "positions": X}, "target": "panda"})
+    assert wait_for(lambda: sum(k.endswith("/" + ex["execution"]) for k in sent) >= 2)
+    mine = [k for k in sent if k.endswith("/command") or k.endswith("/" + ex["execution"])]
+    assert mine[0].endswith("/command") and mine[1].endswith("/" + ex["execution"]), mine[:3]

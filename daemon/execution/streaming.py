@@ -32,8 +32,7 @@ def run(x, ex: Execution) -> None:
 def _run(x, ex: Execution) -> None:
     wall_start = time.time()
     try:
-        progress(x.d, ex)
-        stream(x, ex)
+        stream(x, ex)                 # (the first progress right after the first point: see stream)
     except Exception as e:  # noqa: BLE001 - the execution ends aborted, never stays "running"
         log.exception("execution %s failed", ex.id)
         ex.abort(f"error in the execution thread: {type(e).__name__}: {e}")
@@ -58,7 +57,8 @@ def _run(x, ex: Execution) -> None:
 
 
 def stream(x, ex: Execution) -> None:
-    """Send the points at their plan times (the watch between them), then watch the robot arrive."""
+    """Send the points at their plan times (the watch between them), then watch the robot arrive. The first
+    progress (``running``) follows the first point; an execution cancelled before it sends only its last."""
     interpolation = "linear" if ex.V is None else "hermite"
     start = ex.started = time.monotonic()
     last_progress = start
@@ -75,7 +75,9 @@ def stream(x, ex: Execution) -> None:
                 ex.index = i
             command(x.d, ex.robot, point)
             i += 1
-            if time.monotonic() - last_progress > PROGRESS_S:
+            if i == 1 or time.monotonic() - last_progress > PROGRESS_S:
+                # the robot's first point before the execution's first progress: its publisher is declared then
+                # (0.4–0.5 ms), and a ROS 2 controller waited for it (execute → first trajectory 4.6–5.4 ms)
                 last_progress = time.monotonic()
                 progress(x.d, ex)
             continue
