@@ -711,7 +711,8 @@ def test_a_small_service_refuses_a_payload_of_millions_of_tiny_maps_at_once_and_
         err = msgpack.unpackb(reply)
         assert not ok and err["code"] == "too_large" and "info takes at most 65536" in err["message"], err
     assert min(took) < 0.05, took
-    assert progress.final(10)["state"] == "done"
+    final = progress.final(10)
+    assert final["state"] == "done", final
     assert c.call("info")["name"]                          # and a small info is answered as ever
 
 

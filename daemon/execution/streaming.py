@@ -75,9 +75,16 @@ def stream(x, ex: Execution) -> None:
                 ex.index = i
             command(x.d, ex.robot, point)
             i += 1
-            if i == 1 or time.monotonic() - last_progress > PROGRESS_S:
-                # the robot's first point before the execution's first progress: its publisher is declared then
-                # (0.4–0.5 ms), and a ROS 2 controller waited for it (execute → first trajectory 4.6–5.4 ms)
+            if i == 1:
+                # the robot's first point (where it is, at rest) before the execution's first progress, whose
+                # publisher is declared then (0.4–0.5 ms; a ROS 2 controller waited for it: execute → first
+                # trajectory 4.6–5.4 ms). The plan's clock moves on by what the progress took: a slow declaration
+                # delays the start of the motion, as before, and never makes a later point late
+                sent = time.monotonic()
+                progress(x.d, ex)
+                last_progress = time.monotonic()
+                start = ex.started = start + (last_progress - sent)
+            elif time.monotonic() - last_progress > PROGRESS_S:
                 last_progress = time.monotonic()
                 progress(x.d, ex)
             continue
