@@ -26,6 +26,14 @@ class _CountingTime:
 
 
 @pytest.fixture
+def wide_window(monkeypatch):
+    """A real-time thread registered as due stays due for 0.1 s, not ACTIVE_S (5 ms): on a loaded machine the work
+    under test may reach its first checkpoint only after 5 ms, when the fake thread was already forgotten and
+    no hand-off happened (a test failed so, 0 sleeps, beside two busy processes)."""
+    monkeypatch.setattr(handoff, "ACTIVE_S", 0.1)
+
+
+@pytest.fixture
 def counted(monkeypatch):
     clock = _CountingTime()
     monkeypatch.setattr(handoff, "time", clock)
@@ -53,10 +61,13 @@ def test_a_real_time_thread_past_its_wake_up_is_handed_the_gil_until_it_sleeps_a
     """A woken thread is served until it registers its next wake-up (it sleeps again); one that never does
     (ended without release, or stuck elsewhere) is forgotten ACTIVE_S after its wake-up time, so request work
     is never slowed for longer."""
-    handoff._set(12345, time.monotonic() - 0.001)       # due: a thread waiting for the GIL, or working
+    due = time.monotonic() - 0.001
+    handoff._set(12345, due)                             # due: a thread waiting for the GIL, or working
     t0 = time.monotonic()
     handoff.checkpoint()
-    assert counted.sleeps >= 2                           # it kept handing off, not one short sleep only
+    # it kept handing off for the whole window, not one short sleep only (under load one sleep of HANDOFF_S can
+    # itself outlast the window: then one is all it takes)
+    assert counted.sleeps >= 1 and time.monotonic() - due >= handoff.ACTIVE_S
     assert time.monotonic() - t0 <= handoff.ACTIVE_S + 0.05
     assert handoff.pending() == 0                        # gone: pruned after ACTIVE_S
     before = counted.sleeps
@@ -102,7 +113,7 @@ def test_wait_and_sleep_register_the_wake_up_and_release_forgets_it(counted):
     handoff.release()
 
 
-def test_the_ik_descent_hands_off(counted, daemon):
+def test_the_ik_descent_hands_off(counted, wide_window, daemon):
     """The IK's descent (np.linalg.solve releases the GIL at every step) reaches a checkpoint: removing it
     fails this test."""
     solver = daemon.robots.get("panda").ik_solver()
@@ -111,7 +122,7 @@ def test_the_ik_descent_hands_off(counted, daemon):
     assert counted.sleeps >= 1
 
 
-def test_the_coupled_dmp_integration_hands_off(counted):
+def test_the_coupled_dmp_integration_hands_off(counted, wide_window):
     """The coupled DMP's step-by-step integration reaches a checkpoint: removing it fails this test."""
     from plugins.learners import coupling
     handoff._set(4343, time.monotonic() + 0.002)
@@ -122,7 +133,7 @@ def test_the_coupled_dmp_integration_hands_off(counted):
     assert counted.sleeps >= 1
 
 
-def test_the_check_of_a_payloads_values_hands_off(counted):
+def test_the_check_of_a_payloads_values_hands_off(counted, wide_window):
     """The walk that refuses NaN, deep nesting and long strings (codec.check_values) makes a small numpy call
     per list: beside a loop decoding a check with 200 obstacles, a 1 ms real-time sleeper woke p50 183 ms late
     (the switch interval never ran out: each call released and re-took the GIL), 0.1 ms with a checkpoint.
