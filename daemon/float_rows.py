@@ -23,36 +23,31 @@ FLOAT64 = 0xCB
 _BIG_ENDIAN = np.dtype(">f8")
 
 
-def _array_header(data, o: int) -> tuple[int, int] | None:
-    """(items, header bytes) of the msgpack array starting at ``data[o]``, or None if none starts there."""
-    b = data[o] if o < len(data) else None
-    if b is None:
+#: the first byte of a msgpack map or array header: (kind, the length's bytes after it; 0: in the byte itself)
+_LONG = {0xDC: ("array", 2), 0xDD: ("array", 4), 0xDE: ("map", 2), 0xDF: ("map", 4)}
+
+
+def _header(data, o: int) -> tuple[str, int, int] | None:
+    """("map" or "array", entries, header bytes) of the msgpack map or array starting at ``data[o]``, or None if
+    none starts there (or its header is cut short)."""
+    if o >= len(data):
         return None
-    if 0x90 <= b <= 0x9F:
-        return b & 0x0F, 1
-    if b == 0xDC and o + 3 <= len(data):
-        return int.from_bytes(data[o + 1:o + 3], "big"), 3
-    if b == 0xDD and o + 5 <= len(data):
-        return int.from_bytes(data[o + 1:o + 5], "big"), 5
-    return None
-
-
-def _items(data, o: int) -> int:
-    """The entries a msgpack map or array header at ``data[o]`` announces (a fixmap/fixarray's, or 16/32 bits)."""
     b = data[o]
-    if b <= 0x9F:
-        return b & 0x0F
-    size = 2 if b in (0xDC, 0xDE) else 4
-    return int.from_bytes(data[o + 1:o + 1 + size], "big")
+    if 0x80 <= b <= 0x9F:
+        return ("map" if b <= 0x8F else "array"), b & 0x0F, 1
+    kind, size = _LONG.get(b, (None, 0))
+    if kind is None or o + 1 + size > len(data):
+        return None
+    return kind, int.from_bytes(data[o + 1:o + 1 + size], "big"), 1 + size
 
 
 def float_rows(data, o: int) -> tuple[np.ndarray, int] | None:
     """The array of finite float64s the msgpack list at ``data[o]`` holds, flat or as rows of 1–15 values each,
     and the offset where the list ends; None if the list is anything else."""
-    head = _array_header(data, o)
-    if head is None or head[0] < MIN_ROWS:
+    head = _header(data, o)
+    if head is None or head[0] != "array" or head[1] < MIN_ROWS:
         return None
-    n, h = head
+    _, n, h = head
     start = o + h
     if start >= len(data):
         return None
@@ -105,16 +100,15 @@ def _value(up, data, path: tuple, paths: frozenset, inner: frozenset, count):
             up.read_bytes(end - at)       # past the list, unparsed: its layout was read above
             count(None)
             return {"dtype": "float64", "shape": list(values.shape), "data": values.tobytes()}
-    if path in inner and at < len(data):           # a map on the way to an array field
-        b = data[at]
-        if (0x80 <= b <= 0x8F or b in (0xDE, 0xDF)) and _items(data, at) <= MAX_WALKED:
-            n = up.read_map_header()
-            count(None)
-            out = {}
-            for _ in range(n):
-                key = up.unpack()
-                if type(key) not in (str, bytes):      # msgpack's strict_map_key
-                    raise ValueError(f"{type(key).__name__} is not allowed for map key")
-                out[key] = _value(up, data, path + (key,), paths, inner, count)
-            return out
+    head = _header(data, at) if path in inner else None
+    if head is not None and head[0] == "map" and head[1] <= MAX_WALKED:      # a map on the way to an array field
+        n = up.read_map_header()
+        count(None)
+        out = {}
+        for _ in range(n):
+            key = up.unpack()
+            if type(key) not in (str, bytes):      # msgpack's strict_map_key
+                raise ValueError(f"{type(key).__name__} is not allowed for map key")
+            out[key] = _value(up, data, path + (key,), paths, inner, count)
+        return out
     return up.unpack()
