@@ -139,11 +139,52 @@ def design(s: np.ndarray, c: np.ndarray, h: np.ndarray):
 
 def features(s: np.ndarray, c: np.ndarray, h: np.ndarray) -> np.ndarray:
     """Normalised basis activations times the phase, shape (len(s), n_bases)."""
-    idx, psi = banded(s, c, h)
-    B = len(c)
-    X = np.zeros(len(s) * B)
-    X[(idx + (np.arange(len(s)) * B)[:, None]).ravel()] = psi.ravel()
-    return X.reshape(len(s), B)
+    return Features(s, c, h).dense
+
+
+#: rows of features per block of :class:`Features` at least (fewer rows: the products' calls cost more than the
+#: zeros they skip)
+BLOCK_ROWS = 64
+
+
+class Features:
+    """The features (:func:`features`) held dense, with row blocks and the columns each block touches.
+
+    A sample activates only the bases of its band (2·band+1 of them, :func:`banded`), and the band moves along
+    the bases with time. Each block of rows reaches a few bases more than one band. So the products with the
+    features (XᵀX, Xᵀf, X w) run block by block over those columns alone. At 1,000 samples and 50 bases that is
+    a third of the dense products' work; each product's entries are the dense ones, summed in another order.
+    """
+
+    def __init__(self, s: np.ndarray, c: np.ndarray, h: np.ndarray):
+        idx, psi = banded(s, c, h)
+        T, B = len(s), len(c)
+        X = np.zeros(T * B)
+        X[(idx + (np.arange(T) * B)[:, None]).ravel()] = psi.ravel()
+        self.dense = X.reshape(T, B)
+        n = max(1, min(T // BLOCK_ROWS, round(B / idx.shape[1])))
+        edges = [T * i // n for i in range(n + 1)]
+        first = idx[:, 0]                      # a row's columns are first … first + band: lo and hi of the block
+        lo = np.minimum.reduceat(first, edges[:-1]).tolist()
+        hi = (np.maximum.reduceat(first, edges[:-1]) + idx.shape[1]).tolist()
+        self.blocks = list(zip(edges[:-1], edges[1:], lo, hi))
+
+    def gram(self, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """XᵀX (B, B) and Xᵀf (B, n) for f (T, n)."""
+        B = self.dense.shape[1]
+        A, r = np.zeros((B, B)), np.zeros((B, f.shape[1]))
+        for a, b, lo, hi in self.blocks:
+            xb = self.dense[a:b, lo:hi]
+            A[lo:hi, lo:hi] += xb.T @ xb
+            r[lo:hi] += xb.T @ f[a:b]
+        return A, r
+
+    def __matmul__(self, w: np.ndarray) -> np.ndarray:
+        """X w (T, n) for weights w (B, n)."""
+        out = np.empty((self.dense.shape[0], w.shape[1]))
+        for a, b, lo, hi in self.blocks:
+            np.matmul(self.dense[a:b, lo:hi], w[lo:hi], out=out[a:b])
+        return out
 
 
 @functools.lru_cache(maxsize=256)
@@ -301,7 +342,7 @@ class DmpModel(Model):
         directly (building a sparse matrix for one product cost more than the product)."""
         w = self.weights
         if len(s) * len(w) <= DENSE_FORCING:
-            return features(s, self.centres, self.widths) @ w        # 0.75× the band loop's time
+            return Features(s, self.centres, self.widths) @ w        # 0.75× the band loop's time
         idx, psi = banded(s, self.centres, self.widths)
         f = psi[:, :1] * w.take(idx[:, 0], axis=0)        # one band column at a time: 0.8× einsum's time
         for j in range(1, idx.shape[1]):
@@ -563,7 +604,7 @@ def fit_weights(t: np.ndarray, y: np.ndarray, p: dict, kept: dict | None = None)
     """Forcing-term weights (n_bases, n) for a demo y (T, n) at times t (T,) starting at 0.
 
     Returns weights, basis centres and widths. ``p`` holds the checked learner params. A ``kept`` dict receives
-    ``features``, the (T, n_bases) design matrix on the phase of the uniform grid ``arange(T) · τ/(T−1)`` when the
+    ``features``, the (T, n_bases) design matrix (:class:`Features`) on the phase of the uniform grid ``arange(T) · τ/(T−1)`` when the
     regression built one there (ridge on a uniformly sampled demo, trajectory always): the fit report's
     reproduction runs on that grid and reuses it instead of evaluating the bases again.
     """
@@ -588,12 +629,12 @@ def fit_weights(t: np.ndarray, y: np.ndarray, p: dict, kept: dict | None = None)
         psi = np.exp(-h * (s[:, None] - c) ** 2)
         w = (psi * s[:, None]).T @ target / ((psi * (s * s)[:, None]).sum(axis=0)[:, None] + 1e-300)
     else:
-        X = features(s, c, h)                                          # (T, B) = s ψ/Σψ
+        X = Features(s, c, h)                                          # (T, B) = s ψ/Σψ
         if kept is not None and uniform_times(t):
             kept["features"] = X
-        A = X.T @ X
+        A, r = X.gram(target)
         A.flat[::n_bases + 1] += p["ridge"] * A.trace() / n_bases
-        w = np.linalg.solve(A, X.T @ target)
+        w = np.linalg.solve(A, r)
     return w, c, h
 
 
@@ -616,9 +657,10 @@ def fit_trajectory(t: np.ndarray, y: np.ndarray, v0: np.ndarray, p: dict, c: np.
     omega = math.sqrt(K) / tau
     gain = K if p["formulation"] == "pastor2009" else 1.0
     y0, goal = y[0], y[-1]
-    X = features(s, c, h)
+    features_ = Features(s, c, h)
     if kept is not None:
-        kept["features"] = X
+        kept["features"] = features_
+    X = features_.dense
     R, _, _ = spring_response(np.zeros(X.shape[1]), np.zeros(X.shape[1]), X * (gain / tau ** 2), omega, dt, tt)
     u_free = (-K * (goal - y0) * s[:, None] if p["formulation"] == "pastor2009" else np.zeros_like(y)) / tau ** 2
     free, _, _ = spring_response(y0 - goal, v0, u_free, omega, dt, tt)
@@ -635,7 +677,7 @@ def uniform_times(t: np.ndarray) -> bool:
     return bool(np.abs(np.diff(t) - dt).max() < 1e-9 * max(float(t[-1]), 1.0))
 
 
-def fit_report(model: DmpModel, demo, features: np.ndarray | None = None) -> dict:
+def fit_report(model: DmpModel, demo, features: Features | None = None) -> dict:
     """Reproduction error of the model on its own demo, per joint.
 
     ``rmse`` and ``max_error`` are what the default plan reproduces (``plan {}``: from rest, arriving on time at
@@ -656,14 +698,17 @@ def fit_report(model: DmpModel, demo, features: np.ndarray | None = None) -> dic
     # start velocity, v0 · t · exp(−ω t) — no second rollout
     omega = math.sqrt(model.K) / model.tau
     rel = tt - tt[0]
-    plan = arrive_at_rest(tt, y - np.outer(rel * np.exp(-omega * rel), v0), model.goal, model.tau)
+    got = np.empty((2, *y.shape))                              # the spring's reproduction, the default plan's
+    got[0] = y
+    np.subtract(y, np.outer(rel * np.exp(-omega * rel), v0), out=got[1])
+    arrive_at_rest(tt, got[1], model.goal, model.tau)
+    got -= ref
+    err = np.ascontiguousarray(got.transpose(0, 2, 1))         # (2, n, T): the reductions run along rows
+    rmse = np.sqrt(np.einsum("kij,kij->ki", err, err) * (1.0 / T)).tolist()
+    worst = np.abs(err, out=err).max(axis=2).tolist()
     P = np.ascontiguousarray(demo.positions.T)
-    out = {}
-    for prefix, got in (("spring_", y), ("", plan)):
-        err = np.ascontiguousarray((got - ref).T)                 # (n, T): the reductions run along rows
-        out[prefix + "rmse"] = np.sqrt(np.einsum("ij,ij->i", err, err) / T).tolist()
-        out[prefix + "max_error"] = np.abs(err).max(axis=1).tolist()
-    return {**out, "range": (P.max(axis=1) - P.min(axis=1)).tolist(), "n_bases": model.weights.shape[0],
+    return {"spring_rmse": rmse[0], "spring_max_error": worst[0], "rmse": rmse[1], "max_error": worst[1],
+            "range": (P.max(axis=1) - P.min(axis=1)).tolist(), "n_bases": model.weights.shape[0],
             "samples": T, "arrival": "on_time"}
 
 
@@ -679,16 +724,25 @@ def arrive_at_rest(t: np.ndarray, y: np.ndarray, goal: np.ndarray, duration: flo
     W = t[k] - t[w]
     if W <= 0:
         return y
-    vk = (3 * y[k] - 4 * y[k - 1] + y[k - 2]) / (2 * h)
-    ak = (2 * y[k] - 5 * y[k - 1] + 4 * y[k - 2] - y[k - 3]) / (h * h)
-    e0, e1, e2 = goal - y[k], -vk * W, -ak * W * W
-    c5 = (e2 - 6 * e1 + 12 * e0) / 2
-    c4 = e1 - 3 * e0 - 2 * c5
-    c3 = e0 - c4 - c5
-    sg = ((t[w:k + 1] - t[w]) / W)[:, None]
-    y[w:k + 1] += sg ** 3 * (c3 + sg * (c4 + sg * c5))
+    # the landing's errors e0 = g − y_k, e1 = −v_k W, e2 = −a_k W² (v_k, a_k by the differences above) and the
+    # quintic's coefficients c3, c4, c5 (zero value, slope and curvature at the window's start) are linear in
+    # y_{k−3} … y_k and g: one (3, 5) map of those five rows, not forty small vector operations
+    r, q = W / (2 * h), W * W / (h * h)
+    E = np.array([[0.0, 0.0, 0.0, -1.0, 1.0], [0.0, -r, 4 * r, -3 * r, 0.0], [q, -4 * q, 5 * q, -2 * q, 0.0]])
+    C = (_QUINTIC @ E) @ np.concatenate((y[k - 3:k + 1], goal[None]))             # (3, n): c3, c4, c5
+    sg = (t[w:k + 1] - t[w]) * (1.0 / W)
+    S = np.empty((len(sg), 3))
+    np.multiply(sg * sg, sg, out=S[:, 0])
+    np.multiply(S[:, 0], sg, out=S[:, 1])
+    np.multiply(S[:, 1], sg, out=S[:, 2])
+    y[w:k + 1] += S @ C
     y[k + 1:] = goal
     return y
+
+
+#: the quintic c3 s³ + c4 s⁴ + c5 s⁵ on [0, 1] with zero value, slope and curvature at 0 and value, slope and
+#: curvature e0, e1, e2 at 1: (c3, c4, c5) = _QUINTIC @ (e0, e1, e2)
+_QUINTIC = np.array([[10.0, -4.0, 0.5], [-15.0, 7.0, -1.0], [6.0, -3.0, 0.5]])
 
 
 @hookimpl
