@@ -230,22 +230,38 @@ def spring_positions(e0: np.ndarray, v0: np.ndarray, u: np.ndarray, omega: float
     """The positions e of :func:`spring_response` alone, by one filter: eliminating ė from the recurrence
     (Cayley–Hamilton: Φ² = tr Φ · Φ − det Φ · I) leaves e_j = tr Φ e_{j−1} − det Φ e_{j−2} + Q₀ u_j
     + (P₀ − φ₁₁Q₀ + φ₀₁Q₁) u_{j−1} + (φ₀₁P₁ − φ₁₁P₀) u_{j−2} for j ≥ 2, started from the exact e_0, e_1."""
-    phi, P, Q = spring_discretisation(omega, h)
     N = u.shape[0]
     e = np.empty(u.shape)
     e[0] = e0
-    if N > 1:
-        e[1] = phi[0, 0] * e0 + phi[0, 1] * v0 + P[0] * u[0] + Q[0] * u[1]
-    if N > 2:
-        a1, a2 = -(phi[0, 0] + phi[1, 1]), phi[0, 0] * phi[1, 1] - phi[0, 1] * phi[1, 0]
-        b = (Q[0], P[0] - phi[1, 1] * Q[0] + phi[0, 1] * Q[1], phi[0, 1] * P[1] - phi[1, 1] * P[0])
-        # the filter's state (direct form II transposed) after inputs u_0, u_1 and outputs e_0, e_1
-        zi = np.empty((u.shape[1], 2))
-        zi[:, 0] = b[1] * u[1] + b[2] * u[0] - a1 * e[1] - a2 * e[0]
-        zi[:, 1] = b[2] * u[1] - a2 * e[1]
-        from scipy.signal import lfilter
-        e[2:] = lfilter(b, (1.0, a1, a2), u[2:].T, axis=-1, zi=zi)[0].T      # along time, the last axis
+    if N < 2:
+        return e
+    b, a, start = _position_filter(omega, h)
+    if N == 2:
+        e[1] = start[0] @ np.stack((e0, v0, u[0], u[1]))
+        return e
+    # e_1 and the filter's state (direct form II transposed) after inputs u_0, u_1 and outputs e_0, e_1, all
+    # linear in (e_0, v_0, u_0, u_1): one (3, 4) product
+    e1, z0, z1 = start @ np.stack((e0, v0, u[0], u[1]))
+    e[1] = e1
+    from scipy.signal import lfilter
+    e[2:] = lfilter(b, a, u[2:].T, axis=-1, zi=np.stack((z0, z1), axis=1))[0].T      # along time, the last axis
     return e
+
+
+@functools.lru_cache(maxsize=256)
+def _position_filter(omega: float, h: float):
+    """:func:`spring_positions`' filter (b, a) and the (3, 4) map from (e_0, v_0, u_0, u_1) to e_1 and the
+    filter's state after the first two samples."""
+    phi, P, Q = spring_discretisation(omega, h)
+    a1, a2 = -(phi[0, 0] + phi[1, 1]), phi[0, 0] * phi[1, 1] - phi[0, 1] * phi[1, 0]
+    b = (Q[0], P[0] - phi[1, 1] * Q[0] + phi[0, 1] * Q[1], phi[0, 1] * P[1] - phi[1, 1] * P[0])
+    e1 = np.array([phi[0, 0], phi[0, 1], P[0], Q[0]])
+    # z0 = b1 u_1 + b2 u_0 − a1 e_1 − a2 e_0; z1 = b2 u_1 − a2 e_1
+    z0 = np.array([-a2, 0.0, b[2], b[1]]) - a1 * e1
+    z1 = np.array([0.0, 0.0, 0.0, b[2]]) - a2 * e1
+    start = np.stack((e1, z0, z1))
+    start.setflags(write=False)
+    return tuple(float(x) for x in b), (1.0, float(a1), float(a2)), start
 
 
 def derivatives(t: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -281,9 +297,12 @@ def start_velocity(t: np.ndarray, y: np.ndarray) -> np.ndarray:
     x = (t[:m] - t[0]) / scale
     # the slope is a weighting of the samples: w = r0 + r1 x + r2 x², r the middle row of the inverse of the
     # normal matrix (its entries are the moments Σ x^k); one 3 × 3 solve and one product, no (m, 3) design
-    S = [float(m), float(x.sum()), float((x2 := x * x).sum()), float((x2 * x).sum()), float((x2 * x2).sum())]
-    r = np.linalg.solve(np.array([S[0:3], S[1:4], S[2:5]]), np.array([0.0, 1.0, 0.0]))
-    return ((r[0] + r[1] * x + r[2] * x2) @ y[:m]) / scale
+    S0, S1, S2, S3, S4 = float(m), float(x.sum()), float((x2 := x * x).sum()), float((x2 * x).sum()), \
+        float((x2 * x2).sum())
+    # that row by cofactors (the matrix is symmetric): no LAPACK call for a 3 × 3
+    c0, c1, c2 = S2 * S3 - S1 * S4, S0 * S4 - S2 * S2, S1 * S2 - S0 * S3
+    det = S0 * (S2 * S4 - S3 * S3) + S1 * c0 + S2 * (S1 * S3 - S2 * S2)
+    return ((c0 + c1 * x + c2 * x2) @ y[:m]) / (det * scale)
 
 
 class DmpModel(Model):
@@ -604,26 +623,29 @@ def fit_weights(t: np.ndarray, y: np.ndarray, p: dict, kept: dict | None = None)
     """Forcing-term weights (n_bases, n) for a demo y (T, n) at times t (T,) starting at 0.
 
     Returns weights, basis centres and widths. ``p`` holds the checked learner params. A ``kept`` dict receives
-    ``features``, the (T, n_bases) design matrix (:class:`Features`) on the phase of the uniform grid ``arange(T) · τ/(T−1)`` when the
-    regression built one there (ridge on a uniformly sampled demo, trajectory always): the fit report's
-    reproduction runs on that grid and reuses it instead of evaluating the bases again.
+    ``features``, the (T, n_bases) design matrix (:class:`Features`) on the phase of the uniform grid
+    ``arange(T) · τ/(T−1)`` when the regression built one there (ridge on a uniformly sampled demo, trajectory
+    always): the fit report's reproduction runs on that grid and reuses it instead of evaluating the bases again.
     """
     tau = float(t[-1])
     n_bases, K, alpha_s = p["n_bases"], p["K"], p["alpha_s"]
     c, h = basis_centres(n_bases, alpha_s, p["width"])
+    if p["regression"] == "trajectory":            # fits positions: no derivatives of the demo
+        return fit_trajectory(t, y, start_velocity(t, y), p, c, h, kept), c, h
     y0, goal = y[0], y[-1]
     yd, ydd = derivatives(t, y)
     s = np.exp(-alpha_s * t / tau)
-    # what the forcing must supply: spring = τ²ÿ − K(g − y) + Dτẏ (in place: fewer temporaries)
-    spring = ydd * (tau * tau)
-    spring += yd * (2.0 * math.sqrt(K) * tau)
-    spring += (y - goal) * K
-    if p["formulation"] == "pastor2009":
-        spring *= 1.0 / K
-        spring += np.outer(s, goal - y0)        # target of f: spring/K + (g − y0) s
-    target = spring
-    if p["regression"] == "trajectory":
-        return fit_trajectory(t, y, start_velocity(t, y), p, c, h, kept), c, h
+    # what the forcing must supply: spring = τ²ÿ − K(g − y) + Dτẏ, and for pastor2009 spring/K + (g − y0) s
+    # (in place: fewer temporaries)
+    pastor = p["formulation"] == "pastor2009"
+    k = 1.0 / K if pastor else 1.0
+    target = ydd * (tau * tau * k)
+    target += yd * (2.0 * math.sqrt(K) * tau * k)
+    if pastor:
+        target += y
+        target += np.outer(s, goal - y0) - goal
+    else:
+        target += (y - goal) * K
     if p["regression"] == "lwr":
         # per basis i: w_i = Σ ψ_i s f / Σ ψ_i s² (Schaal & Atkeson; seed 002 eq. 8–9)
         psi = np.exp(-h * (s[:, None] - c) ** 2)
@@ -634,7 +656,7 @@ def fit_weights(t: np.ndarray, y: np.ndarray, p: dict, kept: dict | None = None)
             kept["features"] = X
         A, r = X.gram(target)
         A.flat[::n_bases + 1] += p["ridge"] * A.trace() / n_bases
-        w = np.linalg.solve(A, r)
+        w = normal_solve(A, r)
     return w, c, h
 
 
@@ -668,7 +690,16 @@ def fit_trajectory(t: np.ndarray, y: np.ndarray, v0: np.ndarray, p: dict, c: np.
     target = ref - goal - free
     A = R.T @ R
     A.flat[::len(c) + 1] += p["ridge"] * A.trace() / len(c)
-    return np.linalg.solve(A, R.T @ target)
+    return normal_solve(A, R.T @ target)
+
+
+def normal_solve(A: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """A⁻¹ r for a regression's normal matrix A (symmetric, positive semi-definite): LAPACK's Cholesky solve
+    (dposv) called directly (np.linalg.solve's LU and checks took 1.7× its time at 50 bases), LU when A is not
+    positive definite (ridge 0 and a basis no sample reaches)."""
+    from scipy.linalg.lapack import dposv
+    _, x, info = dposv(A, r)
+    return x if info == 0 else np.linalg.solve(A, r)
 
 
 def uniform_times(t: np.ndarray) -> bool:
