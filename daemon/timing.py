@@ -16,6 +16,7 @@ Velocity and acceleration only: jerk limits are not configured for any robot yet
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -77,12 +78,22 @@ def stretched(t, X, V, A, s: float):
     return t[0] + (t - t[0]) * s, X, None if V is None else V / s, None if A is None else A / s ** 2
 
 
+@functools.lru_cache(maxsize=64)
+def _constraints(vmax: bytes, amax: bytes) -> tuple:
+    """TOPP-RA's joint velocity and acceleration constraints within FASTEST_SHARE of these limits (float64
+    bytes), built once per robot: each one's constructor prints its limits as text (numpy's array printing, 0.15 ms
+    a constraint), and nothing changes a constraint after it (TOPP-RA only reads it)."""
+    import toppra.constraint as constraint
+    v, a = np.frombuffer(vmax), np.frombuffer(amax)
+    return (constraint.JointVelocityConstraint(np.stack([-v, v], axis=1) * FASTEST_SHARE),
+            constraint.JointAccelerationConstraint(np.stack([-a, a], axis=1) * FASTEST_SHARE))
+
+
 def fastest(names, joints, t, X, dt: float):
     """Time-optimal along the path through X (parameterised by t) within FASTEST_SHARE of the limits, by
     TOPP-RA, sampled every ``dt``: (t, X, V, A, the limiting joint or None)."""
     import toppra as ta
     import toppra.algorithm as algo
-    import toppra.constraint as constraint
     vmax, amax = limits_of(joints)
     if not (np.isfinite(vmax).all() and np.isfinite(amax).all()):
         missing = [n for n, v, a in zip(names, vmax, amax) if not (np.isfinite(v) and np.isfinite(a))]
@@ -96,10 +107,7 @@ def fastest(names, joints, t, X, dt: float):
     ss = np.concatenate([[0.0], np.cumsum(chord)]) / chord.sum()
     keep = np.concatenate([[True], np.diff(ss) > 1e-12])
     path = ta.SplineInterpolator(ss[keep], X[keep])
-    vlim = np.stack([-vmax, vmax], axis=1) * FASTEST_SHARE
-    alim = np.stack([-amax, amax], axis=1) * FASTEST_SHARE
-    inst = algo.TOPPRA([constraint.JointVelocityConstraint(vlim), constraint.JointAccelerationConstraint(alim)],
-                       path, parametrizer="ParametrizeConstAccel")
+    inst = algo.TOPPRA(list(_constraints(vmax.tobytes(), amax.tobytes())), path, parametrizer="ParametrizeConstAccel")
     traj = inst.compute_trajectory(0, 0)
     if traj is None:
         raise BadRequest("timing: TOPP-RA found no time parameterisation of this path within the limits")
