@@ -7,6 +7,9 @@
     python -m benches --repeat 3 --only latency --json > runs.json   # three runs (a list of runs)
     python -m benches --render runs.json night.json                  # each row's ratio over the runs: median,
                                                                      # min–max, how many runs
+
+Every table ends with the issues' targets (benches/targets.py): each one's figure, and whether it is met (over
+several runs: in how many); the plain table ends with the missed ones.
 """
 
 import os
@@ -18,6 +21,8 @@ import argparse  # noqa: E402
 import importlib  # noqa: E402
 import json  # noqa: E402
 import sys  # noqa: E402
+
+from benches import targets  # noqa: E402
 
 MODULES = ["benches.bench_dmp", "benches.bench_gate", "benches.bench_recorder", "benches.bench_viz",
            "benches.bench_library", "benches.bench_execution", "benches.bench_load", "benches.bench_refine",
@@ -43,6 +48,7 @@ def main() -> int:
             with open(path) as f:
                 runs.extend(as_runs(json.load(f)))
         print(markdown(runs[0]) if len(runs) == 1 else spread_markdown(runs))
+        print("\n" + targets.markdown(runs))
         return 0
     from threadpoolctl import threadpool_limits
     threadpool_limits(1)
@@ -54,20 +60,19 @@ def main() -> int:
                 continue
             results.extend(importlib.import_module(name).rows())
         runs.append(results)
-    if len(runs) > 1:
-        print(json.dumps(runs, indent=1) if args.json else spread_markdown(runs))
-        return 0
     if args.json:
-        print(json.dumps(results, indent=1))
+        print(json.dumps(runs if len(runs) > 1 else results, indent=1))
         return 0
-    if args.markdown:
-        print(markdown(results))
+    if len(runs) > 1 or args.markdown:
+        print(spread_markdown(runs) if len(runs) > 1 else markdown(results))
+        print("\n" + targets.markdown(runs))
         return 0
     print(f"{'benchmark':<34} {'motiond':>11} {'anchor':>11} {'ratio':>8}  anchor / notes")
     for r in results:
         notes = _notes(r)
         print(f"{r['name']:<34} {r['motiond_s'] * 1e3:9.3f}ms {r['anchor_s'] * 1e3:9.3f}ms {r['ratio']:7.1f}×  "
               f"{r['anchor']}{'; ' + notes if notes else ''}")
+    print("\n" + targets.markdown(runs).splitlines()[-1])
     return 0
 
 

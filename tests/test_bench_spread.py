@@ -27,3 +27,41 @@ def test_each_rows_ratio_over_the_runs_is_its_median_and_range_with_the_median_r
     one.write_text(json.dumps(runs[0]))
     several.write_text(json.dumps(runs[1:]))
     assert len(as_runs(json.loads(one.read_text()))) == 1 and len(as_runs(json.loads(several.read_text()))) == 2
+
+
+def test_the_targets_say_which_a_run_meets_which_it_misses_and_which_it_did_not_run(tmp_path, capsys):
+    from benches import targets
+    from benches.__main__ import main
+    fit, plan = "dmp_fit_7dof_1000x50", "plan round trip, 601-point panda (p50)"
+    runs = [[_row(fit, 1.0, 10.5), _row(plan, 3.0, 2.0, over_anchor=1.5)],
+            [_row(fit, 1.0, 9.5), _row(plan, 3.0, 2.0, over_anchor=1.1)]]
+    one = targets.markdown(runs[:1])
+    assert "| DMP fit ≥ 10× movement_primitives (issue 46) | 10.5× | met |" in one
+    assert "| plan round trip ≤ 1.2× gate + info (issue 46) | 1.5× | **missed** |" in one
+    assert "| DMP rollout, cold, ≥ 25× movement_primitives (issue 46) | not in this run | — |" in one
+    assert one.splitlines()[-1] == "Missed: plan round trip ≤ 1.2× gate + info (issue 46)."
+    both = {e["target"].row: e for e in targets.evaluate(runs)}
+    assert (both[fit]["met"], both[fit]["median"], both[plan]["met"]) == (1, 10.0, 1)
+    table = targets.markdown(runs)
+    assert "| DMP fit ≥ 10× movement_primitives (issue 46) | 10× (9.5× – 10.5×) | 1 of 2 runs |" in table
+    # every target names a row of the whole run docs/benchmarks.md shows (a renamed row would leave its target
+    # silently unread)
+    import pathlib
+    doc = (pathlib.Path(__file__).parent.parent / "docs" / "benchmarks.md").read_text()
+    shown = {line.split(" | ")[0][2:] for line in doc.splitlines() if line.startswith("| ")}
+    for tg in targets.TARGETS:
+        assert tg.row in shown, tg.row
+    saved = tmp_path / "run.json"
+    saved.write_text(json.dumps(runs[0]))
+    assert main_render(main, saved, capsys).endswith("Missed: plan round trip ≤ 1.2× gate + info (issue 46).\n")
+
+
+def main_render(main, path, capsys) -> str:
+    import sys
+    argv = sys.argv
+    sys.argv = ["benches", "--render", str(path)]
+    try:
+        assert main() == 0
+    finally:
+        sys.argv = argv
+    return capsys.readouterr().out
