@@ -244,7 +244,7 @@ def spring_positions(e0: np.ndarray, v0: np.ndarray, u: np.ndarray, omega: float
     e1, z0, z1 = start @ np.stack((e0, v0, u[0], u[1]))
     e[1] = e1
     from scipy.signal import lfilter
-    e[2:] = lfilter(b, a, u[2:].T, axis=-1, zi=np.stack((z0, z1), axis=1))[0].T      # along time, the last axis
+    e[2:] = lfilter(b, a, u[2:], axis=0, zi=np.stack((z0, z1)))[0]                     # along time
     return e
 
 
@@ -277,10 +277,14 @@ def derivatives(t: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def _uniform_gradient(y: np.ndarray, h: float) -> np.ndarray:
     """``np.gradient(y, h, axis=0, edge_order=2)`` for a uniform step, without its generality's cost."""
     g = np.empty_like(y)
-    g[1:-1] = (y[2:] - y[:-2]) * (0.5 / h)
-    g[0] = (-3.0 * y[0] + 4.0 * y[1] - y[2]) * (0.5 / h)
-    g[-1] = (3.0 * y[-1] - 4.0 * y[-2] + y[-3]) * (0.5 / h)
+    np.subtract(y[2:], y[:-2], out=g[1:-1])
+    g[1:-1] *= 0.5 / h
+    # the one-sided ends, (−3 y₀ + 4 y₁ − y₂) / 2h and (3 y₋₁ − 4 y₋₂ + y₋₃) / 2h: one small product
+    g[::len(g) - 1] = _GRADIENT_ENDS @ np.concatenate((y[:3], y[-3:])) * (0.5 / h)
     return g
+
+
+_GRADIENT_ENDS = np.array([[-3.0, 4.0, -1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0, -4.0, 3.0]])
 
 
 def start_velocity(t: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -458,7 +462,7 @@ class DmpModel(Model):
             raise BadRequest(f"dt: {n_steps + 1} points × {len(self.joint_names)} joints exceeds the plan cap "
                              f"{MAX_PLAN_POINTS}; use a larger dt or a shorter duration")
         tt = np.arange(n_steps + 1) * dt
-        t = t0 + tt
+        t = t0 + tt if t0 else tt
         v0 = np.zeros_like(y0) if v0 is None else v0
         org = y0 if origin is None else origin
         if coupled is not None:      # (params, centres, radii, task): state-dependent, integrated step by step
@@ -475,11 +479,15 @@ class DmpModel(Model):
             y, v, a = (U[k] @ C + Rf[k] * Af for k in range(3))
             y += goal
             return t, y, v, a
-        s = np.exp(-self.alpha_s * t / tau)
+        s = np.exp(t * (-self.alpha_s / tau))
         omega = math.sqrt(self.K) / tau
-        u = self.drive(s, org, goal, forcing) / (tau * tau)
+        A, B = self.drive_terms(org, goal)                 # the drive G(s) = A f + B s, over τ²
+        u = (self.forcing(s) if forcing is None else forcing) * (A / (tau * tau))
+        u += s[:, None] * (B / (tau * tau))
         if positions_only:
-            return t, spring_positions(y0 - goal, v0, u, omega, dt) + goal, None, None
+            e = spring_positions(y0 - goal, v0, u, omega, dt)
+            e += goal
+            return t, e, None, None
         e, v, a = spring_response(y0 - goal, v0, u, omega, dt, tt)
         return t, e + goal, v, a
 
@@ -705,7 +713,8 @@ def normal_solve(A: np.ndarray, r: np.ndarray) -> np.ndarray:
 def uniform_times(t: np.ndarray) -> bool:
     """Whether times from 0 are the uniform grid ``arange(T) · t[-1]/(T−1)`` (to 1e-9 of the duration)."""
     dt = float(t[-1]) / (len(t) - 1)
-    return bool(np.abs(np.diff(t) - dt).max() < 1e-9 * max(float(t[-1]), 1.0))
+    d, tol = np.diff(t), 1e-9 * max(float(t[-1]), 1.0)
+    return bool(d.max() - dt < tol and dt - d.min() < tol)          # |d − dt| < tol everywhere, in two reductions
 
 
 def fit_report(model: DmpModel, demo, features: Features | None = None) -> dict:
