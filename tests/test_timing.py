@@ -154,3 +154,30 @@ def test_the_timing_chart_draws_velocity_and_acceleration_against_the_limits(dae
     assert rushed_max["velocity_ratio_max"] > 1.5, rushed_max
     assert cli("timing", fast, "--rows", "0", *ep).returncode == 2
     assert cli("timing", "p-nope", *ep).returncode == 1
+
+
+def test_fastest_builds_toppras_constraints_once_per_set_of_limits_and_times_alike_with_them():
+    """The constraints are kept per robot's limits (their constructors print the limits, 0.15 ms each): a second
+    path of the same robot reuses them and is timed as the first was; other limits get constraints of their own."""
+    from daemon import timing
+    from plugins.robots import preset_factory
+    joints = preset_factory("panda")("panda", {}).columns(PANDA)
+    t = np.linspace(0, 6.0, 301)
+    s = t / 6.0
+    X = DEFAULT + np.outer(10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5, [0.9, 0.3, 0, 0.3, 0, 0, 0])
+    timing._constraints.cache_clear()
+    first = timing.fastest(PANDA, joints, t, X, 0.01)
+    again = timing.fastest(PANDA, joints, t, X, 0.01)
+    assert timing._constraints.cache_info().misses == 1 and timing._constraints.cache_info().hits == 1
+    for a, b in zip(first, again):
+        np.testing.assert_array_equal(a, b)
+    vmax, amax = timing.limits_of(joints)
+    slow = timing._constraints((vmax / 2).tobytes(), amax.tobytes())
+    assert slow is not timing._constraints(vmax.tobytes(), amax.tobytes())
+    np.testing.assert_allclose(slow[0].vlim[:, 1], vmax / 2 * timing.FASTEST_SHARE)
+    # a robot with half the velocity limits is timed with its own constraints: slower, within its limits
+    import dataclasses
+    half = [dataclasses.replace(j, velocity=j.velocity / 2) for j in joints]
+    th, Xh, Vh, _ = timing.fastest(PANDA, half, t, X, 0.01)
+    assert th[-1] > first[0][-1] * 1.2
+    assert (np.abs(Vh) <= vmax / 2 * (1 + 1e-9)).all()
