@@ -300,7 +300,7 @@ def start_velocity(t: np.ndarray, y: np.ndarray) -> np.ndarray:
     scale = float(t[m - 1] - t[0])
     x = (t[:m] - t[0]) / scale
     # the slope is a weighting of the samples: w = r0 + r1 x + r2 x², r the middle row of the inverse of the
-    # normal matrix (its entries are the moments Σ x^k); one 3 × 3 solve and one product, no (m, 3) design
+    # normal matrix (its entries are the moments Σ x^k); one product, no (m, 3) design
     S0, S1, S2, S3, S4 = float(m), float(x.sum()), float((x2 := x * x).sum()), float((x2 * x).sum()), \
         float((x2 * x2).sum())
     # that row by cofactors (the matrix is symmetric): no LAPACK call for a 3 × 3
