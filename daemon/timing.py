@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import tall
 from .errors import BadRequest
 from .safety import followed_motion, time_gradient
 
@@ -56,9 +57,12 @@ def limit_ratio(names, joints, t, X, V) -> tuple[float, str | None]:
     joints and samples (the time factor that would just reach it), and which limit that is."""
     vmax, amax = limits_of(joints)
     _, (vel, _, _), (acc, _, _), _ = followed_motion(t, X, V)
+    # each joint's largest |v| and |a| (tall.columns: numpy reduces a tall array along its rows in short loops)
+    top_v = tall.columns(np.max, np.abs(vel)) if len(vel) else np.zeros(len(vmax))
+    top_a = tall.columns(np.max, np.abs(acc)) if len(acc) else np.zeros(len(amax))
     with np.errstate(divide="ignore", invalid="ignore"):
-        rv = np.where(np.isfinite(vmax), np.abs(vel).max(axis=0, initial=0.0) / vmax, 0.0)
-        ra = np.where(np.isfinite(amax), np.abs(acc).max(axis=0, initial=0.0) / amax, 0.0)
+        rv = np.where(np.isfinite(vmax), top_v / vmax, 0.0)
+        ra = np.where(np.isfinite(amax), top_a / amax, 0.0)
     rv, ra = np.nan_to_num(rv), np.sqrt(np.nan_to_num(ra))
     jv, ja = int(np.argmax(rv)), int(np.argmax(ra))
     if rv[jv] >= ra[ja]:
