@@ -101,6 +101,39 @@ def _unpack(b: bytes):
     return decode_arrays(msgpack.unpackb(b, raw=False))
 
 
+class Summaries:
+    """The model summaries :meth:`Store.get_model_summary` keeps (the last SUMMARIES asked for), under a lock of
+    their own: a plan's model lookup does not wait for the database's lock, which the plan writer holds while it
+    writes (up to 0.3 ms a plan with plans back to back). A change forgets its model's summary; a summary read
+    from the database before a change it did not see is not kept (the generation moved on)."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._kept: OrderedDict[str, dict] = OrderedDict()
+        self._generation = 0
+
+    def get(self, model_id: str) -> tuple[dict | None, int]:
+        """A copy of the kept summary (or None) and the generation to :meth:`keep` a read under."""
+        with self._lock:
+            summary = self._kept.get(model_id)
+            if summary is not None:
+                self._kept.move_to_end(model_id)
+                summary = dict(summary)
+            return summary, self._generation
+
+    def keep(self, model_id: str, summary: dict, generation: int) -> None:
+        with self._lock:
+            if generation == self._generation:
+                self._kept[model_id] = summary
+                while len(self._kept) > SUMMARIES:
+                    self._kept.popitem(last=False)
+
+    def forget(self, model_id: str) -> None:
+        with self._lock:
+            self._kept.pop(model_id, None)
+            self._generation += 1
+
+
 class Store:
     def __init__(self, data_dir: Path):
         data_dir = Path(data_dir)
@@ -113,7 +146,7 @@ class Store:
         try:
             self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None, timeout=10)
             self._lock = threading.RLock()
-            self._summaries: OrderedDict[str, dict] = OrderedDict()      # get_model_summary's
+            self._summaries = Summaries()                                  # get_model_summary's
             self._plans = PlanWrites(self._db, self._lock)
             with self._lock:
                 self._db.execute("PRAGMA journal_mode=WAL")
@@ -249,8 +282,8 @@ class Store:
         """Replace a model's summary and data in one transaction (recursive updates)."""
         self.get_model(model_id)
         with self._lock:
-            self._summaries.pop(model_id, None)
             self._exec("UPDATE models SET summary = ?, data = ? WHERE id = ?", (_pack(summary), _pack(data), model_id))
+            self._summaries.forget(model_id)
 
     def list_models(self) -> list[dict]:
         rows = self._exec("SELECT id, created, summary FROM models ORDER BY created, id")
@@ -260,20 +293,16 @@ class Store:
         """A model's summary without its data (a motion library's data is megabytes); a copy of the top level.
         Kept for the last SUMMARIES models asked for: every plan looks its model up, and the read and decoding
         of the fit report took 0.12 ms of it. This store is the only writer (the data directory's lock), and
-        update_model and delete forget what they change."""
-        with self._lock:
-            summary = self._summaries.get(model_id)
-            if summary is None:
-                rows = self._exec("SELECT created, summary FROM models WHERE id = ?", (model_id,))
-                if not rows:
-                    raise NotFound(f"model {model_id!r} does not exist")
-                summary = {"id": model_id, "created": rows[0][0], **_unpack(rows[0][1])}
-                self._summaries[model_id] = summary
-                while len(self._summaries) > SUMMARIES:
-                    self._summaries.popitem(last=False)
-            else:
-                self._summaries.move_to_end(model_id)
-            return dict(summary)
+        update_model and delete forget what they change (:class:`Summaries`)."""
+        summary, generation = self._summaries.get(model_id)
+        if summary is not None:
+            return summary
+        rows = self._exec("SELECT created, summary FROM models WHERE id = ?", (model_id,))
+        if not rows:
+            raise NotFound(f"model {model_id!r} does not exist")
+        summary = {"id": model_id, "created": rows[0][0], **_unpack(rows[0][1])}
+        self._summaries.keep(model_id, summary, generation)
+        return dict(summary)
 
     def get_model(self, model_id: str) -> tuple[dict, dict]:
         rows = self._exec("SELECT created, summary, data FROM models WHERE id = ?", (model_id,))
@@ -331,8 +360,9 @@ class Store:
         if table == "plans":
             self._plans.flush()
         with self._lock:
-            self._summaries.pop(rid, None)
-            if self._db.execute(f"DELETE FROM {table} WHERE id = ?", (rid,)).rowcount == 0:
+            gone = self._db.execute(f"DELETE FROM {table} WHERE id = ?", (rid,)).rowcount
+            self._summaries.forget(rid)
+            if gone == 0:
                 raise NotFound(f"{table[:-1]} {rid!r} does not exist")
             if table != "plans":
                 self._write_counts()

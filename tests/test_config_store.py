@@ -194,6 +194,41 @@ def test_a_models_summary_is_read_once_and_forgotten_when_the_model_changes_or_g
     store.close()
 
 
+def test_a_kept_summary_is_read_while_the_database_is_busy_and_a_read_a_change_overtook_is_not_kept(tmp_path):
+    """The plan writer holds the database's lock while it writes (up to 0.3 ms a plan with plans back to back); a
+    plan's model lookup from memory does not wait for it. A summary read from the database before an update
+    that the read did not see is not kept: the next lookup reads the updated one."""
+    store = Store(tmp_path)
+    mid = store.add_model("dmp", "panda", {"learner": "dmp", "fit": {"rmse": [0.1]}}, {"w": [1.0]})
+    store.get_model_summary(mid)
+    held, release = threading.Event(), threading.Event()
+
+    def writer():
+        with store._lock:
+            held.set()
+            release.wait(5)
+    th = threading.Thread(target=writer)
+    th.start()
+    try:
+        assert held.wait(5)
+        t0 = time.perf_counter()
+        assert store.get_model_summary(mid)["fit"] == {"rmse": [0.1]}
+        assert time.perf_counter() - t0 < 0.5                 # it did not wait for the writer's lock
+    finally:
+        release.set()
+        th.join()
+    # a read that an update overtook: the summary it read (the old one) is not kept
+    store.delete(mid)
+    mid = store.add_model("dmp", "panda", {"learner": "dmp", "fit": {"rmse": [0.1]}}, {"w": [1.0]})
+    summary, generation = store._summaries.get(mid)
+    assert summary is None
+    old = {"id": mid, "learner": "dmp", "fit": {"rmse": [0.1]}}
+    store.update_model(mid, {"learner": "dmp", "fit": {"rmse": [0.3]}}, {"w": [3.0]})
+    store._summaries.keep(mid, old, generation)               # what a slow reader would keep after the update
+    assert store.get_model_summary(mid)["fit"] == {"rmse": [0.3]}
+    store.close()
+
+
 def test_a_plan_is_named_at_once_and_written_beside_the_reply_and_every_read_finds_it(tmp_path):
     """add_plan returns the plan's id without touching the database (a 601-point plan's row took 0.45–0.9 ms to
     write while the reply waited); the writer thread commits it. A read of the plans right after finds every
