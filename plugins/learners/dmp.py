@@ -394,8 +394,8 @@ class DmpModel(Model):
 
     def responses(self, tau: float, dt: float, t0: float, n_steps: int):
         """The spring's response on the grid t0 + k·dt (k = 0 … n_steps) to each input of a plan alone: U (3, N, 3)
-        to a unit start error, a unit start velocity and the phase s as input, and (positions, velocities, accelerations) (N, n) each to the joints'
-        forcing terms f(s) as input (this model's). The spring is linear, so a plan on the grid is their weighted
+        to a unit start error, a unit start velocity and the phase s as input, and Rf (3, N, n), the positions,
+        velocities and accelerations to the joints' forcing terms f(s) as input (this model's). The spring is linear, so a plan on the grid is their weighted
         sum (:meth:`rollout`): the forcing term and the filter run once per grid, not per goal (a new goal of a
         601-point panda plan: 0.59 → 0.26 ms), and the first plan on a grid filters the n forcing columns alone,
         as solving it directly did."""
@@ -418,8 +418,10 @@ class DmpModel(Model):
         e0[n], v0[n + 1] = 1.0, 1.0
         R = spring_response(e0, v0, u, math.sqrt(self.K) / tau, dt, tt)
         U = np.stack([r[:, n:] for r in R])
+        Rf = np.stack([r[:, :n] for r in R])
         U.setflags(write=False)
-        got = U, tuple(np.ascontiguousarray(r[:, :n]) for r in R)
+        Rf.setflags(write=False)
+        got = U, Rf
         with self._grids_lock:
             self._grids[key] = got
             while len(self._grids) > self.GRIDS:
@@ -475,8 +477,10 @@ class DmpModel(Model):
             U, Rf = self.responses(tau, dt, t0, n_steps)
             A, B = self.drive_terms(org, goal)
             C = np.stack([y0 - goal, v0, B / (tau * tau)])            # (3, n): the weights of U's three inputs
-            Af = A / (tau * tau)
-            y, v, a = (U[k] @ C + Rf[k] * Af for k in range(3))
+            # the three (positions, velocities, accelerations) at once: one product and one scaled sum
+            out = (U.reshape(-1, 3) @ C).reshape(Rf.shape)
+            out += Rf * (A / (tau * tau))
+            y, v, a = out
             y += goal
             return t, y, v, a
         s = np.exp(t * (-self.alpha_s / tau))
