@@ -395,10 +395,10 @@ class DmpModel(Model):
     def responses(self, tau: float, dt: float, t0: float, n_steps: int):
         """The spring's response on the grid t0 + k·dt (k = 0 … n_steps) to each input of a plan alone: U (3, N, 3)
         to a unit start error, a unit start velocity and the phase s as input, and Rf (3, N, n), the positions,
-        velocities and accelerations to the joints' forcing terms f(s) as input (this model's). The spring is linear, so a plan on the grid is their weighted
-        sum (:meth:`rollout`): the forcing term and the filter run once per grid, not per goal (a new goal of a
-        601-point panda plan: 0.59 → 0.26 ms), and the first plan on a grid filters the n forcing columns alone,
-        as solving it directly did."""
+        velocities and accelerations to the joints' forcing terms f(s) as input (this model's). The spring is
+        linear, so a plan on the grid is their weighted sum (:meth:`rollout`): the forcing term and the filter run
+        once per grid, not per goal (a new goal of a 601-point panda plan: 0.59 → 0.26 ms), and the first plan on
+        a grid filters the n forcing columns alone, as solving it directly did."""
         key = (float(tau), float(dt), float(t0), int(n_steps))
         with self._grids_lock:
             got = self._grids.get(key)
