@@ -97,6 +97,12 @@ def commands_within_limits(states, ex, panda):
 
 
 def at_rest(d):
+    # an execution an earlier test left running (it failed before its end) would move the arm on under this one
+    for ex in list(d.executor.executions.values()):
+        if ex.state == "running":
+            ex.cancel.set()
+        if ex.thread is not None:
+            ex.thread.join(timeout=10)
     d.simulators["panda"].set_state(PANDA, list(DEFAULT))
     time.sleep(0.3)
 
@@ -115,8 +121,11 @@ def test_the_goal_moves_three_times_and_the_arm_arrives_at_the_last(cell):
         time.sleep(0.6)
         replies.append(c.call(f"executions/{ex}/retarget", {"goal": g.tolist()}))
     assert all(r["switched"] for r in replies), replies
-    # the first new command point runs about the daemon's work (+ a quarter, + up to a command period) after the request
-    assert all(r["latency"] <= 2 * 0.01 + 0.2 for r in replies), [r["latency"] for r in replies]
+    # the first new command point runs about the daemon's work (+ a quarter, + up to a command period) after the
+    # request: within 0.22 s; when the work overran its lead (a loaded machine: 0.233 s once in CI beside two other
+    # real-time tests) the switch point is planned again with twice the lead, so the bound follows the reply's work
+    assert all(r["latency"] <= max(2 * 0.01 + 0.2, 2.5 * r["work"] + 2 * 0.01 + 0.05) for r in replies), \
+        [(r["latency"], r["work"]) for r in replies]
     final = states.final(ex)
     assert final["state"] == "done", final.get("reason")
     time.sleep(0.2)
