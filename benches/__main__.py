@@ -72,7 +72,7 @@ def main() -> int:
         notes = _notes(r)
         print(f"{r['name']:<34} {r['motiond_s'] * 1e3:9.3f}ms {r['anchor_s'] * 1e3:9.3f}ms {r['ratio']:7.1f}×  "
               f"{r['anchor']}{'; ' + notes if notes else ''}")
-    print("\n" + targets.markdown(runs).splitlines()[-1])
+    print("\n" + targets.missed_line(runs))
     return 0
 
 

@@ -79,10 +79,9 @@ def evaluate(runs: list[list[dict]]) -> list[dict]:
 
 def markdown(runs: list[list[dict]]) -> str:
     """The targets as a Markdown table: each one's figure (over several runs: median and range) and whether it is
-    met; then the missed ones in a line."""
+    met; then :func:`missed_line`."""
     several = len(runs) > 1
     lines = ["| target | figure | met |", "|---|---|---|"]
-    missed = []
     for e in evaluate(runs):
         tg, vals = e["target"], e["values"]
         if not vals:
@@ -92,9 +91,11 @@ def markdown(runs: list[list[dict]]) -> str:
         if several and min(vals) != max(vals):
             fig += f" ({tg.show(min(vals))} – {tg.show(max(vals))})"
         verdict = (f"{e['met']} of {len(vals)} runs" if several else "met" if e["met"] else "**missed**")
-        if e["met"] < len(vals):
-            missed.append(tg.what)
         lines.append(f"| {tg.what} | {fig} | {verdict} |")
-    lines.append("")
-    lines.append(("Missed in at least one run: " if several else "Missed: ") + ("; ".join(missed) or "none") + ".")
-    return "\n".join(lines)
+    return "\n".join([*lines, "", missed_line(runs)])
+
+
+def missed_line(runs: list[list[dict]]) -> str:
+    """The targets missed in the run (over several: in at least one of them), in a line."""
+    missed = [e["target"].what for e in evaluate(runs) if e["met"] < len(e["values"])]
+    return ("Missed in at least one run: " if len(runs) > 1 else "Missed: ") + ("; ".join(missed) or "none") + "."

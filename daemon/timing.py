@@ -58,8 +58,7 @@ def limit_ratio(names, joints, t, X, V) -> tuple[float, str | None]:
     vmax, amax = limits_of(joints)
     _, (vel, _, _), (acc, _, _), _ = followed_motion(t, X, V)
     # each joint's largest |v| and |a| (tall.columns: numpy reduces a tall array along its rows in short loops)
-    top_v = tall.columns(np.max, np.abs(vel)) if len(vel) else np.zeros(len(vmax))
-    top_a = tall.columns(np.max, np.abs(acc)) if len(acc) else np.zeros(len(amax))
+    top_v, top_a = (tall.columns(np.max, np.abs(S)) if len(S) else np.zeros(S.shape[1]) for S in (vel, acc))
     with np.errstate(divide="ignore", invalid="ignore"):
         rv = np.where(np.isfinite(vmax), top_v / vmax, 0.0)
         ra = np.where(np.isfinite(amax), top_a / amax, 0.0)

@@ -527,6 +527,9 @@ class DmpModel(Model):
 
 #: the share of the movement (from t0 to τ) over which on-time arrival corrects the spring's leftover
 ARRIVAL_WINDOW = 0.3
+#: the quintic c3 s³ + c4 s⁴ + c5 s⁵ on [0, 1] with zero value, slope and curvature at 0 and value, slope and
+#: curvature e0, e1, e2 at 1: (c3, c4, c5) = _QUINTIC @ (e0, e1, e2)
+_QUINTIC = np.array([[10.0, -4.0, 0.5], [-15.0, 7.0, -1.0], [6.0, -3.0, 0.5]])
 
 
 def arrive_on_time(t, y, v, a, goal, t0: float, duration: float):
@@ -546,14 +549,11 @@ def arrive_on_time(t, y, v, a, goal, t0: float, duration: float):
     W = t[k] - t[w]
     if W <= 0:
         return y, v, a
-    e0, e1, e2 = goal - y[k], -v[k] * W, -a[k] * W * W
-    # q(σ) = c3 σ³ + c4 σ⁴ + c5 σ⁵ on σ = (t − t_w)/W: q(1) = e0, q'(1) = e1, q''(1) = e2
-    c5 = (e2 - 6 * e1 + 12 * e0) / 2
-    c4 = e1 - 3 * e0 - 2 * c5
-    c3 = e0 - c4 - c5
+    # q(σ) = c3 σ³ + c4 σ⁴ + c5 σ⁵ on σ = (t − t_w)/W: q(1) = e0 = g − y(τ), q'(1) = e1 = −ẏ(τ) W,
+    # q''(1) = e2 = −ÿ(τ) W²
+    C = _QUINTIC @ np.stack([goal - y[k], -v[k] * W, -a[k] * W * W])             # (3, n): c3, c4, c5
     sg = (t[w:k + 1] - t[w]) / W                 # the rollout's fresh arrays are corrected in place
     S = np.stack([sg, sg**2, sg**3, sg**4, sg**5], axis=1)
-    C = np.stack([c3, c4, c5])
     y[w:k + 1] += S[:, 2:5] @ C
     v[w:k + 1] += S[:, 1:4] @ (C * np.array([[3.0], [4.0], [5.0]]) / W)
     a[w:k + 1] += S[:, 0:3] @ (C * np.array([[6.0], [12.0], [20.0]]) / W**2)
@@ -782,11 +782,6 @@ def arrive_at_rest(t: np.ndarray, y: np.ndarray, goal: np.ndarray, duration: flo
     y[w:k + 1] += S @ C
     y[k + 1:] = goal
     return y
-
-
-#: the quintic c3 s³ + c4 s⁴ + c5 s⁵ on [0, 1] with zero value, slope and curvature at 0 and value, slope and
-#: curvature e0, e1, e2 at 1: (c3, c4, c5) = _QUINTIC @ (e0, e1, e2)
-_QUINTIC = np.array([[10.0, -4.0, 0.5], [-15.0, 7.0, -1.0], [6.0, -3.0, 0.5]])
 
 
 @hookimpl
